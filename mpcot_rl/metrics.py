@@ -1,0 +1,165 @@
+"""Success statistics and per-episode records shared by evaluation, sweeps and reports.
+
+Example:
+    >>> from mpcot_rl.metrics import wilson_interval
+    >>> low, high = wilson_interval(9, 10)
+    >>> round(low, 4), round(high, 4)
+    (0.5958, 0.9821)
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import tempfile
+from collections.abc import Iterable, Sequence
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+from typing import Any
+
+# two-sided 95% normal quantile
+Z_95 = 1.959963984540054
+
+
+def wilson_interval(successes: int, trials: int, *, z: float = Z_95) -> tuple[float, float]:
+    """Wilson score interval for a binomial proportion.
+
+    Unlike the normal ("Wald") interval it stays inside [0, 1] and does not collapse to a point at
+    0/N or N/N, which matters for success rates near 0 % or 100 %. See
+    https://en.wikipedia.org/wiki/Binomial_proportion_confidence_interval#Wilson_score_interval
+
+    Args:
+        successes: number of successful trials, ``0 <= successes <= trials``.
+        trials: number of trials, ``>= 1``.
+        z: normal quantile (1.96 for 95 %).
+
+    Returns:
+        ``(low, high)`` bounds of the interval.
+
+    Raises:
+        ValueError: for negative counts or ``successes > trials``.
+    """
+    if trials < 1:
+        raise ValueError(f"trials must be >= 1, got {trials}")
+    if not 0 <= successes <= trials:
+        raise ValueError(f"successes must be in [0, trials={trials}], got {successes}")
+    n = float(trials)
+    p = successes / n
+    denom = 1.0 + z * z / n
+    centre = (p + z * z / (2.0 * n)) / denom
+    half = z * math.sqrt(p * (1.0 - p) / n + z * z / (4.0 * n * n)) / denom
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+@dataclass
+class EpisodeRecord:
+    """One evaluated episode.
+
+    Attributes:
+        task: registry name of the task.
+        episode: index of the episode within the evaluation (0-based).
+        seed: the reset seed that produced the episode's initial scene.
+        success_once: the success condition held at some step.
+        success_at_end: the success condition held at the last step.
+        steps: number of env steps the episode ran.
+        cumulative_success_rate: success_once rate over episodes ``0..episode``.
+    """
+
+    task: str
+    episode: int
+    seed: int
+    success_once: bool
+    success_at_end: bool
+    steps: int
+    cumulative_success_rate: float = float("nan")
+
+
+def with_cumulative_rate(records: Sequence[EpisodeRecord]) -> list[EpisodeRecord]:
+    """Returns the records sorted by episode with ``cumulative_success_rate`` filled in."""
+    out: list[EpisodeRecord] = []
+    hits = 0
+    for i, rec in enumerate(sorted(records, key=lambda r: r.episode)):
+        hits += int(rec.success_once)
+        out.append(EpisodeRecord(**{**asdict(rec), "cumulative_success_rate": hits / (i + 1)}))
+    return out
+
+
+def summarize(records: Sequence[EpisodeRecord]) -> dict[str, Any]:
+    """Success rates with 95 % Wilson intervals and the mean episode length.
+
+    Args:
+        records: evaluated episodes (at least one).
+
+    Returns:
+        A JSON-ready dict with ``episodes``, ``success_once``, ``success_once_ci``,
+        ``success_at_end``, ``success_at_end_ci`` and ``mean_steps``.
+    """
+    if not records:
+        raise ValueError("summarize needs at least one episode record, got none")
+    n = len(records)
+    once = sum(int(r.success_once) for r in records)
+    end = sum(int(r.success_at_end) for r in records)
+    return {
+        "episodes": n,
+        "success_once": once / n,
+        "success_once_ci": list(wilson_interval(once, n)),
+        "success_at_end": end / n,
+        "success_at_end_ci": list(wilson_interval(end, n)),
+        "mean_steps": sum(r.steps for r in records) / n,
+    }
+
+
+def atomic_write_text(path: str | os.PathLike[str], text: str) -> None:
+    """Writes ``text`` to ``path`` so that readers never see a half-written file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8", newline="") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def write_records_csv(path: str | os.PathLike[str], records: Iterable[EpisodeRecord]) -> None:
+    """Writes episode records as CSV (one row per episode, header included), atomically."""
+    import io
+
+    buf = io.StringIO()
+    names = [f.name for f in fields(EpisodeRecord)]
+    writer = csv.DictWriter(buf, fieldnames=names)
+    writer.writeheader()
+    for rec in records:
+        writer.writerow(asdict(rec))
+    atomic_write_text(path, buf.getvalue())
+
+
+def read_records_csv(path: str | os.PathLike[str]) -> list[EpisodeRecord]:
+    """Reads records written by :func:`write_records_csv`."""
+    with open(path, encoding="utf-8", newline="") as f:
+        rows = list(csv.DictReader(f))
+    out = []
+    for row in rows:
+        out.append(
+            EpisodeRecord(
+                task=row["task"],
+                episode=int(row["episode"]),
+                seed=int(row["seed"]),
+                success_once=row["success_once"] == "True",
+                success_at_end=row["success_at_end"] == "True",
+                steps=int(row["steps"]),
+                cumulative_success_rate=float(row["cumulative_success_rate"]),
+            )
+        )
+    return out
+
+
+def write_json(path: str | os.PathLike[str], obj: Any) -> None:
+    """Writes ``obj`` as indented JSON, atomically."""
+    atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=True) + "\n")

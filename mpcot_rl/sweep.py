@@ -1,0 +1,286 @@
+"""The (K, M) test-time scaling sweep: grid, per-cell cache, Markdown/CSV tables and plots.
+
+One checkpoint is evaluated at every budget of a grid on the same episodes and seeds. Each cell's
+result is written to its own JSON file as soon as it is finished, so an interrupted sweep resumes
+where it stopped and a rerun skips finished cells.
+
+Example:
+    >>> from mpcot_rl.sweep import parse_grid, variant_name
+    >>> parse_grid("0,1 3,2 5,4")
+    [(0, 1), (3, 2), (5, 4)]
+    >>> variant_name(0, 1), variant_name(5, 1), variant_name(5, 4)
+    ('Direct', 'Latent CoT', 'Multi-path Latent CoT')
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import logging
+from collections.abc import Callable, Iterable, Sequence
+from pathlib import Path
+from typing import Any
+
+from mpcot_rl.metrics import atomic_write_text
+
+logger = logging.getLogger(__name__)
+
+# The paper's depth-width table (Table "Depth-width scaling").
+DEFAULT_GRID: tuple[tuple[int, int], ...] = (
+    (0, 1),
+    (1, 1),
+    (3, 1),
+    (5, 1),
+    (7, 1),
+    (1, 3),
+    (3, 2),
+    (3, 4),
+    (5, 4),
+    (5, 6),
+    (7, 6),
+)
+AGGREGATIONS = ("soft", "hard", "uniform")
+
+CellResult = dict[str, Any]
+
+
+def parse_grid(text: str | Sequence[str]) -> list[tuple[int, int]]:
+    """Parses budgets written as ``"K,M K,M ..."`` (or a list of ``"K,M"`` strings).
+
+    Raises:
+        ValueError: for a malformed entry, ``K < 0`` or ``M < 1``.
+    """
+    items = text.split() if isinstance(text, str) else list(text)
+    grid = []
+    for item in items:
+        parts = item.replace("(", "").replace(")", "").split(",")
+        if len(parts) != 2 or not all(p.strip().lstrip("-").isdigit() for p in parts):
+            raise ValueError(f"budget {item!r} is not of the form K,M (e.g. 5,4)")
+        k, m = int(parts[0]), int(parts[1])
+        if k < 0 or m < 1:
+            raise ValueError(f"budget {item!r}: need K >= 0 and M >= 1")
+        grid.append((k, m))
+    if not grid:
+        raise ValueError("the (K, M) grid is empty")
+    return grid
+
+
+def variant_name(k: int, m: int) -> str:
+    """The paper's name for a budget: direct decoding, single-path or multi-path latent CoT."""
+    if k == 0 and m == 1:
+        return "Direct"
+    return "Latent CoT" if m == 1 else "Multi-path Latent CoT"
+
+
+def cell_path(cache_dir: Path, k: int, m: int, aggregation: str) -> Path:
+    """Where the result of one cell is cached."""
+    return Path(cache_dir) / f"cell_K{k}_M{m}_{aggregation}.json"
+
+
+def run_sweep(
+    evaluate_cell: Callable[[int, int, str], CellResult],
+    grid: Iterable[tuple[int, int]],
+    cache_dir: str | Path,
+    *,
+    aggregations: Sequence[str] = ("soft",),
+    fingerprint: dict[str, Any] | None = None,
+    progress: Callable[[str], None] | None = None,
+) -> list[CellResult]:
+    """Evaluates every (K, M, aggregation) cell, skipping cells already cached.
+
+    Args:
+        evaluate_cell: ``(K, M, aggregation) -> dict`` of metrics for one cell (success rates,
+            intervals, latency, path statistics).
+        grid: budgets to evaluate.
+        cache_dir: folder with one JSON file per finished cell.
+        aggregations: aggregation variants to evaluate for multi-path cells (single-path cells
+            are aggregation-free and evaluated once, as "soft").
+        fingerprint: what identifies the sweep (checkpoint, task, episodes, seeds). A cached cell
+            with a different fingerprint is recomputed rather than silently reused.
+        progress: optional callback receiving a one-line status per cell.
+
+    Returns:
+        One result per cell, in grid order, each with ``K``, ``M``, ``aggregation``, ``variant``
+        and ``cached`` (whether it came from the cache) added.
+    """
+    for agg in aggregations:
+        if agg not in AGGREGATIONS:
+            raise ValueError(f"unknown aggregation {agg!r}; choose from {AGGREGATIONS}")
+    cache_dir = Path(cache_dir)
+    cache_dir.mkdir(parents=True, exist_ok=True)
+    fingerprint = dict(fingerprint or {})
+    results: list[CellResult] = []
+    for k, m in grid:
+        for agg in aggregations if m > 1 else ("soft",):
+            path = cell_path(cache_dir, k, m, agg)
+            if path.exists():
+                cached = json.loads(path.read_text())
+                if cached.get("fingerprint") == fingerprint:
+                    cached["cached"] = True
+                    results.append(cached)
+                    if progress:
+                        progress(f"({k},{m}) {agg}: cached")
+                    continue
+                logger.warning("cached cell %s was made by another sweep setup; recomputing", path)
+            if progress:
+                progress(f"({k},{m}) {agg}: evaluating")
+            result = dict(evaluate_cell(k, m, agg))
+            result.update(
+                K=k, M=m, aggregation=agg, variant=variant_name(k, m), fingerprint=fingerprint
+            )
+            atomic_write_text(path, json.dumps(result, indent=2, sort_keys=True) + "\n")
+            result["cached"] = False
+            results.append(result)
+    return results
+
+
+def _pct(x: float | None) -> str:
+    return "--" if x is None else f"{100.0 * x:.1f}"
+
+
+def _ci(ci: Sequence[float] | None) -> str:
+    return "" if not ci else f" [{100.0 * ci[0]:.0f}, {100.0 * ci[1]:.0f}]"
+
+
+def _num(x: float | None, fmt: str) -> str:
+    return "--" if x is None else format(x, fmt)
+
+
+def markdown_table(results: Sequence[CellResult]) -> str:
+    """A table laid out like the paper's depth-width table, with 95 % intervals in brackets."""
+    if not results:
+        raise ValueError("no sweep results to tabulate")
+    base = next((r for r in results if r["K"] == 0 and r["M"] == 1), None)
+    base_lat = base.get("latency_ms") if base else None
+    lines = [
+        "| Variant | (K,M) | Agg. | success_once % [95% CI] | success_at_end % | latency (ms) "
+        "| latency / (0,1) | path cons. % | path sim. |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    best = max(r["success_once"] for r in results)
+    for r in results:
+        agg = "--" if r["M"] == 1 else r["aggregation"].capitalize()
+        once = _pct(r["success_once"]) + _ci(r.get("success_once_ci"))
+        if r["success_once"] == best:
+            once = f"**{once}**"
+        lat = r.get("latency_ms")
+        ratio = "--" if lat is None or not base_lat else f"{lat / base_lat:.2f}x"
+        lines.append(
+            f"| {r['variant']} | ({r['K']},{r['M']}) | {agg} | {once} | "
+            f"{_pct(r.get('success_at_end'))} | {_num(lat, '.2f')} | {ratio} | "
+            f"{_pct(r.get('path_consistency')) if r['M'] > 1 else '--'} | "
+            f"{_num(r.get('path_similarity'), '.2f') if r['M'] > 1 else '--'} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+CSV_FIELDS = (
+    "variant",
+    "K",
+    "M",
+    "aggregation",
+    "episodes",
+    "success_once",
+    "success_once_low",
+    "success_once_high",
+    "success_at_end",
+    "success_at_end_low",
+    "success_at_end_high",
+    "mean_steps",
+    "latency_ms",
+    "path_consistency",
+    "path_similarity",
+)
+
+
+def results_csv(results: Sequence[CellResult]) -> str:
+    """The sweep as CSV text, one row per cell."""
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=CSV_FIELDS, extrasaction="ignore")
+    writer.writeheader()
+    for r in results:
+        row = dict(r)
+        for key in ("success_once", "success_at_end"):
+            ci = r.get(f"{key}_ci") or (None, None)
+            row[f"{key}_low"], row[f"{key}_high"] = ci
+        writer.writerow(row)
+    return buf.getvalue()
+
+
+def plot_sweep(
+    results: Sequence[CellResult], out_dir: str | Path, *, title: str = ""
+) -> list[Path]:
+    """Saves two PNG plots: success vs latency (labelled by (K, M)) and success vs K per M.
+
+    Returns:
+        The paths of the written files.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    soft = [r for r in results if r["aggregation"] == "soft"]
+    paths = []
+
+    fig, ax = plt.subplots(figsize=(6.0, 4.2), dpi=120)
+    for r in soft:
+        if r.get("latency_ms") is None:
+            continue
+        ci = r.get("success_once_ci") or (r["success_once"], r["success_once"])
+        y = 100 * r["success_once"]
+        ax.errorbar(
+            r["latency_ms"],
+            y,
+            yerr=[[y - 100 * ci[0]], [100 * ci[1] - y]],
+            fmt="o",
+            color="C0" if r["M"] > 1 else ("C1" if r["K"] > 0 else "C3"),
+            capsize=3,
+        )
+        ax.annotate(
+            f"({r['K']},{r['M']})",
+            (r["latency_ms"], y),
+            textcoords="offset points",
+            xytext=(4, 4),
+            fontsize=8,
+        )
+    ax.set_xlabel("policy-query latency (ms)")
+    ax.set_ylabel("success_once (%)")
+    ax.set_title(title or "success vs latency")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    p = out_dir / "success_vs_latency.png"
+    fig.savefig(p)
+    plt.close(fig)
+    paths.append(p)
+
+    fig, ax = plt.subplots(figsize=(6.0, 4.2), dpi=120)
+    for m in sorted({r["M"] for r in soft}):
+        rows = sorted((r for r in soft if r["M"] == m), key=lambda r: r["K"])
+        ax.plot(
+            [r["K"] for r in rows], [100 * r["success_once"] for r in rows], "o-", label=f"M={m}"
+        )
+    ax.set_xlabel("refinement depth K")
+    ax.set_ylabel("success_once (%)")
+    ax.set_title(title or "success vs depth, per width")
+    ax.legend()
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    p = out_dir / "success_vs_depth.png"
+    fig.savefig(p)
+    plt.close(fig)
+    paths.append(p)
+    return paths
+
+
+def write_reports(results: Sequence[CellResult], out_dir: str | Path, *, title: str = "") -> dict:
+    """Writes ``sweep.md``, ``sweep.csv`` and the plots into ``out_dir``; returns their paths."""
+    out_dir = Path(out_dir)
+    table = markdown_table(results)
+    atomic_write_text(out_dir / "sweep.md", (f"# {title}\n\n" if title else "") + table)
+    atomic_write_text(out_dir / "sweep.csv", results_csv(results))
+    plots = plot_sweep(results, out_dir, title=title)
+    return {"markdown": out_dir / "sweep.md", "csv": out_dir / "sweep.csv", "plots": plots}
