@@ -37,7 +37,8 @@ class L1ActionHead(TensorDictModuleBase):
     As a TensorDict module it reads ``"latent"`` [*B, d] and writes the chunk in normalised units
     to ``"chunk_normalized"`` [*B, H, A]; with ``decode_paths=True`` it also reads
     ``("paths", "z")`` [*B, M, d] and writes ``("paths", "chunk_normalized")`` [*B, M, H, A],
-    decoding the aggregate and every branch in one batched call. :class:`mpcot_rl.MPCoTPolicy` calls :meth:`decode` directly.
+    decoding the aggregate and every branch in one batched call. :class:`mpcot_rl.MPCoTPolicy`
+    calls :meth:`decode` directly.
 
     Args:
         dim: latent width ``d``.
