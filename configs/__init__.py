@@ -1,0 +1,1 @@
+"""Hydra configuration files for ``mpcot train`` (installed as ``mpcot_rl.configs``)."""

@@ -1,0 +1,9 @@
+# Endpoint-consistency reward only.
+name: endpoint_only
+suffix: "-rend"
+beta_act: 0.0
+beta_prog: 0.0
+beta_end: 1.0
+lambda_rl: 1.0
+lambda_div: 0.05
+aggregation: soft

@@ -1,0 +1,9 @@
+# Progress reward only.
+name: progress_only
+suffix: "-rprog"
+beta_act: 0.0
+beta_prog: 1.0
+beta_end: 0.0
+lambda_rl: 1.0
+lambda_div: 0.05
+aggregation: soft
