@@ -1,0 +1,291 @@
+"""The composite MPCoT objective: behaviour cloning + path selection + diversity (eq. 14)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Literal
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.utils import NestedKey
+from torch import Tensor, nn
+from torchrl.objectives import LossModule
+
+from mpcot_rl import functional as F
+
+from .diversity import DiversityLoss
+from .estimator import DEFAULT_GAMMA, PathRewardEstimator
+from .path_selection import PathSelectionLoss
+
+__all__ = ["MPCoTLoss"]
+
+_AGGREGATIONS = ("soft", "hard", "uniform")
+
+
+class MPCoTLoss(LossModule):
+    """MPCoT's training objective around an :class:`~mpcot_rl.MPCoTPolicy`.
+
+    .. math::
+        \\mathcal{L} = \\mathcal{L}_{BC} + \\lambda_{RL} \\mathcal{L}_{RL}
+        + \\lambda_{div} \\mathcal{L}_{div}, \\qquad
+        \\mathcal{L}_{BC} = \\frac{1}{|V|} \\sum_{(h, a) \\in V}
+        \\left| \\mathcal{N}(\\hat a_{h})_a - \\mathcal{N}(a^*_{h})_a \\right|
+
+    One policy forward (on a shallow copy of the input, so the prediction it writes at
+    ``("vla_action", "chunk")`` never overwrites the expert target) feeds all three terms:
+
+    - ``loss_bc``: L1 between the aggregate chunk and the expert chunk in the policy's normalised
+      action units (``policy.normalizer.normalize`` when the policy has one), padded steps
+      (``"action_is_pad"``) masked out. It keeps gradients through the aggregation weights and
+      the branches, so it reaches backbone, refiner, scorer and head. This is TorchRL's ``BCLoss``
+      with ``loss_function="l1"`` and ``pad_mask="action_is_pad"`` (same masked mean via
+      ``LossModule._reduce_loss``); ``BCLoss`` itself is not used because it runs its own actor
+      forward and compares env units at a single key, while here one forward is shared by the three
+      terms and BC is in normalised units.
+    - ``loss_rl``: ``lambda_rl`` times :class:`PathSelectionLoss` on the policy's fresh
+      ``("paths", "z")`` (detached inside), so it updates only ``policy.reasoner.scorer``. The
+      advantages are read from the input or, when missing, computed by ``estimator`` from the
+      policy's decoded branches ``("paths", "chunk")`` and the input's expert chunk, as TorchRL's
+      ``ReinforceLoss`` calls its value estimator.
+    - ``loss_div``: ``lambda_div`` times :class:`DiversityLoss` on ``("paths", "z")``.
+
+    Terms with a zero coefficient are not computed and not output. Detached diagnostics:
+    ``path_entropy``, ``path_consistency``, ``path_similarity``, ``reward_mean`` and
+    ``advantage_abs`` (mean |A|), ``progress_valid_fraction`` (when progress was scored).
+
+    Ablation switches: ``use_rewards=False`` is BC only (with the diversity term unless
+    ``lambda_div=0``); ``beta_act`` / ``beta_prog`` / ``beta_end`` = 0 switch single rewards off;
+    ``lambda_div=0`` drops diversity; ``aggregation`` ("soft" | "hard" | "uniform") is passed to
+    the reasoner (``policy.reasoner.set_aggregation``).
+
+    Args:
+        policy: a TensorDict module honouring the policy contract of ``notes/CONTRACTS.md``
+            (writes ``("vla_action", "chunk")``, ``("paths", "z"|"logits"|"chunk")``; has
+            ``reasoner.scorer`` and optionally ``normalizer`` and ``reasoner.tau``).
+
+    Keyword Args:
+        estimator: the reward estimator; default: a :class:`PathRewardEstimator` built from
+            ``gamma``, the betas, ``cumulative`` and ``progress_evaluator`` (for
+            ``cumulative=False`` its ``action_transform`` is the policy's normaliser).
+        lambda_rl: weight of the path-selection term (1.0).
+        lambda_div: weight of the diversity term (0.05).
+        gamma_div: diversity scale; ``None`` is ``d / 4``.
+        use_rewards: ``False`` for the BC-only ablation.
+        rl_mode: ``"expectation"`` (exact over paths) or ``"sample"`` (REINFORCE).
+        tau: path temperature; ``None`` uses ``policy.reasoner.tau`` (0.7 if it has none).
+        gamma: return discount of the default estimator.
+        beta_act: action-consistency weight of the default estimator.
+        beta_prog: progress weight of the default estimator.
+        beta_end: endpoint weight of the default estimator.
+        cumulative: consistency form of the default estimator.
+        progress_evaluator: progress evaluator of the default estimator.
+        aggregation: if given, set on the policy's reasoner.
+        reduction: ``"mean"`` | ``"sum"`` | ``"none"``. ``"none"`` returns per-state ``[*B]``
+            terms (BC as the masked mean over a state's valid steps).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from tensordict.nn import TensorDictModuleBase
+        >>> class TinyPolicy(TensorDictModuleBase):  # a stand-in honouring the contract
+        ...     in_keys, out_keys = [("observation", "state")], []
+        ...     def __init__(self, s=5, d=8, m=2, h=4, a=3):
+        ...         super().__init__()
+        ...         self.enc, self.codes = torch.nn.Linear(s, d), torch.randn(m, d)
+        ...         self.reasoner = torch.nn.Module()
+        ...         self.reasoner.scorer = torch.nn.Linear(d, 1)
+        ...         self.head, self.h, self.a = torch.nn.Linear(d, h * a), h, a
+        ...     def forward(self, td):
+        ...         c = self.enc(td["observation", "state"])  # (*B, d)
+        ...         z = c.unsqueeze(-2) + self.codes  # (*B, M, d)
+        ...         p = torch.softmax(self.reasoner.scorer(z).squeeze(-1) / 0.7, -1)
+        ...         dec = lambda x: self.head(x).unflatten(-1, (self.h, self.a))
+        ...         td["paths"] = TensorDict({"z": z, "chunk": dec(z)}, z.shape[:-1])
+        ...         td["vla_action", "chunk"] = dec((p.unsqueeze(-1) * z).sum(-2))
+        ...         return td
+        >>> B, T = 2, 3
+        >>> data = TensorDict({
+        ...     "observation": {"state": torch.randn(B, T, 5)},
+        ...     "vla_action": {"chunk": torch.randn(B, T, 4, 3)},
+        ...     "action_is_pad": torch.zeros(B, T, 4, dtype=torch.bool),
+        ...     "next": {"done": torch.zeros(B, T, 1, dtype=torch.bool)},
+        ... }, [B, T])
+        >>> loss = MPCoTLoss(TinyPolicy(), beta_prog=0.0)
+        >>> out = loss(data)
+        >>> sorted(k for k in out.keys() if k.startswith("loss_"))
+        ['loss_bc', 'loss_div', 'loss_rl']
+        >>> sum(v for k, v in out.items() if k.startswith("loss_")).backward()
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Tensordict keys of the loss; remap with ``set_keys``.
+
+        Attributes:
+            expert: expert chunk ``[*B, H, A]`` (env units); also where the policy writes its
+                aggregate prediction (on the loss's private copy).
+            pad_mask: padded expert steps ``[*B, H]``.
+            z: refined path states written by the policy ``[*B, M, d]``.
+            candidates: decoded branch chunks written by the policy ``[*B, M, H, A]``.
+            advantage: precomputed per-path advantages ``[*B, M]`` (optional).
+            reward: per-path rewards written by the estimator ``[*B, M]`` (diagnostic).
+            progress_valid: progress validity ``[*B, M]`` (diagnostic).
+        """
+
+        expert: NestedKey = ("vla_action", "chunk")
+        pad_mask: NestedKey = "action_is_pad"
+        z: NestedKey = ("paths", "z")
+        candidates: NestedKey = ("paths", "chunk")
+        advantage: NestedKey = ("paths", "advantage")
+        reward: NestedKey = ("paths", "reward")
+        progress_valid: NestedKey = ("paths", "progress_valid")
+
+    tensor_keys: _AcceptedKeys
+    default_keys = _AcceptedKeys
+
+    def __init__(
+        self,
+        policy: nn.Module,
+        *,
+        estimator: PathRewardEstimator | None = None,
+        lambda_rl: float = 1.0,
+        lambda_div: float = 0.05,
+        gamma_div: float | None = None,
+        use_rewards: bool = True,
+        rl_mode: Literal["expectation", "sample"] = "expectation",
+        tau: float | None = None,
+        gamma: float = DEFAULT_GAMMA,
+        beta_act: float = 1.0,
+        beta_prog: float = 1.0,
+        beta_end: float = 1.0,
+        cumulative: bool = True,
+        progress_evaluator: Callable[[TensorDictBase], TensorDictBase] | None = None,
+        aggregation: str | None = None,
+        reduction: Literal["mean", "sum", "none"] = "mean",
+    ) -> None:
+        super().__init__()
+        if lambda_rl < 0 or lambda_div < 0:
+            raise ValueError(
+                f"lambda_rl and lambda_div must be >= 0, got {lambda_rl}, {lambda_div}"
+            )
+        reasoner = getattr(policy, "reasoner", None)
+        if reasoner is None or not hasattr(reasoner, "scorer"):
+            raise TypeError("policy must expose reasoner.scorer (see notes/CONTRACTS.md)")
+        if aggregation is not None:
+            if aggregation not in _AGGREGATIONS:
+                raise ValueError(f"aggregation must be one of {_AGGREGATIONS}, got {aggregation!r}")
+            if hasattr(reasoner, "set_aggregation"):
+                reasoner.set_aggregation(aggregation)
+            else:
+                reasoner.aggregation = aggregation
+        if tau is None:
+            tau = float(getattr(reasoner, "tau", 0.7))
+        self.policy = policy
+        self.lambda_rl = float(lambda_rl) if use_rewards else 0.0
+        self.lambda_div = float(lambda_div)
+        self.use_rewards = bool(use_rewards)
+        self.reduction = reduction
+        normalizer = getattr(policy, "normalizer", None)
+        self._normalize: Callable[[Tensor], Tensor] | None = (
+            normalizer.normalize if normalizer is not None else None
+        )
+        if estimator is None:
+            estimator = PathRewardEstimator(
+                gamma=gamma,
+                beta_act=beta_act,
+                beta_prog=beta_prog,
+                beta_end=beta_end,
+                cumulative=cumulative,
+                action_transform=None if cumulative else self._normalize,
+                progress_evaluator=progress_evaluator,
+            )
+        self.estimator = estimator
+        self.path_selection = PathSelectionLoss(
+            reasoner.scorer, tau=tau, mode=rl_mode, reduction=reduction
+        )
+        self.diversity = DiversityLoss(gamma_div=gamma_div, reduction=reduction)
+        self._forward_value_estimator_keys()
+
+    @property
+    def functional(self) -> bool:
+        # The policy is trained in place (no functional parameter copies, no target networks).
+        return False
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        k = self.tensor_keys
+        if getattr(self, "path_selection", None) is not None:
+            self.path_selection.set_keys(z=k.z, advantage=k.advantage)
+            self.diversity.set_keys(z=k.z)
+            self.estimator.set_keys(
+                expert=k.expert,
+                pad_mask=k.pad_mask,
+                candidates=k.candidates,
+                advantage=k.advantage,
+                reward=k.reward,
+                progress_valid=k.progress_valid,
+            )
+
+    @property
+    def in_keys(self) -> list[NestedKey]:
+        k = self.tensor_keys
+        return [*getattr(self.policy, "in_keys", []), k.expert, k.pad_mask]
+
+    def _bc(self, pred: Tensor, expert: Tensor, pad: Tensor | None) -> Tensor:
+        if self._normalize is not None:
+            pred, expert = self._normalize(pred), self._normalize(expert)
+        err = (pred - expert.detach()).abs()  # (*B, H, A)
+        valid = (
+            torch.ones(err.shape[:-1], dtype=torch.bool, device=err.device)
+            if pad is None
+            else ~pad.bool()
+        )
+        if self.reduction == "none":
+            v = valid.unsqueeze(-1).to(err.dtype).expand_as(err)
+            return (err * v).sum((-2, -1)) / v.sum((-2, -1)).clamp_min(1.0)  # (*B)
+        return self._reduce_loss(err, mask=valid)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Run the policy on a copy of ``tensordict`` and return the loss terms and diagnostics."""
+        k = self.tensor_keys
+        expert = tensordict.get(k.expert)  # (*B, H, A)
+        pad = tensordict.get(k.pad_mask, None)  # (*B, H)
+        work = self.policy(tensordict.copy())
+        pred = work.get(k.expert)
+        if pred is expert:
+            raise RuntimeError(f"the policy did not write its prediction at {k.expert!r}")
+
+        out: dict[str, Tensor] = {"loss_bc": self._bc(pred, expert, pad)}
+        z = work.get(k.z)  # (*B, M, d)
+
+        if self.lambda_rl > 0:
+            advantage = tensordict.get(k.advantage, None)
+            if advantage is None:
+                # the estimator needs the *expert* chunk: give it the input's entries plus the
+                # policy's (detached) branch chunks, never the prediction
+                est_td = tensordict.copy()
+                est_td.set(k.candidates, work.get(k.candidates).detach())
+                self.estimator(est_td)
+                advantage = est_td.get(k.advantage)
+                out["reward_mean"] = est_td.get(k.reward).mean()
+                valid = est_td.get(k.progress_valid, None)
+                if valid is not None:
+                    out["progress_valid_fraction"] = valid.float().mean()
+            rl, logits = self.path_selection.per_state(z, advantage)
+            out["loss_rl"] = self.lambda_rl * self._reduce_loss(rl)
+            out["path_consistency"] = F.path_consistency(logits.detach(), advantage).mean()
+            out["advantage_abs"] = advantage.detach().abs().mean()
+        else:
+            logits = self.path_selection.logits(z)
+        out["path_entropy"] = F.path_entropy(logits.detach(), tau=self.path_selection.tau).mean()
+
+        if self.lambda_div > 0:
+            out["loss_div"] = self.lambda_div * self._reduce_loss(self.diversity.per_state(z))
+        out["path_similarity"] = F.path_similarity(z.detach()).mean()
+        return TensorDict(out, batch_size=[])
+
+    def extra_repr(self) -> str:
+        return (
+            f"lambda_rl={self.lambda_rl}, lambda_div={self.lambda_div}, "
+            f"use_rewards={self.use_rewards}, reduction={self.reduction!r}"
+        )
