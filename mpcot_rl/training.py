@@ -1,0 +1,609 @@
+"""``mpcot train``: demonstrations in, a trained MPCoT (or direct-baseline) checkpoint out.
+
+The recipe reads top to bottom (:func:`train`): configuration -> data -> policy -> loss ->
+optimiser and schedule -> logger -> one visible loop with periodic logging, validation,
+evaluation and atomic checkpoints. Configuration is Hydra's (``configs/train.yaml``); every run
+writes its resolved config next to its checkpoints.
+
+Data. A demonstration set (``mpcot demos``) is sampled as sequences of ``T = data.seq_len``
+control steps, ``data.stride`` env steps apart (a control step is one policy query; with
+predict-8/execute-8 consecutive queries are 8 env steps apart). Each sampled window spans
+``(T - 1) * stride + H`` env steps so that every control step's expert chunk (TorchRL's
+``ActionChunkTransform``) is complete unless the *episode* ends, where it is padded and masked.
+
+Exact resume. A checkpoint holds the model, optimiser, scheduler, step and every RNG state
+(python, numpy, torch) — the replay buffer's sampler draws from torch's global RNG, so restoring it
+restores the sampler position. A run killed at any point and resumed ends with the same weights as
+an uninterrupted run on the CPU (see ``tests/test_training.py``).
+
+Scale. Under ``torchrun`` (``WORLD_SIZE > 1``) the loss module is wrapped in
+``DistributedDataParallel`` (gloo on CPU, NCCL on GPU); each rank samples with its own seed and
+rank 0 logs, evaluates and checkpoints. On GPU the forward pass runs under bf16 autocast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import dataclasses
+import importlib.resources
+import json
+import logging
+import math
+import os
+import random
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from omegaconf import DictConfig, OmegaConf
+from tensordict import TensorDictBase
+
+from mpcot_rl.metrics import atomic_write_text
+
+logger = logging.getLogger(__name__)
+
+CHECKPOINT_NAME = "checkpoint.pt"
+CHECKPOINT_FORMAT = "mpcot-rl/train-checkpoint/1"
+
+
+# --------------------------------------------------------------------------- configuration
+def config_dir() -> Path:
+    """The folder holding the packaged Hydra configs (``configs/`` in the repository)."""
+    return Path(str(importlib.resources.files("mpcot_rl.configs")))
+
+
+def load_config(overrides: Sequence[str] = (), *, config_path: str | None = None) -> DictConfig:
+    """Composes the training config from ``configs/train.yaml`` and Hydra overrides.
+
+    Args:
+        overrides: Hydra overrides such as ``["task=stackcube", "optim.steps=2000"]``.
+        config_path: another folder of configs with a ``train.yaml`` (defaults to the packaged one).
+
+    Raises:
+        ValueError: for an override naming a key or a config group option that does not exist.
+    """
+    from hydra import compose, initialize_config_dir
+    from hydra.errors import HydraException
+    from omegaconf.errors import OmegaConfBaseException
+
+    folder = Path(config_path) if config_path else config_dir()
+    try:
+        with initialize_config_dir(config_dir=str(folder.resolve()), version_base=None):
+            cfg = compose("train", overrides=list(overrides))
+    except (HydraException, OmegaConfBaseException) as err:
+        raise ValueError(f"bad training config override: {err}") from err
+    OmegaConf.set_struct(cfg, True)
+    return cfg
+
+
+def resolve_device(name: str) -> torch.device:
+    """``"auto"`` -> CUDA when available, else CPU; anything else is passed to ``torch.device``."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+# --------------------------------------------------------------------------- reproducibility
+def rng_state() -> dict[str, Any]:
+    """Every RNG state the training loop draws from."""
+    return {
+        "python": random.getstate(),
+        "numpy": np.random.get_state(),
+        "torch": torch.get_rng_state(),
+        "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None,
+    }
+
+
+def set_rng_state(state: dict[str, Any]) -> None:
+    """Restores what :func:`rng_state` saved."""
+    random.setstate(state["python"])
+    np.random.set_state(state["numpy"])
+    torch.set_rng_state(state["torch"])
+    if state.get("cuda") is not None and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def seed_everything(seed: int) -> None:
+    """Seeds python, numpy and torch."""
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+# --------------------------------------------------------------------------- data
+class DemoSequences:
+    """Samples training sequences ``[B, T]`` of control steps with their expert chunks.
+
+    Args:
+        storage: a demonstration storage (:func:`mpcot_rl.collectors.storage.load_demos`).
+        seq_len: ``T`` control steps per sequence.
+        stride: env steps between consecutive control steps.
+        horizon: ``H``, the action chunk length.
+        batch_size: ``B`` sequences per sample.
+        episodes: if given, only these episode ids are sampled (train/validation split).
+    """
+
+    def __init__(
+        self,
+        storage: Any,
+        *,
+        seq_len: int,
+        stride: int,
+        horizon: int,
+        batch_size: int,
+        episodes: Sequence[int] | None = None,
+    ) -> None:
+        from torchrl.envs.transforms import ActionChunkTransform
+
+        from mpcot_rl.collectors.storage import make_demo_replay_buffer
+
+        for name, value in (("seq_len", seq_len), ("stride", stride), ("horizon", horizon)):
+            if value < 1:
+                raise ValueError(f"data.{name} must be >= 1, got {value}")
+        self.seq_len, self.stride, self.horizon = seq_len, stride, horizon
+        self.window = (seq_len - 1) * stride + horizon
+        if episodes is not None:
+            storage = _subset_episodes(storage, episodes)
+        self.buffer = make_demo_replay_buffer(
+            storage, seq_len=self.window, num_sequences=batch_size
+        )
+        self.chunker = ActionChunkTransform(horizon)
+        self._steps = torch.arange(seq_len) * stride  # control-step offsets inside the window
+
+    def sample(self) -> TensorDictBase:
+        """One batch ``[B, T]`` with the expert chunk [B, T, H, A] and ``action_is_pad``."""
+        window = self.buffer.sample()  # (B, window)
+        window = self.chunker(
+            window.to_tensordict() if hasattr(window, "to_tensordict") else window
+        )
+        return window[:, self._steps]
+
+
+def _subset_episodes(storage: Any, episodes: Sequence[int]) -> Any:
+    from torchrl.data import TensorStorage
+
+    data = storage[:] if not isinstance(storage, TensorDictBase) else storage
+    mask = torch.isin(data["episode"], torch.as_tensor(list(episodes)))
+    return TensorStorage(data[mask])
+
+
+def split_episodes(num_episodes: int, val_fraction: float, seed: int) -> tuple[list, list]:
+    """Splits episode ids into train and validation sets (validation never empty if possible)."""
+    if not 0.0 <= val_fraction < 1.0:
+        raise ValueError(f"data.val_fraction must be in [0, 1), got {val_fraction}")
+    ids = torch.randperm(num_episodes, generator=torch.Generator().manual_seed(seed)).tolist()
+    n_val = min(num_episodes - 1, math.ceil(val_fraction * num_episodes)) if val_fraction else 0
+    return sorted(ids[n_val:]), sorted(ids[:n_val])
+
+
+# --------------------------------------------------------------------------- checkpoints
+def save_checkpoint(path: Path, payload: dict[str, Any]) -> None:
+    """Writes a training checkpoint atomically (a temporary file renamed over the old one)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    torch.save(payload, tmp)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path: Path) -> dict[str, Any]:
+    """Reads a training checkpoint written by :func:`save_checkpoint`."""
+    payload = torch.load(path, map_location="cpu", weights_only=False)
+    if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(f"{path} is not an mpcot-rl training checkpoint ({CHECKPOINT_FORMAT})")
+    return payload
+
+
+def architecture_signature(cfg: DictConfig) -> dict[str, Any]:
+    """The config entries a checkpoint's weights depend on (compared on resume)."""
+    return {
+        "task": cfg.task.name,
+        "policy": OmegaConf.to_container(cfg.policy, resolve=True),
+        "model": OmegaConf.to_container(cfg.model, resolve=True),
+    }
+
+
+def _diff(a: Any, b: Any, prefix: str = "") -> list[str]:
+    if isinstance(a, dict) and isinstance(b, dict):
+        out = []
+        for k in sorted(set(a) | set(b)):
+            out += _diff(a.get(k), b.get(k), f"{prefix}{k}.")
+        return out
+    return [] if a == b else [f"{prefix.rstrip('.')}: checkpoint {a!r} vs this run {b!r}"]
+
+
+# --------------------------------------------------------------------------- distributed
+@dataclasses.dataclass
+class DistInfo:
+    """Process-group facts of this process (``world_size == 1`` when not under torchrun)."""
+
+    rank: int = 0
+    world_size: int = 1
+    local_rank: int = 0
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+
+def init_distributed(device: torch.device) -> DistInfo:
+    """Joins the torchrun process group when ``WORLD_SIZE > 1`` (gloo on CPU, NCCL on CUDA)."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return DistInfo()
+    import torch.distributed as dist
+
+    if not dist.is_initialized():
+        dist.init_process_group(backend="nccl" if device.type == "cuda" else "gloo")
+    return DistInfo(dist.get_rank(), dist.get_world_size(), int(os.environ.get("LOCAL_RANK", 0)))
+
+
+class _LossForDDP(torch.nn.Module):
+    """Returns the summed differentiable loss plus the detached loss TensorDict.
+
+    DDP looks for output tensors in tuples, not TensorDicts; returning the total as a plain tensor
+    lets ``find_unused_parameters`` see which parameters took part (the direct (0, 1) baseline
+    never uses the refiner or scorer).
+    """
+
+    def __init__(self, loss_module: torch.nn.Module) -> None:
+        super().__init__()
+        self.loss_module = loss_module
+
+    def forward(self, batch: TensorDictBase) -> tuple[torch.Tensor, TensorDictBase]:
+        out = self.loss_module(batch)
+        total = sum(v for k, v in out.items() if k.startswith("loss_"))
+        return total, out.detach()
+
+
+# --------------------------------------------------------------------------- builders
+def build_policy(cfg: DictConfig, meta: dict[str, Any]) -> torch.nn.Module:
+    """Builds the policy from the config and the demonstration set's metadata (dims, stats)."""
+    from mpcot_rl.policy import build_policy_from_config
+
+    return build_policy_from_config(cfg, meta)
+
+
+def build_loss(cfg: DictConfig, policy: torch.nn.Module) -> torch.nn.Module:
+    """MPCoTLoss with the configured rewards, ablation switches and progress evaluator."""
+    from mpcot_rl.losses import MPCoTLoss, PathRewardEstimator
+    from mpcot_rl.progress import make_evaluator
+
+    abl = cfg.ablation
+    evaluator = None
+    beta_prog = float(abl.beta_prog)
+    if cfg.loss.evaluator != "none" and beta_prog > 0 and float(abl.lambda_rl) > 0:
+        evaluator = make_evaluator(
+            cfg.loss.evaluator, task=cfg.task.name, model_path=cfg.loss.evaluator_path
+        )
+    elif cfg.loss.evaluator == "none":
+        beta_prog = 0.0
+    estimator = PathRewardEstimator(
+        beta_act=float(abl.beta_act),
+        beta_prog=beta_prog,
+        beta_end=float(abl.beta_end),
+        gamma=float(cfg.loss.gamma),
+        cumulative=cfg.task.action_interface == "relative_ee",
+        evaluator=evaluator,
+    )
+    gamma_div = cfg.loss.gamma_div
+    return MPCoTLoss(
+        policy,
+        estimator=estimator,
+        lambda_rl=float(abl.lambda_rl),
+        lambda_div=float(abl.lambda_div),
+        gamma_div=None if gamma_div is None else float(gamma_div),
+        rl_objective=str(cfg.loss.rl_objective),
+    )
+
+
+def lr_lambda(cfg: DictConfig):
+    """Linear decay from ``optim.lr`` to ``optim.lr_final`` over ``optim.decay_steps``."""
+    lr, final, steps = float(cfg.optim.lr), float(cfg.optim.lr_final), int(cfg.optim.decay_steps)
+    if lr <= 0 or final <= 0:
+        raise ValueError(f"optim.lr and optim.lr_final must be > 0, got {lr} and {final}")
+
+    def fn(step: int) -> float:
+        frac = min(1.0, step / max(1, steps))
+        return (lr + frac * (final - lr)) / lr
+
+    return fn
+
+
+def make_logger(cfg: DictConfig, out_dir: Path):
+    """A TorchRL logger (CSV by default, TensorBoard with ``logger.backend=tensorboard``)."""
+    from torchrl.record.loggers import CSVLogger
+
+    if cfg.logger.backend == "csv":
+        return CSVLogger(exp_name="logs", log_dir=str(out_dir))
+    if cfg.logger.backend == "tensorboard":
+        from torchrl.record.loggers import TensorboardLogger
+
+        return TensorboardLogger(exp_name="logs", log_dir=str(out_dir))
+    raise ValueError(f"logger.backend must be 'csv' or 'tensorboard', got {cfg.logger.backend!r}")
+
+
+# --------------------------------------------------------------------------- the recipe
+@dataclasses.dataclass
+class TrainResult:
+    """What :func:`train` returns."""
+
+    out_dir: Path
+    steps: int
+    final_loss: float
+    policy_path: Path
+    samples_per_second: float
+    eval_summary: dict[str, Any] | None = None
+
+
+class TrainingDiverged(RuntimeError):
+    """A loss became NaN or infinite; the last good checkpoint is kept."""
+
+
+def train(
+    cfg: DictConfig, *, stop_after: int | None = None, show_progress: bool = True
+) -> TrainResult:
+    """Trains a policy as described by ``cfg`` (see ``configs/train.yaml``).
+
+    Args:
+        cfg: a composed training config (:func:`load_config`).
+        stop_after: stop after this many optimiser steps *in this call* without finishing the run
+            (simulates an interruption; the schedule still targets ``optim.steps``).
+        show_progress: draw a tqdm progress bar.
+
+    Returns:
+        A :class:`TrainResult`.
+    """
+    from tqdm.auto import tqdm
+
+    from mpcot_rl.collectors.storage import load_demos
+
+    # 1. configuration and process setup
+    device = resolve_device(cfg.device)
+    dist_info = init_distributed(device)
+    out_dir = Path(cfg.out_dir)
+    ckpt_path = out_dir / CHECKPOINT_NAME
+    seed_everything(int(cfg.seed) + dist_info.rank)
+    if dist_info.is_main:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(out_dir / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
+
+    # 2. data
+    storage, meta = load_demos(cfg.data.path)
+    if meta.get("control_mode") not in (None, cfg.task.control_mode):
+        raise ValueError(
+            f"demonstrations at {cfg.data.path} use control mode {meta.get('control_mode')!r}, "
+            f"but task {cfg.task.name} trains with {cfg.task.control_mode!r}"
+        )
+    num_episodes = int(meta.get("num_episodes") or int(storage[:]["episode"].max()) + 1)
+    train_eps, val_eps = split_episodes(num_episodes, float(cfg.data.val_fraction), int(cfg.seed))
+    horizon = int(cfg.policy.horizon)
+    sampler_kwargs = dict(
+        seq_len=int(cfg.data.seq_len),
+        stride=int(cfg.data.stride),
+        horizon=horizon,
+        batch_size=int(cfg.optim.batch_size),
+    )
+    train_data = DemoSequences(storage, episodes=train_eps, **sampler_kwargs)
+    val_data = DemoSequences(storage, episodes=val_eps, **sampler_kwargs) if val_eps else None
+
+    # 3. policy and 4. loss
+    policy = build_policy(cfg, meta).to(device)
+    loss_module = build_loss(cfg, policy).to(device)
+    k_train, m_train = (int(x) for x in cfg.model.train_budget)
+    policy.reasoner.set_budget(k_train, m_train)
+    policy.reasoner.set_aggregation(str(cfg.ablation.aggregation))
+    trainable = [p for p in loss_module.parameters() if p.requires_grad]
+    model = loss_module
+    if dist_info.world_size > 1:
+        from torch.nn.parallel import DistributedDataParallel
+
+        model = DistributedDataParallel(
+            _LossForDDP(loss_module),
+            device_ids=[device.index] if device.type == "cuda" else None,
+            find_unused_parameters=True,
+        )
+
+    # 5. optimiser and schedule
+    optim = torch.optim.AdamW(
+        trainable, lr=float(cfg.optim.lr), weight_decay=float(cfg.optim.weight_decay)
+    )
+    sched = torch.optim.lr_scheduler.LambdaLR(optim, lr_lambda(cfg))
+    step = 0
+    signature = architecture_signature(cfg)
+    if ckpt_path.exists() and cfg.checkpoint.resume:
+        payload = load_checkpoint(ckpt_path)
+        diffs = _diff(payload["signature"], signature)
+        if diffs:
+            raise ValueError(
+                f"checkpoint {ckpt_path} was trained with another architecture: "
+                + "; ".join(diffs)
+                + " (use another out_dir, or checkpoint.resume=false to start over)"
+            )
+        policy.load_state_dict(payload["model"])
+        optim.load_state_dict(payload["optim"])
+        sched.load_state_dict(payload["sched"])
+        set_rng_state(payload["rng"])
+        step = int(payload["step"])
+        logger.info("resumed from %s at step %d", ckpt_path, step)
+
+    def checkpoint() -> None:
+        if dist_info.is_main:
+            save_checkpoint(
+                ckpt_path,
+                {
+                    "format": CHECKPOINT_FORMAT,
+                    "step": step,
+                    "signature": signature,
+                    "model": policy.state_dict(),
+                    "optim": optim.state_dict(),
+                    "sched": sched.state_dict(),
+                    "rng": rng_state(),
+                },
+            )
+
+    # 6. logger
+    log = make_logger(cfg, out_dir) if dist_info.is_main else None
+    total_steps = int(cfg.optim.steps)
+    log_every = max(1, int(cfg.logger.log_every))
+    ckpt_every = max(1, int(cfg.checkpoint.every))
+    autocast = (
+        torch.autocast("cuda", dtype=torch.bfloat16)
+        if device.type == "cuda"
+        else contextlib.nullcontext()
+    )
+    obs_noise = float(cfg.data.obs_noise)
+    if obs_noise > 0:  # noise in units of each state feature's spread in the demonstrations
+        state_std = torch.tensor(meta["statistics"]["state"]["std"], device=device).clamp_min(1e-3)
+
+    # 7. the loop
+    policy.train()
+    bar = tqdm(
+        total=total_steps,
+        initial=step,
+        desc=f"train {cfg.task.name} {cfg.model.name}",
+        disable=not (show_progress and dist_info.is_main),
+        dynamic_ncols=True,
+    )
+    last_loss = float("nan")
+    t_start, steps_this_call = time.perf_counter(), 0
+    while step < total_steps:
+        if stop_after is not None and steps_this_call >= stop_after:
+            break
+        batch = train_data.sample().to(device)
+        if obs_noise > 0:
+            state = batch["observation", "state"]
+            batch["observation", "state"] = state + obs_noise * state_std * torch.randn_like(state)
+        batch["paths", "code"] = _sequence_codes(policy, batch.batch_size, m_train)
+        with autocast:
+            if dist_info.world_size > 1:
+                total, losses = model(batch)
+            else:
+                losses = loss_module(batch)
+                total = sum(v for k, v in losses.items() if k.startswith("loss_"))
+        if not torch.isfinite(total):
+            bar.close()
+            raise TrainingDiverged(
+                f"loss became {total.item()} at step {step + 1} "
+                f"({ {k: float(v) for k, v in losses.items() if k.startswith('loss_')} }); "
+                f"the last good checkpoint is "
+                f"{ckpt_path if ckpt_path.exists() else 'not written yet'}"
+            )
+        optim.zero_grad(set_to_none=True)
+        total.backward()
+        if float(cfg.optim.grad_clip) > 0:
+            torch.nn.utils.clip_grad_norm_(trainable, float(cfg.optim.grad_clip))
+        optim.step()
+        sched.step()
+        step += 1
+        steps_this_call += 1
+        last_loss = float(total.detach())
+        bar.update(1)
+        if log is not None and (step % log_every == 0 or step == total_steps):
+            metrics = {k: float(v) for k, v in losses.items() if v.numel() == 1}
+            metrics["loss_total"] = last_loss
+            metrics["lr"] = sched.get_last_lr()[0]
+            if val_data is not None:
+                metrics.update(_validate(loss_module, val_data, policy, device, m_train))
+            for name, value in metrics.items():
+                log.log_scalar(name, value, step=step)
+            bar.set_postfix(loss=f"{last_loss:.4f}")
+        if step % ckpt_every == 0 or step == total_steps:
+            checkpoint()
+    bar.close()
+    elapsed = time.perf_counter() - t_start
+    sps = steps_this_call * int(cfg.optim.batch_size) * int(cfg.data.seq_len) / max(elapsed, 1e-9)
+
+    # 8. export the deployable policy (safetensors + config) and, optionally, evaluate it
+    policy_path = out_dir / "policy"
+    eval_summary = None
+    if step >= total_steps and dist_info.is_main:
+        k_inf, m_inf = (int(x) for x in cfg.model.inference_budget)
+        policy.reasoner.set_budget(k_inf, m_inf)
+        policy.eval()
+        policy.save_pretrained(policy_path)
+        if int(cfg.eval.episodes) > 0 and int(cfg.eval.every) >= 0 and cfg.get("run_eval", True):
+            eval_summary = _evaluate(cfg, policy_path)
+            if log is not None:
+                for key in ("success_once", "success_at_end"):
+                    log.log_scalar(f"eval/{key}", eval_summary[key], step=step)
+            atomic_write_text(out_dir / "eval.json", json.dumps(eval_summary, indent=2) + "\n")
+    return TrainResult(out_dir, step, last_loss, policy_path, sps, eval_summary)
+
+
+def _sequence_codes(policy: torch.nn.Module, batch_size: torch.Size, width: int) -> torch.Tensor:
+    """One set of path codes per sequence, held fixed over its T control steps: [B, T, M, d]."""
+    b, t = batch_size[0], batch_size[1]
+    codes = policy.reasoner.sample_codes((b, 1), width)  # (B, 1, M, d)
+    return codes.expand(b, t, *codes.shape[-2:])
+
+
+@torch.no_grad()
+def _validate(
+    loss_module: torch.nn.Module,
+    data: DemoSequences,
+    policy: torch.nn.Module,
+    device: torch.device,
+    width: int,
+) -> dict[str, float]:
+    """Validation BC loss on held-out episodes (RNG state preserved, so training is unaffected)."""
+    state = rng_state()
+    was_training = policy.training
+    try:
+        policy.eval()
+        batch = data.sample().to(device)
+        batch["paths", "code"] = _sequence_codes(policy, batch.batch_size, width)
+        out = loss_module(batch)
+        return {"val/loss_bc": float(out["loss_bc"])}
+    finally:
+        policy.train(was_training)
+        set_rng_state(state)
+
+
+def _evaluate(cfg: DictConfig, policy_path: Path) -> dict[str, Any]:
+    from mpcot_rl.evaluation import evaluate_checkpoint
+
+    return evaluate_checkpoint(
+        policy_path,
+        task=cfg.task.name,
+        episodes=int(cfg.eval.episodes),
+        workers=int(cfg.eval.workers),
+        seed_offset="validation",
+    )
+
+
+# --------------------------------------------------------------------------- CLI
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of ``mpcot train``."""
+    parser.add_argument(
+        "overrides",
+        nargs="*",
+        help="Hydra overrides, e.g. task=stackcube model=direct experiment=tiny_cpu",
+    )
+    parser.add_argument("--config-path", default=None, help="folder with your own train.yaml")
+    parser.add_argument("--cfg", action="store_true", help="print the composed config and exit")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Runs ``mpcot train``."""
+    cfg = load_config(args.overrides, config_path=args.config_path)
+    if args.cfg:
+        print(OmegaConf.to_yaml(cfg, resolve=True))
+        return 0
+    try:
+        result = train(cfg, show_progress=not args.no_progress)
+    except TrainingDiverged as err:
+        print(f"mpcot train: stopped: {err}")
+        return 3
+    print(
+        f"trained {result.steps} steps -> {result.policy_path} "
+        f"(final loss {result.final_loss:.4f}, {result.samples_per_second:.0f} samples/s)"
+    )
+    if result.eval_summary:
+        s = result.eval_summary
+        print(f"validation success_once {s['success_once']:.2f} over {s['episodes']} episodes")
+    return 0
