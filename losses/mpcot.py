@@ -123,8 +123,9 @@ class MPCoTLoss(LossModule):
         """Tensordict keys of the loss; remap with ``set_keys``.
 
         Attributes:
-            expert: expert chunk ``[*B, H, A]`` (env units); also where the policy writes its
-                aggregate prediction (on the loss's private copy).
+            expert: expert chunk ``[*B, H, A]`` (env units).
+            prediction: where the policy writes its aggregate chunk (env units); the same key as
+                ``expert`` by default (the copy keeps the two apart).
             pad_mask: padded expert steps ``[*B, H]``.
             z: refined path states written by the policy ``[*B, M, d]``.
             candidates: decoded branch chunks written by the policy ``[*B, M, H, A]``.
@@ -134,6 +135,7 @@ class MPCoTLoss(LossModule):
         """
 
         expert: NestedKey = ("vla_action", "chunk")
+        prediction: NestedKey = ("vla_action", "chunk")
         pad_mask: NestedKey = "action_is_pad"
         z: NestedKey = ("paths", "z")
         candidates: NestedKey = ("paths", "chunk")
@@ -251,9 +253,9 @@ class MPCoTLoss(LossModule):
         expert = tensordict.get(k.expert)  # (*B, H, A)
         pad = tensordict.get(k.pad_mask, None)  # (*B, H)
         work = self.policy(tensordict.copy())
-        pred = work.get(k.expert)
+        pred = work.get(k.prediction)
         if pred is expert:
-            raise RuntimeError(f"the policy did not write its prediction at {k.expert!r}")
+            raise RuntimeError(f"the policy did not write its prediction at {k.prediction!r}")
 
         out: dict[str, Tensor] = {"loss_bc": self._bc(pred, expert, pad)}
         z = work.get(k.z)  # (*B, M, d)

@@ -1,0 +1,454 @@
+"""mpcot_rl.losses: estimator, path selection, diversity and the composite MPCoT loss."""
+
+from __future__ import annotations
+
+import importlib.util
+import math
+from typing import ClassVar
+
+import pytest
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torch import nn
+
+from mpcot_rl import functional as F
+from mpcot_rl.losses import DiversityLoss, MPCoTLoss, PathRewardEstimator, PathSelectionLoss
+
+B, T, M, H, A, S, D = 2, 3, 2, 4, 7, 5, 8
+
+
+# --------------------------------------------------------------------------------------------
+# Test double: NOT the real policy. A minimal module honouring notes/CONTRACTS.md's policy
+# contract (reads ("observation", "state"), writes context / paths / latent / chunks, has
+# .normalizer and .reasoner.scorer), so the losses can be tested independently of mpcot_rl.policy.
+# --------------------------------------------------------------------------------------------
+class _DoubleNormalizer(nn.Module):
+    def __init__(self, a: int) -> None:
+        super().__init__()
+        self.register_buffer("loc", torch.linspace(-0.2, 0.2, a))
+        self.register_buffer("scale", torch.linspace(0.5, 2.0, a))
+
+    def normalize(self, x: torch.Tensor) -> torch.Tensor:
+        return (x - self.loc) / self.scale
+
+    def denormalize(self, x: torch.Tensor) -> torch.Tensor:
+        return x * self.scale + self.loc
+
+
+class _DoubleReasoner(nn.Module):
+    def __init__(self, d: int, m: int) -> None:
+        super().__init__()
+        self.refiner_net = nn.Linear(2 * d, d)
+        self.scorer = nn.Sequential(nn.Linear(d, 16), nn.GELU(), nn.Linear(16, 1))
+        self.register_buffer("codes", 0.5 * torch.randn(m, d))
+        self.tau = 0.7
+        self.aggregation = "soft"
+
+    def refiner(self, z: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+        return self.refiner_net(
+            torch.cat([nn.functional.layer_norm(z, z.shape[-1:]), c.expand_as(z)], -1)
+        )
+
+    def set_aggregation(self, aggregation: str) -> None:
+        self.aggregation = aggregation
+
+
+class ContractPolicyDouble(TensorDictModuleBase):
+    """Test double of MPCoTPolicy (contract only; no claim to be the method's model)."""
+
+    in_keys: ClassVar[list] = [("observation", "state")]
+    out_keys: ClassVar[list] = [
+        "context",
+        ("paths", "code"),
+        ("paths", "z"),
+        ("paths", "logits"),
+        ("paths", "probs"),
+        ("paths", "chunk"),
+        "latent",
+        ("vla_action", "chunk"),
+    ]
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.backbone = nn.Linear(S, D)
+        self.reasoner = _DoubleReasoner(D, M)
+        self.head = nn.Linear(D, H * A)
+        self.normalizer = _DoubleNormalizer(A)
+
+    def _decode(self, x: torch.Tensor) -> torch.Tensor:
+        return self.normalizer.denormalize(self.head(x).unflatten(-1, (H, A)))
+
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        c = self.backbone(td.get(("observation", "state")))  # (*B, d)
+        codes = self.reasoner.codes.expand(*c.shape[:-1], M, D)  # (*B, M, d)
+        z = c.unsqueeze(-2) + codes
+        for _ in range(2):
+            z = z + self.reasoner.refiner(z, c.unsqueeze(-2))
+        logits = self.reasoner.scorer(z).squeeze(-1)  # (*B, M)
+        probs = torch.softmax(logits / self.reasoner.tau, -1)
+        if self.reasoner.aggregation == "soft":
+            w = probs
+        elif self.reasoner.aggregation == "uniform":
+            w = torch.full_like(probs, 1.0 / M)
+        else:
+            w = nn.functional.one_hot(probs.argmax(-1), M).to(probs.dtype)
+        latent = (w.unsqueeze(-1) * z).sum(-2)
+        td.set("context", c)
+        td.set(
+            "paths",
+            TensorDict(
+                {"code": codes, "z": z, "logits": logits, "probs": probs, "chunk": self._decode(z)},
+                batch_size=z.shape[:-1],
+            ),
+        )
+        td.set("latent", latent)
+        td.set(("vla_action", "chunk"), self._decode(latent))
+        return td
+
+
+def _make_batch(seed: int = 0, *, with_progress: bool = False) -> TensorDict:
+    g = torch.Generator().manual_seed(seed)
+    pad = torch.zeros(B, T, H, dtype=torch.bool)
+    pad[0, -1, 2:] = True  # the last chunk of sequence 0 runs past its episode end
+    done = torch.zeros(B, T, 1, dtype=torch.bool)
+    done[0, -1] = True
+    td = TensorDict(
+        {
+            "observation": {"state": torch.randn(B, T, S, generator=g)},
+            "vla_action": {"chunk": torch.randn(B, T, H, A, generator=g) * 0.3},
+            "action_is_pad": pad,
+            "next": {"done": done},
+        },
+        [B, T],
+    )
+    if with_progress:
+        td.set(
+            "paths",
+            TensorDict(
+                {
+                    "progress": torch.rand(B, T, M, generator=g),
+                    "progress_valid": torch.rand(B, T, M, generator=g) > 0.2,
+                },
+                [B, T, M],
+            ),
+        )
+    return td
+
+
+def _grads(module: nn.Module) -> float:
+    return sum(p.grad.abs().sum().item() for p in module.parameters() if p.grad is not None)
+
+
+def _zero(policy: nn.Module) -> None:
+    for p in policy.parameters():
+        p.grad = None
+
+
+def _assert_same(a: TensorDictBase, b: TensorDictBase) -> None:
+    assert set(a.keys(True, True)) == set(b.keys(True, True))
+    for key in a.keys(True, True):
+        assert torch.equal(a.get(key), b.get(key)), key
+
+
+# ------------------------------------------------------------------------------ estimator
+def test_estimator_matches_functional() -> None:
+    td = _make_batch(with_progress=True)
+    cand = torch.randn(B, T, M, H, A) * 0.3
+    td.set(("paths", "chunk"), cand)
+    est = PathRewardEstimator(gamma=0.8)
+    est(td)
+    pad, exp = td["action_is_pad"], td["vla_action", "chunk"]
+    r_act = F.masked_action_consistency_reward(cand, exp, pad)
+    r_end = F.masked_endpoint_consistency_reward(cand, exp, pad)
+    r_prog = F.standardize_progress(td["paths", "progress"], td["paths", "progress_valid"])
+    reward = r_act + r_prog + r_end
+    ret = F.discounted_returns(reward, gamma=0.8, done=td["next", "done"])
+    torch.testing.assert_close(td["paths", "reward_act"], r_act)
+    torch.testing.assert_close(td["paths", "reward_prog"], r_prog)
+    torch.testing.assert_close(td["paths", "reward_end"], r_end)
+    torch.testing.assert_close(td["paths", "reward"], reward)
+    torch.testing.assert_close(td["paths", "return"], ret)
+    torch.testing.assert_close(td["paths", "advantage"], ret - ret.mean(-1, keepdim=True))
+    for key in est.out_keys:
+        assert not td.get(key).requires_grad
+    # the episode boundary of sequence 0 sits at its last step: return == reward there
+    torch.testing.assert_close(td["paths", "return"][0, -1], reward[0, -1])
+
+
+def test_estimator_betas_and_evaluator_calls() -> None:
+    calls = []
+
+    def evaluator(td: TensorDictBase) -> TensorDictBase:
+        calls.append(td.batch_size)
+        td.set(("paths", "progress"), torch.linspace(0, 1, M).expand(B, T, M).clone())
+        td.set(("paths", "progress_valid"), torch.ones(B, T, M, dtype=torch.bool))
+        return td
+
+    td = _make_batch()
+    td.set(("paths", "chunk"), torch.randn(B, T, M, H, A))
+    PathRewardEstimator(beta_act=0.0, beta_end=0.0, progress_evaluator=evaluator)(td)
+    assert len(calls) == 1
+    torch.testing.assert_close(td["paths", "reward"], td["paths", "reward_prog"])
+    assert torch.equal(td["paths", "reward_act"], torch.zeros(B, T, M))
+    torch.testing.assert_close(
+        td["paths", "reward_prog"][..., -1], torch.ones(B, T), atol=1e-4, rtol=0
+    )
+    # progress already present: the evaluator is not called again
+    PathRewardEstimator(progress_evaluator=evaluator)(td)
+    assert len(calls) == 1
+    # beta_prog = 0: never called
+    td2 = _make_batch()
+    td2.set(("paths", "chunk"), torch.randn(B, T, M, H, A))
+    PathRewardEstimator(beta_prog=0.0, progress_evaluator=evaluator)(td2)
+    assert len(calls) == 1
+    assert torch.equal(td2["paths", "reward_prog"], torch.zeros(B, T, M))
+
+
+def test_estimator_set_keys_and_transform() -> None:
+    td = _make_batch()
+    cand = torch.randn(B, T, M, H, A)
+    td.set(("branches", "chunk"), cand)
+    td.rename_key_(("vla_action", "chunk"), "expert_chunk")
+    est = PathRewardEstimator(beta_prog=0.0, cumulative=False, action_transform=lambda x: 2.0 * x)
+    est.set_keys(candidates=("branches", "chunk"), expert="expert_chunk", advantage="adv")
+    assert ("branches", "chunk") in est.in_keys and "adv" in est.out_keys
+    est(td)
+    expected = F.masked_action_consistency_reward(
+        2 * cand, 2 * td["expert_chunk"], td["action_is_pad"], cumulative=False
+    )
+    torch.testing.assert_close(td["paths", "reward_act"], expected)
+    assert "adv" in td.keys()  # noqa: SIM118 - a TensorDict iterates over its batch
+    with pytest.raises(ValueError):
+        est.set_keys(not_a_key="x")
+
+
+# ------------------------------------------------------------------------- path selection
+def test_path_selection_expectation_gradient_is_analytic() -> None:
+    logits = torch.randn(B, M, dtype=torch.float64, requires_grad=True)
+    adv = torch.randn(B, M, dtype=torch.float64)
+    scorer = lambda z: logits  # noqa: E731 - the "scorer" returns fixed logits
+    loss = PathSelectionLoss(scorer, tau=0.7, reduction="sum")
+    td = TensorDict(
+        {"paths": TensorDict({"z": torch.zeros(B, M, 3), "advantage": adv}, [B, M])}, [B]
+    )
+    loss(td)["loss_rl"].backward()
+    p = torch.softmax(logits.detach() / 0.7, -1)
+    # d/dl of -sum_m sg(p_m) A_m log p_m = -(1/tau) (p * A - p * sum_j p_j A_j)
+    expected = -(p * adv - p * (p * adv).sum(-1, keepdim=True)) / 0.7
+    torch.testing.assert_close(logits.grad, expected)
+
+
+def test_path_selection_sample_mode_and_detached_inputs() -> None:
+    torch.manual_seed(3)
+    scorer = nn.Linear(D, 1)
+    z = torch.randn(50, M, D, requires_grad=True)
+    adv = torch.randn(50, M)
+    td = TensorDict({"paths": TensorDict({"z": z, "advantage": adv}, [50, M])}, [50])
+    per_state = PathSelectionLoss(scorer, mode="sample", reduction="none")(td)["loss_rl"]
+    logp = torch.log_softmax(scorer(z).squeeze(-1) / 0.7, -1).detach()
+    candidates = -(adv * logp)  # (50, M): the loss of each possible draw
+    hit = (per_state.detach().unsqueeze(-1) - candidates).abs().min(-1).values
+    assert per_state.shape == (50,) and hit.max() < 1e-5
+    per_state.sum().backward()
+    assert z.grad is None  # path states are detached: the term reaches the scorer only
+    assert _grads(scorer) > 0
+    with pytest.raises(ValueError):
+        PathSelectionLoss(scorer, mode="bogus")
+
+
+def test_path_selection_set_keys_reduction_and_estimator() -> None:
+    scorer = nn.Linear(D, 1)
+    z, adv = torch.randn(B, T, M, D), torch.randn(B, T, M)
+    td = TensorDict({"zz": z, "aa": adv}, [B, T])
+    loss = PathSelectionLoss(scorer, reduction="none")
+    loss.set_keys(z="zz", advantage="aa")
+    before = td.clone()
+    none = loss(td)["loss_rl"]
+    _assert_same(td, before)
+    assert none.shape == (B, T)
+    loss.reduction = "mean"
+    torch.testing.assert_close(loss(td)["loss_rl"], none.mean())
+    loss.reduction = "sum"
+    torch.testing.assert_close(loss(td)["loss_rl"], none.sum())
+    # missing advantage without estimator is an error; with one, the estimator fills it in
+    batch = _make_batch()
+    batch.set(("paths", "z"), z)
+    batch.set(("paths", "chunk"), torch.randn(B, T, M, H, A))
+    with pytest.raises(KeyError):
+        PathSelectionLoss(scorer)(batch)
+    out = PathSelectionLoss(scorer, estimator=PathRewardEstimator(beta_prog=0.0))(batch)
+    assert ("paths", "advantage") not in batch.keys(True)
+    assert torch.isfinite(out["loss_rl"])
+
+
+# ------------------------------------------------------------------------------ diversity
+def test_diversity_loss() -> None:
+    z = torch.randn(B, T, M, D, requires_grad=True)
+    td = TensorDict({"paths": TensorDict({"z": z}, [B, T, M])}, [B, T])
+    out = DiversityLoss()(td)
+    torch.testing.assert_close(out["loss_div"], F.diversity_penalty(z, gamma_div=D / 4).mean())
+    assert not out["path_similarity"].requires_grad
+    out["loss_div"].backward()
+    assert z.grad.abs().sum() > 0
+    custom = DiversityLoss(gamma_div=0.5, reduction="none")
+    custom.set_keys(z="zz")
+    per = custom(TensorDict({"zz": z.detach()}, [B, T]))["loss_div"]
+    torch.testing.assert_close(per, F.diversity_penalty(z.detach(), gamma_div=0.5))
+    one = DiversityLoss()(TensorDict({"paths": TensorDict({"z": z[:, :, :1]}, [B, T, 1])}, [B, T]))
+    assert one["loss_div"].item() == 0.0
+
+
+# ------------------------------------------------------------------------------ MPCoTLoss
+def test_mpcot_loss_outputs_and_input_unchanged() -> None:
+    torch.manual_seed(0)
+    policy = ContractPolicyDouble()
+    loss = MPCoTLoss(policy)
+    for with_progress in (False, True):
+        td = _make_batch(with_progress=with_progress)
+        before = td.clone()
+        out = loss(td)
+        _assert_same(td, before)  # nothing written, not even the prediction over the expert
+        losses = {k for k in out.keys() if k.startswith("loss_")}  # noqa: SIM118
+        assert losses == {"loss_bc", "loss_rl", "loss_div"}
+        for key in losses:
+            assert out[key].requires_grad and out[key].shape == ()
+        for key in ("path_entropy", "path_consistency", "path_similarity", "reward_mean"):
+            assert not out[key].requires_grad, key
+        assert 0.0 <= out["path_entropy"] <= math.log(M) + 1e-6
+        assert 0.0 <= out["path_consistency"] <= 1.0
+    assert out["progress_valid_fraction"] == before["paths", "progress_valid"].float().mean()
+
+
+def test_mpcot_bc_value_in_normalised_units_with_mask() -> None:
+    torch.manual_seed(1)
+    policy = ContractPolicyDouble()
+    td = _make_batch()
+    out = MPCoTLoss(policy, use_rewards=False, lambda_div=0.0)(td)
+    assert set(out.keys()) == {"loss_bc", "path_entropy", "path_similarity"}
+    pred = policy(td.copy())["vla_action", "chunk"]
+    norm = policy.normalizer.normalize
+    err = (norm(pred) - norm(td["vla_action", "chunk"])).abs()  # (B, T, H, A)
+    valid = ~td["action_is_pad"]
+    expected = err[valid].mean()
+    torch.testing.assert_close(out["loss_bc"], expected)
+    none = MPCoTLoss(policy, use_rewards=False, reduction="none")(td)
+    assert none["loss_bc"].shape == (B, T) and none["loss_div"].shape == (B, T)
+    torch.testing.assert_close(none["loss_bc"][0, -1], err[0, -1, :2].mean())
+
+
+def test_rl_term_reaches_only_the_scorer_and_bc_reaches_all() -> None:
+    torch.manual_seed(2)
+    policy = ContractPolicyDouble()
+    td = _make_batch()
+    parts = {
+        "backbone": policy.backbone,
+        "refiner": policy.reasoner.refiner_net,
+        "scorer": policy.reasoner.scorer,
+        "head": policy.head,
+    }
+    out = MPCoTLoss(policy, beta_prog=0.0)(td)
+    out["loss_rl"].backward()
+    rl = {name: _grads(m) for name, m in parts.items()}
+    assert rl["scorer"] > 0
+    assert rl["backbone"] == rl["refiner"] == rl["head"] == 0.0
+    _zero(policy)
+    MPCoTLoss(policy, beta_prog=0.0)(td)["loss_bc"].backward()
+    bc = {name: _grads(m) for name, m in parts.items()}
+    assert all(v > 0 for v in bc.values()), bc
+    _zero(policy)
+    MPCoTLoss(policy, beta_prog=0.0)(td)["loss_div"].backward()
+    div = {name: _grads(m) for name, m in parts.items()}
+    assert div["refiner"] > 0 and div["scorer"] == 0.0 and div["head"] == 0.0
+
+
+def test_mpcot_uses_given_advantage_and_estimator_when_missing() -> None:
+    torch.manual_seed(3)
+    policy = ContractPolicyDouble()
+
+    class Spy(PathRewardEstimator):
+        calls = 0
+
+        def forward(self, td: TensorDictBase) -> TensorDictBase:
+            Spy.calls += 1
+            # the estimator must see the expert chunk, not the policy's prediction
+            assert torch.equal(td["vla_action", "chunk"], batch["vla_action", "chunk"])
+            return super().forward(td)
+
+    batch = _make_batch()
+    loss = MPCoTLoss(policy, estimator=Spy(beta_prog=0.0))
+    loss(batch)
+    assert Spy.calls == 1
+    adv = torch.zeros(B, T, M)
+    adv[..., 0] = 1.0
+    adv[..., 1] = -1.0
+    batch.set(("paths", "advantage"), adv)
+    out = loss(batch)
+    assert Spy.calls == 1  # precomputed advantage: no estimator call
+    # the per-state loss with these advantages, recomputed by hand
+    z = policy(batch.copy())["paths", "z"]
+    logp = torch.log_softmax(policy.reasoner.scorer(z).squeeze(-1) / 0.7, -1)
+    expected = -(logp.exp() * adv * logp).sum(-1).mean()
+    torch.testing.assert_close(out["loss_rl"], expected)
+    # use_rewards=False: no RL term and no estimator call
+    MPCoTLoss(policy, estimator=Spy(), use_rewards=False)(_make_batch())
+    assert Spy.calls == 1
+
+
+def test_mpcot_lambdas_aggregation_and_set_keys() -> None:
+    torch.manual_seed(4)
+    policy = ContractPolicyDouble()
+    td = _make_batch()
+    base = MPCoTLoss(policy, beta_prog=0.0, rl_mode="expectation")(td)
+    scaled = MPCoTLoss(policy, beta_prog=0.0, lambda_rl=2.0, lambda_div=0.1)(td)
+    torch.testing.assert_close(scaled["loss_rl"], 2.0 * base["loss_rl"])
+    torch.testing.assert_close(scaled["loss_div"], 2.0 * base["loss_div"])
+    MPCoTLoss(policy, aggregation="uniform")
+    assert policy.reasoner.aggregation == "uniform"
+    with pytest.raises(ValueError):
+        MPCoTLoss(policy, aggregation="max")
+    policy.reasoner.set_aggregation("soft")
+    # remapped expert and pad keys
+    remapped = td.clone()
+    remapped.rename_key_(("vla_action", "chunk"), ("demo", "chunk"))
+    remapped.rename_key_("action_is_pad", "pad")
+    loss = MPCoTLoss(policy, beta_prog=0.0)
+    loss.set_keys(expert=("demo", "chunk"), pad_mask="pad")
+    assert loss.estimator.tensor_keys.expert == ("demo", "chunk")
+    out = loss(remapped)
+    torch.testing.assert_close(out["loss_bc"], base["loss_bc"])
+    torch.testing.assert_close(out["loss_rl"], base["loss_rl"])
+    assert set(remapped.keys(True, True)) == set(
+        td.clone()
+        .rename_key_(("vla_action", "chunk"), ("demo", "chunk"))
+        .rename_key_("action_is_pad", "pad")
+        .keys(True, True)
+    )
+
+
+def test_mpcot_reduction_sum_and_none_consistent() -> None:
+    torch.manual_seed(5)
+    policy = ContractPolicyDouble()
+    td = _make_batch()
+    td.set(("paths", "advantage"), torch.randn(B, T, M))
+    none = MPCoTLoss(policy, reduction="none")(td)
+    mean = MPCoTLoss(policy, reduction="mean")(td)
+    total = MPCoTLoss(policy, reduction="sum")(td)
+    for key in ("loss_rl", "loss_div"):
+        assert none[key].shape == (B, T)
+        torch.testing.assert_close(mean[key], none[key].mean())
+        torch.testing.assert_close(total[key], none[key].sum())
+
+
+def test_mpcot_rejects_policy_without_scorer() -> None:
+    with pytest.raises(TypeError):
+        MPCoTLoss(nn.Linear(2, 2))
+
+
+# ------------------------------------------------------- with the real MPCoTPolicy (if present)
+def _real_policy():
+    if importlib.util.find_spec("mpcot_rl.policy") is None:
+        pytest.skip("mpcot_rl.policy is not in this checkout yet")
+    from mpcot_rl import policy as policy_mod
+
+    return policy_mod
