@@ -1,1 +1,46 @@
-"""Placeholder, replaced by its issue."""
+"""ManiSkill3 tasks as TorchRL environments, with the task registry and chunked execution.
+
+Installed as ``mpcot_rl.envs`` (the repository folder is ``envs/``). Importing this package is
+cheap: ManiSkill and SAPIEN load when the first environment is created.
+
+Examples:
+    >>> from mpcot_rl.envs import get_task
+    >>> get_task("StackCube").instruction
+    'pick up the red cube and stack it on top of the green cube'
+"""
+
+from __future__ import annotations
+
+from .maniskill import (
+    AssetsNotInstalledError,
+    ManiSkillEnv,
+    check_assets,
+    chunked_actor,
+    make_env,
+    missing_assets,
+)
+from .tasks import (
+    CONTROL_CONVENTIONS,
+    ActionConvention,
+    TaskSpec,
+    UnknownTaskError,
+    get_task,
+    list_tasks,
+    register_task,
+)
+
+__all__ = [
+    "CONTROL_CONVENTIONS",
+    "ActionConvention",
+    "AssetsNotInstalledError",
+    "ManiSkillEnv",
+    "TaskSpec",
+    "UnknownTaskError",
+    "check_assets",
+    "chunked_actor",
+    "get_task",
+    "list_tasks",
+    "make_env",
+    "missing_assets",
+    "register_task",
+]

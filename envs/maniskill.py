@@ -1,0 +1,729 @@
+"""ManiSkill3 tasks as TorchRL environments (``mpcot_rl.envs.ManiSkillEnv``).
+
+TorchRL's ``GymWrapper`` cannot wrap ManiSkill3 (ManiSkill always returns batched torch tensors,
+also on its one-env CPU backend, which breaks the wrapper's batch-size and spec inference), so
+:class:`ManiSkillEnv` is a small :class:`~torchrl.envs.EnvBase` written directly over ManiSkill's
+``BaseEnv``. It keeps ManiSkill's torch tensors (no numpy round trip), builds its specs once, and
+adds what the rest of mpcot-rl needs: TorchRL's VLA observation keys, the task's language
+instruction, a ``success`` flag and a ``privileged`` sub-TensorDict (TCP, object and goal poses,
+grasp flag, restorable simulator state).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Callable, Sequence
+from typing import Any, Literal
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, NonTensor, Unbounded
+from torchrl.envs import EnvBase
+
+from .tasks import TaskSpec, get_task
+
+__all__ = [
+    "AssetsNotInstalledError",
+    "ManiSkillEnv",
+    "check_assets",
+    "chunked_actor",
+    "make_env",
+    "missing_assets",
+]
+
+logger = logging.getLogger(__name__)
+
+OBS_MODES = ("state", "rgb")
+SIM_BACKENDS = ("physx_cpu", "physx_cuda", "cpu", "gpu", "cuda")
+_CPU_BACKENDS = ("physx_cpu", "cpu")
+_IDENTITY_QUAT = (1.0, 0.0, 0.0, 0.0)
+
+
+class AssetsNotInstalledError(RuntimeError):
+    """A ManiSkill task needs assets that are not on disk (ManiSkill would prompt on stdin)."""
+
+
+def missing_assets(env_id: str) -> list[str]:
+    """ManiSkill asset ids that ``env_id`` needs and that are not downloaded.
+
+    This mirrors the check ManiSkill's ``EnvSpec.make`` runs before it prompts on stdin, so that
+    we can raise a clear error instead of ManiSkill's ``EOFError`` (no terminal) or ``exit()``.
+
+    Args:
+        env_id: a ManiSkill environment id such as ``"PickCube-v1"``.
+
+    Returns:
+        The missing data-source ids (empty when everything is installed).
+
+    Raises:
+        KeyError: if ``env_id`` is not a registered ManiSkill environment.
+    """
+    from mani_skill.utils import assets
+    from mani_skill.utils.registration import REGISTERED_ENVS
+
+    if env_id not in REGISTERED_ENVS:
+        raise KeyError(f"{env_id!r} is not a registered ManiSkill environment")
+    missing = []
+    for asset_id in REGISTERED_ENVS[env_id].asset_download_ids or []:
+        if asset_id in assets.DATA_GROUPS:
+            ids = assets.expand_data_group_into_individual_data_source_ids(asset_id)
+        else:
+            ids = [asset_id]
+        missing += [i for i in ids if not assets.is_data_source_downloaded(i)]
+    return missing
+
+
+def check_assets(env_id: str) -> None:
+    """Raise :class:`AssetsNotInstalledError` if ``env_id`` needs assets that are not installed.
+
+    Args:
+        env_id: a ManiSkill environment id.
+
+    Raises:
+        AssetsNotInstalledError: naming the missing assets and the command that installs them.
+    """
+    missing = missing_assets(env_id)
+    if missing:
+        shown = ", ".join(missing[:5]) + (
+            f" (and {len(missing) - 5} more)" if len(missing) > 5 else ""
+        )
+        raise AssetsNotInstalledError(
+            f"ManiSkill task {env_id} needs assets that are not installed: {shown}. "
+            f"Install them beforehand with `python -m mani_skill.utils.download_asset {env_id}` "
+            "(nothing is downloaded at run time)."
+        )
+
+
+class _DropUnsupportedRobotWarning(logging.Filter):
+    """Drops ManiSkill's warning that panda_wristcam is not in a task's robot list.
+
+    The wrist-camera Panda is the same arm with a camera mount; we use it on purpose in rgb mode.
+    """
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return "not in the task's list of supported robots" not in record.getMessage()
+
+
+def _actor_pose(entity: Any) -> torch.Tensor:
+    """Raw pose [N, 7] (xyz + wxyz) of an actor/link or of a ManiSkill ``Pose``."""
+    pose = entity.pose if hasattr(entity, "pose") else entity
+    return pose.raw_pose
+
+
+class ManiSkillEnv(EnvBase):
+    """A ManiSkill3 task as a TorchRL environment, with VLA keys and privileged state.
+
+    Output keys (batch size ``[]`` for one env, ``[num_envs]`` on the GPU simulator):
+
+    - ``("observation", "state")`` float32 [S]: ManiSkill's full flattened state observation
+      in ``obs_mode="state"``; in ``obs_mode="rgb"`` the flattened ``agent`` and ``extra``
+      observation as in ManiSkill's RGB baselines: qpos, qvel, TCP pose and the non-visual task
+      inputs ManiSkill gives visual policies (e.g. PickCube's goal position, which the cameras do
+      not show).
+    - ``("observation", "image")`` / ``("observation", "wrist_image")`` uint8 [3, H, W]
+      (rgb mode): the task's front camera (``base_camera``) and the wrist camera
+      (``hand_camera`` of ``panda_wristcam``; the left arm's on bimanual tasks, the right arm's
+      then also at ``("observation", "right_wrist_image")``).
+    - ``"language_instruction"`` (NonTensorData str), ``"action"`` float32 [A], ``"reward"``
+      [1], ``"done"``, ``"terminated"``, ``"truncated"``, ``"success"`` bool [1].
+    - ``("privileged", ...)``: ``tcp_pose`` [7] (left arm on bimanual tasks), ``tcp_poses``
+      [num_arms, 7], ``obj_pose`` [7], ``goal_pose`` [7] (identity quaternion when the task only
+      constrains a position), ``is_grasped`` bool [1], ``sim_state`` float32 [D]
+      (ManiSkill's ``get_state()``, restorable with :meth:`set_sim_state`).
+
+    Episodes end with ``terminated`` when ManiSkill reports success (``terminate_on_success``)
+    and with ``truncated`` after ``max_episode_steps``.
+
+    Args:
+        task: registered task name (``"PickCube"`` or ``"PickCube-v1"``) or a ``TaskSpec``.
+
+    Keyword Args:
+        obs_mode: ``"state"`` or ``"rgb"``.
+        control_mode: ManiSkill control mode; ``None`` selects the task's registered default.
+        image_size: side of the square camera images in rgb mode.
+        max_episode_steps: episode horizon; ``None`` selects the task's evaluation horizon.
+        sim_backend: ``"physx_cpu"`` (one env per process) or ``"physx_cuda"`` (needs a GPU).
+        num_envs: number of simulated envs in this process (> 1 only on ``physx_cuda``).
+        reward_mode: ManiSkill reward mode; ``None`` selects the task's default
+            (``"normalized_dense"``, or ``"sparse"`` where the task has no dense reward).
+        device: device of the output tensors; ``None`` uses the simulator's device.
+        robot_uids: override the ManiSkill robot (default: the registry's choice per obs mode).
+        render_size: side of the frames returned by :meth:`render` (ManiSkill's human-render
+            camera); ``None`` keeps ManiSkill's default (512).
+        reconfiguration_freq: ManiSkill's scene reconfiguration frequency (``1`` rebuilds and
+            re-randomises object geometry at every reset, as ManiSkill's evaluation protocol
+            does; ``None`` keeps the task's default).
+        terminate_on_success: end the episode (``terminated``) when the task succeeds; set False
+            to run fixed-length episodes for success-at-end evaluation.
+        privileged: write the ``privileged`` sub-TensorDict (costs a little per step).
+        maniskill_kwargs: extra keyword arguments for the ManiSkill constructor.
+
+    Raises:
+        UnknownTaskError: for a task that is not registered.
+        AssetsNotInstalledError: for a task whose ManiSkill assets are not installed.
+        ValueError: for an observation mode, control mode, reward mode, backend or size the task
+            or machine does not support.
+
+    Examples:
+        >>> import torch
+        >>> from mpcot_rl.envs import ManiSkillEnv
+        >>> env = ManiSkillEnv("PickCube", max_episode_steps=5)
+        >>> env.set_seed(0)  # doctest: +ELLIPSIS
+        ...
+        >>> td = env.reset()
+        >>> td["observation", "state"].shape, td["language_instruction"]
+        (torch.Size([42]), 'pick up the red cube and move it to the goal position')
+        >>> td["privileged", "sim_state"].shape
+        torch.Size([70])
+        >>> td["action"] = torch.zeros(4)
+        >>> out = env.step(td)["next"]
+        >>> out["reward"].shape, out["success"].dtype
+        (torch.Size([1]), torch.bool)
+        >>> env.close()
+    """
+
+    def __init__(
+        self,
+        task: str | TaskSpec,
+        *,
+        obs_mode: Literal["state", "rgb"] = "state",
+        control_mode: str | None = None,
+        image_size: int = 128,
+        max_episode_steps: int | None = None,
+        sim_backend: str = "physx_cpu",
+        num_envs: int = 1,
+        reward_mode: str | None = None,
+        device: str | torch.device | None = None,
+        robot_uids: str | tuple[str, ...] | None = None,
+        render_size: int | None = None,
+        reconfiguration_freq: int | None = None,
+        terminate_on_success: bool = True,
+        privileged: bool = True,
+        maniskill_kwargs: dict[str, Any] | None = None,
+    ) -> None:
+        spec = get_task(task)
+        kwargs = self._validate(
+            spec,
+            obs_mode=obs_mode,
+            control_mode=control_mode,
+            image_size=image_size,
+            max_episode_steps=max_episode_steps,
+            sim_backend=sim_backend,
+            num_envs=num_envs,
+            reward_mode=reward_mode,
+            render_size=render_size,
+        )
+        self.task = spec
+        self.obs_mode = obs_mode
+        self.control_mode = control_mode or spec.default_control_mode
+        self.image_size = int(image_size)
+        self.max_episode_steps = int(max_episode_steps or spec.eval_horizon)
+        self.num_envs = int(num_envs)
+        self.terminate_on_success = bool(terminate_on_success)
+        self.privileged = bool(privileged)
+        self.instruction = spec.instruction
+        if robot_uids is None:
+            robot_uids = spec.rgb_robot_uids if obs_mode == "rgb" else spec.robot_uids
+        kwargs["robot_uids"] = robot_uids
+        if reconfiguration_freq is not None:
+            kwargs["reconfiguration_freq"] = reconfiguration_freq
+        kwargs.update(maniskill_kwargs or {})
+        self._env = self._make_maniskill(spec, kwargs)
+
+        sim_device = self._env.device
+        batch_size = torch.Size([]) if self.num_envs == 1 else torch.Size([self.num_envs])
+        super().__init__(device=sim_device if device is None else device, batch_size=batch_size)
+        self._unbatched = self.num_envs == 1
+        self._copy_to_device = torch.device(self.device) != torch.device(sim_device)
+        self._pending_seed: int | None = None
+        self._init_handles()
+        self._make_specs()
+
+    # ------------------------------------------------------------------ construction
+    @staticmethod
+    def _validate(
+        spec: TaskSpec,
+        *,
+        obs_mode: str,
+        control_mode: str | None,
+        image_size: int,
+        max_episode_steps: int | None,
+        sim_backend: str,
+        num_envs: int,
+        reward_mode: str | None,
+        render_size: int | None,
+    ) -> dict[str, Any]:
+        if obs_mode not in OBS_MODES:
+            raise ValueError(f"obs_mode {obs_mode!r} is not supported; allowed: {list(OBS_MODES)}")
+        mode = control_mode or spec.default_control_mode
+        if mode not in spec.supported_control_modes:
+            raise ValueError(
+                f"control mode {mode!r} is not supported for {spec.name}; "
+                f"allowed: {list(spec.supported_control_modes)}"
+            )
+        rmode = reward_mode or spec.default_reward_mode
+        if rmode not in spec.reward_modes:
+            raise ValueError(
+                f"reward mode {rmode!r} is not supported for {spec.name}; "
+                f"allowed: {list(spec.reward_modes)}"
+            )
+        if sim_backend not in SIM_BACKENDS:
+            raise ValueError(
+                f"sim_backend {sim_backend!r} is not supported; allowed: {list(SIM_BACKENDS)}"
+            )
+        if not isinstance(num_envs, int) or num_envs < 1:
+            raise ValueError(f"num_envs must be a positive int, got {num_envs!r}")
+        gpu_sim = sim_backend not in _CPU_BACKENDS
+        if not gpu_sim and num_envs > 1:
+            raise ValueError(
+                f"num_envs={num_envs} needs sim_backend='physx_cuda'; the CPU simulator runs one "
+                "env per process, use torchrl.envs.ParallelEnv (see mpcot_rl.envs.make_env) "
+                "for several processes"
+            )
+        if gpu_sim and not torch.cuda.is_available():
+            raise ValueError(
+                f"sim_backend={sim_backend!r} needs a CUDA GPU and none is visible; "
+                "use sim_backend='physx_cpu'"
+            )
+        for name, value in (("image_size", image_size), ("render_size", render_size)):
+            if value is not None and (not isinstance(value, int) or value < 1):
+                raise ValueError(f"{name} must be a positive int, got {value!r}")
+        if max_episode_steps is not None and (
+            not isinstance(max_episode_steps, int) or max_episode_steps < 1
+        ):
+            raise ValueError(f"max_episode_steps must be a positive int, got {max_episode_steps!r}")
+        kwargs: dict[str, Any] = dict(
+            num_envs=num_envs,
+            obs_mode=obs_mode,
+            reward_mode=rmode,
+            control_mode=mode,
+            render_mode="rgb_array",
+            sim_backend=sim_backend,
+            render_backend="gpu" if torch.cuda.is_available() else "cpu",
+            sensor_configs=dict(width=image_size, height=image_size),
+        )
+        if render_size is not None:
+            kwargs["human_render_camera_configs"] = dict(width=render_size, height=render_size)
+        return kwargs
+
+    @staticmethod
+    def _make_maniskill(spec: TaskSpec, kwargs: dict[str, Any]) -> Any:
+        import mani_skill.envs  # noqa: F401  (registers the tasks)
+        from mani_skill.utils.registration import REGISTERED_ENVS
+
+        if spec.env_id not in REGISTERED_ENVS:
+            raise ValueError(
+                f"{spec.name}: {spec.env_id!r} is not registered in the installed ManiSkill"
+            )
+        check_assets(spec.env_id)
+        from mani_skill.utils.logging_utils import logger as ms_logger
+
+        quiet = _DropUnsupportedRobotWarning()
+        ms_logger.addFilter(quiet)
+        try:
+            env = REGISTERED_ENVS[spec.env_id].make(**spec.eval_kwargs, **kwargs)
+        except EOFError as err:  # ManiSkill asked on stdin whether to download something
+            raise AssetsNotInstalledError(
+                f"ManiSkill task {spec.env_id} (robot {kwargs.get('robot_uids')!r}) needs assets "
+                "that are not installed and tried to ask whether to download them; install "
+                f"them with `python -m mani_skill.utils.download_asset {spec.env_id}`"
+            ) from err
+        finally:
+            ms_logger.removeFilter(quiet)
+        logger.debug("created ManiSkill %s with %s", spec.env_id, kwargs)
+        return env
+
+    def _init_handles(self) -> None:
+        env = self._env
+        spec = self.task
+        agent = env.agent
+        self._agents = list(agent.agents) if hasattr(agent, "agents") else [agent]
+        if len(self._agents) != spec.num_arms:
+            raise ValueError(
+                f"{spec.name} is registered with {spec.num_arms} arm(s) but ManiSkill built "
+                f"{len(self._agents)}"
+            )
+        self._agent_uids = list(agent.agents_dict) if hasattr(agent, "agents_dict") else None
+        for a in self._agents:
+            if self.control_mode not in a.supported_control_modes:
+                raise ValueError(
+                    f"control mode {self.control_mode!r} is not supported by robot {a.uid}; "
+                    f"allowed: {list(a.supported_control_modes)}"
+                )
+        # action layout: one flat vector, arms in ManiSkill's agent order (left arm first)
+        space = env.single_action_space
+        if self._agent_uids is not None:
+            boxes = [space[uid] for uid in self._agent_uids]
+            self._action_splits = [int(math.prod(b.shape)) for b in boxes]
+            low = torch.cat([torch.as_tensor(b.low).flatten() for b in boxes])
+            high = torch.cat([torch.as_tensor(b.high).flatten() for b in boxes])
+        else:
+            self._action_splits = None
+            low = torch.as_tensor(space.low).flatten()
+            high = torch.as_tensor(space.high).flatten()
+        self._action_low = low.to(torch.float32)
+        self._action_high = high.to(torch.float32)
+        self.action_dim = int(low.numel())
+        self._obj = getattr(env, spec.obj_actor)
+        # cameras (rgb mode)
+        self._front_cam = "base_camera"
+        hand = [n for n in env.unwrapped._sensors if n.endswith("hand_camera")]
+        self._wrist_cams = hand
+        if self.obs_mode == "rgb":
+            if self._front_cam not in env.unwrapped._sensors:
+                raise ValueError(f"{spec.name} has no 'base_camera' sensor")
+            if not hand:
+                raise ValueError(
+                    f"robot {self._agents[0].uid!r} has no wrist camera; rgb mode needs "
+                    "robot_uids='panda_wristcam' (the registry default)"
+                )
+        self._sim_dev = env.device
+
+    def _make_specs(self) -> None:
+        b = self.batch_size
+        dev = self.device
+        self._false = torch.zeros((*b, 1), dtype=torch.bool, device=dev)
+        td = self._reset_td(self._env.get_obs(self._env.get_info()), self._env.get_info())
+        obs = Composite(
+            state=Unbounded(shape=(*b, td["observation", "state"].shape[-1]), device=dev),
+            shape=b,
+            device=dev,
+        )
+        if self.obs_mode == "rgb":
+            for key, _ in td["observation"].items():
+                if key != "state":
+                    obs[key] = Unbounded(
+                        shape=(*b, 3, self.image_size, self.image_size),
+                        dtype=torch.uint8,
+                        device=dev,
+                    )
+        full = Composite(
+            observation=obs,
+            language_instruction=NonTensor(shape=b, example_data=self.instruction, device=dev),
+            success=Categorical(2, dtype=torch.bool, shape=(*b, 1), device=dev),
+            shape=b,
+            device=dev,
+        )
+        if self.privileged:
+            sim_dim = td["privileged", "sim_state"].shape[-1]
+            full["privileged"] = Composite(
+                tcp_pose=Unbounded(shape=(*b, 7), device=dev),
+                tcp_poses=Unbounded(shape=(*b, self.task.num_arms, 7), device=dev),
+                obj_pose=Unbounded(shape=(*b, 7), device=dev),
+                goal_pose=Unbounded(shape=(*b, 7), device=dev),
+                is_grasped=Categorical(2, dtype=torch.bool, shape=(*b, 1), device=dev),
+                sim_state=Unbounded(shape=(*b, sim_dim), device=dev),
+                shape=b,
+                device=dev,
+            )
+        self.observation_spec = full
+        self.action_spec = Bounded(
+            low=self._action_low.expand(*b, self.action_dim).clone(),
+            high=self._action_high.expand(*b, self.action_dim).clone(),
+            shape=(*b, self.action_dim),
+            device=dev,
+        )
+        self.reward_spec = Unbounded(shape=(*b, 1), device=dev)
+        self.done_spec = Composite(
+            done=Categorical(2, dtype=torch.bool, shape=(*b, 1), device=dev),
+            terminated=Categorical(2, dtype=torch.bool, shape=(*b, 1), device=dev),
+            truncated=Categorical(2, dtype=torch.bool, shape=(*b, 1), device=dev),
+            shape=b,
+            device=dev,
+        )
+        self._action_shape = tuple(self.action_spec.shape)
+
+    # ------------------------------------------------------------------ public helpers
+    @property
+    def maniskill_env(self) -> Any:
+        """The underlying ManiSkill ``BaseEnv`` (for what this wrapper does not expose)."""
+        return self._env
+
+    @property
+    def elapsed_steps(self) -> torch.Tensor:
+        """Control steps since the last reset, per env ([] or [N], int32)."""
+        steps = self._env.elapsed_steps
+        return steps[0] if self._unbatched else steps
+
+    def get_sim_state(self) -> torch.Tensor:
+        """ManiSkill's flattened simulator state ([D], or [N, D] for N envs)."""
+        return self._out(self._env.get_state())
+
+    def set_sim_state(
+        self, sim_state: torch.Tensor, *, elapsed_steps: int | torch.Tensor | None = None
+    ) -> TensorDictBase:
+        """Restore a state saved from ``("privileged", "sim_state")`` and return its observation.
+
+        The returned TensorDict has the keys of :meth:`reset`'s output (done flags False), so a
+        chunk can be executed from it with ``env.rollout(H, policy, tensordict=td,
+        auto_reset=False)``. Restoring is only meaningful within the episode (scene
+        configuration) the state came from: object geometry randomised at reconfiguration
+        (e.g. PegInsertionSide's peg size) and goals kept outside the physics state (e.g.
+        PlugCharger's goal pose) are not part of ManiSkill's state vector.
+
+        Args:
+            sim_state: [D] (or [N, D]) float tensor from ``("privileged", "sim_state")``.
+            elapsed_steps: step counter to restore (it drives truncation); unchanged if None.
+
+        Returns:
+            The observation TensorDict at the restored state.
+
+        Raises:
+            ValueError: if the state has the wrong size.
+        """
+        state = torch.as_tensor(sim_state, dtype=torch.float32)
+        expected = (
+            self.observation_spec["privileged", "sim_state"].shape[-1] if self.privileged else None
+        )
+        n = self.num_envs
+        if expected is None:
+            expected = self._env.get_state().shape[-1]
+        if state.numel() != n * expected:
+            raise ValueError(
+                f"sim_state has shape {tuple(state.shape)}; expected ({expected},) per env "
+                f"for {self.task.name} with {n} env(s)"
+            )
+        self._env.set_state(state.reshape(n, expected).to(self._sim_dev))
+        for a in self._agents:
+            a.controller.reset()
+        if elapsed_steps is not None:
+            self._env._elapsed_steps[:] = torch.as_tensor(elapsed_steps, device=self._sim_dev)
+        info = self._env.get_info()
+        return self._reset_td(self._env.get_obs(info), info)
+
+    def render(self) -> torch.Tensor:
+        """A frame of ManiSkill's human-render camera, uint8 [H, W, 3] ([N, H, W, 3] for N envs).
+
+        Useful for videos; the policy's own images are in the observation in rgb mode.
+        """
+        return self._out(self._env.render())
+
+    # ------------------------------------------------------------------ EnvBase hooks
+    def _set_seed(self, seed: int | None) -> None:
+        # applied at the next reset: ManiSkill seeds episodes through reset(seed=...)
+        self._pending_seed = None if seed is None else int(seed)
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: Any) -> TensorDictBase:
+        options: dict[str, Any] = {}
+        mask = None if tensordict is None or self._unbatched else tensordict.get("_reset", None)
+        if mask is not None:
+            mask = mask.reshape(self.num_envs)
+            if not mask.all():
+                options["env_idx"] = mask.nonzero().squeeze(-1).to(self._sim_dev)
+        seed, self._pending_seed = self._pending_seed, None
+        obs, info = self._env.reset(seed=seed, options=options)
+        return self._reset_td(obs, info)
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action = tensordict.get("action")
+        if tuple(action.shape) != self._action_shape:
+            raise ValueError(
+                f"action has shape {tuple(action.shape)}; {self.task.name} with "
+                f"{self.control_mode} expects {self._action_shape} "
+                f"({self.task.num_arms} arm(s) x {self.action_dim // self.task.num_arms})"
+            )
+        if not torch.isfinite(action).all():
+            bad = action[~torch.isfinite(action)]
+            raise ValueError(
+                f"action contains non-finite values ({bad.tolist()[:4]}); expected finite "
+                f"values, within [{self._action_low.min().item()}, "
+                f"{self._action_high.max().item()}] per dimension"
+            )
+        act = action.to(self._sim_dev) if self._copy_to_device else action
+        if self._action_splits is not None:
+            parts = act.split(self._action_splits, dim=-1)
+            act = dict(zip(self._agent_uids, parts, strict=True))
+        obs, reward, terminated, _, info = self._env.step(act)
+        out = self._obs_td(obs, info)
+        success = self._col(info["success"])
+        terminated = self._col(terminated) if self.terminate_on_success else self._false
+        truncated = self._col(self._env.elapsed_steps >= self.max_episode_steps)
+        out._set_str("reward", self._col(reward).to(torch.float32), validated=True, inplace=False)
+        out._set_str("success", success, validated=True, inplace=False)
+        out._set_str("terminated", terminated, validated=True, inplace=False)
+        out._set_str("truncated", truncated, validated=True, inplace=False)
+        out._set_str("done", terminated | truncated, validated=True, inplace=False)
+        return out
+
+    # ------------------------------------------------------------------ conversion
+    def _out(self, x: torch.Tensor) -> torch.Tensor:
+        """[N, ...] simulator tensor -> this env's batch layout and device."""
+        if self._unbatched:
+            x = x[0]
+        return x.to(self.device) if self._copy_to_device else x
+
+    def _col(self, x: torch.Tensor) -> torch.Tensor:
+        """[N] simulator tensor -> [*batch, 1]."""
+        x = x.reshape(*self.batch_size, 1)
+        return x.to(self.device) if self._copy_to_device else x
+
+    def _reset_td(self, obs: Any, info: dict) -> TensorDictBase:
+        out = self._obs_td(obs, info)
+        out._set_str("success", self._col(info["success"]), validated=True, inplace=False)
+        for key in ("done", "terminated", "truncated"):
+            out._set_str(key, self._false.clone(), validated=True, inplace=False)
+        return out
+
+    def _obs_td(self, obs: Any, info: dict) -> TensorDictBase:
+        b = self.batch_size
+        dev = self.device
+        if self.obs_mode == "state":
+            observation = TensorDict({"state": self._out(obs)}, batch_size=b, device=dev)
+        else:
+            from mani_skill.utils.common import flatten_state_dict
+
+            state = flatten_state_dict(
+                {"agent": obs["agent"], "extra": obs["extra"]}, use_torch=True
+            )
+            images = {"image": obs["sensor_data"][self._front_cam]["rgb"]}
+            images["wrist_image"] = obs["sensor_data"][self._wrist_cams[0]]["rgb"]
+            if len(self._wrist_cams) > 1:
+                images["right_wrist_image"] = obs["sensor_data"][self._wrist_cams[1]]["rgb"]
+            fields = {"state": self._out(state.to(torch.float32))}
+            for key, rgb in images.items():
+                fields[key] = self._out(rgb.permute(0, 3, 1, 2))  # (N, H, W, 3) -> (N, 3, H, W)
+            observation = TensorDict(fields, batch_size=b, device=dev)
+        out = TensorDict({"observation": observation}, batch_size=b, device=dev)
+        out.set_non_tensor("language_instruction", self.instruction)
+        if self.privileged:
+            out._set_str("privileged", self._privileged_td(), validated=True, inplace=False)
+        return out
+
+    def _privileged_td(self) -> TensorDictBase:
+        env = self._env
+        tcps = torch.stack([_actor_pose(a.tcp) for a in self._agents], dim=1)  # (N, arms, 7)
+        obj = _actor_pose(self._obj)
+        goal = self._goal_pose(obj)
+        grasped = self._agents[0].is_grasping(self._obj)
+        fields = {
+            "tcp_pose": self._out(tcps[:, 0]),
+            "tcp_poses": self._out(tcps),
+            "obj_pose": self._out(obj),
+            "goal_pose": self._out(goal),
+            "is_grasped": self._col(grasped),
+            "sim_state": self._out(env.get_state()),
+        }
+        return TensorDict(fields, batch_size=self.batch_size, device=self.device)
+
+    def _goal_pose(self, obj: torch.Tensor) -> torch.Tensor:
+        spec = self.task
+        env = self._env
+        if spec.goal == "@upright_peg":
+            half_length = float(getattr(env, "peg_half_length", 0.12))
+            goal = obj.clone()
+            goal[:, 2] = half_length
+            goal[:, 3:] = _upright_quat(obj.device)
+            return goal
+        if spec.goal == "@robot_base":
+            pos = self._agents[0].robot.pose.p
+        else:
+            target = getattr(env, spec.goal)
+            if spec.goal_kind == "pose":
+                return _actor_pose(target)
+            pos = _actor_pose(target)[:, :3]
+        quat = torch.tensor(_IDENTITY_QUAT, device=pos.device).expand(pos.shape[0], 4)
+        return torch.cat([pos, quat], dim=-1)
+
+
+_UPRIGHT: dict[torch.device, torch.Tensor] = {}
+
+
+def _upright_quat(device: torch.device) -> torch.Tensor:
+    """LiftPegUpright's success orientation: XYZ Euler (pi/2, 0, pi/2) as a wxyz quaternion.
+
+    The peg spawns lying with Euler (pi/2, 0, 0); ManiSkill's test is |third XYZ Euler angle|
+    within 0.08 rad of pi/2, which with the first angle at pi/2 puts the long axis vertical.
+    """
+    if device not in _UPRIGHT:
+        from mani_skill.utils.geometry import rotation_conversions as rc
+
+        euler = torch.tensor([[math.pi / 2, 0.0, math.pi / 2]])
+        quat = rc.matrix_to_quaternion(rc.euler_angles_to_matrix(euler, "XYZ"))[0]
+        _UPRIGHT[device] = quat.to(device)
+    return _UPRIGHT[device]
+
+
+def make_env(
+    task: str | TaskSpec,
+    *,
+    num_workers: int = 1,
+    init_tracker: bool = True,
+    mp_start_method: str | None = None,
+    **env_kwargs: Any,
+) -> EnvBase:
+    """A ready-to-roll env: one :class:`ManiSkillEnv`, or a ``ParallelEnv`` of several processes.
+
+    ``InitTracker`` is added (``"is_init"``), which :func:`chunked_actor`'s
+    ``MultiStepActorWrapper`` needs to know when an episode restarts.
+
+    Args:
+        task: registered task name or spec.
+        num_workers: number of env processes (``1``: the env runs in this process).
+        init_tracker: append TorchRL's ``InitTracker`` transform.
+        mp_start_method: multiprocessing start method for ``ParallelEnv`` (TorchRL's default
+            when None).
+        **env_kwargs: forwarded to :class:`ManiSkillEnv`.
+
+    Returns:
+        The environment (batch size ``[]`` for one worker, ``[num_workers]`` otherwise).
+    """
+    from functools import partial
+
+    from torchrl.envs import InitTracker, ParallelEnv, TransformedEnv
+
+    if not isinstance(num_workers, int) or num_workers < 1:
+        raise ValueError(f"num_workers must be a positive int, got {num_workers!r}")
+    spec = get_task(task)
+    if num_workers == 1:
+        env: EnvBase = ManiSkillEnv(spec, **env_kwargs)
+    else:
+        kwargs: dict[str, Any] = {}
+        if mp_start_method is not None:
+            kwargs["mp_start_method"] = mp_start_method
+        env = ParallelEnv(num_workers, partial(ManiSkillEnv, spec.name, **env_kwargs), **kwargs)
+    if init_tracker:
+        env = TransformedEnv(env, InitTracker())
+    return env
+
+
+def chunked_actor(
+    policy: Callable | torch.nn.Module,
+    n_steps: int,
+    *,
+    chunk_key: Sequence[str] | str = ("vla_action", "chunk"),
+    replan_interval: int | None = None,
+) -> torch.nn.Module:
+    """Run a chunk-emitting policy open-loop: query it once, execute ``n_steps`` env steps.
+
+    Thin wrapper over TorchRL's ``MultiStepActorWrapper``: the policy writes an ``[*B, H, A]``
+    chunk at ``chunk_key``; the wrapper caches it and writes one step at ``"action"`` per env
+    step, re-querying the policy when the cache is spent or an episode restarts (``"is_init"``,
+    from ``InitTracker``; :func:`make_env` adds it).
+
+    Args:
+        policy: a ``TensorDictModuleBase`` writing ``chunk_key``.
+        n_steps: chunk length H (steps executed per query).
+        chunk_key: where the policy writes its chunk.
+        replan_interval: re-query after this many steps (``None``: after all ``n_steps``).
+
+    Returns:
+        The wrapped actor.
+    """
+    from tensordict.nn import TensorDictModuleBase
+    from torchrl.modules import MultiStepActorWrapper
+
+    if not isinstance(policy, TensorDictModuleBase):
+        raise TypeError(
+            f"policy must be a TensorDictModuleBase writing {chunk_key!r}, got {type(policy)}"
+        )
+    if not isinstance(n_steps, int) or n_steps < 1:
+        raise ValueError(f"n_steps must be a positive int, got {n_steps!r}")
+    key = tuple(chunk_key) if not isinstance(chunk_key, str) else chunk_key
+    return MultiStepActorWrapper(
+        policy,
+        n_steps=n_steps,
+        chunk_keys=[key],
+        action_keys=["action"],
+        replan_interval=replan_interval,
+    )

@@ -1,0 +1,557 @@
+"""Registry of the ManiSkill3 tasks that mpcot-rl supports.
+
+Each task is one frozen :class:`TaskSpec`: the ManiSkill environment id, a natural-language
+instruction, a natural-language success condition transcribed from the task's own
+``evaluate()`` method in ManiSkill 3.0.1 (``mani_skill/envs/tasks/tabletop/*.py``; thresholds
+included, nothing inferred from observed success), the action conventions of its default control
+mode, the evaluation horizon, and which simulator actors give the privileged object and goal
+poses.
+
+Default control modes follow ManiSkill's own imitation-learning baselines (``pd_ee_delta_pos`` for
+PickCube, PushCube, PullCube and StackCube; ``pd_ee_delta_pose`` for PegInsertionSide and
+StackPyramid). Evaluation horizons are ManiSkill's baseline overrides where it has one (about twice
+the mean motion-planning demonstration length), otherwise the registered ``max_episode_steps``
+or a length measured from ManiSkill's motion-planning demonstrations; each spec says which in
+``horizon_source``.
+
+Examples:
+    >>> from mpcot_rl.envs import get_task, list_tasks
+    >>> spec = get_task("PickCube")
+    >>> spec.env_id, spec.default_control_mode, spec.eval_horizon
+    ('PickCube-v1', 'pd_ee_delta_pos', 100)
+    >>> get_task("PickCube-v1") is spec
+    True
+    >>> "TwoRobotStackCube" in list_tasks()
+    True
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Literal
+
+__all__ = [
+    "CONTROL_CONVENTIONS",
+    "ActionConvention",
+    "TaskSpec",
+    "UnknownTaskError",
+    "get_task",
+    "list_tasks",
+    "register_task",
+]
+
+
+class UnknownTaskError(KeyError):
+    """Raised for a task name that is not in the registry; the message lists the known ones."""
+
+    def __str__(self) -> str:  # KeyError would print the message quoted
+        return str(self.args[0]) if self.args else ""
+
+
+@dataclass(frozen=True)
+class ActionConvention:
+    """What one action vector means under a ManiSkill control mode (Panda arm + gripper).
+
+    ManiSkill's action spaces are normalised to [-1, 1] per dimension (except absolute-joint
+    modes); ``translation_scale`` and ``rotation_scale`` turn a normalised value into physical
+    units (metres and radians per control step).
+
+    Attributes:
+        control_mode: ManiSkill control-mode name.
+        layout: name of each action dimension, in order (per arm).
+        description: the convention in words, as given to a progress evaluator's prompt.
+        translation_scale: metres of end-effector target translation per unit action (None where
+            the mode does not translate the end effector).
+        rotation_scale: radians of end-effector rotation increment per unit action (None where
+            the mode does not rotate it).
+        relative: True when actions are increments relative to the current end effector/joints.
+    """
+
+    control_mode: str
+    layout: tuple[str, ...]
+    description: str
+    translation_scale: float | None = None
+    rotation_scale: float | None = None
+    relative: bool = True
+
+    @property
+    def dim(self) -> int:
+        """Number of action dimensions per arm."""
+        return len(self.layout)
+
+
+_GRIPPER = (
+    "gripper command in [-1, 1]: -1 closes the gripper (finger target -0.01 m), 1 opens it "
+    "(finger target 0.04 m)"
+)
+
+# Values from ManiSkill 3.0.1's Panda controller configs (mani_skill/agents/robots/panda/panda.py);
+# tests/test_envs.py checks them against the live controller.
+CONTROL_CONVENTIONS: dict[str, ActionConvention] = {
+    "pd_ee_delta_pos": ActionConvention(
+        control_mode="pd_ee_delta_pos",
+        layout=("dx", "dy", "dz", "gripper"),
+        description=(
+            "relative end-effector translation in the robot base frame, normalised: a value of 1 "
+            "moves the TCP target 0.1 m along that axis in one control step; orientation is "
+            f"held; then the {_GRIPPER}"
+        ),
+        translation_scale=0.1,
+    ),
+    "pd_ee_delta_pose": ActionConvention(
+        control_mode="pd_ee_delta_pose",
+        layout=("dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper"),
+        description=(
+            "relative end-effector translation in the robot base frame (1 = 0.1 m per control "
+            "step) and rotation increments as axis-angle roll/pitch/yaw about base-aligned axes "
+            f"through the TCP (1 = 0.1 rad per control step); then the {_GRIPPER}"
+        ),
+        translation_scale=0.1,
+        rotation_scale=0.1,
+    ),
+    "pd_joint_delta_pos": ActionConvention(
+        control_mode="pd_joint_delta_pos",
+        layout=("dq1", "dq2", "dq3", "dq4", "dq5", "dq6", "dq7", "gripper"),
+        description=(
+            "relative joint-position targets for the 7 arm joints (1 = 0.1 rad per control "
+            f"step); then the {_GRIPPER}"
+        ),
+        rotation_scale=0.1,
+    ),
+    "pd_joint_pos": ActionConvention(
+        control_mode="pd_joint_pos",
+        layout=("q1", "q2", "q3", "q4", "q5", "q6", "q7", "gripper"),
+        description=(
+            "absolute joint-position targets for the 7 arm joints in radians (not normalised, "
+            f"bounded by the joint limits); then the {_GRIPPER}"
+        ),
+        relative=False,
+    ),
+}
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    """One supported ManiSkill3 task.
+
+    Attributes:
+        name: short name, e.g. ``"PickCube"``.
+        env_id: ManiSkill environment id, e.g. ``"PickCube-v1"``.
+        instruction: the language instruction given to the policy.
+        success_condition: ManiSkill's success test in words, with its thresholds.
+        default_control_mode: control mode used when ``ManiSkillEnv(control_mode=None)``.
+        eval_horizon: evaluation episode length in control steps.
+        horizon_source: where ``eval_horizon`` comes from.
+        obj_actor: attribute of the unwrapped ManiSkill env holding the manipulated object
+            (``("privileged", "obj_pose")``).
+        goal: attribute of the unwrapped env whose pose gives ``("privileged", "goal_pose")``
+            (an actor, or a ``Pose`` attribute/property), or one of the computed goals
+            ``"@upright_peg"`` (the object upright above its current xy, LiftPegUpright) and
+            ``"@robot_base"`` (the robot base position, PullCubeTool).
+        goal_kind: ``"position"`` when the task only constrains the goal position (the goal
+            quaternion is then reported as identity), ``"pose"`` otherwise.
+        obj_description: which object ``obj_pose`` is, in words.
+        goal_description: what ``goal_pose`` is, in words.
+        has_motion_planner: whether ManiSkill 3.0.1 ships a motion-planning solution
+            (``mani_skill.examples.motionplanning.panda``) for the task.
+        num_arms: 1, or 2 for bimanual tasks (actions of both arms flattened to one vector,
+            left arm first).
+        robot_uids: ManiSkill robot for ``obs_mode="state"`` (the task's registered default).
+        rgb_robot_uids: robot for ``obs_mode="rgb"``; ``"panda_wristcam"`` (the same Panda with a
+            RealSense hand camera on the wrist) so that a wrist image exists.
+        reward_modes: reward modes the task supports (ManiSkill's ``SUPPORTED_REWARD_MODES``);
+            the first is the default.
+        supported_control_modes: control modes the registry vouches for.
+        eval_kwargs: extra keyword arguments passed to ManiSkill's constructor.
+    """
+
+    name: str
+    env_id: str
+    instruction: str
+    success_condition: str
+    default_control_mode: str
+    eval_horizon: int
+    horizon_source: str
+    obj_actor: str
+    goal: str
+    goal_kind: Literal["position", "pose"]
+    obj_description: str
+    goal_description: str
+    has_motion_planner: bool
+    num_arms: int = 1
+    robot_uids: str | tuple[str, ...] = "panda"
+    rgb_robot_uids: str | tuple[str, ...] = "panda_wristcam"
+    reward_modes: tuple[str, ...] = ("normalized_dense", "dense", "sparse", "none")
+    supported_control_modes: tuple[str, ...] = (
+        "pd_ee_delta_pos",
+        "pd_ee_delta_pose",
+        "pd_joint_delta_pos",
+        "pd_joint_pos",
+    )
+    eval_kwargs: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.default_control_mode not in self.supported_control_modes:
+            raise ValueError(
+                f"{self.name}: default control mode {self.default_control_mode!r} is not in "
+                f"its supported modes {self.supported_control_modes}"
+            )
+        if self.eval_horizon <= 0:
+            raise ValueError(f"{self.name}: eval_horizon must be positive, got {self.eval_horizon}")
+        if self.num_arms not in (1, 2):
+            raise ValueError(f"{self.name}: num_arms must be 1 or 2, got {self.num_arms}")
+
+    @property
+    def default_reward_mode(self) -> str:
+        """The first reward mode the task supports (``normalized_dense`` where available)."""
+        return self.reward_modes[0]
+
+    def action_convention(self, control_mode: str | None = None) -> ActionConvention:
+        """The action convention of ``control_mode`` (default: the task's default mode).
+
+        Raises:
+            ValueError: if the control mode is not one the task supports.
+        """
+        mode = control_mode or self.default_control_mode
+        if mode not in self.supported_control_modes or mode not in CONTROL_CONVENTIONS:
+            raise ValueError(
+                f"control mode {mode!r} is not supported for {self.name}; "
+                f"allowed: {list(self.supported_control_modes)}"
+            )
+        return CONTROL_CONVENTIONS[mode]
+
+    def action_dim(self, control_mode: str | None = None) -> int:
+        """Length of the flattened action vector (all arms) under ``control_mode``."""
+        return self.action_convention(control_mode).dim * self.num_arms
+
+
+_STATIC_ROBOT = "the robot is static (every arm joint speed at most 0.2 rad/s)"
+_CUBE_STATIC = "is static (linear speed at most 0.01 m/s, angular speed at most 0.5 rad/s)"
+
+_TASKS: dict[str, TaskSpec] = {}
+
+
+def register_task(spec: TaskSpec, *, overwrite: bool = False) -> TaskSpec:
+    """Add a task to the registry.
+
+    Args:
+        spec: the task.
+        overwrite: replace an existing task of the same name instead of raising.
+
+    Returns:
+        The registered spec.
+
+    Raises:
+        ValueError: if a task with that name is registered and ``overwrite`` is False.
+    """
+    if spec.name in _TASKS and not overwrite:
+        raise ValueError(f"task {spec.name!r} is already registered")
+    _TASKS[spec.name] = spec
+    return spec
+
+
+def list_tasks() -> list[str]:
+    """Names of the registered tasks, in registration order."""
+    return list(_TASKS)
+
+
+def get_task(name: str | TaskSpec) -> TaskSpec:
+    """Look a task up by short name (``"PickCube"``) or ManiSkill id (``"PickCube-v1"``).
+
+    Args:
+        name: task name, environment id, or a ``TaskSpec`` (returned as is).
+
+    Returns:
+        The task's spec.
+
+    Raises:
+        UnknownTaskError: if the task is not registered; the message lists the known tasks.
+    """
+    if isinstance(name, TaskSpec):
+        return name
+    if name in _TASKS:
+        return _TASKS[name]
+    for spec in _TASKS.values():
+        if spec.env_id == name:
+            return spec
+    raise UnknownTaskError(
+        f"unknown task {name!r}; registered tasks: {', '.join(list_tasks())} "
+        "(short names or their ManiSkill ids with '-v1')"
+    )
+
+
+def replace(spec: TaskSpec, **changes: object) -> TaskSpec:
+    """A copy of ``spec`` with some fields changed (``dataclasses.replace``)."""
+    return dataclasses.replace(spec, **changes)
+
+
+_PANDA_WRIST = "panda_wristcam"
+
+for _spec in (
+    TaskSpec(
+        name="PickCube",
+        env_id="PickCube-v1",
+        instruction="pick up the red cube and move it to the goal position",
+        success_condition=(
+            "the red cube's centre is within 0.025 m (Euclidean) of the goal position and "
+            f"{_STATIC_ROBOT}"
+        ),
+        default_control_mode="pd_ee_delta_pos",
+        eval_horizon=100,
+        horizon_source="ManiSkill baseline override (registered default 50)",
+        obj_actor="cube",
+        goal="goal_site",
+        goal_kind="position",
+        obj_description="the red cube (0.02 m half size)",
+        goal_description=(
+            "the goal position (a point up to 0.3 m above the table, hidden from the cameras; "
+            "given in the rgb-mode state vector)"
+        ),
+        has_motion_planner=True,
+    ),
+    TaskSpec(
+        name="PushCube",
+        env_id="PushCube-v1",
+        instruction="push the blue cube onto the red and white target on the table",
+        success_condition=(
+            "the blue cube's centre is within 0.1 m of the target's centre in the table plane "
+            "(xy) and the cube is still on the table (centre height below 0.025 m)"
+        ),
+        default_control_mode="pd_ee_delta_pos",
+        eval_horizon=100,
+        horizon_source="ManiSkill baseline override (registered default 50)",
+        obj_actor="obj",
+        goal="goal_region",
+        goal_kind="position",
+        obj_description="the blue cube (0.02 m half size)",
+        goal_description="the centre of the red and white target disc on the table",
+        has_motion_planner=True,
+    ),
+    TaskSpec(
+        name="PullCube",
+        env_id="PullCube-v1",
+        instruction="pull the blue cube back onto the red and white target behind it",
+        success_condition=(
+            "the blue cube's centre is within 0.1 m of the target's centre in the table plane (xy)"
+        ),
+        default_control_mode="pd_ee_delta_pos",
+        eval_horizon=100,
+        horizon_source=(
+            "PushCube's baseline override (ManiSkill has none for PullCube; motion-planning "
+            "demos average 70 steps; registered default 50)"
+        ),
+        obj_actor="obj",
+        goal="goal_region",
+        goal_kind="position",
+        obj_description="the blue cube (0.02 m half size)",
+        goal_description="the centre of the red and white target disc on the table",
+        has_motion_planner=True,
+    ),
+    TaskSpec(
+        name="StackCube",
+        env_id="StackCube-v1",
+        instruction="pick up the red cube and stack it on top of the green cube",
+        success_condition=(
+            "the red cube rests on the green cube: their centres are within 0.033 m in the "
+            "table plane (cube xy half-diagonal 0.028 m + 0.005 m) and the red cube's centre "
+            "is 0.04 m (+/- 0.005 m) above the green cube's; the red cube "
+            f"{_CUBE_STATIC}; and the gripper is not grasping it"
+        ),
+        default_control_mode="pd_ee_delta_pos",
+        eval_horizon=200,
+        horizon_source="ManiSkill baseline override (registered default 50)",
+        obj_actor="cubeA",
+        goal="cubeB",
+        goal_kind="pose",
+        obj_description="the red cube (cubeA)",
+        goal_description="the green cube (cubeB) it must be stacked on",
+        has_motion_planner=True,
+    ),
+    TaskSpec(
+        name="LiftPegUpright",
+        env_id="LiftPegUpright-v1",
+        instruction="lift the peg lying on the table and stand it upright on the table",
+        success_condition=(
+            "the peg stands upright: its orientation's third XYZ Euler angle is within 0.08 rad "
+            "of +/- pi/2, and it rests on the table (centre height within 0.005 m of the "
+            "peg's 0.12 m half length)"
+        ),
+        default_control_mode="pd_ee_delta_pose",
+        eval_horizon=350,
+        horizon_source=(
+            "2x the mean motion-planning demo length (175 steps over 4 seeds, measured with "
+            "ManiSkill 3.0.1's planner); the registered default of 50 is far shorter than "
+            "the planner's demonstrations"
+        ),
+        obj_actor="peg",
+        goal="@upright_peg",
+        goal_kind="pose",
+        obj_description="the peg (0.24 m long, 0.05 m wide)",
+        goal_description=(
+            "the upright peg pose above the peg's current xy: centre at 0.12 m height, long "
+            "axis vertical"
+        ),
+        has_motion_planner=True,
+    ),
+    TaskSpec(
+        name="PegInsertionSide",
+        env_id="PegInsertionSide-v1",
+        instruction="pick up the peg and insert its orange end sideways into the hole in the box",
+        success_condition=(
+            "the peg's head is in the box's hole: in the hole's frame its two lateral "
+            "coordinates are within the hole radius (the peg radius plus 0.003 m clearance) and "
+            "along the hole axis it has reached at least -0.015 m (about 1.5 cm short of the "
+            "hole centre, i.e. inserted)"
+        ),
+        default_control_mode="pd_ee_delta_pose",
+        eval_horizon=300,
+        horizon_source="ManiSkill baseline override (registered default 100)",
+        obj_actor="peg",
+        goal="goal_pose",
+        goal_kind="pose",
+        obj_description="the peg (centre pose)",
+        goal_description="the peg centre pose at which the peg is fully inserted in the hole",
+        has_motion_planner=True,
+        robot_uids=_PANDA_WRIST,
+    ),
+    TaskSpec(
+        name="PlugCharger",
+        env_id="PlugCharger-v1",
+        instruction="pick up the charger and plug it into the receptacle",
+        success_condition=(
+            "the charger is plugged in: its position is within 0.005 m of the plugged-in goal "
+            "pose and its orientation within 0.2 rad of the goal orientation"
+        ),
+        default_control_mode="pd_ee_delta_pose",
+        eval_horizon=200,
+        horizon_source=(
+            "registered default (ManiSkill's baselines keep it; motion-planning demos average "
+            "153 steps)"
+        ),
+        obj_actor="charger",
+        goal="goal_pose",
+        goal_kind="pose",
+        obj_description="the charger",
+        goal_description="the charger pose when fully plugged into the receptacle",
+        has_motion_planner=True,
+        robot_uids=_PANDA_WRIST,
+        reward_modes=("sparse", "none"),
+    ),
+    TaskSpec(
+        name="StackPyramid",
+        env_id="StackPyramid-v1",
+        instruction=(
+            "build a pyramid: place the red cube next to the green cube, then stack the blue "
+            "cube on top of both"
+        ),
+        success_condition=(
+            "the red and green cubes are side by side (centres within 0.062 m in the table "
+            "plane), the blue cube is on top of both (centre within 0.062 m in xy and more "
+            "than 0.02 m above each), and each of the red and blue cubes "
+            f"{_CUBE_STATIC} and is not grasped"
+        ),
+        default_control_mode="pd_ee_delta_pose",
+        eval_horizon=250,
+        horizon_source=(
+            "registered default (no ManiSkill baseline override; motion-planning demos average "
+            "160 steps)"
+        ),
+        obj_actor="cubeA",
+        goal="cubeB",
+        goal_kind="pose",
+        obj_description="the red cube (cubeA, the first one moved)",
+        goal_description="the green cube (cubeB) the red cube must be placed next to",
+        has_motion_planner=True,
+        robot_uids=_PANDA_WRIST,
+        reward_modes=("sparse", "none"),
+    ),
+    TaskSpec(
+        name="TwoRobotStackCube",
+        env_id="TwoRobotStackCube-v1",
+        instruction=(
+            "with two arms: place the green cube on the red and white target and stack the "
+            "blue cube on top of it"
+        ),
+        success_condition=(
+            "the blue cube rests on the green cube (centres within 0.033 m in xy, blue 0.04 m "
+            "+/- 0.005 m above green), the green cube's centre is within 0.06 m of the target's "
+            "centre in xy, the left arm is not grasping the blue cube and the right arm is not "
+            "grasping the green cube"
+        ),
+        default_control_mode="pd_joint_pos",
+        eval_horizon=100,
+        horizon_source="registered default (no ManiSkill baseline override)",
+        obj_actor="cubeA",
+        goal="cubeB",
+        goal_kind="pose",
+        obj_description="the blue cube (cubeA, handled by the left arm)",
+        goal_description="the green cube (cubeB, handled by the right arm) to stack onto",
+        has_motion_planner=False,
+        num_arms=2,
+        robot_uids=(_PANDA_WRIST, _PANDA_WRIST),
+        rgb_robot_uids=(_PANDA_WRIST, _PANDA_WRIST),
+    ),
+    TaskSpec(
+        name="PokeCube",
+        env_id="PokeCube-v1",
+        instruction="grab the peg and use it to poke the red cube onto the red and white target",
+        success_condition=(
+            "the red cube's centre is within 0.05 m of the target's centre in the table plane "
+            f"and {_STATIC_ROBOT}"
+        ),
+        default_control_mode="pd_ee_delta_pose",
+        eval_horizon=50,
+        horizon_source="registered default (no baseline override, no motion planner)",
+        obj_actor="cube",
+        goal="goal_region",
+        goal_kind="position",
+        obj_description="the red cube",
+        goal_description="the centre of the red and white target disc",
+        has_motion_planner=False,
+    ),
+    TaskSpec(
+        name="PullCubeTool",
+        env_id="PullCubeTool-v1",
+        instruction="grab the L-shaped tool and use it to pull the blue cube toward the robot",
+        success_condition=(
+            "the blue cube's centre is less than 0.6 m from the robot base in the table plane"
+        ),
+        default_control_mode="pd_ee_delta_pose",
+        eval_horizon=500,
+        horizon_source=(
+            "2x the mean motion-planning demo length (240 steps over 4 seeds); the registered "
+            "default of 100 is shorter than the planner's demonstrations"
+        ),
+        obj_actor="cube",
+        goal="@robot_base",
+        goal_kind="position",
+        obj_description="the blue cube",
+        goal_description="the robot base position (the cube must come within 0.6 m of it)",
+        has_motion_planner=True,
+    ),
+    TaskSpec(
+        name="PlaceSphere",
+        env_id="PlaceSphere-v1",
+        instruction="pick up the blue sphere and place it in the bin",
+        success_condition=(
+            "the sphere rests in the bin: its centre is within 0.005 m of the bin's centre in "
+            "the table plane and at the bin-floor resting height (within 0.005 m); the sphere "
+            f"{_CUBE_STATIC}; and it is not grasped"
+        ),
+        default_control_mode="pd_ee_delta_pos",
+        eval_horizon=250,
+        horizon_source=(
+            "2x the mean motion-planning demo length (121 steps over 4 seeds); the registered "
+            "default of 50 is shorter than the planner's demonstrations"
+        ),
+        obj_actor="obj",
+        goal="bin",
+        goal_kind="position",
+        obj_description="the blue sphere (0.02 m radius)",
+        goal_description="the bin's centre",
+        has_motion_planner=True,
+    ),
+):
+    register_task(_spec)
+del _spec
