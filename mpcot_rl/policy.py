@@ -1,0 +1,617 @@
+"""The MPCoT policy: backbone -> latent reasoner -> action head as one TensorDict module.
+
+:class:`MPCoTPolicy` reads TorchRL's VLA keys and writes ``("vla_action", "chunk")`` [*B, H, A]
+in env action units, so it runs under TorchRL's ``MultiStepActorWrapper`` (predict H, execute H)
+and in TorchRL collectors. In training mode (or with ``decode_paths=True``) the same head also
+decodes every branch into ``("paths", "chunk")`` [*B, M, H, A] for the path rewards. The head works
+in normalised action units; :class:`ActionNormalizer` (saved with the checkpoint) maps them back.
+
+:class:`PolicyConfig` describes the architecture; :meth:`MPCoTPolicy.save_pretrained` writes it
+as ``config.json`` (with the normalisation statistics) next to ``model.safetensors``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import json
+import logging
+from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors.torch import load_model, save_model
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torch import nn
+
+from mpcot_rl.backbones import StateBackbone, VisionLanguageBackbone, VLMBackbone
+from mpcot_rl.heads import L1ActionHead
+from mpcot_rl.reasoning import (
+    AGGREGATIONS,
+    AdaptiveBudget,
+    LatentReasoner,
+    ParameterOverhead,
+    parameter_overhead,
+)
+
+__all__ = [
+    "BACKBONES",
+    "CHECKPOINT_FORMAT",
+    "NORMALIZATIONS",
+    "ActionNormalizer",
+    "MPCoTPolicy",
+    "PolicyConfig",
+    "build_policy_from_config",
+]
+
+logger = logging.getLogger(__name__)
+
+BACKBONES = ("state", "vision_language", "vlm")
+NORMALIZATIONS = ("min_max", "mean_std")
+CHECKPOINT_FORMAT = "mpcot-rl/policy"
+CHECKPOINT_VERSION = 1
+CONFIG_FILE = "config.json"
+WEIGHTS_FILE = "model.safetensors"
+
+
+# ------------------------------------------------------------------------------ normalisation
+class ActionNormalizer(nn.Module):
+    """Per-dimension affine action normalisation ``x = (a - loc) / scale`` and its inverse.
+
+    ``mode="min_max"`` (default) maps the demonstrations' per-dimension range onto [-1, 1]
+    (``loc`` = mid-range, ``scale`` = half-range). It is the default because the regression
+    targets stay bounded whatever the action units, and a +-1 gripper command keeps exactly the
+    values +-1 (its range is [-1, 1]), so the L1 loss weighs it like any other dimension.
+    ``mode="mean_std"`` standardises instead. A dimension with no spread (scale below ``eps``)
+    gets scale 1, so it is only shifted.
+
+    Keyword Args:
+        loc: per-dimension offset [A] (zeros: identity).
+        scale: per-dimension scale [A] (ones: identity).
+        mode: how ``loc``/``scale`` were obtained (recorded in the checkpoint).
+
+    Examples:
+        >>> actions = torch.tensor([[0.0, -1.0], [2.0, 1.0]])
+        >>> norm = ActionNormalizer.fit(actions)
+        >>> norm.normalize(actions)
+        tensor([[-1., -1.],
+                [ 1.,  1.]])
+        >>> torch.allclose(norm.denormalize(norm.normalize(actions)), actions)
+        True
+    """
+
+    def __init__(
+        self,
+        action_dim: int,
+        *,
+        loc: torch.Tensor | Sequence[float] | None = None,
+        scale: torch.Tensor | Sequence[float] | None = None,
+        mode: str = "min_max",
+    ) -> None:
+        super().__init__()
+        if mode not in NORMALIZATIONS:
+            raise ValueError(f"normalization mode must be one of {NORMALIZATIONS}, got {mode!r}")
+        loc_t = torch.zeros(action_dim) if loc is None else torch.as_tensor(loc).float()
+        scale_t = torch.ones(action_dim) if scale is None else torch.as_tensor(scale).float()
+        if loc_t.shape != (action_dim,) or scale_t.shape != (action_dim,):
+            raise ValueError(
+                f"loc and scale must have shape [{action_dim}], got {tuple(loc_t.shape)} and "
+                f"{tuple(scale_t.shape)}"
+            )
+        if not (torch.isfinite(loc_t).all() and torch.isfinite(scale_t).all()):
+            raise ValueError("loc and scale must be finite")
+        if (scale_t <= 0).any():
+            raise ValueError(f"scale must be > 0, got {scale_t.tolist()}")
+        self.action_dim, self.mode = action_dim, mode
+        self.register_buffer("loc", loc_t.clone())
+        self.register_buffer("scale", scale_t.clone())
+
+    @classmethod
+    def from_statistics(
+        cls, stats: Mapping[str, Sequence[float]], *, mode: str = "min_max", eps: float = 1e-6
+    ) -> ActionNormalizer:
+        """Build from per-dimension statistics ``{"min", "max"}`` or ``{"mean", "std"}``."""
+        if mode == "min_max":
+            low = torch.as_tensor(stats["min"], dtype=torch.float64)
+            high = torch.as_tensor(stats["max"], dtype=torch.float64)
+            loc, scale = (high + low) / 2, (high - low) / 2
+        elif mode == "mean_std":
+            loc = torch.as_tensor(stats["mean"], dtype=torch.float64)
+            scale = torch.as_tensor(stats["std"], dtype=torch.float64)
+        else:
+            raise ValueError(f"normalization mode must be one of {NORMALIZATIONS}, got {mode!r}")
+        scale = torch.where(scale > eps, scale, torch.ones_like(scale))
+        return cls(loc.numel(), loc=loc.float(), scale=scale.float(), mode=mode)
+
+    @classmethod
+    def fit(cls, actions: torch.Tensor, *, mode: str = "min_max") -> ActionNormalizer:
+        """Fit to actions [..., A] (all leading dims are samples)."""
+        flat = actions.detach().double().reshape(-1, actions.shape[-1])
+        stats = {
+            "min": flat.min(0).values,
+            "max": flat.max(0).values,
+            "mean": flat.mean(0),
+            "std": flat.std(0, unbiased=False),
+        }
+        return cls.from_statistics(stats, mode=mode)
+
+    def normalize(self, actions: torch.Tensor) -> torch.Tensor:
+        """Env units [..., A] -> normalised units."""
+        return (actions - self.loc) / self.scale
+
+    def denormalize(self, normalized: torch.Tensor) -> torch.Tensor:
+        """Normalised units [..., A] -> env units."""
+        return normalized * self.scale + self.loc
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready description (mode, loc, scale)."""
+        return {"mode": self.mode, "loc": self.loc.tolist(), "scale": self.scale.tolist()}
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> ActionNormalizer:
+        """Inverse of :meth:`to_dict`."""
+        loc = torch.tensor(data["loc"], dtype=torch.float32)
+        return cls(loc.numel(), loc=loc, scale=data["scale"], mode=data.get("mode", "min_max"))
+
+    def extra_repr(self) -> str:
+        return f"action_dim={self.action_dim}, mode={self.mode!r}"
+
+
+# ------------------------------------------------------------------------------------- config
+def _positive_int(name: str, value: Any, *, minimum: int = 1) -> None:
+    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
+
+
+@dataclass
+class PolicyConfig:
+    """Architecture of an :class:`MPCoTPolicy` (everything its weights depend on, plus budgets).
+
+    Validated in ``__post_init__``: a bad value raises ``ValueError`` quoting it.
+
+    Examples:
+        >>> PolicyConfig(backbone="state", state_dim=10, dim=64).dim
+        64
+        >>> PolicyConfig(backbone="cnn")
+        Traceback (most recent call last):
+        ...
+        ValueError: backbone must be one of ('state', 'vision_language', 'vlm'), got 'cnn'
+    """
+
+    # --- backbone
+    backbone: str = "state"
+    """"state" (MLP over the state vector), "vision_language" (CNN per camera), "vlm"."""
+    state_dim: int = 0
+    """State / proprioception width S (>= 1 for "state"; 0 = no proprioception otherwise)."""
+    backbone_hidden: int = 256
+    """Hidden width of the state MLP / the vision-language fusion MLP."""
+    backbone_layers: int = 2
+    """Hidden layers of the state MLP."""
+    use_instruction: bool = True
+    """Condition the state backbone on the instruction."""
+    instruction_dim: int = 64
+    """Width of the hashed n-gram instruction embedding."""
+    instruction_buckets: int = 4096
+    """Hash buckets of the instruction embedding."""
+    cameras: tuple[str, ...] = ("image", "wrist_image")
+    """Camera names under "observation" (vision-language backbone)."""
+    conv_channels: tuple[int, ...] = (32, 64, 128, 128)
+    """Conv channels per stride-2 stage (vision-language backbone)."""
+    image_size: int | None = None
+    """Resize camera images to this square size (None: as they come)."""
+    vlm_path: str | None = None
+    """Local folder with the transformers VLM weights ("vlm" backbone)."""
+    lora_rank: int | None = 32
+    """LoRA rank on all linear modules of the VLM (None or 0: no LoRA)."""
+    vlm_pooling: str = "last"
+    """How VLM hidden states are pooled: "last" attended token or "mean"."""
+    # --- latent
+    dim: int = 512
+    """Latent width d (context, paths, latent)."""
+    # --- head
+    horizon: int = 8
+    """Action chunk length H."""
+    action_dim: int = 7
+    """Action width A."""
+    head_hidden: int | None = None
+    """MLP-ResNet width of the L1 head (None: d)."""
+    head_blocks: int = 2
+    """Residual blocks of the L1 head."""
+    # --- reasoner
+    train_budget: tuple[int, int] = (3, 2)
+    """(K, M) set at construction (Table I training candidates)."""
+    inference_budget: tuple[int, int] = (5, 4)
+    """(K, M) set by :meth:`MPCoTPolicy.from_pretrained` (Table I main inference)."""
+    tau: float = 0.7
+    """Path softmax temperature."""
+    code_scale: float = 0.02
+    """Scale sigma_e of the path codes."""
+    jitter_scale: float | None = None
+    """Per-step training jitter std (None: code_scale / 2, see LatentReasoner)."""
+    aggregation: str = "soft"
+    """"soft", "hard" or "uniform"."""
+    dropout: float = 0.1
+    """Refiner dropout."""
+    max_width: int = 16
+    """Size of the inference code bank (largest admissible M)."""
+    compute_dropout: bool = False
+    """Training draws K_hat <= K, M_hat <= M per call."""
+    expansion: int = 4
+    """Refiner hidden-width multiplier."""
+    scorer_hidden: int | None = None
+    """Scorer hidden width (None: d)."""
+    # --- actions
+    normalization: str = "min_max"
+    """Action normalisation: "min_max" (to [-1, 1]) or "mean_std"."""
+    decode_paths: bool | None = None
+    """Decode every branch into ("paths", "chunk"): None = in training mode only."""
+
+    def __post_init__(self) -> None:
+        self.cameras = tuple(self.cameras)
+        self.conv_channels = tuple(int(c) for c in self.conv_channels)
+        self.train_budget = tuple(self.train_budget)  # type: ignore[assignment]
+        self.inference_budget = tuple(self.inference_budget)  # type: ignore[assignment]
+        if self.lora_rank == 0:
+            self.lora_rank = None
+        if self.backbone not in BACKBONES:
+            raise ValueError(f"backbone must be one of {BACKBONES}, got {self.backbone!r}")
+        _positive_int("state_dim", self.state_dim, minimum=1 if self.backbone == "state" else 0)
+        for name in ("backbone_hidden", "backbone_layers", "instruction_dim"):
+            _positive_int(name, getattr(self, name))
+        _positive_int("instruction_buckets", self.instruction_buckets)
+        for name in ("dim", "horizon", "action_dim", "head_blocks", "max_width", "expansion"):
+            _positive_int(name, getattr(self, name), minimum=0 if name == "head_blocks" else 1)
+        for name in ("head_hidden", "scorer_hidden", "image_size", "lora_rank"):
+            if getattr(self, name) is not None:
+                _positive_int(name, getattr(self, name))
+        if self.backbone == "vision_language":
+            if not self.cameras:
+                raise ValueError(f"cameras must name at least one camera, got {self.cameras!r}")
+            if not self.conv_channels or min(self.conv_channels) < 1:
+                raise ValueError(f"conv_channels must be positive, got {self.conv_channels!r}")
+        if self.vlm_pooling not in ("last", "mean"):
+            raise ValueError(f"vlm_pooling must be 'last' or 'mean', got {self.vlm_pooling!r}")
+        for name in ("train_budget", "inference_budget"):
+            budget = getattr(self, name)
+            if len(budget) != 2:
+                raise ValueError(f"{name} must be a pair (K, M), got {budget!r}")
+            k, m = budget
+            if isinstance(k, bool) or not isinstance(k, int) or k < 0:
+                raise ValueError(f"{name}: K must be an integer >= 0, got {k!r}")
+            if isinstance(m, bool) or not isinstance(m, int) or not 1 <= m <= self.max_width:
+                raise ValueError(
+                    f"{name}: M must be an integer in [1, max_width={self.max_width}], got {m!r}"
+                )
+        if not (isinstance(self.tau, int | float) and self.tau > 0):
+            raise ValueError(f"tau must be > 0, got {self.tau!r}")
+        if not self.code_scale >= 0:
+            raise ValueError(f"code_scale must be >= 0, got {self.code_scale!r}")
+        if self.jitter_scale is not None and not self.jitter_scale >= 0:
+            raise ValueError(f"jitter_scale must be >= 0, got {self.jitter_scale!r}")
+        if self.aggregation not in AGGREGATIONS:
+            raise ValueError(f"aggregation must be one of {AGGREGATIONS}, got {self.aggregation!r}")
+        if not 0 <= self.dropout < 1:
+            raise ValueError(f"dropout must be in [0, 1), got {self.dropout!r}")
+        if self.normalization not in NORMALIZATIONS:
+            raise ValueError(
+                f"normalization must be one of {NORMALIZATIONS}, got {self.normalization!r}"
+            )
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready dict (tuples become lists)."""
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> PolicyConfig:
+        """Inverse of :meth:`to_dict`; unknown fields raise ``ValueError``."""
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ValueError(
+                f"unknown PolicyConfig fields {unknown}; known fields: {sorted(known)}"
+            )
+        return cls(**dict(data))
+
+
+# ------------------------------------------------------------------------------------- policy
+def build_backbone(config: PolicyConfig) -> nn.Module:
+    """The backbone a config describes (the VLM is loaded from ``config.vlm_path``)."""
+    if config.backbone == "state":
+        return StateBackbone(
+            config.state_dim,
+            config.dim,
+            hidden=config.backbone_hidden,
+            num_layers=config.backbone_layers,
+            instruction_dim=config.instruction_dim,
+            num_buckets=config.instruction_buckets,
+            use_instruction=config.use_instruction,
+        )
+    if config.backbone == "vision_language":
+        return VisionLanguageBackbone(
+            config.state_dim,
+            config.dim,
+            cameras=[("observation", name) for name in config.cameras],
+            channels=config.conv_channels,
+            hidden=config.backbone_hidden,
+            instruction_dim=config.instruction_dim,
+            num_buckets=config.instruction_buckets,
+            image_size=config.image_size,
+        )
+    if config.vlm_path is None:
+        raise ValueError("backbone='vlm' needs vlm_path (a local folder) or a backbone= module")
+    return VLMBackbone.from_pretrained(
+        config.vlm_path, config.dim, lora_rank=config.lora_rank, pooling=config.vlm_pooling
+    )
+
+
+class MPCoTPolicy(TensorDictModuleBase):
+    """Backbone -> :class:`~mpcot_rl.LatentReasoner` -> :class:`~mpcot_rl.L1ActionHead`.
+
+    Reads the backbone's keys (``("observation", "state")`` and ``"language_instruction"`` for the
+    state backbone; plus ``("observation", "image")``, ``("observation", "wrist_image")`` for the
+    vision-language one), optionally ``("paths", "code")`` in training. Writes ``"context"``
+    [*B, d], the ``"paths"`` sub-TensorDict [*B, M] (``code``, ``z``, ``logits``, ``probs``,
+    ``weight``), ``"latent"`` [*B, d] and ``("vla_action", "chunk")`` [*B, H, A] in env action
+    units; with branch decoding on (training mode by default, see ``decode_paths``) also
+    ``("paths", "chunk")`` [*B, M, H, A] in env units, decoded in the same head call as the
+    aggregate.
+
+    The reasoner starts with ``config.train_budget``; :meth:`from_pretrained` sets
+    ``config.inference_budget`` and evaluation mode. :meth:`set_budget` / :meth:`budget` change
+    ``(K, M)`` at any time. With an :class:`~mpcot_rl.AdaptiveBudget` the budget of each
+    evaluation-mode call comes from the controller (reset whenever ``"is_init"`` is all true).
+
+    Args:
+        config: the architecture.
+
+    Keyword Args:
+        backbone: a prebuilt backbone module (e.g. a :class:`~mpcot_rl.VLMBackbone` around a model
+            already in memory); by default it is built from ``config``.
+        normalizer: action normalisation (identity by default; fit it to the demonstrations).
+        adaptive_budget: optional uncertainty-driven budget controller (evaluation mode only).
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> config = PolicyConfig(state_dim=6, dim=32, backbone_hidden=32, horizon=4, action_dim=3)
+        >>> policy = MPCoTPolicy(config).eval()
+        >>> td = TensorDict(
+        ...     {"observation": {"state": torch.randn(2, 6)}, "language_instruction": "push"},
+        ...     batch_size=[2],
+        ... )
+        >>> with policy.budget(5, 4):
+        ...     out = policy(td)
+        >>> out["vla_action", "chunk"].shape, out["paths"].batch_size
+        (torch.Size([2, 4, 3]), torch.Size([2, 4]))
+    """
+
+    def __init__(
+        self,
+        config: PolicyConfig,
+        *,
+        backbone: nn.Module | None = None,
+        normalizer: ActionNormalizer | None = None,
+        adaptive_budget: AdaptiveBudget | None = None,
+    ) -> None:
+        super().__init__()
+        self.config = config
+        self.backbone = build_backbone(config) if backbone is None else backbone
+        self.reasoner = LatentReasoner(
+            config.dim,
+            depth=config.train_budget[0],
+            width=config.train_budget[1],
+            tau=config.tau,
+            code_scale=config.code_scale,
+            aggregation=config.aggregation,
+            dropout=config.dropout,
+            jitter_scale=config.jitter_scale,
+            max_width=config.max_width,
+            compute_dropout=config.compute_dropout,
+            expansion=config.expansion,
+            scorer_hidden=config.scorer_hidden,
+        )
+        self.head = L1ActionHead(
+            config.dim,
+            config.horizon,
+            config.action_dim,
+            hidden=config.head_hidden,
+            num_blocks=config.head_blocks,
+        )
+        if normalizer is None:
+            normalizer = ActionNormalizer(config.action_dim, mode=config.normalization)
+        if normalizer.action_dim != config.action_dim:
+            raise ValueError(
+                f"normalizer has action_dim {normalizer.action_dim}, config {config.action_dim}"
+            )
+        self.normalizer = normalizer
+        self.adaptive_budget = adaptive_budget
+        self.decode_paths: bool | None = config.decode_paths
+        self.in_keys = list(getattr(self.backbone, "in_keys", []))
+        self.out_keys = [
+            "context",
+            ("paths", "code"),
+            ("paths", "z"),
+            ("paths", "logits"),
+            ("paths", "probs"),
+            ("paths", "weight"),
+            "latent",
+            ("vla_action", "chunk"),
+            ("paths", "chunk"),
+        ]
+
+    # ----------------------------------------------------------------------------- budget
+    def set_budget(self, depth: int, width: int) -> None:
+        """Set the reasoner's ``(K, M)``."""
+        self.reasoner.set_budget(depth, width)
+
+    @contextlib.contextmanager
+    def budget(self, depth: int, width: int) -> Iterator[MPCoTPolicy]:
+        """Temporarily run with ``(K, M)``; the previous budget is restored on exit."""
+        with self.reasoner.budget(depth, width):
+            yield self
+
+    def parameter_overhead(self) -> ParameterOverhead:
+        """Parameters the reasoner adds, relative to the backbone (the paper reports 2.7%)."""
+        return parameter_overhead(self.reasoner, self.backbone)
+
+    # ---------------------------------------------------------------------------- forward
+    def _decode_paths(self) -> bool:
+        return self.training if self.decode_paths is None else bool(self.decode_paths)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        controller = self.adaptive_budget if not self.training else None
+        self.backbone(tensordict)
+        if controller is not None:
+            is_init = tensordict.get("is_init", None)
+            if is_init is not None and bool(is_init.all()):
+                controller.reset()
+            budget = self.reasoner.budget(*controller.next_budget())
+        else:
+            budget = contextlib.nullcontext()
+        with budget:
+            self.reasoner(tensordict)
+        if controller is not None:
+            controller.observe(tensordict.get(("paths", "probs")))
+        latent = tensordict.get("latent")  # (*B, d)
+        if self._decode_paths():
+            chunk, paths_chunk = self.head.decode_with_paths(
+                latent, tensordict.get(("paths", "z"))
+            )  # (*B, H, A), (*B, M, H, A)
+            tensordict.set(("paths", "chunk"), self.normalizer.denormalize(paths_chunk))
+        else:
+            chunk = self.head.decode(latent)  # (*B, H, A)
+        tensordict.set(("vla_action", "chunk"), self.normalizer.denormalize(chunk))
+        return tensordict
+
+    # ------------------------------------------------------------------------ checkpoints
+    def save_pretrained(self, path: str | Path) -> Path:
+        """Write ``config.json`` (architecture, normalisation, budget) and ``model.safetensors``."""
+        path = Path(path)
+        path.mkdir(parents=True, exist_ok=True)
+        from mpcot_rl import __version__
+
+        meta = {
+            "format": CHECKPOINT_FORMAT,
+            "format_version": CHECKPOINT_VERSION,
+            "architecture": type(self).__name__,
+            "mpcot_rl_version": __version__,
+            "config": self.config.to_dict(),
+            "normalizer": self.normalizer.to_dict(),
+            "budget": [self.reasoner.depth, self.reasoner.width],
+        }
+        save_model(self, str(path / WEIGHTS_FILE))
+        (path / CONFIG_FILE).write_text(json.dumps(meta, indent=2) + "\n")
+        logger.info("saved %s to %s", type(self).__name__, path)
+        return path
+
+    @classmethod
+    def from_pretrained(
+        cls,
+        path: str | Path,
+        *,
+        device: str | torch.device = "cpu",
+        backbone: nn.Module | None = None,
+    ) -> MPCoTPolicy:
+        """Load a policy written by :meth:`save_pretrained` (evaluation mode, inference budget).
+
+        Raises:
+            FileNotFoundError: no checkpoint files at ``path``.
+            ValueError: the folder holds another kind of checkpoint, or weights that do not fit
+                the saved configuration.
+        """
+        path = Path(path)
+        config_file, weights_file = path / CONFIG_FILE, path / WEIGHTS_FILE
+        if not config_file.is_file() or not weights_file.is_file():
+            raise FileNotFoundError(
+                f"no MPCoT policy checkpoint at {path}: expected {CONFIG_FILE} and {WEIGHTS_FILE}"
+            )
+        meta = json.loads(config_file.read_text())
+        if meta.get("format") != CHECKPOINT_FORMAT or meta.get("architecture") != cls.__name__:
+            raise ValueError(
+                f"{config_file} is not an {cls.__name__} checkpoint (format "
+                f"{meta.get('format')!r}, architecture {meta.get('architecture')!r}; expected "
+                f"{CHECKPOINT_FORMAT!r}, {cls.__name__!r})"
+            )
+        if int(meta.get("format_version", 0)) > CHECKPOINT_VERSION:
+            raise ValueError(
+                f"{config_file} has format_version {meta['format_version']}; this mpcot-rl "
+                f"reads up to {CHECKPOINT_VERSION}"
+            )
+        config = PolicyConfig.from_dict(meta["config"])
+        policy = cls(
+            config, backbone=backbone, normalizer=ActionNormalizer.from_dict(meta["normalizer"])
+        )
+        try:
+            missing, unexpected = load_model(
+                policy, str(weights_file), strict=False, device=str(device)
+            )
+        except RuntimeError as err:  # shape mismatches
+            raise ValueError(
+                f"weights in {weights_file} do not fit the architecture in {config_file}: {err}"
+            ) from err
+        if missing or unexpected:
+            raise ValueError(
+                f"weights in {weights_file} do not fit the architecture in {config_file}: "
+                f"missing {sorted(missing)[:8]}, unexpected {sorted(unexpected)[:8]}"
+            )
+        policy.to(device)
+        policy.set_budget(*config.inference_budget)
+        return policy.eval()
+
+
+# ------------------------------------------------------------------------ training-recipe glue
+def _get(node: Any, name: str, default: Any = None) -> Any:
+    if node is None:
+        return default
+    if isinstance(node, Mapping):
+        return node.get(name, default)
+    return getattr(node, name, default)
+
+
+def build_policy_from_config(cfg: Any, meta: Mapping[str, Any]) -> MPCoTPolicy:
+    """Build a policy from the training config (Hydra ``cfg``) and a demo set's metadata.
+
+    ``cfg.policy`` gives the architecture, ``cfg.reasoner`` the reasoner settings,
+    ``cfg.model.train_budget`` / ``inference_budget`` the budgets and ``cfg.ablation.aggregation``
+    the aggregation rule. ``meta["statistics"]`` (``collectors.storage``) gives the state and
+    action widths, the state standardisation and the action normalisation (min-max).
+    """
+    pol, rea, model = _get(cfg, "policy"), _get(cfg, "reasoner"), _get(cfg, "model")
+    stats = meta.get("statistics", {})
+    action_stats, state_stats = stats.get("action"), stats.get("state")
+    if action_stats is None:
+        raise ValueError("the demo metadata has no action statistics (meta['statistics'])")
+    lora_rank = _get(pol, "lora_rank", 32)
+    jitter = _get(rea, "jitter_scale", None)
+    config = PolicyConfig(
+        backbone=str(_get(pol, "backbone", "state")),
+        state_dim=len(state_stats["mean"]) if state_stats else 0,
+        backbone_hidden=int(_get(pol, "backbone_hidden", 256)),
+        backbone_layers=int(_get(pol, "backbone_layers", 2)),
+        instruction_dim=int(_get(pol, "instruction_dim", 64)),
+        image_size=_get(pol, "image_size", None),
+        vlm_path=_get(pol, "vlm_path", None),
+        lora_rank=int(lora_rank) if lora_rank else None,
+        dim=int(_get(pol, "dim", 512)),
+        horizon=int(_get(pol, "horizon", 8)),
+        action_dim=len(action_stats["mean"]),
+        head_hidden=_get(pol, "head_hidden", None),
+        head_blocks=int(_get(pol, "head_blocks", 2)),
+        train_budget=tuple(int(x) for x in _get(model, "train_budget", (3, 2))),
+        inference_budget=tuple(int(x) for x in _get(model, "inference_budget", (5, 4))),
+        tau=float(_get(rea, "tau", 0.7)),
+        code_scale=float(_get(rea, "code_scale", 0.02)),
+        jitter_scale=None if jitter is None else float(jitter),
+        dropout=float(_get(rea, "dropout", 0.1)),
+        compute_dropout=bool(_get(rea, "compute_dropout", False)),
+        aggregation=str(_get(_get(cfg, "ablation"), "aggregation", "soft")),
+    )
+    normalizer = ActionNormalizer.from_statistics(action_stats, mode=config.normalization)
+    policy = MPCoTPolicy(config, normalizer=normalizer)
+    if state_stats and hasattr(policy.backbone, "set_state_statistics"):
+        policy.backbone.set_state_statistics(
+            torch.tensor(state_stats["mean"]), torch.tensor(state_stats["std"])
+        )
+    return policy
