@@ -1,1 +1,42 @@
-"""Placeholder, replaced by its issue."""
+"""Data collection: expert demonstrations (ManiSkill motion planning) and their storage.
+
+The storage side (:mod:`mpcot_rl.collectors.storage`) needs no simulator; the generation side
+(:mod:`mpcot_rl.collectors.demos`) imports ManiSkill only when it runs.
+
+Examples:
+    >>> from mpcot_rl.collectors import DEMO_SEED_START, EVAL_SEED_START
+    >>> DEMO_SEED_START, EVAL_SEED_START
+    (0, 10000)
+"""
+
+from __future__ import annotations
+
+from mpcot_rl.collectors.demos import (
+    DEMO_SEED_START,
+    EVAL_SEED_START,
+    DemoConfig,
+    NoMotionPlannerError,
+    generate_demos,
+    resolve_demo_task,
+)
+from mpcot_rl.collectors.storage import (
+    DemoFormatError,
+    load_demos,
+    make_demo_replay_buffer,
+    read_metadata,
+    write_demo_set,
+)
+
+__all__ = [
+    "DEMO_SEED_START",
+    "EVAL_SEED_START",
+    "DemoConfig",
+    "DemoFormatError",
+    "NoMotionPlannerError",
+    "generate_demos",
+    "load_demos",
+    "make_demo_replay_buffer",
+    "read_metadata",
+    "resolve_demo_task",
+    "write_demo_set",
+]

@@ -1,0 +1,624 @@
+"""Expert demonstrations from ManiSkill's motion planners: ``mpcot demos``.
+
+For each seed, ManiSkill's motion-planning solution plans the episode in ``pd_joint_pos``,
+ManiSkill's trajectory-replay conversion turns the plan into the target control mode (the task's
+registered default, e.g. ``pd_ee_delta_pos`` for PickCube), and the converted actions are replayed
+open loop from the same seed while every step is recorded (see :mod:`mpcot_rl.collectors._expert`
+for the three stages and :mod:`mpcot_rl.collectors.storage` for the stored keys). Episodes whose
+plan, conversion or replay does not end in success are dropped and counted by reason.
+
+Seeds:
+    Demonstrations use seeds ``DEMO_SEED_START`` (0) upwards, one seed per attempted episode, in
+    increasing order; a run stores the first ``num_episodes`` seeds that succeed. Evaluation uses
+    seeds from ``EVAL_SEED_START`` (10_000) upwards, so the two ranges are disjoint as long as a
+    demo set attempts fewer than 10_000 seeds (:func:`generate_demos` refuses to cross it).
+    ``metadata["seeds"]`` lists the seeds of the stored episodes, ``metadata["seed_range"]`` the
+    attempted range.
+
+Resuming:
+    Each finished episode is written atomically to ``<out>/episodes/ep_<seed>/`` (a memmap
+    TensorDict, renamed into place when complete), each dropped seed to
+    ``<out>/episodes/failed_<seed>.json``. A later run with the same ``--out`` (and the same task,
+    modes and image size, checked against ``<out>/config.json``) skips every seed it finds there,
+    so an interrupted run continues where it stopped and a finished run can be extended (ask for
+    more episodes). The consolidated storage and ``metadata.json`` are rebuilt at the end of each
+    run from the episode folders, which are kept.
+
+Examples:
+    >>> import argparse
+    >>> parser = argparse.ArgumentParser(prog="mpcot demos")
+    >>> add_arguments(parser)
+    >>> args = parser.parse_args(["--task", "PickCube", "--out", "data/pickcube"])
+    >>> args.num_episodes, args.obs_mode, args.workers, args.seed_start
+    (100, 'state', 1, 0)
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import multiprocessing
+import os
+import re
+import shutil
+import tempfile
+import time
+from collections import Counter
+from collections.abc import Iterator
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import torch
+from tensordict import NonTensorStack, TensorDict
+
+from mpcot_rl.collectors.storage import (
+    DEMO_FORMAT_VERSION,
+    STORAGE_DIR,
+    environment_versions,
+    finalize_demo_set,
+    write_json_atomic,
+)
+
+if TYPE_CHECKING:
+    from mpcot_rl.envs.tasks import TaskSpec
+
+__all__ = [
+    "DEMO_SEED_START",
+    "EVAL_SEED_START",
+    "DemoConfig",
+    "NoMotionPlannerError",
+    "add_arguments",
+    "generate_demos",
+    "resolve_demo_task",
+    "run",
+]
+
+logger = logging.getLogger(__name__)
+
+#: First seed of demonstration episodes.
+DEMO_SEED_START = 0
+#: First seed of evaluation episodes; demonstrations never reach it.
+EVAL_SEED_START = 10_000
+
+EPISODES_DIR = "episodes"
+CONFIG_FILE = "config.json"
+_EP_RE = re.compile(r"^ep_(\d+)$")
+_FAILED_RE = re.compile(r"^failed_(\d+)\.json$")
+_OBS_MODES = ("state", "rgb")
+
+
+class NoMotionPlannerError(ValueError):
+    """The task exists but ManiSkill ships no motion-planning solution for it."""
+
+
+@dataclasses.dataclass(frozen=True)
+class DemoConfig:
+    """What identifies a demo set; a resumed run must match the folder's ``config.json``.
+
+    Attributes:
+        task: registry name of the task, e.g. ``"PickCube"``.
+        env_id: ManiSkill env id.
+        obs_mode: ``"state"`` or ``"rgb"``.
+        control_mode: control mode of the stored actions.
+        image_size: camera width = height (rgb mode; recorded for state mode too, unused).
+        robot_uids: ManiSkill robot used for planning, conversion and recording.
+        reward_mode: ManiSkill reward mode of the recorded rewards.
+        seed_start: first demo seed.
+    """
+
+    task: str
+    env_id: str
+    obs_mode: str
+    control_mode: str
+    image_size: int
+    robot_uids: str
+    reward_mode: str
+    seed_start: int = DEMO_SEED_START
+
+    def to_json(self) -> dict[str, Any]:
+        """JSON-ready dict, with the format version."""
+        return {**dataclasses.asdict(self), "format_version": DEMO_FORMAT_VERSION}
+
+
+def resolve_demo_task(task: str) -> TaskSpec:
+    """The registry spec of ``task``, checked for a ManiSkill motion-planning solution.
+
+    Args:
+        task: short name (``"PickCube"``) or ManiSkill id (``"PickCube-v1"``).
+
+    Returns:
+        The task's ``TaskSpec`` from :mod:`mpcot_rl.envs.tasks`.
+
+    Raises:
+        ValueError: the task is unknown.
+        NoMotionPlannerError: the task has no motion-planning solution (no experts offline).
+
+    Examples:
+        >>> resolve_demo_task("PickCube-v1").name
+        'PickCube'
+        >>> resolve_demo_task("PokeCube")
+        Traceback (most recent call last):
+        ...
+        mpcot_rl.collectors.demos.NoMotionPlannerError: PokeCube has no ManiSkill ...
+    """
+    from mpcot_rl.envs.tasks import UnknownTaskError, get_task, list_tasks
+
+    try:
+        spec = get_task(task)
+    except UnknownTaskError as err:
+        raise ValueError(str(err)) from err
+    if not spec.has_motion_planner:
+        with_mp = [t for t in list_tasks() if get_task(t).has_motion_planner]
+        raise NoMotionPlannerError(
+            f"{spec.name} has no ManiSkill motion-planning solution, so no expert "
+            f"demonstrations can be generated offline; tasks with one: {', '.join(with_mp)}"
+        )
+    return spec
+
+
+def _make_config(
+    task: str, obs_mode: str, control_mode: str | None, image_size: int, seed_start: int
+) -> DemoConfig:
+    spec = resolve_demo_task(task)
+    if obs_mode not in _OBS_MODES:
+        raise ValueError(f"obs_mode must be one of {_OBS_MODES}, got {obs_mode!r}")
+    from mpcot_rl.collectors._expert import SUPPORTED_CONTROL_MODES
+
+    mode = control_mode or spec.default_control_mode
+    if mode not in SUPPORTED_CONTROL_MODES:
+        raise ValueError(
+            f"control mode {mode!r} cannot be reached by ManiSkill's conversion from "
+            f"pd_joint_pos; choose from {', '.join(SUPPORTED_CONTROL_MODES)}"
+        )
+    if image_size < 16:
+        raise ValueError(f"image_size must be at least 16, got {image_size}")
+    if not 0 <= seed_start < EVAL_SEED_START:
+        raise ValueError(
+            f"seed_start must be in [0, {EVAL_SEED_START}) (evaluation seeds start at "
+            f"{EVAL_SEED_START}), got {seed_start}"
+        )
+    robot = spec.rgb_robot_uids if obs_mode == "rgb" else spec.robot_uids
+    if not isinstance(robot, str):
+        raise NoMotionPlannerError(f"{spec.name} is multi-robot; the Panda planners do not apply")
+    return DemoConfig(
+        task=spec.name,
+        env_id=spec.env_id,
+        obs_mode=obs_mode,
+        control_mode=mode,
+        image_size=image_size,
+        robot_uids=robot,
+        reward_mode=spec.default_reward_mode,
+        seed_start=seed_start,
+    )
+
+
+# --------------------------------------------------------------------------------------------- #
+# worker side (one ExpertEpisodeMaker per process)
+# --------------------------------------------------------------------------------------------- #
+_WORKER: dict[str, Any] = {}
+
+
+def _worker_init(config: dict[str, Any], episodes_dir: str, quiet: bool) -> None:
+    if quiet:
+        for name in ("mani_skill", "py.warnings"):
+            logging.getLogger(name).setLevel(logging.ERROR)
+    # one CPU env per process: keep torch from oversubscribing the cores
+    torch.set_num_threads(1)
+    from mpcot_rl.collectors._expert import ExpertEpisodeMaker
+    from mpcot_rl.envs.tasks import get_task
+
+    spec = get_task(config["task"])
+    _WORKER["maker"] = ExpertEpisodeMaker(
+        config["env_id"],
+        control_mode=config["control_mode"],
+        obs_mode=config["obs_mode"],
+        instruction=spec.instruction,
+        image_size=config["image_size"],
+        robot_uids=config["robot_uids"],
+        reward_mode=config["reward_mode"],
+    )
+    _WORKER["episodes_dir"] = Path(episodes_dir)
+
+
+def _worker_episode(seed: int) -> dict[str, Any]:
+    outcome, steps = _WORKER["maker"].make(seed)
+    _write_outcome(_WORKER["episodes_dir"], outcome, steps)
+    return dataclasses.asdict(outcome)
+
+
+def _write_outcome(episodes_dir: Path, outcome: Any, steps: TensorDict | None) -> None:
+    """Write one seed's result atomically (a folder renamed into place / a JSON replaced)."""
+    record = dataclasses.asdict(outcome)
+    if steps is None:
+        write_json_atomic(episodes_dir / f"failed_{outcome.seed}.json", record)
+        return
+    tmp = Path(tempfile.mkdtemp(dir=episodes_dir, prefix=f".tmp_ep_{outcome.seed}."))
+    steps.memmap_(tmp / "steps")
+    (tmp / "outcome.json").write_text(json.dumps(record, indent=2))
+    os.chmod(tmp, 0o755)  # mkdtemp makes it private
+    final = episodes_dir / f"ep_{outcome.seed}"
+    if final.exists():  # a concurrent duplicate cannot happen, a leftover from a crash can
+        shutil.rmtree(final)
+    os.replace(tmp, final)
+
+
+# --------------------------------------------------------------------------------------------- #
+# main process
+# --------------------------------------------------------------------------------------------- #
+def _scan(episodes_dir: Path) -> tuple[dict[int, dict[str, Any]], dict[int, dict[str, Any]]]:
+    """Finished (ok) and dropped seeds found on disk; removes half-written leftovers."""
+    ok: dict[int, dict[str, Any]] = {}
+    failed: dict[int, dict[str, Any]] = {}
+    for entry in episodes_dir.iterdir():
+        if entry.name.startswith(".tmp"):
+            shutil.rmtree(entry, ignore_errors=True) if entry.is_dir() else entry.unlink()
+            continue
+        if (m := _EP_RE.match(entry.name)) and (entry / "outcome.json").is_file():
+            ok[int(m.group(1))] = json.loads((entry / "outcome.json").read_text())
+        elif m := _FAILED_RE.match(entry.name):
+            failed[int(m.group(1))] = json.loads(entry.read_text())
+    return ok, failed
+
+
+def _prepare_out(out: Path, config: DemoConfig, overwrite: bool) -> Path:
+    config_path = out / CONFIG_FILE
+    if out.exists() and overwrite:
+        if not config_path.is_file() and any(out.iterdir()):
+            raise ValueError(
+                f"refusing to overwrite {str(out)!r}: it is not empty and not a demo folder"
+            )
+        shutil.rmtree(out)
+    if out.exists() and any(out.iterdir()):
+        if not config_path.is_file():
+            raise ValueError(
+                f"{str(out)!r} is not empty and not a demo folder (no {CONFIG_FILE}); "
+                "choose another --out"
+            )
+        previous = json.loads(config_path.read_text())
+        if previous != config.to_json():
+            diff = {
+                k: (previous.get(k), v) for k, v in config.to_json().items() if previous.get(k) != v
+            }
+            raise ValueError(
+                f"{str(out)!r} holds demos made with different settings {diff} "
+                "(existing, requested); use another --out or --overwrite"
+            )
+    out.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(config_path, config.to_json())
+    (out / EPISODES_DIR).mkdir(exist_ok=True)
+    return out / EPISODES_DIR
+
+
+def _seed_stream(start: int, done: set[int]) -> Iterator[int]:
+    seed = start
+    while True:
+        if seed not in done:
+            yield seed
+        seed += 1
+
+
+def generate_demos(
+    task: str,
+    num_episodes: int,
+    out: str | os.PathLike[str],
+    *,
+    obs_mode: str = "state",
+    control_mode: str | None = None,
+    image_size: int = 128,
+    workers: int = 1,
+    seed_start: int = DEMO_SEED_START,
+    max_attempts: int | None = None,
+    overwrite: bool = False,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Generate (or complete) a demo set of ``num_episodes`` successful expert episodes.
+
+    Args:
+        task: registry task name or ManiSkill id; must have a motion-planning solution.
+        num_episodes: successful episodes to store.
+        out: demo-set folder; an existing one made with the same settings is resumed.
+        obs_mode: ``"state"`` or ``"rgb"`` (front + wrist 3xHxW uint8 images, proprioception).
+        control_mode: control mode of the stored actions; ``None`` takes the task's default.
+        image_size: camera width and height in rgb mode.
+        workers: worker processes (spawned; one ManiSkill CPU env set each); 0 runs in this
+            process (tests, debugging).
+        seed_start: first seed (see the module docstring for the seed convention).
+        max_attempts: most seeds tried in total (earlier runs included) before giving up;
+            default ``4 * num_episodes + 10``.
+        overwrite: delete an existing demo folder at ``out`` first.
+        progress: show a tqdm progress bar.
+
+    Returns:
+        The demo set's metadata (also in ``<out>/metadata.json``).
+
+    Raises:
+        ValueError: bad arguments, an unknown task or one without a planner, or an ``out``
+            folder that holds something else.
+    """
+    if num_episodes < 1:
+        raise ValueError(f"num_episodes must be >= 1, got {num_episodes}")
+    if workers < 0:
+        raise ValueError(f"workers must be >= 0, got {workers}")
+    config = _make_config(task, obs_mode, control_mode, image_size, seed_start)
+    max_attempts = max_attempts if max_attempts is not None else 4 * num_episodes + 10
+    out = Path(out)
+    episodes_dir = _prepare_out(out, config, overwrite)
+    ok, failed = _scan(episodes_dir)
+    if ok or failed:
+        logger.info("resuming %s: %d episodes done, %d seeds dropped", out, len(ok), len(failed))
+
+    started = time.perf_counter()
+    new: list[dict[str, Any]] = []
+    need = num_episodes - len(ok)
+    if need > 0:
+        new = _collect(
+            config, episodes_dir, ok, failed, num_episodes, max_attempts, workers, progress
+        )
+    elapsed = time.perf_counter() - started
+
+    ok, failed = _scan(episodes_dir)
+    meta = _consolidate(out, config, ok, failed, num_episodes, elapsed, new)
+    if meta["num_episodes"] < num_episodes:
+        logger.warning(
+            "only %d of %d episodes succeeded within %d attempted seeds",
+            meta["num_episodes"],
+            num_episodes,
+            max_attempts,
+        )
+    return meta
+
+
+def _collect(
+    config: DemoConfig,
+    episodes_dir: Path,
+    ok: dict[int, dict[str, Any]],
+    failed: dict[int, dict[str, Any]],
+    num_episodes: int,
+    max_attempts: int,
+    workers: int,
+    progress: bool,
+) -> list[dict[str, Any]]:
+    """Run seeds until ``num_episodes`` succeeded; returns this run's outcomes.
+
+    At most ``num_episodes - successes`` seeds are in flight, so the stored set is always the
+    first ``num_episodes`` successful seeds, whatever the number of workers or completion order.
+    """
+    from tqdm.auto import tqdm
+
+    seeds = _seed_stream(config.seed_start, set(ok) | set(failed))
+    attempts = len(ok) + len(failed)
+    n_ok = len(ok)
+    drops = Counter(r["reason"] for r in failed.values())
+    results: list[dict[str, Any]] = []
+    bar = tqdm(
+        total=num_episodes,
+        initial=n_ok,
+        desc=f"demos {config.task}",
+        unit="ep",
+        disable=not progress,
+        dynamic_ncols=True,
+    )
+
+    def account(result: dict[str, Any]) -> None:
+        nonlocal n_ok
+        results.append(result)
+        if result["ok"]:
+            n_ok += 1
+            bar.update(1)
+        else:
+            drops[result["reason"]] += 1
+            logger.debug(
+                "seed %d dropped (%s): %s", result["seed"], result["reason"], result["message"]
+            )
+        bar.set_postfix(dropped=sum(drops.values()), refresh=False)
+
+    def next_seed() -> int | None:
+        nonlocal attempts
+        if attempts >= max_attempts:
+            return None
+        seed = next(seeds)
+        if seed >= EVAL_SEED_START:
+            return None
+        attempts += 1
+        return seed
+
+    cfg = config.to_json()
+    try:
+        if workers == 0:
+            _worker_init(cfg, str(episodes_dir), quiet=False)
+            try:
+                while n_ok < num_episodes and (seed := next_seed()) is not None:
+                    account(_worker_episode(seed))
+            finally:
+                _WORKER.pop("maker").close()
+        else:
+            ctx = multiprocessing.get_context("spawn")
+            with ProcessPoolExecutor(
+                max_workers=workers,
+                mp_context=ctx,
+                initializer=_worker_init,
+                initargs=(cfg, str(episodes_dir), True),
+            ) as pool:
+                pending: set[Future[dict[str, Any]]] = set()
+                try:
+                    while True:
+                        while len(pending) < workers and n_ok + len(pending) < num_episodes:
+                            seed = next_seed()
+                            if seed is None:
+                                break
+                            pending.add(pool.submit(_worker_episode, seed))
+                        if not pending:
+                            break
+                        done, pending = wait(pending, return_when=FIRST_COMPLETED)
+                        for fut in done:
+                            account(fut.result())
+                except BaseException:
+                    for fut in pending:
+                        fut.cancel()
+                    raise
+    finally:
+        bar.close()
+    return results
+
+
+def _consolidate(
+    out: Path,
+    config: DemoConfig,
+    ok: dict[int, dict[str, Any]],
+    failed: dict[int, dict[str, Any]],
+    num_episodes: int,
+    elapsed: float,
+    new: list[dict[str, Any]],
+) -> dict[str, Any]:
+    """Concatenate the first ``num_episodes`` successful episodes into ``<out>/storage``."""
+    chosen = sorted(ok)[:num_episodes]
+    if not chosen:
+        raise RuntimeError(
+            f"no episode of {config.task} succeeded ({len(failed)} seeds dropped: "
+            f"{dict(Counter(r['reason'] for r in failed.values()))}); nothing to store"
+        )
+    last = chosen[-1] if len(chosen) == num_episodes else max([*ok, *failed])
+    # counts over the attempted seed prefix that produced the stored episodes
+    considered_failed = {s: r for s, r in failed.items() if s <= last}
+    drops = Counter(r["reason"] for r in considered_failed.values())
+    episodes = [TensorDict.load_memmap(out / EPISODES_DIR / f"ep_{s}" / "steps") for s in chosen]
+    lengths = [e.shape[0] for e in episodes]
+    total = sum(lengths)
+
+    tmp = Path(tempfile.mkdtemp(dir=out, prefix=f".{STORAGE_DIR}."))
+    try:
+        template = episodes[0][:1].exclude("language_instruction")
+        template.set("episode", torch.zeros(1, dtype=torch.int64))
+        steps = template.expand(total).memmap_like(tmp)
+        instructions: list[str] = []
+        start = 0
+        for index, episode in enumerate(episodes):
+            n = episode.shape[0]
+            part = episode.exclude("language_instruction").to_tensordict()
+            part.set("episode", torch.full((n,), index, dtype=torch.int64))
+            steps[start : start + n] = part
+            instructions.extend(episode.get("language_instruction").tolist())
+            start += n
+        steps.unlock_().set("language_instruction", NonTensorStack.from_list(instructions))
+        steps.memmap_()
+
+        plan_failures = drops.get("plan_error", 0) + drops.get("plan_failed", 0)
+        attempted = len(chosen) + sum(drops.values())
+        seconds = Counter()
+        for r in new:
+            seconds.update(r["seconds"])
+        meta = {
+            "source": "maniskill_motion_planning",
+            **{k: v for k, v in config.to_json().items() if k != "format_version"},
+            "instruction": instructions[0],
+            "state_dim": int(steps.get(("observation", "state")).shape[-1]),
+            "action_dim": int(steps.get("action").shape[-1]),
+            "sim_backend": "physx_cpu",
+            "recorder": "maniskill",
+            "num_episodes": len(chosen),
+            "counts": {
+                "requested": num_episodes,
+                "stored": len(chosen),
+                "attempted": attempted,
+                "planned_ok": attempted - plan_failures,
+                "dropped": sum(drops.values()),
+                "dropped_by_reason": dict(sorted(drops.items())),
+            },
+            "seeds": chosen,
+            "seed_range": [config.seed_start, last],
+            "seed_convention": (
+                f"demo seeds from {DEMO_SEED_START} upwards (first successful ones kept), "
+                f"evaluation seeds from {EVAL_SEED_START} upwards"
+            ),
+            "episode_length": {
+                "mean": total / len(lengths),
+                "min": min(lengths),
+                "max": max(lengths),
+            },
+            "last_run": {
+                "seconds": round(elapsed, 2),
+                "new_attempts": len(new),
+                "stage_seconds": {k: round(v, 2) for k, v in seconds.items()},
+            },
+            "versions": environment_versions(),
+        }
+        return finalize_demo_set(out, tmp, steps, meta)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+# --------------------------------------------------------------------------------------------- #
+# command line
+# --------------------------------------------------------------------------------------------- #
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add the ``mpcot demos`` options to ``parser``."""
+    parser.add_argument("--task", required=True, help="task name, e.g. PickCube (or PickCube-v1)")
+    parser.add_argument(
+        "--num-episodes", type=int, default=100, help="successful episodes to store (default 100)"
+    )
+    parser.add_argument(
+        "--obs-mode", choices=_OBS_MODES, default="state", help="observations to record"
+    )
+    parser.add_argument(
+        "--control-mode",
+        default=None,
+        help="control mode of the stored actions (default: the task's registered default, "
+        "e.g. pd_ee_delta_pos for PickCube)",
+    )
+    parser.add_argument("--out", required=True, type=Path, help="demo-set folder (resumable)")
+    parser.add_argument(
+        "--workers", type=int, default=1, help="worker processes (0: in this process)"
+    )
+    parser.add_argument(
+        "--image-size", type=int, default=128, help="camera width/height in rgb mode"
+    )
+    parser.add_argument(
+        "--seed-start",
+        type=int,
+        default=DEMO_SEED_START,
+        help=f"first demo seed (default {DEMO_SEED_START}; evaluation uses {EVAL_SEED_START}+)",
+    )
+    parser.add_argument(
+        "--max-attempts",
+        type=int,
+        default=None,
+        help="most seeds to try in total (default 4 * num_episodes + 10)",
+    )
+    parser.add_argument(
+        "--overwrite", action="store_true", help="delete an existing demo set at --out first"
+    )
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run ``mpcot demos``; prints a one-paragraph summary.
+
+    Returns:
+        0 when all requested episodes are stored, 1 otherwise.
+    """
+    meta = generate_demos(
+        args.task,
+        args.num_episodes,
+        args.out,
+        obs_mode=args.obs_mode,
+        control_mode=args.control_mode,
+        image_size=args.image_size,
+        workers=args.workers,
+        seed_start=args.seed_start,
+        max_attempts=args.max_attempts,
+        overwrite=args.overwrite,
+        progress=not args.no_progress,
+    )
+    counts = meta["counts"]
+    print(
+        f"{meta['task']}: stored {counts['stored']}/{counts['requested']} episodes "
+        f"({meta['num_steps']} steps, {meta['obs_mode']}, {meta['control_mode']}) in "
+        f"{args.out}; attempted {counts['attempted']} seeds, planned ok {counts['planned_ok']}, "
+        f"dropped {counts['dropped']} {counts['dropped_by_reason']}; this run "
+        f"{meta['last_run']['seconds']:.1f} s"
+    )
+    return 0 if counts["stored"] >= counts["requested"] else 1

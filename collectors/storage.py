@@ -1,0 +1,407 @@
+"""On-disk demonstration sets: a TorchRL memmap storage plus a metadata JSON.
+
+A demonstration set is a folder::
+
+    <root>/
+      metadata.json      format tag, task, modes, counts, action/state statistics, seeds, versions
+      storage/           TensorDict.memmap_ of every recorded step, flat batch [N]
+      episodes/          (collection only) one memmap folder per finished episode, used to resume
+
+``storage/`` holds one row per control step, episodes back to back in seed order, with the keys
+
+======================================  ===================  ======================================
+key                                     dtype / shape        meaning
+======================================  ===================  ======================================
+``"episode"``                           int64 []             0-based episode id (``SliceSampler``)
+``"frame"``                             int64 []             step index inside the episode
+``"seed"``                              int64 []             the episode's reset seed
+``("observation", "state")``            float32 [S]          state vector (proprioception for rgb)
+``("observation", "image")``            uint8 [3, H, W]      front camera (rgb only)
+``("observation", "wrist_image")``      uint8 [3, H, W]      wrist camera (rgb only)
+``"language_instruction"``              str (NonTensor)      the task's instruction
+``"action"``                            float32 [A]          action taken at this step
+``"is_init"``                           bool [1]             first step of an episode
+``("next", "reward")``                  float32 [1]          reward of the transition
+``("next", "success")``                 bool [1]             task success after the action
+``("next", "terminated")``              bool [1]             last step of a (successful) demo
+``("next", "truncated")``               bool [1]             always False (demos are never cut)
+``("next", "done")``                    bool [1]             terminated or truncated
+``("privileged", "sim_state")``         float32 [D]          flattened ``get_state()`` before the
+                                                             action (restorable with ``set_state``)
+``("privileged", ...)``                 see CONTRACTS.md     tcp/object/goal poses, is_grasped when
+                                                             the recording env provides them
+======================================  ===================  ======================================
+
+Observations are those *before* the action of the row; the observation after the final action is
+not stored (behaviour cloning does not need it). ``("next", "done")`` marks the demo's last step,
+so ``ActionChunkTransform`` pads chunks there.
+
+Examples:
+    >>> import tempfile, torch
+    >>> from tensordict import TensorDict
+    >>> steps = TensorDict(
+    ...     {
+    ...         "episode": torch.tensor([0, 0, 0, 1, 1]),
+    ...         "action": torch.randn(5, 2),
+    ...         ("next", "done"): torch.tensor([[False], [False], [True], [False], [True]]),
+    ...     },
+    ...     batch_size=[5],
+    ... )
+    >>> root = tempfile.mkdtemp()
+    >>> _ = write_demo_set(root, steps, {"task": "Toy", "num_episodes": 2})
+    >>> storage, meta = load_demos(root)
+    >>> len(storage), meta["task"]
+    (5, 'Toy')
+    >>> rb = make_demo_replay_buffer(storage, seq_len=2, num_sequences=3)
+    >>> batch = rb.sample()
+    >>> batch.shape
+    torch.Size([3, 2])
+    >>> bool((batch["episode"][:, 0] == batch["episode"][:, 1]).all())
+    True
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import shutil
+import tempfile
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import SliceSampler, TensorDictReplayBuffer, TensorStorage
+
+__all__ = [
+    "DEMO_FORMAT",
+    "DEMO_FORMAT_VERSION",
+    "DemoFormatError",
+    "action_state_statistics",
+    "environment_versions",
+    "finalize_demo_set",
+    "load_demos",
+    "make_demo_replay_buffer",
+    "read_metadata",
+    "tensor_statistics",
+    "write_demo_set",
+    "write_json_atomic",
+]
+
+logger = logging.getLogger(__name__)
+
+#: Value of ``metadata["format"]`` in every demo set this module writes.
+DEMO_FORMAT = "mpcot-demos"
+#: Layout version; bumped when keys or folder structure change incompatibly.
+DEMO_FORMAT_VERSION = 1
+
+METADATA_FILE = "metadata.json"
+STORAGE_DIR = "storage"
+
+
+class DemoFormatError(ValueError):
+    """A folder exists but is not a demonstration set this module can read."""
+
+
+def write_json_atomic(path: str | os.PathLike[str], data: Mapping[str, Any]) -> None:
+    """Write ``data`` as JSON so that readers see the old file or the new one, never half of it.
+
+    Args:
+        path: destination file.
+        data: JSON-serialisable mapping.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(data, f, indent=2, sort_keys=True)
+            f.flush()
+            os.fsync(f.fileno())
+        os.chmod(tmp, 0o644)  # mkstemp makes it private
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def tensor_statistics(x: torch.Tensor) -> dict[str, list[float]]:
+    """Per-dimension mean / std / min / max of a ``[N, D]`` tensor, as JSON-ready lists.
+
+    Args:
+        x: samples on the first dimension.
+
+    Returns:
+        ``{"mean": [...], "std": [...], "min": [...], "max": [...]}`` with ``D`` floats each
+        (population std).
+
+    Examples:
+        >>> tensor_statistics(torch.tensor([[0.0, 1.0], [2.0, 1.0]]))["mean"]
+        [1.0, 1.0]
+    """
+    x = x.detach().double().reshape(x.shape[0], -1)
+    return {
+        "mean": x.mean(0).tolist(),
+        "std": x.std(0, unbiased=False).tolist(),
+        "min": x.min(0).values.tolist(),
+        "max": x.max(0).values.tolist(),
+    }
+
+
+def action_state_statistics(steps: TensorDictBase) -> dict[str, Any]:
+    """Statistics of ``"action"`` and ``("observation", "state")`` over all steps.
+
+    Args:
+        steps: flat ``[N]`` step TensorDict.
+
+    Returns:
+        ``{"action": {...}, "state": {...}}`` (a key is absent when the entry is).
+    """
+    out: dict[str, Any] = {}
+    for name, key in (("action", "action"), ("state", ("observation", "state"))):
+        value = steps.get(key, None)
+        if value is not None:
+            out[name] = tensor_statistics(value)
+    return out
+
+
+def write_demo_set(
+    root: str | os.PathLike[str], steps: TensorDictBase, metadata: Mapping[str, Any]
+) -> Path:
+    """Write a flat ``[N]`` step TensorDict and its metadata as a demo set under ``root``.
+
+    The storage is first written next to its final place and then renamed, so an interrupted
+    write leaves either the previous storage or the new one. ``metadata`` is completed with the
+    format tag, the number of steps and the action/state statistics.
+
+    Args:
+        root: the demo-set folder (created if missing).
+        steps: flat step TensorDict with at least ``"episode"`` (int64 [N]).
+        metadata: task, modes, counts and anything else worth keeping (JSON-serialisable).
+
+    Returns:
+        The storage folder.
+    """
+    root = Path(root)
+    root.mkdir(parents=True, exist_ok=True)
+    if steps.batch_dims != 1 or steps.get("episode", None) is None:
+        raise ValueError("steps must be a flat [N] TensorDict with an 'episode' entry")
+    tmp = Path(tempfile.mkdtemp(dir=root, prefix=f".{STORAGE_DIR}."))
+    try:
+        steps = steps.memmap(tmp, existsok=True)
+        finalize_demo_set(root, tmp, steps, metadata)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return root / STORAGE_DIR
+
+
+def finalize_demo_set(
+    root: str | os.PathLike[str],
+    written: str | os.PathLike[str],
+    steps: TensorDictBase,
+    metadata: Mapping[str, Any],
+) -> dict[str, Any]:
+    """Move an already memmapped step folder into place as ``<root>/storage`` and write metadata.
+
+    Args:
+        root: the demo-set folder.
+        written: a folder inside ``root`` holding ``steps`` as a memmap TensorDict.
+        steps: the memmapped steps (for the statistics).
+        metadata: metadata to complete (format tag, step count, statistics, keys).
+
+    Returns:
+        The completed metadata, as written to ``metadata.json``.
+    """
+    root = Path(root)
+    meta = _complete_metadata(steps, metadata)
+    os.chmod(written, 0o755)  # mkdtemp makes it private
+    (root / METADATA_FILE).unlink(missing_ok=True)  # never pair new metadata with old steps
+    _replace_dir(Path(written), root / STORAGE_DIR)
+    write_json_atomic(root / METADATA_FILE, meta)
+    return meta
+
+
+def environment_versions() -> dict[str, str]:
+    """Versions of the packages that shape the recorded data."""
+    from importlib import metadata as importlib_metadata
+
+    out = {}
+    for name in ("mpcot-rl", "mani-skill", "sapien", "torch", "torchrl", "tensordict", "numpy"):
+        try:
+            out[name] = importlib_metadata.version(name)
+        except importlib_metadata.PackageNotFoundError:
+            out[name] = "not installed"
+    return out
+
+
+def _complete_metadata(steps: TensorDictBase, metadata: Mapping[str, Any]) -> dict[str, Any]:
+    meta = dict(metadata)
+    meta["format"] = DEMO_FORMAT
+    meta["format_version"] = DEMO_FORMAT_VERSION
+    meta["num_steps"] = int(steps.shape[0])
+    episodes = steps.get("episode")
+    meta.setdefault("num_episodes", int(episodes.unique().numel()) if len(episodes) else 0)
+    meta["statistics"] = action_state_statistics(steps)
+    meta["keys"] = sorted(
+        "/".join(k) if isinstance(k, tuple) else k
+        for k in steps.keys(include_nested=True, leaves_only=True)
+    )
+    return meta
+
+
+def _replace_dir(src: Path, dst: Path) -> None:
+    """Move ``src`` to ``dst``, replacing an existing ``dst`` with two renames."""
+    old = None
+    if dst.exists():
+        old = dst.with_name(f".{dst.name}.old")
+        if old.exists():
+            shutil.rmtree(old)
+        os.replace(dst, old)
+    os.replace(src, dst)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+
+
+def read_metadata(root: str | os.PathLike[str]) -> dict[str, Any]:
+    """Read and validate ``metadata.json`` of a demo set.
+
+    Args:
+        root: the demo-set folder.
+
+    Returns:
+        The metadata dictionary.
+
+    Raises:
+        FileNotFoundError: ``root`` does not exist.
+        DemoFormatError: ``root`` is not a demo set of a supported format version.
+    """
+    root = Path(root)
+    if not root.exists():
+        raise FileNotFoundError(f"demo set {str(root)!r} does not exist")
+    meta_path = root / METADATA_FILE
+    if not root.is_dir() or not meta_path.is_file():
+        raise DemoFormatError(
+            f"{str(root)!r} is not a demo set: expected a folder with {METADATA_FILE} and "
+            f"{STORAGE_DIR}/ (written by `mpcot demos` or mpcot_rl.collectors.convert_lerobot)"
+        )
+    try:
+        meta = json.loads(meta_path.read_text())
+    except json.JSONDecodeError as err:
+        raise DemoFormatError(f"{str(meta_path)!r} is not valid JSON: {err}") from err
+    if not isinstance(meta, dict) or meta.get("format") != DEMO_FORMAT:
+        raise DemoFormatError(
+            f"{str(meta_path)!r} does not describe a demo set (format tag "
+            f"{meta.get('format') if isinstance(meta, dict) else None!r}, "
+            f"expected {DEMO_FORMAT!r})"
+        )
+    if meta.get("format_version") != DEMO_FORMAT_VERSION:
+        raise DemoFormatError(
+            f"demo set {str(root)!r} has format version {meta.get('format_version')!r}; "
+            f"this code reads version {DEMO_FORMAT_VERSION}"
+        )
+    return meta
+
+
+def load_demos(path: str | os.PathLike[str]) -> tuple[TensorStorage, dict[str, Any]]:
+    """Open a demo set as a TorchRL ``TensorStorage`` (memory-mapped, nothing is copied).
+
+    Args:
+        path: the demo-set folder (the ``--out`` of ``mpcot demos``).
+
+    Returns:
+        ``(storage, metadata)``: a ``TensorStorage`` over the flat ``[N]`` steps, ready for
+        :func:`make_demo_replay_buffer` or any TorchRL replay buffer, and the metadata dict.
+
+    Raises:
+        FileNotFoundError: ``path`` does not exist.
+        DemoFormatError: ``path`` is not a demo set (no/invalid metadata, missing storage,
+            missing ``"episode"`` entry, or a step count that disagrees with the metadata).
+    """
+    root = Path(path)
+    meta = read_metadata(root)
+    storage_dir = root / STORAGE_DIR
+    if not (storage_dir / "meta.json").is_file():
+        raise DemoFormatError(f"demo set {str(root)!r} has no {STORAGE_DIR}/ memmap TensorDict")
+    try:
+        data = TensorDict.load_memmap(storage_dir)
+    except Exception as err:  # tensordict raises several types for damaged folders
+        raise DemoFormatError(f"cannot read {str(storage_dir)!r}: {err}") from err
+    if data.get("episode", None) is None:
+        raise DemoFormatError(f"{str(storage_dir)!r} has no 'episode' entry")
+    if data.shape[0] != meta.get("num_steps"):
+        raise DemoFormatError(
+            f"{str(storage_dir)!r} holds {data.shape[0]} steps but the metadata says "
+            f"{meta.get('num_steps')}"
+        )
+    return TensorStorage(data), meta
+
+
+def make_demo_replay_buffer(
+    storage: TensorStorage,
+    *,
+    seq_len: int,
+    num_sequences: int,
+    strict_length: bool = True,
+    transform: Any = None,
+    prefetch: int | None = None,
+) -> TensorDictReplayBuffer:
+    """A replay buffer that samples ``num_sequences`` windows of ``seq_len`` consecutive steps.
+
+    Windows come from ``SliceSampler(slice_len=seq_len, traj_key="episode")`` and never cross an
+    episode boundary; with ``strict_length=True`` (default) episodes shorter than ``seq_len`` are
+    never sampled. ``sample()`` returns a ``[num_sequences, seq_len]`` TensorDict (TorchRL's
+    sampler works on flat batches; the reshape happens after it, together with the sampler's own
+    ``("next", "truncated")`` marks), then ``transform`` runs on the ``[B, T]`` batch, so an
+    ``ActionChunkTransform`` sees whole windows.
+
+    Args:
+        storage: from :func:`load_demos`.
+        seq_len: T, control steps per sequence.
+        num_sequences: B, sequences per batch.
+        strict_length: never return windows shorter than ``seq_len`` (a non-strict buffer
+            cannot reshape and returns flat ``[<= B * T]`` batches).
+        transform: optional TorchRL transform (or callable) applied to each ``[B, T]`` batch.
+        prefetch: batches prefetched by a background thread.
+
+    Returns:
+        A ``TensorDictReplayBuffer``.
+    """
+    if seq_len < 1 or num_sequences < 1:
+        raise ValueError(f"seq_len and num_sequences must be >= 1, got {seq_len}, {num_sequences}")
+    return _SequenceReplayBuffer(
+        storage=storage,
+        sampler=SliceSampler(slice_len=seq_len, traj_key="episode", strict_length=strict_length),
+        batch_size=seq_len * num_sequences,
+        prefetch=prefetch,
+        seq_shape=(num_sequences, seq_len) if strict_length else None,
+        sequence_transform=transform,
+    )
+
+
+class _SequenceReplayBuffer(TensorDictReplayBuffer):
+    """``TensorDictReplayBuffer`` whose samples are reshaped to ``[B, T]`` windows."""
+
+    def __init__(
+        self,
+        *,
+        seq_shape: tuple[int, int] | None,
+        sequence_transform: Any = None,
+        **kwargs: Any,
+    ) -> None:
+        super().__init__(**kwargs)
+        self._seq_shape = seq_shape
+        self._sequence_transform = sequence_transform
+
+    def sample(self, *args: Any, **kwargs: Any) -> Any:
+        out = super().sample(*args, **kwargs)
+        info = None
+        if isinstance(out, tuple):  # return_info=True
+            out, info = out
+        if self._seq_shape is not None and out.numel() == self._seq_shape[0] * self._seq_shape[1]:
+            out = out.reshape(*self._seq_shape)
+        if self._sequence_transform is not None:
+            out = self._sequence_transform(out)
+        return (out, info) if info is not None else out
