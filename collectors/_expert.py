@@ -12,8 +12,13 @@ ManiSkill's CPU simulator runs one env per process, so each worker process build
    sends to that env are logged. Both envs are reset with the demo's seed first, as
    ``replay_trajectory`` does with the episode's reset kwargs.
 3. **record**: the converted actions are replayed open loop from a fresh reset with the same
-   seed in the recording env (the evaluation env when ``mpcot_rl.envs`` provides it), and every
-   step's observation, reward, success and flattened simulator state are recorded.
+   seed through :class:`mpcot_rl.envs.ManiSkillEnv` (the evaluation env, so stored observations
+   are exactly what a policy sees at evaluation), and every step's observation, privileged
+   state (including the flattened simulator state), reward and success are recorded.
+
+The planner and the conversion need ManiSkill's gymnasium API, so they run in plain ManiSkill
+envs built with the same task kwargs, robot and reward mode; the recorder checks that its reset
+state equals the planner's for the seed.
 
 An episode is kept only when the plan, the conversion and the recording replay all end in
 success.
@@ -102,9 +107,11 @@ def make_maniskill_env(
     image_size: int,
     robot_uids: str | None,
     reward_mode: str | None = None,
+    extra: dict[str, Any] | None = None,
 ) -> gym.Env:
-    """A single ManiSkill CPU env without time limit (raw gymnasium API)."""
+    """A single ManiSkill CPU env without time limit (raw gymnasium API, for the planner)."""
     kwargs: dict[str, Any] = dict(
+        **(extra or {}),
         obs_mode=obs_mode,
         control_mode=control_mode,
         reward_mode=reward_mode,
@@ -124,19 +131,19 @@ def make_maniskill_env(
         ) from err
 
 
-class _ManiSkillRecorder:
-    """Records by replaying actions in a raw ManiSkill env (used until/unless ``mpcot_rl.envs``).
+class _EnvRecorder:
+    """Records by replaying actions through :class:`mpcot_rl.envs.ManiSkillEnv`.
 
-    ``("observation", "state")`` is ManiSkill's flat state observation in ``obs_mode="state"``
-    and qpos, qvel, TCP pose (25-D for the Panda) in ``obs_mode="rgb"``; images come from the
-    ``base_camera`` (front) and ``hand_camera`` (wrist, ``panda_wristcam``) sensors.
+    The env is built exactly as for evaluation (same task spec, modes, robot, reward mode and
+    observation keys), except that it never truncates or terminates: demo ends are set from
+    the demo itself.
     """
 
-    name = "maniskill"
+    name = "mpcot_rl.envs.ManiSkillEnv"
 
     def __init__(
         self,
-        env_id: str,
+        task: str,
         *,
         control_mode: str,
         obs_mode: str,
@@ -144,43 +151,46 @@ class _ManiSkillRecorder:
         robot_uids: str | None,
         reward_mode: str | None,
     ) -> None:
-        self.obs_mode = obs_mode
-        self.env = make_maniskill_env(
-            env_id,
-            control_mode=control_mode,
+        from mpcot_rl.envs import ManiSkillEnv
+
+        self.env = ManiSkillEnv(
+            task,
             obs_mode=obs_mode,
+            control_mode=control_mode,
             image_size=image_size,
-            robot_uids=robot_uids,
+            max_episode_steps=_NO_TIME_LIMIT,
             reward_mode=reward_mode,
+            robot_uids=robot_uids,
+            terminate_on_success=False,
+            privileged=True,
         )
 
-    def _observation(self, obs: Any) -> dict[str, torch.Tensor]:
-        if self.obs_mode == "state":
-            return {"state": torch.as_tensor(obs[0], dtype=torch.float32)}
-        agent, extra, sensors = obs["agent"], obs["extra"], obs["sensor_data"]
-        state = torch.cat([agent["qpos"][0], agent["qvel"][0], extra["tcp_pose"][0]]).float()
-        return {
-            "state": state,
-            "image": sensors["base_camera"]["rgb"][0].permute(2, 0, 1).contiguous(),
-            "wrist_image": sensors["hand_camera"]["rgb"][0].permute(2, 0, 1).contiguous(),
-        }
+    def replay(self, seed: int, actions: np.ndarray) -> tuple[list[TensorDict], np.ndarray]:
+        """Reset with ``seed`` and step through ``actions``.
 
-    def replay(self, seed: int, actions: np.ndarray) -> tuple[list[dict[str, Any]], np.ndarray]:
-        """Reset with ``seed``, step through ``actions``; per-step records and the reset state."""
-        obs, _ = self.env.reset(seed=seed)
-        base = self.env.unwrapped
-        reset_state = _flat_state(self.env)
+        Returns:
+            One TensorDict per step (``observation``, ``privileged`` before the action, and
+            ``reward`` / ``success`` after it) and the simulator state after the reset.
+        """
+        self.env.set_seed(seed)
+        td = self.env.reset()
+        reset_state = td.get(("privileged", "sim_state")).numpy().copy()
         rows = []
-        for action in actions:
-            row: dict[str, Any] = {"observation": self._observation(obs)}
-            row["privileged"] = {
-                "sim_state": torch.as_tensor(_flat_state(self.env)),
-                "tcp_pose": base.agent.tcp.pose.raw_pose[0].float().clone(),
-            }
-            obs, reward, _, _, info = self.env.step(torch.as_tensor(action)[None])
-            row["reward"] = float(np.asarray(common.to_numpy(reward)).reshape(-1)[0])
-            row["success"] = _flag(info["success"])
-            rows.append(row)
+        for action in torch.as_tensor(actions, dtype=torch.float32):
+            td.set("action", action)
+            nxt = self.env.step(td).get("next")
+            rows.append(
+                TensorDict(
+                    {
+                        "observation": td.get("observation"),
+                        "privileged": td.get("privileged"),
+                        "reward": nxt.get("reward"),
+                        "success": nxt.get("success"),
+                    },
+                    batch_size=[],
+                )
+            )
+            td = nxt.select("observation", "privileged", "language_instruction")
         return rows, reset_state
 
     def close(self) -> None:
@@ -191,56 +201,67 @@ class ExpertEpisodeMaker:
     """Plans, converts and records one expert episode per seed in the current process.
 
     Args:
-        env_id: ManiSkill env id, e.g. ``"PickCube-v1"`` (must have a motion-planning solution).
+        task: registry task name (:mod:`mpcot_rl.envs.tasks`); it must have a motion-planning
+            solution.
         control_mode: target control mode of the recorded actions.
         obs_mode: ``"state"`` or ``"rgb"``.
-        instruction: language instruction stored with every step.
         image_size: camera width = height in rgb mode.
-        robot_uids: ManiSkill robot; ``None`` picks ``panda_wristcam`` for rgb (wrist camera)
-            and the task's default Panda otherwise. Planning, conversion and recording share it.
+        robot_uids: ManiSkill robot; ``None`` takes the registry's (``panda_wristcam`` in rgb
+            mode, for the wrist camera). Planning, conversion and recording share it.
         reward_mode: ManiSkill reward mode of the recorded rewards (``None``: the task's).
     """
 
     def __init__(
         self,
-        env_id: str,
+        task: str,
         *,
         control_mode: str,
         obs_mode: str,
-        instruction: str,
         image_size: int = 128,
         robot_uids: str | None = None,
         reward_mode: str | None = None,
     ) -> None:
-        if env_id not in MP_SOLUTIONS:
-            raise ValueError(f"{env_id} has no ManiSkill motion-planning solution")
+        from mpcot_rl.envs.tasks import get_task
+
+        spec = get_task(task)
+        if spec.env_id not in MP_SOLUTIONS:
+            raise ValueError(f"{spec.env_id} has no ManiSkill motion-planning solution")
         if control_mode not in SUPPORTED_CONTROL_MODES:
             raise ValueError(
                 f"control mode {control_mode!r} is not reachable by ManiSkill's conversion; "
                 f"choose from {SUPPORTED_CONTROL_MODES}"
             )
-        if robot_uids is None and obs_mode == "rgb":
-            robot_uids = "panda_wristcam"
-        self.env_id = env_id
+        if robot_uids is None:
+            robot_uids = spec.rgb_robot_uids if obs_mode == "rgb" else spec.robot_uids
+        reward_mode = reward_mode or spec.default_reward_mode
+        self.env_id = spec.env_id
         self.control_mode = control_mode
-        self.instruction = instruction
-        self.solve = MP_SOLUTIONS[env_id]
-        make = dict(obs_mode="none", image_size=image_size, robot_uids=robot_uids)
+        self.solve = MP_SOLUTIONS[spec.env_id]
+        make = dict(
+            obs_mode="none",
+            image_size=image_size,
+            robot_uids=robot_uids,
+            reward_mode=reward_mode,
+            extra=dict(spec.eval_kwargs),
+        )
         # pd_joint_pos env: the planner acts in it, then it is the conversion's source env.
-        self.joint_env = _ActionLog(make_maniskill_env(env_id, control_mode="pd_joint_pos", **make))
+        self.joint_env = _ActionLog(
+            make_maniskill_env(spec.env_id, control_mode="pd_joint_pos", **make)
+        )
         self.target_env = None
         if control_mode != "pd_joint_pos":
             self.target_env = _ActionLog(
-                make_maniskill_env(env_id, control_mode=control_mode, **make)
+                make_maniskill_env(spec.env_id, control_mode=control_mode, **make)
             )
-        self.recorder = _ManiSkillRecorder(
-            env_id,
+        self.recorder = _EnvRecorder(
+            spec.name,
             control_mode=control_mode,
             obs_mode=obs_mode,
             image_size=image_size,
             robot_uids=robot_uids,
             reward_mode=reward_mode,
         )
+        self.instruction = self.recorder.env.instruction
 
     def plan(self, seed: int) -> tuple[np.ndarray | None, str | None, str]:
         """Joint-position actions of the motion plan, or ``(None, reason, message)``."""
@@ -300,7 +321,7 @@ class ExpertEpisodeMaker:
             out.reason = "replay_failed"
             out.message = "the recording env's reset state differs from the planning env's"
             return out, None
-        if not rows[-1]["success"]:
+        if not bool(rows[-1].get("success").item()):
             out.reason = "replay_failed"
             out.message = "open-loop replay of the converted actions ends without success"
             return out, None
@@ -308,10 +329,9 @@ class ExpertEpisodeMaker:
         out.num_steps = len(rows)
         return out, self._to_tensordict(seed, actions, rows)
 
-    def _to_tensordict(
-        self, seed: int, actions: np.ndarray, rows: list[dict[str, Any]]
-    ) -> TensorDict:
+    def _to_tensordict(self, seed: int, actions: np.ndarray, rows: list[TensorDict]) -> TensorDict:
         n = len(rows)
+        steps = torch.stack(rows)  # (T,)
         last = torch.zeros(n, 1, dtype=torch.bool)
         last[-1] = True
         td = TensorDict(
@@ -320,15 +340,11 @@ class ExpertEpisodeMaker:
                 "seed": torch.full((n,), seed, dtype=torch.int64),
                 "action": torch.as_tensor(actions, dtype=torch.float32),
                 "is_init": torch.arange(n)[:, None] == 0,
-                "observation": torch.stack(
-                    [TensorDict(r["observation"], []) for r in rows]
-                ).to_dict(),
-                "privileged": torch.stack(
-                    [TensorDict(r["privileged"], []) for r in rows]
-                ).to_dict(),
+                "observation": steps.get("observation"),
+                "privileged": steps.get("privileged"),
                 "next": {
-                    "reward": torch.tensor([[r["reward"]] for r in rows], dtype=torch.float32),
-                    "success": torch.tensor([[r["success"]] for r in rows], dtype=torch.bool),
+                    "reward": steps.get("reward").to(torch.float32),
+                    "success": steps.get("success"),
                     "terminated": last.clone(),
                     "truncated": torch.zeros(n, 1, dtype=torch.bool),
                     "done": last.clone(),

@@ -208,14 +208,11 @@ def _worker_init(config: dict[str, Any], episodes_dir: str, quiet: bool) -> None
     # one CPU env per process: keep torch from oversubscribing the cores
     torch.set_num_threads(1)
     from mpcot_rl.collectors._expert import ExpertEpisodeMaker
-    from mpcot_rl.envs.tasks import get_task
 
-    spec = get_task(config["task"])
     _WORKER["maker"] = ExpertEpisodeMaker(
-        config["env_id"],
+        config["task"],
         control_mode=config["control_mode"],
         obs_mode=config["obs_mode"],
-        instruction=spec.instruction,
         image_size=config["image_size"],
         robot_uids=config["robot_uids"],
         reward_mode=config["reward_mode"],
@@ -517,7 +514,7 @@ def _consolidate(
             "state_dim": int(steps.get(("observation", "state")).shape[-1]),
             "action_dim": int(steps.get("action").shape[-1]),
             "sim_backend": "physx_cpu",
-            "recorder": "maniskill",
+            "recorder": "mpcot_rl.envs.ManiSkillEnv",
             "num_episodes": len(chosen),
             "counts": {
                 "requested": num_episodes,
