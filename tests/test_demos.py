@@ -1,0 +1,270 @@
+"""Expert demonstrations: generation, storage round trip, sampling, resume, replay, errors.
+
+Simulator tests generate PickCube demos in state mode (about 1.5 s per episode after a few
+seconds of env creation); the rgb test and the two-worker test are also marked slow.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from mpcot_rl.collectors import (
+    DEMO_SEED_START,
+    EVAL_SEED_START,
+    DemoFormatError,
+    NoMotionPlannerError,
+    generate_demos,
+    load_demos,
+    make_demo_replay_buffer,
+    write_demo_set,
+)
+from mpcot_rl.collectors import demos as demos_mod
+
+TASK = "PickCube"
+
+
+def _toy_steps(lengths: list[int], action_dim: int = 3) -> TensorDict:
+    """A flat step TensorDict of len(lengths) episodes (no simulator)."""
+    episode = torch.cat([torch.full((n,), i) for i, n in enumerate(lengths)])
+    frame = torch.cat([torch.arange(n) for n in lengths])
+    done = torch.cat([torch.arange(n) == n - 1 for n in lengths])[:, None]
+    total = sum(lengths)
+    return TensorDict(
+        {
+            "episode": episode,
+            "frame": frame,
+            "action": torch.randn(total, action_dim),
+            ("observation", "state"): torch.randn(total, 5),
+            ("next", "done"): done,
+        },
+        batch_size=[total],
+    )
+
+
+# ------------------------------------------------------------------------------ no simulator
+def test_storage_round_trip_without_simulator(tmp_path: Path) -> None:
+    steps = _toy_steps([4, 6, 3])
+    write_demo_set(tmp_path, steps, {"task": "Toy", "obs_mode": "state"})
+    storage, meta = load_demos(tmp_path)
+    assert len(storage) == 13
+    assert meta["task"] == "Toy"
+    assert meta["num_steps"] == 13
+    assert meta["num_episodes"] == 3
+    assert len(meta["statistics"]["action"]["mean"]) == 3
+    assert len(meta["statistics"]["state"]["std"]) == 5
+    data = storage[:]
+    torch.testing.assert_close(data["action"].clone(), steps["action"])
+    assert data["episode"].dtype == torch.int64
+
+
+def test_sampler_never_crosses_episodes() -> None:
+    steps = _toy_steps([5, 9, 3, 12, 7])  # the 3-step episode is shorter than T
+    from torchrl.data import TensorStorage
+
+    seq_len = 4
+    rb = make_demo_replay_buffer(TensorStorage(steps), seq_len=seq_len, num_sequences=16)
+    for _ in range(20):
+        batch = rb.sample()
+        assert batch.shape == (16, seq_len)
+        episode = batch["episode"]
+        assert (episode == episode[:, :1]).all()
+        assert (batch["frame"].diff(dim=1) == 1).all()
+        assert not (episode == 2).any()  # too short for a strict window
+
+
+def test_missing_path_and_wrong_format(tmp_path: Path) -> None:
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        load_demos(tmp_path / "nowhere")
+    with pytest.raises(DemoFormatError, match="not a demo set"):
+        load_demos(tmp_path)  # empty folder
+    (tmp_path / "metadata.json").write_text(json.dumps({"format": "something-else"}))
+    with pytest.raises(DemoFormatError, match="does not describe a demo set"):
+        load_demos(tmp_path)
+    (tmp_path / "metadata.json").write_text("{not json")
+    with pytest.raises(DemoFormatError, match="not valid JSON"):
+        load_demos(tmp_path)
+    write_demo_set(tmp_path, _toy_steps([3]), {"task": "Toy"})
+    shutil.rmtree(tmp_path / "storage")
+    with pytest.raises(DemoFormatError, match="storage"):
+        load_demos(tmp_path)
+
+
+def test_unknown_task_and_task_without_planner(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="unknown task"):
+        generate_demos("NoSuchTask", 1, tmp_path / "x")
+    with pytest.raises(NoMotionPlannerError, match="motion-planning"):
+        generate_demos("PokeCube", 1, tmp_path / "x")
+    with pytest.raises(ValueError, match="control mode"):
+        generate_demos(TASK, 1, tmp_path / "x", control_mode="pd_joint_vel_bogus")
+    with pytest.raises(ValueError, match="seed_start"):
+        generate_demos(TASK, 1, tmp_path / "x", seed_start=EVAL_SEED_START)
+    assert not (tmp_path / "x").exists()
+
+
+def test_cli_reports_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from mpcot_rl import cli
+
+    code = cli.main(["demos", "--task", "PokeCube", "--out", str(tmp_path / "x")])
+    assert code == 2
+    assert "motion-planning" in capsys.readouterr().err
+
+
+def test_refuses_foreign_out_folder(tmp_path: Path) -> None:
+    (tmp_path / "notes.txt").write_text("mine")
+    with pytest.raises(ValueError, match="not a demo folder"):
+        generate_demos(TASK, 1, tmp_path)
+    with pytest.raises(ValueError, match="refusing to overwrite"):
+        generate_demos(TASK, 1, tmp_path, overwrite=True)
+    assert (tmp_path / "notes.txt").exists()
+
+
+def test_seed_convention_is_documented() -> None:
+    assert DEMO_SEED_START == 0
+    assert EVAL_SEED_START == 10_000
+    assert "10_000" in demos_mod.__doc__
+
+
+# ------------------------------------------------------------------------------ simulator
+@pytest.fixture(scope="module")
+def one_demo(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """One PickCube state-mode demo, generated in this process."""
+    out = tmp_path_factory.mktemp("demos") / "pickcube"
+    generate_demos(TASK, 1, out, workers=0, progress=False)
+    return out
+
+
+@pytest.mark.sim
+def test_generate_one_episode(one_demo: Path) -> None:
+    storage, meta = load_demos(one_demo)
+    from mpcot_rl.envs import get_task
+
+    spec = get_task(TASK)
+    counts = meta["counts"]
+    assert counts["requested"] == 1 and counts["stored"] == 1
+    assert counts["planned_ok"] >= 1
+    assert counts["attempted"] == counts["stored"] + counts["dropped"]
+    assert meta["control_mode"] == spec.default_control_mode == "pd_ee_delta_pos"
+    assert meta["obs_mode"] == "state"
+    assert meta["seeds"] == [DEMO_SEED_START]  # PickCube's seed 0 plans fine
+    assert meta["recorder"] == "mpcot_rl.envs.ManiSkillEnv"
+    assert set(meta["versions"]) >= {"mani-skill", "torchrl", "tensordict"}
+
+    data = storage[:]
+    n = len(storage)
+    assert n == meta["num_steps"] == meta["episode_length"]["max"]
+    assert data["episode"].dtype == torch.int64 and (data["episode"] == 0).all()
+    assert torch.equal(data["frame"], torch.arange(n))
+    assert data["action"].dtype == torch.float32 and data["action"].shape == (n, 4)
+    assert data["action"].abs().max() <= 1.0
+    assert data["observation", "state"].shape == (n, meta["state_dim"]) == (n, 42)
+    assert data["privileged", "sim_state"].dtype == torch.float32
+    for key in ("tcp_pose", "obj_pose", "goal_pose"):
+        assert data["privileged", key].shape == (n, 7)
+    assert data["privileged", "is_grasped"].dtype == torch.bool
+    done = data["next", "done"].squeeze(-1)
+    assert done.dtype == torch.bool and done[-1] and not done[:-1].any()
+    assert data["next", "success"][-1].item()
+    assert data["next", "reward"].shape == (n, 1)
+    assert data["is_init"].squeeze(-1).tolist() == [True] + [False] * (n - 1)
+    assert set(data.get("language_instruction").tolist()) == {spec.instruction}
+    stats = meta["statistics"]["action"]
+    assert len(stats["mean"]) == 4 and stats["max"][3] == 1.0
+
+
+@pytest.mark.sim
+def test_open_loop_replay_reproduces_success(one_demo: Path) -> None:
+    from mpcot_rl.envs import ManiSkillEnv
+
+    storage, meta = load_demos(one_demo)
+    data = storage[:]
+    env = ManiSkillEnv(TASK, max_episode_steps=1000, terminate_on_success=False)
+    try:
+        env.set_seed(meta["seeds"][0])
+        td = env.reset()
+        torch.testing.assert_close(td["observation", "state"], data["observation", "state"][0])
+        torch.testing.assert_close(
+            td["privileged", "sim_state"], data["privileged", "sim_state"][0]
+        )
+        for t, action in enumerate(data["action"]):
+            td["action"] = action.clone()
+            td = env.step(td)["next"]
+            if t + 1 < len(data):  # every stored observation is the replay's
+                torch.testing.assert_close(
+                    td["observation", "state"], data["observation", "state"][t + 1]
+                )
+        assert td["success"].item()
+    finally:
+        env.close()
+
+
+@pytest.mark.sim
+@pytest.mark.slow
+def test_resume_with_two_workers_plans_only_new_seeds(one_demo: Path, tmp_path: Path) -> None:
+    out = tmp_path / "pickcube"
+    shutil.copytree(one_demo, out)
+    first = out / "episodes" / "ep_0"
+    first_mtime = (first / "outcome.json").stat().st_mtime_ns
+    # leftovers of an interrupted run: a half-written episode and no consolidated storage
+    (out / "episodes" / ".tmp_ep_7.abc").mkdir()
+    shutil.rmtree(out / "storage")
+    (out / "metadata.json").unlink()
+
+    meta = generate_demos(TASK, 3, out, workers=2, progress=False)
+    assert meta["last_run"]["new_attempts"] == 2 + meta["counts"]["dropped"]
+    assert meta["counts"]["stored"] == 3
+    assert (first / "outcome.json").stat().st_mtime_ns == first_mtime  # seed 0 not re-planned
+    assert not (out / "episodes" / ".tmp_ep_7.abc").exists()
+    storage, meta = load_demos(out)
+    data = storage[:]
+    assert data["episode"].unique().tolist() == [0, 1, 2]
+    assert sorted(set(data["seed"].tolist())) == meta["seeds"]
+    # episodes are contiguous blocks, each ending with done
+    ends = data["next", "done"].squeeze(-1).nonzero().squeeze(-1)
+    assert ends.tolist() == [int((data["episode"] <= e).nonzero().max()) for e in range(3)]
+    rb = make_demo_replay_buffer(storage, seq_len=8, num_sequences=32)
+    batch = rb.sample()
+    assert (batch["episode"] == batch["episode"][:, :1]).all()
+
+    # asking again for no more episodes plans nothing, and settings must match
+    again = generate_demos(TASK, 2, out, workers=0, progress=False)
+    assert again["last_run"]["new_attempts"] == 0 and again["counts"]["stored"] == 2
+    with pytest.raises(ValueError, match="different settings"):
+        generate_demos(TASK, 2, out, control_mode="pd_ee_delta_pose", workers=0)
+
+
+@pytest.mark.sim
+def test_cli_run_on_a_finished_set(one_demo: Path, tmp_path: Path, capsys) -> None:
+    out = tmp_path / "pickcube"
+    shutil.copytree(one_demo, out)
+    parser = argparse.ArgumentParser()
+    demos_mod.add_arguments(parser)
+    args = parser.parse_args(
+        ["--task", TASK, "--num-episodes", "1", "--out", str(out), "--workers", "0"]
+    )
+    assert demos_mod.run(args) == 0
+    assert "stored 1/1 episodes" in capsys.readouterr().out
+
+
+@pytest.mark.sim
+@pytest.mark.slow
+def test_rgb_episode_has_front_and_wrist_images(tmp_path: Path) -> None:
+    meta = generate_demos(
+        TASK, 1, tmp_path, obs_mode="rgb", image_size=32, progress=False, workers=0
+    )
+    assert meta["robot_uids"] == "panda_wristcam"
+    storage, _ = load_demos(tmp_path)
+    data = storage[:]
+    n = len(storage)
+    for key in ("image", "wrist_image"):
+        image = data["observation", key]
+        assert image.dtype == torch.uint8 and image.shape == (n, 3, 32, 32)
+        assert image.float().std() > 0
+    assert not torch.equal(data["observation", "image"], data["observation", "wrist_image"])
+    assert data["next", "success"][-1].item()
