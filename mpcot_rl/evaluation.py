@@ -1,0 +1,566 @@
+"""``mpcot eval``: success of a checkpoint (or a reference policy) on fixed, reproducible seeds.
+
+Protocol (ManiSkill's own baselines): episodes run for the task's evaluation horizon with no
+partial resets and ``reconfiguration_freq=1``; success is not terminal, so both ``success_once``
+(the condition held at some step) and ``success_at_end`` (it holds at the last step) are
+measured. Checkpoints act with chunked execution (predict ``H``, execute ``H``) through TorchRL's
+``MultiStepActorWrapper``.
+
+Seeds. Episode ``i`` of an evaluation starts from seed ``EVAL_SEED_START + i`` (10_000 + i);
+``split="validation"`` uses ``VALIDATION_SEED_START + i`` (5_000 + i), for checkpoint selection
+during training, and demonstrations use seeds from 0 (:mod:`mpcot_rl.collectors.demos`), so the
+three never overlap. A seed is handed to the environment at the reset that starts its episode by
+the :class:`EpisodeSeeds` transform, which also writes it into every step (``"episode_seed"``), so
+each collected trajectory says which seed produced it, whatever worker ran it and in whatever order
+the trajectories arrive. Same seeds give the same results on the CPU simulator.
+
+Scale. Several env processes run through a TorchRL ``MultiSyncCollector`` that yields complete
+trajectories (``trajs_per_batch``); across machines TorchRL's ``RayCollector`` does the same
+(``backend="ray"``, optional dependency).
+
+Example:
+    >>> from mpcot_rl.evaluation import episode_seeds
+    >>> episode_seeds(3), episode_seeds(2, split="validation")
+    ([10000, 10001, 10002], [5000, 5001])
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import functools
+import json
+import logging
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.data import Composite, Unbounded
+from torchrl.envs import Transform
+
+from mpcot_rl.metrics import (
+    EpisodeRecord,
+    summarize,
+    with_cumulative_rate,
+    write_json,
+    write_records_csv,
+)
+
+logger = logging.getLogger(__name__)
+
+#: First seed of evaluation episodes (demonstrations use seeds from 0, far below).
+EVAL_SEED_START = 10_000
+#: First seed of validation episodes (checkpoint selection; never the evaluation seeds).
+VALIDATION_SEED_START = 5_000
+SPLITS = {"evaluation": EVAL_SEED_START, "validation": VALIDATION_SEED_START}
+REFERENCE_POLICIES = ("random", "expert")
+
+
+def episode_seeds(episodes: int, *, split: str = "evaluation") -> list[int]:
+    """Reset seeds of ``episodes`` episodes of a split: ``"evaluation"`` or ``"validation"``."""
+    if split not in SPLITS:
+        raise ValueError(f"unknown seed split {split!r}; choose from {sorted(SPLITS)}")
+    if episodes < 1:
+        raise ValueError(f"episodes must be >= 1, got {episodes}")
+    return [SPLITS[split] + i for i in range(episodes)]
+
+
+class EpisodeSeeds(Transform):
+    """Starts each episode from the next seed of a fixed list and records it as ``"episode_seed"``.
+
+    Before every reset it hands the next seed to the base environment (``env.set_seed``); after
+    the list is used up, episodes start unseeded and are marked with seed ``-1``. The seed is
+    copied into every step of the episode, so a trajectory carries the seed that produced it.
+
+    Args:
+        seeds: reset seeds, one per episode, in order.
+
+    Examples:
+        >>> t = EpisodeSeeds([10_000, 10_001])
+        >>> t.remaining
+        2
+    """
+
+    def __init__(self, seeds: Sequence[int]) -> None:
+        super().__init__(in_keys=[], out_keys=["episode_seed"])
+        self.seeds = [int(s) for s in seeds]
+        self._next = 0
+        self._current = -1
+
+    @property
+    def remaining(self) -> int:
+        """Seeds not used yet."""
+        return len(self.seeds) - self._next
+
+    def _reset_env_preprocess(self, tensordict: TensorDictBase | None) -> TensorDictBase | None:
+        if self._next < len(self.seeds):
+            self._current = self.seeds[self._next]
+            self._next += 1
+            self.parent.base_env.set_seed(self._current)
+        else:
+            self._current = -1
+        return tensordict
+
+    def _seed_tensor(self, like: TensorDictBase) -> torch.Tensor:
+        return torch.full((*like.batch_size, 1), self._current, dtype=torch.int64)
+
+    def _reset(
+        self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
+    ) -> TensorDictBase:
+        tensordict_reset.set("episode_seed", self._seed_tensor(tensordict_reset))
+        return tensordict_reset
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        next_tensordict.set("episode_seed", self._seed_tensor(next_tensordict))
+        return next_tensordict
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        observation_spec["episode_seed"] = Unbounded(
+            shape=(*observation_spec.shape, 1), dtype=torch.int64, device=observation_spec.device
+        )
+        return observation_spec
+
+
+# --------------------------------------------------------------------------- env and actors
+def make_eval_env(
+    task: str,
+    seeds: Sequence[int],
+    *,
+    obs_mode: str = "state",
+    image_size: int = 128,
+    control_mode: str | None = None,
+    max_episode_steps: int | None = None,
+):
+    """One evaluation env: :class:`~mpcot_rl.envs.ManiSkillEnv` with seeded episodes.
+
+    Success is not terminal (``success_at_end`` needs whole episodes), scenes are reconfigured at
+    every reset as in ManiSkill's evaluation protocol, and ``InitTracker`` marks episode starts
+    for the chunked actor. Runs in the calling process (a collector worker), single-threaded.
+    """
+    from torchrl.envs import Compose, InitTracker, TransformedEnv
+
+    from mpcot_rl.envs import ManiSkillEnv
+
+    torch.set_num_threads(1)
+    env = ManiSkillEnv(
+        task,
+        obs_mode=obs_mode,
+        image_size=image_size,
+        control_mode=control_mode,
+        max_episode_steps=max_episode_steps,
+        terminate_on_success=False,
+        reconfiguration_freq=1,
+        privileged=False,
+    )
+    return TransformedEnv(env, Compose(EpisodeSeeds(seeds), InitTracker()))
+
+
+def load_policy(
+    path: str | Path,
+    *,
+    budget: tuple[int, int] | None = None,
+    aggregation: str | None = None,
+    device: str = "cpu",
+):
+    """Loads a checkpoint for evaluation (eval mode, no branch decoding) at a given budget."""
+    from mpcot_rl.policy import MPCoTPolicy
+
+    policy = MPCoTPolicy.from_pretrained(path, device=device)
+    if budget is not None:
+        policy.set_budget(*budget)
+    if aggregation is not None:
+        policy.reasoner.set_aggregation(aggregation)
+    policy.decode_paths = False
+    return policy
+
+
+def _checkpoint_actor(path: str, budget, aggregation) -> torch.nn.Module:
+    from mpcot_rl.envs import chunked_actor
+
+    torch.set_num_threads(1)
+    policy = load_policy(path, budget=budget, aggregation=aggregation)
+    return chunked_actor(policy, policy.config.horizon)
+
+
+# --------------------------------------------------------------------------- rollouts
+def _trajectory_records(batch: TensorDictBase, task: str) -> list[dict[str, Any]]:
+    """Per-trajectory outcome of a ``traj_format="cat"`` batch of complete trajectories."""
+    traj_ids = batch.get(("collector", "traj_ids")).reshape(-1)
+    success = batch.get(("next", "success")).reshape(-1)
+    seeds = batch.get("episode_seed").reshape(-1)
+    out = []
+    for tid in torch.unique_consecutive(traj_ids):
+        rows = (traj_ids == tid).nonzero().squeeze(-1)
+        out.append(
+            {
+                "seed": int(seeds[rows[0]]),
+                "success_once": bool(success[rows].any()),
+                "success_at_end": bool(success[rows[-1]]),
+                "steps": int(rows.numel()),
+                "first_row": int(rows[0]),
+                "rows": rows,
+            }
+        )
+    return out
+
+
+def rollout_episodes(
+    task: str,
+    actor_factory: Callable[[], torch.nn.Module],
+    seeds: Sequence[int],
+    *,
+    workers: int = 2,
+    obs_mode: str = "state",
+    image_size: int = 128,
+    control_mode: str | None = None,
+    max_episode_steps: int | None = None,
+    keep: Callable[[int], bool] | None = None,
+    show_progress: bool = True,
+    backend: str = "process",
+) -> tuple[list[EpisodeRecord], dict[int, TensorDictBase]]:
+    """Runs one episode per seed with a TorchRL collector and returns their records.
+
+    Args:
+        task: registry task name.
+        actor_factory: builds the acting module inside each worker (picklable).
+        seeds: one reset seed per episode; episode ``i`` uses ``seeds[i]``.
+        workers: env processes (``MultiSyncCollector``); 1 runs in this process.
+        obs_mode, image_size, control_mode, max_episode_steps: env settings.
+        keep: ``seed -> bool``: whose trajectories to return (for videos); default none.
+        show_progress: tqdm bar over episodes.
+        backend: ``"process"`` (local processes) or ``"ray"`` (TorchRL's ``RayCollector``).
+
+    Returns:
+        The episode records (sorted by episode) and the kept trajectories by seed.
+    """
+    from torchrl.collectors import Collector, MultiSyncCollector
+    from tqdm.auto import tqdm
+
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    seeds = [int(s) for s in seeds]
+    workers = min(workers, len(seeds))
+    episode_of = {s: i for i, s in enumerate(seeds)}
+    env_kwargs = dict(
+        obs_mode=obs_mode,
+        image_size=image_size,
+        control_mode=control_mode,
+        max_episode_steps=max_episode_steps,
+    )
+    env_fns = [
+        functools.partial(make_eval_env, task, seeds[w::workers], **env_kwargs)
+        for w in range(workers)
+    ]
+    from mpcot_rl.envs import get_task
+
+    horizon = int(max_episode_steps or get_task(task).eval_horizon)
+    common = dict(
+        policy_factory=actor_factory,
+        frames_per_batch=horizon * workers,
+        total_frames=-1,
+        trajs_per_batch=workers,
+        traj_format="cat",
+    )
+    if backend == "ray":
+        from torchrl.collectors.distributed import RayCollector
+
+        collector = RayCollector(env_fns, num_collectors=workers, **common)
+    elif workers == 1:
+        collector = Collector(env_fns[0], **common)
+    else:
+        collector = MultiSyncCollector(env_fns, **common)
+    records: dict[int, EpisodeRecord] = {}
+    kept: dict[int, TensorDictBase] = {}
+    bar = tqdm(total=len(seeds), desc=f"eval {task}", disable=not show_progress, leave=False)
+    try:
+        for batch in collector:
+            for traj in _trajectory_records(batch, task):
+                seed = traj["seed"]
+                if seed not in episode_of or seed in records:
+                    continue  # an episode started after the seed list ran out
+                records[seed] = EpisodeRecord(
+                    task=task,
+                    episode=episode_of[seed],
+                    seed=seed,
+                    success_once=traj["success_once"],
+                    success_at_end=traj["success_at_end"],
+                    steps=traj["steps"],
+                )
+                if keep is not None and keep(seed):
+                    kept[seed] = batch[traj["rows"]].clone()
+                bar.update(1)
+                bar.set_postfix(success=f"{sum(r.success_once for r in records.values())}")
+            if len(records) == len(seeds):
+                break
+    finally:
+        bar.close()
+        collector.shutdown()
+    return with_cumulative_rate(list(records.values())), kept
+
+
+def evaluate_expert(task: str, seeds: Sequence[int], *, show_progress: bool = True) -> list:
+    """The scripted expert (ManiSkill's motion planner, converted to the task's control mode).
+
+    A plan that fails, or whose converted actions do not succeed when replayed from the seed,
+    counts as a failed episode.
+    """
+    from tqdm.auto import tqdm
+
+    from mpcot_rl.collectors._expert import ExpertEpisodeMaker
+    from mpcot_rl.envs import get_task
+
+    spec = get_task(task)
+    maker = ExpertEpisodeMaker(task, control_mode=spec.default_control_mode, obs_mode="state")
+    records = []
+    try:
+        for i, seed in enumerate(tqdm(seeds, desc=f"expert {task}", disable=not show_progress)):
+            outcome, _ = maker.make(int(seed))
+            records.append(
+                EpisodeRecord(task, i, int(seed), outcome.ok, outcome.ok, outcome.num_steps)
+            )
+    finally:
+        maker.close()
+    return with_cumulative_rate(records)
+
+
+def measure_latency(policy: torch.nn.Module, example: TensorDictBase, **kwargs: Any) -> float:
+    """Policy-query latency in ms under the paper's protocol (see :mod:`mpcot_rl.latency`)."""
+    from mpcot_rl.latency import time_policy_query
+
+    return float(time_policy_query(policy, example, **kwargs))
+
+
+def _example_observation(task: str, obs_mode: str, image_size: int) -> TensorDictBase:
+    env = make_eval_env(task, [EVAL_SEED_START], obs_mode=obs_mode, image_size=image_size)
+    try:
+        return env.reset().unsqueeze(0)  # batch 1, as in the latency protocol
+    finally:
+        env.close()
+
+
+def evaluate_checkpoint(
+    path: str | Path,
+    *,
+    task: str | None = None,
+    episodes: int = 100,
+    workers: int = 2,
+    budget: tuple[int, int] | None = None,
+    aggregation: str | None = None,
+    split: str = "evaluation",
+    out_dir: str | Path | None = None,
+    videos: Sequence[int] = (),
+    latency: bool = True,
+    show_progress: bool = True,
+    seed_offset: str | None = None,
+) -> dict[str, Any]:
+    """Evaluates a saved policy and returns (and optionally writes) the summary.
+
+    Args:
+        path: folder written by ``MPCoTPolicy.save_pretrained``.
+        task: registry task name; default: the one recorded in the checkpoint folder's
+            ``task.json`` (written by ``mpcot train``).
+        episodes: number of episodes (seeds ``split``'s start + 0..episodes-1).
+        workers: env processes.
+        budget: ``(K, M)``; default: the checkpoint's inference budget.
+        aggregation: "soft", "hard" or "uniform"; default: the checkpoint's.
+        split: ``"evaluation"`` (seeds from 10_000) or ``"validation"`` (from 5_000).
+        out_dir: if given, ``episodes.csv`` and ``summary.json`` are written there (and videos).
+        videos: episode indices whose front/wrist camera videos are saved (rgb checkpoints).
+        latency: also time the policy query (batch 1, the latency protocol).
+        show_progress: progress bar.
+        seed_offset: alias of ``split`` used by the training loop.
+
+    Returns:
+        The summary: success rates with 95 % Wilson intervals, mean steps, latency, budget.
+    """
+    split = seed_offset or split
+    path = Path(path)
+    policy = load_policy(path, budget=budget, aggregation=aggregation)
+    task = task or _checkpoint_task(path)
+    obs_mode = "rgb" if policy.config.backbone != "state" else "state"
+    image_size = int(policy.config.image_size or 128)
+    seeds = episode_seeds(episodes, split=split)
+    k, m = policy.reasoner.depth, policy.reasoner.width
+    agg = policy.reasoner.aggregation
+    video_seeds = {seeds[i] for i in videos if 0 <= i < len(seeds)}
+    t0 = time.perf_counter()
+    records, kept = rollout_episodes(
+        task,
+        functools.partial(_checkpoint_actor, str(path), (k, m), agg),
+        seeds,
+        workers=workers,
+        obs_mode=obs_mode,
+        image_size=image_size,
+        keep=(lambda s: s in video_seeds) if video_seeds else None,
+        show_progress=show_progress,
+    )
+    summary = summarize(records)
+    summary.update(
+        task=task,
+        split=split,
+        checkpoint=str(path),
+        K=k,
+        M=m,
+        aggregation=agg,
+        wall_seconds=time.perf_counter() - t0,
+    )
+    if latency:
+        example = _example_observation(task, obs_mode, image_size)
+        summary["latency_ms"] = measure_latency(policy, example)
+    if out_dir is not None:
+        write_outputs(out_dir, records, summary)
+        for seed, traj in kept.items():
+            save_video(traj, Path(out_dir) / f"episode_{seed}.mp4")
+    return summary
+
+
+def _checkpoint_task(path: Path) -> str:
+    meta = path / "task.json"
+    if not meta.is_file():
+        raise ValueError(f"no task given and {meta} does not exist; pass --task")
+    return json.loads(meta.read_text())["task"]
+
+
+def write_outputs(out_dir: str | Path, records: Sequence[EpisodeRecord], summary: dict) -> None:
+    """Writes ``episodes.csv`` (one row per episode) and ``summary.json``."""
+    out_dir = Path(out_dir)
+    write_records_csv(out_dir / "episodes.csv", records)
+    write_json(out_dir / "summary.json", summary)
+
+
+def save_video(trajectory: TensorDictBase, path: Path, *, fps: int = 20) -> Path | None:
+    """Writes the front (and wrist) camera frames of a trajectory side by side as an MP4."""
+    import imageio.v2 as imageio
+
+    keys = trajectory.keys(include_nested=True)
+    cams = [k for k in (("observation", "image"), ("observation", "wrist_image")) if k in keys]
+    if not cams:
+        logger.warning("no camera images in the trajectory (state policy): no video for %s", path)
+        return None
+    frames = torch.cat([trajectory.get(k) for k in cams], dim=-1)  # (T, 3, H, W * cams)
+    frames = frames.permute(0, 2, 3, 1).contiguous().numpy()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    imageio.mimsave(path, list(frames), fps=fps)
+    return path
+
+
+# --------------------------------------------------------------------------- CLI
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of ``mpcot eval``."""
+    parser.add_argument(
+        "policy", help="checkpoint folder (save_pretrained), or 'expert' / 'random' for reference"
+    )
+    parser.add_argument("--task", default=None, help="task name (default: the checkpoint's)")
+    parser.add_argument("--episodes", type=int, default=100)
+    parser.add_argument("--workers", type=int, default=2, help="env processes")
+    parser.add_argument("--budget", default=None, help="K,M (default: the checkpoint's)")
+    parser.add_argument("--aggregation", choices=["soft", "hard", "uniform"], default=None)
+    parser.add_argument("--split", choices=sorted(SPLITS), default="evaluation")
+    parser.add_argument("--out", default=None, help="folder for episodes.csv and summary.json")
+    parser.add_argument(
+        "--videos", default="", help="comma-separated episode indices to save as videos (rgb)"
+    )
+    parser.add_argument("--no-latency", action="store_true")
+    parser.add_argument("--no-progress", action="store_true")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Runs ``mpcot eval`` and prints the summary."""
+    budget = None
+    if args.budget:
+        from mpcot_rl.sweep import parse_grid
+
+        budget = parse_grid(args.budget)[0]
+    videos = [int(v) for v in args.videos.split(",") if v.strip()]
+    if args.policy in REFERENCE_POLICIES:
+        if args.task is None:
+            raise ValueError(f"--task is required for the {args.policy!r} reference policy")
+        summary = evaluate_reference(
+            args.policy,
+            args.task,
+            episodes=args.episodes,
+            workers=args.workers,
+            split=args.split,
+            out_dir=args.out,
+            show_progress=not args.no_progress,
+        )
+    else:
+        summary = evaluate_checkpoint(
+            args.policy,
+            task=args.task,
+            episodes=args.episodes,
+            workers=args.workers,
+            budget=budget,
+            aggregation=args.aggregation,
+            split=args.split,
+            out_dir=args.out,
+            videos=videos,
+            latency=not args.no_latency,
+            show_progress=not args.no_progress,
+        )
+    print(format_summary(summary))
+    return 0
+
+
+def evaluate_reference(
+    name: str,
+    task: str,
+    *,
+    episodes: int = 100,
+    workers: int = 2,
+    split: str = "evaluation",
+    out_dir: str | Path | None = None,
+    show_progress: bool = True,
+) -> dict[str, Any]:
+    """Evaluates the ``"random"`` or ``"expert"`` reference policy on the same seeds."""
+    if name not in REFERENCE_POLICIES:
+        raise ValueError(f"unknown reference policy {name!r}; choose from {REFERENCE_POLICIES}")
+    seeds = episode_seeds(episodes, split=split)
+    if name == "expert":
+        records = evaluate_expert(task, seeds, show_progress=show_progress)
+    else:
+        records, _ = rollout_episodes(
+            task,
+            functools.partial(_random_actor, task),
+            seeds,
+            workers=workers,
+            show_progress=show_progress,
+        )
+    summary = summarize(records)
+    summary.update(task=task, split=split, checkpoint=name)
+    if out_dir is not None:
+        write_outputs(out_dir, records, summary)
+    return summary
+
+
+def _random_actor(task: str) -> Callable:
+    """TorchRL's ``RandomPolicy`` over the task's action spec (uniform in the bounds)."""
+    from torchrl.envs.utils import RandomPolicy
+
+    from mpcot_rl.envs import ManiSkillEnv
+
+    torch.manual_seed(0)  # reproducible reference rows for a fixed number of workers
+    with contextlib.closing(ManiSkillEnv(task, privileged=False)) as env:
+        return RandomPolicy(env.action_spec.clone())
+
+
+def format_summary(s: dict[str, Any]) -> str:
+    """A few human-readable lines."""
+    lo, hi = s["success_once_ci"]
+    lo2, hi2 = s["success_at_end_ci"]
+    lines = [
+        f"{s.get('task')}  {s.get('checkpoint')}  split={s.get('split')}  episodes={s['episodes']}",
+        f"  success_once   {100 * s['success_once']:5.1f}%  [95% CI {100 * lo:.1f}, "
+        f"{100 * hi:.1f}]",
+        f"  success_at_end {100 * s['success_at_end']:5.1f}%  [95% CI {100 * lo2:.1f}, "
+        f"{100 * hi2:.1f}]",
+        f"  mean episode length {s['mean_steps']:.1f} steps",
+    ]
+    if "K" in s:
+        lines.append(f"  budget (K, M) = ({s['K']}, {s['M']}), aggregation {s['aggregation']}")
+    if "latency_ms" in s:
+        lines.append(f"  policy-query latency {s['latency_ms']:.2f} ms (batch 1)")
+    return "\n".join(lines)
