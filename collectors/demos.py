@@ -139,10 +139,11 @@ def resolve_demo_task(task: str) -> TaskSpec:
     Examples:
         >>> resolve_demo_task("PickCube-v1").name
         'PickCube'
-        >>> resolve_demo_task("PokeCube")
-        Traceback (most recent call last):
-        ...
-        mpcot_rl.collectors.demos.NoMotionPlannerError: PokeCube has no ManiSkill ...
+        >>> try:
+        ...     resolve_demo_task("PokeCube")
+        ... except NoMotionPlannerError as err:
+        ...     print(str(err)[:50])
+        PokeCube has no ManiSkill motion-planning solution
     """
     from mpcot_rl.envs.tasks import UnknownTaskError, get_task, list_tasks
 
