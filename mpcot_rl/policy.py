@@ -23,7 +23,7 @@ from typing import Any
 
 import torch
 from safetensors.torch import load_model, save_model
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
@@ -482,8 +482,43 @@ class MPCoTPolicy(TensorDictModuleBase):
             tensordict.set(("paths", "chunk"), self.normalizer.denormalize(paths_chunk))
         else:
             chunk = self.head.decode(latent)  # (*B, H, A)
-        tensordict.set(("vla_action", "chunk"), self.normalizer.denormalize(chunk))
+        vla_action = tensordict.get("vla_action", None)
+        if vla_action is None or vla_action.batch_size != tensordict.batch_size:
+            # a stale entry of another batch shape (e.g. the chunk cache that TorchRL's
+            # MultiStepActorWrapper keeps, re-indexed with the env's is_init mask) is replaced
+            vla_action = TensorDict({}, batch_size=tensordict.batch_size, device=latent.device)
+            tensordict.set("vla_action", vla_action)
+        vla_action.set("chunk", self.normalizer.denormalize(chunk))
         return tensordict
+
+    def as_chunked_actor(
+        self, n_steps: int | None = None, *, replan_interval: int | None = None
+    ) -> TensorDictModuleBase:
+        """This policy under TorchRL's ``MultiStepActorWrapper`` (predict H, execute H steps).
+
+        The wrapper caches ``("vla_action", "chunk")`` and writes one step to ``"action"`` per env
+        step, re-querying the policy when the cache is spent (or every ``replan_interval``
+        steps) and when ``"is_init"`` (TorchRL's ``InitTracker``) marks an episode start. The
+        returned module also handles unbatched envs (batch size ``[]``, e.g. one ManiSkill CPU
+        env): ``MultiStepActorWrapper`` alone re-indexes them to batch ``[1]`` and then writes
+        ``[1, A]`` actions; here they are run as a batch of one and squeezed back. Acting
+        needs no gradients, so the returned module runs under ``torch.no_grad()`` (envs such
+        as ManiSkill convert actions to numpy).
+
+        Args:
+            n_steps: steps executed per query (defaults to the chunk length H).
+            replan_interval: re-query after this many steps (None: after all ``n_steps``).
+        """
+        from torchrl.modules import MultiStepActorWrapper
+
+        wrapper = MultiStepActorWrapper(
+            self,
+            n_steps=self.config.horizon if n_steps is None else n_steps,
+            chunk_keys=[("vla_action", "chunk")],
+            action_keys=["action"],
+            replan_interval=replan_interval,
+        )
+        return _ChunkedExecution(wrapper)
 
     # ------------------------------------------------------------------------ checkpoints
     def save_pretrained(self, path: str | Path) -> Path:
@@ -559,6 +594,22 @@ class MPCoTPolicy(TensorDictModuleBase):
         policy.to(device)
         policy.set_budget(*config.inference_budget)
         return policy.eval()
+
+
+class _ChunkedExecution(TensorDictModuleBase):
+    """Acting-time wrapper: no autograd graph; unbatched TensorDicts run as a batch of one."""
+
+    def __init__(self, module: TensorDictModuleBase) -> None:
+        super().__init__()
+        self.module = module
+        self.in_keys = list(module.in_keys)
+        self.out_keys = list(module.out_keys)
+
+    @torch.no_grad()
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if tensordict.batch_dims > 0:
+            return self.module(tensordict)
+        return self.module(tensordict.unsqueeze(0)).squeeze(0)
 
 
 # ------------------------------------------------------------------------ training-recipe glue
