@@ -221,12 +221,11 @@ class PrivilegedProgressEvaluator(ProgressEvaluator):
         progress = (reach + has.float() + place + placed.float()) / 4
         if self.family == "stack":
             # carried there while closed, then opened on the last step: released on the stack
+            # (the opening gripper lets go where the last step's motion ends)
             carried_then_open = grasped[:, None] & (grip[..., :-1] < 0).all(-1) & ~closes
-            end_prev = path[..., -2, :] if path.shape[-2] > 1 else tcp[:, None].expand_as(end)
-            obj_rel = obj[:, None] + (end_prev - tcp[:, None])
-            released = carried_then_open & (
-                (obj_rel - goal[:, None]).norm(dim=-1) < _PLACE_TOL["stack"]
-            )
+            obj_rel = obj[:, None] + (end - tcp[:, None])
+            d_rel = (obj_rel - goal[:, None]).norm(dim=-1)
+            released = carried_then_open & (d_rel < _PLACE_TOL["stack"])
             return torch.where(released, torch.ones_like(progress), progress.clamp(max=0.9))
         return torch.where(placed, torch.ones_like(progress), progress)
 
