@@ -446,9 +446,65 @@ def test_mpcot_rejects_policy_without_scorer() -> None:
 
 
 # ------------------------------------------------------- with the real MPCoTPolicy (if present)
-def _real_policy():
+def _real_policy(**overrides):
     if importlib.util.find_spec("mpcot_rl.policy") is None:
         pytest.skip("mpcot_rl.policy is not in this checkout yet")
-    from mpcot_rl import policy as policy_mod
+    from mpcot_rl.policy import ActionNormalizer, MPCoTPolicy, PolicyConfig
 
-    return policy_mod
+    config = PolicyConfig(
+        state_dim=S, dim=16, backbone_hidden=32, horizon=H, action_dim=A, **overrides
+    )
+    normalizer = ActionNormalizer.fit(torch.randn(64, A) * 0.5)
+    return MPCoTPolicy(config, normalizer=normalizer).train()
+
+
+def _real_batch() -> TensorDict:
+    td = _make_batch()
+    td.set_non_tensor("language_instruction", "pick up the red cube")
+    return td
+
+
+def test_real_policy_loss_terms_and_input_unchanged() -> None:
+    torch.manual_seed(6)
+    policy = _real_policy()
+    td = _real_batch()
+    before = td.clone()
+    out = MPCoTLoss(policy, beta_prog=0.0)(td)
+    _assert_same(td, before)
+    assert td.get_non_tensor("language_instruction") == "pick up the red cube"
+    assert {k for k in out.keys() if k.startswith("loss_")} == {"loss_bc", "loss_rl", "loss_div"}  # noqa: SIM118
+    assert all(torch.isfinite(v) for v in out.values())
+    assert MPCoTLoss(policy).path_selection.tau == policy.reasoner.tau
+
+
+def test_real_policy_rl_reaches_only_the_scorer() -> None:
+    torch.manual_seed(7)
+    policy = _real_policy()
+    td = _real_batch()
+    parts = {
+        "backbone": policy.backbone,
+        "refiner": policy.reasoner.refiner,
+        "scorer": policy.reasoner.scorer,
+        "head": policy.head,
+    }
+    loss = MPCoTLoss(policy, beta_prog=0.0)
+    loss(td)["loss_rl"].backward()
+    rl = {name: _grads(m) for name, m in parts.items()}
+    assert rl["scorer"] > 0, rl
+    assert rl["backbone"] == rl["refiner"] == rl["head"] == 0.0, rl
+    _zero(policy)
+    loss(td)["loss_bc"].backward()
+    bc = {name: _grads(m) for name, m in parts.items()}
+    assert all(v > 0 for v in bc.values()), bc
+    _zero(policy)
+    out = loss(td)
+    sum(v for k, v in out.items() if k.startswith("loss_")).backward()
+    assert all(p.grad is not None for p in policy.reasoner.scorer.parameters())
+
+
+def test_real_policy_aggregation_passthrough() -> None:
+    policy = _real_policy()
+    MPCoTLoss(policy, aggregation="hard")
+    assert policy.reasoner.aggregation == "hard"
+    out = MPCoTLoss(policy, beta_prog=0.0)(_real_batch())
+    assert torch.isfinite(out["loss_rl"])
