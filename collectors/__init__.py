@@ -1,6 +1,7 @@
 """Data collection: expert demonstrations (ManiSkill motion planning) and their storage.
 
-The storage side (:mod:`mpcot_rl.collectors.storage`) needs no simulator; the generation side
+The storage side (:mod:`mpcot_rl.collectors.storage`) and the LeRobot converter
+(:mod:`mpcot_rl.collectors.lerobot`) need no simulator; the generation side
 (:mod:`mpcot_rl.collectors.demos`) imports ManiSkill only when it runs.
 
 Examples:
@@ -19,6 +20,7 @@ from mpcot_rl.collectors.demos import (
     generate_demos,
     resolve_demo_task,
 )
+from mpcot_rl.collectors.lerobot import convert_lerobot, lerobot_camera_map
 from mpcot_rl.collectors.storage import (
     DemoFormatError,
     load_demos,
@@ -33,7 +35,9 @@ __all__ = [
     "DemoConfig",
     "DemoFormatError",
     "NoMotionPlannerError",
+    "convert_lerobot",
     "generate_demos",
+    "lerobot_camera_map",
     "load_demos",
     "make_demo_replay_buffer",
     "read_metadata",

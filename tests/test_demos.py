@@ -10,6 +10,7 @@ import argparse
 import json
 import shutil
 from pathlib import Path
+from typing import Any
 
 import pytest
 import torch
@@ -268,3 +269,158 @@ def test_rgb_episode_has_front_and_wrist_images(tmp_path: Path) -> None:
         assert image.float().std() > 0
     assert not torch.equal(data["observation", "image"], data["observation", "wrist_image"])
     assert data["next", "success"][-1].item()
+
+
+# ------------------------------------------------------------------------------ LeRobot
+def _write_lerobot(root: Path, *, version: str, lengths: list[int]) -> dict[str, torch.Tensor]:
+    """A tiny LeRobot dataset in the documented on-disk layout (v2.1 or v3.0).
+
+    v2.1: one parquet per episode, a PNG "image" feature in the parquet, an MP4 "video" feature
+    (one file per episode), tasks.jsonl / episodes.jsonl. v3.0: one parquet for all episodes,
+    one MP4 for all episodes, tasks.parquet and episodes/*.parquet with video timestamps.
+    """
+    pa = pytest.importorskip("pyarrow")
+    pq = pytest.importorskip("pyarrow.parquet")
+    import cv2
+    import numpy as np
+
+    fps, side = 10, 16
+    total = sum(lengths)
+    gen = torch.Generator().manual_seed(0)
+    state = torch.randn(total, 3, generator=gen)
+    action = torch.randn(total, 2, generator=gen)
+    front = torch.randint(0, 255, (total, side, side, 3), dtype=torch.uint8, generator=gen)
+    wrist_level = torch.arange(total) * 7 % 250  # flat grey frames survive lossy coding
+    episode = torch.cat([torch.full((n,), i) for i, n in enumerate(lengths)])
+    frame = torch.cat([torch.arange(n) for n in lengths])
+    tasks = ["pick up the cube", "push the cube"]
+    task_index = episode % 2
+    features = {
+        "observation.state": {"dtype": "float32", "shape": [3]},
+        "action": {"dtype": "float32", "shape": [2]},
+        "observation.images.front": {"dtype": "image", "shape": [side, side, 3]},
+        "observation.images.wrist": {"dtype": "video", "shape": [side, side, 3]},
+        "timestamp": {"dtype": "float32", "shape": [1]},
+        "frame_index": {"dtype": "int64", "shape": [1]},
+        "episode_index": {"dtype": "int64", "shape": [1]},
+        "index": {"dtype": "int64", "shape": [1]},
+        "task_index": {"dtype": "int64", "shape": [1]},
+    }
+
+    def rows(sel: torch.Tensor) -> Any:
+        return pa.table(
+            {
+                "observation.state": state[sel].tolist(),
+                "action": action[sel].tolist(),
+                "observation.images.front": [
+                    {"bytes": cv2.imencode(".png", f.numpy()[..., ::-1])[1].tobytes(), "path": None}
+                    for f in front[sel]
+                ],
+                "timestamp": (frame[sel].float() / fps).tolist(),
+                "frame_index": frame[sel].tolist(),
+                "episode_index": episode[sel].tolist(),
+                "index": torch.nonzero(sel).squeeze(-1).tolist(),
+                "task_index": task_index[sel].tolist(),
+            }
+        )
+
+    def write_video(path: Path, levels: torch.Tensor) -> None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (side, side))
+        for level in levels.tolist():
+            writer.write(np.full((side, side, 3), level, np.uint8))
+        writer.release()
+
+    (root / "meta").mkdir(parents=True)
+    info = {"codebase_version": version, "fps": fps, "robot_type": "toy", "features": features}
+    if version.startswith("v2"):
+        info["chunks_size"] = 1000
+        info["data_path"] = "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet"
+        info["video_path"] = (
+            "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4"
+        )
+        for i in range(len(lengths)):
+            sel = episode == i
+            path = root / f"data/chunk-000/episode_{i:06d}.parquet"
+            path.parent.mkdir(parents=True, exist_ok=True)
+            pq.write_table(rows(sel), path)
+            write_video(
+                root / f"videos/chunk-000/observation.images.wrist/episode_{i:06d}.mp4",
+                wrist_level[sel],
+            )
+        (root / "meta/tasks.jsonl").write_text(
+            "".join(json.dumps({"task_index": i, "task": t}) + "\n" for i, t in enumerate(tasks))
+        )
+        (root / "meta/episodes.jsonl").write_text(
+            "".join(
+                json.dumps({"episode_index": i, "tasks": [tasks[i % 2]], "length": n}) + "\n"
+                for i, n in enumerate(lengths)
+            )
+        )
+    else:
+        info["data_path"] = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+        info["video_path"] = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
+        path = root / "data/chunk-000/file-000.parquet"
+        path.parent.mkdir(parents=True)
+        pq.write_table(rows(torch.ones(total, dtype=torch.bool)), path)
+        write_video(root / "videos/observation.images.wrist/chunk-000/file-000.mp4", wrist_level)
+        pq.write_table(
+            pa.table({"task_index": [0, 1]}).append_column("__index_level_0__", [tasks]),
+            root / "meta/tasks.parquet",
+        )
+        starts = torch.tensor([0, *lengths]).cumsum(0)[:-1]
+        key = "videos/observation.images.wrist"
+        (root / "meta/episodes/chunk-000").mkdir(parents=True)
+        pq.write_table(
+            pa.table(
+                {
+                    "episode_index": list(range(len(lengths))),
+                    "length": lengths,
+                    f"{key}/chunk_index": [0] * len(lengths),
+                    f"{key}/file_index": [0] * len(lengths),
+                    f"{key}/from_timestamp": (starts.float() / fps).tolist(),
+                }
+            ),
+            root / "meta/episodes/chunk-000/file-000.parquet",
+        )
+    (root / "meta/info.json").write_text(json.dumps(info))
+    return {"state": state, "action": action, "front": front, "wrist": wrist_level, "ep": episode}
+
+
+@pytest.mark.parametrize("version", ["v2.1", "v3.0"])
+def test_convert_local_lerobot_dataset(tmp_path: Path, version: str) -> None:
+    from mpcot_rl.collectors import convert_lerobot
+
+    lengths = [5, 7, 4]
+    truth = _write_lerobot(tmp_path / "lerobot", version=version, lengths=lengths)
+    meta = convert_lerobot(tmp_path / "lerobot", tmp_path / "demos", control_mode="toy_delta")
+    assert meta["source"] == "lerobot" and meta["num_episodes"] == 3
+    assert meta["obs_mode"] == "rgb" and meta["image_size"] == 16
+    assert meta["control_mode"] == "toy_delta"
+    storage, meta = load_demos(tmp_path / "demos")  # the same loader as generated demos
+    data = storage[:]
+    assert len(storage) == sum(lengths)
+    assert torch.equal(data["episode"], truth["ep"])
+    torch.testing.assert_close(data["observation", "state"].clone(), truth["state"])
+    torch.testing.assert_close(data["action"].clone(), truth["action"])
+    # PNG is lossless; the MP4 frames are flat grey levels, recovered up to coding noise
+    assert torch.equal(data["observation", "image"], truth["front"].permute(0, 3, 1, 2))
+    wrist = data["observation", "wrist_image"].float().mean(dim=(1, 2, 3))
+    assert (wrist - truth["wrist"].float()).abs().max() < 6
+    done = data["next", "done"].squeeze(-1)
+    assert done.nonzero().squeeze(-1).tolist() == [4, 11, 15]
+    texts = data.get("language_instruction").tolist()
+    assert texts[0] == "pick up the cube" and texts[5] == "push the cube"
+    rb = make_demo_replay_buffer(storage, seq_len=4, num_sequences=8)
+    batch = rb.sample()
+    assert (batch["episode"] == batch["episode"][:, :1]).all()
+
+
+def test_convert_lerobot_errors(tmp_path: Path) -> None:
+    from mpcot_rl.collectors import convert_lerobot
+
+    with pytest.raises(FileNotFoundError):
+        convert_lerobot(tmp_path / "nowhere", tmp_path / "out")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(DemoFormatError, match="not a LeRobot dataset"):
+        convert_lerobot(tmp_path / "empty", tmp_path / "out")
