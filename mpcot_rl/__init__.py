@@ -30,7 +30,19 @@ _LAZY: dict[str, str] = {
     "ActionNormalizer": "mpcot_rl.policy",
 }
 
-__all__ = ["__version__", *_LAZY]
+__all__ = [
+    "ActionNormalizer",
+    "AdaptiveBudget",
+    "InstructionEncoder",
+    "L1ActionHead",
+    "LatentReasoner",
+    "MPCoTPolicy",
+    "PolicyConfig",
+    "StateBackbone",
+    "VLMBackbone",
+    "VisionLanguageBackbone",
+    "__version__",
+]
 
 if TYPE_CHECKING:  # pragma: no cover
     from mpcot_rl.backbones import (

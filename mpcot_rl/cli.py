@@ -28,6 +28,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "headless rollout of the scripted expert or a checkpoint; prints success, saves a strip",
     ),
     "demos": ("mpcot_rl.collectors.demos", "generate expert demonstrations (motion planning)"),
+    "train": ("mpcot_rl.training", "train a policy from demonstrations (Hydra overrides)"),
+    "eval": ("mpcot_rl.evaluation", "success of a checkpoint (or expert/random) on fixed seeds"),
     "bench-env": ("mpcot_rl.envs.benchmark", "env steps/s for state and rgb, 1 and 2 processes"),
     "latency": ("mpcot_rl.latency", "policy-query latency over a (K, M) grid"),
     "rank-evaluators": (

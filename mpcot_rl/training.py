@@ -136,6 +136,7 @@ class DemoSequences:
         horizon: int,
         batch_size: int,
         episodes: Sequence[int] | None = None,
+        instruction: str | None = None,
     ) -> None:
         from torchrl.envs.transforms import ActionChunkTransform
 
@@ -153,6 +154,7 @@ class DemoSequences:
         )
         self.chunker = ActionChunkTransform(horizon)
         self._steps = torch.arange(seq_len) * stride  # control-step offsets inside the window
+        self.instruction = instruction
 
     def sample(self) -> TensorDictBase:
         """One batch ``[B, T]`` with the expert chunk [B, T, H, A] and ``action_is_pad``."""
@@ -160,7 +162,11 @@ class DemoSequences:
         window = self.chunker(
             window.to_tensordict() if hasattr(window, "to_tensordict") else window
         )
-        return window[:, self._steps]
+        batch = window[:, self._steps]
+        if self.instruction is not None and "language_instruction" not in batch:
+            # demo sets store the task's one instruction in their metadata, not per step
+            batch.set_non_tensor("language_instruction", self.instruction)
+        return batch
 
 
 def _subset_episodes(storage: Any, episodes: Sequence[int]) -> Any:
@@ -267,36 +273,51 @@ def build_policy(cfg: DictConfig, meta: dict[str, Any]) -> torch.nn.Module:
     return build_policy_from_config(cfg, meta)
 
 
+def build_progress_evaluator(cfg: DictConfig) -> torch.nn.Module | None:
+    """The configured frozen progress evaluator (``loss.evaluator``), or ``None``."""
+    kind = str(cfg.loss.evaluator)
+    if kind == "none":
+        return None
+    if kind == "privileged":
+        from mpcot_rl.progress import PrivilegedProgressEvaluator
+
+        return PrivilegedProgressEvaluator(cfg.task.name, control_mode=cfg.task.control_mode)
+    if kind == "vlm":
+        from mpcot_rl.progress import CachedEvaluator, VLMProgressEvaluator
+
+        if not cfg.loss.evaluator_path:
+            raise ValueError("loss.evaluator=vlm needs loss.evaluator_path (a local model folder)")
+        return CachedEvaluator(VLMProgressEvaluator.from_pretrained(cfg.loss.evaluator_path))
+    raise ValueError(f"loss.evaluator must be privileged, vlm or none, got {kind!r}")
+
+
 def build_loss(cfg: DictConfig, policy: torch.nn.Module) -> torch.nn.Module:
     """MPCoTLoss with the configured rewards, ablation switches and progress evaluator."""
-    from mpcot_rl.losses import MPCoTLoss, PathRewardEstimator
-    from mpcot_rl.progress import make_evaluator
+    from mpcot_rl.losses import MPCoTLoss
 
     abl = cfg.ablation
-    evaluator = None
-    beta_prog = float(abl.beta_prog)
-    if cfg.loss.evaluator != "none" and beta_prog > 0 and float(abl.lambda_rl) > 0:
-        evaluator = make_evaluator(
-            cfg.loss.evaluator, task=cfg.task.name, model_path=cfg.loss.evaluator_path
+    rl_on = float(abl.lambda_rl) > 0
+    beta_prog = float(abl.beta_prog) if cfg.loss.evaluator != "none" else 0.0
+    evaluator = build_progress_evaluator(cfg) if (rl_on and beta_prog > 0) else None
+    rl_mode = {"exact": "expectation", "reinforce": "sample"}.get(str(cfg.loss.rl_objective))
+    if rl_mode is None:
+        raise ValueError(
+            f"loss.rl_objective must be 'exact' or 'reinforce', got {cfg.loss.rl_objective!r}"
         )
-    elif cfg.loss.evaluator == "none":
-        beta_prog = 0.0
-    estimator = PathRewardEstimator(
-        beta_act=float(abl.beta_act),
-        beta_prog=beta_prog,
-        beta_end=float(abl.beta_end),
-        gamma=float(cfg.loss.gamma),
-        cumulative=cfg.task.action_interface == "relative_ee",
-        evaluator=evaluator,
-    )
     gamma_div = cfg.loss.gamma_div
     return MPCoTLoss(
         policy,
-        estimator=estimator,
         lambda_rl=float(abl.lambda_rl),
         lambda_div=float(abl.lambda_div),
         gamma_div=None if gamma_div is None else float(gamma_div),
-        rl_objective=str(cfg.loss.rl_objective),
+        rl_mode=rl_mode,
+        gamma=float(cfg.loss.gamma),
+        beta_act=float(abl.beta_act),
+        beta_prog=beta_prog,
+        beta_end=float(abl.beta_end),
+        cumulative=cfg.task.action_interface == "relative_ee",
+        progress_evaluator=evaluator,
+        aggregation=str(abl.aggregation),
     )
 
 
@@ -386,6 +407,7 @@ def train(
         stride=int(cfg.data.stride),
         horizon=horizon,
         batch_size=int(cfg.optim.batch_size),
+        instruction=meta.get("instruction"),
     )
     train_data = DemoSequences(storage, episodes=train_eps, **sampler_kwargs)
     val_data = DemoSequences(storage, episodes=val_eps, **sampler_kwargs) if val_eps else None
@@ -503,11 +525,11 @@ def train(
         last_loss = float(total.detach())
         bar.update(1)
         if log is not None and (step % log_every == 0 or step == total_steps):
-            metrics = {k: float(v) for k, v in losses.items() if v.numel() == 1}
+            metrics = {k: float(v.detach()) for k, v in losses.items() if v.numel() == 1}
             metrics["loss_total"] = last_loss
             metrics["lr"] = sched.get_last_lr()[0]
             if val_data is not None:
-                metrics.update(_validate(loss_module, val_data, policy, device, m_train))
+                metrics.update(_validate(loss_module, val_data, policy, device))
             for name, value in metrics.items():
                 log.log_scalar(name, value, step=step)
             bar.set_postfix(loss=f"{last_loss:.4f}")
@@ -525,6 +547,10 @@ def train(
         policy.reasoner.set_budget(k_inf, m_inf)
         policy.eval()
         policy.save_pretrained(policy_path)
+        atomic_write_text(
+            policy_path / "task.json",
+            json.dumps({"task": cfg.task.name, "obs_mode": cfg.task.obs_mode}) + "\n",
+        )
         if int(cfg.eval.episodes) > 0 and int(cfg.eval.every) >= 0 and cfg.get("run_eval", True):
             eval_summary = _evaluate(cfg, policy_path)
             if log is not None:
@@ -547,19 +573,19 @@ def _validate(
     data: DemoSequences,
     policy: torch.nn.Module,
     device: torch.device,
-    width: int,
 ) -> dict[str, float]:
     """Validation BC loss on held-out episodes (RNG state preserved, so training is unaffected)."""
     state = rng_state()
-    was_training = policy.training
+    was_training, decode = policy.training, policy.decode_paths
     try:
-        policy.eval()
+        policy.eval()  # no dropout, no jitter, inference codes
+        policy.decode_paths = True  # the loss also scores the branches
         batch = data.sample().to(device)
-        batch["paths", "code"] = _sequence_codes(policy, batch.batch_size, width)
         out = loss_module(batch)
-        return {"val/loss_bc": float(out["loss_bc"])}
+        return {f"val/{k}": float(v) for k, v in out.items() if v.numel() == 1}
     finally:
         policy.train(was_training)
+        policy.decode_paths = decode
         set_rng_state(state)
 
 
