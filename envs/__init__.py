@@ -13,6 +13,7 @@ from __future__ import annotations
 
 from .maniskill import (
     AssetsNotInstalledError,
+    ChunkedActor,
     ManiSkillEnv,
     check_assets,
     chunked_actor,
@@ -33,6 +34,7 @@ __all__ = [
     "CONTROL_CONVENTIONS",
     "ActionConvention",
     "AssetsNotInstalledError",
+    "ChunkedActor",
     "ManiSkillEnv",
     "TaskSpec",
     "UnknownTaskError",

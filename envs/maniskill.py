@@ -17,14 +17,16 @@ from collections.abc import Callable, Sequence
 from typing import Any, Literal
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import NonTensorData, TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, NonTensor, Unbounded
 from torchrl.envs import EnvBase
+from torchrl.modules import MultiStepActorWrapper
 
 from .tasks import TaskSpec, get_task
 
 __all__ = [
     "AssetsNotInstalledError",
+    "ChunkedActor",
     "ManiSkillEnv",
     "check_assets",
     "chunked_actor",
@@ -169,8 +171,7 @@ class ManiSkillEnv(EnvBase):
         >>> import torch
         >>> from mpcot_rl.envs import ManiSkillEnv
         >>> env = ManiSkillEnv("PickCube", max_episode_steps=5)
-        >>> env.set_seed(0)  # doctest: +ELLIPSIS
-        ...
+        >>> _ = env.set_seed(0)
         >>> td = env.reset()
         >>> td["observation", "state"].shape, td["language_instruction"]
         (torch.Size([42]), 'pick up the red cube and move it to the goal position')
@@ -237,6 +238,7 @@ class ManiSkillEnv(EnvBase):
         self._unbatched = self.num_envs == 1
         self._copy_to_device = torch.device(self.device) != torch.device(sim_device)
         self._pending_seed: int | None = None
+        self._td_device = torch.device(self.device)
         self._init_handles()
         self._make_specs()
 
@@ -379,6 +381,7 @@ class ManiSkillEnv(EnvBase):
                     "robot_uids='panda_wristcam' (the registry default)"
                 )
         self._sim_dev = env.device
+        self._identity_quat = torch.tensor(_IDENTITY_QUAT, device=self._sim_dev)
 
     def _make_specs(self) -> None:
         b = self.batch_size
@@ -535,16 +538,15 @@ class ManiSkillEnv(EnvBase):
             parts = act.split(self._action_splits, dim=-1)
             act = dict(zip(self._agent_uids, parts, strict=True))
         obs, reward, terminated, _, info = self._env.step(act)
-        out = self._obs_td(obs, info)
-        success = self._col(info["success"])
-        terminated = self._col(terminated) if self.terminate_on_success else self._false
+        fields = self._obs_fields(obs, info)
+        fields["reward"] = self._col(reward).to(torch.float32)
+        fields["success"] = self._col(info["success"])
+        terminated = self._col(terminated) if self.terminate_on_success else self._false.clone()
         truncated = self._col(self._env.elapsed_steps >= self.max_episode_steps)
-        out._set_str("reward", self._col(reward).to(torch.float32), validated=True, inplace=False)
-        out._set_str("success", success, validated=True, inplace=False)
-        out._set_str("terminated", terminated, validated=True, inplace=False)
-        out._set_str("truncated", truncated, validated=True, inplace=False)
-        out._set_str("done", terminated | truncated, validated=True, inplace=False)
-        return out
+        fields["terminated"] = terminated
+        fields["truncated"] = truncated
+        fields["done"] = terminated | truncated
+        return self._td(fields)
 
     # ------------------------------------------------------------------ conversion
     def _out(self, x: torch.Tensor) -> torch.Tensor:
@@ -559,17 +561,19 @@ class ManiSkillEnv(EnvBase):
         return x.to(self.device) if self._copy_to_device else x
 
     def _reset_td(self, obs: Any, info: dict) -> TensorDictBase:
-        out = self._obs_td(obs, info)
-        out._set_str("success", self._col(info["success"]), validated=True, inplace=False)
+        fields = self._obs_fields(obs, info)
+        fields["success"] = self._col(info["success"])
         for key in ("done", "terminated", "truncated"):
-            out._set_str(key, self._false.clone(), validated=True, inplace=False)
-        return out
+            fields[key] = self._false.clone()
+        return self._td(fields)
 
-    def _obs_td(self, obs: Any, info: dict) -> TensorDictBase:
-        b = self.batch_size
-        dev = self.device
+    def _td(self, fields: dict[str, Any]) -> TensorDictBase:
+        # fields are built by this class with the right shapes and device: skip validation
+        return TensorDict._new_unsafe(fields, batch_size=self.batch_size, device=self._td_device)
+
+    def _obs_fields(self, obs: Any, info: dict) -> dict[str, Any]:
         if self.obs_mode == "state":
-            observation = TensorDict({"state": self._out(obs)}, batch_size=b, device=dev)
+            observation = self._td({"state": self._out(obs)})
         else:
             from mani_skill.utils.common import flatten_state_dict
 
@@ -583,19 +587,27 @@ class ManiSkillEnv(EnvBase):
             fields = {"state": self._out(state.to(torch.float32))}
             for key, rgb in images.items():
                 fields[key] = self._out(rgb.permute(0, 3, 1, 2))  # (N, H, W, 3) -> (N, 3, H, W)
-            observation = TensorDict(fields, batch_size=b, device=dev)
-        out = TensorDict({"observation": observation}, batch_size=b, device=dev)
-        out.set_non_tensor("language_instruction", self.instruction)
+            observation = self._td(fields)
+        out: dict[str, Any] = {
+            "observation": observation,
+            "language_instruction": NonTensorData(
+                self.instruction, batch_size=self.batch_size, device=self._td_device
+            ),
+        }
         if self.privileged:
-            out._set_str("privileged", self._privileged_td(), validated=True, inplace=False)
+            out["privileged"] = self._privileged_td(info)
         return out
 
-    def _privileged_td(self) -> TensorDictBase:
+    def _privileged_td(self, info: dict) -> TensorDictBase:
         env = self._env
-        tcps = torch.stack([_actor_pose(a.tcp) for a in self._agents], dim=1)  # (N, arms, 7)
+        if len(self._agents) == 1:
+            tcps = _actor_pose(self._agents[0].tcp).unsqueeze(1)  # (N, 1, 7)
+        else:
+            tcps = torch.stack([_actor_pose(a.tcp) for a in self._agents], dim=1)  # (N, arms, 7)
         obj = _actor_pose(self._obj)
         goal = self._goal_pose(obj)
-        grasped = self._agents[0].is_grasping(self._obj)
+        key = self.task.grasp_info_key
+        grasped = info[key] if key is not None else self._agents[0].is_grasping(self._obj)
         fields = {
             "tcp_pose": self._out(tcps[:, 0]),
             "tcp_poses": self._out(tcps),
@@ -604,7 +616,7 @@ class ManiSkillEnv(EnvBase):
             "is_grasped": self._col(grasped),
             "sim_state": self._out(env.get_state()),
         }
-        return TensorDict(fields, batch_size=self.batch_size, device=self.device)
+        return self._td(fields)
 
     def _goal_pose(self, obj: torch.Tensor) -> torch.Tensor:
         spec = self.task
@@ -622,8 +634,7 @@ class ManiSkillEnv(EnvBase):
             if spec.goal_kind == "pose":
                 return _actor_pose(target)
             pos = _actor_pose(target)[:, :3]
-        quat = torch.tensor(_IDENTITY_QUAT, device=pos.device).expand(pos.shape[0], 4)
-        return torch.cat([pos, quat], dim=-1)
+        return torch.cat([pos, self._identity_quat.expand(pos.shape[0], 4)], dim=-1)
 
 
 _UPRIGHT: dict[torch.device, torch.Tensor] = {}
@@ -687,6 +698,39 @@ def make_env(
     return env
 
 
+class ChunkedActor(MultiStepActorWrapper):
+    """TorchRL's ``MultiStepActorWrapper`` that also works on unbatched (batch size ``[]``) data.
+
+    TorchRL's wrapper selects the rows to re-plan with a boolean mask, which adds a batch
+    dimension of 1 to an unbatched TensorDict (actions would come out as [1, A]); one CPU
+    :class:`ManiSkillEnv` is unbatched, so such inputs run as a batch of one and are squeezed
+    back. Build it with :func:`chunked_actor`.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from tensordict.nn import TensorDictModule
+        >>> from mpcot_rl.envs import chunked_actor
+        >>> policy = TensorDictModule(
+        ...     lambda s: torch.arange(3.0).view(3, 1).expand(*s.shape[:-1], 3, 2),
+        ...     in_keys=["state"], out_keys=[("vla_action", "chunk")])
+        >>> actor = chunked_actor(policy, 3)
+        >>> td = TensorDict(state=torch.zeros(5), is_init=torch.ones(1, dtype=torch.bool))
+        >>> actor(td)["action"].tolist()  # queries the policy, executes step 0 of the chunk
+        [0.0, 0.0]
+        >>> td["is_init"] = torch.zeros(1, dtype=torch.bool)
+        >>> actor(td)["action"].tolist(), actor(td)["action"].tolist()
+        ([1.0, 1.0], [2.0, 2.0])
+    """
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if tensordict.batch_dims == 0:
+            out = super().forward(tensordict.unsqueeze(0))
+            tensordict.update(out.squeeze(0))
+            return tensordict
+        return super().forward(tensordict)
+
+
 def chunked_actor(
     policy: Callable | torch.nn.Module,
     n_steps: int,
@@ -708,10 +752,10 @@ def chunked_actor(
         replan_interval: re-query after this many steps (``None``: after all ``n_steps``).
 
     Returns:
-        The wrapped actor.
+        A :class:`ChunkedActor` (TorchRL's ``MultiStepActorWrapper``, also accepting unbatched
+        TensorDicts, i.e. one CPU env).
     """
     from tensordict.nn import TensorDictModuleBase
-    from torchrl.modules import MultiStepActorWrapper
 
     if not isinstance(policy, TensorDictModuleBase):
         raise TypeError(
@@ -720,7 +764,7 @@ def chunked_actor(
     if not isinstance(n_steps, int) or n_steps < 1:
         raise ValueError(f"n_steps must be a positive int, got {n_steps!r}")
     key = tuple(chunk_key) if not isinstance(chunk_key, str) else chunk_key
-    return MultiStepActorWrapper(
+    return ChunkedActor(
         policy,
         n_steps=n_steps,
         chunk_keys=[key],

@@ -158,6 +158,8 @@ class TaskSpec:
         num_arms: 1, or 2 for bimanual tasks (actions of both arms flattened to one vector,
             left arm first).
         robot_uids: ManiSkill robot for ``obs_mode="state"`` (the task's registered default).
+        grasp_info_key: key of ManiSkill's ``evaluate()`` output that already says whether the
+            object is grasped (reused instead of a second contact query), or None.
         rgb_robot_uids: robot for ``obs_mode="rgb"``; ``"panda_wristcam"`` (the same Panda with a
             RealSense hand camera on the wrist) so that a wrist image exists.
         reward_modes: reward modes the task supports (ManiSkill's ``SUPPORTED_REWARD_MODES``);
@@ -180,6 +182,7 @@ class TaskSpec:
     goal_description: str
     has_motion_planner: bool
     num_arms: int = 1
+    grasp_info_key: str | None = None
     robot_uids: str | tuple[str, ...] = "panda"
     rgb_robot_uids: str | tuple[str, ...] = "panda_wristcam"
     reward_modes: tuple[str, ...] = ("normalized_dense", "dense", "sparse", "none")
@@ -309,6 +312,7 @@ for _spec in (
             "given in the rgb-mode state vector)"
         ),
         has_motion_planner=True,
+        grasp_info_key="is_grasped",
     ),
     TaskSpec(
         name="PushCube",
@@ -367,6 +371,7 @@ for _spec in (
         obj_description="the red cube (cubeA)",
         goal_description="the green cube (cubeB) it must be stacked on",
         has_motion_planner=True,
+        grasp_info_key="is_cubeA_grasped",
     ),
     TaskSpec(
         name="LiftPegUpright",
@@ -488,6 +493,7 @@ for _spec in (
         obj_description="the blue cube (cubeA, handled by the left arm)",
         goal_description="the green cube (cubeB, handled by the right arm) to stack onto",
         has_motion_planner=False,
+        grasp_info_key="is_cubeA_grasped",
         num_arms=2,
         robot_uids=(_PANDA_WRIST, _PANDA_WRIST),
         rgb_robot_uids=(_PANDA_WRIST, _PANDA_WRIST),
@@ -551,6 +557,7 @@ for _spec in (
         obj_description="the blue sphere (0.02 m radius)",
         goal_description="the bin's centre",
         has_motion_planner=True,
+        grasp_info_key="is_obj_grasped",
     ),
 ):
     register_task(_spec)

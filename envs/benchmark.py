@@ -1,0 +1,341 @@
+"""Env-stepping benchmark: ManiSkillEnv against raw ManiSkill, for 1 and 2 processes.
+
+For each observation mode it measures, in the same run:
+
+- one process: raw ManiSkill ``BaseEnv.step`` on the env that ``ManiSkillEnv`` wraps (same
+  instance, same configuration, same random actions) and ``ManiSkillEnv.step_and_maybe_reset``
+  (what TorchRL collectors call), in alternating blocks so that load from other programs hits
+  both alike;
+- two processes: two raw ManiSkill envs in two worker processes, and a TorchRL ``ParallelEnv``
+  of two ``ManiSkillEnv`` workers; aggregate env steps per second.
+
+The overhead is ``raw steps/s / torchrl steps/s - 1``. Both loops reset at the same horizon.
+The CLI owner wires :func:`add_arguments` and :func:`run` as ``mpcot bench-env``.
+
+Examples:
+    >>> import argparse
+    >>> from mpcot_rl.envs import benchmark
+    >>> parser = argparse.ArgumentParser()
+    >>> _ = benchmark.add_arguments(parser)
+    >>> args = parser.parse_args(["--modes", "state", "--steps", "10"])
+    >>> args.task, args.modes, args.processes
+    ('PickCube', ['state'], [1, 2])
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import multiprocessing as mp
+import time
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import torch
+
+from .tasks import get_task
+
+__all__ = ["BenchResult", "add_arguments", "bench_one_process", "bench_two_processes", "run"]
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass
+class BenchResult:
+    """Throughput of one configuration.
+
+    Attributes:
+        task: task name.
+        obs_mode: ``"state"`` or ``"rgb"``.
+        processes: number of env processes.
+        privileged: whether the ``privileged`` sub-TensorDict was written.
+        steps: env steps timed per loop kind (all processes together).
+        raw_steps_per_s: raw ManiSkill stepping (total steps / total time).
+        env_steps_per_s: ManiSkillEnv (TorchRL) stepping (total steps / total time).
+        overhead: median over alternating rounds of (TorchRL time / raw time) - 1; robust to
+            load from other programs, which hits single rounds.
+    """
+
+    task: str
+    obs_mode: str
+    processes: int
+    privileged: bool
+    steps: int
+    raw_steps_per_s: float
+    env_steps_per_s: float
+    overhead: float
+
+
+def _actions(n: int, dim: int, seed: int) -> torch.Tensor:
+    gen = torch.Generator().manual_seed(seed)
+    return torch.rand(n, dim, generator=gen) * 2 - 1
+
+
+def _raw_loop(raw: Any, actions: torch.Tensor, horizon: int) -> float:
+    """Step a ManiSkill env with ``actions``, resetting at ``horizon`` or termination."""
+    start = time.perf_counter()
+    for action in actions:
+        _, _, terminated, _, _ = raw.step(action)
+        if bool(terminated.any()) or int(raw.elapsed_steps.max()) >= horizon:
+            raw.reset()
+    return time.perf_counter() - start
+
+
+def _env_loop(env: Any, td: Any, actions: torch.Tensor) -> tuple[float, Any]:
+    shape = env.action_spec.shape
+    start = time.perf_counter()
+    for action in actions:
+        td.set("action", action.expand(shape))
+        _, td = env.step_and_maybe_reset(td)
+    return time.perf_counter() - start, td
+
+
+def _result(
+    task: str, mode: str, procs: int, privileged: bool, steps: int, raw_t: list, env_t: list
+) -> BenchResult:
+    ratios = sorted(e / r for e, r in zip(env_t, raw_t, strict=True))
+    median = (
+        ratios[len(ratios) // 2]
+        if len(ratios) % 2
+        else 0.5 * sum(ratios[len(ratios) // 2 - 1 : len(ratios) // 2 + 1])
+    )
+    return BenchResult(
+        task, mode, procs, privileged, steps, steps / sum(raw_t), steps / sum(env_t), median - 1
+    )
+
+
+def bench_one_process(
+    task: str,
+    obs_mode: str,
+    *,
+    steps: int = 300,
+    block: int = 10,
+    privileged: bool = True,
+    image_size: int = 128,
+    seed: int = 0,
+) -> BenchResult:
+    """Raw ManiSkill vs ManiSkillEnv stepping in this process, in alternating blocks.
+
+    Both loops drive the same ManiSkill instance (the one ManiSkillEnv wraps) with the same
+    random actions, so the only difference is the TorchRL layer.
+
+    Args:
+        task: registered task name.
+        obs_mode: ``"state"`` or ``"rgb"``.
+        steps: env steps timed per loop kind.
+        block: steps per alternating block.
+        privileged: write the privileged sub-TensorDict in the TorchRL env.
+        image_size: camera resolution in rgb mode.
+        seed: seed for the scene and the random actions.
+
+    Returns:
+        The measured throughputs.
+    """
+    from .maniskill import ManiSkillEnv
+
+    env = ManiSkillEnv(task, obs_mode=obs_mode, image_size=image_size, privileged=privileged)
+    try:
+        raw = env.maniskill_env
+        blocks = max(1, steps // block)
+        actions = _actions(block * blocks, env.action_dim, seed)
+        env.set_seed(seed)
+        td = env.reset()
+        # warm-up (first calls allocate buffers)
+        _raw_loop(raw, actions[:3], env.max_episode_steps)
+        _, td = _env_loop(env, td, actions[:3])
+        raw_t, env_t = [], []
+        for i in range(blocks):
+            chunk = actions[i * block : (i + 1) * block]
+            raw_t.append(_raw_loop(raw, chunk, env.max_episode_steps))
+            dt, td = _env_loop(env, td, chunk)
+            env_t.append(dt)
+        return _result(task, obs_mode, 1, privileged, block * blocks, raw_t, env_t)
+    finally:
+        env.close()
+
+
+def _raw_worker(
+    task: str,
+    obs_mode: str,
+    image_size: int,
+    rounds: int,
+    steps: int,
+    seed: int,
+    barrier: Any,
+    queue: Any,
+) -> None:
+    from .maniskill import ManiSkillEnv
+
+    # the same construction path as the TorchRL env; only the stepping is raw
+    env = ManiSkillEnv(task, obs_mode=obs_mode, image_size=image_size, privileged=False)
+    raw = env.maniskill_env
+    raw.reset(seed=seed)
+    actions = _actions(steps, env.action_dim, seed)
+    _raw_loop(raw, actions[:3], env.max_episode_steps)
+    for _ in range(rounds):
+        barrier.wait()
+        queue.put(_raw_loop(raw, actions, env.max_episode_steps))
+    env.close()
+
+
+def bench_two_processes(
+    task: str,
+    obs_mode: str,
+    *,
+    steps: int = 300,
+    rounds: int = 5,
+    privileged: bool = True,
+    image_size: int = 128,
+    seed: int = 0,
+    start_method: str = "spawn",
+) -> BenchResult:
+    """Two raw ManiSkill worker processes vs a TorchRL ``ParallelEnv`` of two ManiSkillEnvs.
+
+    Both sets of processes stay alive and take turns (``rounds`` alternating rounds of
+    ``steps // rounds`` steps per process), so load from other programs hits both alike.
+
+    Args:
+        task: registered task name.
+        obs_mode: ``"state"`` or ``"rgb"``.
+        steps: env steps per process and loop kind.
+        rounds: number of alternating rounds.
+        privileged: write the privileged sub-TensorDict in the TorchRL env.
+        image_size: camera resolution in rgb mode.
+        seed: seed for the scenes and the random actions.
+        start_method: multiprocessing start method for both.
+
+    Returns:
+        Aggregate throughputs (both processes together).
+    """
+    from functools import partial
+
+    from torchrl.envs import ParallelEnv
+
+    from .maniskill import ManiSkillEnv
+
+    per_round = max(1, steps // rounds)
+    ctx = mp.get_context(start_method)
+    barrier = ctx.Barrier(3)
+    queue = ctx.Queue()
+    procs = [
+        ctx.Process(
+            target=_raw_worker,
+            args=(task, obs_mode, image_size, rounds, per_round, seed + i, barrier, queue),
+            daemon=True,
+        )
+        for i in range(2)
+    ]
+    for p in procs:
+        p.start()
+    env = ParallelEnv(
+        2,
+        partial(
+            ManiSkillEnv, task, obs_mode=obs_mode, image_size=image_size, privileged=privileged
+        ),
+        mp_start_method=start_method,
+    )
+    try:
+        env.set_seed(seed)
+        td = env.reset()
+        actions = _actions(per_round, env.action_spec.shape[-1], seed)
+        _, td = _env_loop(env, td, actions[:3])
+        raw_t, env_t = [], []
+        for _ in range(rounds):
+            barrier.wait()
+            raw_t.append(max(queue.get(), queue.get()))
+            dt, td = _env_loop(env, td, actions)
+            env_t.append(dt)
+    finally:
+        env.close()
+        for p in procs:
+            p.join(timeout=30)
+    return _result(task, obs_mode, 2, privileged, 2 * per_round * rounds, raw_t, env_t)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """Add the benchmark's options to ``parser`` (for ``mpcot bench-env``)."""
+    parser.add_argument("--task", default="PickCube", help="registered task (default PickCube)")
+    parser.add_argument(
+        "--modes",
+        nargs="+",
+        default=["state", "rgb"],
+        choices=["state", "rgb"],
+        help="observation modes to benchmark",
+    )
+    parser.add_argument(
+        "--processes",
+        nargs="+",
+        type=int,
+        default=[1, 2],
+        choices=[1, 2],
+        help="process counts to benchmark",
+    )
+    parser.add_argument(
+        "--steps", type=int, default=300, help="env steps per loop in state mode (per process)"
+    )
+    parser.add_argument(
+        "--rgb-steps", type=int, default=60, help="env steps per loop in rgb mode (per process)"
+    )
+    parser.add_argument("--image-size", type=int, default=128, help="camera resolution")
+    parser.add_argument(
+        "--no-privileged",
+        action="store_true",
+        help="also time ManiSkillEnv without the privileged sub-TensorDict",
+    )
+    parser.add_argument("--seed", type=int, default=0)
+    return parser
+
+
+def _table(results: list[BenchResult]) -> str:
+    head = (
+        f"{'task':<14}{'obs':<7}{'procs':>6}{'privileged':>11}{'steps':>7}"
+        f"{'raw steps/s':>13}{'torchrl steps/s':>17}{'overhead':>10}"
+    )
+    lines = [head, "-" * len(head)]
+    for r in results:
+        lines.append(
+            f"{r.task:<14}{r.obs_mode:<7}{r.processes:>6}{r.privileged!s:>11}{r.steps:>7}"
+            f"{r.raw_steps_per_s:>13.1f}{r.env_steps_per_s:>17.1f}{100 * r.overhead:>9.1f}%"
+        )
+    return "\n".join(lines)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the benchmark from parsed arguments and print its table; returns an exit code."""
+    task = get_task(args.task).name
+    if args.steps < 6 or args.rgb_steps < 6:
+        raise ValueError(
+            f"--steps and --rgb-steps must be at least 6, got {args.steps}, {args.rgb_steps}"
+        )
+    variants = [True, False] if args.no_privileged else [True]
+    results: list[BenchResult] = []
+    for mode in args.modes:
+        steps = args.steps if mode == "state" else args.rgb_steps
+        for procs in args.processes:
+            for privileged in variants:
+                kw = dict(
+                    steps=steps, privileged=privileged, image_size=args.image_size, seed=args.seed
+                )
+                if procs == 1:
+                    res = bench_one_process(task, mode, **kw)
+                else:
+                    res = bench_two_processes(task, mode, **kw)
+                logger.info("%s", asdict(res))
+                results.append(res)
+    print(_table(results))
+    print(
+        "overhead = raw steps/s / torchrl steps/s - 1 (goal < 10%); 1 process: same env "
+        "instance in alternating blocks; 2 processes: 2 raw workers vs torchrl ParallelEnv(2)."
+    )
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m mpcot_rl.envs.benchmark`` entry point."""
+    parser = add_arguments(argparse.ArgumentParser(description=__doc__.split("\n")[0]))
+    logging.basicConfig(level=logging.WARNING)
+    return run(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
