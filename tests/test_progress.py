@@ -496,16 +496,7 @@ def test_vlm_prompts_batching_and_parsing(tiny_vlm) -> None:
     assert out["paths", "progress_valid"].all()
     assert model.kwargs["do_sample"] is False and model.kwargs["max_new_tokens"] == 32
     assert model.n_images == 2 * 2  # front + wrist for each of the 2 candidates, one batch
-    prompts = ev.prompts(
-        {
-            k: v
-            for k, v in __import__("mpcot_rl.progress.base", fromlist=["x"])
-            .gather_inputs(
-                td, [ev.candidates_key, *ev.state_keys, *ev.optional_keys], td.batch_size
-            )
-            .items()
-        }
-    )
+    prompts = ev.prompts(ev.gather(td))
     assert len(prompts) == 2 and prompts[0] != prompts[1]
     assert prompts[0].startswith("TASK INSTRUCTION: pick up the red cube")
     assert "within 0.025 m" in prompts[0]  # the registry's success condition
@@ -583,3 +574,48 @@ def test_rank_evaluators_command(tmp_path) -> None:
     report = json.loads(out.read_text())
     assert report["states"] == 3 and report["evaluator_errors"] == 0
     assert -1.0 <= report["spearman_pooled"] <= 1.0
+
+
+def test_vlm_joint_mode_prompt_uses_forward_kinematics(tiny_vlm) -> None:
+    import transformers
+
+    from mpcot_rl.kinematics import ArmKinematics
+
+    folder, fast = tiny_vlm
+    builder = QwenVLInputBuilder(
+        transformers.AutoTokenizer.from_pretrained(folder, local_files_only=True),
+        transformers.Qwen2VLImageProcessorPil.from_pretrained(folder, local_files_only=True),
+    )
+    model = _ScriptedModel(
+        torch.tensor([fast('{"progress": 0.2}', add_special_tokens=False).input_ids])
+    )
+    with pytest.raises(ValueError, match="kinematics"):
+        VLMProgressEvaluator(model, builder, task="PickCube", control_mode="pd_joint_pos")
+    kin = ArmKinematics(gripper_index=7)
+    ev = VLMProgressEvaluator(
+        model, builder, task="PickCube", control_mode="pd_joint_pos", kinematics=kin
+    )
+    td = _vlm_td(1)
+    q = torch.tensor([0.0, 0.4, 0.0, -1.9, 0.0, 2.3, 0.8])
+    chunk = torch.cat([q.expand(H, 7), -torch.ones(H, 1)], -1)
+    td.set(("paths", "chunk"), torch.stack([chunk, chunk]).unsqueeze(0))
+    td.set(("privileged", "tcp_poses"), torch.randn(1, 2, 7))  # two arms: both described
+    prompt = ev.prompts(ev.gather(td))[0]
+    pos = kin.forward_kinematics(q)[0].tolist()
+    assert "arm 1: step 1: position [" + ", ".join(f"{v:+.4f}" for v in pos) + "] m" in prompt
+    assert "gripper -1.00" in prompt
+    assert "arm 1 end-effector position" in prompt and "arm 2 end-effector position" in prompt
+    assert ev(td)["paths", "progress"].tolist() == [[pytest.approx(0.2)] * 2]
+
+
+@pytest.mark.sim
+@pytest.mark.slow
+def test_rank_evaluators_through_the_cli(tmp_path, capsys) -> None:
+    from mpcot_rl.cli import main
+
+    out = tmp_path / "r.json"
+    assert (
+        main(["rank-evaluators", "--states", "2", "--candidates", "3", "--output", str(out)]) == 0
+    )
+    assert json.loads(out.read_text())["states"] == 2
+    assert '"top1_agreement"' in capsys.readouterr().out

@@ -125,6 +125,13 @@ class ProgressEvaluator(TensorDictModuleBase, abc.ABC):
             ``(progress [N, M] float, valid [N, M] bool)``; progress need not be clipped.
         """
 
+    def gather(self, tensordict: TensorDictBase) -> EvaluatorInputs:
+        """The flattened inputs of ``tensordict`` (required keys strictly, optional ones if set)."""
+        batch = tensordict.batch_size
+        inputs = gather_inputs(tensordict, [self.candidates_key, *self.state_keys], batch)
+        inputs.update(gather_inputs(tensordict, self.optional_keys, batch, strict=False))
+        return inputs
+
     def _record_error(self, err: BaseException, what: str) -> None:
         self.num_errors += 1
         logger.warning("%s failed (%s: %s); its entries are invalid", what, type(err).__name__, err)
@@ -155,8 +162,7 @@ class ProgressEvaluator(TensorDictModuleBase, abc.ABC):
         cand = tensordict.get(self.candidates_key)
         n_paths = cand.shape[len(batch)]
         try:
-            inputs = gather_inputs(tensordict, [self.candidates_key, *self.state_keys], batch)
-            inputs.update(gather_inputs(tensordict, self.optional_keys, batch, strict=False))
+            inputs = self.gather(tensordict)
         except Exception as err:
             self._record_error(err, f"{type(self).__name__} input gathering")
             n = int(batch.numel())

@@ -145,6 +145,12 @@ def collect_states(
         A TensorDict ``[states]`` with the env's observation keys and
         ``("paths", "chunk")`` ``[states, candidates, horizon, A]``.
     """
+    convention = env.task.action_convention(env.control_mode)
+    if convention.translation_scale is None or env.task.num_arms != 1:
+        raise ValueError(
+            f"candidate sampling needs a single-arm end-effector delta control mode, got "
+            f"{env.control_mode} on {env.task.name}"
+        )
     rng = torch.Generator().manual_seed(seed)
     dim = env.action_spec.shape[-1]
     rows = []

@@ -326,9 +326,10 @@ class VLMProgressEvaluator(PerStateEvaluator):
 
     Keys read: ``("paths", "chunk")`` ``[*B, M, H, A]`` (env action units),
     ``("observation", "image")`` and ``("observation", "wrist_image")`` (uint8 ``[3, h, w]``),
-    ``"language_instruction"``, ``("observation", "state")`` and, when present,
-    ``("privileged", "tcp_pose")`` (the TCP pose; otherwise read from the proprioceptive state
-    at ``tcp_slice``).
+    ``("observation", "state")``; when present, ``"language_instruction"`` (else the
+    registry's instruction), ``("privileged", "tcp_pose")`` (the TCP pose; otherwise read from
+    the proprioceptive state at ``tcp_slice``) and ``("privileged", "tcp_poses")`` (one pose per
+    arm on bimanual tasks).
 
     Args:
         model: a generation model (``Qwen3VLForConditionalGeneration``), in eval mode.
@@ -365,8 +366,12 @@ class VLMProgressEvaluator(PerStateEvaluator):
         from mpcot_rl.envs import get_task
 
         spec = get_task(task)
-        self.state_keys = (*image_keys, "language_instruction", ("observation", "state"))
-        self.optional_keys = (("privileged", "tcp_pose"),)
+        self.state_keys = (*image_keys, ("observation", "state"))
+        self.optional_keys = (
+            "language_instruction",
+            ("privileged", "tcp_pose"),
+            ("privileged", "tcp_poses"),
+        )
         super().__init__()
         self.model = model
         self.builder = inputs
@@ -425,6 +430,11 @@ class VLMProgressEvaluator(PerStateEvaluator):
         if self.robot_state_fn is not None:
             return self.robot_state_fn(one)
         state = one[("observation", "state")][0]
+        tcps = one.get(("privileged", "tcp_poses"))
+        if tcps is not None and tcps.shape[1] > 1:  # bimanual: one pose per arm, left first
+            return "; ".join(
+                f"arm {i + 1} {format_robot_state(tcps[0, i])}" for i in range(tcps.shape[1])
+            )
         tcp = one.get(("privileged", "tcp_pose"))
         tcp_pose = tcp[0] if tcp is not None else state[self.tcp_slice]
         gap = float(state[7] + state[8]) if state.numel() >= 9 else None
@@ -446,7 +456,7 @@ class VLMProgressEvaluator(PerStateEvaluator):
 
     def prompts(self, one: EvaluatorInputs) -> list[str]:
         """The user prompts of one state's candidates."""
-        instruction = one["language_instruction"][0] or self.spec.instruction
+        instruction = one.get("language_instruction", [None])[0] or self.spec.instruction
         state = self.robot_state_text(one)
         cand = one[self.candidates_key][0]  # (M, H, A)
         return [
