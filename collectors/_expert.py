@@ -62,7 +62,9 @@ class EpisodeOutcome:
 
     seed: int
     ok: bool
-    reason: str | None = None  # plan_error | plan_failed | conversion_failed | replay_failed
+    #: plan_error | plan_failed | conversion_error | conversion_failed | replay_error |
+    #: replay_failed | worker_crash
+    reason: str | None = None
     message: str = ""
     plan_steps: int = 0
     num_steps: int = 0
@@ -306,14 +308,22 @@ class ExpertEpisodeMaker:
         plan_reset_state = self.joint_env.reset_state
 
         t0 = time.perf_counter()
-        actions = self.convert(seed, joint_actions)
+        try:
+            actions = self.convert(seed, joint_actions)
+        except Exception as err:  # ManiSkill's conversion asserts on unexpected controllers
+            out.reason, out.message = "conversion_error", f"{type(err).__name__}: {err}"
+            return out, None
         out.seconds["convert"] = time.perf_counter() - t0
         if actions is None:
             out.reason, out.message = "conversion_failed", "converted actions end without success"
             return out, None
 
         t0 = time.perf_counter()
-        rows, reset_state = self.recorder.replay(seed, actions)
+        try:
+            rows, reset_state = self.recorder.replay(seed, actions)
+        except Exception as err:
+            out.reason, out.message = "replay_error", f"{type(err).__name__}: {err}"
+            return out, None
         out.seconds["record"] = time.perf_counter() - t0
         if plan_reset_state is not None and not np.allclose(
             reset_state, plan_reset_state, atol=1e-5

@@ -46,8 +46,9 @@ import shutil
 import tempfile
 import time
 from collections import Counter
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -423,43 +424,87 @@ def _collect(
         attempts += 1
         return seed
 
-    cfg = config.to_json()
     try:
         if workers == 0:
-            _worker_init(cfg, str(episodes_dir), quiet=False)
+            _worker_init(config.to_json(), str(episodes_dir), quiet=False)
             try:
                 while n_ok < num_episodes and (seed := next_seed()) is not None:
                     account(_worker_episode(seed))
             finally:
                 _WORKER.pop("maker").close()
         else:
-            ctx = multiprocessing.get_context("spawn")
-            with ProcessPoolExecutor(
-                max_workers=workers,
-                mp_context=ctx,
-                initializer=_worker_init,
-                initargs=(cfg, str(episodes_dir), True),
-            ) as pool:
-                pending: set[Future[dict[str, Any]]] = set()
-                try:
-                    while True:
-                        while len(pending) < workers and n_ok + len(pending) < num_episodes:
-                            seed = next_seed()
-                            if seed is None:
-                                break
-                            pending.add(pool.submit(_worker_episode, seed))
-                        if not pending:
-                            break
-                        done, pending = wait(pending, return_when=FIRST_COMPLETED)
-                        for fut in done:
-                            account(fut.result())
-                except BaseException:
-                    for fut in pending:
-                        fut.cancel()
-                    raise
+            _run_pool(config, episodes_dir, workers, num_episodes, lambda: n_ok, next_seed, account)
     finally:
         bar.close()
     return results
+
+
+def _run_pool(
+    config: DemoConfig,
+    episodes_dir: Path,
+    workers: int,
+    num_episodes: int,
+    n_ok: Callable[[], int],
+    next_seed: Callable[[], int | None],
+    account: Callable[[dict[str, Any]], None],
+    max_restarts: int = 3,
+) -> None:
+    """Feed seeds to ``workers`` spawned processes; survive a crashing worker (e.g. a segfault).
+
+    When a worker process dies, every seed in flight is recorded as ``worker_crash`` (the pool
+    cannot tell which one killed it) and a fresh pool continues, at most ``max_restarts`` times.
+    """
+    cfg = config.to_json()
+
+    def make_pool() -> ProcessPoolExecutor:
+        return ProcessPoolExecutor(
+            max_workers=workers,
+            mp_context=multiprocessing.get_context("spawn"),
+            initializer=_worker_init,
+            initargs=(cfg, str(episodes_dir), True),
+        )
+
+    pool = make_pool()
+    restarts = 0
+    seed_of: dict[Future[dict[str, Any]], int] = {}
+    pending: set[Future[dict[str, Any]]] = set()
+    try:
+        while True:
+            while len(pending) < workers and n_ok() + len(pending) < num_episodes:
+                seed = next_seed()
+                if seed is None:
+                    break
+                fut = pool.submit(_worker_episode, seed)
+                seed_of[fut] = seed
+                pending.add(fut)
+            if not pending:
+                return
+            done, pending = wait(pending, return_when=FIRST_COMPLETED)
+            crashed = []
+            for fut in done:
+                try:
+                    account(fut.result())
+                except BrokenProcessPool:
+                    crashed.append(seed_of[fut])
+            if not crashed:
+                continue
+            crashed += [seed_of[f] for f in pending]
+            pending = set()
+            restarts += 1
+            logger.warning("a worker process died; seeds %s recorded as worker_crash", crashed)
+            for seed in sorted(crashed):
+                record = {"seed": seed, "ok": False, "reason": "worker_crash", "seconds": {}}
+                record["message"] = "the worker process died while this seed was in flight"
+                write_json_atomic(episodes_dir / f"failed_{seed}.json", record)
+                account(record)
+            pool.shutdown(wait=False, cancel_futures=True)
+            if restarts > max_restarts:
+                raise RuntimeError(f"worker processes died {restarts} times; giving up")
+            pool = make_pool()
+    finally:
+        for fut in pending:
+            fut.cancel()
+        pool.shutdown(wait=True, cancel_futures=True)
 
 
 def _consolidate(
@@ -503,6 +548,9 @@ def _consolidate(
         steps.unlock_().set("language_instruction", NonTensorStack.from_list(instructions))
         steps.memmap_()
 
+        from mpcot_rl.envs.tasks import get_task
+
+        horizon = get_task(config.task).eval_horizon
         plan_failures = drops.get("plan_error", 0) + drops.get("plan_failed", 0)
         attempted = len(chosen) + sum(drops.values())
         seconds = Counter()
@@ -536,6 +584,8 @@ def _consolidate(
                 "min": min(lengths),
                 "max": max(lengths),
             },
+            "eval_horizon": horizon,
+            "episodes_longer_than_eval_horizon": sum(n > horizon for n in lengths),
             "last_run": {
                 "seconds": round(elapsed, 2),
                 "new_attempts": len(new),
