@@ -131,7 +131,9 @@ class MPCoTLoss(LossModule):
             candidates: decoded branch chunks written by the policy ``[*B, M, H, A]``.
             advantage: precomputed per-path advantages ``[*B, M]`` (optional).
             reward: per-path rewards written by the estimator ``[*B, M]`` (diagnostic).
-            progress_valid: progress validity ``[*B, M]`` (diagnostic).
+            progress: progress scores ``[*B, M]`` (read by the estimator when present).
+            progress_valid: progress validity ``[*B, M]``.
+            done: episode ends ``[*B, 1]`` (read by the estimator).
         """
 
         expert: NestedKey = ("vla_action", "chunk")
@@ -141,7 +143,9 @@ class MPCoTLoss(LossModule):
         candidates: NestedKey = ("paths", "chunk")
         advantage: NestedKey = ("paths", "advantage")
         reward: NestedKey = ("paths", "reward")
+        progress: NestedKey = ("paths", "progress")
         progress_valid: NestedKey = ("paths", "progress_valid")
+        done: NestedKey = ("next", "done")
 
     tensor_keys: _AcceptedKeys
     default_keys = _AcceptedKeys
@@ -225,7 +229,9 @@ class MPCoTLoss(LossModule):
                 candidates=k.candidates,
                 advantage=k.advantage,
                 reward=k.reward,
+                progress=k.progress,
                 progress_valid=k.progress_valid,
+                done=k.done,
             )
 
     @property

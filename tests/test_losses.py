@@ -110,9 +110,9 @@ class ContractPolicyDouble(TensorDictModuleBase):
 def _make_batch(seed: int = 0, *, with_progress: bool = False) -> TensorDict:
     g = torch.Generator().manual_seed(seed)
     pad = torch.zeros(B, T, H, dtype=torch.bool)
-    pad[0, -1, 2:] = True  # the last chunk of sequence 0 runs past its episode end
+    pad[0, 1, 2:] = True  # the chunk at step 1 of sequence 0 runs past its episode end,
     done = torch.zeros(B, T, 1, dtype=torch.bool)
-    done[0, -1] = True
+    done[0, 1] = True  # and a new episode starts at step 2
     td = TensorDict(
         {
             "observation": {"state": torch.randn(B, T, S, generator=g)},
@@ -172,8 +172,9 @@ def test_estimator_matches_functional() -> None:
     torch.testing.assert_close(td["paths", "advantage"], ret - ret.mean(-1, keepdim=True))
     for key in est.out_keys:
         assert not td.get(key).requires_grad
-    # the episode boundary of sequence 0 sits at its last step: return == reward there
-    torch.testing.assert_close(td["paths", "return"][0, -1], reward[0, -1])
+    # the episode boundary of sequence 0 sits at step 1: return == reward there
+    torch.testing.assert_close(td["paths", "return"][0, 1], reward[0, 1])
+    assert not torch.allclose(td["paths", "return"][1, 1], reward[1, 1])
 
 
 def test_estimator_betas_and_evaluator_calls() -> None:
@@ -334,7 +335,7 @@ def test_mpcot_bc_value_in_normalised_units_with_mask() -> None:
     torch.testing.assert_close(out["loss_bc"], expected)
     none = MPCoTLoss(policy, use_rewards=False, reduction="none")(td)
     assert none["loss_bc"].shape == (B, T) and none["loss_div"].shape == (B, T)
-    torch.testing.assert_close(none["loss_bc"][0, -1], err[0, -1, :2].mean())
+    torch.testing.assert_close(none["loss_bc"][0, 1], err[0, 1, :2].mean())
 
 
 def test_rl_term_reaches_only_the_scorer_and_bc_reaches_all() -> None:
@@ -413,8 +414,10 @@ def test_mpcot_lambdas_aggregation_and_set_keys() -> None:
     remapped.rename_key_(("vla_action", "chunk"), ("demo", "chunk"))
     remapped.rename_key_("action_is_pad", "pad")
     loss = MPCoTLoss(policy, beta_prog=0.0)
-    loss.set_keys(expert=("demo", "chunk"), pad_mask="pad")
+    loss.set_keys(expert=("demo", "chunk"), pad_mask="pad", done=("next", "ended"))
+    remapped.rename_key_(("next", "done"), ("next", "ended"))
     assert loss.estimator.tensor_keys.expert == ("demo", "chunk")
+    assert loss.estimator.tensor_keys.done == ("next", "ended")
     out = loss(remapped)
     torch.testing.assert_close(out["loss_bc"], base["loss_bc"])
     torch.testing.assert_close(out["loss_rl"], base["loss_rl"])
@@ -422,6 +425,7 @@ def test_mpcot_lambdas_aggregation_and_set_keys() -> None:
         td.clone()
         .rename_key_(("vla_action", "chunk"), ("demo", "chunk"))
         .rename_key_("action_is_pad", "pad")
+        .rename_key_(("next", "done"), ("next", "ended"))
         .keys(True, True)
     )
 
