@@ -553,6 +553,16 @@ def test_ground_truth_restores_and_executes() -> None:
         assert torch.equal(p1, p2)  # restoring makes execution repeatable
         assert p1.tolist() == pytest.approx(direct, abs=1e-5)
         assert gt.num_errors == 0
+        # a fresh env seeded like the recording one restores the state to the same outcome
+        # (what `mpcot rank-evaluators` relies on)
+        fresh = ManiSkillEnv("PickCube", reward_mode="normalized_dense", terminate_on_success=False)
+        try:
+            fresh.set_seed(3)
+            fresh.reset()
+            p3 = GroundTruthProgressEvaluator(env=fresh)(batch.clone())["paths", "progress"]
+            assert p3.tolist() == pytest.approx(direct, abs=1e-5)
+        finally:
+            fresh.close()
         # a corrupt state is an invalid entry, not a crash
         bad = batch.clone()
         bad["privileged", "sim_state"] = torch.zeros(5)

@@ -205,15 +205,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Score sampled candidates with the evaluator under test and the ground truth; report."""
-    from mpcot_rl.envs import ManiSkillEnv
+    from mpcot_rl.envs import ManiSkillEnv, get_task
 
     from .ground_truth import GroundTruthProgressEvaluator
     from .privileged import PrivilegedProgressEvaluator
 
     obs_mode = "rgb" if args.evaluator == "vlm" else "state"
     env = ManiSkillEnv(args.task, obs_mode=obs_mode, terminate_on_success=False)
+    # the same robot as the sampling env (rgb mode uses the wrist-camera Panda), so that its
+    # saved simulator states restore; state observations suffice for executing candidates
+    spec = get_task(args.task)
     gt_env = ManiSkillEnv(
-        args.task, reward_mode="normalized_dense", terminate_on_success=False, privileged=False
+        args.task,
+        reward_mode="normalized_dense",
+        terminate_on_success=False,
+        privileged=False,
+        robot_uids=spec.rgb_robot_uids if obs_mode == "rgb" else spec.robot_uids,
     )
     try:
         batch = collect_states(
@@ -247,7 +254,11 @@ def run(args: argparse.Namespace) -> int:
         report.update({f"evaluator_{k}": float(v) for k, v in evaluator.stats().items()})
         report["task"] = args.task  # type: ignore[assignment]
         report["evaluator"] = args.evaluator  # type: ignore[assignment]
-        text = json.dumps(report, indent=2)
+        # undefined statistics (NaN) are written as null, so the report is valid JSON
+        clean = {
+            k: None if isinstance(v, float) and math.isnan(v) else v for k, v in report.items()
+        }
+        text = json.dumps(clean, indent=2)
         sys.stdout.write(text + "\n")
         if args.output:
             with open(args.output, "w") as f:
