@@ -67,7 +67,7 @@ DEFAULT_GRID = "0x1,1x1,3x1,3x2,5x1,5x4,7x6"
 
 @dataclass(frozen=True)
 class LatencyStats:
-    """Wall-clock statistics of one timed configuration, in milliseconds."""
+    """Timing statistics of one configuration, in milliseconds."""
 
     mean_ms: float
     std_ms: float
@@ -117,10 +117,22 @@ def _autocast(device: torch.device) -> contextlib.AbstractContextManager:
     return contextlib.nullcontext()  # fp32 on CPU
 
 
+CLOCKS: dict[str, Callable[[], float]] = {"wall": time.perf_counter, "cpu": time.thread_time}
+"""``wall``: wall-clock time (the paper's protocol). ``cpu``: CPU time of the calling thread,
+which leaves out the time the process waits for a core on a loaded, shared machine; it equals
+the wall-clock latency of an unloaded core, and is only meaningful with one torch thread."""
+
+
 def measure(
-    fn: Callable[[], Any], *, device: torch.device, warmup: int = 20, iters: int = 100
+    fn: Callable[[], Any],
+    *,
+    device: torch.device,
+    warmup: int = 20,
+    iters: int = 100,
+    clock: str = "wall",
 ) -> LatencyStats:
     """Time ``fn()``: ``warmup`` untimed calls, then ``iters`` calls each synchronised on GPU."""
+    timer = CLOCKS[clock]
     if warmup < 0 or iters < 1:
         raise ValueError(f"need warmup >= 0 and iters >= 1, got {warmup}, {iters}")
     for _ in range(warmup):
@@ -128,15 +140,20 @@ def measure(
     times = []
     for _ in range(iters):
         _sync(device)
-        start = time.perf_counter()
+        start = timer()
         fn()
         _sync(device)
-        times.append((time.perf_counter() - start) * 1e3)
+        times.append((timer() - start) * 1e3)
     return _stats(times)
 
 
 def measure_interleaved(
-    fns: Sequence[Callable[[], Any]], *, device: torch.device, warmup: int = 20, iters: int = 100
+    fns: Sequence[Callable[[], Any]],
+    *,
+    device: torch.device,
+    warmup: int = 20,
+    iters: int = 100,
+    clock: str = "wall",
 ) -> list[LatencyStats]:
     """Time several callables round-robin: each round calls (and times) every one once.
 
@@ -146,6 +163,7 @@ def measure_interleaved(
     """
     if warmup < 0 or iters < 1:
         raise ValueError(f"need warmup >= 0 and iters >= 1, got {warmup}, {iters}")
+    timer = CLOCKS[clock]
     for _ in range(warmup):
         for fn in fns:
             fn()
@@ -153,10 +171,10 @@ def measure_interleaved(
     for _ in range(iters):
         for fn, bucket in zip(fns, times, strict=True):
             _sync(device)
-            start = time.perf_counter()
+            start = timer()
             fn()
             _sync(device)
-            bucket.append((time.perf_counter() - start) * 1e3)
+            bucket.append((timer() - start) * 1e3)
     return [_stats(t) for t in times]
 
 
@@ -262,6 +280,7 @@ def benchmark_policy(
     warmup: int = 20,
     iters: int = 100,
     statistic: str = "mean",
+    clock: str = "wall",
 ) -> list[GridRow]:
     """Time the full policy query and the reasoner for each (K, M); (0, 1) is always included."""
     grid = list(dict.fromkeys([(0, 1), *grid]))
@@ -278,7 +297,7 @@ def benchmark_policy(
             for depth, width in grid:
                 fns.append(_with_budget(policy.reasoner, depth, width, policy, observation))
                 fns.append(_with_budget(policy.reasoner, depth, width, policy.reasoner, ctx_td))
-            stats = measure_interleaved(fns, device=device, warmup=warmup, iters=iters)
+            stats = measure_interleaved(fns, device=device, warmup=warmup, iters=iters, clock=clock)
             for i, key in enumerate(grid):
                 rows[key] = (stats[2 * i], stats[2 * i + 1])
     finally:
@@ -306,6 +325,7 @@ def benchmark_reasoner_scaling(
     warmup: int = 20,
     iters: int = 100,
     statistic: str = "mean",
+    clock: str = "wall",
 ) -> list[ScalingRow]:
     """Reasoner alone at batch 1: latency(K, width) / latency(K, 1) for each K."""
     torch.manual_seed(0)
@@ -317,7 +337,7 @@ def benchmark_reasoner_scaling(
         fns = [
             _with_budget(reasoner, depth, m, reasoner, td) for depth in depths for m in (1, width)
         ]
-        stats = measure_interleaved(fns, device=device, warmup=warmup, iters=iters)
+        stats = measure_interleaved(fns, device=device, warmup=warmup, iters=iters, clock=clock)
         for i, depth in enumerate(depths):
             single, multi = stats[2 * i], stats[2 * i + 1]
             rows.append(
@@ -370,6 +390,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         choices=["mean", "median"],
         help="statistic the ratios use (default: mean)",
     )
+    parser.add_argument(
+        "--clock",
+        default="wall",
+        choices=sorted(CLOCKS),
+        help="wall: wall-clock (the paper's protocol); cpu: CPU time of the timing thread, for a "
+        "loaded shared CPU (forces one torch thread; CPU device only) (default: wall)",
+    )
     parser.add_argument("--device", default="auto", help="auto | cpu | cuda[:N] (default: auto)")
     parser.add_argument(
         "--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)"
@@ -387,7 +414,15 @@ def run(args: argparse.Namespace, stream: IO[str] | None = None) -> int:
     """Runs ``mpcot latency``; prints the tables to ``stream`` (stdout by default)."""
     out = sys.stdout if stream is None else stream
     device = _device(args.device)
-    if args.threads:
+    if args.clock == "cpu":
+        if device.type != "cpu":
+            raise ValueError("--clock cpu times the host thread: use it with --device cpu")
+        if args.threads not in (None, 1):
+            logger.warning(
+                "--clock cpu needs one torch thread; ignoring --threads %d", args.threads
+            )
+        torch.set_num_threads(1)
+    elif args.threads:
         torch.set_num_threads(args.threads)
     grid = parse_grid(args.grid)
     if args.checkpoint:
@@ -411,7 +446,8 @@ def run(args: argparse.Namespace, stream: IO[str] | None = None) -> int:
     out.write(
         f"mpcot latency: backbone={config.backbone} d={config.dim}{size} H={config.horizon} "
         f"A={config.action_dim} device={device} ({dtype}) threads={torch.get_num_threads()} "
-        f"batch=1 warmup={args.warmup} iters={args.iters} statistic={args.statistic}\n"
+        f"batch=1 warmup={args.warmup} iters={args.iters} statistic={args.statistic} "
+        f"clock={args.clock}\n"
     )
     out.write(f"parameters: {policy.parameter_overhead()}\n\n")
     rows = benchmark_policy(
@@ -422,6 +458,7 @@ def run(args: argparse.Namespace, stream: IO[str] | None = None) -> int:
         warmup=args.warmup,
         iters=args.iters,
         statistic=args.statistic,
+        clock=args.clock,
     )
     st = args.statistic
     out.write("policy query (eval mode, aggregate decoded only)\n")
@@ -444,6 +481,7 @@ def run(args: argparse.Namespace, stream: IO[str] | None = None) -> int:
             warmup=args.warmup,
             iters=args.iters,
             statistic=st,
+            clock=args.clock,
         )
         w = args.scaling_width
         out.write(f"\nreasoner alone, d={config.dim}: width scaling (paths batched)\n")
@@ -460,6 +498,7 @@ def run(args: argparse.Namespace, stream: IO[str] | None = None) -> int:
             "threads": torch.get_num_threads(),
             "config": config.to_dict(),
             "statistic": st,
+            "clock": args.clock,
             "grid": [asdict(r) for r in rows],
             "scaling": [asdict(s) for s in scaling],
         }

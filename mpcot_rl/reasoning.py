@@ -553,13 +553,7 @@ class ParameterOverhead:
 
 
 def _count(module: nn.Module) -> int:
-    seen: set[int] = set()
-    total = 0
-    for p in module.parameters():  # parameters() already deduplicates tied weights
-        if id(p) not in seen:
-            seen.add(id(p))
-            total += p.numel()
-    return total
+    return sum(p.numel() for p in module.parameters())  # tied weights are counted once
 
 
 def parameter_overhead(reasoner: nn.Module, backbone: nn.Module) -> ParameterOverhead:
