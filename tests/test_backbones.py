@@ -232,3 +232,24 @@ def test_vlm_backbone_frozen_without_lora_and_loads_local_folder(tmp_path) -> No
         VLMBackbone.from_pretrained(tmp_path / "missing", 16)
     with pytest.raises(KeyError, match="input_ids"):
         bb(TensorDict({}, []))
+
+
+@pytest.mark.slow
+def test_vlm_policy_round_trip_with_lora(tmp_path) -> None:
+    from mpcot_rl import MPCoTPolicy, PolicyConfig
+
+    _tiny_qwen3_vl().save_pretrained(tmp_path / "vlm")
+    config = PolicyConfig(
+        backbone="vlm", vlm_path=str(tmp_path / "vlm"), lora_rank=32, dim=16, horizon=4,
+        action_dim=3,
+    )  # fmt: skip
+    torch.manual_seed(0)
+    policy = MPCoTPolicy(config).eval()
+    with torch.no_grad():  # move the zero-initialised LoRA B and the rest off their init
+        for p in policy.parameters():
+            p.add_(0.01 * torch.randn_like(p))
+    expected = policy(_vlm_td())["vla_action", "chunk"]
+    assert expected.shape == (2, 4, 3)
+    loaded = MPCoTPolicy.from_pretrained(policy.save_pretrained(tmp_path / "policy"))
+    loaded.set_budget(policy.reasoner.depth, policy.reasoner.width)
+    assert torch.equal(loaded(_vlm_td())["vla_action", "chunk"], expected)
