@@ -43,6 +43,7 @@ import multiprocessing
 import os
 import re
 import shutil
+import signal
 import tempfile
 import time
 from collections import Counter
@@ -203,13 +204,16 @@ def _make_config(
 _WORKER: dict[str, Any] = {}
 
 
-def _worker_init(config: dict[str, Any], episodes_dir: str, quiet: bool) -> None:
-    if quiet:
-        for name in ("mani_skill", "py.warnings"):
-            logging.getLogger(name).setLevel(logging.ERROR)
+def _worker_init(config: dict[str, Any], episodes_dir: str, spawned: bool) -> None:
     # one CPU env per process: keep torch from oversubscribing the cores
     torch.set_num_threads(1)
     from mpcot_rl.collectors._expert import ExpertEpisodeMaker
+
+    if spawned:  # a spawned worker: Ctrl-C is the main process's business (it lets us finish)
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        # after the import: ManiSkill sets its logger's level when it is imported
+        for name in ("mani_skill", "py.warnings"):
+            logging.getLogger(name).setLevel(logging.ERROR)
 
     _WORKER["maker"] = ExpertEpisodeMaker(
         config["task"],
@@ -426,7 +430,7 @@ def _collect(
 
     try:
         if workers == 0:
-            _worker_init(config.to_json(), str(episodes_dir), quiet=False)
+            _worker_init(config.to_json(), str(episodes_dir), spawned=False)
             try:
                 while n_ok < num_episodes and (seed := next_seed()) is not None:
                     account(_worker_episode(seed))
@@ -642,13 +646,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
-def run(args: argparse.Namespace) -> int:
-    """Run ``mpcot demos``; prints a one-paragraph summary.
-
-    Returns:
-        0 when all requested episodes are stored, 1 otherwise.
-    """
-    meta = generate_demos(
+def _generate_from_args(args: argparse.Namespace) -> dict[str, Any]:
+    return generate_demos(
         args.task,
         args.num_episodes,
         args.out,
@@ -661,6 +660,24 @@ def run(args: argparse.Namespace) -> int:
         overwrite=args.overwrite,
         progress=not args.no_progress,
     )
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run ``mpcot demos``; prints a one-paragraph summary.
+
+    Returns:
+        0 when all requested episodes are stored, 1 when fewer succeeded within
+        ``--max-attempts``, 130 when interrupted (finished episodes are kept; rerun to resume).
+    """
+    try:
+        meta = _generate_from_args(args)
+    except KeyboardInterrupt:
+        kept = len(list((Path(args.out) / EPISODES_DIR).glob("ep_*")))
+        print(
+            f"interrupted: {kept} finished episodes are kept in {args.out}; run the same "
+            "command again to continue"
+        )
+        return 130
     counts = meta["counts"]
     print(
         f"{meta['task']}: stored {counts['stored']}/{counts['requested']} episodes "
