@@ -629,3 +629,26 @@ def test_rank_evaluators_through_the_cli(tmp_path, capsys) -> None:
     )
     assert json.loads(out.read_text())["states"] == 2
     assert '"top1_agreement"' in capsys.readouterr().out
+
+
+@pytest.mark.sim
+def test_collect_states_mixes_reset_and_stepped_states() -> None:
+    from mpcot_rl.envs import ManiSkillEnv
+    from mpcot_rl.progress.ranking import collect_states
+
+    env = ManiSkillEnv("PickCube", terminate_on_success=False)
+    try:
+        batch = collect_states(env, states=2, candidates=3, horizon=4, warmups=[0, 3])
+        assert batch.batch_size == (2,)
+        assert batch["paths", "chunk"].shape == (2, 3, 4, 4)
+        assert batch["paths", "chunk"].abs().max() <= 1.0
+        tcp = batch["privileged", "tcp_pose"]
+        assert not torch.allclose(tcp[0], tcp[1])
+    finally:
+        env.close()
+    with pytest.raises(ValueError, match="end-effector delta"):
+        joint_env = ManiSkillEnv("PickCube", control_mode="pd_joint_pos")
+        try:
+            collect_states(joint_env, states=1, candidates=1, horizon=2)
+        finally:
+            joint_env.close()

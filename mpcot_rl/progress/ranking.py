@@ -134,12 +134,23 @@ def collect_states(
     seed: int = 0,
     max_warmup: int = 20,
     noise: float = 0.3,
+    warmups: list[int] | None = None,
 ) -> TensorDict:
     """Sample states and candidate chunks from a single ``ManiSkillEnv`` (EE-delta control modes).
 
     Each state is a reset with seed ``seed + i`` followed by up to ``max_warmup`` noisy scripted
     steps toward the object; its candidates mix moves toward the object, moves toward the goal
     and random chunks, with random gripper commands, so that their ground-truth progress differs.
+
+    Args:
+        env: a single-arm ``ManiSkillEnv`` with an end-effector delta control mode.
+        states: number of states.
+        candidates: candidates per state (M).
+        horizon: chunk length (H).
+        seed: episode seed of the first state.
+        max_warmup: most scripted steps before a state is taken.
+        noise: action noise of the scripted steps.
+        warmups: explicit warm-up step counts per state (overrides the random draw).
 
     Returns:
         A TensorDict ``[states]`` with the env's observation keys and
@@ -157,7 +168,10 @@ def collect_states(
     for i in range(states):
         env.set_seed(seed + i)
         td = env.reset()
-        for _ in range(int(torch.randint(0, max_warmup + 1, (), generator=rng))):
+        n_warm = int(torch.randint(0, max_warmup + 1, (), generator=rng))
+        if warmups is not None:
+            n_warm = warmups[i]
+        for _ in range(n_warm):
             td.set("action", _scripted_action(td, rng, dim, noise))
             td = env.step(td)["next"]
         priv = td.get("privileged")
@@ -176,7 +190,8 @@ def collect_states(
             chunk[:, -1] = torch.where(torch.rand(horizon, generator=rng) < 0.5, -1.0, 1.0)
             chunks.append(chunk.clamp(-1, 1))
         cand = torch.stack(chunks)  # (M, H, A)
-        row = td.exclude("next", "done", "terminated", "truncated")
+        # the same keys after a reset and after steps (no reward / done flags)
+        row = td.select("observation", "privileged", "language_instruction", strict=False)
         row.set("paths", TensorDict({"chunk": cand}, [candidates]))
         rows.append(row)
     return torch.stack(rows)
