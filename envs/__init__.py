@@ -19,6 +19,7 @@ from .maniskill import (
     chunked_actor,
     make_env,
     missing_assets,
+    parallel_env_kwargs,
 )
 from .tasks import (
     CONTROL_CONVENTIONS,
@@ -44,5 +45,6 @@ __all__ = [
     "list_tasks",
     "make_env",
     "missing_assets",
+    "parallel_env_kwargs",
     "register_task",
 ]

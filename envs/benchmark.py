@@ -191,7 +191,9 @@ def bench_two_processes(
 ) -> BenchResult:
     """Two raw ManiSkill worker processes vs a TorchRL ``ParallelEnv`` of two ManiSkillEnvs.
 
-    Both sets of processes stay alive and take turns (``rounds`` alternating rounds of
+    The ``ParallelEnv`` is configured as :func:`mpcot_rl.envs.make_env` does
+    (:func:`~mpcot_rl.envs.maniskill.parallel_env_kwargs`). Both sets of processes stay alive
+    and take turns (``rounds`` alternating rounds of
     ``steps // rounds`` steps per process), so load from other programs hits both alike.
 
     Args:
@@ -211,7 +213,7 @@ def bench_two_processes(
 
     from torchrl.envs import ParallelEnv
 
-    from .maniskill import ManiSkillEnv
+    from .maniskill import ManiSkillEnv, parallel_env_kwargs
 
     per_round = max(1, steps // rounds)
     ctx = mp.get_context(start_method)
@@ -233,6 +235,7 @@ def bench_two_processes(
             ManiSkillEnv, task, obs_mode=obs_mode, image_size=image_size, privileged=privileged
         ),
         mp_start_method=start_method,
+        **parallel_env_kwargs(2),
     )
     try:
         env.set_seed(seed)

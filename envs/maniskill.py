@@ -32,6 +32,7 @@ __all__ = [
     "chunked_actor",
     "make_env",
     "missing_assets",
+    "parallel_env_kwargs",
 ]
 
 logger = logging.getLogger(__name__)
@@ -655,12 +656,36 @@ def _upright_quat(device: torch.device) -> torch.Tensor:
     return _UPRIGHT[device]
 
 
+def parallel_env_kwargs(num_workers: int, use_buffers: bool | None = None) -> dict[str, Any]:
+    """Keyword arguments for ``torchrl.envs.ParallelEnv`` suited to this machine.
+
+    TorchRL 0.15's ``ParallelEnv`` with shared buffers has the parent process spin-poll
+    shared-memory flags while the workers step: it keeps one core busy. With no spare core
+    (``os.cpu_count() <= num_workers + 1``) that starves the workers; pipes
+    (``use_buffers=False``, an OS-level wait) were 2-2.5x faster for two PickCube workers on a
+    2-core machine. ``use_buffers=None`` picks pipes in that case and TorchRL's default otherwise.
+
+    Args:
+        num_workers: number of env processes.
+        use_buffers: force TorchRL's ``use_buffers``; None chooses as above.
+
+    Returns:
+        ``{"use_buffers": ...}``, or an empty dict for TorchRL's default.
+    """
+    import os
+
+    if use_buffers is None and (os.cpu_count() or 1) <= num_workers + 1:
+        use_buffers = False
+    return {} if use_buffers is None else {"use_buffers": use_buffers}
+
+
 def make_env(
     task: str | TaskSpec,
     *,
     num_workers: int = 1,
     init_tracker: bool = True,
     mp_start_method: str | None = None,
+    use_buffers: bool | None = None,
     **env_kwargs: Any,
 ) -> EnvBase:
     """A ready-to-roll env: one :class:`ManiSkillEnv`, or a ``ParallelEnv`` of several processes.
@@ -674,6 +699,8 @@ def make_env(
         init_tracker: append TorchRL's ``InitTracker`` transform.
         mp_start_method: multiprocessing start method for ``ParallelEnv`` (TorchRL's default
             when None).
+        use_buffers: ``ParallelEnv``'s shared-buffer mode; None chooses per machine (see
+            :func:`parallel_env_kwargs`).
         **env_kwargs: forwarded to :class:`ManiSkillEnv`.
 
     Returns:
@@ -689,7 +716,7 @@ def make_env(
     if num_workers == 1:
         env: EnvBase = ManiSkillEnv(spec, **env_kwargs)
     else:
-        kwargs: dict[str, Any] = {}
+        kwargs = parallel_env_kwargs(num_workers, use_buffers)
         if mp_start_method is not None:
             kwargs["mp_start_method"] = mp_start_method
         env = ParallelEnv(num_workers, partial(ManiSkillEnv, spec.name, **env_kwargs), **kwargs)

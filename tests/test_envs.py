@@ -181,6 +181,20 @@ def test_chunked_actor_rejects_bad_input() -> None:
         chunked_actor(module, 0)
 
 
+def test_parallel_env_kwargs_avoid_spin_polling_without_a_spare_core(monkeypatch) -> None:
+    import os
+
+    from mpcot_rl.envs import parallel_env_kwargs
+
+    monkeypatch.setattr(os, "cpu_count", lambda: 2)
+    assert parallel_env_kwargs(2) == {"use_buffers": False}
+    assert parallel_env_kwargs(2, use_buffers=True) == {"use_buffers": True}
+    monkeypatch.setattr(os, "cpu_count", lambda: 16)
+    assert parallel_env_kwargs(2) == {}
+    with pytest.raises(ValueError, match="num_workers must be a positive int"):
+        make_env(TASK, num_workers=0)
+
+
 # ------------------------------------------------------------------ simulator
 @pytest.fixture(scope="module")
 def state_env():
