@@ -80,6 +80,26 @@ def test_sampler_never_crosses_episodes() -> None:
         assert not (episode == 2).any()  # too short for a strict window
 
 
+def test_action_chunks_from_the_demo_buffer_stop_at_episode_ends() -> None:
+    from torchrl.data import TensorStorage
+    from torchrl.envs.transforms import ActionChunkTransform
+
+    steps = _toy_steps([6, 9, 7])
+    horizon = 3
+    rb = make_demo_replay_buffer(
+        TensorStorage(steps), seq_len=5, num_sequences=8, transform=ActionChunkTransform(horizon)
+    )
+    batch = rb.sample()
+    chunk, pad = batch["vla_action", "chunk"], batch["action_is_pad"]
+    assert chunk.shape == (8, 5, horizon, 3) and pad.shape == (8, 5, horizon)
+    torch.testing.assert_close(chunk[:, :, 0], batch["action"])
+    frame = batch["frame"]
+    length = torch.tensor([6, 9, 7])[batch["episode"]]
+    for h in range(horizon):
+        # a chunk step past the episode's last step is always padding
+        assert pad[..., h][frame + h >= length].all()
+
+
 def test_missing_path_and_wrong_format(tmp_path: Path) -> None:
     with pytest.raises(FileNotFoundError, match="does not exist"):
         load_demos(tmp_path / "nowhere")
