@@ -512,3 +512,37 @@ def test_real_policy_aggregation_passthrough() -> None:
     assert policy.reasoner.aggregation == "hard"
     out = MPCoTLoss(policy, beta_prog=0.0)(_real_batch())
     assert torch.isfinite(out["loss_rl"])
+
+
+def test_real_policy_with_privileged_progress_evaluator() -> None:
+    """The training path: MPCoTLoss -> estimator -> privileged evaluator on a [B, T] batch."""
+    if importlib.util.find_spec("mpcot_rl.policy") is None:
+        pytest.skip("mpcot_rl.policy is not in this checkout yet")
+    from mpcot_rl.policy import MPCoTPolicy, PolicyConfig
+    from mpcot_rl.progress import PrivilegedProgressEvaluator
+
+    torch.manual_seed(8)
+    config = PolicyConfig(state_dim=S, dim=16, backbone_hidden=32, horizon=H, action_dim=4)
+    policy = MPCoTPolicy(config).train()
+    evaluator = PrivilegedProgressEvaluator("PickCube")  # pd_ee_delta_pos: 4-D actions
+    td = _real_batch()
+    td.set(("vla_action", "chunk"), torch.randn(B, T, H, 4).clamp(-1, 1))
+    pose = torch.tensor([0.0, 0.0, 0.1, 1.0, 0.0, 0.0, 0.0]).expand(B, T, 7)
+    td.set(
+        "privileged",
+        TensorDict(
+            {
+                "tcp_pose": pose,
+                "obj_pose": pose - torch.tensor([0.0, 0.0, 0.08, 0.0, 0.0, 0.0, 0.0]),
+                "goal_pose": pose + torch.tensor([0.0, 0.0, 0.1, 0.0, 0.0, 0.0, 0.0]),
+                "is_grasped": torch.zeros(B, T, 1, dtype=torch.bool),
+            },
+            [B, T],
+        ),
+    )
+    before = td.clone()
+    out = MPCoTLoss(policy, progress_evaluator=evaluator)(td)
+    _assert_same(td, before)
+    assert out["progress_valid_fraction"] == 1.0
+    assert evaluator.num_scored == B * T * M and evaluator.num_errors == 0
+    sum(v for k, v in out.items() if k.startswith("loss_")).backward()
