@@ -71,6 +71,7 @@ __all__ = [
     "DEMO_SEED_START",
     "EVAL_SEED_START",
     "DemoConfig",
+    "NoDemonstrationsError",
     "NoMotionPlannerError",
     "add_arguments",
     "generate_demos",
@@ -94,6 +95,10 @@ _OBS_MODES = ("state", "rgb")
 
 class NoMotionPlannerError(ValueError):
     """The task exists but ManiSkill ships no motion-planning solution for it."""
+
+
+class NoDemonstrationsError(RuntimeError):
+    """Every attempted seed was dropped, so there is nothing to store."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -340,6 +345,8 @@ def generate_demos(
     Raises:
         ValueError: bad arguments, an unknown task or one without a planner, or an ``out``
             folder that holds something else.
+        NoDemonstrationsError: every attempted seed was dropped (nothing is stored; the
+            dropped seeds are remembered for a later run).
     """
     if num_episodes < 1:
         raise ValueError(f"num_episodes must be >= 1, got {num_episodes}")
@@ -356,7 +363,7 @@ def generate_demos(
     started = time.perf_counter()
     new: list[dict[str, Any]] = []
     need = num_episodes - len(ok)
-    if need > 0:
+    if need > 0 and len(ok) + len(failed) < max_attempts:
         new = _collect(
             config, episodes_dir, ok, failed, num_episodes, max_attempts, workers, progress
         )
@@ -412,10 +419,14 @@ def _collect(
             n_ok += 1
             bar.update(1)
         else:
-            drops[result["reason"]] += 1
-            logger.debug(
-                "seed %d dropped (%s): %s", result["seed"], result["reason"], result["message"]
-            )
+            reason = result["reason"]
+            drops[reason] += 1
+            # exceptions are worth a look each time; expected failures only the first time
+            unexpected = reason.endswith("_error") or reason == "worker_crash"
+            level = logging.WARNING if unexpected else logging.INFO
+            if drops[reason] > 1 and not unexpected:
+                level = logging.DEBUG
+            logger.log(level, "seed %d dropped (%s): %s", result["seed"], reason, result["message"])
         bar.set_postfix(dropped=sum(drops.values()), refresh=False)
 
     def next_seed() -> int | None:
@@ -523,7 +534,7 @@ def _consolidate(
     """Concatenate the first ``num_episodes`` successful episodes into ``<out>/storage``."""
     chosen = sorted(ok)[:num_episodes]
     if not chosen:
-        raise RuntimeError(
+        raise NoDemonstrationsError(
             f"no episode of {config.task} succeeded ({len(failed)} seeds dropped: "
             f"{dict(Counter(r['reason'] for r in failed.values()))}); nothing to store"
         )
@@ -671,6 +682,9 @@ def run(args: argparse.Namespace) -> int:
     """
     try:
         meta = _generate_from_args(args)
+    except NoDemonstrationsError as err:
+        print(f"mpcot demos: {err}")
+        return 1
     except KeyboardInterrupt:
         kept = len(list((Path(args.out) / EPISODES_DIR).glob("ep_*")))
         print(

@@ -444,3 +444,22 @@ def test_convert_lerobot_errors(tmp_path: Path) -> None:
     (tmp_path / "empty").mkdir()
     with pytest.raises(DemoFormatError, match="not a LeRobot dataset"):
         convert_lerobot(tmp_path / "empty", tmp_path / "out")
+
+
+@pytest.mark.sim
+@pytest.mark.slow
+def test_failed_plans_are_dropped_counted_and_not_retried(tmp_path: Path) -> None:
+    # PegInsertionSide's planner fails on seeds 0 and 1 (and succeeds on seed 2) on physx_cpu
+    from mpcot_rl.collectors.demos import NoDemonstrationsError
+
+    with pytest.raises(NoDemonstrationsError, match=r"2 seeds dropped: \{'plan_failed': 2\}"):
+        generate_demos("PegInsertionSide", 1, tmp_path, workers=0, max_attempts=2, progress=False)
+    for seed in (0, 1):
+        failed = json.loads((tmp_path / "episodes" / f"failed_{seed}.json").read_text())
+        assert failed["reason"] == "plan_failed" and not failed["ok"]
+    stamp = (tmp_path / "episodes" / "failed_0.json").stat().st_mtime_ns
+    # a resumed run counts the earlier attempts: no budget left, nothing is planned again
+    with pytest.raises(NoDemonstrationsError):
+        generate_demos("PegInsertionSide", 1, tmp_path, workers=0, max_attempts=2, progress=False)
+    assert (tmp_path / "episodes" / "failed_0.json").stat().st_mtime_ns == stamp
+    assert not (tmp_path / "storage").exists()
