@@ -619,7 +619,11 @@ def _consolidate(
 # --------------------------------------------------------------------------------------------- #
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the ``mpcot demos`` options to ``parser``."""
-    parser.add_argument("--task", required=True, help="task name, e.g. PickCube (or PickCube-v1)")
+    parser.add_argument(
+        "--task",
+        default=None,
+        help="task name, e.g. PickCube (or PickCube-v1); required unless --from-lerobot",
+    )
     parser.add_argument(
         "--num-episodes", type=int, default=100, help="successful episodes to store (default 100)"
     )
@@ -655,6 +659,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--overwrite", action="store_true", help="delete an existing demo set at --out first"
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument(
+        "--from-lerobot",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="instead of planning, convert this local LeRobot dataset folder into --out "
+        "(--task and --control-mode then only label the metadata)",
+    )
 
 
 def _generate_from_args(args: argparse.Namespace) -> dict[str, Any]:
@@ -680,6 +692,23 @@ def run(args: argparse.Namespace) -> int:
         0 when all requested episodes are stored, 1 when fewer succeeded within
         ``--max-attempts``, 130 when interrupted (finished episodes are kept; rerun to resume).
     """
+    if args.from_lerobot is not None:
+        from mpcot_rl.collectors.lerobot import convert_lerobot
+
+        meta = convert_lerobot(
+            args.from_lerobot,
+            args.out,
+            task=args.task,
+            control_mode=args.control_mode,
+            overwrite=args.overwrite,
+        )
+        print(
+            f"converted {meta['num_episodes']} LeRobot episodes ({meta['num_steps']} steps, "
+            f"{meta['obs_mode']}) from {args.from_lerobot} into {args.out}"
+        )
+        return 0
+    if args.task is None:
+        raise ValueError("--task is required (or --from-lerobot DIR to convert a dataset)")
     try:
         meta = _generate_from_args(args)
     except NoDemonstrationsError as err:

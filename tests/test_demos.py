@@ -434,6 +434,13 @@ def test_convert_local_lerobot_dataset(tmp_path: Path, version: str) -> None:
     rb = make_demo_replay_buffer(storage, seq_len=4, num_sequences=8)
     batch = rb.sample()
     assert (batch["episode"] == batch["episode"][:, :1]).all()
+    # the command line does the same; an existing set needs --overwrite
+    args = ["--from-lerobot", str(tmp_path / "lerobot"), "--out", str(tmp_path / "demos")]
+    parser = argparse.ArgumentParser()
+    demos_mod.add_arguments(parser)
+    with pytest.raises(ValueError, match="overwrite"):
+        demos_mod.run(parser.parse_args(args))
+    assert demos_mod.run(parser.parse_args([*args, "--overwrite"])) == 0
 
 
 def test_convert_lerobot_errors(tmp_path: Path) -> None:
