@@ -40,18 +40,10 @@ from mani_skill.trajectory.utils.actions import conversion as action_conversion
 from mani_skill.utils import common
 from tensordict import NonTensorStack, TensorDict
 
+from mpcot_rl.collectors.demos import SUPPORTED_CONTROL_MODES
+
 logger = logging.getLogger(__name__)
 
-#: Control modes ManiSkill's conversion reaches from ``pd_joint_pos`` (plus no conversion).
-SUPPORTED_CONTROL_MODES = (
-    "pd_ee_delta_pos",
-    "pd_ee_delta_pose",
-    "pd_ee_target_delta_pos",
-    "pd_ee_target_delta_pose",
-    "pd_joint_pos",
-    "pd_joint_delta_pos",
-    "pd_joint_target_delta_pos",
-)
 #: Large enough never to truncate a demo; demo episode ends are set from the demo itself.
 _NO_TIME_LIMIT = 100_000
 

@@ -70,6 +70,7 @@ if TYPE_CHECKING:
 __all__ = [
     "DEMO_SEED_START",
     "EVAL_SEED_START",
+    "SUPPORTED_CONTROL_MODES",
     "DemoConfig",
     "NoDemonstrationsError",
     "NoMotionPlannerError",
@@ -91,6 +92,16 @@ CONFIG_FILE = "config.json"
 _EP_RE = re.compile(r"^ep_(\d+)$")
 _FAILED_RE = re.compile(r"^failed_(\d+)\.json$")
 _OBS_MODES = ("state", "rgb")
+#: Control modes ManiSkill's conversion reaches from ``pd_joint_pos`` (plus no conversion).
+SUPPORTED_CONTROL_MODES = (
+    "pd_ee_delta_pos",
+    "pd_ee_delta_pose",
+    "pd_ee_target_delta_pos",
+    "pd_ee_target_delta_pose",
+    "pd_joint_pos",
+    "pd_joint_delta_pos",
+    "pd_joint_target_delta_pos",
+)
 
 
 class NoMotionPlannerError(ValueError):
@@ -173,8 +184,6 @@ def _make_config(
     spec = resolve_demo_task(task)
     if obs_mode not in _OBS_MODES:
         raise ValueError(f"obs_mode must be one of {_OBS_MODES}, got {obs_mode!r}")
-    from mpcot_rl.collectors._expert import SUPPORTED_CONTROL_MODES
-
     mode = control_mode or spec.default_control_mode
     if mode not in SUPPORTED_CONTROL_MODES:
         raise ValueError(
