@@ -70,7 +70,6 @@ class _ActionLog(gym.Wrapper):
         super().__init__(env)
         self.actions: list[np.ndarray] = []
         self.reset_state: np.ndarray | None = None
-        self.last_info: dict[str, Any] = {}
 
     def reset(self, **kwargs: Any) -> Any:
         out = self.env.reset(**kwargs)
@@ -80,9 +79,7 @@ class _ActionLog(gym.Wrapper):
 
     def step(self, action: Any) -> Any:
         self.actions.append(np.asarray(common.to_numpy(action), dtype=np.float32).reshape(-1))
-        out = self.env.step(action)
-        self.last_info = out[-1]
-        return out
+        return self.env.step(action)
 
 
 def _flat_state(env: gym.Env) -> np.ndarray:
