@@ -287,7 +287,10 @@ def build_progress_evaluator(cfg: DictConfig) -> torch.nn.Module | None:
 
         if not cfg.loss.evaluator_path:
             raise ValueError("loss.evaluator=vlm needs loss.evaluator_path (a local model folder)")
-        return CachedEvaluator(VLMProgressEvaluator.from_pretrained(cfg.loss.evaluator_path))
+        vlm = VLMProgressEvaluator.from_pretrained(
+            cfg.loss.evaluator_path, task=cfg.task.name, control_mode=cfg.task.control_mode
+        )
+        return CachedEvaluator(vlm)
     raise ValueError(f"loss.evaluator must be privileged, vlm or none, got {kind!r}")
 
 
@@ -508,9 +511,9 @@ def train(
                 total = sum(v for k, v in losses.items() if k.startswith("loss_"))
         if not torch.isfinite(total):
             bar.close()
+            terms = {k: float(v.detach()) for k, v in losses.items() if k.startswith("loss_")}
             raise TrainingDiverged(
-                f"loss became {total.item()} at step {step + 1} "
-                f"({ {k: float(v) for k, v in losses.items() if k.startswith('loss_')} }); "
+                f"loss became {total.item()} at step {step + 1} ({terms}); "
                 f"the last good checkpoint is "
                 f"{ckpt_path if ckpt_path.exists() else 'not written yet'}"
             )
