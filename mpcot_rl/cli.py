@@ -30,6 +30,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "demos": ("mpcot_rl.collectors.demos", "generate expert demonstrations (motion planning)"),
     "train": ("mpcot_rl.training", "train a policy from demonstrations (Hydra overrides)"),
     "eval": ("mpcot_rl.evaluation", "success of a checkpoint (or expert/random) on fixed seeds"),
+    "sweep": ("mpcot_rl.sweep", "one checkpoint over a (K, M) grid: table, CSV, plots"),
     "bench-env": ("mpcot_rl.envs.benchmark", "env steps/s for state and rgb, 1 and 2 processes"),
     "latency": ("mpcot_rl.latency", "policy-query latency over a (K, M) grid"),
     "rank-evaluators": (

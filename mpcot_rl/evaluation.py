@@ -178,11 +178,10 @@ def load_policy(
 
 
 def _checkpoint_actor(path: str, budget, aggregation) -> torch.nn.Module:
-    from mpcot_rl.envs import chunked_actor
-
+    """Built inside each collector worker: the checkpoint under chunked execution."""
     torch.set_num_threads(1)
     policy = load_policy(path, budget=budget, aggregation=aggregation)
-    return chunked_actor(policy, policy.config.horizon)
+    return policy.as_chunked_actor()
 
 
 # --------------------------------------------------------------------------- rollouts
@@ -326,11 +325,80 @@ def evaluate_expert(task: str, seeds: Sequence[int], *, show_progress: bool = Tr
     return with_cumulative_rate(records)
 
 
-def measure_latency(policy: torch.nn.Module, example: TensorDictBase, **kwargs: Any) -> float:
-    """Policy-query latency in ms under the paper's protocol (see :mod:`mpcot_rl.latency`)."""
-    from mpcot_rl.latency import time_policy_query
+def measure_latency(
+    policy: torch.nn.Module,
+    example: TensorDictBase,
+    grid: Sequence[tuple[int, int]],
+    *,
+    warmup: int = 20,
+    iters: int = 100,
+) -> dict[tuple[int, int], float]:
+    """Policy-query latency (ms, mean) per budget, with the paper's protocol (batch 1, warm-ups,
+    synchronised timing, bf16 on GPU); budgets are timed round-robin so their ratios hold on a
+    shared machine. See :func:`mpcot_rl.latency.benchmark_policy`."""
+    from mpcot_rl.latency import benchmark_policy
 
-    return float(time_policy_query(policy, example, **kwargs))
+    device = next(policy.parameters()).device
+    rows = benchmark_policy(policy, example, grid, device=device, warmup=warmup, iters=iters)
+    return {(r.depth, r.width): r.policy.mean_ms for r in rows}
+
+
+@torch.no_grad()
+def path_statistics(
+    policy: torch.nn.Module,
+    demos: str | Path,
+    grid: Sequence[tuple[int, int]],
+    *,
+    sequences: int = 256,
+    seed: int = 0,
+) -> dict[tuple[int, int], dict[str, float]]:
+    """Path consistency and mean pairwise path similarity per budget on demonstration states.
+
+    Consistency is the paper's: the fraction of states where the scorer's preferred path has the
+    highest return, with the training rewards (action and endpoint consistency against the
+    expert chunk; no progress evaluator, so no simulator is needed). Similarity is the mean
+    pairwise cosine similarity of the refined paths. The same states are used for every budget.
+    """
+    from mpcot_rl.collectors.storage import load_demos
+    from mpcot_rl.functional import path_consistency, path_similarity
+    from mpcot_rl.losses import PathRewardEstimator
+    from mpcot_rl.training import DemoSequences
+
+    storage, meta = load_demos(demos)
+    state = torch.get_rng_state()
+    torch.manual_seed(seed)
+    try:
+        batch = DemoSequences(
+            storage,
+            seq_len=1,
+            stride=1,
+            horizon=policy.config.horizon,
+            batch_size=sequences,
+            instruction=meta.get("instruction"),
+        ).sample()
+    finally:
+        torch.set_rng_state(state)
+    estimator = PathRewardEstimator(beta_prog=0.0)
+    out: dict[tuple[int, int], dict[str, float]] = {}
+    decode = policy.decode_paths
+    policy.eval()
+    policy.decode_paths = True
+    try:
+        for k, m in grid:
+            with policy.budget(k, m):
+                td = policy(batch.copy())
+            td = estimator(td)
+            out[(k, m)] = {
+                "path_consistency": float(
+                    path_consistency(td.get(("paths", "logits")), td.get(("paths", "return")))
+                    .float()
+                    .mean()
+                ),
+                "path_similarity": float(path_similarity(td.get(("paths", "z"))).mean()),
+            }
+    finally:
+        policy.decode_paths = decode
+    return out
 
 
 def _example_observation(task: str, obs_mode: str, image_size: int) -> TensorDictBase:
@@ -409,7 +477,7 @@ def evaluate_checkpoint(
     )
     if latency:
         example = _example_observation(task, obs_mode, image_size)
-        summary["latency_ms"] = measure_latency(policy, example)
+        summary["latency_ms"] = measure_latency(policy, example, [(k, m)])[(k, m)]
     if out_dir is not None:
         write_outputs(out_dir, records, summary)
         for seed, traj in kept.items():

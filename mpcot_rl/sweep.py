@@ -284,3 +284,140 @@ def write_reports(results: Sequence[CellResult], out_dir: str | Path, *, title: 
     atomic_write_text(out_dir / "sweep.csv", results_csv(results))
     plots = plot_sweep(results, out_dir, title=title)
     return {"markdown": out_dir / "sweep.md", "csv": out_dir / "sweep.csv", "plots": plots}
+
+
+# --------------------------------------------------------------------------- one checkpoint
+def _weights_digest(path: Path) -> str:
+    import hashlib
+
+    weights = Path(path) / "model.safetensors"
+    return hashlib.sha256(weights.read_bytes()).hexdigest()[:16] if weights.exists() else ""
+
+
+def sweep_checkpoint(
+    path: str | Path,
+    out_dir: str | Path,
+    *,
+    task: str | None = None,
+    grid: Sequence[tuple[int, int]] = DEFAULT_GRID,
+    aggregations: Sequence[str] = ("soft",),
+    episodes: int = 50,
+    workers: int = 2,
+    split: str = "evaluation",
+    demos: str | Path | None = None,
+    latency_iters: int = 100,
+    show_progress: bool = True,
+) -> list[CellResult]:
+    """Evaluates one checkpoint at every budget of ``grid`` on the same seeds; writes reports.
+
+    Args:
+        path: policy folder (``save_pretrained``).
+        out_dir: where ``cells/`` (the per-cell cache), ``sweep.md``, ``sweep.csv`` and the plots
+            go. Rerunning with the same arguments skips finished cells.
+        task: registry task (default: the checkpoint's ``task.json``).
+        grid: budgets; ``(0, 1)`` is the direct-decoding reference.
+        aggregations: aggregation variants for multi-path cells.
+        episodes: episodes per cell (seeds of ``split``; the same for every cell).
+        workers: env processes.
+        split: ``"evaluation"`` or ``"validation"`` seeds.
+        demos: a demonstration set for path consistency / similarity (optional).
+        latency_iters: timed iterations of the latency protocol (20 warm-ups).
+        show_progress: progress bars.
+
+    Returns:
+        The per-cell results, in grid order.
+    """
+    from mpcot_rl import evaluation
+
+    path, out_dir = Path(path), Path(out_dir)
+    policy = evaluation.load_policy(path)
+    task = task or evaluation._checkpoint_task(path)
+    obs_mode = "state" if policy.config.backbone == "state" else "rgb"
+    image_size = int(policy.config.image_size or 128)
+    grid = list(grid)
+    fingerprint = {
+        "checkpoint": str(path.resolve()),
+        "weights": _weights_digest(path),
+        "task": task,
+        "episodes": episodes,
+        "split": split,
+        "demos": str(demos) if demos else None,
+    }
+    memo: dict[str, Any] = {}
+
+    def budget_facts() -> tuple[dict, dict]:
+        # measured once, for the whole grid, the first time a cell is not cached
+        if not memo:
+            example = evaluation._example_observation(task, obs_mode, image_size)
+            memo["latency"] = evaluation.measure_latency(policy, example, grid, iters=latency_iters)
+            memo["paths"] = evaluation.path_statistics(policy, demos, grid) if demos else {}
+        return memo["latency"], memo["paths"]
+
+    def evaluate_cell(k: int, m: int, agg: str) -> CellResult:
+        latency, paths = budget_facts()
+        result = evaluation.evaluate_checkpoint(
+            path,
+            task=task,
+            episodes=episodes,
+            workers=workers,
+            budget=(k, m),
+            aggregation=agg,
+            split=split,
+            latency=False,
+            show_progress=show_progress,
+        )
+        result["latency_ms"] = latency.get((k, m))
+        result.update(paths.get((k, m), {}))
+        return result
+
+    results = run_sweep(
+        evaluate_cell,
+        grid,
+        out_dir / "cells",
+        aggregations=aggregations,
+        fingerprint=fingerprint,
+        progress=(lambda msg: logger.info("sweep %s", msg)) if show_progress else None,
+    )
+    write_reports(results, out_dir, title=f"{task}: (K, M) sweep of {path}")
+    return results
+
+
+def add_arguments(parser: Any) -> None:
+    """Options of ``mpcot sweep``."""
+    parser.add_argument("checkpoint", help="policy folder written by `mpcot train`")
+    parser.add_argument("--out", required=True, help="output folder (also the per-cell cache)")
+    parser.add_argument("--task", default=None)
+    parser.add_argument(
+        "--grid",
+        default=" ".join(f"{k},{m}" for k, m in DEFAULT_GRID),
+        help="budgets as 'K,M K,M ...' (default: the paper's grid)",
+    )
+    parser.add_argument("--aggregations", default="soft", help="comma-separated: soft,hard,uniform")
+    parser.add_argument("--episodes", type=int, default=50)
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--split", choices=["evaluation", "validation"], default="evaluation")
+    parser.add_argument("--demos", default=None, help="demo set for path consistency/similarity")
+    parser.add_argument("--latency-iters", type=int, default=100)
+    parser.add_argument("--no-progress", action="store_true")
+
+
+def run(args: Any) -> int:
+    """Runs ``mpcot sweep`` and prints the table."""
+    results = sweep_checkpoint(
+        args.checkpoint,
+        args.out,
+        task=args.task,
+        grid=parse_grid(args.grid),
+        aggregations=[a.strip() for a in args.aggregations.split(",") if a.strip()],
+        episodes=args.episodes,
+        workers=args.workers,
+        split=args.split,
+        demos=args.demos,
+        latency_iters=args.latency_iters,
+        show_progress=not args.no_progress,
+    )
+    print(markdown_table(results))
+    print(
+        f"reports in {args.out}: sweep.md, sweep.csv, success_vs_latency.png, success_vs_depth.png"
+    )
+    return 0
