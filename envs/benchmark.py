@@ -277,7 +277,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
         "--steps", type=int, default=300, help="env steps per loop in state mode (per process)"
     )
     parser.add_argument(
-        "--rgb-steps", type=int, default=60, help="env steps per loop in rgb mode (per process)"
+        "--rgb-steps", type=int, default=40, help="env steps per loop in rgb mode (per process)"
     )
     parser.add_argument("--image-size", type=int, default=128, help="camera resolution")
     parser.add_argument(

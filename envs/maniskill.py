@@ -233,15 +233,20 @@ class ManiSkillEnv(EnvBase):
         kwargs.update(maniskill_kwargs or {})
         self._env = self._make_maniskill(spec, kwargs)
 
-        sim_device = self._env.device
-        batch_size = torch.Size([]) if self.num_envs == 1 else torch.Size([self.num_envs])
-        super().__init__(device=sim_device if device is None else device, batch_size=batch_size)
-        self._unbatched = self.num_envs == 1
-        self._copy_to_device = torch.device(self.device) != torch.device(sim_device)
-        self._pending_seed: int | None = None
-        self._td_device = torch.device(self.device)
-        self._init_handles()
-        self._make_specs()
+        try:
+            sim_device = self._env.device
+            batch_size = torch.Size([]) if self.num_envs == 1 else torch.Size([self.num_envs])
+            super().__init__(device=sim_device if device is None else device, batch_size=batch_size)
+            self._unbatched = self.num_envs == 1
+            self._copy_to_device = torch.device(self.device) != torch.device(sim_device)
+            self._pending_seed: int | None = None
+            self._td_device = torch.device(self.device)
+            self._init_handles()
+            self._make_specs()
+            self.is_closed = False  # EnvBase starts "closed"; close() now closes ManiSkill
+        except Exception:
+            self._env.close()  # do not leak the SAPIEN scene
+            raise
 
     # ------------------------------------------------------------------ construction
     @staticmethod
@@ -495,6 +500,12 @@ class ManiSkillEnv(EnvBase):
             self._env._elapsed_steps[:] = torch.as_tensor(elapsed_steps, device=self._sim_dev)
         info = self._env.get_info()
         return self._reset_td(self._env.get_obs(info), info)
+
+    def close(self, *, raise_if_closed: bool = True) -> None:
+        """Close the ManiSkill env (its SAPIEN scene and renderer) and this env."""
+        if not self.is_closed:
+            self._env.close()
+        super().close(raise_if_closed=raise_if_closed)
 
     def render(self) -> torch.Tensor:
         """A frame of ManiSkill's human-render camera, uint8 [H, W, 3] ([N, H, W, 3] for N envs).

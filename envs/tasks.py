@@ -160,8 +160,14 @@ class TaskSpec:
         robot_uids: ManiSkill robot for ``obs_mode="state"`` (the task's registered default).
         grasp_info_key: key of ManiSkill's ``evaluate()`` output that already says whether the
             object is grasped (reused instead of a second contact query), or None.
-        rgb_robot_uids: robot for ``obs_mode="rgb"``; ``"panda_wristcam"`` (the same Panda with a
-            RealSense hand camera on the wrist) so that a wrist image exists.
+        rgb_robot_uids: robot for ``obs_mode="rgb"``; ``"panda_wristcam"`` (the Panda with a
+            RealSense hand camera on the wrist) so that a wrist image exists. For tasks whose
+            registered robot is plain ``"panda"`` this changes more than the camera: ManiSkill's
+            table scene starts ``panda_wristcam`` with joint 7 at -pi/4 instead of pi/4 (hand
+            turned 90 degrees), the camera adds a 0.56 kg link with a collision box, and
+            PickCube's dense reward then counts finger velocities in its "static" term. State
+            and rgb episodes of such tasks are therefore not interchangeable (sim states of one
+            do not replay in the other); record demonstrations in the mode you evaluate in.
         reward_modes: reward modes the task supports (ManiSkill's ``SUPPORTED_REWARD_MODES``);
             the first is the default.
         supported_control_modes: control modes the registry vouches for.
