@@ -388,6 +388,37 @@ class ManiSkillEnv(EnvBase):
                 )
         self._sim_dev = env.device
         self._identity_quat = torch.tensor(_IDENTITY_QUAT, device=self._sim_dev)
+        self._obj_off, self._goal_off = self._pose_offsets()
+
+    def _pose_offsets(self) -> tuple[int | None, int | None]:
+        """Where the object's and goal actor's poses sit in ManiSkill's flat state vector.
+
+        ``get_state()`` starts with 13 numbers (pose 7, velocities 6) per non-static actor, in
+        registry order; reading the poses from it saves two simulator queries per step. The
+        layout is checked against the live poses, and the direct queries are used if it fails.
+        """
+        env = self._env
+        offsets: dict[str, int] = {}
+        start = 0
+        for actor in env.scene.state_dict_registry.actors.values():
+            if actor.px_body_type == "static":
+                continue
+            offsets[actor.name] = start
+            start += 13
+        goal = getattr(env, self.task.goal, None) if not self.task.goal.startswith("@") else None
+        candidates = []
+        for entity in (self._obj, goal):
+            name = getattr(entity, "name", None)
+            has_pose = entity is not None and hasattr(entity, "px_body_type")
+            candidates.append(offsets.get(name) if has_pose else None)
+        state = env.get_state()
+        for entity, off in zip((self._obj, goal), candidates, strict=True):
+            if off is not None and not torch.allclose(
+                state[:, off : off + 7], entity.pose.raw_pose, atol=1e-6
+            ):
+                logger.debug("state layout differs from ManiSkill's; querying poses directly")
+                return None, None
+        return candidates[0], candidates[1]
 
     def _make_specs(self) -> None:
         b = self.batch_size
@@ -612,12 +643,14 @@ class ManiSkillEnv(EnvBase):
 
     def _privileged_td(self, info: dict) -> TensorDictBase:
         env = self._env
+        state = env.get_state()  # (N, D)
         if len(self._agents) == 1:
             tcps = _actor_pose(self._agents[0].tcp).unsqueeze(1)  # (N, 1, 7)
         else:
             tcps = torch.stack([_actor_pose(a.tcp) for a in self._agents], dim=1)  # (N, arms, 7)
-        obj = _actor_pose(self._obj)
-        goal = self._goal_pose(obj)
+        off = self._obj_off
+        obj = state[:, off : off + 7] if off is not None else _actor_pose(self._obj)
+        goal = self._goal_pose(obj, state)
         key = self.task.grasp_info_key
         grasped = info[key] if key is not None else self._agents[0].is_grasping(self._obj)
         fields = {
@@ -626,11 +659,11 @@ class ManiSkillEnv(EnvBase):
             "obj_pose": self._out(obj),
             "goal_pose": self._out(goal),
             "is_grasped": self._col(grasped),
-            "sim_state": self._out(env.get_state()),
+            "sim_state": self._out(state),
         }
         return self._td(fields)
 
-    def _goal_pose(self, obj: torch.Tensor) -> torch.Tensor:
+    def _goal_pose(self, obj: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
         spec = self.task
         env = self._env
         if spec.goal == "@upright_peg":
@@ -642,10 +675,13 @@ class ManiSkillEnv(EnvBase):
         if spec.goal == "@robot_base":
             pos = self._agents[0].robot.pose.p
         else:
-            target = getattr(env, spec.goal)
+            off = self._goal_off
+            pose = (
+                state[:, off : off + 7] if off is not None else _actor_pose(getattr(env, spec.goal))
+            )
             if spec.goal_kind == "pose":
-                return _actor_pose(target)
-            pos = _actor_pose(target)[:, :3]
+                return pose
+            pos = pose[:, :3]
         return torch.cat([pos, self._identity_quat.expand(pos.shape[0], 4)], dim=-1)
 
 
