@@ -23,6 +23,10 @@ from mpcot_rl import __version__
 
 # command -> (module defining add_arguments/run, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
+    "quickstart": (
+        "mpcot_rl.quickstart",
+        "demos -> direct baseline and MPCoT -> (K, M) sweep, on a small default (CPU)",
+    ),
     "rollout": (
         "mpcot_rl.rollout",
         "headless rollout of the scripted expert or a checkpoint; prints success, saves a strip",
