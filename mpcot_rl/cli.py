@@ -36,6 +36,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "eval": ("mpcot_rl.evaluation", "success of a checkpoint (or expert/random) on fixed seeds"),
     "sweep": ("mpcot_rl.sweep", "one checkpoint over a (K, M) grid: table, CSV, plots"),
     "bench-env": ("mpcot_rl.envs.benchmark", "env steps/s for state and rgb, 1 and 2 processes"),
+    "bench-train": (
+        "mpcot_rl.bench_train",
+        "training samples/s of MPCoT vs the direct baseline, same process",
+    ),
     "latency": ("mpcot_rl.latency", "policy-query latency over a (K, M) grid"),
     "rank-evaluators": (
         "mpcot_rl.progress.ranking",

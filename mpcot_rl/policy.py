@@ -476,9 +476,17 @@ class MPCoTPolicy(TensorDictModuleBase):
             controller.observe(tensordict.get(("paths", "probs")))
         latent = tensordict.get("latent")  # (*B, d)
         if self._decode_paths():
-            chunk, paths_chunk = self.head.decode_with_paths(
-                latent, tensordict.get(("paths", "z"))
-            )  # (*B, H, A), (*B, M, H, A)
+            paths_z = tensordict.get(("paths", "z"))  # (*B, M, d)
+            if self.training and torch.is_grad_enabled():
+                # The candidate chunks only feed the detached branch rewards, never a gradient
+                # (BC uses the aggregate): decode all M branches in one batched no-grad call and
+                # keep the backward pass to the aggregate. This halves the training cost of a
+                # small policy at (3, 2); the values are identical to the joint call.
+                chunk = self.head.decode(latent)  # (*B, H, A)
+                with torch.no_grad():
+                    paths_chunk = self.head.decode(paths_z)  # (*B, M, H, A)
+            else:
+                chunk, paths_chunk = self.head.decode_with_paths(latent, paths_z)
             tensordict.set(("paths", "chunk"), self.normalizer.denormalize(paths_chunk))
         else:
             chunk = self.head.decode(latent)  # (*B, H, A)

@@ -147,8 +147,11 @@ class DemoSequences:
                 raise ValueError(f"data.{name} must be >= 1, got {value}")
         self.seq_len, self.stride, self.horizon = seq_len, stride, horizon
         self.window = (seq_len - 1) * stride + horizon
-        if episodes is not None:
-            storage = _subset_episodes(storage, episodes)
+        if instruction is None:  # older sets keep it per step only
+            first = storage[:1]
+            if "language_instruction" in first:
+                instruction = first[0]["language_instruction"]
+        storage = _training_view(storage, episodes)
         self.buffer = make_demo_replay_buffer(
             storage, seq_len=self.window, num_sequences=batch_size
         )
@@ -163,18 +166,29 @@ class DemoSequences:
             window.to_tensordict() if hasattr(window, "to_tensordict") else window
         )
         batch = window[:, self._steps]
-        if self.instruction is not None and "language_instruction" not in batch:
-            # demo sets store the task's one instruction in their metadata, not per step
+        if self.instruction is not None:
             batch.set_non_tensor("language_instruction", self.instruction)
         return batch
 
 
-def _subset_episodes(storage: Any, episodes: Sequence[int]) -> Any:
+def _training_view(storage: Any, episodes: Sequence[int] | None) -> Any:
+    """The rows to sample from, without per-step strings, in memory unless they hold images.
+
+    Instructions are constant per demonstration set and come from its metadata: indexing a
+    stack of per-step strings costs more than the whole model step on CPU. State-only sets are
+    small (kilobytes per episode) and are copied out of the memmap, which makes indexing cheap;
+    sets with images stay memory-mapped.
+    """
     from torchrl.data import TensorStorage
 
     data = storage[:] if not isinstance(storage, TensorDictBase) else storage
-    mask = torch.isin(data["episode"], torch.as_tensor(list(episodes)))
-    return TensorStorage(data[mask])
+    data = data.exclude("language_instruction")
+    if episodes is not None:
+        data = data[torch.isin(data["episode"], torch.as_tensor(list(episodes)))]
+    keys = data.keys(include_nested=True, leaves_only=True)
+    if not any(k in keys for k in (("observation", "image"), ("observation", "wrist_image"))):
+        data = data.to_tensordict()
+    return TensorStorage(data)
 
 
 def split_episodes(num_episodes: int, val_fraction: float, seed: int) -> tuple[list, list]:
