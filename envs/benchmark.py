@@ -281,7 +281,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     )
     parser.add_argument("--image-size", type=int, default=128, help="camera resolution")
     parser.add_argument(
-        "--no-privileged",
+        "--also-unprivileged",
         action="store_true",
         help="also time ManiSkillEnv without the privileged sub-TensorDict",
     )
@@ -310,7 +310,7 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(
             f"--steps and --rgb-steps must be at least 6, got {args.steps}, {args.rgb_steps}"
         )
-    variants = [True, False] if args.no_privileged else [True]
+    variants = [True, False] if args.also_unprivileged else [True]
     results: list[BenchResult] = []
     for mode in args.modes:
         steps = args.steps if mode == "state" else args.rgb_steps

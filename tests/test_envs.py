@@ -323,6 +323,23 @@ def test_success_comes_from_maniskill_evaluate(state_env: ManiSkillEnv) -> None:
 
 
 @pytest.mark.sim
+def test_computed_upright_goal_satisfies_lift_peg_success() -> None:
+    from mani_skill.utils.structs.pose import Pose
+
+    env = ManiSkillEnv("LiftPegUpright")
+    try:
+        env.set_seed(0)
+        td = env.reset()
+        assert not td["success"].item()
+        goal = td["privileged", "goal_pose"]
+        raw = env.maniskill_env
+        raw.peg.set_pose(Pose.create_from_pq(p=goal[:3].unsqueeze(0), q=goal[3:].unsqueeze(0)))
+        assert env.set_sim_state(raw.get_state()[0])["success"].item()
+    finally:
+        env.close()
+
+
+@pytest.mark.sim
 def test_truncation_at_max_episode_steps() -> None:
     env = ManiSkillEnv(TASK, max_episode_steps=4, terminate_on_success=False)
     try:
