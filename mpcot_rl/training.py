@@ -152,6 +152,13 @@ class DemoSequences:
             if "language_instruction" in first:
                 instruction = first[0]["language_instruction"]
         storage = _training_view(storage, episodes)
+        longest = int(torch.bincount(storage[:]["episode"]).max())
+        if longest < self.window:
+            raise ValueError(
+                f"sequences of seq_len={seq_len} control steps, stride={stride} and horizon "
+                f"{horizon} span {self.window} env steps, but the longest episode has {longest}: "
+                "lower data.seq_len or data.stride"
+            )
         self.buffer = make_demo_replay_buffer(
             storage, seq_len=self.window, num_sequences=batch_size
         )

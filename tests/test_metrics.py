@@ -34,6 +34,11 @@ def test_wilson_matches_reference(k: int, n: int, expected: tuple[float, float])
     assert high == pytest.approx(expected[1], abs=1e-4)
 
 
+def test_wilson_is_exact_at_the_ends() -> None:
+    assert wilson_interval(0, 3)[0] == 0.0
+    assert wilson_interval(3, 3)[1] == 1.0
+
+
 def test_wilson_contains_point_estimate_and_shrinks_with_n() -> None:
     small = wilson_interval(7, 10)
     large = wilson_interval(700, 1000)

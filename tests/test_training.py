@@ -169,6 +169,8 @@ def test_sequences_hold_expert_chunks_of_the_same_episode(demos: Path) -> None:
         assert bool(batch["action_is_pad"][b, 0, n:].all())
         assert not bool(batch["action_is_pad"][b, 0, :n].any())
     assert batch["language_instruction"] == meta["instruction"]
+    with pytest.raises(ValueError, match="longest episode has 40"):
+        training.DemoSequences(storage, seq_len=20, stride=8, horizon=8, batch_size=4)
 
 
 def test_split_episodes() -> None:

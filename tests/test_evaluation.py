@@ -1,0 +1,213 @@
+"""Evaluation, the (K, M) sweep, the quickstart, rollouts and the training benchmark.
+
+Simulator tests use a tiny *untrained* state policy: what is checked is the machinery (seeds,
+records, determinism, caching, reports), not success rates.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from mpcot_rl import evaluation, sweep
+from mpcot_rl.metrics import read_records_csv
+from mpcot_rl.policy import ActionNormalizer, MPCoTPolicy, PolicyConfig
+
+
+def tiny_checkpoint(root: Path) -> Path:
+    torch.manual_seed(0)
+    config = PolicyConfig(
+        state_dim=42,
+        dim=16,
+        backbone_hidden=16,
+        instruction_dim=8,
+        horizon=8,
+        action_dim=4,
+        head_hidden=16,
+        head_blocks=1,
+        inference_budget=(3, 2),
+    )
+    normalizer = ActionNormalizer(4, loc=torch.zeros(4), scale=torch.full((4,), 0.5))
+    policy = MPCoTPolicy(config, normalizer=normalizer).eval()
+    policy.save_pretrained(root)
+    (root / "task.json").write_text(json.dumps({"task": "PickCube", "obs_mode": "state"}))
+    return root
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return tiny_checkpoint(tmp_path_factory.mktemp("ckpt") / "policy")
+
+
+def test_seed_splits_are_disjoint() -> None:
+    ev = evaluation.episode_seeds(100)
+    val = evaluation.episode_seeds(100, split="validation")
+    assert ev[0] == 10_000 and val[0] == 5_000
+    assert not set(ev) & set(val)
+    from mpcot_rl.collectors.demos import EVAL_SEED_START
+
+    assert EVAL_SEED_START == evaluation.EVAL_SEED_START
+    with pytest.raises(ValueError, match="unknown seed split"):
+        evaluation.episode_seeds(3, split="test")
+    with pytest.raises(ValueError, match="episodes"):
+        evaluation.episode_seeds(0)
+
+
+@pytest.mark.sim
+def test_episode_seeds_transform_starts_each_episode_from_its_seed() -> None:
+    from mpcot_rl.envs import ManiSkillEnv
+
+    env = evaluation.make_eval_env("PickCube", [10_003, 10_004], max_episode_steps=4)
+    ref = ManiSkillEnv("PickCube", max_episode_steps=4, reconfiguration_freq=1)
+    try:
+        for seed in (10_003, 10_004):
+            td = env.reset()
+            assert int(td["episode_seed"]) == seed
+            ref.set_seed(seed)
+            torch.testing.assert_close(
+                td["observation", "state"], ref.reset()["observation", "state"]
+            )
+        assert int(env.reset()["episode_seed"]) == -1  # the list is used up
+        td = env.rand_step(env.reset())
+        assert int(td["next", "episode_seed"]) == -1
+    finally:
+        env.close()
+        ref.close()
+
+
+@pytest.mark.sim
+@pytest.mark.slow
+def test_evaluation_is_reproducible_and_writes_records(checkpoint: Path, tmp_path: Path) -> None:
+    kwargs = dict(task="PickCube", episodes=3, workers=2, latency=False, show_progress=False)
+    first = evaluation.evaluate_checkpoint(checkpoint, out_dir=tmp_path / "a", **kwargs)
+    second = evaluation.evaluate_checkpoint(checkpoint, out_dir=tmp_path / "b", **kwargs)
+    recs_a = read_records_csv(tmp_path / "a" / "episodes.csv")
+    recs_b = read_records_csv(tmp_path / "b" / "episodes.csv")
+    assert [r.seed for r in recs_a] == [10_000, 10_001, 10_002]
+    assert recs_a == recs_b  # same seeds, same results on the CPU simulator
+    assert all(r.steps == 100 for r in recs_a)  # the full PickCube evaluation horizon
+    summary = json.loads((tmp_path / "a" / "summary.json").read_text())
+    assert summary["episodes"] == 3 and (summary["K"], summary["M"]) == (3, 2)
+    assert first["success_once"] == second["success_once"]
+    low, high = summary["success_once_ci"]
+    assert 0.0 <= low <= summary["success_once"] <= high <= 1.0
+
+
+@pytest.mark.sim
+@pytest.mark.slow
+def test_sweep_produces_every_cell_and_skips_cached_ones(
+    checkpoint: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    grid = [(0, 1), (1, 1), (3, 2)]
+    kwargs = dict(grid=grid, episodes=2, workers=2, latency_iters=5, show_progress=False)
+    results = sweep.sweep_checkpoint(checkpoint, tmp_path, **kwargs)
+    assert [(r["K"], r["M"]) for r in results] == grid
+    assert all(r["latency_ms"] > 0 for r in results)
+    table = (tmp_path / "sweep.md").read_text()
+    assert "| Multi-path Latent CoT | (3,2) | Soft |" in table
+    assert (tmp_path / "success_vs_latency.png").stat().st_size > 5_000
+
+    calls = []
+    real = evaluation.evaluate_checkpoint
+    monkeypatch.setattr(
+        evaluation, "evaluate_checkpoint", lambda *a, **k: calls.append(k) or real(*a, **k)
+    )
+    again = sweep.sweep_checkpoint(checkpoint, tmp_path, **kwargs)
+    assert calls == [] and all(r["cached"] for r in again)
+    more = sweep.sweep_checkpoint(checkpoint, tmp_path, **{**kwargs, "grid": [*grid, (5, 4)]})
+    assert len(calls) == 1 and calls[0]["budget"] == (5, 4)
+    assert [r["cached"] for r in more] == [True, True, True, False]
+
+
+def test_path_statistics_on_demo_states(checkpoint: Path, tmp_path: Path) -> None:
+    from mpcot_rl.bench_train import synthetic_demo_set
+
+    demos = synthetic_demo_set(tmp_path / "demos", episodes=3, length=20)
+    policy = evaluation.load_policy(checkpoint)
+    stats = evaluation.path_statistics(policy, demos, [(3, 1), (3, 4)], sequences=32)
+    assert stats[(3, 1)]["path_consistency"] == 1.0  # one path is always the best one
+    assert 0.0 <= stats[(3, 4)]["path_consistency"] <= 1.0
+    assert -1.0 <= stats[(3, 4)]["path_similarity"] <= 1.0
+    assert policy.decode_paths is False  # restored
+
+
+@pytest.mark.sim
+@pytest.mark.slow
+def test_rollout_of_the_expert_succeeds_and_renders(tmp_path: Path) -> None:
+    from mpcot_rl import rollout
+
+    out = tmp_path / "strip.png"
+    args = argparse.Namespace(
+        task="PickCube",
+        policy="expert",
+        seed=10_000,
+        max_steps=None,
+        out=str(out),
+        video=None,
+        frames=4,
+    )
+    assert rollout.run(args) == 0
+    import imageio.v2 as imageio
+
+    strip = imageio.imread(out)
+    assert strip.shape[1] == 4 * strip.shape[0]  # four square frames side by side
+    assert strip.std() > 10  # not blank
+
+
+@pytest.mark.sim
+@pytest.mark.slow
+def test_quickstart_smoke(tmp_path: Path) -> None:
+    from mpcot_rl import quickstart
+
+    plan = quickstart.QuickstartPlan.default(smoke=True)
+    summary = quickstart.run_quickstart(plan, tmp_path, smoke=True)
+    rows = [(r["variant"], r["K"], r["M"]) for r in summary["results"]]
+    assert rows[0] == ("Direct baseline (own checkpoint)", 0, 1)
+    assert (tmp_path / "sweep.md").exists() and (tmp_path / "success_vs_latency.png").exists()
+    assert json.loads((tmp_path / "quickstart.json").read_text())["smoke"] is True
+    # a rerun resumes everything: demos, checkpoints and sweep cells
+    again = quickstart.run_quickstart(plan, tmp_path, smoke=True)
+    assert again["seconds"]["total"] < summary["seconds"]["total"]
+    assert all(r.get("cached") for r in again["results"])
+
+
+def test_bench_train_reports_both_variants(tmp_path: Path) -> None:
+    from mpcot_rl.bench_train import benchmark, synthetic_demo_set
+
+    demos = synthetic_demo_set(tmp_path, episodes=3, length=40)
+    rows = benchmark(demos, warmup=1, iters=2, extra=["optim.batch_size=8"])
+    assert [r["variant"] for r in rows] == ["direct", "mpcot"]
+    assert rows[0]["time_ratio"] == 1.0 and rows[1]["samples_per_s"] > 0
+
+
+@pytest.mark.sim
+@pytest.mark.slow
+@pytest.mark.skipif(
+    importlib.util.find_spec("ray") is None,
+    reason="Ray is not installed (optional: pip install 'mpcot-rl[ray]'); the Ray collector "
+    "path of evaluation is not exercised",
+)
+def test_ray_collector_evaluation(checkpoint: Path) -> None:
+    import functools
+
+    import ray
+
+    ray.init(num_cpus=2, include_dashboard=False)
+    try:
+        records, _ = evaluation.rollout_episodes(
+            "PickCube",
+            functools.partial(evaluation._checkpoint_actor, str(checkpoint), (3, 2), "soft"),
+            evaluation.episode_seeds(2),
+            workers=2,
+            max_episode_steps=16,
+            backend="ray",
+            show_progress=False,
+        )
+    finally:
+        ray.shutdown()
+    assert [r.seed for r in records] == [10_000, 10_001]
