@@ -17,7 +17,7 @@ data:
   seq_len: 4            # T control steps per training sequence (returns run over these)
   stride: 8             # env steps between consecutive control steps (= executed chunk length)
   val_fraction: 0.1     # episodes held out for the validation loss (never evaluation seeds)
-  obs_noise: 0.0        # std of Gaussian noise on normalised state features (augmentation)
+  trim_after_success: ${oc.select:task.trim_after_success,null}  # keep N steps after first success
 
 policy:
   backbone: state       # state | vision_language | vlm
@@ -25,6 +25,10 @@ policy:
   horizon: 8            # H: action chunk length (8 in simulation)
   backbone_hidden: 512
   backbone_layers: 3
+  state_features: ${oc.select:task.state_features,null}  # task-relative features (mpcot_rl.features)
+  state_history: ${oc.select:task.state_history,false}    # + change since the previous env step
+  input_noise: ${oc.select:task.input_noise,0.0}          # train-time noise on standardised inputs
+  normalization: min_max  # action normalisation: min_max (to [-1, 1]) | mean_std
   head_hidden: 512
   head_blocks: 2
   instruction_dim: 64

@@ -49,6 +49,7 @@ logger = logging.getLogger(__name__)
 IMAGE_KEY: tuple[str, str] = ("observation", "image")
 WRIST_IMAGE_KEY: tuple[str, str] = ("observation", "wrist_image")
 STATE_KEY: tuple[str, str] = ("observation", "state")
+HISTORY_KEY: tuple[str, str] = ("observation", "state_history")
 INSTRUCTION_KEY = "language_instruction"
 
 
@@ -222,11 +223,17 @@ def _check_state(state: torch.Tensor, state_dim: int) -> None:
 
 # -------------------------------------------------------------------------------- state backbone
 class StateBackbone(TensorDictModuleBase):
-    """MLP over the state vector and the instruction embedding: ``c = LN(MLP([s_norm; f_l(l)]))``.
+    """MLP over the state vector and the instruction embedding: ``c = LN(MLP([x_norm; f_l(l)]))``.
 
     Reads ``("observation", "state")`` [*B, S] and (if ``use_instruction``)
-    ``"language_instruction"``; writes ``"context"`` [*B, d]. The state is standardised with
-    statistics stored as buffers (:meth:`set_state_statistics`; identity until set).
+    ``"language_instruction"``; writes ``"context"`` [*B, d]. The input ``x`` is the state, or a
+    task-relative feature set ``f = W s`` of it (``features``, see :mod:`mpcot_rl.features`);
+    with ``history`` it also holds the change since the previous env step,
+    ``x = [f_t; f_t - f_{t-1}]``, read from ``("observation", "state_history")`` [*B, 2S]
+    (``[s_{t-1}; s_t]``, as TorchRL's ``CatFrames(N=2)`` writes it). ``x`` is standardised with
+    statistics stored as buffers (:meth:`set_state_statistics` / :meth:`fit_input_statistics`;
+    identity until set), and in training mode Gaussian noise of std ``input_noise`` is added to
+    the standardised input (an augmentation against compounding errors).
 
     Args:
         state_dim: state width ``S``.
@@ -238,6 +245,9 @@ class StateBackbone(TensorDictModuleBase):
         instruction_dim: instruction-embedding width.
         num_buckets: instruction hash buckets.
         use_instruction: condition on the instruction.
+        features: name of a feature set in :mod:`mpcot_rl.features` (None: the raw state).
+        history: also feed the change since the previous env step.
+        input_noise: training-time noise std on the standardised input.
 
     Examples:
         >>> from tensordict import TensorDict
@@ -260,6 +270,9 @@ class StateBackbone(TensorDictModuleBase):
         instruction_dim: int = 64,
         num_buckets: int = 4096,
         use_instruction: bool = True,
+        features: str | None = None,
+        history: bool = False,
+        input_noise: float = 0.0,
     ) -> None:
         super().__init__()
         if state_dim < 1 or dim < 1 or hidden < 1 or num_layers < 1:
@@ -267,27 +280,63 @@ class StateBackbone(TensorDictModuleBase):
                 f"need state_dim, dim, hidden, num_layers >= 1, got {state_dim}, {dim}, "
                 f"{hidden}, {num_layers}"
             )
+        if not input_noise >= 0:
+            raise ValueError(f"input_noise must be >= 0, got {input_noise}")
         self.state_dim, self.dim, self.use_instruction = state_dim, dim, use_instruction
-        self.state_norm = _Standardize(state_dim)
+        self.history, self.input_noise = bool(history), float(input_noise)
+        if features is not None:
+            from mpcot_rl.features import feature_matrix
+
+            self.register_buffer("feature_matrix", feature_matrix(features, state_dim))
+        else:
+            self.feature_matrix = None
+        width = state_dim if features is None else self.feature_matrix.shape[0]
+        self.input_dim = width * (2 if self.history else 1)
+        self.state_norm = _Standardize(self.input_dim)
         self.instruction = (
             InstructionEncoder(instruction_dim, num_buckets=num_buckets)
             if use_instruction
             else None
         )
-        in_dim = state_dim + (instruction_dim if use_instruction else 0)
+        in_dim = self.input_dim + (instruction_dim if use_instruction else 0)
         self.mlp = _mlp([in_dim, *([hidden] * num_layers), dim])
         self.out_norm = nn.LayerNorm(dim)
-        self.in_keys = [STATE_KEY, INSTRUCTION_KEY] if use_instruction else [STATE_KEY]
+        self.state_key = HISTORY_KEY if self.history else STATE_KEY
+        self.in_keys = [self.state_key, INSTRUCTION_KEY] if use_instruction else [self.state_key]
         self.out_keys = ["context"]
 
     def set_state_statistics(self, mean: torch.Tensor, std: torch.Tensor) -> None:
-        """Set the state standardisation (per-dimension mean and std; std ~ 0 -> 1)."""
+        """Set the input standardisation (per-dimension mean and std; std ~ 0 -> 1)."""
         self.state_norm.set_statistics(mean, std)
+
+    @torch.no_grad()
+    def fit_input_statistics(self, state: torch.Tensor) -> None:
+        """Standardise with the mean/std of :meth:`inputs` over ``state`` [N, S] (or [N, 2S])."""
+        x = self.inputs(state)
+        self.state_norm.set_statistics(x.mean(0), x.std(0, unbiased=False).clamp_min(1e-3))
+
+    def inputs(self, state: torch.Tensor) -> torch.Tensor:
+        """The unstandardised input ``x`` [*B, F or 2F] from a state (or state history)."""
+        state = state.float()
+        if self.history:
+            _check_state(state, 2 * self.state_dim)
+            prev, cur = state.split(self.state_dim, dim=-1)  # (*B, S) each
+        else:
+            _check_state(state, self.state_dim)
+            prev, cur = None, state
+        w = self.feature_matrix
+        f = cur if w is None else cur @ w.T  # (*B, F)
+        if prev is None:
+            return f
+        f_prev = prev if w is None else prev @ w.T
+        return torch.cat([f, f - f_prev], dim=-1)  # (*B, 2F)
 
     def encode(self, state: torch.Tensor, instructions: Any = None) -> torch.Tensor:
         """Context [*B, d] from a state [*B, S] and instructions (str, list, NonTensor*)."""
-        _check_state(state, self.state_dim)
-        feats = [self.state_norm(state.float())]  # (*B, S)
+        x = self.state_norm(self.inputs(state))  # (*B, F)
+        if self.training and self.input_noise > 0:
+            x = x + self.input_noise * torch.randn_like(x)
+        feats = [x]
         if self.instruction is not None:
             if instructions is None:
                 raise ValueError(f"this backbone needs {INSTRUCTION_KEY!r} (use_instruction=True)")
@@ -296,7 +345,7 @@ class StateBackbone(TensorDictModuleBase):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         instructions = tensordict.get(INSTRUCTION_KEY) if self.use_instruction else None
-        tensordict.set("context", self.encode(tensordict.get(STATE_KEY), instructions))
+        tensordict.set("context", self.encode(tensordict.get(self.state_key), instructions))
         return tensordict
 
 

@@ -133,12 +133,15 @@ def make_eval_env(
     image_size: int = 128,
     control_mode: str | None = None,
     max_episode_steps: int | None = None,
+    state_history: bool = False,
 ):
     """One evaluation env: :class:`~mpcot_rl.envs.ManiSkillEnv` with seeded episodes.
 
     Success is not terminal (``success_at_end`` needs whole episodes), scenes are reconfigured at
     every reset as in ManiSkill's evaluation protocol, and ``InitTracker`` marks episode starts
-    for the chunked actor. Runs in the calling process (a collector worker), single-threaded.
+    for the chunked actor. With ``state_history`` TorchRL's ``CatFrames(N=2)`` adds
+    ``("observation", "state_history")`` ``[s_{t-1}; s_t]`` for policies that read the change
+    since the previous step. Runs in the calling process (a collector worker), single-threaded.
     """
     from torchrl.envs import Compose, InitTracker, TransformedEnv
 
@@ -155,7 +158,22 @@ def make_eval_env(
         reconfiguration_freq=1,
         privileged=False,
     )
-    return TransformedEnv(env, Compose(EpisodeSeeds(seeds), InitTracker()))
+    transforms = [EpisodeSeeds(seeds), InitTracker()]
+    if state_history:
+        transforms.append(history_transform())
+    return TransformedEnv(env, Compose(*transforms))
+
+
+def history_transform() -> Transform:
+    """``CatFrames(N=2)`` writing ``("observation", "state_history")`` = ``[s_{t-1}; s_t]``."""
+    from torchrl.envs import CatFrames
+
+    return CatFrames(
+        N=2,
+        dim=-1,
+        in_keys=[("observation", "state")],
+        out_keys=[("observation", "state_history")],
+    )
 
 
 def load_policy(
@@ -216,6 +234,7 @@ def rollout_episodes(
     image_size: int = 128,
     control_mode: str | None = None,
     max_episode_steps: int | None = None,
+    state_history: bool = False,
     keep: Callable[[int], bool] | None = None,
     show_progress: bool = True,
     backend: str = "process",
@@ -248,6 +267,7 @@ def rollout_episodes(
         image_size=image_size,
         control_mode=control_mode,
         max_episode_steps=max_episode_steps,
+        state_history=state_history,
     )
     env_fns = [
         functools.partial(make_eval_env, task, seeds[w::workers], **env_kwargs)
@@ -401,8 +421,16 @@ def path_statistics(
     return out
 
 
-def _example_observation(task: str, obs_mode: str, image_size: int) -> TensorDictBase:
-    env = make_eval_env(task, [EVAL_SEED_START], obs_mode=obs_mode, image_size=image_size)
+def _example_observation(
+    task: str, obs_mode: str, image_size: int, state_history: bool = False
+) -> TensorDictBase:
+    env = make_eval_env(
+        task,
+        [EVAL_SEED_START],
+        obs_mode=obs_mode,
+        image_size=image_size,
+        state_history=state_history,
+    )
     try:
         return env.reset().unsqueeze(0)  # batch 1, as in the latency protocol
     finally:
@@ -462,6 +490,7 @@ def evaluate_checkpoint(
         workers=workers,
         obs_mode=obs_mode,
         image_size=image_size,
+        state_history=policy.config.state_history,
         keep=(lambda s: s in video_seeds) if video_seeds else None,
         show_progress=show_progress,
     )
@@ -476,7 +505,7 @@ def evaluate_checkpoint(
         wall_seconds=time.perf_counter() - t0,
     )
     if latency:
-        example = _example_observation(task, obs_mode, image_size)
+        example = _example_observation(task, obs_mode, image_size, policy.config.state_history)
         summary["latency_ms"] = measure_latency(policy, example, [(k, m)])[(k, m)]
     if out_dir is not None:
         write_outputs(out_dir, records, summary)

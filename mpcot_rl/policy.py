@@ -192,6 +192,12 @@ class PolicyConfig:
     """Hidden layers of the state MLP."""
     use_instruction: bool = True
     """Condition the state backbone on the instruction."""
+    state_features: str | None = None
+    """Task-relative feature set of the state backbone (:mod:`mpcot_rl.features`; None: raw)."""
+    state_history: bool = False
+    """State backbone also sees the change since the previous env step (needs CatFrames(N=2))."""
+    input_noise: float = 0.0
+    """Training-time Gaussian noise std on the standardised state input."""
     instruction_dim: int = 64
     """Width of the hashed n-gram instruction embedding."""
     instruction_buckets: int = 4096
@@ -328,6 +334,9 @@ def build_backbone(config: PolicyConfig) -> nn.Module:
             instruction_dim=config.instruction_dim,
             num_buckets=config.instruction_buckets,
             use_instruction=config.use_instruction,
+            features=config.state_features,
+            history=config.state_history,
+            input_noise=config.input_noise,
         )
     if config.backbone == "vision_language":
         return VisionLanguageBackbone(
@@ -666,10 +675,15 @@ def build_policy_from_config(cfg: Any, meta: Mapping[str, Any]) -> MPCoTPolicy:
         dropout=float(_get(rea, "dropout", 0.1)),
         compute_dropout=bool(_get(rea, "compute_dropout", False)),
         aggregation=str(_get(_get(cfg, "ablation"), "aggregation", "soft")),
+        state_features=_get(pol, "state_features", None),
+        state_history=bool(_get(pol, "state_history", False)),
+        input_noise=float(_get(pol, "input_noise", 0.0)),
+        normalization=str(_get(pol, "normalization", "min_max")),
     )
     normalizer = ActionNormalizer.from_statistics(action_stats, mode=config.normalization)
     policy = MPCoTPolicy(config, normalizer=normalizer)
-    if state_stats and hasattr(policy.backbone, "set_state_statistics"):
+    plain_state = config.state_features is None and not config.state_history
+    if state_stats and plain_state and hasattr(policy.backbone, "set_state_statistics"):
         policy.backbone.set_state_statistics(
             torch.tensor(state_stats["mean"]), torch.tensor(state_stats["std"])
         )

@@ -90,9 +90,14 @@ def rollout(
         terminate_on_success=False,
         privileged=False,
     )
-    from torchrl.envs import InitTracker, TransformedEnv
+    from torchrl.envs import Compose, InitTracker, TransformedEnv
 
-    env = TransformedEnv(env, InitTracker())
+    from mpcot_rl.evaluation import history_transform
+
+    transforms = [InitTracker()]
+    if actor is not None and loaded.config.state_history:
+        transforms.append(history_transform())
+    env = TransformedEnv(env, Compose(*transforms))
     frames, successes = [], []
     try:
         env.set_seed(seed)

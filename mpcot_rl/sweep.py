@@ -348,7 +348,9 @@ def sweep_checkpoint(
     def budget_facts() -> tuple[dict, dict]:
         # measured once, for the whole grid, the first time a cell is not cached
         if not memo:
-            example = evaluation._example_observation(task, obs_mode, image_size)
+            example = evaluation._example_observation(
+                task, obs_mode, image_size, policy.config.state_history
+            )
             memo["latency"] = evaluation.measure_latency(policy, example, grid, iters=latency_iters)
             memo["paths"] = evaluation.path_statistics(policy, demos, grid) if demos else {}
         return memo["latency"], memo["paths"]

@@ -137,6 +137,7 @@ class DemoSequences:
         batch_size: int,
         episodes: Sequence[int] | None = None,
         instruction: str | None = None,
+        trim_after_success: int | None = None,
     ) -> None:
         from torchrl.envs.transforms import ActionChunkTransform
 
@@ -151,7 +152,8 @@ class DemoSequences:
             first = storage[:1]
             if "language_instruction" in first:
                 instruction = first[0]["language_instruction"]
-        storage = _training_view(storage, episodes)
+        storage = _training_view(storage, episodes, trim_after_success=trim_after_success)
+        self.storage = storage
         longest = int(torch.bincount(storage[:]["episode"]).max())
         if longest < self.window:
             raise ValueError(
@@ -178,13 +180,17 @@ class DemoSequences:
         return batch
 
 
-def _training_view(storage: Any, episodes: Sequence[int] | None) -> Any:
+def _training_view(
+    storage: Any, episodes: Sequence[int] | None, *, trim_after_success: int | None = None
+) -> Any:
     """The rows to sample from, without per-step strings, in memory unless they hold images.
 
     Instructions are constant per demonstration set and come from its metadata: indexing a
     stack of per-step strings costs more than the whole model step on CPU. State-only sets are
     small (kilobytes per episode) and are copied out of the memmap, which makes indexing cheap;
-    sets with images stay memory-mapped.
+    sets with images stay memory-mapped. ``("observation", "state_history")`` ``[s_{t-1}; s_t]``
+    is added (``s_{-1} = s_0``, as TorchRL's ``CatFrames`` pads at a reset). With
+    ``trim_after_success=n`` each episode is cut ``n`` steps after its first success.
     """
     from torchrl.data import TensorStorage
 
@@ -195,7 +201,37 @@ def _training_view(storage: Any, episodes: Sequence[int] | None) -> Any:
     keys = data.keys(include_nested=True, leaves_only=True)
     if not any(k in keys for k in (("observation", "image"), ("observation", "wrist_image"))):
         data = data.to_tensordict()
+    if trim_after_success is not None:
+        data = _trim_after_success(data, int(trim_after_success))
+    if ("observation", "state") in keys:
+        state = data["observation", "state"]
+        first = torch.ones(data.shape[0], dtype=torch.bool)
+        first[1:] = data["episode"][1:] != data["episode"][:-1]
+        prev = torch.where(first.unsqueeze(-1), state, state.roll(1, dims=0))
+        data["observation", "state_history"] = torch.cat([prev, state], dim=-1)
     return TensorStorage(data)
+
+
+def _trim_after_success(data: TensorDictBase, n: int) -> TensorDictBase:
+    """Drops the steps more than ``n`` after each episode's first success; marks the new end."""
+    if n < 0:
+        raise ValueError(f"data.trim_after_success must be >= 0 or null, got {n}")
+    episode, frame = data["episode"], data["frame"]
+    success = data["next", "success"].reshape(-1)
+    keep = torch.ones_like(success)
+    last = torch.zeros_like(success)
+    for ep in torch.unique(episode):
+        rows = (episode == ep).nonzero().squeeze(-1)
+        hits = rows[success[rows]]
+        if hits.numel():
+            cut = int(frame[hits[0]]) + n
+            keep[rows] = frame[rows] <= cut
+            last[rows[frame[rows] == min(cut, int(frame[rows].max()))]] = True
+    data = data[keep]
+    done = data["next", "done"] | last[keep].unsqueeze(-1)
+    data["next", "done"] = done
+    data["next", "terminated"] = data["next", "terminated"] | last[keep].unsqueeze(-1)
+    return data
 
 
 def split_episodes(num_episodes: int, val_fraction: float, seed: int) -> tuple[list, list]:
@@ -432,12 +468,18 @@ def train(
         horizon=horizon,
         batch_size=int(cfg.optim.batch_size),
         instruction=meta.get("instruction"),
+        trim_after_success=cfg.data.trim_after_success,
     )
     train_data = DemoSequences(storage, episodes=train_eps, **sampler_kwargs)
     val_data = DemoSequences(storage, episodes=val_eps, **sampler_kwargs) if val_eps else None
 
     # 3. policy and 4. loss
-    policy = build_policy(cfg, meta).to(device)
+    policy = build_policy(cfg, meta)
+    if hasattr(policy.backbone, "fit_input_statistics"):
+        # standardise the state backbone's (feature) input with the training episodes' statistics
+        rows = train_data.storage[:]
+        policy.backbone.fit_input_statistics(rows.get(policy.backbone.state_key))
+    policy = policy.to(device)
     loss_module = build_loss(cfg, policy).to(device)
     k_train, m_train = (int(x) for x in cfg.model.train_budget)
     policy.reasoner.set_budget(k_train, m_train)
@@ -501,9 +543,6 @@ def train(
         if device.type == "cuda"
         else contextlib.nullcontext()
     )
-    obs_noise = float(cfg.data.obs_noise)
-    if obs_noise > 0:  # noise in units of each state feature's spread in the demonstrations
-        state_std = torch.tensor(meta["statistics"]["state"]["std"], device=device).clamp_min(1e-3)
 
     # 7. the loop
     policy.train()
@@ -520,9 +559,6 @@ def train(
         if stop_after is not None and steps_this_call >= stop_after:
             break
         batch = train_data.sample().to(device)
-        if obs_noise > 0:
-            state = batch["observation", "state"]
-            batch["observation", "state"] = state + obs_noise * state_std * torch.randn_like(state)
         batch["paths", "code"] = _sequence_codes(policy, batch.batch_size, m_train)
         with autocast:
             if dist_info.world_size > 1:

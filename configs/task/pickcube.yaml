@@ -6,3 +6,10 @@ control_mode: pd_ee_delta_pos
 horizon: 100
 num_demos: 100
 action_interface: relative_ee      # C_h(a) = cumulative sum of relative actions
+# The behaviour-cloning recipe that generalises from 100 demos (notes/baseline_calibration.md):
+# task-relative features, their change since the previous step, input noise, and demos cut 2
+# steps after first success (they otherwise hover at the goal, teaching "stop near the goal").
+state_features: pickcube_relative
+state_history: true
+input_noise: 0.1
+trim_after_success: 2

@@ -1,0 +1,109 @@
+"""Task-relative state features, the state-history input, and demo trimming after success."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from mpcot_rl.backbones import StateBackbone
+from mpcot_rl.features import feature_matrix, feature_names
+from mpcot_rl.training import _training_view, _trim_after_success
+
+
+def _pickcube_state(n: int) -> torch.Tensor:
+    s = torch.randn(n, 42)
+    s[:, 36:39] = s[:, 29:32] - s[:, 19:22]  # tcp_to_obj = obj - tcp
+    s[:, 39:42] = s[:, 26:29] - s[:, 29:32]  # obj_to_goal = goal - obj
+    return s
+
+
+def test_pickcube_relative_features_are_relative() -> None:
+    w = feature_matrix("pickcube_relative", 42)
+    s = _pickcube_state(5)
+    f = s @ w.T
+    names = feature_names("pickcube_relative")
+    assert len(names) == f.shape[-1] == 14
+    tcp_to_goal = f[:, [names.index(f"tcp_to_goal_{a}") for a in "xyz"]]
+    torch.testing.assert_close(tcp_to_goal, s[:, 26:29] - s[:, 19:22])
+    # moving the whole scene in xy (TCP, goal and object alike) leaves the features unchanged
+    shifted = s.clone()
+    for sl in (slice(19, 21), slice(26, 28), slice(29, 31)):
+        shifted[:, sl] += 0.3
+    torch.testing.assert_close(shifted @ w.T, f)
+    # the arm's joint angles (absolute position in disguise) are not used
+    assert not bool(w[:, :7].any())
+
+
+def test_feature_errors() -> None:
+    with pytest.raises(ValueError, match="unknown state feature set 'nope'"):
+        feature_matrix("nope", 42)
+    with pytest.raises(ValueError, match="needs a 42-D state, got 48-D"):
+        feature_matrix("pickcube_relative", 48)
+
+
+def test_state_backbone_with_features_and_history() -> None:
+    backbone = StateBackbone(42, 16, hidden=16, features="pickcube_relative", history=True)
+    assert backbone.in_keys[0] == ("observation", "state_history")
+    prev, cur = _pickcube_state(3), _pickcube_state(3)
+    x = backbone.inputs(torch.cat([prev, cur], -1))
+    w = backbone.feature_matrix
+    torch.testing.assert_close(x, torch.cat([cur @ w.T, (cur - prev) @ w.T], -1))
+    backbone.fit_input_statistics(torch.cat([prev, cur], -1))
+    z = backbone.state_norm(x)
+    torch.testing.assert_close(z.mean(0), torch.zeros(28), atol=1e-5, rtol=0)
+    td = TensorDict(
+        {"observation": {"state_history": torch.cat([prev, cur], -1)}, "language_instruction": "x"},
+        batch_size=[3],
+    )
+    assert backbone.eval()(td)["context"].shape == (3, 16)
+    with pytest.raises(ValueError, match="last dim 84"):
+        backbone.inputs(cur)
+
+
+def test_input_noise_only_in_training() -> None:
+    backbone = StateBackbone(4, 8, hidden=8, use_instruction=False, input_noise=0.5)
+    s = torch.randn(2, 4)
+    backbone.eval()
+    torch.testing.assert_close(backbone.encode(s), backbone.encode(s))
+    backbone.train()
+    assert not torch.allclose(backbone.encode(s), backbone.encode(s))
+    with pytest.raises(ValueError, match="input_noise"):
+        StateBackbone(4, 8, input_noise=-1.0)
+
+
+def _episodes() -> TensorDict:
+    # two episodes of 6 steps; the first succeeds from frame 2 on, the second never
+    n = 12
+    frame = torch.arange(6).repeat(2)
+    success = torch.zeros(n, 1, dtype=torch.bool)
+    success[2:6] = True
+    done = (frame == 5).unsqueeze(-1)
+    return TensorDict(
+        {
+            "episode": torch.arange(2).repeat_interleave(6),
+            "frame": frame,
+            ("observation", "state"): torch.arange(n, dtype=torch.float32).unsqueeze(-1),
+            "action": torch.zeros(n, 1),
+            ("next", "success"): success,
+            ("next", "done"): done,
+            ("next", "terminated"): done.clone(),
+        },
+        batch_size=[n],
+    )
+
+
+def test_trim_after_success() -> None:
+    data = _trim_after_success(_episodes(), 1)
+    assert data["frame"].tolist() == [0, 1, 2, 3, 0, 1, 2, 3, 4, 5]
+    assert data["next", "done"].squeeze(-1).tolist() == [0, 0, 0, 1, 0, 0, 0, 0, 0, 1]
+    with pytest.raises(ValueError, match="trim_after_success"):
+        _trim_after_success(_episodes(), -1)
+
+
+def test_training_view_adds_the_state_history() -> None:
+    view = _training_view(_episodes(), None)[:]
+    hist = view["observation", "state_history"]
+    # [s_{t-1}; s_t], with s_{-1} = s_0 at each episode start (as CatFrames pads at a reset)
+    assert hist[0].tolist() == [0.0, 0.0] and hist[1].tolist() == [0.0, 1.0]
+    assert hist[6].tolist() == [6.0, 6.0] and hist[7].tolist() == [6.0, 7.0]
