@@ -65,6 +65,11 @@ class BenchResult:
     env_steps_per_s: float
     overhead: float
 
+    @property
+    def overhead_total(self) -> float:
+        """raw steps/s over TorchRL steps/s from the totals, minus 1 (sensitive to load spikes)."""
+        return self.raw_steps_per_s / self.env_steps_per_s - 1.0
+
 
 def _actions(n: int, dim: int, seed: int) -> torch.Tensor:
     gen = torch.Generator().manual_seed(seed)
@@ -292,13 +297,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
 def _table(results: list[BenchResult]) -> str:
     head = (
         f"{'task':<14}{'obs':<7}{'procs':>6}{'privileged':>11}{'steps':>7}"
-        f"{'raw steps/s':>13}{'torchrl steps/s':>17}{'overhead':>10}"
+        f"{'raw steps/s':>13}{'torchrl steps/s':>17}{'overhead':>10}{'(totals)':>10}"
     )
     lines = [head, "-" * len(head)]
     for r in results:
         lines.append(
             f"{r.task:<14}{r.obs_mode:<7}{r.processes:>6}{r.privileged!s:>11}{r.steps:>7}"
             f"{r.raw_steps_per_s:>13.1f}{r.env_steps_per_s:>17.1f}{100 * r.overhead:>9.1f}%"
+            f"{100 * r.overhead_total:>9.1f}%"
         )
     return "\n".join(lines)
 
@@ -323,12 +329,13 @@ def run(args: argparse.Namespace) -> int:
                     res = bench_one_process(task, mode, **kw)
                 else:
                     res = bench_two_processes(task, mode, **kw)
-                logger.info("%s", asdict(res))
+                logger.debug("%s", asdict(res))
                 results.append(res)
     print(_table(results))
     print(
-        "overhead = raw steps/s / torchrl steps/s - 1 (goal < 10%); 1 process: same env "
-        "instance in alternating blocks; 2 processes: 2 raw workers vs torchrl ParallelEnv(2)."
+        "overhead: median over alternating rounds of torchrl time / raw time - 1 (goal < 10%); "
+        "(totals): the same from total times. 1 process: the same env instance in alternating "
+        "blocks of 10 steps; 2 processes: 2 raw workers vs torchrl ParallelEnv(2), alternating."
     )
     return 0
 
