@@ -10,6 +10,8 @@ defaults:
 
 seed: 0
 device: auto            # auto | cpu | cuda | cuda:N
+num_threads: 1          # torch CPU threads; these small models step fastest on one core, and
+                        # multi-threaded matmuls stall badly when the cores are shared
 out_dir: runs/${task.name}-${model.name}${ablation.suffix}
 
 data:

@@ -444,6 +444,8 @@ def train(
 
     # 1. configuration and process setup
     device = resolve_device(cfg.device)
+    if device.type == "cpu" and cfg.get("num_threads"):
+        torch.set_num_threads(int(cfg.num_threads))
     dist_info = init_distributed(device)
     out_dir = Path(cfg.out_dir)
     ckpt_path = out_dir / CHECKPOINT_NAME

@@ -130,6 +130,11 @@ def test_every_ablation_and_task_config_composes() -> None:
         for file in sorted((folder / group).glob("*.yaml")):
             cfg = training.load_config([f"{group}={file.stem}"])
             assert cfg[group].name, file
+            if group == "task":  # task configs mirror the env registry
+                from mpcot_rl.envs import get_task
+
+                spec = get_task(cfg.task.name)
+                assert cfg.task.control_mode == spec.default_control_mode, file
 
 
 # ------------------------------------------------------------------------------ data

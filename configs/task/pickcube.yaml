@@ -1,9 +1,8 @@
 # PickCube: Grasp a cube and move it to a goal position.
-# control_mode / horizon mirror the task registry (mpcot_rl.envs.tasks) and ManiSkill's baselines.
+# control_mode mirrors the task registry (mpcot_rl.envs.tasks) and ManiSkill's baselines.
 name: PickCube
 obs_mode: state
 control_mode: pd_ee_delta_pos
-horizon: 100
 num_demos: 100
 action_interface: relative_ee      # C_h(a) = cumulative sum of relative actions
 # The behaviour-cloning recipe that generalises from 100 demos (notes/baseline_calibration.md):

@@ -1,8 +1,7 @@
 # StackPyramid: Stack three cubes into a pyramid.
-# control_mode / horizon mirror the task registry (mpcot_rl.envs.tasks) and ManiSkill's baselines.
+# control_mode mirrors the task registry (mpcot_rl.envs.tasks) and ManiSkill's baselines.
 name: StackPyramid
 obs_mode: state
 control_mode: pd_ee_delta_pose
-horizon: 300
 num_demos: 100
 action_interface: relative_ee      # C_h(a) = cumulative sum of relative actions
