@@ -190,20 +190,10 @@ def _stats(times: Sequence[float]) -> LatencyStats:
 
 
 def parse_grid(text: str) -> list[tuple[int, int]]:
-    """``"0x1,5x4"`` -> ``[(0, 1), (5, 4)]``."""
-    grid = []
-    for item in text.split(","):
-        item = item.strip()
-        if not item:
-            continue
-        try:
-            k, m = (int(x) for x in item.lower().split("x"))
-        except ValueError as err:
-            raise ValueError(f"grid entries look like KxM (e.g. 5x4), got {item!r}") from err
-        grid.append((k, m))
-    if not grid:
-        raise ValueError(f"empty (K, M) grid: {text!r}")
-    return grid
+    """``"0x1,5x4"`` or ``"0,1 5,4"`` -> ``[(0, 1), (5, 4)]`` (see ``sweep.parse_grid``)."""
+    from mpcot_rl.sweep import parse_grid as _parse
+
+    return _parse(text)
 
 
 def synthetic_observation(config: PolicyConfig, *, batch: int = 1, image_size: int = 128):

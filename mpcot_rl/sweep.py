@@ -18,6 +18,7 @@ import csv
 import io
 import json
 import logging
+import re
 from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from typing import Any
@@ -46,17 +47,22 @@ CellResult = dict[str, Any]
 
 
 def parse_grid(text: str | Sequence[str]) -> list[tuple[int, int]]:
-    """Parses budgets written as ``"K,M K,M ..."`` (or a list of ``"K,M"`` strings).
+    """Parses budgets written ``"K,M K,M ..."`` or ``"KxM,KxM,..."`` (or a list of either).
 
     Raises:
         ValueError: for a malformed entry, ``K < 0`` or ``M < 1``.
     """
-    items = text.split() if isinstance(text, str) else list(text)
+    joined = text if isinstance(text, str) else " ".join(text)
+    if "x" in joined.lower():
+        items = [i for i in re.split(r"[,\s]+", joined.lower()) if i]
+        pairs = [i.split("x") for i in items]
+    else:
+        items = joined.split()
+        pairs = [i.replace("(", "").replace(")", "").split(",") for i in items]
     grid = []
-    for item in items:
-        parts = item.replace("(", "").replace(")", "").split(",")
+    for item, parts in zip(items, pairs, strict=True):
         if len(parts) != 2 or not all(p.strip().lstrip("-").isdigit() for p in parts):
-            raise ValueError(f"budget {item!r} is not of the form K,M (e.g. 5,4)")
+            raise ValueError(f"budget {item!r} is not of the form K,M or KxM (e.g. 5,4 or 5x4)")
         k, m = int(parts[0]), int(parts[1])
         if k < 0 or m < 1:
             raise ValueError(f"budget {item!r}: need K >= 0 and M >= 1")

@@ -30,6 +30,7 @@ def _fake_cell(k: int, m: int, agg: str) -> dict:
 def test_parse_grid() -> None:
     assert sweep.parse_grid("(0,1) 5,4") == [(0, 1), (5, 4)]
     assert sweep.parse_grid(["3,2"]) == [(3, 2)]
+    assert sweep.parse_grid("0x1, 5x4") == [(0, 1), (5, 4)] == sweep.parse_grid("0x1 5X4")
     for bad in ["5", "a,b", "-1,2", "2,0", ""]:
         with pytest.raises(ValueError):
             sweep.parse_grid(bad)
