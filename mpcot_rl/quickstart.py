@@ -45,7 +45,7 @@ class QuickstartPlan:
 
     task: str = "PickCube"
     demos: int = 100
-    train_steps: int = 3000
+    train_steps: int = 2000
     episodes: int = 50
     workers: int = 2
     grid: tuple[tuple[int, int], ...] = ((0, 1), (3, 1), (1, 3), (3, 2), (5, 4), (7, 6))
@@ -61,7 +61,7 @@ class QuickstartPlan:
     def estimate_minutes(self) -> float:
         """A rough wall-clock estimate on 2 CPU cores (measured rates of each stage)."""
         demos = self.demos * 1.0 / self.workers  # ~1 s of CPU per PickCube demo (plan+record)
-        train = 2 * self.train_steps / 25.0  # ~25 optimiser steps/s for the tiny config
+        train = 2 * self.train_steps / 30.0  # ~30-50 optimiser steps/s for the tiny config
         cells = 1 + len(self.grid)
         evaluation = cells * (20.0 + self.episodes * 100 / (80.0 * self.workers))
         return (demos + train + evaluation + 30.0) / 60.0
