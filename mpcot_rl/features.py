@@ -35,9 +35,24 @@ _PICKCUBE_RELATIVE: list[tuple[str, dict[int, float]]] = [
     *[(f"tcp_to_goal_{a}", {36 + i: 1.0, 39 + i: 1.0}) for i, a in enumerate("xyz")],
 ]
 
+# StackCube-v1 state (48-D): qpos 0:9, qvel 9:18, tcp_pose 18:25 (pos 18:21), cubeA_pose 25:32
+# (pos 25:28), cubeB_pose 32:39 (pos 32:35), tcp_to_cubeA 39:42, tcp_to_cubeB 42:45,
+# cubeA_to_cubeB 45:48. The same construction as PickCube's, with cube B as the goal.
+_STACKCUBE_RELATIVE: list[tuple[str, dict[int, float]]] = [
+    ("finger_1", {7: 1.0}),
+    ("finger_2", {8: 1.0}),
+    ("tcp_z", {20: 1.0}),
+    ("cubeA_z", {27: 1.0}),
+    ("cubeB_z", {34: 1.0}),
+    *[(f"tcp_to_cubeA_{a}", {39 + i: 1.0}) for i, a in enumerate("xyz")],
+    *[(f"tcp_to_cubeB_{a}", {42 + i: 1.0}) for i, a in enumerate("xyz")],
+    *[(f"cubeA_to_cubeB_{a}", {45 + i: 1.0}) for i, a in enumerate("xyz")],
+]
+
 #: name -> (raw state width it applies to, rows of (feature name, {state index: coefficient}))
 FEATURE_SETS: dict[str, tuple[int, list[tuple[str, dict[int, float]]]]] = {
     "pickcube_relative": (42, _PICKCUBE_RELATIVE),
+    "stackcube_relative": (48, _STACKCUBE_RELATIVE),
 }
 
 

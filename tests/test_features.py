@@ -35,6 +35,13 @@ def test_pickcube_relative_features_are_relative() -> None:
     assert not bool(w[:, :7].any())
 
 
+def test_stackcube_relative_features_use_only_relative_positions() -> None:
+    w = feature_matrix("stackcube_relative", 48)
+    assert w.shape == (14, 48)
+    assert not bool(w[:, :7].any())  # no arm joint angles
+    assert not bool(w[:, [18, 19, 25, 26, 32, 33]].any())  # no absolute x/y of TCP or cubes
+
+
 def test_feature_errors() -> None:
     with pytest.raises(ValueError, match="unknown state feature set 'nope'"):
         feature_matrix("nope", 42)
