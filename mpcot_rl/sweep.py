@@ -232,19 +232,24 @@ def plot_sweep(
     soft = [r for r in results if r["aggregation"] == "soft"]
     paths = []
 
-    fig, ax = plt.subplots(figsize=(6.0, 4.2), dpi=120)
+    fig, ax = plt.subplots(figsize=(6.4, 4.4), dpi=120)
+    colors: dict[str, str] = {}
     for r in soft:
         if r.get("latency_ms") is None:
             continue
         ci = r.get("success_once_ci") or (r["success_once"], r["success_once"])
         y = 100 * r["success_once"]
+        variant = r.get("variant", variant_name(r["K"], r["M"]))
+        first = variant not in colors
+        colors.setdefault(variant, f"C{len(colors)}")
         ax.errorbar(
             r["latency_ms"],
             y,
             yerr=[[y - 100 * ci[0]], [100 * ci[1] - y]],
             fmt="o",
-            color="C0" if r["M"] > 1 else ("C1" if r["K"] > 0 else "C3"),
+            color=colors[variant],
             capsize=3,
+            label=variant if first else None,
         )
         ax.annotate(
             f"({r['K']},{r['M']})",
@@ -253,9 +258,10 @@ def plot_sweep(
             xytext=(4, 4),
             fontsize=8,
         )
-    ax.set_xlabel("policy-query latency (ms)")
-    ax.set_ylabel("success_once (%)")
+    ax.set_xlabel("policy-query latency (ms, batch 1)")
+    ax.set_ylabel("success_once (%), 95% Wilson interval")
     ax.set_title(title or "success vs latency")
+    ax.legend(fontsize=8, loc="best")
     ax.grid(alpha=0.3)
     fig.tight_layout()
     p = out_dir / "success_vs_latency.png"
