@@ -91,6 +91,7 @@ def rollout(
         privileged=False,
     )
     from torchrl.envs import Compose, InitTracker, TransformedEnv
+    from torchrl.envs.utils import step_mdp
 
     from mpcot_rl.evaluation import history_transform
 
@@ -118,7 +119,8 @@ def rollout(
             frames.append(env.base_env.render())
             if bool(td["next", "done"].item()):
                 break
-            td = td["next"].exclude("reward", "done", "terminated", "truncated", "success")
+            # carry the observation over and keep the chunk cache of the actor (as env.rollout)
+            td = step_mdp(td, keep_other=True)
     finally:
         env.close()
     return {

@@ -160,6 +160,15 @@ def test_rollout_of_the_expert_succeeds_and_renders(tmp_path: Path) -> None:
 
 
 @pytest.mark.sim
+def test_rollout_of_a_checkpoint(checkpoint: Path) -> None:
+    from mpcot_rl.rollout import rollout
+
+    result = rollout("PickCube", str(checkpoint), seed=10_001, max_steps=12, render_size=64)
+    assert result["steps"] == 12
+    assert result["frames"].shape == (13, 64, 64, 3)
+
+
+@pytest.mark.sim
 @pytest.mark.slow
 def test_quickstart_smoke(tmp_path: Path) -> None:
     from mpcot_rl import quickstart
