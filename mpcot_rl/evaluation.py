@@ -450,7 +450,6 @@ def evaluate_checkpoint(
     videos: Sequence[int] = (),
     latency: bool = True,
     show_progress: bool = True,
-    seed_offset: str | None = None,
 ) -> dict[str, Any]:
     """Evaluates a saved policy and returns (and optionally writes) the summary.
 
@@ -467,12 +466,10 @@ def evaluate_checkpoint(
         videos: episode indices whose front/wrist camera videos are saved (rgb checkpoints).
         latency: also time the policy query (batch 1, the latency protocol).
         show_progress: progress bar.
-        seed_offset: alias of ``split`` used by the training loop.
 
     Returns:
         The summary: success rates with 95 % Wilson intervals, mean steps, latency, budget.
     """
-    split = seed_offset or split
     path = Path(path)
     policy = load_policy(path, budget=budget, aggregation=aggregation)
     task = task or _checkpoint_task(path)

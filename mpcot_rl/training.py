@@ -546,6 +546,42 @@ def train(
         else contextlib.nullcontext()
     )
 
+    eval_every = int(cfg.eval.every) if int(cfg.eval.episodes) > 0 else 0
+    inference_budget = tuple(int(x) for x in (cfg.eval.budget or cfg.model.inference_budget))
+
+    def export(path: Path) -> None:
+        """Saves the deployable policy (inference budget, eval mode) without disturbing training."""
+        budget, was_training = (policy.reasoner.depth, policy.reasoner.width), policy.training
+        policy.reasoner.set_budget(*(int(x) for x in cfg.model.inference_budget))
+        policy.eval()
+        policy.save_pretrained(path)
+        atomic_write_text(
+            path / "task.json",
+            json.dumps({"task": cfg.task.name, "obs_mode": cfg.task.obs_mode}) + "\n",
+        )
+        policy.reasoner.set_budget(*budget)
+        policy.train(was_training)
+
+    def periodic_eval(path: Path | None = None) -> dict[str, Any]:
+        """Success on *validation* seeds (never the evaluation seeds); keeps the best policy."""
+        state = rng_state()  # evaluation runs in worker processes; training RNG stays exact
+        if path is None:
+            path = out_dir / "eval_policy"
+            export(path)
+        summary = _evaluate(cfg, path, inference_budget)
+        set_rng_state(state)
+        if log is not None:
+            for key in ("success_once", "success_at_end"):
+                log.log_scalar(f"eval/{key}", summary[key], step=step)
+        record = {"step": step, **summary}
+        atomic_write_text(out_dir / "eval.json", json.dumps(record, indent=2) + "\n")
+        best_file = out_dir / "policy_best" / "eval.json"
+        best = json.loads(best_file.read_text())["success_once"] if best_file.exists() else -1.0
+        if summary["success_once"] > best:
+            export(out_dir / "policy_best")
+            atomic_write_text(best_file, json.dumps(record, indent=2) + "\n")
+        return summary
+
     # 7. the loop
     policy.train()
     bar = tqdm(
@@ -595,6 +631,8 @@ def train(
             for name, value in metrics.items():
                 log.log_scalar(name, value, step=step)
             bar.set_postfix(loss=f"{last_loss:.4f}")
+        if eval_every > 0 and step % eval_every == 0 and step < total_steps and dist_info.is_main:
+            periodic_eval()
         if step % ckpt_every == 0 or step == total_steps:
             checkpoint()
     bar.close()
@@ -605,20 +643,9 @@ def train(
     policy_path = out_dir / "policy"
     eval_summary = None
     if step >= total_steps and dist_info.is_main:
-        k_inf, m_inf = (int(x) for x in cfg.model.inference_budget)
-        policy.reasoner.set_budget(k_inf, m_inf)
-        policy.eval()
-        policy.save_pretrained(policy_path)
-        atomic_write_text(
-            policy_path / "task.json",
-            json.dumps({"task": cfg.task.name, "obs_mode": cfg.task.obs_mode}) + "\n",
-        )
-        if int(cfg.eval.episodes) > 0 and int(cfg.eval.every) >= 0 and cfg.get("run_eval", True):
-            eval_summary = _evaluate(cfg, policy_path)
-            if log is not None:
-                for key in ("success_once", "success_at_end"):
-                    log.log_scalar(f"eval/{key}", eval_summary[key], step=step)
-            atomic_write_text(out_dir / "eval.json", json.dumps(eval_summary, indent=2) + "\n")
+        export(policy_path)
+        if int(cfg.eval.episodes) > 0:
+            eval_summary = periodic_eval(policy_path)
     return TrainResult(out_dir, step, last_loss, policy_path, sps, eval_summary)
 
 
@@ -651,7 +678,7 @@ def _validate(
         set_rng_state(state)
 
 
-def _evaluate(cfg: DictConfig, policy_path: Path) -> dict[str, Any]:
+def _evaluate(cfg: DictConfig, policy_path: Path, budget: tuple[int, ...]) -> dict[str, Any]:
     from mpcot_rl.evaluation import evaluate_checkpoint
 
     return evaluate_checkpoint(
@@ -659,7 +686,10 @@ def _evaluate(cfg: DictConfig, policy_path: Path) -> dict[str, Any]:
         task=cfg.task.name,
         episodes=int(cfg.eval.episodes),
         workers=int(cfg.eval.workers),
-        seed_offset="validation",
+        budget=(int(budget[0]), int(budget[1])),
+        split="validation",
+        latency=False,
+        show_progress=False,
     )
 
 

@@ -7,6 +7,7 @@ plus the privileged keys the progress evaluator reads.
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -331,3 +332,20 @@ def test_two_process_ddp_smoke(demos: Path, tmp_path: Path) -> None:
     assert (tmp_path / "ddp" / "policy" / "model.safetensors").exists()
     payload = training.load_checkpoint(tmp_path / "ddp" / training.CHECKPOINT_NAME)
     assert payload["step"] == 6
+
+
+@pytest.mark.sim
+@pytest.mark.slow
+def test_periodic_evaluation_on_validation_seeds_keeps_the_best(
+    demos: Path, tmp_path: Path
+) -> None:
+    cfg = training.load_config(
+        tiny_overrides(demos, tmp_path / "run", "optim.steps=8", "eval.every=4", "eval.episodes=2")
+    )
+    result = training.train(cfg, show_progress=False)
+    assert result.eval_summary is not None and result.eval_summary["split"] == "validation"
+    rows = (tmp_path / "run" / "logs" / "scalars" / "eval" / "success_once.csv").read_text()
+    assert [line.split(",")[0] for line in rows.split()] == ["4", "8"]
+    assert (tmp_path / "run" / "policy_best" / "model.safetensors").exists()
+    best = json.loads((tmp_path / "run" / "policy_best" / "eval.json").read_text())
+    assert best["step"] in (4, 8) and best["episodes"] == 2
