@@ -30,7 +30,7 @@ policy:
   state_features: ${oc.select:task.state_features,null}  # task-relative features (mpcot_rl.features)
   state_history: ${oc.select:task.state_history,false}    # + change since the previous env step
   input_noise: ${oc.select:task.input_noise,0.0}          # train-time noise on standardised inputs
-  normalization: min_max  # action normalisation: min_max (to [-1, 1]) | mean_std
+  normalization: ${oc.select:task.normalization,min_max}  # actions: min_max ([-1, 1]) | mean_std
   head_hidden: 512
   head_blocks: 2
   instruction_dim: 64
