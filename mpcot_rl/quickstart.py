@@ -45,7 +45,7 @@ class QuickstartPlan:
 
     task: str = "PickCube"
     demos: int = 100
-    train_steps: int = 2000
+    train_steps: int = 3000
     episodes: int = 50
     workers: int = 2
     grid: tuple[tuple[int, int], ...] = ((0, 1), (3, 1), (1, 3), (3, 2), (5, 4), (7, 6))

@@ -5,10 +5,12 @@ obs_mode: state
 control_mode: pd_ee_delta_pos
 num_demos: 100
 action_interface: relative_ee      # C_h(a) = cumulative sum of relative actions
-# The behaviour-cloning recipe that generalises from 100 demos (notes/baseline_calibration.md):
-# task-relative features, their change since the previous step, input noise, and demos cut 2
-# steps after first success (they otherwise hover at the goal, teaching "stop near the goal").
+# The behaviour-cloning recipe that generalises from 100 demos, selected on validation seeds
+# 5000-5049 (README "Measured", notes/baseline_calibration.md): task-relative features, their
+# change since the previous step, input noise, z-scored actions, full demos (cutting them after
+# success keeps success_once but halves success_at_end: the policy never learns to stay).
 state_features: pickcube_relative
 state_history: true
 input_noise: 0.1
-trim_after_success: 2
+trim_after_success: null
+normalization: mean_std
