@@ -41,23 +41,38 @@ def synthetic_demo_set(
     state_dim: int = 42,
     action_dim: int = 4,
     image_size: int | None = None,
+    learnable: bool = False,
 ) -> Path:
-    """Writes a random PickCube-shaped demonstration set (for throughput, not for learning)."""
+    """Writes a synthetic PickCube-shaped demonstration set.
+
+    With ``learnable=False`` states and actions are independent noise (throughput only). With
+    ``learnable=True`` each episode's state is a slow random walk and the expert action is
+    ``tanh(1.5 s[:A])``, so the next H actions are predictable and behaviour cloning has
+    something to learn (used by the training tests).
+    """
     from mpcot_rl.collectors.storage import write_demo_set
 
     gen = torch.Generator().manual_seed(0)
     n = episodes * length
+    if learnable:
+        start = torch.randn(episodes, 1, state_dim, generator=gen)
+        walk = 0.05 * torch.randn(episodes, length, state_dim, generator=gen).cumsum(1)
+        state = (start + walk).reshape(n, state_dim)
+        action = torch.tanh(1.5 * state[:, :action_dim])
+    else:
+        state = torch.randn(n, state_dim, generator=gen)
+        action = torch.rand(n, action_dim, generator=gen) * 2 - 1
     frame = torch.arange(length).repeat(episodes)
     done = (frame == length - 1).unsqueeze(-1)
-    pose = torch.zeros(n, 7)
+    pose = torch.cat([0.1 * torch.randn(n, 3, generator=gen), torch.zeros(n, 4)], dim=-1)
     pose[:, 3] = 1.0
     steps = TensorDict(
         {
             "episode": torch.arange(episodes).repeat_interleave(length),
             "frame": frame,
             "seed": torch.arange(episodes).repeat_interleave(length),
-            ("observation", "state"): torch.randn(n, state_dim, generator=gen),
-            "action": torch.rand(n, action_dim, generator=gen) * 2 - 1,
+            ("observation", "state"): state,
+            "action": action,
             "is_init": frame.unsqueeze(-1) == 0,
             ("next", "reward"): torch.zeros(n, 1),
             ("next", "success"): done.clone(),

@@ -19,57 +19,14 @@ from safetensors.torch import load_file
 from tensordict import TensorDict
 
 from mpcot_rl import training
-from mpcot_rl.collectors.storage import write_demo_set
 
 STATE_DIM, ACTION_DIM = 42, 4
 
 
 def make_synthetic_demos(root: Path, *, episodes: int = 6, length: int = 40) -> Path:
-    gen = torch.Generator().manual_seed(0)
-    weight = torch.zeros(STATE_DIM, ACTION_DIM)  # the expert reacts to four state features
-    weight[:ACTION_DIM] = 1.5 * torch.eye(ACTION_DIM)
-    rows = []
-    for ep in range(episodes):
-        # a slow random walk, so that the next H expert actions are predictable from the state
-        start = torch.randn(1, STATE_DIM, generator=gen)
-        state = start + 0.05 * torch.randn(length, STATE_DIM, generator=gen).cumsum(0)
-        action = torch.tanh(state @ weight)
-        done = torch.zeros(length, 1, dtype=torch.bool)
-        done[-1] = True
-        pose = torch.cat([torch.randn(length, 3, generator=gen) * 0.1, torch.zeros(length, 4)], -1)
-        pose[:, 3] = 1.0
-        rows.append(
-            TensorDict(
-                {
-                    "episode": torch.full((length,), ep),
-                    "frame": torch.arange(length),
-                    "seed": torch.full((length,), ep),
-                    ("observation", "state"): state,
-                    "action": action,
-                    "is_init": torch.arange(length).unsqueeze(-1) == 0,
-                    ("next", "reward"): torch.zeros(length, 1),
-                    ("next", "success"): done.clone(),
-                    ("next", "terminated"): done.clone(),
-                    ("next", "truncated"): torch.zeros(length, 1, dtype=torch.bool),
-                    ("next", "done"): done,
-                    ("privileged", "tcp_pose"): pose,
-                    ("privileged", "obj_pose"): pose + 0.05,
-                    ("privileged", "goal_pose"): pose - 0.05,
-                    ("privileged", "is_grasped"): torch.zeros(length, 1, dtype=torch.bool),
-                },
-                batch_size=[length],
-            )
-        )
-    steps = torch.cat(rows)
-    meta = {
-        "task": "PickCube",
-        "obs_mode": "state",
-        "control_mode": "pd_ee_delta_pos",
-        "num_episodes": episodes,
-        "instruction": "pick up the red cube and move it to the goal position",
-    }
-    write_demo_set(root, steps, meta)
-    return root
+    from mpcot_rl.bench_train import synthetic_demo_set
+
+    return synthetic_demo_set(root, episodes=episodes, length=length, learnable=True)
 
 
 @pytest.fixture(scope="module")
