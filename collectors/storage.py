@@ -75,6 +75,8 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import SliceSampler, TensorDictReplayBuffer, TensorStorage
 
+from mpcot_rl.metrics import write_json
+
 __all__ = [
     "DEMO_FORMAT",
     "DEMO_FORMAT_VERSION",
@@ -112,19 +114,7 @@ def write_json_atomic(path: str | os.PathLike[str], data: Mapping[str, Any]) -> 
         path: destination file.
         data: JSON-serialisable mapping.
     """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(data, f, indent=2, sort_keys=True)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o644)  # mkstemp makes it private
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    write_json(path, data)
 
 
 def tensor_statistics(x: torch.Tensor) -> dict[str, list[float]]:
