@@ -109,33 +109,22 @@ class _Variant:
 
     def __init__(self, overrides: Sequence[str]) -> None:
         from mpcot_rl import training
-        from mpcot_rl.collectors.storage import load_demos
 
         cfg = training.load_config(list(overrides))
-        storage, meta = load_demos(cfg.data.path)
+        parts = training.build_components(cfg, torch.device("cpu"))
+        self.data, self.policy, self.loss = parts.train_data, parts.policy, parts.loss
         self.batch_size = int(cfg.optim.batch_size) * int(cfg.data.seq_len)
-        self.data = training.DemoSequences(
-            storage,
-            seq_len=int(cfg.data.seq_len),
-            stride=int(cfg.data.stride),
-            horizon=int(cfg.policy.horizon),
-            batch_size=int(cfg.optim.batch_size),
-            instruction=meta.get("instruction"),
-        )
-        self.policy = training.build_policy(cfg, meta)
-        self.loss = training.build_loss(cfg, self.policy)
         self.width = int(cfg.model.train_budget[1])
-        self.policy.reasoner.set_budget(*(int(x) for x in cfg.model.train_budget))
         self.policy.train()
         self.optim = torch.optim.AdamW(self.loss.parameters(), lr=float(cfg.optim.lr))
         self.params = sum(p.numel() for p in self.policy.parameters())
         self._codes = training._sequence_codes
+        self._total = training.total_loss
 
     def step(self) -> None:
         batch = self.data.sample()
         batch["paths", "code"] = self._codes(self.policy, batch.batch_size, self.width)
-        out = self.loss(batch)
-        total = sum(v for k, v in out.items() if k.startswith("loss_"))
+        total = self._total(self.loss(batch))
         self.optim.zero_grad(set_to_none=True)
         total.backward()
         self.optim.step()

@@ -318,8 +318,7 @@ class _LossForDDP(torch.nn.Module):
 
     def forward(self, batch: TensorDictBase) -> tuple[torch.Tensor, TensorDictBase]:
         out = self.loss_module(batch)
-        total = sum(v for k, v in out.items() if k.startswith("loss_"))
-        return total, out.detach()
+        return total_loss(out), out.detach()
 
 
 # --------------------------------------------------------------------------- builders
@@ -407,6 +406,56 @@ def make_logger(cfg: DictConfig, out_dir: Path):
     raise ValueError(f"logger.backend must be 'csv' or 'tensorboard', got {cfg.logger.backend!r}")
 
 
+def total_loss(losses: TensorDictBase) -> torch.Tensor:
+    """The sum of a loss module's differentiable ``loss_*`` terms (TorchRL's convention)."""
+    return sum(v for k, v in losses.items() if k.startswith("loss_"))
+
+
+@dataclasses.dataclass
+class TrainingComponents:
+    """What :func:`build_components` returns."""
+
+    train_data: DemoSequences
+    val_data: DemoSequences | None
+    policy: torch.nn.Module
+    loss: torch.nn.Module
+
+
+def build_components(cfg: DictConfig, device: torch.device) -> TrainingComponents:
+    """Data (train/validation episodes), policy and loss as the training recipe builds them."""
+    from mpcot_rl.collectors.storage import load_demos
+
+    storage, meta = load_demos(cfg.data.path)
+    if meta.get("control_mode") not in (None, cfg.task.control_mode):
+        raise ValueError(
+            f"demonstrations at {cfg.data.path} use control mode {meta.get('control_mode')!r}, "
+            f"but task {cfg.task.name} trains with {cfg.task.control_mode!r}"
+        )
+    num_episodes = int(meta.get("num_episodes") or int(storage[:]["episode"].max()) + 1)
+    train_eps, val_eps = split_episodes(num_episodes, float(cfg.data.val_fraction), int(cfg.seed))
+    sampler_kwargs = dict(
+        seq_len=int(cfg.data.seq_len),
+        stride=int(cfg.data.stride),
+        horizon=int(cfg.policy.horizon),
+        batch_size=int(cfg.optim.batch_size),
+        instruction=meta.get("instruction"),
+        trim_after_success=cfg.data.trim_after_success,
+    )
+    train_data = DemoSequences(storage, episodes=train_eps, **sampler_kwargs)
+    val_data = DemoSequences(storage, episodes=val_eps, **sampler_kwargs) if val_eps else None
+
+    policy = build_policy(cfg, meta)
+    if hasattr(policy.backbone, "fit_input_statistics"):
+        # standardise the state backbone's (feature) input with the training episodes' statistics
+        rows = train_data.storage[:]
+        policy.backbone.fit_input_statistics(rows.get(policy.backbone.state_key))
+    policy = policy.to(device)
+    loss_module = build_loss(cfg, policy).to(device)
+    policy.reasoner.set_budget(*(int(x) for x in cfg.model.train_budget))
+    policy.reasoner.set_aggregation(str(cfg.ablation.aggregation))
+    return TrainingComponents(train_data, val_data, policy, loss_module)
+
+
 # --------------------------------------------------------------------------- the recipe
 @dataclasses.dataclass
 class TrainResult:
@@ -440,8 +489,6 @@ def train(
     """
     from tqdm.auto import tqdm
 
-    from mpcot_rl.collectors.storage import load_demos
-
     # 1. configuration and process setup
     device = resolve_device(cfg.device)
     if device.type == "cpu" and cfg.get("num_threads"):
@@ -454,38 +501,11 @@ def train(
         out_dir.mkdir(parents=True, exist_ok=True)
         atomic_write_text(out_dir / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
 
-    # 2. data
-    storage, meta = load_demos(cfg.data.path)
-    if meta.get("control_mode") not in (None, cfg.task.control_mode):
-        raise ValueError(
-            f"demonstrations at {cfg.data.path} use control mode {meta.get('control_mode')!r}, "
-            f"but task {cfg.task.name} trains with {cfg.task.control_mode!r}"
-        )
-    num_episodes = int(meta.get("num_episodes") or int(storage[:]["episode"].max()) + 1)
-    train_eps, val_eps = split_episodes(num_episodes, float(cfg.data.val_fraction), int(cfg.seed))
-    horizon = int(cfg.policy.horizon)
-    sampler_kwargs = dict(
-        seq_len=int(cfg.data.seq_len),
-        stride=int(cfg.data.stride),
-        horizon=horizon,
-        batch_size=int(cfg.optim.batch_size),
-        instruction=meta.get("instruction"),
-        trim_after_success=cfg.data.trim_after_success,
-    )
-    train_data = DemoSequences(storage, episodes=train_eps, **sampler_kwargs)
-    val_data = DemoSequences(storage, episodes=val_eps, **sampler_kwargs) if val_eps else None
-
-    # 3. policy and 4. loss
-    policy = build_policy(cfg, meta)
-    if hasattr(policy.backbone, "fit_input_statistics"):
-        # standardise the state backbone's (feature) input with the training episodes' statistics
-        rows = train_data.storage[:]
-        policy.backbone.fit_input_statistics(rows.get(policy.backbone.state_key))
-    policy = policy.to(device)
-    loss_module = build_loss(cfg, policy).to(device)
-    k_train, m_train = (int(x) for x in cfg.model.train_budget)
-    policy.reasoner.set_budget(k_train, m_train)
-    policy.reasoner.set_aggregation(str(cfg.ablation.aggregation))
+    # 2. data, 3. policy and 4. loss
+    parts = build_components(cfg, device)
+    train_data, val_data = parts.train_data, parts.val_data
+    policy, loss_module = parts.policy, parts.loss
+    m_train = int(cfg.model.train_budget[1])
     trainable = [p for p in loss_module.parameters() if p.requires_grad]
     model = loss_module
     if dist_info.world_size > 1:
@@ -603,7 +623,7 @@ def train(
                 total, losses = model(batch)
             else:
                 losses = loss_module(batch)
-                total = sum(v for k, v in losses.items() if k.startswith("loss_"))
+                total = total_loss(losses)
         if not torch.isfinite(total):
             bar.close()
             terms = {k: float(v.detach()) for k, v in losses.items() if k.startswith("loss_")}
