@@ -19,6 +19,7 @@ data:
   seq_len: 4            # T control steps per training sequence (returns run over these)
   stride: 8             # env steps between consecutive control steps (= executed chunk length)
   val_fraction: 0.1     # episodes held out for the validation loss (never evaluation seeds)
+  max_episodes: null    # use only the first N demonstrations (low-data studies); null: all
   trim_after_success: ${oc.select:task.trim_after_success,null}  # keep N steps after first success
 
 policy:
@@ -40,13 +41,19 @@ policy:
 
 reasoner:
   tau: 0.7
-  code_scale: 0.02
+  code_scale: 0.02      # sigma_e (paper); with code_scale_mode=relative: code / context RMS
+  code_scale_mode: absolute  # absolute (paper) | relative (codes scaled by the context's RMS)
   jitter_scale: 0.01    # per-step training jitter std (the paper leaves it unstated; see README)
-  dropout: 0.1
+  dropout: 0.1          # refiner dropout; one mask per state, shared by its M paths
   compute_dropout: true # training draws K_hat <= K, M_hat <= M per step
+  bypass_prob: 0.1      # P(a compute-dropout step is the (0, 1) bypass): the checkpoint decodes at (0, 1)
 
 loss:               # the reward weights, lambda_RL, lambda_div and aggregation come from `ablation`
-  gamma_div: null       # null -> d / 4
+  gamma_div: null       # null -> d / 4 (paper) | median (median pairwise squared path distance) | a number
+  lambda_bc: 1.0        # L1 BC on the decoded aggregate
+  lambda_wta: 0.0       # winner-takes-all: L1 of the best branch + scorer CE to the winner (0: off)
+  physical_units: true  # action/endpoint rewards on translation (rotation) in m (rad); gripper apart
+  beta_grip: 1.0        # weight of the gripper reward (with physical_units)
   gamma: 0.9            # return discount over the T control steps (unstated in the paper)
   rl_objective: exact   # exact expectation over the M paths | reinforce (one sampled path)
   evaluator: privileged # privileged | vlm | none (progress reward off when none)

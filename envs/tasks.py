@@ -80,6 +80,34 @@ class ActionConvention:
         """Number of action dimensions per arm."""
         return len(self.layout)
 
+    @property
+    def gripper_index(self) -> int | None:
+        """Index of the gripper command in one arm's action (None without a gripper)."""
+        return self.layout.index("gripper") if "gripper" in self.layout else None
+
+    def physical_scale(self) -> tuple[float, ...] | None:
+        """Per-dimension factors from normalised action units to metres / radians, 0 elsewhere.
+
+        Translation dimensions get ``translation_scale`` (metres), rotation and joint increments
+        ``rotation_scale`` (radians), the gripper 0 (it is scored apart). ``None`` for absolute
+        modes, whose rewards compare normalised targets instead.
+
+        Examples:
+            >>> CONTROL_CONVENTIONS["pd_ee_delta_pos"].physical_scale()
+            (0.1, 0.1, 0.1, 0.0)
+        """
+        if not self.relative:
+            return None
+        scale = []
+        for name in self.layout:
+            if name in ("dx", "dy", "dz"):
+                scale.append(float(self.translation_scale or 0.0))
+            elif name == "gripper":
+                scale.append(0.0)
+            else:
+                scale.append(float(self.rotation_scale or 0.0))
+        return tuple(scale)
+
 
 _GRIPPER = (
     "gripper command in [-1, 1]: -1 closes the gripper (finger target -0.01 m), 1 opens it "

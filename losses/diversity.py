@@ -30,7 +30,10 @@ class DiversityLoss(LossModule):
     ``path_similarity`` (mean pairwise cosine similarity).
 
     Args:
-        gamma_div: kernel scale; ``None`` (default) uses ``d / 4`` from the input's last dim.
+        gamma_div: kernel scale; ``None`` (default) uses ``d / 4`` from the input's last dim (the
+            paper's); ``"median"`` uses the batch's median pairwise squared path distance
+            (:func:`~mpcot_rl.functional.median_pairwise_sq_distance`, detached), which keeps the
+            kernel in its sensitive range whatever the latent scale.
         reduction: ``"mean"`` | ``"sum"`` | ``"none"`` over states.
 
     Examples:
@@ -58,10 +61,18 @@ class DiversityLoss(LossModule):
     out_keys: ClassVar[list[str]] = ["loss_div", "path_similarity"]
 
     def __init__(
-        self, *, gamma_div: float | None = None, reduction: Literal["mean", "sum", "none"] = "mean"
+        self,
+        *,
+        gamma_div: float | Literal["median"] | None = None,
+        reduction: Literal["mean", "sum", "none"] = "mean",
     ) -> None:
         super().__init__()
-        if gamma_div is not None and gamma_div <= 0:
+        if isinstance(gamma_div, str):
+            if gamma_div != "median":
+                raise ValueError(
+                    f"gamma_div must be a number > 0, 'median' or None, got {gamma_div!r}"
+                )
+        elif gamma_div is not None and not gamma_div > 0:
             raise ValueError(f"gamma_div must be > 0, got {gamma_div}")
         self.gamma_div = gamma_div
         self.reduction = reduction
@@ -79,7 +90,12 @@ class DiversityLoss(LossModule):
 
     def per_state(self, z: Tensor) -> Tensor:
         """Per-state penalty ``[*B]`` for path states ``[*B, M, d]``."""
-        gamma_div = self.gamma_div if self.gamma_div is not None else z.shape[-1] / 4.0
+        if self.gamma_div == "median":
+            gamma_div = F.median_pairwise_sq_distance(z)
+        elif self.gamma_div is None:
+            gamma_div = z.shape[-1] / 4.0
+        else:
+            gamma_div = self.gamma_div
         return F.diversity_penalty(z, gamma_div=gamma_div)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import torch
@@ -62,6 +62,16 @@ class PathRewardEstimator(TensorDictModuleBase):
             the policy's ``normalizer.normalize`` for the absolute-joint form :math:`\\mathcal{N}`.
         progress_evaluator: a :class:`~mpcot_rl.progress.ProgressEvaluator` called when progress
             is missing from the input; without one, missing progress gives ``reward_prog = 0``.
+        action_scale: per-action-dimension factors to physical units (metres per unit of a
+            translation dimension, radians per unit of a rotation dimension, 0 for dimensions
+            left out), applied to candidates and expert before the action and endpoint rewards;
+            e.g. ``(0.1, 0.1, 0.1, 0.0)`` for ManiSkill's ``pd_ee_delta_pos`` (see
+            :meth:`mpcot_rl.envs.ActionConvention.physical_scale`). ``None``: the rewards compare
+            env action units, every dimension included (the paper's formula read literally).
+        gripper_index: the gripper command's dimension; with it, ``beta_grip`` weighs
+            :func:`~mpcot_rl.functional.masked_gripper_consistency_reward` (the gripper is then
+            scored apart from the translation, in [-1, 0]).
+        beta_grip: weight of the gripper reward (used only with ``gripper_index``).
 
     Examples:
         >>> from tensordict import TensorDict
@@ -92,6 +102,7 @@ class PathRewardEstimator(TensorDictModuleBase):
         reward_act: NestedKey = ("paths", "reward_act")
         reward_prog: NestedKey = ("paths", "reward_prog")
         reward_end: NestedKey = ("paths", "reward_end")
+        reward_grip: NestedKey = ("paths", "reward_grip")
         reward: NestedKey = ("paths", "reward")
         path_return: NestedKey = ("paths", "return")
         advantage: NestedKey = ("paths", "advantage")
@@ -109,6 +120,9 @@ class PathRewardEstimator(TensorDictModuleBase):
         cumulative: bool = True,
         action_transform: Callable[[torch.Tensor], torch.Tensor] | None = None,
         progress_evaluator: Callable[[TensorDictBase], TensorDictBase] | None = None,
+        action_scale: Sequence[float] | None = None,
+        gripper_index: int | None = None,
+        beta_grip: float = 1.0,
     ) -> None:
         super().__init__()
         if not 0.0 <= gamma <= 1.0:
@@ -123,6 +137,16 @@ class PathRewardEstimator(TensorDictModuleBase):
         self.cumulative = bool(cumulative)
         self.action_transform = action_transform
         self.progress_evaluator = progress_evaluator
+        if action_scale is not None:
+            action_scale = torch.as_tensor([float(x) for x in action_scale])
+            if not bool((action_scale >= 0).all()) or not bool((action_scale > 0).any()):
+                raise ValueError(
+                    f"action_scale must be >= 0 with at least one positive entry, got "
+                    f"{action_scale.tolist()}"
+                )
+        self.action_scale = action_scale
+        self.gripper_index = None if gripper_index is None else int(gripper_index)
+        self.beta_grip = float(beta_grip)
         self._warned_no_progress = False
         self.tensor_keys = self._AcceptedKeys()
         self._refresh_keys()
@@ -134,6 +158,7 @@ class PathRewardEstimator(TensorDictModuleBase):
             k.reward_act,
             k.reward_prog,
             k.reward_end,
+            k.reward_grip,
             k.reward,
             k.path_return,
             k.advantage,
@@ -193,6 +218,26 @@ class PathRewardEstimator(TensorDictModuleBase):
         candidates = candidates.detach()
         expert = expert.detach()
         path_shape = candidates.shape[:-2]  # (*B, M)
+        r_grip = None
+        if self.gripper_index is not None:
+            g = self.gripper_index
+            if not -expert.shape[-1] <= g < expert.shape[-1]:
+                raise ValueError(
+                    f"gripper_index {g} is outside the action's {expert.shape[-1]} dimensions"
+                )
+            if self.beta_grip != 0:
+                r_grip = F.masked_gripper_consistency_reward(
+                    candidates[..., g], expert[..., g], pad
+                )
+        if self.action_scale is not None:
+            scale = self.action_scale.to(device=expert.device, dtype=expert.dtype)
+            if scale.numel() != expert.shape[-1]:
+                raise ValueError(
+                    f"action_scale has {scale.numel()} entries, the actions {expert.shape[-1]}"
+                )
+            keep = scale > 0
+            candidates = candidates[..., keep] * scale[keep]
+            expert = expert[..., keep] * scale[keep]
 
         zeros = torch.zeros(path_shape, dtype=candidates.dtype, device=candidates.device)
         r_act = zeros
@@ -218,6 +263,10 @@ class PathRewardEstimator(TensorDictModuleBase):
             beta_prog=self.beta_prog,
             beta_end=self.beta_end,
         )  # (*B, M)
+        if r_grip is not None:
+            reward = reward + self.beta_grip * r_grip
+        else:
+            r_grip = zeros
 
         if reward.ndim >= 2:
             done = tensordict.get(k.done, None)
@@ -232,6 +281,7 @@ class PathRewardEstimator(TensorDictModuleBase):
             (k.reward_act, r_act),
             (k.reward_prog, r_prog),
             (k.reward_end, r_end),
+            (k.reward_grip, r_grip),
             (k.reward, reward),
             (k.path_return, returns),
             (k.advantage, advantage),
@@ -242,5 +292,6 @@ class PathRewardEstimator(TensorDictModuleBase):
     def extra_repr(self) -> str:
         return (
             f"gamma={self.gamma}, betas=({self.beta_act}, {self.beta_prog}, {self.beta_end}), "
-            f"endpoint_scale={self.endpoint_scale}, cumulative={self.cumulative}"
+            f"endpoint_scale={self.endpoint_scale}, cumulative={self.cumulative}, "
+            f"physical_units={self.action_scale is not None}, gripper_index={self.gripper_index}"
         )

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Literal
 
@@ -70,7 +70,19 @@ class MPCoTLoss(LossModule):
             ``cumulative=False`` its ``action_transform`` is the policy's normaliser).
         lambda_rl: weight of the path-selection term (1.0).
         lambda_div: weight of the diversity term (0.05).
-        gamma_div: diversity scale; ``None`` is ``d / 4``.
+        gamma_div: diversity scale; ``None`` is ``d / 4`` (the paper's), ``"median"`` the median
+            pairwise squared path distance of the batch (see :class:`DiversityLoss`).
+        lambda_bc: weight of the BC term on the aggregate (1.0).
+        lambda_wta: weight of the winner-takes-all terms (0: off). ``loss_wta`` is the L1 to the
+            expert of the best decoded branch only (multiple-choice learning: each branch is
+            pulled towards the demonstrations it already fits best, so branches can specialise
+            instead of all being pulled to one answer through the aggregate), and
+            ``loss_winner`` the cross-entropy of the scorer (on detached paths) against the
+            winning branch, so the scorer learns to predict which branch fits.
+        action_scale: physical-units factors of the default estimator (see
+            :class:`PathRewardEstimator`).
+        gripper_index: gripper dimension of the default estimator (scored apart).
+        beta_grip: gripper-reward weight of the default estimator.
         use_rewards: ``False`` for the BC-only ablation.
         rl_mode: ``"expectation"`` (exact over paths) or ``"sample"`` (REINFORCE).
         tau: path temperature; ``None`` uses ``policy.reasoner.tau`` (0.7 if it has none).
@@ -157,7 +169,7 @@ class MPCoTLoss(LossModule):
         estimator: PathRewardEstimator | None = None,
         lambda_rl: float = 1.0,
         lambda_div: float = 0.05,
-        gamma_div: float | None = None,
+        gamma_div: float | Literal["median"] | None = None,
         use_rewards: bool = True,
         rl_mode: Literal["expectation", "sample"] = "expectation",
         tau: float | None = None,
@@ -169,12 +181,21 @@ class MPCoTLoss(LossModule):
         progress_evaluator: Callable[[TensorDictBase], TensorDictBase] | None = None,
         aggregation: str | None = None,
         reduction: Literal["mean", "sum", "none"] = "mean",
+        lambda_bc: float = 1.0,
+        lambda_wta: float = 0.0,
+        action_scale: Sequence[float] | None = None,
+        gripper_index: int | None = None,
+        beta_grip: float = 1.0,
     ) -> None:
         super().__init__()
-        if lambda_rl < 0 or lambda_div < 0:
-            raise ValueError(
-                f"lambda_rl and lambda_div must be >= 0, got {lambda_rl}, {lambda_div}"
-            )
+        for name, value in (
+            ("lambda_rl", lambda_rl),
+            ("lambda_div", lambda_div),
+            ("lambda_bc", lambda_bc),
+            ("lambda_wta", lambda_wta),
+        ):
+            if not value >= 0:
+                raise ValueError(f"{name} must be >= 0, got {value}")
         reasoner = getattr(policy, "reasoner", None)
         if reasoner is None or not hasattr(reasoner, "scorer"):
             raise TypeError("policy must expose reasoner.scorer (see notes/CONTRACTS.md)")
@@ -190,6 +211,10 @@ class MPCoTLoss(LossModule):
         self.policy = policy
         self.lambda_rl = float(lambda_rl) if use_rewards else 0.0
         self.lambda_div = float(lambda_div)
+        self.lambda_bc = float(lambda_bc)
+        self.lambda_wta = float(lambda_wta)
+        if self.lambda_wta > 0 and not hasattr(getattr(policy, "head", None), "decode"):
+            raise TypeError("lambda_wta > 0 needs a policy with head.decode(z) (the L1 head)")
         self.use_rewards = bool(use_rewards)
         self.reduction = reduction
         normalizer = getattr(policy, "normalizer", None)
@@ -205,6 +230,9 @@ class MPCoTLoss(LossModule):
                 cumulative=cumulative,
                 action_transform=None if cumulative else self._normalize,
                 progress_evaluator=progress_evaluator,
+                action_scale=action_scale if cumulative else None,
+                gripper_index=gripper_index,
+                beta_grip=beta_grip,
             )
         self.estimator = estimator
         self.path_selection = PathSelectionLoss(
@@ -263,10 +291,23 @@ class MPCoTLoss(LossModule):
         if pred is expert:
             raise RuntimeError(f"the policy did not write its prediction at {k.prediction!r}")
 
-        out: dict[str, Tensor] = {"loss_bc": self._bc(pred, expert, pad)}
+        out: dict[str, Tensor] = {}
+        bc = self._bc(pred, expert, pad)
+        if self.lambda_bc > 0:
+            out["loss_bc"] = self.lambda_bc * bc
+        else:
+            out["bc_l1"] = bc.detach()
         z = work.get(k.z)  # (*B, M, d)
+        width = z.shape[-2]
+        if self.lambda_wta > 0:
+            out.update(self._winner_takes_all(z, expert, pad))
 
-        if self.lambda_rl > 0:
+        if self.lambda_rl > 0 and width == 1:
+            # One path (the direct model, or a (0, 1) compute-dropout draw): the path-average
+            # advantage is identically 0, so neither the estimator nor the evaluator is run.
+            out["loss_rl"] = self.lambda_rl * self._reduce_loss(z.sum((-2, -1)) * 0.0)
+            logits = self.path_selection.logits(z)
+        elif self.lambda_rl > 0:
             advantage = tensordict.get(k.advantage, None)
             if advantage is None:
                 # the estimator needs the *expert* chunk: give it the input's entries plus the
@@ -289,8 +330,37 @@ class MPCoTLoss(LossModule):
 
         if self.lambda_div > 0:
             out["loss_div"] = self.lambda_div * self._reduce_loss(self.diversity.per_state(z))
-        out["path_similarity"] = F.path_similarity(z.detach()).mean()
+        zd = z.detach()
+        context = work.get("context", None)
+        if context is not None and context.shape == zd.shape[:-2] + zd.shape[-1:]:
+            # similarity of what the paths add to the context (the raw cosine reads ~1 always)
+            out["path_similarity"] = F.refinement_similarity(zd, context.detach()).mean()
+        else:
+            out["path_similarity"] = F.path_similarity(zd).mean()
+        out["path_similarity_raw"] = F.path_similarity(zd).mean()
+        out["path_spread"] = F.path_spread(zd).mean()
         return TensorDict(out, batch_size=[])
+
+    def _winner_takes_all(self, z: Tensor, expert: Tensor, pad: Tensor | None) -> dict[str, Tensor]:
+        """``loss_wta`` (L1 of the best branch) and ``loss_winner`` (scorer CE to the winner)."""
+        branches = self.policy.head.decode(z)  # (*B, M, H, A), normalised units, with grad
+        target = self._normalize(expert) if self._normalize is not None else expert
+        err = (branches - target.detach().unsqueeze(-3)).abs().mean(-1)  # (*B, M, H)
+        if pad is None:
+            per_path = err.mean(-1)
+        else:
+            v = (~pad.bool()).unsqueeze(-2).to(err.dtype)  # (*B, 1, H)
+            per_path = (err * v).sum(-1) / v.sum(-1).clamp_min(1.0)  # (*B, M)
+        best, winner = per_path.min(-1)  # (*B,)
+        logits = self.path_selection.logits(z)  # scorer on detached paths
+        ce = torch.nn.functional.cross_entropy(
+            (logits / self.path_selection.tau).flatten(0, -2), winner.flatten(), reduction="none"
+        ).reshape(winner.shape)
+        return {
+            "loss_wta": self.lambda_wta * self._reduce_loss(best),
+            "loss_winner": self.lambda_wta * self._reduce_loss(ce),
+            "winner_accuracy": (logits.detach().argmax(-1) == winner).float().mean(),
+        }
 
     def extra_repr(self) -> str:
         return (

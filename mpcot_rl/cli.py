@@ -35,6 +35,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("mpcot_rl.training", "train a policy from demonstrations (Hydra overrides)"),
     "eval": ("mpcot_rl.evaluation", "success of a checkpoint (or expert/random) on fixed seeds"),
     "sweep": ("mpcot_rl.sweep", "one checkpoint over a (K, M) grid: table, CSV, plots"),
+    "study": (
+        "mpcot_rl.study",
+        "the test-time scaling study: settings x seeds x variants x (K, M); resumable report",
+    ),
     "bench-env": ("mpcot_rl.envs.benchmark", "env steps/s for state and rgb, 1 and 2 processes"),
     "bench-train": (
         "mpcot_rl.bench_train",

@@ -492,7 +492,11 @@ def evaluate_checkpoint(
         show_progress=show_progress,
     )
     summary = summarize(records)
+    ordered = sorted(records, key=lambda r: r.seed)
     summary.update(
+        episode_seeds=[int(r.seed) for r in ordered],  # for paired tests between cells
+        episode_success_once=[int(r.success_once) for r in ordered],
+        episode_success_at_end=[int(r.success_at_end) for r in ordered],
         task=task,
         split=split,
         checkpoint=str(path),

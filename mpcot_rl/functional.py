@@ -38,10 +38,14 @@ __all__ = [
     "endpoint_consistency_reward",
     "masked_action_consistency_reward",
     "masked_endpoint_consistency_reward",
+    "masked_gripper_consistency_reward",
+    "median_pairwise_sq_distance",
     "path_advantages",
     "path_consistency",
     "path_entropy",
     "path_similarity",
+    "path_spread",
+    "refinement_similarity",
     "standardize_progress",
 ]
 
@@ -392,6 +396,110 @@ def path_similarity(z: Tensor) -> Tensor:
         cos = unit @ unit.transpose(-1, -2)  # (..., M, M)
         off = cos.sum((-2, -1)) - cos.diagonal(dim1=-2, dim2=-1).sum(-1)
         return off / (m * (m - 1))
+
+
+def refinement_similarity(z: Tensor, context: Tensor) -> Tensor:
+    """Mean pairwise cosine similarity of what the paths add to the context, ``z_m - c``.
+
+    :func:`path_similarity` compares the path states themselves, which all contain the same
+    context ``c``: it reads ~1 even when the paths differ by a lot in absolute terms (0.9997 for
+    an untrained reasoner). Subtracting ``c`` compares the hypotheses' own parts (code plus
+    refinement): ~0 for independent random codes, 1 when every path moved the same way.
+
+    Args:
+        z: ``[..., M, d]`` refined path states.
+        context: ``[..., d]`` backbone context.
+
+    Returns:
+        ``[...]`` in [-1, 1]; 1 for ``M = 1``.
+
+    Examples:
+        >>> c = torch.ones(4)
+        >>> z = torch.stack([c + torch.tensor([1.0, 0, 0, 0]), c + torch.tensor([0, 1.0, 0, 0])])
+        >>> refinement_similarity(z, c).item(), round(path_similarity(z).item(), 2)
+        (0.0, 0.8)
+    """
+    return path_similarity(z - context.unsqueeze(-2))
+
+
+def path_spread(z: Tensor) -> Tensor:
+    """Mean pairwise path distance relative to the aggregate's norm (a detached diagnostic).
+
+    .. math::
+        \\mathrm{spread} = \\frac{1}{M(M-1)} \\sum_{m \\ne j}
+        \\frac{\\lVert z_m - z_j \\rVert}{\\lVert \\bar z \\rVert},
+        \\qquad \\bar z = \\frac{1}{M} \\sum_m z_m
+
+    Args:
+        z: ``[..., M, d]``.
+
+    Returns:
+        ``[...]`` >= 0; 0 for ``M = 1`` or identical paths.
+
+    Examples:
+        >>> path_spread(torch.tensor([[1.0, 0.0], [1.0, 1.0]])).item()  # |dz| 1, |z_bar| ~1.118
+        0.8944271802902222
+    """
+    with torch.no_grad():
+        m = z.shape[-2]
+        if m < 2:
+            return torch.zeros(z.shape[:-2], dtype=z.dtype, device=z.device)
+        dist = torch.cdist(z, z)  # (..., M, M), zero diagonal
+        mean_dist = dist.sum((-2, -1)) / (m * (m - 1))
+        return mean_dist / torch.linalg.vector_norm(z.mean(-2), dim=-1).clamp_min(1e-12)
+
+
+def median_pairwise_sq_distance(z: Tensor) -> Tensor:
+    """Median of ``||z_m - z_j||^2`` over all path pairs of all states (detached scalar).
+
+    The median heuristic for an RBF kernel's scale: with ``gamma_div`` set to it, the
+    diversity kernel sits near ``exp(-1)`` where its gradient is largest, whatever the latent
+    geometry, instead of at ~1 (no pull) as ``d / 4`` does when paths are close.
+
+    Examples:
+        >>> median_pairwise_sq_distance(torch.tensor([[[0.0], [1.0], [3.0]]])).item()
+        4.0
+    """
+    with torch.no_grad():
+        m = z.shape[-2]
+        if m < 2:
+            return z.new_ones(())
+        i, j = torch.triu_indices(m, m, offset=1, device=z.device)
+        sq = (z[..., i, :] - z[..., j, :]).pow(2).sum(-1)  # (..., pairs)
+        return sq.median().clamp_min(1e-8)
+
+
+def masked_gripper_consistency_reward(
+    candidates: Tensor, expert: Tensor, pad_mask: Tensor | None = None
+) -> Tensor:
+    """Agreement of the gripper commands with the expert's, over the valid steps.
+
+    .. math::
+        r^{grip}_m = -\\frac{1}{n_{valid}} \\sum_{h\\ valid} \\frac{|g_{m,h} - g^*_h|}{2}
+
+    With commands in [-1, 1] this is minus the fraction of steps whose command is on the other
+    side, in [-1, 0]. It is kept apart from the translation rewards: a gripper command is a
+    switch, not a distance, and summing it into a norm in metres would let it dominate.
+
+    Args:
+        candidates: ``[..., M, H]`` gripper commands.
+        expert: ``[..., H]``.
+        pad_mask: ``[..., H]`` bool, ``True`` where the expert step is padding.
+
+    Returns:
+        ``[..., M]`` detached rewards.
+
+    Examples:
+        >>> masked_gripper_consistency_reward(torch.tensor([[1.0, 1.0], [1.0, -1.0]]),
+        ...                                   torch.tensor([1.0, 1.0]))
+        tensor([ 0.0000, -0.5000])
+    """
+    with torch.no_grad():
+        err = (candidates - expert.unsqueeze(-2)).abs() / 2.0  # (..., M, H)
+        if pad_mask is None:
+            return 0.0 - err.mean(-1)
+        v = (~pad_mask.bool()).unsqueeze(-2).to(err.dtype)  # (..., 1, H)
+        return 0.0 - (err * v).sum(-1) / v.sum(-1).clamp_min(1.0)
 
 
 def path_entropy(logits: Tensor, *, tau: float = 1.0) -> Tensor:

@@ -166,3 +166,33 @@ def read_records_csv(path: str | os.PathLike[str]) -> list[EpisodeRecord]:
 def write_json(path: str | os.PathLike[str], obj: Any) -> None:
     """Writes ``obj`` as indented JSON, atomically."""
     atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=True) + "\n")
+
+
+def mcnemar_exact(a: Sequence[int | bool], b: Sequence[int | bool]) -> dict[str, float]:
+    """Exact (binomial) McNemar test for two variants evaluated on the same episodes.
+
+    Only the discordant pairs carry information: ``n01`` episodes that ``a`` failed and ``b``
+    solved, ``n10`` the reverse. Under the null hypothesis of equal success rates each
+    discordant pair is a fair coin, so the two-sided p-value is
+    ``min(1, 2 * P[Binomial(n01 + n10, 1/2) <= min(n01, n10)])``.
+
+    Args:
+        a: per-episode outcomes (0/1) of the first variant.
+        b: outcomes of the second variant on the same episodes, in the same order.
+
+    Returns:
+        ``{"n01", "n10", "p_value"}`` (p = 1 with no discordant pair).
+
+    Examples:
+        >>> mcnemar_exact([0] * 10 + [1] * 10, [1] * 20)  # b solves 10 more, never fewer
+        {'n01': 10, 'n10': 0, 'p_value': 0.001953125}
+    """
+    if len(a) != len(b):
+        raise ValueError(f"paired outcomes need equal lengths, got {len(a)} and {len(b)}")
+    n01 = sum(1 for x, y in zip(a, b, strict=True) if not x and y)
+    n10 = sum(1 for x, y in zip(a, b, strict=True) if x and not y)
+    n = n01 + n10
+    if n == 0:
+        return {"n01": 0, "n10": 0, "p_value": 1.0}
+    tail = sum(math.comb(n, i) for i in range(min(n01, n10) + 1)) / 2**n
+    return {"n01": n01, "n10": n10, "p_value": min(1.0, 2.0 * tail)}

@@ -31,6 +31,7 @@ from mpcot_rl.backbones import StateBackbone, VisionLanguageBackbone, VLMBackbon
 from mpcot_rl.heads import L1ActionHead
 from mpcot_rl.reasoning import (
     AGGREGATIONS,
+    CODE_SCALE_MODES,
     AdaptiveBudget,
     LatentReasoner,
     ParameterOverhead,
@@ -234,7 +235,11 @@ class PolicyConfig:
     tau: float = 0.7
     """Path softmax temperature."""
     code_scale: float = 0.02
-    """Scale sigma_e of the path codes."""
+    """Scale sigma_e of the path codes (absolute, or relative to the context RMS)."""
+    code_scale_mode: str = "absolute"
+    """"absolute" (the paper's sigma_e) or "relative" (codes scaled by the context's RMS)."""
+    bypass_prob: float = 0.0
+    """Probability that a compute-dropout training call is the (0, 1) bypass."""
     jitter_scale: float | None = None
     """Per-step training jitter std (None: code_scale / 2, see LatentReasoner)."""
     aggregation: str = "soft"
@@ -297,6 +302,12 @@ class PolicyConfig:
             raise ValueError(f"code_scale must be >= 0, got {self.code_scale!r}")
         if self.jitter_scale is not None and not self.jitter_scale >= 0:
             raise ValueError(f"jitter_scale must be >= 0, got {self.jitter_scale!r}")
+        if self.code_scale_mode not in CODE_SCALE_MODES:
+            raise ValueError(
+                f"code_scale_mode must be one of {CODE_SCALE_MODES}, got {self.code_scale_mode!r}"
+            )
+        if not 0.0 <= self.bypass_prob <= 1.0:
+            raise ValueError(f"bypass_prob must be in [0, 1], got {self.bypass_prob!r}")
         if self.aggregation not in AGGREGATIONS:
             raise ValueError(f"aggregation must be one of {AGGREGATIONS}, got {self.aggregation!r}")
         if not 0 <= self.dropout < 1:
@@ -418,6 +429,8 @@ class MPCoTPolicy(TensorDictModuleBase):
             jitter_scale=config.jitter_scale,
             max_width=config.max_width,
             compute_dropout=config.compute_dropout,
+            code_scale_mode=config.code_scale_mode,
+            bypass_prob=config.bypass_prob,
             expansion=config.expansion,
             scorer_hidden=config.scorer_hidden,
         )
@@ -671,6 +684,8 @@ def build_policy_from_config(cfg: Any, meta: Mapping[str, Any]) -> MPCoTPolicy:
         inference_budget=tuple(int(x) for x in _get(model, "inference_budget", (5, 4))),
         tau=float(_get(rea, "tau", 0.7)),
         code_scale=float(_get(rea, "code_scale", 0.02)),
+        code_scale_mode=str(_get(rea, "code_scale_mode", "absolute")),
+        bypass_prob=float(_get(rea, "bypass_prob", 0.0)),
         jitter_scale=None if jitter is None else float(jitter),
         dropout=float(_get(rea, "dropout", 0.1)),
         compute_dropout=bool(_get(rea, "compute_dropout", False)),

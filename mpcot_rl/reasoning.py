@@ -49,6 +49,9 @@ logger = logging.getLogger(__name__)
 AGGREGATIONS = ("soft", "hard", "uniform")
 """Aggregation rules: learned soft weights (the paper's), argmax, uniform average (ablations)."""
 
+CODE_SCALE_MODES = ("absolute", "relative")
+"""How ``code_scale`` is read: the paper's absolute ``sigma_e``, or relative to the context RMS."""
+
 INFERENCE_CODE_SEED = 7
 """Seed of the generator that supplies the inference codes (paper, Sec. III-B)."""
 
@@ -112,9 +115,25 @@ class Refiner(nn.Module):
         return self.in_c(c)  # (*, 4d)
 
     def step(self, z: torch.Tensor, c_proj: torch.Tensor) -> torch.Tensor:
-        """Residual from a pre-projected context (``c_proj`` broadcastable to ``z``'s hidden)."""
-        h = self.in_z(self.norm(z)) + c_proj  # (*, M, 4d)
-        return self.out(self.dropout(self.act(h)))  # (*, M, d)
+        """Residual from a pre-projected context (``c_proj`` broadcastable to ``z``'s hidden).
+
+        Dropout draws one mask per state and shares it across the path axis (dim -2 of ``z``
+        [*B, M, d]): in training two paths then differ only by their codes and jitter, as at
+        inference, where dropout is off. A mask drawn per path would make the paths differ by
+        dropout noise that inference never has.
+        """
+        h = self.act(self.in_z(self.norm(z)) + c_proj)  # (*B, M, 4d)
+        return self.out(self._path_shared_dropout(h))  # (*B, M, d)
+
+    def _path_shared_dropout(self, h: torch.Tensor) -> torch.Tensor:
+        p = self.dropout.p
+        if not self.training or p == 0.0:
+            return h
+        if h.ndim < 2:
+            return self.dropout(h)
+        shape = (*h.shape[:-2], 1, h.shape[-1])  # one mask per state, broadcast over M
+        keep = torch.empty(shape, dtype=h.dtype, device=h.device).bernoulli_(1.0 - p)
+        return h * keep / (1.0 - p)
 
     def forward(self, z: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
         """Return ``F([LN(z); c])`` for ``z`` [..., d] and ``c`` broadcastable to ``z``."""
@@ -183,7 +202,16 @@ class LatentReasoner(TensorDictModuleBase):
     ``K_hat ~ U{1..K}`` (``K_hat = 0`` when ``K = 0``) and ``M_hat ~ U{min(2, M)..M}`` for the whole
     batch (paths stay one batched call). ``M_hat`` stays >= 2 when ``M >= 2`` because with a single
     path the path-average advantage and the diversity term are identically zero, so such a call
-    would give the scorer no training signal. Only the first ``M_hat`` codes are used.
+    would give the scorer no training signal. Only the first ``M_hat`` codes are used. With
+    probability ``bypass_prob`` a call is instead the bypass ``(K_hat, M_hat) = (0, 1)``, so that
+    the head also learns to decode the unrefined context and the same checkpoint can run at
+    ``(0, 1)`` as a direct-decoding baseline (without it the head only ever sees refined latents).
+
+    Code scale. ``code_scale_mode="absolute"`` (the paper's) uses ``e_m = code_scale * u_m``.
+    ``"relative"`` scales the codes by each context's RMS, ``e_m = code_scale * rms(c) * u_m``
+    (``rms(c) = ||c|| / sqrt(d)``, detached), so ``code_scale`` is the code-to-context norm ratio
+    whatever the backbone's output scale: the paper's ``0.02`` on a LayerNorm-ed context moves a
+    path by 2 % of the context's norm, too little for the paths to decode different actions.
 
     Args:
         dim: latent width ``d`` (the backbone's context width).
@@ -201,6 +229,10 @@ class LatentReasoner(TensorDictModuleBase):
         expansion: refiner hidden-width multiplier (4).
         scorer_hidden: scorer hidden width (defaults to ``dim``).
         check_inputs: validate the context (width, NaN/inf) on every call.
+        code_scale_mode: "absolute" (the paper's) or "relative" (see "Code scale" above).
+        bypass_prob: probability that a compute-dropout call is the (0, 1) bypass.
+        code_seed: seed of the inference code bank (7, the paper's); other seeds give other,
+            equally valid code sets (used to average path diagnostics over code draws).
 
     Examples:
         >>> from tensordict import TensorDict
@@ -231,8 +263,17 @@ class LatentReasoner(TensorDictModuleBase):
         expansion: int = 4,
         scorer_hidden: int | None = None,
         check_inputs: bool = True,
+        code_scale_mode: str = "absolute",
+        bypass_prob: float = 0.0,
+        code_seed: int = INFERENCE_CODE_SEED,
     ) -> None:
         super().__init__()
+        if code_scale_mode not in CODE_SCALE_MODES:
+            raise ValueError(
+                f"code_scale_mode must be one of {CODE_SCALE_MODES}, got {code_scale_mode!r}"
+            )
+        if not 0.0 <= bypass_prob <= 1.0:
+            raise ValueError(f"bypass_prob must be in [0, 1], got {bypass_prob!r}")
         if isinstance(dim, bool) or not isinstance(dim, int) or dim < 1:
             raise ValueError(f"dim must be an integer >= 1, got {dim!r}")
         if isinstance(max_width, bool) or not isinstance(max_width, int) or max_width < 1:
@@ -253,14 +294,17 @@ class LatentReasoner(TensorDictModuleBase):
         self.jitter_scale = float(jitter_scale)
         self.compute_dropout = bool(compute_dropout)
         self.check_inputs = bool(check_inputs)
+        self.code_scale_mode = code_scale_mode
+        self.bypass_prob = float(bypass_prob)
         self.refiner = Refiner(dim, expansion=expansion, dropout=dropout)
         self.scorer = PathScorer(dim, hidden=scorer_hidden)
         # Inference codes: row m is drawn by the m-th call on a generator seeded with 7, so row m
         # is the same whatever the bank size (prefix-stable in M). Not persistent: it is a pure
         # function of (dim, max_width, code_scale), so checkpoints do not pin the bank size.
-        gen = torch.Generator().manual_seed(INFERENCE_CODE_SEED)
-        bank = torch.stack([torch.randn(dim, generator=gen) for _ in range(max_width)])
-        self.register_buffer("code_bank", bank * self.code_scale, persistent=False)  # (M_max, d)
+        self.code_seed = int(code_seed)
+        self.register_buffer(
+            "code_bank", self._make_bank(self.code_seed), persistent=False
+        )  # (M_max, d)
         self.in_keys = ["context"]
         self.out_keys = [
             ("paths", "code"),
@@ -295,6 +339,27 @@ class LatentReasoner(TensorDictModuleBase):
         self.aggregation = _check_aggregation(aggregation)
 
     # ------------------------------------------------------------------- codes
+    def _make_bank(self, seed: int) -> torch.Tensor:
+        gen = torch.Generator().manual_seed(int(seed))
+        bank = torch.stack([torch.randn(self.dim, generator=gen) for _ in range(self.max_width)])
+        return bank * self.code_scale
+
+    def set_code_seed(self, seed: int) -> None:
+        """Redraw the inference code bank from another seed (7 is the paper's and the default)."""
+        bank = self._make_bank(int(seed))
+        self.code_bank = bank.to(device=self.code_bank.device, dtype=self.code_bank.dtype)
+        self.code_seed = int(seed)
+
+    @contextlib.contextmanager
+    def code_seed_context(self, seed: int) -> Iterator[LatentReasoner]:
+        """Temporarily use the inference codes drawn from ``seed``."""
+        previous = self.code_seed
+        self.set_code_seed(seed)
+        try:
+            yield self
+        finally:
+            self.set_code_seed(previous)
+
     def inference_codes(self, width: int) -> torch.Tensor:
         """The first ``width`` inference codes [M, d] (``code_scale``, seed 7, prefix-stable)."""
         _check_budget(0, width, self.max_width)
@@ -333,6 +398,8 @@ class LatentReasoner(TensorDictModuleBase):
     def _effective_budget(self) -> tuple[int, int]:
         depth, width = self.depth, self.width
         if self.training and self.compute_dropout:
+            if self.bypass_prob > 0 and float(torch.rand(())) < self.bypass_prob:
+                return 0, 1
             if depth > 0:
                 depth = int(torch.randint(1, depth + 1, ()).item())
             low = min(2, width)
@@ -397,6 +464,9 @@ class LatentReasoner(TensorDictModuleBase):
             codes = codes.expand(*batch_shape, width, self.dim)  # (*B, M, d)
 
         c = context.unsqueeze(-2)  # (*B, 1, d)
+        if self.code_scale_mode == "relative":
+            rms = c.detach().pow(2).mean(-1, keepdim=True).sqrt()  # (*B, 1, 1)
+            codes = codes * rms
         z = c + codes  # (*B, M, d)
         if self.training and self.jitter_scale > 0:
             z = z + self.jitter_scale * torch.randn_like(z)
@@ -439,7 +509,8 @@ class LatentReasoner(TensorDictModuleBase):
     def extra_repr(self) -> str:
         return (
             f"dim={self.dim}, depth={self.depth}, width={self.width}, tau={self.tau}, "
-            f"aggregation={self.aggregation!r}, max_width={self.max_width}"
+            f"aggregation={self.aggregation!r}, max_width={self.max_width}, "
+            f"code_scale={self.code_scale} ({self.code_scale_mode})"
         )
 
 

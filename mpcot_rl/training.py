@@ -363,12 +363,31 @@ def build_loss(cfg: DictConfig, policy: torch.nn.Module) -> torch.nn.Module:
         raise ValueError(
             f"loss.rl_objective must be 'exact' or 'reinforce', got {cfg.loss.rl_objective!r}"
         )
+    if evaluator is not None:
+        # frozen: never optimised, never in DDP's gradient buckets (a real VLM is billions)
+        evaluator.requires_grad_(False)
+        evaluator.eval()
     gamma_div = cfg.loss.gamma_div
+    if gamma_div is not None and str(gamma_div) != "median":
+        gamma_div = float(gamma_div)
+    action_scale, gripper_index = None, None
+    if bool(cfg.loss.get("physical_units", False)):
+        from mpcot_rl.envs import get_task
+
+        convention = get_task(cfg.task.name).action_convention(cfg.task.control_mode)
+        action_scale, gripper_index = convention.physical_scale(), convention.gripper_index
+        if action_scale is not None and len(action_scale) != policy.config.action_dim:
+            action_scale, gripper_index = None, None  # bimanual layouts: stay in env units
     return MPCoTLoss(
         policy,
         lambda_rl=float(abl.lambda_rl),
         lambda_div=float(abl.lambda_div),
-        gamma_div=None if gamma_div is None else float(gamma_div),
+        gamma_div=gamma_div,
+        lambda_bc=float(cfg.loss.get("lambda_bc", 1.0)),
+        lambda_wta=float(cfg.loss.get("lambda_wta", 0.0)),
+        action_scale=action_scale,
+        gripper_index=gripper_index,
+        beta_grip=float(cfg.loss.get("beta_grip", 1.0)),
         rl_mode=rl_mode,
         gamma=float(cfg.loss.gamma),
         beta_act=float(abl.beta_act),
@@ -432,6 +451,15 @@ def build_components(cfg: DictConfig, device: torch.device) -> TrainingComponent
             f"but task {cfg.task.name} trains with {cfg.task.control_mode!r}"
         )
     num_episodes = int(meta.get("num_episodes") or int(storage[:]["episode"].max()) + 1)
+    limit = cfg.data.get("max_episodes", None)
+    if limit is not None:
+        if int(limit) < 2:
+            raise ValueError(f"data.max_episodes must be >= 2 or null, got {limit}")
+        if int(limit) > num_episodes:
+            raise ValueError(
+                f"data.max_episodes={limit} but {cfg.data.path} holds {num_episodes} episodes"
+            )
+        num_episodes = int(limit)  # the first N demonstrations (nested low-data subsets)
     train_eps, val_eps = split_episodes(num_episodes, float(cfg.data.val_fraction), int(cfg.seed))
     sampler_kwargs = dict(
         seq_len=int(cfg.data.seq_len),
@@ -506,7 +534,8 @@ def train(
     train_data, val_data = parts.train_data, parts.val_data
     policy, loss_module = parts.policy, parts.loss
     m_train = int(cfg.model.train_budget[1])
-    trainable = [p for p in loss_module.parameters() if p.requires_grad]
+    # only the policy is optimised: the loss module also holds the frozen progress evaluator
+    trainable = [p for p in policy.parameters() if p.requires_grad]
     model = loss_module
     if dist_info.world_size > 1:
         from torch.nn.parallel import DistributedDataParallel

@@ -326,7 +326,13 @@ def test_mpcot_bc_value_in_normalised_units_with_mask() -> None:
     policy = ContractPolicyDouble()
     td = _make_batch()
     out = MPCoTLoss(policy, use_rewards=False, lambda_div=0.0)(td)
-    assert set(out.keys()) == {"loss_bc", "path_entropy", "path_similarity"}
+    assert set(out.keys()) == {
+        "loss_bc",
+        "path_entropy",
+        "path_similarity",
+        "path_similarity_raw",
+        "path_spread",
+    }
     pred = policy(td.copy())["vla_action", "chunk"]
     norm = policy.normalizer.normalize
     err = (norm(pred) - norm(td["vla_action", "chunk"])).abs()  # (B, T, H, A)
