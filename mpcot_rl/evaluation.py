@@ -372,15 +372,19 @@ def path_statistics(
     sequences: int = 256,
     seed: int = 0,
 ) -> dict[tuple[int, int], dict[str, float]]:
-    """Path consistency and mean pairwise path similarity per budget on demonstration states.
+    """Path consistency, similarity and spread per budget on demonstration states.
 
-    Consistency is the paper's: the fraction of states where the scorer's preferred path has the
-    highest return, with the training rewards (action and endpoint consistency against the
-    expert chunk; no progress evaluator, so no simulator is needed). Similarity is the mean
-    pairwise cosine similarity of the refined paths. The same states are used for every budget.
+    The fallback for policy folders that are not part of a training run (``mpcot sweep`` uses
+    :func:`mpcot_rl.path_diagnostics.demo_path_statistics`, with the run's own training rewards
+    and several code seeds, when it can). Consistency: the fraction of states where the scorer's
+    preferred path has the highest return under action and endpoint consistency against the
+    expert chunk (no progress evaluator, so no simulator is needed). Similarity: the mean
+    pairwise cosine of what the paths add to the context (``z_m - c``; the cosine of the path
+    states themselves reads ~1 whatever the paths do). Spread: mean pairwise distance over the
+    aggregate's norm. The same states are used for every budget.
     """
     from mpcot_rl.collectors.storage import load_demos
-    from mpcot_rl.functional import path_consistency, path_similarity
+    from mpcot_rl.functional import path_consistency, path_spread, refinement_similarity
     from mpcot_rl.losses import PathRewardEstimator
     from mpcot_rl.training import DemoSequences
 
@@ -414,7 +418,10 @@ def path_statistics(
                     .float()
                     .mean()
                 ),
-                "path_similarity": float(path_similarity(td.get(("paths", "z"))).mean()),
+                "path_similarity": float(
+                    refinement_similarity(td.get(("paths", "z")), td.get("context")).mean()
+                ),
+                "path_spread": float(path_spread(td.get(("paths", "z"))).mean()),
             }
     finally:
         policy.decode_paths = decode

@@ -130,7 +130,7 @@ class StudyPlan:
 
     settings: list[Setting]
     train_seeds: tuple[int, ...] = (0, 1, 2)
-    episodes: int = 50
+    episodes: int = 100
     val_episodes: int = 50
     grid: tuple[tuple[int, int], ...] = MPCOT_GRID
     aggregation_cells: tuple[tuple[int, int, str], ...] = AGGREGATION_CELLS
@@ -169,7 +169,7 @@ class StudyPlan:
 
 # --------------------------------------------------------------------------- cost estimate
 _TRAIN_SECONDS = {"direct": 60.0, "latent_cot": 110.0, "mpcot": 150.0}  # tiny_cpu, 3000 steps
-_STEP_SECONDS = 1.0 / 150.0  # env steps per second of one evaluation cell, 2 workers
+_STEP_SECONDS = 1.0 / 300.0  # seconds per env step of one evaluation cell, 2 workers (measured)
 
 
 def _train_scale(plan: StudyPlan) -> float:
@@ -787,10 +787,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="TASK:DEMOS list, e.g. 'StackCube:25,PickCube:10' (default: the README's study)",
     )
     parser.add_argument("--seeds", default=None, help="training seeds, e.g. 0,1,2")
-    parser.add_argument("--episodes", type=int, default=None, help="evaluation episodes per cell")
+    parser.add_argument(
+        "--episodes", type=int, default=None, help="evaluation episodes per cell (100)"
+    )
+    parser.add_argument(
+        "--val-episodes", type=int, default=None, help="validation episodes per design cell (50)"
+    )
     parser.add_argument("--stages", default=",".join(STAGES), help=f"subset of {STAGES}")
     parser.add_argument("--work-dir", default=None, help="runs and cell cache (outputs/study)")
     parser.add_argument("--out", default=None, help="report folder (docs/results)")
+    parser.add_argument("--data-dir", default=None, help="demonstration sets (data/study)")
     parser.add_argument("--design", default=None, help="skip the design stage: use this candidate")
     parser.add_argument("--no-progress", action="store_true")
 
@@ -810,14 +816,18 @@ def plan_from_args(args: argparse.Namespace) -> StudyPlan:
         plan.settings = settings
     if args.seeds:
         plan.train_seeds = tuple(int(s) for s in args.seeds.split(","))
-    if args.episodes is not None:
-        if args.episodes < 1:
-            raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
-        plan.episodes = plan.val_episodes = args.episodes
+    for name in ("episodes", "val_episodes"):
+        value = getattr(args, name)
+        if value is not None:
+            if value < 1:
+                raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {value}")
+            setattr(plan, name, value)
     if args.work_dir:
         plan.work_dir = Path(args.work_dir)
     if args.out:
         plan.out_dir = Path(args.out)
+    if args.data_dir:
+        plan.data_dir = Path(args.data_dir)
     if args.design and args.design not in plan.design:
         raise ValueError(f"--design must be one of {sorted(plan.design)}, got {args.design!r}")
     return plan

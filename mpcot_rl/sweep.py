@@ -161,8 +161,8 @@ def markdown_table(results: Sequence[CellResult]) -> str:
     base_lat = base.get("latency_ms") if base else None
     lines = [
         "| Variant | (K,M) | Agg. | success_once % [95% CI] | success_at_end % | latency (ms) "
-        "| latency / (0,1) | path cons. % | path sim. |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| latency / (0,1) | path cons. % (chance) | refine. sim. | spread |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     best = max(r["success_once"] for r in results)
     for r in results:
@@ -172,11 +172,15 @@ def markdown_table(results: Sequence[CellResult]) -> str:
             once = f"**{once}**"
         lat = r.get("latency_ms")
         ratio = "--" if lat is None or not base_lat else f"{lat / base_lat:.2f}x"
+        cons = _pct(r.get("path_consistency")) if r["M"] > 1 else "--"
+        if r["M"] > 1 and r.get("path_consistency_chance") is not None:
+            cons += f" ({_pct(r['path_consistency_chance'])})"
         lines.append(
             f"| {r['variant']} | ({r['K']},{r['M']}) | {agg} | {once} | "
             f"{_pct(r.get('success_at_end'))} | {_num(lat, '.2f')} | {ratio} | "
-            f"{_pct(r.get('path_consistency')) if r['M'] > 1 else '--'} | "
-            f"{_num(r.get('path_similarity'), '.2f') if r['M'] > 1 else '--'} |"
+            f"{cons} | "
+            f"{_num(r.get('path_similarity'), '.2f') if r['M'] > 1 else '--'} | "
+            f"{_num(r.get('path_spread'), '.3f') if r['M'] > 1 else '--'} |"
         )
     return "\n".join(lines) + "\n"
 
@@ -196,7 +200,9 @@ CSV_FIELDS = (
     "mean_steps",
     "latency_ms",
     "path_consistency",
+    "path_consistency_chance",
     "path_similarity",
+    "path_spread",
 )
 
 
@@ -299,6 +305,34 @@ def write_reports(results: Sequence[CellResult], out_dir: str | Path, *, title: 
 
 
 # --------------------------------------------------------------------------- one checkpoint
+def _path_facts(path: Path, policy: Any, demos: str | Path, grid: Sequence[tuple[int, int]]):
+    """Path consistency (training rewards), refinement similarity and spread per budget.
+
+    For a policy exported by ``mpcot train`` (its run folder holds ``config.yaml``) this is
+    :func:`mpcot_rl.path_diagnostics.demo_path_statistics`: the rewards the scorer was trained
+    with (progress included), averaged over several inference code seeds. For any other policy
+    folder it falls back to action and endpoint consistency at the deployed codes.
+    """
+    from mpcot_rl import evaluation
+
+    run_dir = Path(path).parent
+    if (run_dir / "config.yaml").is_file():
+        from mpcot_rl.path_diagnostics import demo_path_statistics
+
+        stats = demo_path_statistics(run_dir, grid, policy_subdir=Path(path).name)
+        return {
+            km: {
+                "path_consistency": v["path_consistency"],
+                "path_consistency_chance": v["path_consistency_chance"],
+                "path_similarity": v["refinement_similarity"],
+                "path_spread": v["path_spread"],
+                "branch_action_l1": v["branch_action_l1"],
+            }
+            for km, v in stats.items()
+        }
+    return evaluation.path_statistics(policy, demos, grid)
+
+
 def _weights_digest(path: Path) -> str:
     import hashlib
 
@@ -364,7 +398,7 @@ def sweep_checkpoint(
                 task, obs_mode, image_size, policy.config.state_history
             )
             memo["latency"] = evaluation.measure_latency(policy, example, grid, iters=latency_iters)
-            memo["paths"] = evaluation.path_statistics(policy, demos, grid) if demos else {}
+            memo["paths"] = _path_facts(path, policy, demos, grid) if demos else {}
         return memo["latency"], memo["paths"]
 
     def evaluate_cell(k: int, m: int, agg: str) -> CellResult:

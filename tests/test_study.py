@@ -1,0 +1,205 @@
+"""mpcot study: the report's exact columns, the paired test, plans, and a real quick run."""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+
+import pytest
+import torch
+
+from mpcot_rl import study
+from mpcot_rl.metrics import mcnemar_exact
+from mpcot_rl.path_diagnostics import branch_action_spread
+
+
+def test_mcnemar_matches_the_binomial_tail() -> None:
+    a = [1] * 30 + [0] * 20
+    b = [1] * 22 + [0] * 8 + [1] * 15 + [0] * 5  # 8 lost, 15 gained
+    out = mcnemar_exact(a, b)
+    assert (out["n10"], out["n01"]) == (8, 15)
+    tail = sum(math.comb(23, i) for i in range(9)) / 2**23
+    assert out["p_value"] == pytest.approx(2 * tail)
+    assert mcnemar_exact(a, a)["p_value"] == 1.0
+    with pytest.raises(ValueError, match="equal lengths"):
+        mcnemar_exact([1], [1, 0])
+
+
+def _rows():
+    rows = []
+    for seed in (0, 1, 2):
+        for variant, k, m, once in (("direct", 0, 1, 30), ("mpcot", 5, 4, 45), ("mpcot", 5, 1, 40)):
+            outcomes = [1] * once + [0] * (50 - once)
+            rows.append(
+                {
+                    "task": "StackCube",
+                    "demos": 25,
+                    "variant": variant,
+                    "train_seed": seed,
+                    "K": k,
+                    "M": m,
+                    "aggregation": "soft",
+                    "episodes": 50,
+                    "successes_once": once,
+                    "successes_at_end": once - 1,
+                    "latency_ms": 0.5 + k * 0.1,
+                    "_once": outcomes,
+                }
+            )
+    return rows
+
+
+def test_report_has_the_exact_columns_tables_and_paired_test(tmp_path) -> None:
+    plan = study.StudyPlan.default()
+    plan.out_dir = tmp_path
+    report = study.write_report(plan, _rows(), None, None, command="mpcot study", commit="abc123")
+    with open(tmp_path / "test_time_scaling.csv") as f:
+        reader = csv.DictReader(f)
+        assert tuple(reader.fieldnames) == study.CSV_COLUMNS
+        rows = list(reader)
+    assert len(rows) == 9 and "_once" not in rows[0]
+    text = report.read_text()
+    assert "abc123" in text and "mpcot study" in text
+    assert "| mpcot | (5,4) | soft | 90.0 ± 0.0 | 45/50, 45/50, 45/50 |" in text
+    # 45 vs 30 of 50 on each of 3 seeds, nested outcomes: 45 discordant pairs, all for MPCoT
+    assert "direct-only successes 0, MPCoT-only 45" in text
+    assert "failure rate direct 40.0 %, MPCoT 10.0 %".lower() in text.lower()
+    assert "is **met**" in text
+    assert "non-decreasing from M = 1 to 4: **yes**" in text
+    assert (tmp_path / "test_time_scaling_StackCube-25.png").stat().st_size > 1000
+
+
+def test_paired_test_needs_both_variants() -> None:
+    rows = [r for r in _rows() if r["variant"] == "direct"]
+    assert study.paired_test(rows, "StackCube", 25) is None
+
+
+def test_plan_arguments_are_checked() -> None:
+    parser = argparse.ArgumentParser()
+    study.add_arguments(parser)
+    plan = study.plan_from_args(parser.parse_args(["--settings", "PickCube:10", "--seeds", "3"]))
+    assert plan.settings == [study.Setting("PickCube", 10)] and plan.train_seeds == (3,)
+    for bad, match in (
+        (["--settings", "Pick:10"], "TASK:DEMOS"),
+        (["--settings", "PickCube:1"], "DEMOS >= 2"),
+        (["--episodes", "0"], "--episodes must be >= 1"),
+        (["--design", "magic"], "--design must be one of"),
+    ):
+        with pytest.raises(ValueError, match=match):
+            study.plan_from_args(parser.parse_args(bad))
+    assert study.estimate_seconds(study.StudyPlan.default()) > study.estimate_seconds(
+        study.StudyPlan.quick()
+    )
+
+
+def test_branch_action_spread() -> None:
+    chunks = torch.zeros(3, 2, 4, 2)
+    chunks[:, 1] = 0.5
+    assert torch.allclose(branch_action_spread(chunks), torch.full((3,), 0.5))
+    assert branch_action_spread(chunks[:, :1]).eq(0).all()
+
+
+@pytest.mark.sim
+@pytest.mark.slow
+def test_quick_study_runs_end_to_end_and_resumes(tmp_path, capsys) -> None:
+    """The real thing on a tiny plan: demos, design, training, cells, diagnostics, report."""
+    from mpcot_rl.cli import main
+
+    args = [
+        "study",
+        "--quick",
+        "--no-progress",
+        "--work-dir",
+        str(tmp_path / "work"),
+        "--out",
+        str(tmp_path / "out"),
+        "--data-dir",
+        str(tmp_path / "data"),
+    ]
+    assert main(args) == 0
+    with open(tmp_path / "out" / "test_time_scaling.csv") as f:
+        rows = list(csv.DictReader(f))
+    cells = {(r["variant"], r["K"], r["M"], r["aggregation"]) for r in rows}
+    assert ("direct", "0", "1", "soft") in cells and ("mpcot", "5", "2", "hard") in cells
+    assert all(int(r["episodes"]) == 4 for r in rows)
+    design = json.loads((tmp_path / "work" / "design.json").read_text())
+    assert design["chosen"] in ("paper", "geometry")
+    diag = json.loads((tmp_path / "work" / "diagnostics.json").read_text())
+    gt = diag["PickCube-10/s0"]["ground_truth"]["5,2"]
+    assert gt["states"] > 0 and 0.0 <= gt["top1_agreement"] <= 1.0
+    # a second run finds everything cached and only rewrites the report
+    capsys.readouterr()
+    mtime = (tmp_path / "work" / "runs" / "PickCube-10" / "mpcot-s0" / "DONE").stat().st_mtime
+    assert main([*args, "--stages", "main,report"]) == 0
+    assert (
+        tmp_path / "work" / "runs" / "PickCube-10" / "mpcot-s0" / "DONE"
+    ).stat().st_mtime == mtime
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory: pytest.TempPathFactory):
+    """A real (tiny) MPCoT training run with the geometry-relative codes and WTA."""
+    from mpcot_rl import training
+    from mpcot_rl.bench_train import synthetic_demo_set
+
+    root = tmp_path_factory.mktemp("study_run")
+    demos = synthetic_demo_set(root / "demos", episodes=8, length=40, learnable=True)
+    cfg = training.load_config(
+        [
+            "experiment=tiny_cpu",
+            f"data.path={demos}",
+            f"out_dir={root / 'run'}",
+            "data.max_episodes=6",
+            "policy.dim=32",
+            "policy.backbone_hidden=32",
+            "policy.head_hidden=32",
+            "policy.instruction_dim=8",
+            "optim.batch_size=8",
+            "optim.steps=20",
+            "optim.decay_steps=20",
+            "checkpoint.every=10",
+            "eval.episodes=0",
+            "reasoner.code_scale=0.5",
+            "reasoner.code_scale_mode=relative",
+            "loss.gamma_div=median",
+            "loss.lambda_wta=1.0",
+            "loss.evaluator=none",
+        ]
+    )
+    training.train(cfg, show_progress=False)
+    return root / "run"
+
+
+def test_training_with_wta_logs_its_terms_and_uses_only_the_first_demos(tiny_run) -> None:
+    scalars = tiny_run / "logs" / "scalars"
+    for name in ("loss_wta", "loss_winner", "winner_accuracy", "path_spread", "loss_div"):
+        assert (scalars / f"{name}.csv").exists(), name
+    from mpcot_rl import training
+
+    cfg = training.load_config(
+        [
+            "experiment=tiny_cpu",
+            f"data.path={tiny_run.parent / 'demos'}",
+            f"out_dir={tiny_run}_x",
+            "data.max_episodes=99",
+        ]
+    )
+    with pytest.raises(ValueError, match=r"data\.max_episodes=99 but .* holds 8 episodes"):
+        training.build_components(cfg, torch.device("cpu"))
+
+
+def test_demo_path_statistics_on_a_trained_run(tiny_run) -> None:
+    from mpcot_rl.path_diagnostics import demo_path_statistics
+
+    stats = demo_path_statistics(
+        tiny_run, [(0, 1), (3, 2), (5, 4)], sequences=16, code_seeds=(7, 11)
+    )
+    assert set(stats) == {(0, 1), (3, 2), (5, 4)}
+    assert stats[(0, 1)]["path_spread"] == 0.0 and stats[(0, 1)]["branch_action_l1"] == 0.0
+    for km in ((3, 2), (5, 4)):
+        v = stats[km]
+        assert v["path_spread"] > 0 and v["branch_action_l1"] > 0, v  # relative codes: apart
+        assert 0.0 <= v["path_consistency"] <= 1.0
+        assert v["path_consistency_chance"] >= 1.0 / km[1] - 1e-6
