@@ -417,7 +417,7 @@ def refinement_similarity(z: Tensor, context: Tensor) -> Tensor:
         >>> c = torch.ones(4)
         >>> z = torch.stack([c + torch.tensor([1.0, 0, 0, 0]), c + torch.tensor([0, 1.0, 0, 0])])
         >>> refinement_similarity(z, c).item(), round(path_similarity(z).item(), 2)
-        (0.0, 0.8)
+        (0.0, 0.86)
     """
     return path_similarity(z - context.unsqueeze(-2))
 

@@ -20,8 +20,8 @@ Example:
     >>> from mpcot_rl.path_diagnostics import branch_action_spread
     >>> chunks = torch.zeros(2, 3, 4, 2)  # [B, M, H, A]
     >>> chunks[:, 1] = 1.0
-    >>> branch_action_spread(chunks).tolist()  # pairs (0,1), (0,2), (1,2): mean of 1, 0, 1
-    [0.6666666865348782, 0.6666666865348782]
+    >>> [round(x, 4) for x in branch_action_spread(chunks).tolist()]  # pairs: 1, 0, 1
+    [0.6667, 0.6667]
 """
 
 from __future__ import annotations

@@ -105,9 +105,33 @@ DESIGN_CANDIDATES: dict[str, tuple[str, ...]] = {
         "loss.gamma_div=median",
         "loss.lambda_wta=1.0",
     ),
+    "geometry_deep": (
+        "reasoner.code_scale=0.5",
+        "reasoner.code_scale_mode=relative",
+        "loss.gamma_div=median",
+        "model.train_budget=[5,4]",
+    ),
+    "geometry_wta_deep": (
+        "reasoner.code_scale=0.5",
+        "reasoner.code_scale_mode=relative",
+        "loss.gamma_div=median",
+        "loss.lambda_wta=1.0",
+        "model.train_budget=[5,4]",
+    ),
 }
 """Path-mechanism candidates compared on validation seeds (all with shared dropout masks and
-the (0, 1) bypass draw, which are fixes, not options)."""
+the (0, 1) bypass draw, which are fixes, not options). The ``_deep`` candidates train at the
+deployment budget (5, 4) instead of the paper's (3, 2): a weight-tied refiner run for more steps
+than it was trained for moves the latent where the head has never decoded."""
+
+DESIGN_CELLS: tuple[tuple[int, int, str], ...] = (
+    (5, 4, "soft"),
+    (5, 4, "hard"),
+    (0, 1, "soft"),
+    (3, 2, "soft"),
+    (5, 1, "soft"),
+)
+"""Validation cells of each design candidate; the choice is made on the first."""
 
 VARIANT_MODELS = {"direct": "direct", "latent_cot": "latent_cot", "mpcot": "mpcot"}
 
@@ -190,7 +214,8 @@ def estimate_seconds(plan: StudyPlan) -> float:
     scale = _train_scale(plan)
     first = plan.settings[0]
     total = len(plan.design) * (
-        _TRAIN_SECONDS["mpcot"] * scale + 3 * _cell_seconds(first.task, plan.val_episodes)
+        _TRAIN_SECONDS["mpcot"] * scale
+        + len(DESIGN_CELLS) * _cell_seconds(first.task, plan.val_episodes)
     )
     for s in plan.settings:
         cells = 2 + len(plan.grid) + len(plan.aggregation_cells)
@@ -318,7 +343,7 @@ class Study:
         rows = []
         for name, overrides in self.plan.design.items():
             policy = self.train(setting, "mpcot", 0, overrides, design=name)
-            for k, m, agg in ((5, 4, "soft"), (5, 4, "hard"), (0, 1, "soft")):
+            for k, m, agg in DESIGN_CELLS:
                 if m > policy_max_width(policy):
                     continue
                 s = self.cell(
@@ -713,8 +738,48 @@ def write_report(
             lines += ["", f"![{task} from {demos} demos]({fig.name})", ""]
     if diagnostics:
         lines += _diagnostics_lines(diagnostics)
+    lines += fit_lines(plan.work_dir)
     atomic_write_text(out / "test_time_scaling.md", "\n".join(lines) + "\n")
     return out / "test_time_scaling.md"
+
+
+def _last_mean(csv_path: Path, n: int = 5) -> float | None:
+    if not csv_path.is_file():
+        return None
+    values = [float(line.split(",")[1]) for line in csv_path.read_text().splitlines() if line]
+    return sum(values[-n:]) / len(values[-n:]) if values else None
+
+
+def fit_lines(work_dir: Path) -> list[str]:
+    """Training-log figures per run: BC loss on training vs held-out demos, path geometry."""
+    runs = sorted(Path(work_dir).glob("runs/*/*/logs/scalars"))
+    if not runs:
+        return []
+    lines = [
+        "## Training fit and path geometry (training logs, mean of the last 5 log points)",
+        "",
+        "`train BC` / `val BC`: L1 of the aggregate in normalised action units on training / "
+        "held-out demonstrations (validation in evaluation mode at the training budget); "
+        "`val spread`, `val refine. sim.`, `val consistency`: the path metrics on held-out "
+        "demonstrations at the training budget.",
+        "",
+        "| setting | run | train BC | val BC | val spread | val refine. sim. | val consistency |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
+    ]
+
+    def fmt(x: float | None, f: str = ".4f") -> str:
+        return "--" if x is None else format(x, f)
+
+    for scalars in runs:
+        run = scalars.parent.parent
+        lines.append(
+            f"| {run.parent.name} | {run.name} | {fmt(_last_mean(scalars / 'loss_bc.csv'))} | "
+            f"{fmt(_last_mean(scalars / 'val' / 'loss_bc.csv'))} | "
+            f"{fmt(_last_mean(scalars / 'val' / 'path_spread.csv'), '.3f')} | "
+            f"{fmt(_last_mean(scalars / 'val' / 'path_similarity.csv'), '.3f')} | "
+            f"{fmt(_last_mean(scalars / 'val' / 'path_consistency.csv'), '.2f')} |"
+        )
+    return [*lines, ""]
 
 
 def _diagnostics_lines(diag: dict[str, Any]) -> list[str]:

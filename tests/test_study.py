@@ -53,7 +53,11 @@ def _rows():
 
 def test_report_has_the_exact_columns_tables_and_paired_test(tmp_path) -> None:
     plan = study.StudyPlan.default()
-    plan.out_dir = tmp_path
+    plan.out_dir = plan.work_dir = tmp_path
+    scalars = tmp_path / "runs" / "StackCube-25" / "mpcot-s0" / "logs" / "scalars"
+    (scalars / "val").mkdir(parents=True)
+    (scalars / "loss_bc.csv").write_text("50,0.5\n100,0.25\n")
+    (scalars / "val" / "loss_bc.csv").write_text("50,0.75\n")
     report = study.write_report(plan, _rows(), None, None, command="mpcot study", commit="abc123")
     with open(tmp_path / "test_time_scaling.csv") as f:
         reader = csv.DictReader(f)
@@ -67,6 +71,7 @@ def test_report_has_the_exact_columns_tables_and_paired_test(tmp_path) -> None:
     assert "direct-only successes 0, MPCoT-only 45" in text
     assert "failure rate direct 40.0 %, MPCoT 10.0 %".lower() in text.lower()
     assert "is **met**" in text
+    assert "| StackCube-25 | mpcot-s0 | 0.3750 | 0.7500 | -- | -- | -- |" in text
     assert "non-decreasing from M = 1 to 4: **yes**" in text
     assert (tmp_path / "test_time_scaling_StackCube-25.png").stat().st_size > 1000
 
