@@ -49,6 +49,11 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "mpcot_rl.progress.ranking",
         "how well a progress evaluator ranks candidates against the ground truth",
     ),
+    "serve": ("mpcot_rl.serving", "HTTP policy server: /health, /metadata, /act (JSON, batched)"),
+    "bench-serve": (
+        "mpcot_rl.serving",
+        "policy-server round trip (median, p90) and throughput at 1/4/16 clients vs in-process",
+    ),
 }
 
 
