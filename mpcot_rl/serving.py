@@ -796,6 +796,11 @@ class PolicyClient:
                 self._conn.close()
                 self._conn = None
 
+    def __del__(self) -> None:  # a client owned by a collector's actor is never closed by hand
+        with contextlib.suppress(Exception):
+            if self._conn is not None:
+                self._conn.close()
+
     def __enter__(self) -> PolicyClient:
         return self
 
@@ -931,6 +936,75 @@ def remote_chunked_actor(url: str, budget: Sequence[int] | None = None) -> Tenso
     collector workers (``functools.partial(remote_chunked_actor, url)``), in the place of a
     checkpoint's ``policy.as_chunked_actor()``."""
     return PolicyClient(url).as_module(budget).as_chunked_actor()
+
+
+def evaluate_server(
+    url: str,
+    *,
+    task: str | None = None,
+    episodes: int = 100,
+    workers: int = 2,
+    budget: Sequence[int] | None = None,
+    split: str = "evaluation",
+    keep: Callable[[int], bool] | None = None,
+    show_progress: bool = True,
+) -> tuple[dict[str, Any], dict[int, TensorDictBase]]:
+    """The closed-loop evaluation of :func:`mpcot_rl.evaluation.evaluate_checkpoint`, through a
+    running server: same envs, seeds and chunked execution, the policy queried over HTTP.
+
+    Args:
+        url: the server (``mpcot serve``).
+        task: registry task (default: the one the server reports).
+        episodes: episodes (seeds of ``split``).
+        workers: env processes, each with its own client.
+        budget: ``(K, M)`` sent with every request (default: the server's).
+        split: ``"evaluation"`` (10_000+) or ``"validation"`` (5_000+).
+        keep: seeds whose trajectories are returned.
+        show_progress: progress bar.
+
+    Returns:
+        ``(summary, kept trajectories)``; the summary has the same fields as the in-process one.
+
+    Raises:
+        ValueError: when the server reports no task and none is given.
+    """
+    import functools
+
+    from mpcot_rl.evaluation import episode_seeds, rollout_episodes
+    from mpcot_rl.metrics import summarize
+
+    with PolicyClient(url) as client:
+        meta = client.metadata()
+    task = task or meta.get("task")
+    if not task:
+        raise ValueError(f"the server at {url} serves a policy with no task recorded: pass task=")
+    seeds = episode_seeds(episodes, split=split)
+    t0 = time.perf_counter()
+    records, kept = rollout_episodes(
+        task,
+        functools.partial(remote_chunked_actor, url, budget),
+        seeds,
+        workers=workers,
+        obs_mode=meta.get("obs_mode") or "state",
+        image_size=int((meta["observation"].get("image") or {}).get("shape", [3, 128])[-1]),
+        state_history=bool(meta.get("state_history")),
+        keep=keep,
+        show_progress=show_progress,
+    )
+    summary = summarize(records)
+    ordered = sorted(records, key=lambda r: r.seed)
+    summary.update(
+        episode_seeds=[int(r.seed) for r in ordered],
+        episode_success_once=[int(r.success_once) for r in ordered],
+        episode_success_at_end=[int(r.success_at_end) for r in ordered],
+        task=task,
+        split=split,
+        server=url,
+        K=None if budget is None else int(budget[0]),
+        M=None if budget is None else int(budget[1]),
+        wall_seconds=time.perf_counter() - t0,
+    )
+    return summary, kept
 
 
 # ------------------------------------------------------------------- asynchronous execution

@@ -457,3 +457,49 @@ def test_bench_serve_cli_starts_a_server_and_prints_the_tables(
     sync, overlapped = report["control"]
     assert sync["stalls"] == sync["requests"] == 3  # 12 steps, H = 4: waits for every chunk
     assert overlapped["requests"] >= sync["requests"]
+
+
+@pytest.mark.sim
+def test_evaluation_through_the_server_matches_the_in_process_one(tmp_path: Path) -> None:
+    """Same seeds, same envs: the same per-episode outcomes and the same executed actions."""
+    import json as _json
+
+    from mpcot_rl.evaluation import episode_seeds as seeds_of
+    from mpcot_rl.evaluation import evaluate_checkpoint, rollout_episodes
+    from mpcot_rl.serving import evaluate_server
+
+    torch.manual_seed(0)
+    config = PolicyConfig(state_dim=42, dim=16, backbone_hidden=16, horizon=8, action_dim=4)
+    normalizer = ActionNormalizer.fit(torch.rand(64, 4) * 2 - 1)
+    path = MPCoTPolicy(config, normalizer=normalizer).eval().save_pretrained(tmp_path / "p")
+    (path / "task.json").write_text(_json.dumps({"task": "PickCube", "obs_mode": "state"}))
+    local = evaluate_checkpoint(
+        path, episodes=2, workers=1, budget=(3, 2), latency=False, show_progress=False
+    )
+    service = PolicyService.from_pretrained(path)
+    with ServerThread(service) as server:
+        remote, kept = evaluate_server(
+            server.url,
+            episodes=2,
+            workers=1,
+            budget=(3, 2),
+            keep=lambda s: True,
+            show_progress=False,
+        )
+    assert remote["episode_seeds"] == local["episode_seeds"] == seeds_of(2)
+    assert remote["episode_success_once"] == local["episode_success_once"]
+    assert remote["mean_steps"] == local["mean_steps"]
+    import functools
+
+    from mpcot_rl.evaluation import _checkpoint_actor
+
+    _, local_kept = rollout_episodes(
+        "PickCube",
+        functools.partial(_checkpoint_actor, str(path), (3, 2), "soft"),
+        seeds_of(2),
+        workers=1,
+        keep=lambda s: True,
+        show_progress=False,
+    )
+    for seed, traj in kept.items():
+        torch.testing.assert_close(traj["action"], local_kept[seed]["action"], atol=1e-5, rtol=0)
