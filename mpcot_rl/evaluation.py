@@ -556,7 +556,11 @@ def save_video(trajectory: TensorDictBase, path: Path, *, fps: int = 20) -> Path
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``mpcot eval``."""
     parser.add_argument(
-        "policy", help="checkpoint folder (save_pretrained), or 'expert' / 'random' for reference"
+        "policy",
+        nargs="?",
+        default=None,
+        help="checkpoint folder (save_pretrained), or 'expert' / 'random' for reference "
+        "(omit with --server)",
     )
     parser.add_argument("--task", default=None, help="task name (default: the checkpoint's)")
     parser.add_argument("--episodes", type=int, default=100)
@@ -570,6 +574,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--no-latency", action="store_true")
     parser.add_argument("--no-progress", action="store_true")
+    parser.add_argument(
+        "--server",
+        default=None,
+        metavar="URL",
+        help="evaluate the policy served by a running `mpcot serve` at URL",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -580,6 +590,24 @@ def run(args: argparse.Namespace) -> int:
 
         budget = parse_grid(args.budget)[0]
     videos = [int(v) for v in args.videos.split(",") if v.strip()]
+    if args.policy is None and not getattr(args, "server", None):
+        raise ValueError("give a checkpoint folder, 'expert' or 'random', or --server URL")
+    if getattr(args, "server", None):
+        from mpcot_rl.serving import evaluate_server
+
+        summary, _ = evaluate_server(
+            args.server,
+            task=args.task,
+            episodes=args.episodes,
+            workers=args.workers,
+            budget=budget,
+            split=args.split,
+            show_progress=not args.no_progress,
+        )
+        if args.out:
+            write_json(Path(args.out) / "summary.json", summary)
+        print(format_summary(summary))
+        return 0
     if args.policy in REFERENCE_POLICIES:
         if args.task is None:
             raise ValueError(f"--task is required for the {args.policy!r} reference policy")

@@ -1000,8 +1000,10 @@ def evaluate_server(
         task=task,
         split=split,
         server=url,
-        K=None if budget is None else int(budget[0]),
-        M=None if budget is None else int(budget[1]),
+        checkpoint=meta.get("checkpoint"),
+        K=int(budget[0]) if budget is not None else meta["budget"]["default"][0],
+        M=int(budget[1]) if budget is not None else meta["budget"]["default"][1],
+        aggregation=meta.get("aggregation"),
         wall_seconds=time.perf_counter() - t0,
     )
     return summary, kept

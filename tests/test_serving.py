@@ -486,6 +486,30 @@ def test_evaluation_through_the_server_matches_the_in_process_one(tmp_path: Path
             keep=lambda s: True,
             show_progress=False,
         )
+        from mpcot_rl.cli import main
+
+        assert (
+            main(
+                [
+                    "eval",
+                    "--server",
+                    server.url,
+                    "--episodes",
+                    "1",
+                    "--workers",
+                    "1",
+                    "--budget",
+                    "3,2",
+                    "--no-progress",
+                    "--out",
+                    str(tmp_path / "e"),
+                ]
+            )
+            == 0
+        )
+    summary = _json.loads((tmp_path / "e" / "summary.json").read_text())
+    assert summary["server"] == server.url and summary["episodes"] == 1
+    assert summary["episode_success_once"] == local["episode_success_once"][:1]
     assert remote["episode_seeds"] == local["episode_seeds"] == seeds_of(2)
     assert remote["episode_success_once"] == local["episode_success_once"]
     assert remote["mean_steps"] == local["mean_steps"]
