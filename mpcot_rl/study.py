@@ -672,17 +672,33 @@ def write_report(
         "",
     ]
     if design:
+        cells = list(dict.fromkeys((r["K"], r["M"], r["aggregation"]) for r in design["rows"]))
         lines += [
             f"## Path-mechanism design (validation seeds, training seed 0, {design['setting']})",
             "",
-            "| candidate | overrides | (K,M) | agg. | success_once | success_at_end |",
-            "| --- | --- | --- | --- | --- | --- |",
+            "Every candidate has the fixes (one dropout mask per state shared by its paths, the "
+            "(0, 1) bypass draw, frozen evaluator, rewards in metres with the gripper apart). "
+            "success_once (success_at_end) out of the validation episodes:",
+            "",
+            "| candidate | overrides | "
+            + " | ".join(f"({k},{m}) {agg}" for k, m, agg in cells)
+            + " |",
+            "| --- | --- | " + " | ".join("---" for _ in cells) + " |",
         ]
-        for r in design["rows"]:
+        for name in dict.fromkeys(r["candidate"] for r in design["rows"]):
+            by_cell = {
+                (r["K"], r["M"], r["aggregation"]): r
+                for r in design["rows"]
+                if r["candidate"] == name
+            }
+            values = []
+            for cell in cells:
+                r = by_cell.get(cell)
+                values.append(
+                    "--" if r is None else f"{r['successes_once']} ({r['successes_at_end']})"
+                )
             lines.append(
-                f"| {r['candidate']} | `{' '.join(plan.design.get(r['candidate'], ()))}` | "
-                f"({r['K']},{r['M']}) | {r['aggregation']} | {r['successes_once']}/{r['episodes']}"
-                f" | {r['successes_at_end']}/{r['episodes']} |"
+                f"| {name} | `{' '.join(plan.design.get(name, ()))}` | " + " | ".join(values) + " |"
             )
         lines += ["", f"Chosen for the main stage: **{design['chosen']}**.", ""]
     for task, demos in dict.fromkeys((r["task"], r["demos"]) for r in rows):
