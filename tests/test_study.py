@@ -58,7 +58,23 @@ def test_report_has_the_exact_columns_tables_and_paired_test(tmp_path) -> None:
     (scalars / "val").mkdir(parents=True)
     (scalars / "loss_bc.csv").write_text("50,0.5\n100,0.25\n")
     (scalars / "val" / "loss_bc.csv").write_text("50,0.75\n")
-    report = study.write_report(plan, _rows(), None, None, command="mpcot study", commit="abc123")
+    design = {
+        "setting": "StackCube-25",
+        "chosen": "geometry",
+        "rows": [
+            {
+                "candidate": c,
+                "K": 5,
+                "M": 4,
+                "aggregation": "soft",
+                "episodes": 50,
+                "successes_once": n,
+                "successes_at_end": n - 2,
+            }
+            for c, n in (("paper", 16), ("geometry", 22))
+        ],
+    }
+    report = study.write_report(plan, _rows(), design, None, command="mpcot study", commit="abc123")
     with open(tmp_path / "test_time_scaling.csv") as f:
         reader = csv.DictReader(f)
         assert tuple(reader.fieldnames) == study.CSV_COLUMNS
@@ -66,6 +82,8 @@ def test_report_has_the_exact_columns_tables_and_paired_test(tmp_path) -> None:
     assert len(rows) == 9 and "_once" not in rows[0]
     text = report.read_text()
     assert "abc123" in text and "mpcot study" in text
+    assert "| paper | `reasoner.code_scale=0.02 reasoner.code_scale_mode=absolute" in text
+    assert "| 16 (14) |" in text and "Chosen for the main stage: **geometry**" in text
     assert "| mpcot | (5,4) | soft | 90.0 ± 0.0 | 45/50, 45/50, 45/50 |" in text
     # 45 vs 30 of 50 on each of 3 seeds, nested outcomes: 45 discordant pairs, all for MPCoT
     assert "direct-only successes 0, MPCoT-only 45" in text
