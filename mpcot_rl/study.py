@@ -294,7 +294,12 @@ class Study:
         atomic_write_text(
             done,
             json.dumps(
-                {"overrides": overrides, "seconds": time.perf_counter() - t0, "steps": result.steps}
+                {
+                    "overrides": overrides,
+                    "seconds": time.perf_counter() - t0,
+                    "steps": result.steps,
+                    "commit": _git_commit(),
+                }
             )
             + "\n",
         )
@@ -661,7 +666,8 @@ def write_report(
         "# Test-time scaling study (issue 9)",
         "",
         f"Regenerate: `{command}` (resumable; finished runs and cells are cached under "
-        f"`{plan.work_dir}`). Commit of the code that produced these numbers: `{commit}`.",
+        f"`{plan.work_dir}`). Report written at commit `{commit}`; each run's `DONE` file under "
+        "`runs/` records its overrides (and, from session 2 on, the commit it was trained at).",
         "",
         f"Protocol: {plan.episodes} evaluation episodes per cell on seeds 10000-"
         f"{10000 + plan.episodes - 1} (the same for every cell), training seeds "
