@@ -43,6 +43,7 @@ from torchrl.envs import Transform
 
 from mpcot_rl.metrics import (
     EpisodeRecord,
+    episode_outcomes,
     summarize,
     with_cumulative_rate,
     write_json,
@@ -499,11 +500,8 @@ def evaluate_checkpoint(
         show_progress=show_progress,
     )
     summary = summarize(records)
-    ordered = sorted(records, key=lambda r: r.seed)
     summary.update(
-        episode_seeds=[int(r.seed) for r in ordered],  # for paired tests between cells
-        episode_success_once=[int(r.success_once) for r in ordered],
-        episode_success_at_end=[int(r.success_at_end) for r in ordered],
+        **episode_outcomes(records),
         task=task,
         split=split,
         checkpoint=str(path),

@@ -113,6 +113,23 @@ def summarize(records: Sequence[EpisodeRecord]) -> dict[str, Any]:
     }
 
 
+def episode_outcomes(records: Sequence[EpisodeRecord]) -> dict[str, list[int]]:
+    """Per-episode outcomes in seed order, for paired tests between cells on the same seeds.
+
+    Examples:
+        >>> r = [EpisodeRecord("PickCube", 1, 11, False, False, 50, 0.0),
+        ...      EpisodeRecord("PickCube", 0, 10, True, False, 30, 1.0)]
+        >>> episode_outcomes(r)["episode_seeds"], episode_outcomes(r)["episode_success_once"]
+        ([10, 11], [1, 0])
+    """
+    ordered = sorted(records, key=lambda r: r.seed)
+    return {
+        "episode_seeds": [int(r.seed) for r in ordered],
+        "episode_success_once": [int(r.success_once) for r in ordered],
+        "episode_success_at_end": [int(r.success_at_end) for r in ordered],
+    }
+
+
 def atomic_write_text(path: str | os.PathLike[str], text: str) -> None:
     """Writes ``text`` to ``path`` so that readers never see a half-written file."""
     path = Path(path)

@@ -971,7 +971,7 @@ def evaluate_server(
     import functools
 
     from mpcot_rl.evaluation import episode_seeds, rollout_episodes
-    from mpcot_rl.metrics import summarize
+    from mpcot_rl.metrics import episode_outcomes, summarize
 
     with PolicyClient(url) as client:
         meta = client.metadata()
@@ -992,11 +992,8 @@ def evaluate_server(
         show_progress=show_progress,
     )
     summary = summarize(records)
-    ordered = sorted(records, key=lambda r: r.seed)
     summary.update(
-        episode_seeds=[int(r.seed) for r in ordered],
-        episode_success_once=[int(r.success_once) for r in ordered],
-        episode_success_at_end=[int(r.success_at_end) for r in ordered],
+        **episode_outcomes(records),
         task=task,
         split=split,
         server=url,

@@ -34,7 +34,7 @@ import dataclasses
 import itertools
 import json
 import logging
-import math
+import statistics
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -228,13 +228,6 @@ def estimate_seconds(plan: StudyPlan) -> float:
 
 
 # --------------------------------------------------------------------------- work units
-def _digest(path: Path) -> str:
-    import hashlib
-
-    weights = Path(path) / "model.safetensors"
-    return hashlib.sha256(weights.read_bytes()).hexdigest()[:16] if weights.exists() else ""
-
-
 class Study:
     """Runs a :class:`StudyPlan`; every unit checks the disk first."""
 
@@ -318,10 +311,11 @@ class Study:
         episodes: int,
     ) -> dict[str, Any]:
         from mpcot_rl.evaluation import evaluate_checkpoint
+        from mpcot_rl.sweep import weights_digest
 
         run = policy.parent
         path = run / "cells" / f"{split}_K{k}_M{m}_{agg}_n{episodes}.json"
-        fingerprint = {"weights": _digest(policy), "task": setting.task, "split": split}
+        fingerprint = {"weights": weights_digest(policy), "task": setting.task, "split": split}
         if path.exists():
             cached = json.loads(path.read_text())
             if cached.get("fingerprint") == fingerprint:
@@ -349,8 +343,6 @@ class Study:
         for name, overrides in self.plan.design.items():
             policy = self.train(setting, "mpcot", 0, overrides, design=name)
             for k, m, agg in DESIGN_CELLS:
-                if m > policy_max_width(policy):
-                    continue
                 s = self.cell(
                     policy, setting, k, m, agg, split="validation", episodes=self.plan.val_episodes
                 )
@@ -472,12 +464,6 @@ class Study:
         return out
 
 
-def policy_max_width(policy: Path) -> int:
-    cfg = json.loads((Path(policy) / "config.json").read_text())
-    cfg = cfg.get("config", cfg)
-    return int(cfg.get("max_width", 16))
-
-
 def _row(setting: Setting, variant: str, seed: int, k: int, m: int, agg: str, s: dict) -> dict:
     n = int(s["episodes"])
     return {
@@ -511,10 +497,8 @@ def write_csv(rows: Sequence[dict[str, Any]], path: Path) -> None:
 
 
 def _mean_sd(values: Sequence[float]) -> tuple[float, float]:
-    n = len(values)
-    mean = sum(values) / n
-    sd = math.sqrt(sum((v - mean) ** 2 for v in values) / (n - 1)) if n > 1 else 0.0
-    return mean, sd
+    """Mean and sample standard deviation (0 for a single value)."""
+    return statistics.fmean(values), statistics.stdev(values) if len(values) > 1 else 0.0
 
 
 def summarize_rows(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:

@@ -333,7 +333,8 @@ def _path_facts(path: Path, policy: Any, demos: str | Path, grid: Sequence[tuple
     return evaluation.path_statistics(policy, demos, grid)
 
 
-def _weights_digest(path: Path) -> str:
+def weights_digest(path: Path) -> str:
+    """First 16 hex digits of the SHA-256 of a policy folder's weights ("" when none)."""
     import hashlib
 
     weights = Path(path) / "model.safetensors"
@@ -383,7 +384,7 @@ def sweep_checkpoint(
     grid = list(grid)
     fingerprint = {
         "checkpoint": str(path.resolve()),
-        "weights": _weights_digest(path),
+        "weights": weights_digest(path),
         "task": task,
         "episodes": episodes,
         "split": split,
