@@ -365,6 +365,72 @@ def measure_latency(
 
 
 @torch.no_grad()
+def batch_path_statistics(
+    policy: torch.nn.Module,
+    batch: TensorDictBase,
+    grid: Sequence[tuple[int, int]],
+    *,
+    estimator: Callable[[TensorDictBase], TensorDictBase],
+    code_seeds: Sequence[int | None] = (None,),
+) -> dict[tuple[int, int], dict[str, float]]:
+    """Path diagnostics of a policy on a batch of demonstration sequences, per budget.
+
+    The one implementation behind :func:`path_statistics` and
+    :func:`mpcot_rl.path_diagnostics.demo_path_statistics`. For each budget and inference code
+    seed (``None``: the policy's current codes; (0, 1) is measured once) the policy decodes every
+    branch in evaluation mode, ``estimator`` scores the branches against the batch's *expert*
+    chunk, and the figures are averaged over states and code seeds.
+
+    Returns:
+        ``{(K, M): {"path_spread", "refinement_similarity", "branch_action_l1",
+        "aggregate_l1", "path_consistency", "path_consistency_chance"}}``: see
+        :mod:`mpcot_rl.path_diagnostics` for what each one means.
+    """
+    from mpcot_rl import functional as F
+
+    expert_n = policy.normalizer.normalize(batch["vla_action", "chunk"])
+    valid = ~batch["action_is_pad"].bool()
+    previous = (policy.training, policy.decode_paths)
+    policy.eval()
+    policy.decode_paths = True
+    out: dict[tuple[int, int], dict[str, float]] = {}
+    try:
+        for k, m in grid:
+            acc: dict[str, list[float]] = {}
+            for code_seed in code_seeds if (k, m) != (0, 1) else code_seeds[:1]:
+                codes = (
+                    contextlib.nullcontext()
+                    if code_seed is None
+                    else policy.reasoner.code_seed_context(code_seed)
+                )
+                with policy.budget(k, m), codes:
+                    td = policy(batch.copy())
+                z, context = td["paths", "z"], td["context"]
+                chunks_n = policy.normalizer.normalize(td["paths", "chunk"])  # (..., M, H, A)
+                agg_n = policy.normalizer.normalize(td["vla_action", "chunk"])
+                err = ((agg_n - expert_n).abs().mean(-1) * valid).sum() / valid.sum().clamp_min(1)
+                est = batch.copy()  # the expert chunk, not the policy's prediction
+                est.set(("paths", "chunk"), td["paths", "chunk"])
+                estimator(est)
+                returns = est["paths", "return"]
+                best = returns >= returns.amax(-1, keepdim=True)
+                values = {
+                    "path_spread": F.path_spread(z).mean(),
+                    "refinement_similarity": F.refinement_similarity(z, context).mean(),
+                    "branch_action_l1": F.branch_action_spread(chunks_n).mean(),
+                    "aggregate_l1": err,
+                    "path_consistency": F.path_consistency(td["paths", "logits"], returns).mean(),
+                    "path_consistency_chance": best.float().mean(-1).mean(),
+                }
+                for name, value in values.items():
+                    acc.setdefault(name, []).append(float(value))
+            out[(k, m)] = {name: sum(v) / len(v) for name, v in acc.items()}
+    finally:
+        policy.train(previous[0])
+        policy.decode_paths = previous[1]
+    return out
+
+
 def path_statistics(
     policy: torch.nn.Module,
     demos: str | Path,
@@ -379,13 +445,12 @@ def path_statistics(
     :func:`mpcot_rl.path_diagnostics.demo_path_statistics`, with the run's own training rewards
     and several code seeds, when it can). Consistency: the fraction of states where the scorer's
     preferred path has the highest return under action and endpoint consistency against the
-    expert chunk (no progress evaluator, so no simulator is needed). Similarity: the mean
-    pairwise cosine of what the paths add to the context (``z_m - c``; the cosine of the path
-    states themselves reads ~1 whatever the paths do). Spread: mean pairwise distance over the
-    aggregate's norm. The same states are used for every budget.
+    expert chunk (no progress evaluator, so no simulator is needed), beside its chance level.
+    Similarity: the mean pairwise cosine of what the paths add to the context (``z_m - c``; the
+    cosine of the path states themselves reads ~1 whatever the paths do). Spread: mean pairwise
+    distance over the aggregate's norm. The same states and the deployed codes for every budget.
     """
     from mpcot_rl.collectors.storage import load_demos
-    from mpcot_rl.functional import path_consistency, path_spread, refinement_similarity
     from mpcot_rl.losses import PathRewardEstimator
     from mpcot_rl.training import DemoSequences
 
@@ -403,30 +468,16 @@ def path_statistics(
         ).sample()
     finally:
         torch.set_rng_state(state)
-    estimator = PathRewardEstimator(beta_prog=0.0)
-    out: dict[tuple[int, int], dict[str, float]] = {}
-    decode = policy.decode_paths
-    policy.eval()
-    policy.decode_paths = True
-    try:
-        for k, m in grid:
-            with policy.budget(k, m):
-                td = policy(batch.copy())
-            td = estimator(td)
-            out[(k, m)] = {
-                "path_consistency": float(
-                    path_consistency(td.get(("paths", "logits")), td.get(("paths", "return")))
-                    .float()
-                    .mean()
-                ),
-                "path_similarity": float(
-                    refinement_similarity(td.get(("paths", "z")), td.get("context")).mean()
-                ),
-                "path_spread": float(path_spread(td.get(("paths", "z"))).mean()),
-            }
-    finally:
-        policy.decode_paths = decode
-    return out
+    stats = batch_path_statistics(policy, batch, grid, estimator=PathRewardEstimator(beta_prog=0.0))
+    return {
+        km: {
+            "path_consistency": v["path_consistency"],
+            "path_consistency_chance": v["path_consistency_chance"],
+            "path_similarity": v["refinement_similarity"],
+            "path_spread": v["path_spread"],
+        }
+        for km, v in stats.items()
+    }
 
 
 def _example_observation(

@@ -449,6 +449,26 @@ def path_spread(z: Tensor) -> Tensor:
         return mean_dist / torch.linalg.vector_norm(z.mean(-2), dim=-1).clamp_min(1e-12)
 
 
+def branch_action_spread(chunks: Tensor) -> Tensor:
+    """Mean pairwise L1 (per action entry) between decoded branch chunks ``[..., M, H, A]``.
+
+    Returns ``[...]``; 0 for ``M = 1``.
+
+    Examples:
+        >>> chunks = torch.zeros(2, 3, 4, 2)  # [B, M, H, A]
+        >>> chunks[:, 1] = 1.0
+        >>> [round(x, 4) for x in branch_action_spread(chunks).tolist()]  # pairs: 1, 0, 1
+        [0.6667, 0.6667]
+    """
+    with torch.no_grad():
+        m = chunks.shape[-3]
+        if m < 2:
+            return chunks.new_zeros(chunks.shape[:-3])
+        i, j = torch.triu_indices(m, m, offset=1, device=chunks.device)
+        diff = (chunks[..., i, :, :] - chunks[..., j, :, :]).abs().mean((-2, -1))  # (..., pairs)
+        return diff.mean(-1)
+
+
 def median_pairwise_sq_distance(z: Tensor) -> Tensor:
     """Median of ``||z_m - z_j||^2`` over all path pairs of all states (detached scalar).
 

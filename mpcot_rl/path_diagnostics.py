@@ -32,7 +32,8 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from torch import Tensor
+
+from mpcot_rl.functional import branch_action_spread
 
 logger = logging.getLogger(__name__)
 
@@ -45,19 +46,6 @@ __all__ = [
 
 DEFAULT_CODE_SEEDS: tuple[int, ...] = (7, 11, 13, 17, 19)
 """Inference code seeds the diagnostics average over (7 is the deployed one)."""
-
-
-def branch_action_spread(chunks: Tensor) -> Tensor:
-    """Mean pairwise L1 (per action entry) between the decoded branch chunks ``[..., M, H, A]``.
-
-    Returns ``[...]``; 0 for ``M = 1``.
-    """
-    m = chunks.shape[-3]
-    if m < 2:
-        return chunks.new_zeros(chunks.shape[:-3])
-    i, j = torch.triu_indices(m, m, offset=1, device=chunks.device)
-    diff = (chunks[..., i, :, :] - chunks[..., j, :, :]).abs().mean((-2, -1))  # (..., pairs)
-    return diff.mean(-1)
 
 
 def _run_config(run_dir: Path) -> Any:
@@ -97,8 +85,8 @@ def demo_path_statistics(
         "aggregate_l1", "path_consistency", "path_consistency_chance"}}``, each a mean over
         states and code seeds.
     """
-    from mpcot_rl import functional as F
     from mpcot_rl.collectors.storage import load_demos
+    from mpcot_rl.evaluation import batch_path_statistics
     from mpcot_rl.policy import MPCoTPolicy
     from mpcot_rl.training import DemoSequences, build_loss, split_episodes
 
@@ -123,40 +111,7 @@ def demo_path_statistics(
     finally:
         torch.set_rng_state(state)
     estimator = build_loss(cfg, policy).estimator
-    expert_n = policy.normalizer.normalize(batch["vla_action", "chunk"])
-    valid = ~batch["action_is_pad"].bool()
-    previous = policy.decode_paths
-    policy.decode_paths = True
-    out: dict[tuple[int, int], dict[str, float]] = {}
-    try:
-        for k, m in grid:
-            acc: dict[str, list[float]] = {}
-            for code_seed in code_seeds if (k, m) != (0, 1) else code_seeds[:1]:
-                with policy.budget(k, m), policy.reasoner.code_seed_context(code_seed):
-                    td = policy(batch.copy())
-                z, context = td["paths", "z"], td["context"]
-                chunks_n = policy.normalizer.normalize(td["paths", "chunk"])  # (B, T, M, H, A)
-                agg_n = policy.normalizer.normalize(td["vla_action", "chunk"])
-                err = ((agg_n - expert_n).abs().mean(-1) * valid).sum() / valid.sum().clamp_min(1)
-                est = batch.copy()
-                est.set(("paths", "chunk"), td["paths", "chunk"])
-                estimator(est)
-                returns = est["paths", "return"]
-                best = returns >= returns.amax(-1, keepdim=True)
-                values = {
-                    "path_spread": F.path_spread(z).mean(),
-                    "refinement_similarity": F.refinement_similarity(z, context).mean(),
-                    "branch_action_l1": branch_action_spread(chunks_n).mean(),
-                    "aggregate_l1": err,
-                    "path_consistency": F.path_consistency(td["paths", "logits"], returns).mean(),
-                    "path_consistency_chance": best.float().mean(-1).mean(),
-                }
-                for name, value in values.items():
-                    acc.setdefault(name, []).append(float(value))
-            out[(k, m)] = {name: sum(v) / len(v) for name, v in acc.items()}
-    finally:
-        policy.decode_paths = previous
-    return out
+    return batch_path_statistics(policy, batch, grid, estimator=estimator, code_seeds=code_seeds)
 
 
 @torch.no_grad()
