@@ -3,7 +3,7 @@
 For each seed, ManiSkill's motion-planning solution plans the episode in ``pd_joint_pos``,
 ManiSkill's trajectory-replay conversion turns the plan into the target control mode (the task's
 registered default, e.g. ``pd_ee_delta_pos`` for PickCube), and the converted actions are replayed
-open loop from the same seed while every step is recorded (see :mod:`mpcot_rl.collectors._expert`
+open loop from the same seed while every step is recorded (see :mod:`mpcot_rl.collectors.expert`
 for the three stages and :mod:`mpcot_rl.collectors.storage` for the stored keys). Episodes whose
 plan, conversion or replay does not end in success are dropped and counted by reason.
 
@@ -36,6 +36,7 @@ Examples:
 from __future__ import annotations
 
 import argparse
+import ctypes
 import dataclasses
 import json
 import logging
@@ -44,7 +45,9 @@ import os
 import re
 import shutil
 import signal
+import sys
 import tempfile
+import threading
 import time
 from collections import Counter
 from collections.abc import Callable, Iterator
@@ -80,28 +83,18 @@ __all__ = [
     "run",
 ]
 
+# one home each (re-exported): the convertible control modes with the tasks, seeds in mpcot_rl.seeds
+from mpcot_rl.envs.tasks import SUPPORTED_CONTROL_MODES
+from mpcot_rl.seeds import DEMO_SEED_START, EVAL_SEED_START
+
 logger = logging.getLogger(__name__)
 
-#: First seed of demonstration episodes.
-DEMO_SEED_START = 0
-#: First seed of evaluation episodes; demonstrations never reach it.
-EVAL_SEED_START = 10_000
 
 EPISODES_DIR = "episodes"
 CONFIG_FILE = "config.json"
 _EP_RE = re.compile(r"^ep_(\d+)$")
 _FAILED_RE = re.compile(r"^failed_(\d+)\.json$")
 _OBS_MODES = ("state", "rgb")
-#: Control modes ManiSkill's conversion reaches from ``pd_joint_pos`` (plus no conversion).
-SUPPORTED_CONTROL_MODES = (
-    "pd_ee_delta_pos",
-    "pd_ee_delta_pose",
-    "pd_ee_target_delta_pos",
-    "pd_ee_target_delta_pose",
-    "pd_joint_pos",
-    "pd_joint_delta_pos",
-    "pd_joint_target_delta_pos",
-)
 
 
 class NoMotionPlannerError(ValueError):
@@ -110,6 +103,14 @@ class NoMotionPlannerError(ValueError):
 
 class NoDemonstrationsError(RuntimeError):
     """Every attempted seed was dropped, so there is nothing to store."""
+
+
+class _Terminated(KeyboardInterrupt):
+    """SIGTERM reached the main process: the workers are stopped at once, finished episodes kept.
+
+    A ``KeyboardInterrupt`` so that it unwinds like Ctrl-C, but the episodes in flight are not
+    waited for (a service manager sends SIGKILL soon after SIGTERM).
+    """
 
 
 @dataclasses.dataclass(frozen=True)
@@ -216,12 +217,44 @@ def _make_config(
 # worker side (one ExpertEpisodeMaker per process)
 # --------------------------------------------------------------------------------------------- #
 _WORKER: dict[str, Any] = {}
+_PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
+
+
+def _exit_with_parent() -> None:
+    """Make this worker process die with the process that started it, even after a SIGKILL.
+
+    On Linux the kernel sends the worker SIGKILL when its parent dies (``PR_SET_PDEATHSIG``);
+    everywhere, a daemon thread also polls ``os.getppid()`` once a second. Episodes are written
+    atomically, so a killed worker leaves only a ``.tmp`` folder that the next run removes.
+    """
+    parent = multiprocessing.parent_process()
+    parent_pid = parent.pid if parent is not None else os.getppid()
+    if sys.platform.startswith("linux"):
+        try:
+            if ctypes.CDLL(None).prctl(_PR_SET_PDEATHSIG, int(signal.SIGKILL)) != 0:
+                logger.debug("prctl(PR_SET_PDEATHSIG) failed; polling the parent instead")
+        except (OSError, AttributeError) as err:
+            logger.debug("no prctl (%s); polling the parent instead", err)
+    if os.getppid() != parent_pid:  # the parent died before prctl: no signal will come
+        os._exit(1)
+    threading.Thread(
+        target=_watch_parent, args=(parent_pid,), name="mpcot-parent-watch", daemon=True
+    ).start()
+
+
+def _watch_parent(parent_pid: int, interval: float = 1.0) -> None:
+    """Exit the process as soon as it is re-parented (its parent died)."""
+    while os.getppid() == parent_pid:
+        time.sleep(interval)
+    os._exit(1)
 
 
 def _worker_init(config: dict[str, Any], episodes_dir: str, spawned: bool) -> None:
+    if spawned:  # no orphans: a worker outlives a killed `mpcot demos` by at most a second
+        _exit_with_parent()
     # one CPU env per process: keep torch from oversubscribing the cores
     torch.set_num_threads(1)
-    from mpcot_rl.collectors._expert import ExpertEpisodeMaker
+    from mpcot_rl.collectors.expert import ExpertEpisodeMaker
 
     if spawned:  # a spawned worker: Ctrl-C is the main process's business (it lets us finish)
         signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -477,6 +510,8 @@ def _run_pool(
 
     When a worker process dies, every seed in flight is recorded as ``worker_crash`` (the pool
     cannot tell which one killed it) and a fresh pool continues, at most ``max_restarts`` times.
+    SIGTERM (in the main thread) terminates the workers and raises :class:`_Terminated`; Ctrl-C
+    lets the episodes in flight finish.
     """
     cfg = config.to_json()
 
@@ -488,6 +523,7 @@ def _run_pool(
             initargs=(cfg, str(episodes_dir), True),
         )
 
+    previous_sigterm = _raise_on_sigterm()
     pool = make_pool()
     restarts = 0
     seed_of: dict[Future[dict[str, Any]], int] = {}
@@ -525,10 +561,39 @@ def _run_pool(
             if restarts > max_restarts:
                 raise RuntimeError(f"worker processes died {restarts} times; giving up")
             pool = make_pool()
+    except _Terminated:
+        _terminate_workers(pool)
+        raise
     finally:
         for fut in pending:
             fut.cancel()
         pool.shutdown(wait=True, cancel_futures=True)
+        if previous_sigterm is not None:
+            signal.signal(signal.SIGTERM, previous_sigterm)
+
+
+def _raise_on_sigterm() -> Any:
+    """Turn SIGTERM into :class:`_Terminated` in the main thread.
+
+    Returns:
+        The previous handler; None off the main thread, where Python cannot set handlers.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        return None
+
+    def handler(signum: int, frame: Any) -> None:
+        raise _Terminated(f"received signal {signum}")
+
+    return signal.signal(signal.SIGTERM, handler)
+
+
+def _terminate_workers(pool: ProcessPoolExecutor) -> None:
+    """SIGTERM every worker of ``pool`` now, without waiting for the tasks they run."""
+    if hasattr(pool, "terminate_workers"):  # Python >= 3.14
+        pool.terminate_workers()
+        return
+    for process in list((pool._processes or {}).values()):  # private, but there since 3.2
+        process.terminate()
 
 
 def _consolidate(
@@ -699,7 +764,8 @@ def run(args: argparse.Namespace) -> int:
 
     Returns:
         0 when all requested episodes are stored, 1 when fewer succeeded within
-        ``--max-attempts``, 130 when interrupted (finished episodes are kept; rerun to resume).
+        ``--max-attempts``, 130 when interrupted (Ctrl-C) and 143 when terminated (SIGTERM);
+        finished episodes are kept, rerun to resume.
     """
     if args.from_lerobot is not None:
         from mpcot_rl.collectors.lerobot import convert_lerobot
@@ -723,13 +789,13 @@ def run(args: argparse.Namespace) -> int:
     except NoDemonstrationsError as err:
         print(f"mpcot demos: {err}")
         return 1
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as err:
         kept = len(list((Path(args.out) / EPISODES_DIR).glob("ep_*")))
         print(
             f"interrupted: {kept} finished episodes are kept in {args.out}; run the same "
             "command again to continue"
         )
-        return 130
+        return 143 if isinstance(err, _Terminated) else 130
     counts = meta["counts"]
     print(
         f"{meta['task']}: stored {counts['stored']}/{counts['requested']} episodes "

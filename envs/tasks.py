@@ -33,6 +33,7 @@ from typing import Literal
 
 __all__ = [
     "CONTROL_CONVENTIONS",
+    "SUPPORTED_CONTROL_MODES",
     "ActionConvention",
     "TaskSpec",
     "UnknownTaskError",
@@ -112,6 +113,17 @@ class ActionConvention:
 _GRIPPER = (
     "gripper command in [-1, 1]: -1 closes the gripper (finger target -0.01 m), 1 opens it "
     "(finger target 0.04 m)"
+)
+
+#: Control modes demonstrations can be converted to (ManiSkill's conversion from ``pd_joint_pos``).
+SUPPORTED_CONTROL_MODES = (
+    "pd_ee_delta_pos",
+    "pd_ee_delta_pose",
+    "pd_ee_target_delta_pos",
+    "pd_ee_target_delta_pose",
+    "pd_joint_pos",
+    "pd_joint_delta_pos",
+    "pd_joint_target_delta_pos",
 )
 
 # Values from ManiSkill 3.0.1's Panda controller configs (mani_skill/agents/robots/panda/panda.py);

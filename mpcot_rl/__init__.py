@@ -14,7 +14,7 @@ from __future__ import annotations
 import importlib
 from typing import TYPE_CHECKING, Any
 
-__version__ = "0.1.0"
+from mpcot_rl._version import __version__
 
 # public name -> submodule that defines it
 _LAZY: dict[str, str] = {

@@ -29,7 +29,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import functools
-import json
 import logging
 import time
 from collections.abc import Callable, Sequence
@@ -49,24 +48,15 @@ from mpcot_rl.metrics import (
     write_json,
     write_records_csv,
 )
+from mpcot_rl.seeds import (  # the seed protocol (re-exported)
+    EVAL_SEED_START,
+    SPLITS,
+    episode_seeds,
+)
 
 logger = logging.getLogger(__name__)
 
-#: First seed of evaluation episodes (demonstrations use seeds from 0, far below).
-EVAL_SEED_START = 10_000
-#: First seed of validation episodes (checkpoint selection; never the evaluation seeds).
-VALIDATION_SEED_START = 5_000
-SPLITS = {"evaluation": EVAL_SEED_START, "validation": VALIDATION_SEED_START}
 REFERENCE_POLICIES = ("random", "expert")
-
-
-def episode_seeds(episodes: int, *, split: str = "evaluation") -> list[int]:
-    """Reset seeds of ``episodes`` episodes of a split: ``"evaluation"`` or ``"validation"``."""
-    if split not in SPLITS:
-        raise ValueError(f"unknown seed split {split!r}; choose from {sorted(SPLITS)}")
-    if episodes < 1:
-        raise ValueError(f"episodes must be >= 1, got {episodes}")
-    return [SPLITS[split] + i for i in range(episodes)]
 
 
 class EpisodeSeeds(Transform):
@@ -329,7 +319,7 @@ def evaluate_expert(task: str, seeds: Sequence[int], *, show_progress: bool = Tr
     """
     from tqdm.auto import tqdm
 
-    from mpcot_rl.collectors._expert import ExpertEpisodeMaker
+    from mpcot_rl.collectors.expert import ExpertEpisodeMaker
     from mpcot_rl.envs import get_task
 
     spec = get_task(task)
@@ -451,8 +441,8 @@ def path_statistics(
     distance over the aggregate's norm. The same states and the deployed codes for every budget.
     """
     from mpcot_rl.collectors.storage import load_demos
+    from mpcot_rl.data import DemoSequences
     from mpcot_rl.losses import PathRewardEstimator
-    from mpcot_rl.training import DemoSequences
 
     storage, meta = load_demos(demos)
     state = torch.get_rng_state()
@@ -534,6 +524,7 @@ def evaluate_checkpoint(
     task = task or _checkpoint_task(path)
     obs_mode = "rgb" if policy.config.backbone != "state" else "state"
     image_size = int(policy.config.image_size or 128)
+    _check_trained_task(path, policy.config.state_dim, task, obs_mode, image_size)
     seeds = episode_seeds(episodes, split=split)
     k, m = policy.reasoner.depth, policy.reasoner.width
     agg = policy.reasoner.aggregation
@@ -571,11 +562,119 @@ def evaluate_checkpoint(
     return summary
 
 
+def evaluate_server(
+    url: str,
+    *,
+    task: str | None = None,
+    episodes: int = 100,
+    workers: int = 2,
+    budget: Sequence[int] | None = None,
+    split: str = "evaluation",
+    keep: Callable[[int], bool] | None = None,
+    show_progress: bool = True,
+) -> tuple[dict[str, Any], dict[int, TensorDictBase]]:
+    """The closed-loop evaluation of :func:`mpcot_rl.evaluation.evaluate_checkpoint`, through a
+    running server: same envs, seeds and chunked execution, the policy queried over HTTP.
+
+    Args:
+        url: the server (``mpcot serve``).
+        task: registry task (default: the one the server reports).
+        episodes: episodes (seeds of ``split``).
+        workers: env processes, each with its own client.
+        budget: ``(K, M)`` sent with every request (default: the server's).
+        split: ``"evaluation"`` (10_000+) or ``"validation"`` (5_000+).
+        keep: seeds whose trajectories are returned.
+        show_progress: progress bar.
+
+    Returns:
+        ``(summary, kept trajectories)``; the summary has the same fields as the in-process one.
+
+    Raises:
+        ValueError: when the server reports no task and none is given.
+    """
+    from mpcot_rl.client import PolicyClient, remote_chunked_actor
+
+    with PolicyClient(url) as client:
+        meta = client.metadata()
+    task = task or meta.get("task")
+    if not task:
+        raise ValueError(f"the server at {url} serves a policy with no task recorded: pass task=")
+    seeds = episode_seeds(episodes, split=split)
+    t0 = time.perf_counter()
+    records, kept = rollout_episodes(
+        task,
+        functools.partial(remote_chunked_actor, url, budget),
+        seeds,
+        workers=workers,
+        obs_mode=meta.get("obs_mode") or "state",
+        image_size=int((meta["observation"].get("image") or {}).get("shape", [3, 128])[-1]),
+        state_history=bool(meta.get("state_history")),
+        keep=keep,
+        show_progress=show_progress,
+    )
+    summary = summarize(records)
+    summary.update(
+        **episode_outcomes(records),
+        task=task,
+        split=split,
+        server=url,
+        checkpoint=meta.get("checkpoint"),
+        K=int(budget[0]) if budget is not None else meta["budget"]["default"][0],
+        M=int(budget[1]) if budget is not None else meta["budget"]["default"][1],
+        aggregation=meta.get("aggregation"),
+        wall_seconds=time.perf_counter() - t0,
+    )
+    return summary, kept
+
+
 def _checkpoint_task(path: Path) -> str:
     meta = path / "task.json"
     if not meta.is_file():
         raise ValueError(f"no task given and {meta} does not exist; pass --task")
-    return json.loads(meta.read_text())["task"]
+    from mpcot_rl.policy import read_checkpoint_json
+
+    return read_checkpoint_json(meta)["task"]
+
+
+def _check_trained_task(
+    path: Path, state_dim: int, task: str, obs_mode: str, image_size: int
+) -> None:
+    """Refuse a task whose state width is not the one the checkpoint was trained on.
+
+    Only runs when ``task.json`` records a training task other than ``task``; a task with the
+    same state width (e.g. the same features) is evaluated, with a warning.
+
+    Raises:
+        ValueError: the widths differ (the message names both tasks and both widths).
+    """
+    from mpcot_rl.envs.tasks import UnknownTaskError, get_task
+    from mpcot_rl.policy import read_checkpoint_json
+
+    meta = path / "task.json"
+    trained = read_checkpoint_json(meta).get("task") if meta.is_file() else None
+    if trained is None:
+        return
+    try:
+        if get_task(trained).name == get_task(task).name:  # "PickCube" is "PickCube-v1"
+            return
+    except UnknownTaskError:
+        if trained == task:
+            return
+    example = _example_observation(task, obs_mode, image_size)
+    key = ("observation", "state")
+    got = example.get(key).shape[-1] if key in example.keys(include_nested=True) else 0
+    if state_dim and got != state_dim:
+        raise ValueError(
+            f"checkpoint {path} was trained on {trained} (state dim {state_dim}); {task} gives "
+            f"state dim {got}: evaluate it with --task {trained}"
+        )
+    logger.warning(
+        "checkpoint %s was trained on %s, not %s: evaluating it anyway (state dim %d fits)",
+        path,
+        trained,
+        task,
+        got,
+    )
 
 
 def write_outputs(out_dir: str | Path, records: Sequence[EpisodeRecord], summary: dict) -> None:
@@ -635,15 +734,13 @@ def run(args: argparse.Namespace) -> int:
     """Runs ``mpcot eval`` and prints the summary."""
     budget = None
     if args.budget:
-        from mpcot_rl.sweep import parse_grid
+        from mpcot_rl.reasoning import parse_grid
 
         budget = parse_grid(args.budget)[0]
     videos = [int(v) for v in args.videos.split(",") if v.strip()]
     if args.policy is None and not getattr(args, "server", None):
         raise ValueError("give a checkpoint folder, 'expert' or 'random', or --server URL")
     if getattr(args, "server", None):
-        from mpcot_rl.serving import evaluate_server
-
         summary, _ = evaluate_server(
             args.server,
             task=args.task,

@@ -43,7 +43,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 
 from mpcot_rl.policy import MPCoTPolicy, PolicyConfig
-from mpcot_rl.reasoning import LatentReasoner
+from mpcot_rl.reasoning import LatentReasoner, parse_grid  # parse_grid re-exported
 
 __all__ = [
     "GridRow",
@@ -59,6 +59,7 @@ __all__ = [
     "run",
     "synthetic_observation",
 ]
+
 
 logger = logging.getLogger(__name__)
 
@@ -187,13 +188,6 @@ def _stats(times: Sequence[float]) -> LatencyStats:
         p90_ms=ordered[min(len(ordered) - 1, int(0.9 * len(ordered)))],
         iters=len(times),
     )
-
-
-def parse_grid(text: str) -> list[tuple[int, int]]:
-    """``"0x1,5x4"`` or ``"0,1 5,4"`` -> ``[(0, 1), (5, 4)]`` (see ``sweep.parse_grid``)."""
-    from mpcot_rl.sweep import parse_grid as _parse
-
-    return _parse(text)
 
 
 def synthetic_observation(config: PolicyConfig, *, batch: int = 1, image_size: int = 128):

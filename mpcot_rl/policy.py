@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from safetensors import SafetensorError
 from safetensors.torch import load_model, save_model
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
@@ -555,7 +556,7 @@ class MPCoTPolicy(TensorDictModuleBase):
         """Write ``config.json`` (architecture, normalisation, budget) and ``model.safetensors``."""
         path = Path(path)
         path.mkdir(parents=True, exist_ok=True)
-        from mpcot_rl import __version__
+        from mpcot_rl._version import __version__
 
         meta = {
             "format": CHECKPOINT_FORMAT,
@@ -583,8 +584,9 @@ class MPCoTPolicy(TensorDictModuleBase):
 
         Raises:
             FileNotFoundError: no checkpoint files at ``path``.
-            ValueError: the folder holds another kind of checkpoint, or weights that do not fit
-                the saved configuration.
+            ValueError: the folder holds another kind of checkpoint, a ``config.json`` that is
+                not valid JSON, a truncated or corrupt ``model.safetensors``, or weights that do
+                not fit the saved configuration.
         """
         path = Path(path)
         config_file, weights_file = path / CONFIG_FILE, path / WEIGHTS_FILE
@@ -592,7 +594,7 @@ class MPCoTPolicy(TensorDictModuleBase):
             raise FileNotFoundError(
                 f"no MPCoT policy checkpoint at {path}: expected {CONFIG_FILE} and {WEIGHTS_FILE}"
             )
-        meta = json.loads(config_file.read_text())
+        meta = read_checkpoint_json(config_file)
         if meta.get("format") != CHECKPOINT_FORMAT or meta.get("architecture") != cls.__name__:
             raise ValueError(
                 f"{config_file} is not an {cls.__name__} checkpoint (format "
@@ -612,6 +614,11 @@ class MPCoTPolicy(TensorDictModuleBase):
             missing, unexpected = load_model(
                 policy, str(weights_file), strict=False, device=str(device)
             )
+        except SafetensorError as err:  # a cut-off copy or a file that is not safetensors
+            raise ValueError(
+                f"{weights_file} is not a readable safetensors file (truncated or corrupt: "
+                f"{err}); re-export the checkpoint"
+            ) from err
         except RuntimeError as err:  # shape mismatches
             raise ValueError(
                 f"weights in {weights_file} do not fit the architecture in {config_file}: {err}"
@@ -624,6 +631,32 @@ class MPCoTPolicy(TensorDictModuleBase):
         policy.to(device)
         policy.set_budget(*config.inference_budget)
         return policy.eval()
+
+
+def read_checkpoint_json(path: str | Path) -> dict[str, Any]:
+    """Read a checkpoint's JSON file (``config.json``, ``task.json``) as a dict.
+
+    Raises:
+        ValueError: the file is not valid JSON (the message names the file, line and column)
+            or does not hold a JSON object.
+    """
+    try:
+        data = json.loads(Path(path).read_text())
+    except json.JSONDecodeError as err:
+        raise ValueError(
+            f"{path} is not valid JSON (line {err.lineno}, column {err.colno}: {err.msg}); "
+            "fix or re-export the checkpoint"
+        ) from err
+    except UnicodeDecodeError as err:
+        raise ValueError(
+            f"{path} is not a text JSON file ({err}); re-export the checkpoint"
+        ) from err
+    if not isinstance(data, dict):
+        raise ValueError(
+            f"{path} holds a JSON {type(data).__name__}, expected an object; "
+            "re-export the checkpoint"
+        )
+    return data
 
 
 class _ChunkedExecution(TensorDictModuleBase):

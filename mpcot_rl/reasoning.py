@@ -23,6 +23,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import math
+import re
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from typing import NamedTuple
@@ -65,6 +66,38 @@ def _check_budget(depth: int, width: int, max_width: int) -> tuple[int, int]:
             f"max_width={max_width}), got {width!r}"
         )
     return depth, width
+
+
+def parse_grid(text: str | Sequence[str]) -> list[tuple[int, int]]:
+    """Parses budgets written ``"K,M K,M ..."`` or ``"KxM,KxM,..."`` (or a list of either).
+
+    The one budget grammar of the command line (``--budget``, ``--grid``).
+
+    Examples:
+        >>> parse_grid("0x1,5x4"), parse_grid("0,1 5,4"), parse_grid(["3,2"])
+        ([(0, 1), (5, 4)], [(0, 1), (5, 4)], [(3, 2)])
+
+    Raises:
+        ValueError: for a malformed entry, ``K < 0`` or ``M < 1``.
+    """
+    joined = text if isinstance(text, str) else " ".join(text)
+    if "x" in joined.lower():
+        items = [i for i in re.split(r"[,\s]+", joined.lower()) if i]
+        pairs = [i.split("x") for i in items]
+    else:
+        items = joined.split()
+        pairs = [i.replace("(", "").replace(")", "").split(",") for i in items]
+    grid = []
+    for item, parts in zip(items, pairs, strict=True):
+        if len(parts) != 2 or not all(p.strip().lstrip("-").isdigit() for p in parts):
+            raise ValueError(f"budget {item!r} is not of the form K,M or KxM (e.g. 5,4 or 5x4)")
+        k, m = int(parts[0]), int(parts[1])
+        if k < 0 or m < 1:
+            raise ValueError(f"budget {item!r}: need K >= 0 and M >= 1")
+        grid.append((k, m))
+    if not grid:
+        raise ValueError("the (K, M) grid is empty")
+    return grid
 
 
 def _check_tau(tau: float) -> float:

@@ -33,7 +33,7 @@ def image_strip(frames: torch.Tensor, *, num: int = 6) -> torch.Tensor:
 
 
 def _expert_actions(task: str, seed: int) -> torch.Tensor:
-    from mpcot_rl.collectors._expert import ExpertEpisodeMaker
+    from mpcot_rl.collectors.expert import ExpertEpisodeMaker
     from mpcot_rl.envs import get_task
 
     maker = ExpertEpisodeMaker(

@@ -74,17 +74,28 @@ import subprocess
 import sys
 import threading
 import time
-import urllib.parse
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import IO, Any
 
 import numpy as np
 import torch
-from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import TensorDictModuleBase
+from tensordict import TensorDict
 
-from mpcot_rl.backbones import INSTRUCTION_KEY, instruction_strings
+from mpcot_rl.backbones import INSTRUCTION_KEY
+
+# the client side lives in mpcot_rl.client, the served-policy evaluation in mpcot_rl.evaluation;
+# both are re-exported here (public names stay importable from mpcot_rl.serving)
+from mpcot_rl.client import (
+    DEFAULT_PORT,
+    AsyncChunkExecutor,
+    PolicyClient,
+    RemotePolicy,
+    ServerError,
+    encode_png,
+    remote_chunked_actor,
+)
+from mpcot_rl.evaluation import evaluate_server
 
 __all__ = [
     "DEFAULT_PORT",
@@ -96,13 +107,14 @@ __all__ = [
     "ServerError",
     "ServerThread",
     "build_app",
+    "encode_png",
+    "evaluate_server",
     "free_port",
     "remote_chunked_actor",
 ]
 
 logger = logging.getLogger(__name__)
 
-DEFAULT_PORT = 8777
 SERVE_FORMAT = "mpcot-rl/serve"
 MAX_DEPTH = 64
 _TOP_KEYS = ("observation", "instruction", "budget")
@@ -557,18 +569,6 @@ def _decode_png(name: str, text: str) -> np.ndarray:
         ) from err
 
 
-def encode_png(image: torch.Tensor | np.ndarray) -> str:
-    """Base64 PNG of a uint8 image ``[3, H, W]`` (or ``[H, W, 3]``), for ``/act`` requests."""
-    from PIL import Image
-
-    array = image.detach().cpu().numpy() if isinstance(image, torch.Tensor) else np.asarray(image)
-    if array.ndim == 3 and array.shape[0] == 3 and array.shape[-1] != 3:
-        array = array.transpose(1, 2, 0)
-    buffer = io.BytesIO()
-    Image.fromarray(np.ascontiguousarray(array, dtype=np.uint8)).save(buffer, format="PNG")
-    return base64.b64encode(buffer.getvalue()).decode("ascii")
-
-
 # ------------------------------------------------------------------------------------ the app
 def build_app(service: PolicyService) -> Any:
     """The Starlette application serving ``service`` (``/health``, ``/metadata``, ``/stats``,
@@ -711,410 +711,6 @@ def free_port(host: str = "127.0.0.1") -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
         sock.bind((host, 0))
         return int(sock.getsockname()[1])
-
-
-# ---------------------------------------------------------------------------------- the client
-class ServerError(RuntimeError):
-    """The server answered with an error: ``status`` and its ``{"error": ...}`` message."""
-
-    def __init__(self, status: int, message: str) -> None:
-        super().__init__(f"HTTP {status}: {message}")
-        self.status, self.message = status, message
-
-
-def _to_list(value: Any) -> Any:
-    if isinstance(value, torch.Tensor):
-        return value.detach().cpu().tolist()
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    return value
-
-
-class PolicyClient:
-    """Client of ``mpcot serve`` (standard library only; one keep-alive connection, thread-safe).
-
-    Args:
-        url: the server, e.g. ``http://127.0.0.1:8777``.
-
-    Keyword Args:
-        timeout: seconds per request.
-        image_format: how images are sent: ``"png"`` (base64 PNG) or ``"list"`` (nested uint8).
-    """
-
-    def __init__(
-        self,
-        url: str = f"http://127.0.0.1:{DEFAULT_PORT}",
-        *,
-        timeout: float = 30.0,
-        image_format: str = "png",
-    ) -> None:
-        parts = urllib.parse.urlsplit(url)
-        if parts.scheme != "http" or not parts.hostname:
-            raise ValueError(f"url must look like http://HOST:PORT, got {url!r}")
-        if image_format not in ("png", "list"):
-            raise ValueError(f"image_format must be 'png' or 'list', got {image_format!r}")
-        self.url = url.rstrip("/")
-        self.host, self.port = parts.hostname, parts.port or 80
-        self.timeout, self.image_format = timeout, image_format
-        self._conn: http.client.HTTPConnection | None = None
-        self._lock = threading.Lock()
-        self._metadata: dict[str, Any] | None = None
-
-    # ---------------------------------------------------------------------------- transport
-    def _request(self, method: str, path: str, body: Any = None) -> dict[str, Any]:
-        data = None if body is None else json.dumps(body).encode()
-        headers = {"Content-Type": "application/json"} if data is not None else {}
-        with self._lock:
-            for attempt in (0, 1):
-                if self._conn is None:
-                    self._conn = http.client.HTTPConnection(
-                        self.host, self.port, timeout=self.timeout
-                    )
-                try:
-                    self._conn.request(method, path, body=data, headers=headers)
-                    response = self._conn.getresponse()
-                    raw = response.read()
-                    break
-                except (http.client.HTTPException, ConnectionError, BrokenPipeError):
-                    # a kept-alive connection the server closed: reconnect once
-                    self._conn.close()
-                    self._conn = None
-                    if attempt:
-                        raise
-        try:
-            payload = json.loads(raw) if raw else {}
-        except json.JSONDecodeError:
-            payload = {"error": raw.decode(errors="replace")}
-        if response.status >= 400:
-            raise ServerError(response.status, str(payload.get("error", payload)))
-        return payload
-
-    def close(self) -> None:
-        """Close the connection."""
-        with self._lock:
-            if self._conn is not None:
-                self._conn.close()
-                self._conn = None
-
-    def __del__(self) -> None:  # a client owned by a collector's actor is never closed by hand
-        with contextlib.suppress(Exception):
-            if self._conn is not None:
-                self._conn.close()
-
-    def __enter__(self) -> PolicyClient:
-        return self
-
-    def __exit__(self, *exc: Any) -> None:
-        self.close()
-
-    # ------------------------------------------------------------------------------ calls
-    def health(self) -> dict[str, Any]:
-        """``GET /health``."""
-        return self._request("GET", "/health")
-
-    def metadata(self) -> dict[str, Any]:
-        """``GET /metadata`` (fetched once, then cached)."""
-        if self._metadata is None:
-            self._metadata = self._request("GET", "/metadata")
-        return self._metadata
-
-    def stats(self) -> dict[str, Any]:
-        """``GET /stats``: requests, forward passes, batch sizes."""
-        return self._request("GET", "/stats")
-
-    def encode_observation(self, observation: Mapping[str, Any]) -> dict[str, Any]:
-        """JSON-ready observation: vectors as lists, images as base64 PNG or nested lists."""
-        out: dict[str, Any] = {}
-        for key, value in observation.items():
-            if isinstance(value, torch.Tensor | np.ndarray) and value.ndim == 3:
-                out[key] = encode_png(value) if self.image_format == "png" else _to_list(value)
-            else:
-                out[key] = _to_list(value)
-        return out
-
-    def query(
-        self,
-        observation: Mapping[str, Any],
-        instruction: str | None = None,
-        budget: Sequence[int] | None = None,
-    ) -> dict[str, Any]:
-        """``POST /act``: the whole reply (chunk, paths, budget, latency_ms, batch_size)."""
-        body: dict[str, Any] = {"observation": self.encode_observation(observation)}
-        if instruction is not None:
-            body["instruction"] = instruction
-        if budget is not None:
-            body["budget"] = [int(b) for b in budget]
-        return self._request("POST", "/act", body)
-
-    def act(
-        self,
-        observation: Mapping[str, Any],
-        instruction: str | None = None,
-        budget: Sequence[int] | None = None,
-    ) -> torch.Tensor:
-        """The action chunk ``[H, A]`` (float32) for one observation.
-
-        Args:
-            observation: ``{"state": [S], "image": uint8 [3, H, W], ...}`` (tensors, arrays or
-                lists); a state-history checkpoint also takes ``previous_state`` or
-                ``state_history``.
-            instruction: the language instruction (default: the task's, if the server knows it).
-            budget: ``(K, M)`` (default: the server's).
-
-        Raises:
-            ServerError: the server refused the request (its message says why).
-        """
-        reply = self.query(observation, instruction, budget)
-        return torch.tensor(reply["chunk"], dtype=torch.float32)
-
-    def as_module(self, budget: Sequence[int] | None = None) -> RemotePolicy:
-        """This client as a TensorDict module that stands in for the policy."""
-        return RemotePolicy(self, budget=budget)
-
-
-class RemotePolicy(TensorDictModuleBase):
-    """A served policy as a TensorDict module: reads what the policy reads, writes
-    ``("vla_action", "chunk")`` [*B, H, A] (one ``/act`` request per batch element).
-
-    Args:
-        client: the server's client.
-        budget: ``(K, M)`` for every query (default: the server's).
-    """
-
-    def __init__(self, client: PolicyClient, *, budget: Sequence[int] | None = None) -> None:
-        super().__init__()
-        self.client, self.budget = client, None if budget is None else tuple(budget)
-        meta = client.metadata()
-        self.horizon, self.action_dim = int(meta["horizon"]), int(meta["action_dim"])
-        obs = meta["observation"]
-        names = [k for k in obs if k != "previous_state"]
-        if meta.get("state_history"):
-            names = [k for k in names if k != "state"]  # the env's CatFrames writes the history
-        self.obs_names = names
-        self.in_keys = [("observation", k) for k in names] + [INSTRUCTION_KEY]
-        self.out_keys = [("vla_action", "chunk")]
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        shape = tensordict.batch_size
-        flat = tensordict.reshape(-1) if len(shape) else tensordict.unsqueeze(0)
-        n = flat.batch_size[0]
-        raw = flat.get(INSTRUCTION_KEY, None)
-        instructions = instruction_strings(raw, (n,)) if raw is not None else [None] * n
-        chunks = []
-        for i in range(n):
-            obs = {k: flat.get(("observation", k))[i] for k in self.obs_names}
-            chunks.append(self.client.act(obs, instructions[i], self.budget))
-        chunk = torch.stack(chunks).reshape(*shape, self.horizon, self.action_dim)
-        vla_action = tensordict.get("vla_action", None)
-        if vla_action is None or vla_action.batch_size != shape:
-            vla_action = TensorDict({}, batch_size=shape, device=tensordict.device)
-            tensordict.set("vla_action", vla_action)
-        vla_action.set("chunk", chunk.to(tensordict.device) if tensordict.device else chunk)
-        return tensordict
-
-    def as_chunked_actor(
-        self, n_steps: int | None = None, *, replan_interval: int | None = None
-    ) -> TensorDictModuleBase:
-        """Under TorchRL's ``MultiStepActorWrapper``, like
-        :meth:`mpcot_rl.MPCoTPolicy.as_chunked_actor` (predict H, execute H steps)."""
-        from torchrl.modules import MultiStepActorWrapper
-
-        from mpcot_rl.policy import _ChunkedExecution
-
-        wrapper = MultiStepActorWrapper(
-            self,
-            n_steps=self.horizon if n_steps is None else n_steps,
-            chunk_keys=[("vla_action", "chunk")],
-            action_keys=["action"],
-            replan_interval=replan_interval,
-        )
-        return _ChunkedExecution(wrapper)
-
-
-def remote_chunked_actor(url: str, budget: Sequence[int] | None = None) -> TensorDictModuleBase:
-    """The served policy at ``url`` under chunked execution: a picklable actor factory for
-    collector workers (``functools.partial(remote_chunked_actor, url)``), in the place of a
-    checkpoint's ``policy.as_chunked_actor()``."""
-    return PolicyClient(url).as_module(budget).as_chunked_actor()
-
-
-def evaluate_server(
-    url: str,
-    *,
-    task: str | None = None,
-    episodes: int = 100,
-    workers: int = 2,
-    budget: Sequence[int] | None = None,
-    split: str = "evaluation",
-    keep: Callable[[int], bool] | None = None,
-    show_progress: bool = True,
-) -> tuple[dict[str, Any], dict[int, TensorDictBase]]:
-    """The closed-loop evaluation of :func:`mpcot_rl.evaluation.evaluate_checkpoint`, through a
-    running server: same envs, seeds and chunked execution, the policy queried over HTTP.
-
-    Args:
-        url: the server (``mpcot serve``).
-        task: registry task (default: the one the server reports).
-        episodes: episodes (seeds of ``split``).
-        workers: env processes, each with its own client.
-        budget: ``(K, M)`` sent with every request (default: the server's).
-        split: ``"evaluation"`` (10_000+) or ``"validation"`` (5_000+).
-        keep: seeds whose trajectories are returned.
-        show_progress: progress bar.
-
-    Returns:
-        ``(summary, kept trajectories)``; the summary has the same fields as the in-process one.
-
-    Raises:
-        ValueError: when the server reports no task and none is given.
-    """
-    import functools
-
-    from mpcot_rl.evaluation import episode_seeds, rollout_episodes
-    from mpcot_rl.metrics import episode_outcomes, summarize
-
-    with PolicyClient(url) as client:
-        meta = client.metadata()
-    task = task or meta.get("task")
-    if not task:
-        raise ValueError(f"the server at {url} serves a policy with no task recorded: pass task=")
-    seeds = episode_seeds(episodes, split=split)
-    t0 = time.perf_counter()
-    records, kept = rollout_episodes(
-        task,
-        functools.partial(remote_chunked_actor, url, budget),
-        seeds,
-        workers=workers,
-        obs_mode=meta.get("obs_mode") or "state",
-        image_size=int((meta["observation"].get("image") or {}).get("shape", [3, 128])[-1]),
-        state_history=bool(meta.get("state_history")),
-        keep=keep,
-        show_progress=show_progress,
-    )
-    summary = summarize(records)
-    summary.update(
-        **episode_outcomes(records),
-        task=task,
-        split=split,
-        server=url,
-        checkpoint=meta.get("checkpoint"),
-        K=int(budget[0]) if budget is not None else meta["budget"]["default"][0],
-        M=int(budget[1]) if budget is not None else meta["budget"]["default"][1],
-        aggregation=meta.get("aggregation"),
-        wall_seconds=time.perf_counter() - t0,
-    )
-    return summary, kept
-
-
-# ------------------------------------------------------------------- asynchronous execution
-class AsyncChunkExecutor:
-    """LeRobot's asynchronous chunk execution: an action queue refilled in the background.
-
-    Each control step calls :meth:`step` with the current observation and gets one action. When
-    at most ``threshold`` actions are queued (and no request is in flight), a request for the next
-    chunk starts in a background thread with the current observation, so inference overlaps the
-    execution of the actions still queued. A chunk computed from the observation of step ``t0``
-    holds the actions of steps ``t0, t0 + 1, ...``: when it arrives, the actions of the steps
-    executed meanwhile are dropped and the rest replace the queue. :meth:`step` waits only when
-    the queue is dry (a *stall*). ``threshold=0`` is synchronous execution (predict H, execute H).
-
-    Args:
-        request: ``observation -> chunk [H, A]`` (e.g. ``PolicyClient(url).act``).
-        threshold: ask for the next chunk when at most this many actions remain queued.
-        clock: time source (seconds) for the stall statistics.
-
-    Example:
-        >>> ex = AsyncChunkExecutor(lambda t: torch.arange(4.0).add(t).unsqueeze(-1), 2)
-        >>> [float(ex.step(t)) for t in range(6)]  # the chunk of step t0 holds steps t0, t0+1..
-        [0.0, 1.0, 2.0, 3.0, 4.0, 5.0]
-        >>> ex.close()
-    """
-
-    def __init__(
-        self,
-        request: Callable[[Any], torch.Tensor],
-        threshold: int,
-        *,
-        clock: Callable[[], float] = time.perf_counter,
-    ) -> None:
-        if isinstance(threshold, bool) or not isinstance(threshold, int) or threshold < 0:
-            raise ValueError(f"threshold must be an integer >= 0, got {threshold!r}")
-        self.request, self.threshold, self.clock = request, threshold, clock
-        self.queue: collections.deque[tuple[int, torch.Tensor]] = collections.deque()
-        self.t = 0
-        self.episode = 0
-        self.stalls = 0
-        self.stall_seconds = 0.0
-        self.requests = 0
-        self._cond = threading.Condition()
-        self._in_flight = False
-        self._error: BaseException | None = None
-        self._threads: list[threading.Thread] = []
-
-    def _fetch(self, observation: Any, t0: int, episode: int) -> None:
-        try:
-            chunk = self.request(observation)
-            error = None
-        except Exception as err:  # re-raised by step()
-            chunk, error = None, err
-        with self._cond:
-            self._in_flight = False
-            if error is not None:
-                self._error = error
-            elif episode == self.episode:  # a chunk of a previous episode is dropped
-                self.queue = collections.deque(
-                    (t0 + i, a) for i, a in enumerate(chunk) if t0 + i >= self.t
-                )
-            self._cond.notify_all()
-
-    def _launch(self, observation: Any) -> None:
-        self._in_flight = True
-        self.requests += 1
-        thread = threading.Thread(
-            target=self._fetch, args=(observation, self.t, self.episode), daemon=True
-        )
-        self._threads = [t for t in self._threads if t.is_alive()]
-        self._threads.append(thread)
-        thread.start()
-
-    def step(self, observation: Any) -> torch.Tensor:
-        """The action of the current step; may start a request, waits only if the queue is dry.
-
-        Raises:
-            Exception: whatever the request function raised.
-        """
-        with self._cond:
-            if self._error is not None:
-                raise self._error
-            if not self._in_flight and len(self.queue) <= self.threshold:
-                self._launch(observation)
-            if not self.queue:
-                self.stalls += 1
-                start = self.clock()
-                while not self.queue:
-                    if self._error is not None:
-                        raise self._error
-                    if not self._in_flight:  # the chunk came back stale: ask again
-                        self._launch(observation)
-                    self._cond.wait(1.0)
-                self.stall_seconds += self.clock() - start
-            step, action = self.queue.popleft()
-            if step != self.t:  # pragma: no cover - an invariant, kept cheap
-                raise RuntimeError(f"queued action of step {step} at step {self.t}")
-            self.t += 1
-            return action
-
-    def reset(self) -> None:
-        """A new episode: forget queued actions; a chunk still in flight is dropped on arrival."""
-        with self._cond:
-            self.queue.clear()
-            self.t = 0
-            self.episode += 1
-
-    def close(self, timeout: float = 10.0) -> None:
-        """Wait (at most ``timeout`` s each) for requests still in flight."""
-        for thread in self._threads:
-            thread.join(timeout)
 
 
 # ------------------------------------------------------------------------------------------ CLI

@@ -15,7 +15,10 @@ of work it was in: a training run resumes from its last checkpoint, an evaluatio
 4. ``diagnostics``: path statistics on demonstration states (averaged over inference code
    seeds) and the scorer's top-1 agreement with the ground truth in closed loop (validation
    seeds), per MPCoT checkpoint.
-5. ``report``: ``test_time_scaling.csv`` (exact columns below), ``test_time_scaling.md`` with
+5. ``selection``: can choosing among the paths help? The oracle upper bound and a scorer fitted to
+   closed-loop ground truth, per MPCoT checkpoint (:mod:`mpcot_rl.selection_study`), reported in
+   ``path_selection.{csv,md}``.
+6. ``report``: ``test_time_scaling.csv`` (exact columns below), ``test_time_scaling.md`` with
    tables, paired tests and plots.
 
 Example:
@@ -165,6 +168,13 @@ class StudyPlan:
     demos_total: int = 100
     workers: int = 2
     gt_episodes: int = 3
+    selection: dict[str, int] = dataclasses.field(
+        default_factory=lambda: {
+            "oracle_episodes": 50,
+            "collect_episodes": 60,
+            "agreement_episodes": 25,
+        }
+    )
     work_dir: Path = Path("outputs/study")
     out_dir: Path = Path("docs/results")
     data_dir: Path = Path("data/study")
@@ -188,6 +198,7 @@ class StudyPlan:
             base_overrides=("experiment=tiny_cpu", "optim.steps=30", "checkpoint.every=10"),
             demos_total=10,
             gt_episodes=1,
+            selection={"oracle_episodes": 2, "collect_episodes": 6, "agreement_episodes": 1},
         )
 
 
@@ -314,7 +325,10 @@ class Study:
         from mpcot_rl.sweep import weights_digest
 
         run = policy.parent
-        path = run / "cells" / f"{split}_K{k}_M{m}_{agg}_n{episodes}.json"
+        # the exported policy is run/policy; other policies of the run (a refitted scorer) get
+        # their own cache names
+        prefix = "" if policy.name == "policy" else f"{policy.name}_"
+        path = run / "cells" / f"{prefix}{split}_K{k}_M{m}_{agg}_n{episodes}.json"
         fingerprint = {"weights": weights_digest(policy), "task": setting.task, "split": split}
         if path.exists():
             cached = json.loads(path.read_text())
@@ -835,7 +849,7 @@ def _diagnostics_lines(diag: dict[str, Any]) -> list[str]:
 
 
 # --------------------------------------------------------------------------- CLI
-STAGES = ("demos", "design", "main", "diagnostics", "report")
+STAGES = ("demos", "design", "main", "diagnostics", "selection", "report")
 
 
 def _git_commit() -> str:
@@ -950,4 +964,20 @@ def run(args: argparse.Namespace) -> int:
         cmd = "mpcot study" + (" --quick" if args.quick else "")
         report = write_report(plan, rows, design, diagnostics, command=cmd, commit=_git_commit())
         print(f"report: {report}")
+    if "selection" in stages:
+        from mpcot_rl.selection_study import selection_stage, write_selection_report
+
+        sel_rows = selection_stage(study, chosen, **plan.selection)
+        fits = {}
+        for setting in plan.settings:
+            for seed in plan.train_seeds:
+                fit = study.run_dir(setting, "mpcot", seed) / "policy_gt_scorer" / "FIT.json"
+                if fit.exists():
+                    fits[f"{setting.name}/s{seed}"] = json.loads(fit.read_text())
+        cmd = "mpcot study --stages selection" + (" --quick" if args.quick else "")
+        cmd += f" --design {chosen}"
+        report = write_selection_report(
+            sel_rows, plan.out_dir, command=cmd, commit=_git_commit(), fits=fits
+        )
+        print(f"selection report: {report}")
     return 0

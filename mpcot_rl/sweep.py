@@ -18,12 +18,12 @@ import csv
 import io
 import json
 import logging
-import re
 from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
 from mpcot_rl.metrics import atomic_write_text
+from mpcot_rl.reasoning import parse_grid
 
 logger = logging.getLogger(__name__)
 
@@ -44,32 +44,6 @@ DEFAULT_GRID: tuple[tuple[int, int], ...] = (
 AGGREGATIONS = ("soft", "hard", "uniform")
 
 CellResult = dict[str, Any]
-
-
-def parse_grid(text: str | Sequence[str]) -> list[tuple[int, int]]:
-    """Parses budgets written ``"K,M K,M ..."`` or ``"KxM,KxM,..."`` (or a list of either).
-
-    Raises:
-        ValueError: for a malformed entry, ``K < 0`` or ``M < 1``.
-    """
-    joined = text if isinstance(text, str) else " ".join(text)
-    if "x" in joined.lower():
-        items = [i for i in re.split(r"[,\s]+", joined.lower()) if i]
-        pairs = [i.split("x") for i in items]
-    else:
-        items = joined.split()
-        pairs = [i.replace("(", "").replace(")", "").split(",") for i in items]
-    grid = []
-    for item, parts in zip(items, pairs, strict=True):
-        if len(parts) != 2 or not all(p.strip().lstrip("-").isdigit() for p in parts):
-            raise ValueError(f"budget {item!r} is not of the form K,M or KxM (e.g. 5,4 or 5x4)")
-        k, m = int(parts[0]), int(parts[1])
-        if k < 0 or m < 1:
-            raise ValueError(f"budget {item!r}: need K >= 0 and M >= 1")
-        grid.append((k, m))
-    if not grid:
-        raise ValueError("the (K, M) grid is empty")
-    return grid
 
 
 def variant_name(k: int, m: int) -> str:

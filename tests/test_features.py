@@ -7,8 +7,8 @@ import torch
 from tensordict import TensorDict
 
 from mpcot_rl.backbones import StateBackbone
+from mpcot_rl.data import _training_view, _trim_after_success
 from mpcot_rl.features import feature_matrix, feature_names
-from mpcot_rl.training import _training_view, _trim_after_success
 
 
 def _pickcube_state(n: int) -> torch.Tensor:

@@ -1,0 +1,364 @@
+"""Simulator side of expert demonstrations: plan, convert, record one episode (one process).
+
+ManiSkill's CPU simulator runs one env per process, so each worker process builds one
+:class:`ExpertEpisodeMaker` (three small envs) and calls :meth:`ExpertEpisodeMaker.make` per seed:
+
+1. **plan**: ManiSkill's motion-planning solution for the task (``MP_SOLUTIONS`` of
+   ``mani_skill.examples.motionplanning.panda.run``) acts in ``pd_joint_pos``; the actions it
+   sends to the env are logged.
+2. **convert**: ManiSkill's replay conversion (``mani_skill.trajectory.utils.actions.conversion.
+   from_pd_joint_pos``, the code behind ``replay_trajectory -c <mode>``) replays them in a
+   ``pd_joint_pos`` env and drives a second env in the target control mode; the actions it
+   sends to that env are logged. Both envs are reset with the demo's seed first, as
+   ``replay_trajectory`` does with the episode's reset kwargs.
+3. **record**: the converted actions are replayed open loop from a fresh reset with the same
+   seed through :class:`mpcot_rl.envs.ManiSkillEnv` (the evaluation env, so stored observations
+   are exactly what a policy sees at evaluation), and every step's observation, privileged
+   state (including the flattened simulator state), reward and success are recorded.
+
+The planner and the conversion need ManiSkill's gymnasium API, so they run in plain ManiSkill
+envs built with the same task kwargs, robot and reward mode; the recorder checks that its reset
+state equals the planner's for the seed.
+
+An episode is kept only when the plan, the conversion and the recording replay all end in
+success.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+from typing import Any
+
+import gymnasium as gym
+import mani_skill.envs  # noqa: F401  (registers the ManiSkill tasks with gymnasium)
+import numpy as np
+import torch
+from mani_skill.examples.motionplanning.panda.run import MP_SOLUTIONS
+from mani_skill.trajectory.utils.actions import conversion as action_conversion
+from mani_skill.utils import common
+from tensordict import NonTensorStack, TensorDict
+
+from mpcot_rl.envs.tasks import SUPPORTED_CONTROL_MODES
+
+logger = logging.getLogger(__name__)
+
+#: Large enough never to truncate a demo; demo episode ends are set from the demo itself.
+__all__ = ["EpisodeOutcome", "ExpertEpisodeMaker", "make_maniskill_env"]
+
+_NO_TIME_LIMIT = 100_000
+
+
+@dataclasses.dataclass
+class EpisodeOutcome:
+    """What happened to one seed (JSON-ready through :func:`dataclasses.asdict`)."""
+
+    seed: int
+    ok: bool
+    #: plan_error | plan_failed | conversion_error | conversion_failed | replay_error |
+    #: replay_failed | worker_crash
+    reason: str | None = None
+    message: str = ""
+    plan_steps: int = 0
+    num_steps: int = 0
+    seconds: dict[str, float] = dataclasses.field(default_factory=dict)
+
+
+class _ActionLog(gym.Wrapper):
+    """Logs every action passed to ``step`` since the last ``reset`` (and the reset state)."""
+
+    def __init__(self, env: gym.Env) -> None:
+        super().__init__(env)
+        self.actions: list[np.ndarray] = []
+        self.reset_state: np.ndarray | None = None
+
+    def reset(self, **kwargs: Any) -> Any:
+        out = self.env.reset(**kwargs)
+        self.actions = []
+        self.reset_state = _flat_state(self.env)
+        return out
+
+    def step(self, action: Any) -> Any:
+        self.actions.append(np.asarray(common.to_numpy(action), dtype=np.float32).reshape(-1))
+        return self.env.step(action)
+
+
+def _flat_state(env: gym.Env) -> np.ndarray:
+    return common.to_numpy(env.unwrapped.get_state())[0].astype(np.float32)
+
+
+def _flag(x: Any) -> bool:
+    return bool(np.asarray(common.to_numpy(x)).reshape(-1)[0])
+
+
+def make_maniskill_env(
+    env_id: str,
+    *,
+    control_mode: str,
+    obs_mode: str,
+    image_size: int,
+    robot_uids: str | None,
+    reward_mode: str | None = None,
+    extra: dict[str, Any] | None = None,
+) -> gym.Env:
+    """A single ManiSkill CPU env without time limit (raw gymnasium API, for the planner)."""
+    kwargs: dict[str, Any] = dict(
+        **(extra or {}),
+        obs_mode=obs_mode,
+        control_mode=control_mode,
+        reward_mode=reward_mode,
+        sim_backend="physx_cpu",
+        render_mode=None,
+        max_episode_steps=_NO_TIME_LIMIT,
+    )
+    if obs_mode != "none":
+        kwargs["sensor_configs"] = dict(width=image_size, height=image_size)
+    if robot_uids is not None:
+        kwargs["robot_uids"] = robot_uids
+    try:
+        return gym.make(env_id, **kwargs)
+    except EOFError as err:  # ManiSkill asks on stdin to download missing assets
+        raise RuntimeError(
+            f"{env_id} needs assets that are not installed (ManiSkill asked to download them)"
+        ) from err
+
+
+class _EnvRecorder:
+    """Records by replaying actions through :class:`mpcot_rl.envs.ManiSkillEnv`.
+
+    The env is built exactly as for evaluation (same task spec, modes, robot, reward mode and
+    observation keys), except that it never truncates or terminates: demo ends are set from
+    the demo itself.
+    """
+
+    name = "mpcot_rl.envs.ManiSkillEnv"
+
+    def __init__(
+        self,
+        task: str,
+        *,
+        control_mode: str,
+        obs_mode: str,
+        image_size: int,
+        robot_uids: str | None,
+        reward_mode: str | None,
+    ) -> None:
+        from mpcot_rl.envs import ManiSkillEnv
+
+        self.env = ManiSkillEnv(
+            task,
+            obs_mode=obs_mode,
+            control_mode=control_mode,
+            image_size=image_size,
+            max_episode_steps=_NO_TIME_LIMIT,
+            reward_mode=reward_mode,
+            robot_uids=robot_uids,
+            terminate_on_success=False,
+            privileged=True,
+        )
+
+    def replay(self, seed: int, actions: np.ndarray) -> tuple[list[TensorDict], np.ndarray]:
+        """Reset with ``seed`` and step through ``actions``.
+
+        Returns:
+            One TensorDict per step (``observation``, ``privileged`` before the action, and
+            ``reward`` / ``success`` after it) and the simulator state after the reset.
+        """
+        self.env.set_seed(seed)
+        td = self.env.reset()
+        reset_state = td.get(("privileged", "sim_state")).numpy().copy()
+        rows = []
+        for action in torch.as_tensor(actions, dtype=torch.float32):
+            td.set("action", action)
+            nxt = self.env.step(td).get("next")
+            rows.append(
+                TensorDict(
+                    {
+                        "observation": td.get("observation"),
+                        "privileged": td.get("privileged"),
+                        "reward": nxt.get("reward"),
+                        "success": nxt.get("success"),
+                    },
+                    batch_size=[],
+                )
+            )
+            td = nxt.select("observation", "privileged", "language_instruction")
+        return rows, reset_state
+
+    def close(self) -> None:
+        self.env.close()
+
+
+class ExpertEpisodeMaker:
+    """Plans, converts and records one expert episode per seed in the current process.
+
+    Args:
+        task: registry task name (:mod:`mpcot_rl.envs.tasks`); it must have a motion-planning
+            solution.
+        control_mode: target control mode of the recorded actions.
+        obs_mode: ``"state"`` or ``"rgb"``.
+        image_size: camera width = height in rgb mode.
+        robot_uids: ManiSkill robot; ``None`` takes the registry's (``panda_wristcam`` in rgb
+            mode, for the wrist camera). Planning, conversion and recording share it.
+        reward_mode: ManiSkill reward mode of the recorded rewards (``None``: the task's).
+    """
+
+    def __init__(
+        self,
+        task: str,
+        *,
+        control_mode: str,
+        obs_mode: str,
+        image_size: int = 128,
+        robot_uids: str | None = None,
+        reward_mode: str | None = None,
+    ) -> None:
+        from mpcot_rl.envs.tasks import get_task
+
+        spec = get_task(task)
+        if spec.env_id not in MP_SOLUTIONS:
+            raise ValueError(f"{spec.env_id} has no ManiSkill motion-planning solution")
+        if control_mode not in SUPPORTED_CONTROL_MODES:
+            raise ValueError(
+                f"control mode {control_mode!r} is not reachable by ManiSkill's conversion; "
+                f"choose from {SUPPORTED_CONTROL_MODES}"
+            )
+        if robot_uids is None:
+            robot_uids = spec.rgb_robot_uids if obs_mode == "rgb" else spec.robot_uids
+        reward_mode = reward_mode or spec.default_reward_mode
+        self.env_id = spec.env_id
+        self.control_mode = control_mode
+        self.solve = MP_SOLUTIONS[spec.env_id]
+        make = dict(
+            obs_mode="none",
+            image_size=image_size,
+            robot_uids=robot_uids,
+            reward_mode=reward_mode,
+            extra=dict(spec.eval_kwargs),
+        )
+        # pd_joint_pos env: the planner acts in it, then it is the conversion's source env.
+        self.joint_env = _ActionLog(
+            make_maniskill_env(spec.env_id, control_mode="pd_joint_pos", **make)
+        )
+        self.target_env = None
+        if control_mode != "pd_joint_pos":
+            self.target_env = _ActionLog(
+                make_maniskill_env(spec.env_id, control_mode=control_mode, **make)
+            )
+        self.recorder = _EnvRecorder(
+            spec.name,
+            control_mode=control_mode,
+            obs_mode=obs_mode,
+            image_size=image_size,
+            robot_uids=robot_uids,
+            reward_mode=reward_mode,
+        )
+        self.instruction = self.recorder.env.instruction
+
+    def plan(self, seed: int) -> tuple[np.ndarray | None, str | None, str]:
+        """Joint-position actions of the motion plan, or ``(None, reason, message)``."""
+        try:
+            res = self.solve(self.joint_env, seed=seed, debug=False, vis=False)
+        except Exception as err:  # mplib and the solutions raise bare exceptions
+            return None, "plan_error", f"{type(err).__name__}: {err}"
+        if isinstance(res, int) and res == -1:
+            return None, "plan_failed", "the planner found no path"
+        if not _flag(res[-1]["success"]):
+            return None, "plan_failed", "the plan ends without success"
+        return np.stack(self.joint_env.actions), None, ""
+
+    def convert(self, seed: int, joint_actions: np.ndarray) -> np.ndarray | None:
+        """Actions in the target control mode from ManiSkill's conversion, ``None`` on failure."""
+        if self.target_env is None:
+            return joint_actions
+        self.joint_env.reset(seed=seed)
+        self.target_env.reset(seed=seed)
+        info = action_conversion.from_pd_joint_pos(
+            self.control_mode, joint_actions, self.joint_env, self.target_env
+        )
+        if not info or not _flag(info.get("success", False)):
+            return None
+        return np.stack(self.target_env.actions)
+
+    def make(self, seed: int) -> tuple[EpisodeOutcome, TensorDict | None]:
+        """Plan, convert and record the episode of ``seed``.
+
+        Returns:
+            The outcome and, when it is ok, the episode's steps as a ``[T]`` TensorDict (keys of
+            :mod:`mpcot_rl.collectors.storage`, without ``"episode"``).
+        """
+        out = EpisodeOutcome(seed=seed, ok=False)
+        t0 = time.perf_counter()
+        joint_actions, reason, message = self.plan(seed)
+        out.seconds["plan"] = time.perf_counter() - t0
+        if joint_actions is None:
+            out.reason, out.message = reason, message
+            return out, None
+        out.plan_steps = len(joint_actions)
+        plan_reset_state = self.joint_env.reset_state
+
+        t0 = time.perf_counter()
+        try:
+            actions = self.convert(seed, joint_actions)
+        except Exception as err:  # ManiSkill's conversion asserts on unexpected controllers
+            out.reason, out.message = "conversion_error", f"{type(err).__name__}: {err}"
+            return out, None
+        out.seconds["convert"] = time.perf_counter() - t0
+        if actions is None:
+            out.reason, out.message = "conversion_failed", "converted actions end without success"
+            return out, None
+
+        t0 = time.perf_counter()
+        try:
+            rows, reset_state = self.recorder.replay(seed, actions)
+        except Exception as err:
+            out.reason, out.message = "replay_error", f"{type(err).__name__}: {err}"
+            return out, None
+        out.seconds["record"] = time.perf_counter() - t0
+        if plan_reset_state is not None and not np.allclose(
+            reset_state, plan_reset_state, atol=1e-5
+        ):
+            out.reason = "replay_failed"
+            out.message = "the recording env's reset state differs from the planning env's"
+            return out, None
+        if not bool(rows[-1].get("success").item()):
+            out.reason = "replay_failed"
+            out.message = "open-loop replay of the converted actions ends without success"
+            return out, None
+        out.ok = True
+        out.num_steps = len(rows)
+        return out, self._to_tensordict(seed, actions, rows)
+
+    def _to_tensordict(self, seed: int, actions: np.ndarray, rows: list[TensorDict]) -> TensorDict:
+        n = len(rows)
+        steps = torch.stack(rows)  # (T,)
+        last = torch.zeros(n, 1, dtype=torch.bool)
+        last[-1] = True
+        td = TensorDict(
+            {
+                "frame": torch.arange(n, dtype=torch.int64),
+                "seed": torch.full((n,), seed, dtype=torch.int64),
+                "action": torch.as_tensor(actions, dtype=torch.float32),
+                "is_init": torch.arange(n)[:, None] == 0,
+                "observation": steps.get("observation"),
+                "privileged": steps.get("privileged"),
+                "next": {
+                    "reward": steps.get("reward").to(torch.float32),
+                    "success": steps.get("success"),
+                    "terminated": last.clone(),
+                    "truncated": torch.zeros(n, 1, dtype=torch.bool),
+                    "done": last.clone(),
+                },
+            },
+            batch_size=[n],
+        )
+        td.set("language_instruction", NonTensorStack.from_list([self.instruction] * n))
+        return td
+
+    def close(self) -> None:
+        """Close the envs."""
+        self.joint_env.close()
+        if self.target_env is not None:
+            self.target_env.close()
+        self.recorder.close()

@@ -1,0 +1,152 @@
+"""Demonstration data for training: sequence sampling, the training view, episode splits.
+
+:class:`DemoSequences` samples ``[B, T]`` sequences of control steps with their expert chunks
+from a demonstration storage (:func:`mpcot_rl.collectors.storage.load_demos`) through TorchRL's
+replay buffer and ``ActionChunkTransform``; :func:`split_episodes` makes the train/validation
+split of a run. Training, the sweep's fallback path statistics and the path diagnostics all
+read demonstrations through this module.
+
+Example:
+    >>> from mpcot_rl.data import split_episodes
+    >>> split_episodes(10, 0.2, seed=0)[1]  # validation episode ids
+    [1, 4]
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+
+__all__ = ["DemoSequences", "split_episodes"]
+
+
+class DemoSequences:
+    """Samples training sequences ``[B, T]`` of control steps with their expert chunks.
+
+    Args:
+        storage: a demonstration storage (:func:`mpcot_rl.collectors.storage.load_demos`).
+        seq_len: ``T`` control steps per sequence.
+        stride: env steps between consecutive control steps.
+        horizon: ``H``, the action chunk length.
+        batch_size: ``B`` sequences per sample.
+        episodes: if given, only these episode ids are sampled (train/validation split).
+    """
+
+    def __init__(
+        self,
+        storage: Any,
+        *,
+        seq_len: int,
+        stride: int,
+        horizon: int,
+        batch_size: int,
+        episodes: Sequence[int] | None = None,
+        instruction: str | None = None,
+        trim_after_success: int | None = None,
+    ) -> None:
+        from torchrl.envs.transforms import ActionChunkTransform
+
+        from mpcot_rl.collectors.storage import make_demo_replay_buffer
+
+        for name, value in (("seq_len", seq_len), ("stride", stride), ("horizon", horizon)):
+            if value < 1:
+                raise ValueError(f"data.{name} must be >= 1, got {value}")
+        self.seq_len, self.stride, self.horizon = seq_len, stride, horizon
+        self.window = (seq_len - 1) * stride + horizon
+        if instruction is None:  # older sets keep it per step only
+            first = storage[:1]
+            if "language_instruction" in first:
+                instruction = first[0]["language_instruction"]
+        storage = _training_view(storage, episodes, trim_after_success=trim_after_success)
+        self.storage = storage
+        longest = int(torch.bincount(storage[:]["episode"]).max())
+        if longest < self.window:
+            raise ValueError(
+                f"sequences of seq_len={seq_len} control steps, stride={stride} and horizon "
+                f"{horizon} span {self.window} env steps, but the longest episode has {longest}: "
+                "lower data.seq_len or data.stride"
+            )
+        self.buffer = make_demo_replay_buffer(
+            storage, seq_len=self.window, num_sequences=batch_size
+        )
+        self.chunker = ActionChunkTransform(horizon)
+        self._steps = torch.arange(seq_len) * stride  # control-step offsets inside the window
+        self.instruction = instruction
+
+    def sample(self) -> TensorDictBase:
+        """One batch ``[B, T]`` with the expert chunk [B, T, H, A] and ``action_is_pad``."""
+        window = self.buffer.sample()  # (B, window)
+        window = self.chunker(
+            window.to_tensordict() if hasattr(window, "to_tensordict") else window
+        )
+        batch = window[:, self._steps]
+        if self.instruction is not None:
+            batch.set_non_tensor("language_instruction", self.instruction)
+        return batch
+
+
+def _training_view(
+    storage: Any, episodes: Sequence[int] | None, *, trim_after_success: int | None = None
+) -> Any:
+    """The rows to sample from, without per-step strings, in memory unless they hold images.
+
+    Instructions are constant per demonstration set and come from its metadata: indexing a
+    stack of per-step strings costs more than the whole model step on CPU. State-only sets are
+    small (kilobytes per episode) and are copied out of the memmap, which makes indexing cheap;
+    sets with images stay memory-mapped. ``("observation", "state_history")`` ``[s_{t-1}; s_t]``
+    is added (``s_{-1} = s_0``, as TorchRL's ``CatFrames`` pads at a reset). With
+    ``trim_after_success=n`` each episode is cut ``n`` steps after its first success.
+    """
+    from torchrl.data import TensorStorage
+
+    data = storage[:] if not isinstance(storage, TensorDictBase) else storage
+    data = data.exclude("language_instruction")
+    if episodes is not None:
+        data = data[torch.isin(data["episode"], torch.as_tensor(list(episodes)))]
+    keys = data.keys(include_nested=True, leaves_only=True)
+    if not any(k in keys for k in (("observation", "image"), ("observation", "wrist_image"))):
+        data = data.to_tensordict()
+    if trim_after_success is not None:
+        data = _trim_after_success(data, int(trim_after_success))
+    if ("observation", "state") in keys:
+        state = data["observation", "state"]
+        first = torch.ones(data.shape[0], dtype=torch.bool)
+        first[1:] = data["episode"][1:] != data["episode"][:-1]
+        prev = torch.where(first.unsqueeze(-1), state, state.roll(1, dims=0))
+        data["observation", "state_history"] = torch.cat([prev, state], dim=-1)
+    return TensorStorage(data)
+
+
+def _trim_after_success(data: TensorDictBase, n: int) -> TensorDictBase:
+    """Drops the steps more than ``n`` after each episode's first success; marks the new end."""
+    if n < 0:
+        raise ValueError(f"data.trim_after_success must be >= 0 or null, got {n}")
+    episode, frame = data["episode"], data["frame"]
+    success = data["next", "success"].reshape(-1)
+    keep = torch.ones_like(success)
+    last = torch.zeros_like(success)
+    for ep in torch.unique(episode):
+        rows = (episode == ep).nonzero().squeeze(-1)
+        hits = rows[success[rows]]
+        if hits.numel():
+            cut = int(frame[hits[0]]) + n
+            keep[rows] = frame[rows] <= cut
+            last[rows[frame[rows] == min(cut, int(frame[rows].max()))]] = True
+    data = data[keep]
+    done = data["next", "done"] | last[keep].unsqueeze(-1)
+    data["next", "done"] = done
+    data["next", "terminated"] = data["next", "terminated"] | last[keep].unsqueeze(-1)
+    return data
+
+
+def split_episodes(num_episodes: int, val_fraction: float, seed: int) -> tuple[list, list]:
+    """Splits episode ids into train and validation sets (validation never empty if possible)."""
+    if not 0.0 <= val_fraction < 1.0:
+        raise ValueError(f"data.val_fraction must be in [0, 1), got {val_fraction}")
+    ids = torch.randperm(num_episodes, generator=torch.Generator().manual_seed(seed)).tolist()
+    n_val = min(num_episodes - 1, math.ceil(val_fraction * num_episodes)) if val_fraction else 0
+    return sorted(ids[n_val:]), sorted(ids[:n_val])

@@ -1,0 +1,187 @@
+"""The package's structure: no import cycles (lazy imports included), one home for each thing."""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+# source folder -> import prefix (the repository maps envs/, losses/, collectors/ into mpcot_rl)
+PACKAGES = {
+    "mpcot_rl": "mpcot_rl",
+    "envs": "mpcot_rl.envs",
+    "losses": "mpcot_rl.losses",
+    "collectors": "mpcot_rl.collectors",
+}
+
+
+def _modules() -> dict[str, Path]:
+    out = {}
+    for folder, prefix in PACKAGES.items():
+        for path in (ROOT / folder).rglob("*.py"):
+            rel = path.relative_to(ROOT / folder).with_suffix("").parts
+            parts = [prefix, *rel]
+            if parts[-1] == "__init__":
+                parts = parts[:-1]
+            out[".".join(parts)] = path
+    return out
+
+
+def _is_type_checking(node: ast.If) -> bool:
+    test = node.test
+    return (isinstance(test, ast.Name) and test.id == "TYPE_CHECKING") or (
+        isinstance(test, ast.Attribute) and test.attr == "TYPE_CHECKING"
+    )
+
+
+def _imports(module: str, path: Path, known: set[str]) -> set[str]:
+    """Project modules ``module`` imports anywhere (function bodies included), except under
+    ``if TYPE_CHECKING:`` (annotations only, never executed)."""
+    found: set[str] = set()
+
+    def visit(node: ast.AST) -> None:
+        if isinstance(node, ast.If) and _is_type_checking(node):
+            for child in node.orelse:
+                visit(child)
+            return
+        names: list[str] = []
+        if isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = module.split(".")
+                if path.name != "__init__.py":
+                    base = base[:-1]
+                base = base[: len(base) - (node.level - 1)]
+                target = ".".join(base + ([node.module] if node.module else []))
+            else:
+                target = node.module or ""
+            names = [target] + [f"{target}.{a.name}" for a in node.names]
+        elif isinstance(node, ast.Import):
+            names = [a.name for a in node.names]
+        for name in names:
+            if name in known and name != module:
+                found.add(name)
+        for child in ast.iter_child_nodes(node):
+            visit(child)
+
+    visit(ast.parse(path.read_text()))
+    return found
+
+
+def _cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """Strongly connected components with more than one module (Tarjan)."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on_stack: set[str] = set()
+    out: list[list[str]] = []
+    counter = [0]
+
+    def connect(v: str) -> None:
+        index[v] = low[v] = counter[0]
+        counter[0] += 1
+        stack.append(v)
+        on_stack.add(v)
+        for w in sorted(graph[v]):
+            if w not in index:
+                connect(w)
+                low[v] = min(low[v], low[w])
+            elif w in on_stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = []
+            while True:
+                w = stack.pop()
+                on_stack.discard(w)
+                comp.append(w)
+                if w == v:
+                    break
+            if len(comp) > 1:
+                out.append(sorted(comp))
+
+    for v in sorted(graph):
+        if v not in index:
+            connect(v)
+    return out
+
+
+def _graph() -> dict[str, set[str]]:
+    mods = _modules()
+    known = set(mods)
+    return {m: _imports(m, p, known) for m, p in mods.items()}
+
+
+def test_the_checker_sees_lazy_imports_and_ignores_type_checking(tmp_path) -> None:
+    src = (
+        "from typing import TYPE_CHECKING\n"
+        "if TYPE_CHECKING:\n    from mpcot_rl.b import X\n"
+        "def f():\n    from mpcot_rl.c import Y\n"
+    )
+    path = tmp_path / "a.py"
+    path.write_text(src)
+    known = {"mpcot_rl.a", "mpcot_rl.b", "mpcot_rl.c"}
+    assert _imports("mpcot_rl.a", path, known) == {"mpcot_rl.c"}
+    assert _cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": set()}) == [["a", "b", "c"]]
+
+
+def test_no_import_cycles_between_project_modules() -> None:
+    graph = _graph()
+    assert "mpcot_rl.evaluation" in graph and "mpcot_rl.collectors.demos" in graph
+    cycles = _cycles(graph)
+    detail = [
+        " <-> ".join(c) + ": " + "; ".join(f"{m} -> {sorted(graph[m] & set(c))}" for m in c)
+        for c in cycles
+    ]
+    assert not cycles, "import cycles:\n" + "\n".join(detail)
+
+
+def _definitions(name: str) -> list[str]:
+    """Modules that define ``name`` at top level (def, class or assignment)."""
+    where = []
+    for module, path in _modules().items():
+        for node in ast.parse(path.read_text()).body:
+            targets: list[str] = []
+            if isinstance(node, ast.FunctionDef | ast.ClassDef):
+                targets = [node.name]
+            elif isinstance(node, ast.Assign):
+                targets = [t.id for t in node.targets if isinstance(t, ast.Name)]
+            elif isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name):
+                targets = [node.target.id]
+            if name in targets:
+                where.append(module)
+    return where
+
+
+@pytest.mark.parametrize(
+    ("name", "home"),
+    [
+        ("parse_grid", "mpcot_rl.reasoning"),
+        ("EVAL_SEED_START", "mpcot_rl.seeds"),
+        ("VALIDATION_SEED_START", "mpcot_rl.seeds"),
+        ("DEMO_SEED_START", "mpcot_rl.seeds"),
+        ("episode_seeds", "mpcot_rl.seeds"),
+        ("SUPPORTED_CONTROL_MODES", "mpcot_rl.envs.tasks"),
+        ("DemoSequences", "mpcot_rl.data"),
+        ("split_episodes", "mpcot_rl.data"),
+        ("evaluate_server", "mpcot_rl.evaluation"),
+        ("PolicyClient", "mpcot_rl.client"),
+        ("__version__", "mpcot_rl._version"),
+    ],
+)
+def test_one_home_for_each_thing(name: str, home: str) -> None:
+    assert _definitions(name) == [home]
+
+
+def test_moved_names_stay_importable_from_their_old_modules() -> None:
+    from mpcot_rl import client, data, evaluation, latency, reasoning, seeds, serving, sweep
+    from mpcot_rl import training as tr
+    from mpcot_rl.collectors import _expert, demos, expert
+
+    assert sweep.parse_grid is latency.parse_grid is reasoning.parse_grid
+    assert evaluation.EVAL_SEED_START == demos.EVAL_SEED_START == seeds.EVAL_SEED_START
+    assert evaluation.episode_seeds is seeds.episode_seeds
+    assert tr.DemoSequences is data.DemoSequences and tr.split_episodes is data.split_episodes
+    assert serving.evaluate_server is evaluation.evaluate_server
+    assert serving.PolicyClient is client.PolicyClient
+    assert _expert.ExpertEpisodeMaker is expert.ExpertEpisodeMaker
