@@ -34,6 +34,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "demos": ("mpcot_rl.collectors.demos", "generate expert demonstrations (motion planning)"),
     "train": ("mpcot_rl.training", "train a policy from demonstrations (Hydra overrides)"),
     "eval": ("mpcot_rl.evaluation", "success of a checkpoint (or expert/random) on fixed seeds"),
+    "finetune": (
+        "mpcot_rl.finetune",
+        "online path RL: PPO on the path choice in the simulator (TorchRL collectors)",
+    ),
     "sweep": ("mpcot_rl.sweep", "one checkpoint over a (K, M) grid: table, CSV, plots"),
     "study": (
         "mpcot_rl.study",

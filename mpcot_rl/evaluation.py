@@ -48,9 +48,10 @@ from mpcot_rl.metrics import (
     write_json,
     write_records_csv,
 )
-from mpcot_rl.seeds import (  # the seed protocol (re-exported)
+from mpcot_rl.seeds import (  # the seed protocol, re-exported: public names stay importable here
     EVAL_SEED_START,
     SPLITS,
+    VALIDATION_SEED_START,  # noqa: F401
     episode_seeds,
 )
 

@@ -473,7 +473,7 @@ def scorer_ground_truth_agreement(
         uniformly random pick, ``*_progress`` the means over states of the best, the picked and
         the average branch's progress, and ``progress_spread`` the mean best-minus-worst gap.
     """
-    from mpcot_rl.evaluation import VALIDATION_SEED_START
+    from mpcot_rl.seeds import VALIDATION_SEED_START
 
     seed_start = VALIDATION_SEED_START if seed_start is None else int(seed_start)
     seeds = [seed_start + i for i in range(episodes)]

@@ -119,11 +119,11 @@ def _closed_loop_cached(
         "episode_seeds": [e["seed"] for e in res.episodes],
         "fingerprint": fingerprint,
     }
+    path.parent.mkdir(parents=True, exist_ok=True)
     if kwargs.get("record"):
-        torch.save(
-            {"z": res.z, "progress": res.progress, "state_seeds": res.state_seeds},
-            path.with_suffix(".pt"),
-        )
+        tmp = path.with_suffix(".pt.tmp")
+        torch.save({"z": res.z, "progress": res.progress, "state_seeds": res.state_seeds}, tmp)
+        tmp.replace(path.with_suffix(".pt"))
     atomic_write_text(path, json.dumps(out, indent=2, sort_keys=True) + "\n")
     return out
 

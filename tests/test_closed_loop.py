@@ -1,4 +1,4 @@
-"""Closed-loop path diagnostics: the oracle upper bound and the scorer fitted to the ground truth."""
+"""Closed-loop path diagnostics: the oracle upper bound and the ground-truth-fitted scorer."""
 
 from __future__ import annotations
 

@@ -181,6 +181,8 @@ def test_moved_names_stay_importable_from_their_old_modules() -> None:
     assert sweep.parse_grid is latency.parse_grid is reasoning.parse_grid
     assert evaluation.EVAL_SEED_START == demos.EVAL_SEED_START == seeds.EVAL_SEED_START
     assert evaluation.episode_seeds is seeds.episode_seeds
+    assert evaluation.VALIDATION_SEED_START == seeds.VALIDATION_SEED_START == 5000
+    assert evaluation.SPLITS is seeds.SPLITS and demos.DEMO_SEED_START == 0
     assert tr.DemoSequences is data.DemoSequences and tr.split_episodes is data.split_episodes
     assert serving.evaluate_server is evaluation.evaluate_server
     assert serving.PolicyClient is client.PolicyClient

@@ -152,6 +152,20 @@ def test_quick_study_runs_end_to_end_and_resumes(tmp_path, capsys) -> None:
     diag = json.loads((tmp_path / "work" / "diagnostics.json").read_text())
     gt = diag["PickCube-10/s0"]["ground_truth"]["5,2"]
     assert gt["states"] > 0 and 0.0 <= gt["top1_agreement"] <= 1.0
+    # the selection stage: oracle rows along M, the checkpoint's standard cells, its agreement
+    with open(tmp_path / "out" / "path_selection.csv") as f:
+        sel = list(csv.DictReader(f))
+    oracle = [r for r in sel if r["selector"] == "oracle"]
+    assert sorted(int(r["M"]) for r in oracle) == [2, 4, 8]
+    assert all(r["protocol"] == "ground_truth_scored" and int(r["states"]) > 0 for r in oracle)
+    assert {(r["K"], r["M"]) for r in sel if r["selector"] == "checkpoint"} >= {
+        ("5", "1"),
+        ("5", "4"),
+    }
+    assert (
+        tmp_path / "work" / "runs" / "PickCube-10" / "mpcot-s0" / "policy_gt_scorer" / "FIT.json"
+    ).exists()
+    assert "Path selection" in (tmp_path / "out" / "path_selection.md").read_text()
     # a second run finds everything cached and only rewrites the report
     capsys.readouterr()
     mtime = (tmp_path / "work" / "runs" / "PickCube-10" / "mpcot-s0" / "DONE").stat().st_mtime

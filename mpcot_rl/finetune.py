@@ -1,0 +1,639 @@
+"""``mpcot finetune``: online path RL, the path scorer fine-tuned in the simulator with TorchRL.
+
+At every control step the scorer's distribution over the M refined paths is a categorical
+policy over path indices (logits at the aggregation temperature ``tau``). The collector samples
+an index, the env executes the decoded chunk of that path (TorchRL's ``MultiAction`` transform
+runs its H steps and sums their rewards), and PPO (TorchRL's ``ClipPPOLoss``, advantages from
+TorchRL's ``GAE`` with a value head on the backbone's context) updates what
+``FinetuneConfig.train`` names: the scorer (default), scorer and refiner, or everything. The
+backbone and head stay frozen unless ``train="all"``; with ``lambda_anchor > 0`` a KL term to the
+offline checkpoint's path distribution keeps the policy near where it started.
+
+Collected TensorDicts carry, per decision: ``("paths", "logits")`` ``[M]`` (scorer logits / tau),
+``("paths", "index")`` (the sampled path), ``("paths", "index_log_prob")``, ``("paths",
+"chunk")`` ``[M, H, A]`` (every branch's chunk), and ``"action"`` ``[H, A]`` (the executed one).
+
+At deployment nothing changes: the fine-tuned checkpoint is a normal ``MPCoTPolicy`` folder and
+decodes with soft (or hard) aggregation at any budget; evaluation uses the standard protocol.
+
+A run is resumable (``out_dir/finetune_state.pt`` after every batch), logs with TorchRL's
+``CSVLogger`` (success rate and return of finished training episodes, path entropy, KL to the
+start, losses, env steps/s), evaluates on validation seeds every ``eval_every`` batches and
+keeps the best checkpoint (``out_dir/best``), and at the end evaluates the start and the best
+checkpoint on evaluation seeds into ``out_dir/online_rl_rows.csv`` (the columns of
+``docs/results/online_rl.csv``).
+
+Example:
+    >>> from mpcot_rl.finetune import FinetuneConfig
+    >>> FinetuneConfig(task="StackCube", frames=64, frames_per_batch=32).batches
+    2
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import csv
+import dataclasses
+import json
+import logging
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torch import nn
+
+from mpcot_rl.metrics import atomic_write_text
+
+logger = logging.getLogger(__name__)
+
+__all__ = [
+    "ONLINE_RL_COLUMNS",
+    "TRAINABLE",
+    "FinetuneConfig",
+    "PathChoice",
+    "add_arguments",
+    "add_context",
+    "build_actor_critic",
+    "finetune",
+    "make_finetune_env",
+    "run",
+]
+
+TRAINABLE = ("scorer", "scorer_refiner", "all")
+"""What :func:`finetune` may train (``FinetuneConfig.train``)."""
+
+ONLINE_RL_COLUMNS = ("task", "train_seed", "env_steps", "K", "M", "episodes", "successes_once")
+"""Columns of ``docs/results/online_rl.csv`` (issue 12)."""
+
+STATE_FILE = "finetune_state.pt"
+
+
+@dataclasses.dataclass
+class FinetuneConfig:
+    """Settings of :func:`finetune` (``mpcot finetune CKPT key=value ...``).
+
+    Attributes:
+        task: registry task name (default: the checkpoint's).
+        budget: ``(K, M)`` the paths are refined at (M >= 2: there must be a choice).
+        frames: decisions (chunks) to collect in total.
+        frames_per_batch: decisions per collected batch (one PPO update per batch).
+        epochs: PPO epochs over each batch.
+        minibatch: minibatch size of the PPO update.
+        lr: Adam learning rate.
+        clip_epsilon: PPO clip range.
+        entropy_coef: entropy bonus on the path distribution.
+        gamma, lmbda: GAE discount and trace parameter (per decision).
+        lambda_anchor: weight of the KL(current || start) of the path distribution.
+        train: one of :data:`TRAINABLE`.
+        reward_mode: ManiSkill reward, summed over each executed chunk.
+        workers: collector env processes (1: in this process).
+        eval_every: batches between validation evaluations (0: only at the end).
+        val_episodes: validation episodes per evaluation (seeds 5000+).
+        test_episodes: evaluation episodes of the start and the best checkpoint (10000+).
+        seed: training seed.
+    """
+
+    task: str | None = None
+    budget: tuple[int, int] = (5, 4)
+    frames: int = 20_000
+    frames_per_batch: int = 500
+    epochs: int = 4
+    minibatch: int = 125
+    lr: float = 3e-4
+    clip_epsilon: float = 0.2
+    entropy_coef: float = 0.01
+    gamma: float = 0.95
+    lmbda: float = 0.9
+    lambda_anchor: float = 0.0
+    train: str = "scorer"
+    reward_mode: str = "normalized_dense"
+    workers: int = 1
+    eval_every: int = 5
+    val_episodes: int = 20
+    test_episodes: int = 100
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        self.budget = (int(self.budget[0]), int(self.budget[1]))
+        if self.budget[1] < 2 or self.budget[0] < 0:
+            raise ValueError(f"budget must be (K >= 0, M >= 2) to choose a path, got {self.budget}")
+        if self.train not in TRAINABLE:
+            raise ValueError(f"train must be one of {TRAINABLE}, got {self.train!r}")
+        for name in ("frames", "frames_per_batch", "epochs", "minibatch", "workers"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.frames % self.frames_per_batch:
+            raise ValueError(
+                f"frames ({self.frames}) must be a multiple of frames_per_batch "
+                f"({self.frames_per_batch})"
+            )
+        if self.frames_per_batch % self.minibatch:
+            raise ValueError(
+                f"minibatch ({self.minibatch}) must divide frames_per_batch "
+                f"({self.frames_per_batch})"
+            )
+
+    @property
+    def batches(self) -> int:
+        """Collected batches (PPO updates) of the whole run."""
+        return self.frames // self.frames_per_batch
+
+
+class PathChoice(TensorDictModuleBase):
+    """The MPCoT policy as the feature extractor of a path-choice policy.
+
+    Runs the policy at a fixed budget with branch decoding and writes ``("paths", "logits")``
+    ``[*B, M]`` (scorer logits divided by the aggregation temperature) and ``("paths", "chunk")``
+    ``[*B, M, H, A]`` (env units); the paths sub-TensorDict of the collected data has the batch
+    size of the decision, not ``[*B, M]``.
+    """
+
+    def __init__(self, policy: nn.Module, budget: tuple[int, int]) -> None:
+        super().__init__()
+        self.policy = policy
+        self.budget = tuple(budget)
+        self.in_keys = list(policy.in_keys)
+        self.out_keys = [("paths", "logits"), ("paths", "chunk")]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        self.policy.decode_paths = True
+        with self.policy.budget(*self.budget):
+            out = self.policy(tensordict.select(*self.in_keys, strict=False).copy())
+        tau = float(self.policy.reasoner.tau)
+        tensordict.set(("paths", "logits"), out.get(("paths", "logits")) / tau)
+        tensordict.set(("paths", "chunk"), out.get(("paths", "chunk")))
+        return tensordict
+
+
+def _select_chunk(index: torch.Tensor, chunks: torch.Tensor) -> torch.Tensor:
+    """The executed chunk ``[*B, H, A]``: branch ``index`` of ``chunks`` ``[*B, M, H, A]``."""
+    idx = index.long().reshape(*index.shape, 1, 1, 1).expand(*index.shape, 1, *chunks.shape[-2:])
+    return chunks.gather(-3, idx).squeeze(-3)
+
+
+def build_actor_critic(policy: nn.Module, budget: tuple[int, int], *, hidden: int = 128):
+    """``(actor, collector_policy, critic)`` for PPO on the path index.
+
+    ``actor`` is a ``ProbabilisticTensorDictSequential`` (what ``ClipPPOLoss`` needs:
+    ``get_dist``) with a ``Categorical`` over ``("paths", "logits")``; ``collector_policy`` adds
+    the module that writes the sampled path's chunk to ``"action"``; ``critic`` is a two-layer
+    value head on the backbone's ``"context"`` (``"state_value"``; :func:`add_context` writes
+    the context of a collected batch, current and next states).
+    """
+    from tensordict.nn import (
+        ProbabilisticTensorDictModule,
+        ProbabilisticTensorDictSequential,
+        TensorDictModule,
+        TensorDictSequential,
+    )
+    from torch.distributions import Categorical
+    from torchrl.modules import ValueOperator
+
+    choice = PathChoice(policy, budget)
+    head = ProbabilisticTensorDictModule(
+        in_keys={"logits": ("paths", "logits")},
+        out_keys=[("paths", "index")],
+        distribution_class=Categorical,
+        return_log_prob=True,
+        log_prob_key=("paths", "index_log_prob"),
+    )
+    actor = ProbabilisticTensorDictSequential(choice, head)
+    select = TensorDictModule(
+        _select_chunk, in_keys=[("paths", "index"), ("paths", "chunk")], out_keys=["action"]
+    )
+    collector_policy = TensorDictSequential(actor, select)
+    dim = int(policy.config.dim)
+
+    value_net = nn.Sequential(
+        nn.LayerNorm(dim), nn.Linear(dim, hidden), nn.Tanh(), nn.Linear(hidden, 1)
+    )
+    critic = ValueOperator(value_net, in_keys=["context"])
+    return actor, collector_policy, critic
+
+
+@torch.no_grad()
+def add_context(batch: TensorDictBase, backbone: nn.Module) -> TensorDictBase:
+    """Writes the (frozen) backbone's ``"context"`` for the states and next states of a batch."""
+    keys = list(backbone.in_keys)
+    batch.set("context", backbone(batch.select(*keys, strict=False).copy()).get("context"))
+    nxt = batch.get("next").select(*keys, strict=False).copy()
+    for key in keys:  # the instruction is constant within an episode
+        if key not in nxt.keys(True) and key in batch.keys(True):
+            nxt.set(key, batch.get(key))
+    batch.set(("next", "context"), backbone(nxt).get("context"))
+    return batch
+
+
+def make_finetune_env(
+    task: str,
+    *,
+    state_history: bool = False,
+    reward_mode: str = "normalized_dense",
+    seed: int = 0,
+):
+    """The training env: ManiSkill -> (CatFrames) -> MultiAction (sum) -> StepCounter, RewardSum.
+
+    One step of this env executes a whole chunk ``[H, A]`` (TorchRL's ``MultiAction``), its reward
+    is the sum of the H per-step rewards, and success terminates the episode. ``StepCounter``
+    counts decisions (chunks).
+    """
+    from torchrl.envs import Compose, InitTracker, RewardSum, StepCounter, TransformedEnv
+    from torchrl.envs.transforms import MultiAction
+
+    from mpcot_rl.envs import ManiSkillEnv
+    from mpcot_rl.evaluation import history_transform
+
+    torch.set_num_threads(1)
+    env = ManiSkillEnv(
+        task,
+        reward_mode=reward_mode,
+        terminate_on_success=True,
+        reconfiguration_freq=1,
+        privileged=False,
+    )
+    inner = [InitTracker()]
+    if state_history:
+        inner.append(history_transform())
+    transforms = [
+        *inner,
+        MultiAction(dim=1, stack_rewards=False, reward_aggregation="sum"),
+        StepCounter(),
+        RewardSum(),
+    ]
+    out = TransformedEnv(env, Compose(*transforms))
+    out.set_seed(seed)
+    return out
+
+
+def _trainable(policy: nn.Module, train: str) -> list[nn.Parameter]:
+    for p in policy.parameters():
+        p.requires_grad_(False)
+    groups = {
+        "scorer": [policy.reasoner.scorer],
+        "scorer_refiner": [policy.reasoner.scorer, policy.reasoner.refiner],
+        "all": [policy],
+    }[train]
+    params = []
+    for module in groups:
+        for p in module.parameters():
+            p.requires_grad_(True)
+            params.append(p)
+    return params
+
+
+def _evaluate(policy_dir: Path, task: str, budget, episodes: int, split: str, workers: int):
+    from mpcot_rl.evaluation import evaluate_checkpoint
+
+    s = evaluate_checkpoint(
+        policy_dir,
+        task=task,
+        episodes=episodes,
+        workers=workers,
+        budget=tuple(budget),
+        split=split,
+        latency=False,
+        show_progress=False,
+    )
+    return int(sum(s["episode_success_once"])), int(s["episodes"])
+
+
+def finetune(
+    checkpoint: str | Path,
+    out_dir: str | Path,
+    config: FinetuneConfig,
+    *,
+    show_progress: bool = True,
+) -> dict[str, Any]:
+    """Fine-tunes ``checkpoint``'s path choice online; resumes from ``out_dir`` if it holds a run.
+
+    Returns:
+        ``{"best_val", "best_batch", "env_steps", "rows"}``: the best validation success count,
+        the batch it came from (0: the start), decisions collected, and the evaluation rows.
+    """
+    from torchrl.collectors import Collector, MultiSyncCollector
+    from torchrl.data import LazyTensorStorage, ReplayBuffer
+    from torchrl.data.replay_buffers.samplers import SamplerWithoutReplacement
+    from torchrl.objectives import ClipPPOLoss
+    from torchrl.objectives.value import GAE
+    from torchrl.record.loggers import CSVLogger
+    from tqdm.auto import tqdm
+
+    from mpcot_rl.evaluation import _checkpoint_task
+    from mpcot_rl.policy import MPCoTPolicy
+
+    checkpoint, out_dir = Path(checkpoint), Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    task = config.task or _checkpoint_task(checkpoint)
+    torch.manual_seed(config.seed)
+    policy = MPCoTPolicy.from_pretrained(checkpoint).eval()  # no dropout: the deployed paths
+    start = copy.deepcopy(policy).eval()
+    for p in start.parameters():
+        p.requires_grad_(False)
+    params = _trainable(policy, config.train)
+    actor, collector_policy, critic = build_actor_critic(policy, config.budget)
+    value_params = list(critic.parameters())
+    loss = ClipPPOLoss(
+        actor,
+        critic,
+        clip_epsilon=config.clip_epsilon,
+        entropy_coeff=config.entropy_coef,
+        normalize_advantage=True,
+    )
+    loss.set_keys(action=("paths", "index"), sample_log_prob=("paths", "index_log_prob"))
+    gae = GAE(gamma=config.gamma, lmbda=config.lmbda, value_network=critic, average_gae=False)
+    optim = torch.optim.Adam([*params, *value_params], lr=config.lr)
+    choice_now = PathChoice(policy, config.budget)
+    start_choice = PathChoice(start, config.budget)
+
+    state_path = out_dir / STATE_FILE
+    done_batches, env_steps, best_val, best_batch = 0, 0, -1, -1
+    history: list[dict[str, Any]] = []
+    if state_path.exists():
+        state = torch.load(state_path, weights_only=False)
+        policy.load_state_dict(state["policy"])
+        critic.load_state_dict(state["critic"])
+        optim.load_state_dict(state["optim"])
+        done_batches, env_steps = int(state["batches"]), int(state["env_steps"])
+        best_val, best_batch = int(state["best_val"]), int(state["best_batch"])
+        history = list(state["history"])
+        torch.set_rng_state(state["rng"])
+        logger.info("finetune: resuming %s at batch %d", out_dir, done_batches)
+    if best_batch < 0:  # the start on validation seeds
+        policy.save_pretrained(out_dir / "best")
+        _copy_task(checkpoint, out_dir / "best")
+        best_val, _ = _evaluate(
+            out_dir / "best", task, config.budget, config.val_episodes, "validation", 2
+        )
+        best_batch = 0
+        history.append({"batch": 0, "env_steps": 0, "val_successes": best_val})
+
+    import functools
+
+    env_fn = functools.partial(
+        make_finetune_env,
+        task,
+        state_history=policy.config.state_history,
+        reward_mode=config.reward_mode,
+    )
+    remaining = config.batches - done_batches
+    log = CSVLogger(exp_name="finetune", log_dir=str(out_dir / "logs"))
+    bar = tqdm(total=config.batches, initial=done_batches, disable=not show_progress)
+    if remaining > 0:
+        seed0 = config.seed * 1000 + done_batches
+        if config.workers == 1:
+            collector = Collector(
+                functools.partial(env_fn, seed=seed0),
+                collector_policy,
+                frames_per_batch=config.frames_per_batch,
+                total_frames=remaining * config.frames_per_batch,
+            )
+        else:
+            collector = MultiSyncCollector(
+                [functools.partial(env_fn, seed=seed0 + w) for w in range(config.workers)],
+                collector_policy,
+                frames_per_batch=config.frames_per_batch,
+                total_frames=remaining * config.frames_per_batch,
+            )
+        buffer = ReplayBuffer(
+            storage=LazyTensorStorage(config.frames_per_batch),
+            sampler=SamplerWithoutReplacement(),
+            batch_size=config.minibatch,
+        )
+        try:
+            t0 = time.perf_counter()
+            for batch in collector:
+                batch = batch.reshape(-1)
+                n_steps = int(batch.numel()) * int(policy.config.horizon)
+                env_steps += n_steps
+                stats = _batch_stats(batch)
+                add_context(batch, policy.backbone)
+                for _ in range(config.epochs):
+                    with torch.no_grad():
+                        gae(batch)
+                    buffer.extend(batch)
+                    for _ in range(config.frames_per_batch // config.minibatch):
+                        mb = buffer.sample()
+                        terms = loss(mb)
+                        total = terms["loss_objective"] + terms["loss_critic"]
+                        total = total + terms.get("loss_entropy", torch.zeros(()))
+                        if config.lambda_anchor > 0:
+                            total = total + config.lambda_anchor * _anchor_kl(
+                                mb, choice_now, start_choice
+                            )
+                        optim.zero_grad()
+                        total.backward()
+                        torch.nn.utils.clip_grad_norm_([*params, *value_params], 1.0)
+                        optim.step()
+                collector.update_policy_weights_()
+                done_batches += 1
+                dt = time.perf_counter() - t0
+                t0 = time.perf_counter()
+                stats.update(
+                    loss_objective=float(terms["loss_objective"].detach()),
+                    loss_critic=float(terms["loss_critic"].detach()),
+                    kl_to_start=float(_anchor_kl(batch[:256], choice_now, start_choice).detach()),
+                    env_steps_per_s=n_steps / max(dt, 1e-9),
+                )
+                for k, v in stats.items():
+                    log.log_scalar(k, v, step=env_steps)
+                row = {"batch": done_batches, "env_steps": env_steps, **stats}
+                if config.eval_every and done_batches % config.eval_every == 0:
+                    row["val_successes"] = _validate_and_keep(
+                        policy, checkpoint, out_dir, task, config, done_batches, best_val
+                    )
+                    if row["val_successes"] > best_val:
+                        best_val, best_batch = row["val_successes"], done_batches
+                history.append(row)
+                _save_state(
+                    state_path,
+                    policy,
+                    critic,
+                    optim,
+                    done_batches,
+                    env_steps,
+                    best_val,
+                    best_batch,
+                    history,
+                )
+                bar.update(1)
+                bar.set_postfix(success=f"{stats['train_success']:.2f}", env_steps=env_steps)
+        finally:
+            collector.shutdown()
+            bar.close()
+    if not config.eval_every or done_batches % config.eval_every:
+        val = _validate_and_keep(policy, checkpoint, out_dir, task, config, done_batches, best_val)
+        if val > best_val:
+            best_val, best_batch = val, done_batches
+        history.append({"batch": done_batches, "env_steps": env_steps, "val_successes": val})
+        _save_state(
+            state_path,
+            policy,
+            critic,
+            optim,
+            done_batches,
+            env_steps,
+            best_val,
+            best_batch,
+            history,
+        )
+    rows = _final_rows(checkpoint, out_dir, task, config, env_steps, best_batch, history)
+    atomic_write_text(out_dir / "history.json", json.dumps(history, indent=2) + "\n")
+    return {"best_val": best_val, "best_batch": best_batch, "env_steps": env_steps, "rows": rows}
+
+
+def _copy_task(src: Path, dst: Path) -> None:
+    task_file = Path(src) / "task.json"
+    if task_file.exists():
+        (Path(dst) / "task.json").write_text(task_file.read_text())
+
+
+def _batch_stats(batch: TensorDictBase) -> dict[str, float]:
+    """Success and return of the training episodes that ended in this batch; path entropy."""
+    done = batch.get(("next", "done")).reshape(-1)
+    success = (
+        batch.get(("next", "success")).reshape(-1)
+        if ("next", "success") in batch.keys(True)
+        else torch.zeros_like(done)
+    )
+    ret = batch.get(("next", "episode_reward")).reshape(-1)
+    ended = done.nonzero().squeeze(-1)
+    logits = batch.get(("paths", "logits"))
+    entropy = torch.distributions.Categorical(logits=logits).entropy().mean()
+    return {
+        "train_episodes": float(ended.numel()),
+        "train_success": float(success[ended].float().mean()) if ended.numel() else 0.0,
+        "train_return": float(ret[ended].mean()) if ended.numel() else 0.0,
+        "path_entropy": float(entropy),
+        "reward_mean": float(batch.get(("next", "reward")).mean()),
+    }
+
+
+def _anchor_kl(td: TensorDictBase, choice_now: PathChoice, start: PathChoice) -> torch.Tensor:
+    """KL(current || start) of the path distributions on the states of ``td`` (recomputed)."""
+    cur = choice_now(td.select(*choice_now.in_keys, strict=False).copy())
+    with torch.no_grad():
+        ref = start(td.select(*start.in_keys, strict=False).copy())
+    logp = torch.log_softmax(cur.get(("paths", "logits")), -1)
+    ref_logp = torch.log_softmax(ref.get(("paths", "logits")), -1)
+    return (logp.exp() * (logp - ref_logp)).sum(-1).mean()
+
+
+def _validate_and_keep(policy, checkpoint, out_dir: Path, task, config, batch, best) -> int:
+    """Validation successes of the current policy; saved as ``best`` if it beats ``best``."""
+    last = out_dir / "last"
+    policy.save_pretrained(last)
+    _copy_task(checkpoint, last)
+    val, _ = _evaluate(last, task, config.budget, config.val_episodes, "validation", 2)
+    if val > best:
+        policy.save_pretrained(out_dir / "best")
+        _copy_task(checkpoint, out_dir / "best")
+    logger.info("finetune batch %d: validation %d/%d", batch, val, config.val_episodes)
+    return val
+
+
+def _save_state(path, policy, critic, optim, batches, env_steps, best_val, best_batch, history):
+    tmp = path.with_suffix(".tmp")
+    torch.save(
+        {
+            "policy": policy.state_dict(),
+            "critic": critic.state_dict(),
+            "optim": optim.state_dict(),
+            "batches": batches,
+            "env_steps": env_steps,
+            "best_val": best_val,
+            "best_batch": best_batch,
+            "history": history,
+            "rng": torch.get_rng_state(),
+        },
+        tmp,
+    )
+    tmp.replace(path)
+
+
+def _final_rows(checkpoint, out_dir: Path, task, config, env_steps, best_batch, history):
+    """The start and the best checkpoint on evaluation seeds (cached in ``rows.json``)."""
+    cache = out_dir / "rows.json"
+    key = {"best_batch": best_batch, "episodes": config.test_episodes}
+    if cache.exists():
+        cached = json.loads(cache.read_text())
+        if cached.get("key") == key:
+            return cached["rows"]
+    best_steps = next((h["env_steps"] for h in history if h["batch"] == best_batch), env_steps)
+    rows = []
+    for steps, folder in ((0, checkpoint), (best_steps, out_dir / "best")):
+        x, n = _evaluate(folder, task, config.budget, config.test_episodes, "evaluation", 2)
+        rows.append(
+            {
+                "task": task,
+                "train_seed": config.seed,
+                "env_steps": steps,
+                "K": config.budget[0],
+                "M": config.budget[1],
+                "episodes": n,
+                "successes_once": x,
+            }
+        )
+    import io
+
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=list(ONLINE_RL_COLUMNS))
+    writer.writeheader()
+    writer.writerows(rows)
+    atomic_write_text(out_dir / "online_rl_rows.csv", buf.getvalue())
+    atomic_write_text(cache, json.dumps({"key": key, "rows": rows}, indent=2) + "\n")
+    return rows
+
+
+# --------------------------------------------------------------------------- CLI
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of ``mpcot finetune``."""
+    parser.add_argument("checkpoint", help="an exported MPCoT checkpoint folder")
+    parser.add_argument("--out", required=True, help="run folder (resumed if it holds a run)")
+    parser.add_argument(
+        "overrides",
+        nargs="*",
+        help="FinetuneConfig fields as key=value, e.g. frames=20000 train=scorer budget=5,4",
+    )
+    parser.add_argument("--no-progress", action="store_true")
+
+
+def _parse_overrides(items: list[str]) -> FinetuneConfig:
+    fields = {f.name: f for f in dataclasses.fields(FinetuneConfig)}
+    values: dict[str, Any] = {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        if not sep or key not in fields:
+            raise ValueError(f"override {item!r} must be key=value with key in {sorted(fields)}")
+        default = fields[key].default
+        if key == "budget":
+            parts = text.replace("x", ",").split(",")
+            values[key] = (int(parts[0]), int(parts[1]))
+        elif isinstance(default, bool):
+            values[key] = text.lower() in ("1", "true", "yes")
+        elif isinstance(default, int):
+            values[key] = int(text)
+        elif isinstance(default, float):
+            values[key] = float(text)
+        else:
+            values[key] = None if text.lower() in ("null", "none") else text
+    return FinetuneConfig(**values)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Runs ``mpcot finetune``."""
+    try:
+        config = _parse_overrides(list(args.overrides))
+    except ValueError as err:
+        print(f"mpcot finetune: {err}")
+        return 2
+    out = finetune(args.checkpoint, args.out, config, show_progress=not args.no_progress)
+    for r in out["rows"]:
+        print(
+            f"{r['task']} seed {r['train_seed']} after {r['env_steps']} env steps at "
+            f"({r['K']}, {r['M']}): {r['successes_once']}/{r['episodes']}"
+        )
+    return 0

@@ -1,0 +1,117 @@
+"""Online path RL: the path index as a categorical action, PPO with TorchRL, resumable runs."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import pytest
+import torch
+
+from mpcot_rl.finetune import (
+    ONLINE_RL_COLUMNS,
+    FinetuneConfig,
+    _parse_overrides,
+    _select_chunk,
+    build_actor_critic,
+    finetune,
+    make_finetune_env,
+)
+from mpcot_rl.policy import MPCoTPolicy
+from tests.test_evaluation import tiny_checkpoint
+
+
+def test_config_is_checked() -> None:
+    with pytest.raises(ValueError, match=r"M >= 2.*got \(5, 1\)"):
+        FinetuneConfig(budget=(5, 1))
+    with pytest.raises(ValueError, match="train must be one of"):
+        FinetuneConfig(train="head")
+    with pytest.raises(ValueError, match="multiple of frames_per_batch"):
+        FinetuneConfig(frames=100, frames_per_batch=30)
+    with pytest.raises(ValueError, match="must divide frames_per_batch"):
+        FinetuneConfig(frames=60, frames_per_batch=30, minibatch=7)
+    cfg = _parse_overrides(
+        ["budget=3,2", "frames=64", "frames_per_batch=32", "minibatch=16", "lr=0.01"]
+    )
+    assert cfg.budget == (3, 2) and cfg.batches == 2 and cfg.lr == 0.01
+    with pytest.raises(ValueError, match="key=value with key in"):
+        _parse_overrides(["frame=3"])
+
+
+def test_select_chunk_takes_the_sampled_branch() -> None:
+    chunks = torch.arange(2 * 3 * 2 * 1, dtype=torch.float32).reshape(2, 3, 2, 1)  # [B, M, H, A]
+    out = _select_chunk(torch.tensor([2, 0]), chunks)
+    assert torch.equal(out, torch.stack([chunks[0, 2], chunks[1, 0]]))
+
+
+def test_actor_samples_a_path_and_acts_with_its_chunk(tmp_path) -> None:
+    from tensordict import TensorDict
+
+    policy = MPCoTPolicy.from_pretrained(tiny_checkpoint(tmp_path / "p")).eval()
+    actor, collector_policy, _ = build_actor_critic(policy, (3, 2))
+    td = TensorDict(
+        {"observation": {"state": torch.randn(5, 42)}, "language_instruction": "pick"},
+        batch_size=[5],
+    )
+    out = collector_policy(td)
+    index = out["paths", "index"]
+    assert index.shape == (5,) and set(index.tolist()) <= {0, 1}
+    assert out["paths", "logits"].shape == (5, 2) and out["paths", "chunk"].shape == (5, 2, 8, 4)
+    assert torch.equal(out["action"], _select_chunk(index, out["paths", "chunk"]))
+    dist = actor.get_dist(out)
+    torch.testing.assert_close(dist.log_prob(index), out["paths", "index_log_prob"])
+    tau = policy.reasoner.tau
+    with policy.budget(3, 2):
+        ref = policy(td.select("observation", "language_instruction").copy())
+    torch.testing.assert_close(out["paths", "logits"], ref["paths", "logits"] / tau)
+
+
+@pytest.mark.sim
+def test_the_env_executes_a_whole_chunk_per_step() -> None:
+    env = make_finetune_env("PickCube")
+    try:
+        td = env.reset()
+        td["action"] = torch.zeros(8, 4)
+        out = env.step(td)
+        assert out["next", "step_count"].item() == 1
+        assert out["next", "reward"].shape == (1,)
+        # the inner env ran 8 steps: its elapsed-step counter moved by the chunk length
+        assert int(env.base_env._env.unwrapped.elapsed_steps.reshape(-1)[0]) == 8
+    finally:
+        env.close()
+
+
+@pytest.mark.sim
+@pytest.mark.slow
+def test_finetune_trains_only_the_scorer_writes_rows_and_resumes(tmp_path) -> None:
+    ckpt = tiny_checkpoint(tmp_path / "policy")
+    cfg = dict(
+        task="PickCube",
+        budget=(3, 2),
+        frames_per_batch=32,
+        minibatch=16,
+        epochs=2,
+        eval_every=0,
+        val_episodes=1,
+        test_episodes=1,
+        lambda_anchor=0.1,
+    )
+    out = finetune(ckpt, tmp_path / "ft", FinetuneConfig(frames=32, **cfg), show_progress=False)
+    assert out["env_steps"] == 32 * 8
+    start = MPCoTPolicy.from_pretrained(ckpt).state_dict()
+    state = torch.load(tmp_path / "ft" / "finetune_state.pt", weights_only=False)
+    changed = {k for k, v in state["policy"].items() if not torch.equal(v, start[k])}
+    assert changed and all(k.startswith("reasoner.scorer.") for k in changed), changed
+    with open(tmp_path / "ft" / "online_rl_rows.csv") as f:
+        reader = csv.DictReader(f)
+        rows = list(reader)
+    assert tuple(reader.fieldnames) == ONLINE_RL_COLUMNS
+    assert rows[0]["env_steps"] == "0" and rows[0]["K"] == "3" and rows[0]["M"] == "2"
+    # a second call with more frames resumes after the first batch
+    out2 = finetune(ckpt, tmp_path / "ft", FinetuneConfig(frames=64, **cfg), show_progress=False)
+    assert out2["env_steps"] == 64 * 8
+    history = json.loads((tmp_path / "ft" / "history.json").read_text())
+    assert [h["batch"] for h in history if "train_success" in h] == [1, 2]
+    scalars = tmp_path / "ft" / "logs" / "finetune" / "scalars"
+    for name in ("path_entropy", "kl_to_start", "env_steps_per_s", "train_success"):
+        assert (scalars / f"{name}.csv").exists(), name
