@@ -326,6 +326,13 @@ def finetune(
     from mpcot_rl.policy import MPCoTPolicy
 
     checkpoint, out_dir = Path(checkpoint), Path(out_dir)
+    if not (checkpoint / "config.json").is_file():
+        raise ValueError(
+            f"{checkpoint} is not an exported checkpoint folder (no config.json): pass the folder "
+            "written by save_pretrained, e.g. RUN/policy"
+        )
+    if config.task is None and not (checkpoint / "task.json").is_file():
+        raise ValueError(f"{checkpoint} records no task (no task.json): pass task=NAME")
     out_dir.mkdir(parents=True, exist_ok=True)
     task = config.task or _checkpoint_task(checkpoint)
     torch.manual_seed(config.seed)
@@ -591,7 +598,9 @@ def _final_rows(checkpoint, out_dir: Path, task, config, env_steps, best_batch, 
 # --------------------------------------------------------------------------- CLI
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``mpcot finetune``."""
-    parser.add_argument("checkpoint", help="an exported MPCoT checkpoint folder")
+    parser.add_argument(
+        "checkpoint", help="an exported MPCoT checkpoint folder (overrides follow it, then --out)"
+    )
     parser.add_argument("--out", required=True, help="run folder (resumed if it holds a run)")
     parser.add_argument(
         "overrides",
@@ -630,7 +639,11 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as err:
         print(f"mpcot finetune: {err}")
         return 2
-    out = finetune(args.checkpoint, args.out, config, show_progress=not args.no_progress)
+    try:
+        out = finetune(args.checkpoint, args.out, config, show_progress=not args.no_progress)
+    except ValueError as err:
+        print(f"mpcot finetune: {err}")
+        return 2
     for r in out["rows"]:
         print(
             f"{r['task']} seed {r['train_seed']} after {r['env_steps']} env steps at "

@@ -234,8 +234,24 @@ def estimate_seconds(plan: StudyPlan) -> float:
             s.task, plan.episodes
         )
         per_seed += 60.0 + plan.gt_episodes * 2 * 20.0  # diagnostics
+        per_seed += _selection_seconds(plan, s.task)
         total += len(plan.train_seeds) * per_seed
     return total
+
+
+def _selection_seconds(plan: StudyPlan, task: str) -> float:
+    """The selection stage per training seed: closed-loop runs execute 1 + M chunks per step."""
+    from mpcot_rl.envs import get_task
+    from mpcot_rl.selection_study import FITTED_CELLS, ORACLE_WIDTHS, STANDARD_CELLS
+
+    horizon = get_task(task).eval_horizon
+    sel = plan.selection
+    closed = sel["collect_episodes"] * 5 + sel["agreement_episodes"] * 2 * 5
+    closed += sum(sel["oracle_episodes"] * (1 + m) for m in ORACLE_WIDTHS)
+    # 2 workers; a ground-truth chunk also pays a state restore (about 1.5x a plain step)
+    closed_s = closed * horizon * _STEP_SECONDS * 1.5
+    cells = (len(STANDARD_CELLS) + len(FITTED_CELLS)) * _cell_seconds(task, plan.episodes)
+    return closed_s + cells
 
 
 # --------------------------------------------------------------------------- work units

@@ -38,6 +38,13 @@ def test_config_is_checked() -> None:
         _parse_overrides(["frame=3"])
 
 
+def test_cli_names_a_missing_checkpoint(tmp_path, capsys) -> None:
+    from mpcot_rl.cli import main
+
+    assert main(["finetune", str(tmp_path / "nope"), "frames=500", "--out", str(tmp_path)]) == 2
+    assert "is not an exported checkpoint folder (no config.json)" in capsys.readouterr().out
+
+
 def test_select_chunk_takes_the_sampled_branch() -> None:
     chunks = torch.arange(2 * 3 * 2 * 1, dtype=torch.float32).reshape(2, 3, 2, 1)  # [B, M, H, A]
     out = _select_chunk(torch.tensor([2, 0]), chunks)
