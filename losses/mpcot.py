@@ -2,32 +2,46 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+import warnings
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 from torch import Tensor, nn
-from torchrl.objectives import LossModule
+from torchrl.objectives import LossModule, ValueEstimators
+from torchrl.objectives.value import ValueEstimatorBase
 
 from mpcot_rl import functional as F
+from mpcot_rl.reasoning import AGGREGATIONS
 
 from .diversity import DiversityLoss
-from .estimator import DEFAULT_GAMMA, PathRewardEstimator
+from .estimator import PathRewardEstimator
 from .path_selection import PathSelectionLoss
 
 __all__ = ["MPCoTLoss"]
 
-_AGGREGATIONS = ("soft", "hard", "uniform")
+#: Estimator settings the constructor accepted before ``make_value_estimator`` (deprecated there).
+_LEGACY_ESTIMATOR_KWARGS = (
+    "gamma",
+    "beta_act",
+    "beta_prog",
+    "beta_end",
+    "cumulative",
+    "progress_evaluator",
+    "action_scale",
+    "gripper_index",
+    "beta_grip",
+)
 
 
 class MPCoTLoss(LossModule):
     """MPCoT's training objective around an :class:`~mpcot_rl.MPCoTPolicy`.
 
     .. math::
-        \\mathcal{L} = \\mathcal{L}_{BC} + \\lambda_{RL} \\mathcal{L}_{RL}
+        \\mathcal{L} = \\lambda_{BC} \\mathcal{L}_{BC} + \\lambda_{RL} \\mathcal{L}_{RL}
         + \\lambda_{div} \\mathcal{L}_{div}, \\qquad
         \\mathcal{L}_{BC} = \\frac{1}{|V|} \\sum_{(h, a) \\in V}
         \\left| \\mathcal{N}(\\hat a_{h})_a - \\mathcal{N}(a^*_{h})_a \\right|
@@ -45,19 +59,26 @@ class MPCoTLoss(LossModule):
       terms and BC is in normalised units.
     - ``loss_rl``: ``lambda_rl`` times :class:`PathSelectionLoss` on the policy's fresh
       ``("paths", "z")`` (detached inside), so it updates only ``policy.reasoner.scorer``. The
-      advantages are read from the input or, when missing, computed by ``estimator`` from the
-      policy's decoded branches ``("paths", "chunk")`` and the input's expert chunk, as TorchRL's
-      ``ReinforceLoss`` calls its value estimator.
+      advantages are read from the input or, when missing, computed by the loss's value
+      estimator (a :class:`PathRewardEstimator`) from the policy's decoded branches
+      ``("paths", "chunk")`` and the input's expert chunk, as TorchRL's ``ReinforceLoss`` calls
+      its value estimator.
     - ``loss_div``: ``lambda_div`` times :class:`DiversityLoss` on ``("paths", "z")``.
 
     Terms with a zero coefficient are not computed and not output. Detached diagnostics:
     ``path_entropy``, ``path_consistency``, ``path_similarity``, ``reward_mean`` and
     ``advantage_abs`` (mean |A|), ``progress_valid_fraction`` (when progress was scored).
 
-    Ablation switches: ``use_rewards=False`` is BC only (with the diversity term unless
-    ``lambda_div=0``); ``beta_act`` / ``beta_prog`` / ``beta_end`` = 0 switch single rewards off;
-    ``lambda_div=0`` drops diversity; ``aggregation`` ("soft" | "hard" | "uniform") is passed to
-    the reasoner (``policy.reasoner.set_aggregation``).
+    The loss owns its own terms; the rewards, the discount and the progress evaluator belong to
+    the estimator, given as ``estimator=`` or built with :meth:`make_value_estimator` (without
+    either, a default :class:`PathRewardEstimator` is built on first use, as TorchRL's losses
+    build their default value estimator). The loss never changes the model: the aggregation rule
+    ("soft" | "hard" | "uniform") is the policy's, set with
+    ``policy.reasoner.set_aggregation(...)``.
+
+    Ablation switches: ``lambda_rl=0`` is BC only (with the diversity term unless
+    ``lambda_div=0``); the estimator's ``beta_act`` / ``beta_prog`` / ``beta_end`` = 0 (or its
+    ``reward_terms``) switch single rewards off; ``lambda_div=0`` drops diversity.
 
     Args:
         policy: a TensorDict module honouring the policy contract of ``notes/CONTRACTS.md``
@@ -65,13 +86,15 @@ class MPCoTLoss(LossModule):
             ``reasoner.scorer`` and optionally ``normalizer`` and ``reasoner.tau``).
 
     Keyword Args:
-        estimator: the reward estimator; default: a :class:`PathRewardEstimator` built from
-            ``gamma``, the betas, ``cumulative`` and ``progress_evaluator`` (for
-            ``cumulative=False`` its ``action_transform`` is the policy's normaliser).
+        estimator: the reward estimator (a :class:`PathRewardEstimator`, or a TensorDict module
+            writing the same keys); its keys are remapped to the loss's. ``None``: build one with
+            :meth:`make_value_estimator`, or the default is built on first use.
         lambda_rl: weight of the path-selection term (1.0).
         lambda_div: weight of the diversity term (0.05).
         gamma_div: diversity scale; ``None`` is ``d / 4`` (the paper's), ``"median"`` the median
             pairwise squared path distance of the batch (see :class:`DiversityLoss`).
+        rl_mode: ``"expectation"`` (exact over paths) or ``"sample"`` (REINFORCE).
+        tau: path temperature; ``None`` uses ``policy.reasoner.tau`` (0.7 if it has none).
         lambda_bc: weight of the BC term on the aggregate (1.0).
         lambda_wta: weight of the winner-takes-all terms (0: off). ``loss_wta`` is the L1 to the
             expert of the best decoded branch only (multiple-choice learning: each branch is
@@ -79,22 +102,22 @@ class MPCoTLoss(LossModule):
             instead of all being pulled to one answer through the aggregate), and
             ``loss_winner`` the cross-entropy of the scorer (on detached paths) against the
             winning branch, so the scorer learns to predict which branch fits.
-        action_scale: physical-units factors of the default estimator (see
-            :class:`PathRewardEstimator`).
-        gripper_index: gripper dimension of the default estimator (scored apart).
-        beta_grip: gripper-reward weight of the default estimator.
-        use_rewards: ``False`` for the BC-only ablation.
-        rl_mode: ``"expectation"`` (exact over paths) or ``"sample"`` (REINFORCE).
-        tau: path temperature; ``None`` uses ``policy.reasoner.tau`` (0.7 if it has none).
-        gamma: return discount of the default estimator.
-        beta_act: action-consistency weight of the default estimator.
-        beta_prog: progress weight of the default estimator.
-        beta_end: endpoint weight of the default estimator.
-        cumulative: consistency form of the default estimator.
-        progress_evaluator: progress evaluator of the default estimator.
-        aggregation: if given, set on the policy's reasoner.
         reduction: ``"mean"`` | ``"sum"`` | ``"none"``. ``"none"`` returns per-state ``[*B]``
             terms (BC as the masked mean over a state's valid steps).
+        aggregation: deprecated and never applied: it only checks the policy's rule. A value
+            other than ``policy.reasoner.aggregation`` raises a ``ValueError`` (set it on the
+            policy); the same value gives a ``DeprecationWarning``.
+        **deprecated: accepted for one release with a ``DeprecationWarning``: ``use_rewards``
+            (``False`` is ``lambda_rl=0``) and the estimator settings ``gamma``, ``beta_act``,
+            ``beta_prog``, ``beta_end``, ``cumulative``, ``progress_evaluator``,
+            ``action_scale``, ``gripper_index``, ``beta_grip``, which build the same estimator
+            as ``make_value_estimator(**settings)`` (``action_scale`` dropped when
+            ``cumulative=False``, as before).
+
+    Raises:
+        TypeError: the policy has no ``reasoner.scorer``, or an unknown keyword argument.
+        ValueError: a negative weight, an aggregation differing from the policy's, or both
+            ``estimator`` and deprecated estimator settings.
 
     Examples:
         >>> import torch
@@ -123,7 +146,8 @@ class MPCoTLoss(LossModule):
         ...     "action_is_pad": torch.zeros(B, T, 4, dtype=torch.bool),
         ...     "next": {"done": torch.zeros(B, T, 1, dtype=torch.bool)},
         ... }, [B, T])
-        >>> loss = MPCoTLoss(TinyPolicy(), beta_prog=0.0)
+        >>> loss = MPCoTLoss(TinyPolicy(), lambda_div=0.05)
+        >>> loss = loss.make_value_estimator(gamma=0.9, beta_prog=0.0)
         >>> out = loss(data)
         >>> sorted(k for k in out.keys() if k.startswith("loss_"))
         ['loss_bc', 'loss_div', 'loss_rl']
@@ -161,33 +185,39 @@ class MPCoTLoss(LossModule):
 
     tensor_keys: _AcceptedKeys
     default_keys = _AcceptedKeys
+    #: built by :meth:`make_value_estimator` when no estimator is given (TorchRL's convention)
+    default_value_estimator = PathRewardEstimator
 
     def __init__(
         self,
         policy: nn.Module,
         *,
-        estimator: PathRewardEstimator | None = None,
+        estimator: Callable[[TensorDictBase], TensorDictBase] | None = None,
         lambda_rl: float = 1.0,
         lambda_div: float = 0.05,
         gamma_div: float | Literal["median"] | None = None,
-        use_rewards: bool = True,
         rl_mode: Literal["expectation", "sample"] = "expectation",
         tau: float | None = None,
-        gamma: float = DEFAULT_GAMMA,
-        beta_act: float = 1.0,
-        beta_prog: float = 1.0,
-        beta_end: float = 1.0,
-        cumulative: bool = True,
-        progress_evaluator: Callable[[TensorDictBase], TensorDictBase] | None = None,
-        aggregation: str | None = None,
-        reduction: Literal["mean", "sum", "none"] = "mean",
         lambda_bc: float = 1.0,
         lambda_wta: float = 0.0,
-        action_scale: Sequence[float] | None = None,
-        gripper_index: int | None = None,
-        beta_grip: float = 1.0,
+        reduction: Literal["mean", "sum", "none"] = "mean",
+        aggregation: str | None = None,
+        **deprecated: Any,
     ) -> None:
         super().__init__()
+        unknown = sorted(set(deprecated) - {"use_rewards", *_LEGACY_ESTIMATOR_KWARGS})
+        if unknown:
+            raise TypeError(f"MPCoTLoss got unexpected keyword arguments {unknown}")
+        if "use_rewards" in deprecated:
+            use_rewards = bool(deprecated.pop("use_rewards"))
+            warnings.warn(
+                "MPCoTLoss(use_rewards=...) is deprecated and will be removed in the next "
+                "release: use lambda_rl=0.0 for the BC-only ablation",
+                DeprecationWarning,
+                stacklevel=2,
+            )
+            if not use_rewards:
+                lambda_rl = 0.0
         for name, value in (
             ("lambda_rl", lambda_rl),
             ("lambda_div", lambda_div),
@@ -200,58 +230,162 @@ class MPCoTLoss(LossModule):
         if reasoner is None or not hasattr(reasoner, "scorer"):
             raise TypeError("policy must expose reasoner.scorer (see notes/CONTRACTS.md)")
         if aggregation is not None:
-            if aggregation not in _AGGREGATIONS:
-                raise ValueError(f"aggregation must be one of {_AGGREGATIONS}, got {aggregation!r}")
-            if hasattr(reasoner, "set_aggregation"):
-                reasoner.set_aggregation(aggregation)
-            else:
-                reasoner.aggregation = aggregation
+            _check_aggregation(reasoner, aggregation)
         if tau is None:
             tau = float(getattr(reasoner, "tau", 0.7))
         self.policy = policy
-        self.lambda_rl = float(lambda_rl) if use_rewards else 0.0
+        self.lambda_rl = float(lambda_rl)
         self.lambda_div = float(lambda_div)
         self.lambda_bc = float(lambda_bc)
         self.lambda_wta = float(lambda_wta)
         if self.lambda_wta > 0 and not hasattr(getattr(policy, "head", None), "decode"):
             raise TypeError("lambda_wta > 0 needs a policy with head.decode(z) (the L1 head)")
-        self.use_rewards = bool(use_rewards)
+        self.rl_mode = rl_mode
         self.reduction = reduction
         normalizer = getattr(policy, "normalizer", None)
         self._normalize: Callable[[Tensor], Tensor] | None = (
             normalizer.normalize if normalizer is not None else None
         )
-        if estimator is None:
-            estimator = PathRewardEstimator(
-                gamma=gamma,
-                beta_act=beta_act,
-                beta_prog=beta_prog,
-                beta_end=beta_end,
-                cumulative=cumulative,
-                action_transform=None if cumulative else self._normalize,
-                progress_evaluator=progress_evaluator,
-                action_scale=action_scale if cumulative else None,
-                gripper_index=gripper_index,
-                beta_grip=beta_grip,
-            )
-        self.estimator = estimator
         self.path_selection = PathSelectionLoss(
             reasoner.scorer, tau=tau, mode=rl_mode, reduction=reduction
         )
         self.diversity = DiversityLoss(gamma_div=gamma_div, reduction=reduction)
         self._forward_value_estimator_keys()
+        if deprecated:  # only estimator settings are left
+            if estimator is not None:
+                raise ValueError(
+                    f"estimator= and the estimator settings {sorted(deprecated)} were both given; "
+                    "set them on the estimator"
+                )
+            warnings.warn(
+                f"MPCoTLoss({', '.join(f'{k}=...' for k in sorted(deprecated))}) is deprecated "
+                "and will be removed in the next release: the settings belong to the estimator; "
+                "call loss.make_value_estimator(gamma=..., beta_act=..., ...) or pass "
+                "estimator=PathRewardEstimator(...)",
+                DeprecationWarning,
+                stacklevel=2,
+            )
+            if not deprecated.get("cumulative", True):
+                deprecated["action_scale"] = None  # absolute joints: compared normalised
+            self.make_value_estimator(**deprecated)
+        elif estimator is not None:
+            self.make_value_estimator(estimator)
 
     @property
     def functional(self) -> bool:
         # The policy is trained in place (no functional parameter copies, no target networks).
         return False
 
+    @property
+    def estimator(self) -> Callable[[TensorDictBase], TensorDictBase]:
+        """The reward estimator (TorchRL's :attr:`value_estimator`; the default on first use)."""
+        return self.value_estimator
+
+    def make_value_estimator(
+        self,
+        value_type: type[PathRewardEstimator]
+        | Callable[[TensorDictBase], TensorDictBase]
+        | None = None,
+        **hyperparams: Any,
+    ) -> MPCoTLoss:
+        """Build (or set) the estimator of the per-path rewards, returns and advantages.
+
+        The TorchRL convention (``ReinforceLoss.make_value_estimator``): the loss keeps its own
+        terms and the estimator its own settings; the estimator's keys follow the loss's
+        (:meth:`set_keys`, before or after this call).
+
+        Args:
+            value_type: ``None`` or :class:`PathRewardEstimator` (or a subclass), built from
+                ``hyperparams``; or an estimator instance, used as it is. TorchRL's
+                :class:`~torchrl.objectives.ValueEstimators` need a value network, which MPCoT
+                does not have.
+            **hyperparams: the :class:`PathRewardEstimator` arguments: ``gamma``,
+                ``reward_terms`` (``(name, function, beta)`` entries) or ``beta_act`` /
+                ``beta_prog`` / ``beta_end`` / ``beta_grip`` for the default terms,
+                ``endpoint_scale``, ``cumulative``, ``progress_evaluator``, ``action_scale``,
+                ``gripper_index`` and ``action_transform`` (default: the policy's
+                ``normalizer.normalize`` when ``cumulative=False``). ``device`` (passed by
+                TorchRL's default construction) is ignored: the estimator holds no parameters.
+
+        Returns:
+            The loss itself, for chaining.
+
+        Raises:
+            NotImplementedError: a TorchRL value estimator type.
+            ValueError: hyperparameters given with an estimator instance.
+
+        Examples:
+            >>> import torch
+            >>> from tensordict import TensorDict
+            >>> from tensordict.nn import TensorDictModuleBase
+            >>> class OnePolicy(TensorDictModuleBase):  # contract stand-in: 2 paths, 4 x 3 chunks
+            ...     in_keys, out_keys = [("observation", "state")], []
+            ...     def __init__(self):
+            ...         super().__init__()
+            ...         self.reasoner = torch.nn.Module()
+            ...         self.reasoner.scorer = torch.nn.Linear(6, 1)
+            ...         self.head = torch.nn.Linear(6, 12)
+            ...     def forward(self, td):
+            ...         z = td["observation", "state"].unsqueeze(-2).expand(*td.shape, 2, 6) * 1.0
+            ...         z = z + torch.tensor([[0.0], [0.1]])  # (*B, M, d)
+            ...         chunk = self.head(z).unflatten(-1, (4, 3))  # (*B, M, H, A)
+            ...         td["paths"] = TensorDict({"z": z, "chunk": chunk}, z.shape[:-1])
+            ...         td["vla_action", "chunk"] = chunk.mean(-3)
+            ...         return td
+            >>> data = TensorDict({
+            ...     "observation": {"state": torch.randn(2, 3, 6)},
+            ...     "vla_action": {"chunk": torch.randn(2, 3, 4, 3)},
+            ... }, [2, 3])
+            >>> loss = MPCoTLoss(OnePolicy()).make_value_estimator(
+            ...     gamma=0.5, beta_prog=0.0, endpoint_scale=0.1
+            ... )
+            >>> loss.estimator.gamma, loss.estimator.betas["prog"]
+            (0.5, 0.0)
+            >>> out = loss(data)
+            >>> out["loss_rl"].backward()
+        """
+        if value_type is None:
+            value_type = self.default_value_estimator
+        hyperparams.pop("device", None)
+        if isinstance(value_type, ValueEstimators) or (
+            isinstance(value_type, ValueEstimatorBase)
+            or (isinstance(value_type, type) and issubclass(value_type, ValueEstimatorBase))
+        ):
+            raise NotImplementedError(
+                f"{value_type} needs a value network; MPCoTLoss estimates per-path advantages "
+                "with PathRewardEstimator (make_value_estimator(gamma=..., ...))"
+            )
+        if isinstance(value_type, type):
+            if not issubclass(value_type, PathRewardEstimator):
+                raise TypeError(f"value_type must be a PathRewardEstimator type, got {value_type}")
+            if not hyperparams.get("cumulative", True):
+                # the absolute-joint form compares targets in the policy's normalised units
+                hyperparams.setdefault("action_transform", self._normalize)
+            estimator = value_type(**hyperparams)
+        elif callable(value_type):
+            if hyperparams:
+                raise ValueError(
+                    f"hyperparameters {sorted(hyperparams)} were given with an estimator "
+                    "instance; pass them to its constructor"
+                )
+            estimator = value_type
+        else:
+            raise TypeError(f"value_type must be an estimator or its type, got {value_type!r}")
+        if "_value_estimator" in self._modules and not isinstance(estimator, nn.Module):
+            del self._modules["_value_estimator"]
+        self._value_estimator = estimator
+        self.value_type = type(estimator)
+        self._forward_value_estimator_keys()
+        return self
+
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         k = self.tensor_keys
         if getattr(self, "path_selection", None) is not None:
             self.path_selection.set_keys(z=k.z, advantage=k.advantage)
             self.diversity.set_keys(z=k.z)
-            self.estimator.set_keys(
+        estimator = getattr(self, "_value_estimator", None)
+        if estimator is not None and hasattr(estimator, "set_keys"):
+            estimator.set_keys(
                 expert=k.expert,
                 pad_mask=k.pad_mask,
                 candidates=k.candidates,
@@ -314,7 +448,7 @@ class MPCoTLoss(LossModule):
                 # policy's (detached) branch chunks, never the prediction
                 est_td = tensordict.copy()
                 est_td.set(k.candidates, work.get(k.candidates).detach())
-                self.estimator(est_td)
+                self.value_estimator(est_td)
                 advantage = est_td.get(k.advantage)
                 out["reward_mean"] = est_td.get(k.reward).mean()
                 valid = est_td.get(k.progress_valid, None)
@@ -365,5 +499,25 @@ class MPCoTLoss(LossModule):
     def extra_repr(self) -> str:
         return (
             f"lambda_rl={self.lambda_rl}, lambda_div={self.lambda_div}, "
-            f"use_rewards={self.use_rewards}, reduction={self.reduction!r}"
+            f"lambda_bc={self.lambda_bc}, lambda_wta={self.lambda_wta}, "
+            f"rl_mode={self.rl_mode!r}, reduction={self.reduction!r}"
         )
+
+
+def _check_aggregation(reasoner: nn.Module, aggregation: str) -> None:
+    """The deprecated ``aggregation=`` argument: a check against the policy, never a change."""
+    if aggregation not in AGGREGATIONS:
+        raise ValueError(f"aggregation must be one of {AGGREGATIONS}, got {aggregation!r}")
+    current = getattr(reasoner, "aggregation", None)
+    if current != aggregation:
+        raise ValueError(
+            f"MPCoTLoss(aggregation={aggregation!r}) no longer changes the policy, whose "
+            f"aggregation is {current!r}: set it on the policy with "
+            f"policy.reasoner.set_aggregation({aggregation!r}) before building the loss"
+        )
+    warnings.warn(
+        "MPCoTLoss(aggregation=...) is deprecated and will be removed in the next release: the "
+        "aggregation is the policy's (policy.reasoner.set_aggregation(...)); drop the argument",
+        DeprecationWarning,
+        stacklevel=3,
+    )

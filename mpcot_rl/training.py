@@ -224,8 +224,16 @@ def build_progress_evaluator(cfg: DictConfig) -> torch.nn.Module | None:
 
 
 def build_loss(cfg: DictConfig, policy: torch.nn.Module) -> torch.nn.Module:
-    """MPCoTLoss with the configured rewards, ablation switches and progress evaluator."""
-    from mpcot_rl.losses import MPCoTLoss
+    """MPCoTLoss with the configured rewards, ablation switches and progress evaluator.
+
+    The loss takes its own terms (``ablation.lambda_rl`` / ``lambda_div``, ``loss.gamma_div`` /
+    ``lambda_bc`` / ``lambda_wta`` / ``rl_objective``); its estimator, built with
+    ``make_value_estimator``, takes the discount, the reward terms (the ablation's betas,
+    ``loss.beta_grip`` and any ``loss.reward_terms`` entries ``{name, beta, fn}``, ``fn``
+    defaulting to the function registered as ``name``), the progress evaluator and the physical
+    units. ``ablation.aggregation`` is set on the policy here: the loss never changes the model.
+    """
+    from mpcot_rl.losses import MPCoTLoss, RewardTerm, default_reward_terms
 
     abl = cfg.ablation
     rl_on = float(abl.lambda_rl) > 0
@@ -243,6 +251,7 @@ def build_loss(cfg: DictConfig, policy: torch.nn.Module) -> torch.nn.Module:
     gamma_div = cfg.loss.gamma_div
     if gamma_div is not None and str(gamma_div) != "median":
         gamma_div = float(gamma_div)
+    cumulative = cfg.task.action_interface == "relative_ee"
     action_scale, gripper_index = None, None
     if bool(cfg.loss.get("physical_units", False)):
         from mpcot_rl.envs import get_task
@@ -251,24 +260,36 @@ def build_loss(cfg: DictConfig, policy: torch.nn.Module) -> torch.nn.Module:
         action_scale, gripper_index = convention.physical_scale(), convention.gripper_index
         if action_scale is not None and len(action_scale) != policy.config.action_dim:
             action_scale, gripper_index = None, None  # bimanual layouts: stay in env units
-    return MPCoTLoss(
+    reward_terms = default_reward_terms(
+        beta_act=float(abl.beta_act),
+        beta_prog=beta_prog,
+        beta_end=float(abl.beta_end),
+        beta_grip=float(cfg.loss.get("beta_grip", 1.0)),
+    )
+    for entry in cfg.loss.get("reward_terms") or ():
+        name = str(entry["name"])
+        reward_terms.append(
+            RewardTerm(name, str(entry.get("fn", name)), float(entry.get("beta", 1.0)))
+        )
+    if abl.get("aggregation") is not None:
+        policy.reasoner.set_aggregation(str(abl.aggregation))
+    loss = MPCoTLoss(
         policy,
         lambda_rl=float(abl.lambda_rl),
         lambda_div=float(abl.lambda_div),
         gamma_div=gamma_div,
         lambda_bc=float(cfg.loss.get("lambda_bc", 1.0)),
         lambda_wta=float(cfg.loss.get("lambda_wta", 0.0)),
-        action_scale=action_scale,
-        gripper_index=gripper_index,
-        beta_grip=float(cfg.loss.get("beta_grip", 1.0)),
         rl_mode=rl_mode,
+    )
+    return loss.make_value_estimator(
         gamma=float(cfg.loss.gamma),
-        beta_act=float(abl.beta_act),
-        beta_prog=beta_prog,
-        beta_end=float(abl.beta_end),
-        cumulative=cfg.task.action_interface == "relative_ee",
+        reward_terms=reward_terms,
+        cumulative=cumulative,
         progress_evaluator=evaluator,
-        aggregation=str(abl.aggregation),
+        # relative actions in physical units; absolute joints compare normalised targets
+        action_scale=action_scale if cumulative else None,
+        gripper_index=gripper_index,
     )
 
 

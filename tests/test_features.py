@@ -114,3 +114,35 @@ def test_training_view_adds_the_state_history() -> None:
     # [s_{t-1}; s_t], with s_{-1} = s_0 at each episode start (as CatFrames pads at a reset)
     assert hist[0].tolist() == [0.0, 0.0] and hist[1].tolist() == [0.0, 1.0]
     assert hist[6].tolist() == [6.0, 6.0] and hist[7].tolist() == [6.0, 7.0]
+
+
+@pytest.mark.sim
+def test_training_and_evaluation_build_the_same_state_history() -> None:
+    """One real episode: the training view's ``[s_{t-1}; s_t]`` equals what ``CatFrames`` gives
+    the policy in evaluation (``make_eval_env(state_history=True)``), step by step."""
+    from mpcot_rl.evaluation import make_eval_env
+
+    env = make_eval_env("PickCube", [5000], max_episode_steps=12, state_history=True)
+    try:
+        torch.manual_seed(0)
+        rollout = env.rollout(12, break_when_any_done=False)  # random actions
+    finally:
+        env.close()
+    states = rollout["observation", "state"]  # (T, S)
+    n = states.shape[0]
+    episode = TensorDict(
+        {
+            "episode": torch.zeros(n, dtype=torch.long),
+            "frame": torch.arange(n),
+            "observation": {"state": states},
+            "action": rollout["action"],
+            ("next", "success"): torch.zeros(n, 1, dtype=torch.bool),
+            ("next", "done"): torch.zeros(n, 1, dtype=torch.bool),
+            ("next", "terminated"): torch.zeros(n, 1, dtype=torch.bool),
+        },
+        batch_size=[n],
+    )
+    view = _training_view(episode, None)[:]
+    torch.testing.assert_close(
+        view["observation", "state_history"], rollout["observation", "state_history"]
+    )

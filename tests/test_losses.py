@@ -13,7 +13,17 @@ from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
 from mpcot_rl import functional as F
-from mpcot_rl.losses import DiversityLoss, MPCoTLoss, PathRewardEstimator, PathSelectionLoss
+from mpcot_rl.losses import (
+    REWARD_FUNCTIONS,
+    DiversityLoss,
+    MPCoTLoss,
+    PathRewardEstimator,
+    PathSelectionLoss,
+    RewardInputs,
+    RewardTerm,
+    default_reward_terms,
+    register_reward_term,
+)
 
 B, T, M, H, A, S, D = 2, 3, 2, 4, 7, 5, 8
 
@@ -151,6 +161,11 @@ def _assert_same(a: TensorDictBase, b: TensorDictBase) -> None:
         assert torch.equal(a.get(key), b.get(key)), key
 
 
+def _loss(policy: nn.Module, **kwargs) -> MPCoTLoss:
+    """The loss with its default estimator minus progress (the batches carry none)."""
+    return MPCoTLoss(policy, **kwargs).make_value_estimator(beta_prog=0.0)
+
+
 # ------------------------------------------------------------------------------ estimator
 def test_estimator_matches_functional() -> None:
     td = _make_batch(with_progress=True)
@@ -222,6 +237,77 @@ def test_estimator_set_keys_and_transform() -> None:
     assert "adv" in td.keys()  # noqa: SIM118 - a TensorDict iterates over its batch
     with pytest.raises(ValueError):
         est.set_keys(not_a_key="x")
+
+
+def test_estimator_custom_reward_term_shifts_the_advantage(monkeypatch) -> None:
+    """A new reward is one registered function and one (name, function, beta) entry."""
+    from mpcot_rl.losses import estimator as estimator_module
+
+    monkeypatch.setattr(estimator_module, "REWARD_FUNCTIONS", dict(REWARD_FUNCTIONS))
+
+    @register_reward_term("const")
+    def const(inputs: RewardInputs) -> torch.Tensor:  # 1 for every path
+        return torch.ones(inputs.path_shape)
+
+    @register_reward_term("first")
+    def first(inputs: RewardInputs) -> torch.Tensor:  # 1 for path 0, 0 for the others
+        bonus = torch.zeros(inputs.path_shape)
+        bonus[..., 0] = 1.0
+        return bonus
+
+    assert estimator_module.REWARD_FUNCTIONS["const"] is const
+    with pytest.raises(ValueError, match="already registered"):
+        register_reward_term("const", first)
+    td = _make_batch(with_progress=True)
+    td.set(("paths", "chunk"), torch.randn(B, T, M, H, A) * 0.3)
+    base = PathRewardEstimator(gamma=0.8)(td.clone())
+    # a constant shared by all paths moves rewards and returns, never the advantage
+    terms = [*default_reward_terms(), RewardTerm("const", "const", 2.0)]
+    shifted = PathRewardEstimator(gamma=0.8, reward_terms=terms)(td.clone())
+    assert torch.equal(shifted["paths", "reward_const"], torch.ones(B, T, M))
+    torch.testing.assert_close(shifted["paths", "reward"], base["paths", "reward"] + 2.0)
+    torch.testing.assert_close(shifted["paths", "advantage"], base["paths", "advantage"])
+    # a per-path bonus of beta on path 0: its discounted return, minus the path mean
+    terms = [*default_reward_terms(), ("first", "first", 0.5)]
+    est = PathRewardEstimator(gamma=0.8, reward_terms=terms)
+    assert est.betas == {"act": 1.0, "prog": 1.0, "end": 1.0, "grip": 1.0, "first": 0.5}
+    assert ("paths", "reward_first") in est.out_keys
+    out = est(td.clone())
+    bonus = torch.zeros(B, T, M)
+    bonus[..., 0] = 0.5
+    bonus_ret = F.discounted_returns(bonus, gamma=0.8, done=td["next", "done"])
+    expected = base["paths", "advantage"] + bonus_ret - bonus_ret.mean(-1, keepdim=True)
+    torch.testing.assert_close(out["paths", "advantage"], expected)
+    assert (out["paths", "advantage"][..., 0] > base["paths", "advantage"][..., 0]).all()
+    # the default terms are untouched by the extra one
+    for name in ("act", "prog", "end", "grip"):
+        key = ("paths", f"reward_{name}")
+        torch.testing.assert_close(out[key], base[key], rtol=0, atol=0)
+    # beta 0: the function is not called at all
+    called = []
+    PathRewardEstimator(reward_terms=[("spy", lambda x: called.append(1), 0.0)])(td.clone())
+    assert called == []
+
+
+def test_estimator_reward_terms_are_checked() -> None:
+    td = _make_batch()
+    td.set(("paths", "chunk"), torch.randn(B, T, M, H, A))
+    with pytest.raises(ValueError, match="beta_\\* arguments weigh the default terms"):
+        PathRewardEstimator(reward_terms=default_reward_terms(), beta_end=2.0)
+    with pytest.raises(ValueError, match="unique"):
+        PathRewardEstimator(reward_terms=[*default_reward_terms(), ("act", "end", 1.0)])
+    with pytest.raises(ValueError, match="no reward function registered as 'nope'"):
+        PathRewardEstimator(reward_terms=[("nope", "nope", 1.0)])
+    with pytest.raises(ValueError, match="identifier"):
+        PathRewardEstimator(reward_terms=[("a b", "act", 1.0)])
+    bad = PathRewardEstimator(reward_terms=[("flat", lambda x: torch.zeros(M), 1.0)])
+    with pytest.raises(ValueError, match="reward term 'flat' returned"):
+        bad(td)
+    # a "module:function" path resolves like a registered name
+    by_path = PathRewardEstimator(
+        reward_terms=[("act", "mpcot_rl.losses.estimator:action_consistency_term", 1.0)]
+    )
+    assert by_path.reward_terms[0].fn is REWARD_FUNCTIONS["act"]
 
 
 # ------------------------------------------------------------------------- path selection
@@ -325,7 +411,7 @@ def test_mpcot_bc_value_in_normalised_units_with_mask() -> None:
     torch.manual_seed(1)
     policy = ContractPolicyDouble()
     td = _make_batch()
-    out = MPCoTLoss(policy, use_rewards=False, lambda_div=0.0)(td)
+    out = MPCoTLoss(policy, lambda_rl=0.0, lambda_div=0.0)(td)
     assert set(out.keys()) == {
         "loss_bc",
         "path_entropy",
@@ -339,7 +425,7 @@ def test_mpcot_bc_value_in_normalised_units_with_mask() -> None:
     valid = ~td["action_is_pad"]
     expected = err[valid].mean()
     torch.testing.assert_close(out["loss_bc"], expected)
-    none = MPCoTLoss(policy, use_rewards=False, reduction="none")(td)
+    none = MPCoTLoss(policy, lambda_rl=0.0, reduction="none")(td)
     assert none["loss_bc"].shape == (B, T) and none["loss_div"].shape == (B, T)
     torch.testing.assert_close(none["loss_bc"][0, 1], err[0, 1, :2].mean())
 
@@ -354,17 +440,17 @@ def test_rl_term_reaches_only_the_scorer_and_bc_reaches_all() -> None:
         "scorer": policy.reasoner.scorer,
         "head": policy.head,
     }
-    out = MPCoTLoss(policy, beta_prog=0.0)(td)
+    out = _loss(policy)(td)
     out["loss_rl"].backward()
     rl = {name: _grads(m) for name, m in parts.items()}
     assert rl["scorer"] > 0
     assert rl["backbone"] == rl["refiner"] == rl["head"] == 0.0
     _zero(policy)
-    MPCoTLoss(policy, beta_prog=0.0)(td)["loss_bc"].backward()
+    _loss(policy)(td)["loss_bc"].backward()
     bc = {name: _grads(m) for name, m in parts.items()}
     assert all(v > 0 for v in bc.values()), bc
     _zero(policy)
-    MPCoTLoss(policy, beta_prog=0.0)(td)["loss_div"].backward()
+    _loss(policy)(td)["loss_div"].backward()
     div = {name: _grads(m) for name, m in parts.items()}
     assert div["refiner"] > 0 and div["scorer"] == 0.0 and div["head"] == 0.0
 
@@ -397,30 +483,26 @@ def test_mpcot_uses_given_advantage_and_estimator_when_missing() -> None:
     logp = torch.log_softmax(policy.reasoner.scorer(z).squeeze(-1) / 0.7, -1)
     expected = -(logp.exp() * adv * logp).sum(-1).mean()
     torch.testing.assert_close(out["loss_rl"], expected)
-    # use_rewards=False: no RL term and no estimator call
-    MPCoTLoss(policy, estimator=Spy(), use_rewards=False)(_make_batch())
+    # lambda_rl=0 (BC only): no RL term and no estimator call
+    MPCoTLoss(policy, estimator=Spy(), lambda_rl=0.0)(_make_batch())
     assert Spy.calls == 1
 
 
-def test_mpcot_lambdas_aggregation_and_set_keys() -> None:
+def test_mpcot_lambdas_and_set_keys() -> None:
     torch.manual_seed(4)
     policy = ContractPolicyDouble()
     td = _make_batch()
-    base = MPCoTLoss(policy, beta_prog=0.0, rl_mode="expectation")(td)
-    scaled = MPCoTLoss(policy, beta_prog=0.0, lambda_rl=2.0, lambda_div=0.1)(td)
+    base = _loss(policy, rl_mode="expectation")(td)
+    scaled = _loss(policy, lambda_rl=2.0, lambda_div=0.1)(td)
     torch.testing.assert_close(scaled["loss_rl"], 2.0 * base["loss_rl"])
     torch.testing.assert_close(scaled["loss_div"], 2.0 * base["loss_div"])
-    MPCoTLoss(policy, aggregation="uniform")
-    assert policy.reasoner.aggregation == "uniform"
-    with pytest.raises(ValueError):
-        MPCoTLoss(policy, aggregation="max")
-    policy.reasoner.set_aggregation("soft")
-    # remapped expert and pad keys
+    # remapped expert and pad keys, set before the estimator is built: forwarded to it
     remapped = td.clone()
     remapped.rename_key_(("vla_action", "chunk"), ("demo", "chunk"))
     remapped.rename_key_("action_is_pad", "pad")
-    loss = MPCoTLoss(policy, beta_prog=0.0)
+    loss = MPCoTLoss(policy)
     loss.set_keys(expert=("demo", "chunk"), pad_mask="pad", done=("next", "ended"))
+    loss.make_value_estimator(beta_prog=0.0)
     remapped.rename_key_(("next", "done"), ("next", "ended"))
     assert loss.estimator.tensor_keys.expert == ("demo", "chunk")
     assert loss.estimator.tensor_keys.done == ("next", "ended")
@@ -455,6 +537,122 @@ def test_mpcot_rejects_policy_without_scorer() -> None:
         MPCoTLoss(nn.Linear(2, 2))
 
 
+# ------------------------------------------------------- MPCoTLoss: the TorchRL-style API
+_LEGACY_SETTINGS = [
+    {"beta_prog": 0.0},
+    {"gamma": 0.5, "beta_act": 0.5, "beta_end": 2.0, "beta_prog": 0.0},
+    {"gamma": 0.8},  # with progress in the batch: all three rewards
+    {"beta_prog": 0.0, "action_scale": (0.1,) * 3 + (0.0,) * 4, "gripper_index": 6},
+    {"beta_prog": 0.0, "action_scale": (0.1,) * 6 + (0.0,), "gripper_index": 6, "beta_grip": 0.5},
+    {"beta_prog": 0.0, "cumulative": False, "action_scale": (1.0,) * 7},  # scale dropped
+]
+
+
+@pytest.mark.parametrize("settings", _LEGACY_SETTINGS)
+def test_old_kwargs_and_new_api_give_the_same_loss(settings: dict) -> None:
+    """Deprecated constructor settings build the estimator make_value_estimator builds."""
+    torch.manual_seed(10)
+    policy = ContractPolicyDouble()
+    td = _make_batch(with_progress="beta_prog" not in settings)
+    with pytest.warns(DeprecationWarning, match="make_value_estimator"):
+        old = MPCoTLoss(policy, lambda_div=0.1, **settings)
+    new_settings = dict(settings)
+    if not new_settings.get("cumulative", True):
+        new_settings.pop("action_scale")  # the old constructor ignored it for absolute actions
+    new = MPCoTLoss(policy, lambda_div=0.1).make_value_estimator(**new_settings)
+    explicit = MPCoTLoss(
+        policy,
+        lambda_div=0.1,
+        estimator=PathRewardEstimator(
+            **new_settings,
+            action_transform=None
+            if settings.get("cumulative", True)
+            else policy.normalizer.normalize,
+        ),
+    )
+    assert repr(old.estimator) == repr(new.estimator) == repr(explicit.estimator)
+    a, b, c = old(td), new(td), explicit(td)
+    assert set(a.keys()) == set(b.keys()) == set(c.keys())
+    assert {"loss_bc", "loss_rl", "loss_div", "reward_mean"} <= set(a.keys())
+    for key in a.keys():  # noqa: SIM118 - a TensorDict iterates over its batch
+        torch.testing.assert_close(a[key], b[key], rtol=0, atol=0, msg=key)
+        torch.testing.assert_close(a[key], c[key], rtol=0, atol=0, msg=key)
+    # and the estimators write the same rewards, returns and advantages
+    est_in = td.clone()
+    est_in.set(("paths", "chunk"), torch.randn(B, T, M, H, A) * 0.3)
+    ra, rb = old.estimator(est_in.clone()), new.estimator(est_in.clone())
+    for key in old.estimator.out_keys:
+        torch.testing.assert_close(ra[key], rb[key], rtol=0, atol=0, msg=str(key))
+
+
+def test_use_rewards_is_deprecated_for_lambda_rl() -> None:
+    torch.manual_seed(11)
+    policy = ContractPolicyDouble()
+    td = _make_batch()
+    with pytest.warns(DeprecationWarning, match="lambda_rl=0.0"):
+        old = MPCoTLoss(policy, use_rewards=False)
+    assert old.lambda_rl == 0.0
+    a, b = old(td), MPCoTLoss(policy, lambda_rl=0.0)(td)
+    assert "loss_rl" not in a.keys() and set(a.keys()) == set(b.keys())  # noqa: SIM118
+    for key in a.keys():  # noqa: SIM118
+        torch.testing.assert_close(a[key], b[key], rtol=0, atol=0, msg=key)
+    with pytest.warns(DeprecationWarning, match="use_rewards"):
+        assert MPCoTLoss(policy, use_rewards=True).lambda_rl == 1.0
+
+
+def test_aggregation_is_checked_never_set() -> None:
+    policy = ContractPolicyDouble()
+    assert policy.reasoner.aggregation == "soft"
+    with pytest.raises(ValueError, match=r"policy\.reasoner\.set_aggregation\('uniform'\)"):
+        MPCoTLoss(policy, aggregation="uniform")
+    assert policy.reasoner.aggregation == "soft"  # not mutated
+    with pytest.raises(ValueError, match="aggregation must be one of"):
+        MPCoTLoss(policy, aggregation="max")
+    with pytest.warns(DeprecationWarning, match="aggregation is the policy's"):
+        MPCoTLoss(policy, aggregation="soft")  # the same rule: redundant, accepted for now
+    policy.reasoner.set_aggregation("uniform")  # the way to change it
+    td = _make_batch()
+    out = _loss(policy)(td)
+    assert policy.reasoner.aggregation == "uniform"
+    assert torch.isfinite(out["loss_rl"])
+
+
+def test_make_value_estimator_follows_torchrl_conventions() -> None:
+    from torchrl.objectives import ValueEstimators
+
+    torch.manual_seed(12)
+    policy = ContractPolicyDouble()
+    loss = MPCoTLoss(policy)
+    assert loss.value_type is PathRewardEstimator
+    # no estimator given: the default is built on first use, with the paper's settings
+    assert loss.estimator is loss.value_estimator
+    assert repr(loss.estimator) == repr(PathRewardEstimator())
+    assert loss.make_value_estimator(gamma=0.3, beta_prog=0.0) is loss  # chaining
+    assert loss.estimator.gamma == 0.3 and loss.estimator.betas["prog"] == 0.0
+    # absolute actions: compared in the policy's normalised units
+    loss.make_value_estimator(cumulative=False)
+    assert loss.estimator.action_transform == policy.normalizer.normalize
+    # an instance is used as it is, and its keys follow the loss's
+    loss.set_keys(done=("next", "ended"))
+    est = PathRewardEstimator(gamma=0.7)
+    assert loss.make_value_estimator(est).estimator is est
+    assert est.tensor_keys.done == ("next", "ended")
+    loss.set_keys(advantage="adv")
+    assert est.tensor_keys.advantage == "adv"
+    with pytest.raises(ValueError, match="with an estimator instance"):
+        loss.make_value_estimator(est, gamma=0.5)
+    with pytest.raises(NotImplementedError, match="value network"):
+        loss.make_value_estimator(ValueEstimators.GAE)
+    with pytest.raises(TypeError):
+        loss.make_value_estimator(gamma=0.5, no_such_setting=1.0)
+    with pytest.raises(ValueError, match="both given"):
+        MPCoTLoss(policy, estimator=est, gamma=0.5)
+    with pytest.raises(TypeError, match="unexpected keyword"):
+        MPCoTLoss(policy, lambda_rll=1.0)
+    # the estimator is a submodule, as TorchRL's value estimators are
+    assert dict(loss.named_modules())["_value_estimator"] is est
+
+
 # ------------------------------------------------------- with the real MPCoTPolicy (if present)
 def _real_policy(**overrides):
     if importlib.util.find_spec("mpcot_rl.policy") is None:
@@ -479,7 +677,7 @@ def test_real_policy_loss_terms_and_input_unchanged() -> None:
     policy = _real_policy()
     td = _real_batch()
     before = td.clone()
-    out = MPCoTLoss(policy, beta_prog=0.0)(td)
+    out = _loss(policy)(td)
     _assert_same(td, before)
     assert td.get_non_tensor("language_instruction") == "pick up the red cube"
     assert {k for k in out.keys() if k.startswith("loss_")} == {"loss_bc", "loss_rl", "loss_div"}  # noqa: SIM118
@@ -497,7 +695,7 @@ def test_real_policy_rl_reaches_only_the_scorer() -> None:
         "scorer": policy.reasoner.scorer,
         "head": policy.head,
     }
-    loss = MPCoTLoss(policy, beta_prog=0.0)
+    loss = _loss(policy)
     loss(td)["loss_rl"].backward()
     rl = {name: _grads(m) for name, m in parts.items()}
     assert rl["scorer"] > 0, rl
@@ -512,12 +710,15 @@ def test_real_policy_rl_reaches_only_the_scorer() -> None:
     assert all(p.grad is not None for p in policy.reasoner.scorer.parameters())
 
 
-def test_real_policy_aggregation_passthrough() -> None:
+def test_real_policy_aggregation_is_the_policys() -> None:
     policy = _real_policy()
-    MPCoTLoss(policy, aggregation="hard")
-    assert policy.reasoner.aggregation == "hard"
-    out = MPCoTLoss(policy, beta_prog=0.0)(_real_batch())
+    with pytest.raises(ValueError, match=r"policy\.reasoner\.set_aggregation\('hard'\)"):
+        MPCoTLoss(policy, aggregation="hard")
+    assert policy.reasoner.aggregation == "soft"  # the loss never changes the model
+    policy.reasoner.set_aggregation("hard")
+    out = _loss(policy)(_real_batch())
     assert torch.isfinite(out["loss_rl"])
+    assert policy.reasoner.aggregation == "hard"
 
 
 def test_real_policy_with_privileged_progress_evaluator() -> None:
@@ -547,7 +748,7 @@ def test_real_policy_with_privileged_progress_evaluator() -> None:
         ),
     )
     before = td.clone()
-    out = MPCoTLoss(policy, progress_evaluator=evaluator)(td)
+    out = MPCoTLoss(policy).make_value_estimator(progress_evaluator=evaluator)(td)
     _assert_same(td, before)
     assert out["progress_valid_fraction"] == 1.0
     assert evaluator.num_scored == B * T * M and evaluator.num_errors == 0

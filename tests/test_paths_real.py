@@ -229,12 +229,12 @@ def test_one_path_runs_neither_estimator_nor_evaluator() -> None:
         return td
 
     policy = _policy(train_budget=(0, 1), inference_budget=(0, 1))
-    out = MPCoTLoss(policy, progress_evaluator=evaluator)(_batch())
+    out = MPCoTLoss(policy).make_value_estimator(progress_evaluator=evaluator)(_batch())
     assert calls == []
     assert out["loss_rl"].item() == 0.0
     sum(v for k, v in out.items() if k.startswith("loss_")).backward()
     two = _policy()
-    MPCoTLoss(two, progress_evaluator=evaluator)(_batch())
+    MPCoTLoss(two).make_value_estimator(progress_evaluator=evaluator)(_batch())
     assert len(calls) == 1  # the same evaluator is called once M = 2
 
 
@@ -242,7 +242,8 @@ def test_one_path_runs_neither_estimator_nor_evaluator() -> None:
 def test_winner_takes_all_pulls_only_the_best_branch() -> None:
     policy = _policy(train_budget=(2, 3))
     td = _batch()
-    loss = MPCoTLoss(policy, beta_prog=0.0, lambda_wta=1.0, lambda_bc=0.0, lambda_rl=0.0)
+    loss = MPCoTLoss(policy, lambda_wta=1.0, lambda_bc=0.0, lambda_rl=0.0)
+    loss.make_value_estimator(beta_prog=0.0)
     loss.policy.reasoner.compute_dropout = False
     codes = policy.reasoner.sample_codes((B, 1), 3).expand(B, T, 3, D)
     td["paths", "code"] = codes

@@ -238,6 +238,176 @@ def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(
     assert not (tmp_path / "run" / "policy").exists()
 
 
+# ------------------------------------------------------------------ the loss (issue 11)
+def _build_loss_before_issue_11(cfg, policy: torch.nn.Module) -> torch.nn.Module:
+    """``training.build_loss`` as it was: the estimator settings and the aggregation passed to
+    the loss constructor (deprecated), kept to prove the new builder gives the same losses."""
+    from mpcot_rl.losses import MPCoTLoss
+
+    abl = cfg.ablation
+    beta_prog = float(abl.beta_prog) if cfg.loss.evaluator != "none" else 0.0
+    rl_on = float(abl.lambda_rl) > 0
+    evaluator = training.build_progress_evaluator(cfg) if (rl_on and beta_prog > 0) else None
+    if evaluator is not None:
+        evaluator.requires_grad_(False)
+        evaluator.eval()
+    gamma_div = cfg.loss.gamma_div
+    if gamma_div is not None and str(gamma_div) != "median":
+        gamma_div = float(gamma_div)
+    action_scale, gripper_index = None, None
+    if bool(cfg.loss.get("physical_units", False)):
+        from mpcot_rl.envs import get_task
+
+        convention = get_task(cfg.task.name).action_convention(cfg.task.control_mode)
+        action_scale, gripper_index = convention.physical_scale(), convention.gripper_index
+        if action_scale is not None and len(action_scale) != policy.config.action_dim:
+            action_scale, gripper_index = None, None
+    with pytest.warns(DeprecationWarning) as record:
+        loss = MPCoTLoss(
+            policy,
+            lambda_rl=float(abl.lambda_rl),
+            lambda_div=float(abl.lambda_div),
+            gamma_div=gamma_div,
+            lambda_bc=float(cfg.loss.get("lambda_bc", 1.0)),
+            lambda_wta=float(cfg.loss.get("lambda_wta", 0.0)),
+            action_scale=action_scale,
+            gripper_index=gripper_index,
+            beta_grip=float(cfg.loss.get("beta_grip", 1.0)),
+            rl_mode={"exact": "expectation", "reinforce": "sample"}[str(cfg.loss.rl_objective)],
+            gamma=float(cfg.loss.gamma),
+            beta_act=float(abl.beta_act),
+            beta_prog=beta_prog,
+            beta_end=float(abl.beta_end),
+            cumulative=cfg.task.action_interface == "relative_ee",
+            progress_evaluator=evaluator,
+            aggregation=str(abl.aggregation),
+        )
+    messages = [str(w.message) for w in record]
+    assert any("make_value_estimator" in m for m in messages), messages
+    assert any("aggregation is the policy's" in m for m in messages), messages
+    return loss
+
+
+_LOSS_CONFIGS = [
+    ("ablation=full",),
+    ("ablation=hard_argmax",),
+    ("ablation=bc_only",),
+    (
+        "ablation=action_only",
+        "loss.physical_units=false",
+        "loss.rl_objective=reinforce",
+        "loss.gamma_div=median",
+        "loss.lambda_wta=0.5",
+    ),
+]
+
+
+@pytest.mark.parametrize("overrides", _LOSS_CONFIGS, ids=lambda o: o[0].split("=")[1])
+def test_build_loss_gives_the_old_constructors_losses(
+    demos: Path, tmp_path: Path, overrides: tuple[str, ...]
+) -> None:
+    """The new API (make_value_estimator, aggregation set on the policy) against the old kwargs
+    on the same policy and batch: every loss term and diagnostic, and the gradients, are equal."""
+    cfg = training.load_config(tiny_overrides(demos, tmp_path / "run", *overrides))
+    torch.manual_seed(0)
+    parts = training.build_components(cfg, torch.device("cpu"))
+    policy, new = parts.policy, parts.loss
+    assert policy.reasoner.aggregation == cfg.ablation.aggregation  # set by build_loss
+    old = _build_loss_before_issue_11(cfg, policy)
+    assert policy.reasoner.aggregation == cfg.ablation.aggregation
+    assert repr(new.estimator) == repr(old.estimator)
+    assert (new.lambda_rl, new.lambda_div, new.lambda_bc, new.lambda_wta, new.rl_mode) == (
+        old.lambda_rl,
+        old.lambda_div,
+        old.lambda_bc,
+        old.lambda_wta,
+        old.rl_mode,
+    )
+    batch = parts.train_data.sample()
+    results = []
+    for loss in (new, old):
+        policy.zero_grad(set_to_none=True)
+        torch.manual_seed(1)  # compute dropout, jitter, codes and REINFORCE draws
+        out = loss(batch)
+        training.total_loss(out).backward()
+        grads = {n: p.grad.clone() for n, p in policy.named_parameters() if p.grad is not None}
+        results.append((out.detach(), grads))
+    (a, grads_a), (b, grads_b) = results
+    assert set(a.keys()) == set(b.keys()) and any(k.startswith("loss_") for k in a.keys())  # noqa: SIM118
+    for key in a.keys():  # noqa: SIM118 - a TensorDict iterates over its batch
+        torch.testing.assert_close(a[key], b[key], rtol=0, atol=0, msg=key)
+    assert grads_a.keys() == grads_b.keys()
+    for name in grads_a:
+        torch.testing.assert_close(grads_a[name], grads_b[name], rtol=0, atol=0, msg=name)
+
+
+def test_training_logs_are_those_of_the_old_loss(
+    demos: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Same config and seed: the logged scalars of a run are byte-identical."""
+    extra = ("optim.steps=8", "logger.log_every=2")
+    training.train(
+        training.load_config(tiny_overrides(demos, tmp_path / "new", *extra)), show_progress=False
+    )
+    monkeypatch.setattr(training, "build_loss", _build_loss_before_issue_11)
+    training.train(
+        training.load_config(tiny_overrides(demos, tmp_path / "old", *extra)), show_progress=False
+    )
+    logs = {
+        run: {
+            f.relative_to(tmp_path / run).as_posix(): f.read_text()
+            for f in (tmp_path / run / "logs").rglob("*.csv")
+        }
+        for run in ("new", "old")
+    }
+    assert (
+        "logs/scalars/loss_rl.csv" in logs["new"] and "logs/scalars/reward_mean.csv" in logs["new"]
+    )
+    assert logs["new"] == logs["old"]
+
+
+def test_build_loss_takes_reward_terms_from_the_config(
+    demos: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A new reward is one registered function and one config line."""
+    from mpcot_rl.losses import REWARD_FUNCTIONS
+
+    def first_path_bonus(inputs) -> torch.Tensor:
+        bonus = torch.zeros(inputs.path_shape)
+        bonus[..., 0] = 1.0
+        return bonus
+
+    monkeypatch.setitem(REWARD_FUNCTIONS, "first_path_bonus", first_path_bonus)
+    line = (
+        "+loss.reward_terms=[{name:first_path_bonus,beta:0.5},"
+        "{name:act_again,fn:'mpcot_rl.losses.estimator:action_consistency_term',beta:0.25}]"
+    )
+    cfg = training.load_config(tiny_overrides(demos, tmp_path / "run", line))
+    parts = training.build_components(cfg, torch.device("cpu"))
+    est = parts.loss.estimator
+    assert est.betas == {
+        "act": 1.0,
+        "prog": 1.0,
+        "end": 1.0,
+        "grip": 1.0,
+        "first_path_bonus": 0.5,
+        "act_again": 0.25,
+    }
+    batch = parts.train_data.sample()
+    candidates = torch.randn(*batch.batch_size, 2, *batch["vla_action", "chunk"].shape[-2:])
+    batch.set(("paths", "chunk"), candidates)
+    out = est(batch)
+    assert bool((out["paths", "reward_first_path_bonus"][..., 0] == 1.0).all())
+    torch.testing.assert_close(out["paths", "reward_act_again"], out["paths", "reward_act"])
+    with pytest.raises(ValueError, match="no reward function registered as 'nope'"):
+        training.build_loss(
+            training.load_config(
+                tiny_overrides(demos, tmp_path / "run", "+loss.reward_terms=[{name:nope}]")
+            ),
+            parts.policy,
+        )
+
+
 @pytest.mark.slow
 def test_killed_process_resumes_to_the_same_weights(demos: Path, tmp_path: Path) -> None:
     """A real SIGKILL of `mpcot train`, then the same command again."""
