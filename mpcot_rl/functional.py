@@ -31,6 +31,7 @@ from torch import Tensor
 
 __all__ = [
     "action_consistency_reward",
+    "categorical_entropy",
     "composite_reward",
     "consistency_targets",
     "discounted_returns",
@@ -533,8 +534,24 @@ def path_entropy(logits: Tensor, *, tau: float = 1.0) -> Tensor:
         ``[...]`` entropy in nats, in ``[0, log M]``.
     """
     with torch.no_grad():
-        logp = torch.log_softmax(logits / tau, dim=-1)
-        return -(logp.exp() * logp).sum(-1)
+        return categorical_entropy(logits=logits / tau)
+
+
+def categorical_entropy(*, probs: Tensor | None = None, logits: Tensor | None = None) -> Tensor:
+    """Entropy in nats of categorical distributions over the last dim (``probs`` or ``logits``).
+
+    The one entropy of the package: ``torch.distributions.Categorical`` for logits,
+    ``torch.special.entr`` for probabilities (exact zeros: a one-hot distribution has entropy 0).
+
+    Examples:
+        >>> round(categorical_entropy(probs=torch.tensor([0.5, 0.5, 0.0])).item(), 4)
+        0.6931
+    """
+    if (probs is None) == (logits is None):
+        raise ValueError("give exactly one of probs or logits")
+    if probs is not None:
+        return torch.special.entr(probs).sum(-1)
+    return torch.distributions.Categorical(logits=logits, validate_args=False).entropy()
 
 
 def path_consistency(scores: Tensor, returns: Tensor) -> Tensor:

@@ -42,6 +42,7 @@ from typing import IO, Any
 import torch
 from tensordict import TensorDict, TensorDictBase
 
+from mpcot_rl.device import resolve_device
 from mpcot_rl.policy import MPCoTPolicy, PolicyConfig
 from mpcot_rl.reasoning import LatentReasoner, parse_grid  # parse_grid re-exported
 
@@ -388,16 +389,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", default=None, help="also write the results to this JSON file")
 
 
-def _device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(name)
-
-
 def run(args: argparse.Namespace, stream: IO[str] | None = None) -> int:
     """Runs ``mpcot latency``; prints the tables to ``stream`` (stdout by default)."""
     out = sys.stdout if stream is None else stream
-    device = _device(args.device)
+    device = resolve_device(args.device)
     if args.clock == "cpu":
         if device.type != "cpu":
             raise ValueError("--clock cpu times the host thread: use it with --device cpu")

@@ -554,11 +554,12 @@ def normalized_entropy(probs: torch.Tensor) -> torch.Tensor:
         >>> normalized_entropy(torch.tensor([0.25, 0.25, 0.25, 0.25])).item()
         1.0
     """
+    from mpcot_rl.functional import categorical_entropy
+
     width = probs.shape[-1]
     if width <= 1:
         return probs.new_zeros(probs.shape[:-1])
-    entropy = -(probs * probs.clamp_min(1e-12).log()).sum(-1)
-    return (entropy / math.log(width)).clamp(0.0, 1.0)
+    return (categorical_entropy(probs=probs) / math.log(width)).clamp(0.0, 1.0)
 
 
 class AdaptiveBudget:

@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from mpcot_rl.metrics import atomic_write_text
-from mpcot_rl.reasoning import parse_grid
+from mpcot_rl.reasoning import AGGREGATIONS, parse_grid  # both re-exported
 
 logger = logging.getLogger(__name__)
 
@@ -41,7 +41,6 @@ DEFAULT_GRID: tuple[tuple[int, int], ...] = (
     (5, 6),
     (7, 6),
 )
-AGGREGATIONS = ("soft", "hard", "uniform")
 
 CellResult = dict[str, Any]
 

@@ -167,6 +167,8 @@ def _definitions(name: str) -> list[str]:
         ("evaluate_server", "mpcot_rl.evaluation"),
         ("PolicyClient", "mpcot_rl.client"),
         ("__version__", "mpcot_rl._version"),
+        ("AGGREGATIONS", "mpcot_rl.reasoning"),
+        ("categorical_entropy", "mpcot_rl.functional"),
     ],
 )
 def test_one_home_for_each_thing(name: str, home: str) -> None:
@@ -187,3 +189,18 @@ def test_moved_names_stay_importable_from_their_old_modules() -> None:
     assert serving.evaluate_server is evaluation.evaluate_server
     assert serving.PolicyClient is client.PolicyClient
     assert _expert.ExpertEpisodeMaker is expert.ExpertEpisodeMaker
+    assert sweep.AGGREGATIONS is reasoning.AGGREGATIONS
+
+
+def test_device_resolver_names_what_it_accepts() -> None:
+    import torch
+
+    from mpcot_rl.device import resolve_device
+
+    assert resolve_device("cpu") == torch.device("cpu")
+    assert resolve_device("auto").type in ("cpu", "cuda")
+    with pytest.raises(ValueError, match="unknown device 'gpu0': use auto, cpu, cuda or cuda:N"):
+        resolve_device("gpu0")
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match="no CUDA device is available"):
+            resolve_device("cuda")
