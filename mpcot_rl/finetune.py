@@ -19,8 +19,8 @@ decodes with soft (or hard) aggregation at any budget; evaluation uses the stand
 A run is resumable (``out_dir/finetune_state.pt`` after every batch), logs with TorchRL's
 ``CSVLogger`` (success rate and return of finished training episodes, path entropy, KL to the
 start, losses, env steps/s), evaluates on validation seeds every ``eval_every`` batches and
-keeps the best checkpoint (``out_dir/best``), and at the end evaluates the start and the best
-checkpoint on evaluation seeds into ``out_dir/online_rl_rows.csv`` (the columns of
+keeps the best checkpoint (``out_dir/best``), and at the end evaluates the start, the best and
+the last policy on evaluation seeds into ``out_dir/online_rl_rows.csv`` (the columns of
 ``docs/results/online_rl.csv``).
 
 Example:
@@ -93,7 +93,7 @@ class FinetuneConfig:
         workers: collector env processes (1: in this process).
         eval_every: batches between validation evaluations (0: only at the end).
         val_episodes: validation episodes per evaluation (seeds 5000+).
-        test_episodes: evaluation episodes of the start and the best checkpoint (10000+).
+        test_episodes: evaluation episodes of the start, best and last policy (10000+).
         seed: training seed.
     """
 
@@ -562,16 +562,22 @@ def _save_state(path, policy, critic, optim, batches, env_steps, best_val, best_
 
 
 def _final_rows(checkpoint, out_dir: Path, task, config, env_steps, best_batch, history):
-    """The start and the best checkpoint on evaluation seeds (cached in ``rows.json``)."""
+    """The start, the best and the last policy on evaluation seeds (cached in ``rows.json``)."""
     cache = out_dir / "rows.json"
-    key = {"best_batch": best_batch, "episodes": config.test_episodes}
+    key = {"best_batch": best_batch, "episodes": config.test_episodes, "env_steps": env_steps}
     if cache.exists():
         cached = json.loads(cache.read_text())
         if cached.get("key") == key:
             return cached["rows"]
     best_steps = next((h["env_steps"] for h in history if h["batch"] == best_batch), env_steps)
+    # the start, the validation-selected best and the last policy (one row per env_steps)
+    units = {0: checkpoint}
+    if best_batch > 0:
+        units.setdefault(best_steps, out_dir / "best")
+    if (out_dir / "last").is_dir():
+        units.setdefault(env_steps, out_dir / "last")
     rows = []
-    for steps, folder in ((0, checkpoint), (best_steps, out_dir / "best")):
+    for steps, folder in sorted(units.items()):
         x, n = _evaluate(folder, task, config.budget, config.test_episodes, "evaluation", 2)
         rows.append(
             {

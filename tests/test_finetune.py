@@ -114,6 +114,7 @@ def test_finetune_trains_only_the_scorer_writes_rows_and_resumes(tmp_path) -> No
         rows = list(reader)
     assert tuple(reader.fieldnames) == ONLINE_RL_COLUMNS
     assert rows[0]["env_steps"] == "0" and rows[0]["K"] == "3" and rows[0]["M"] == "2"
+    assert rows[-1]["env_steps"] == str(32 * 8)  # the last policy, after the batch
     # a second call with more frames resumes after the first batch
     out2 = finetune(ckpt, tmp_path / "ft", FinetuneConfig(frames=64, **cfg), show_progress=False)
     assert out2["env_steps"] == 64 * 8
