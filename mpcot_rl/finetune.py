@@ -61,6 +61,7 @@ __all__ = [
     "finetune",
     "make_finetune_env",
     "run",
+    "write_online_report",
 ]
 
 TRAINABLE = ("scorer", "scorer_refiner", "all")
@@ -601,6 +602,75 @@ def _final_rows(checkpoint, out_dir: Path, task, config, env_steps, best_batch, 
     return rows
 
 
+# --------------------------------------------------------------------------- report
+def write_online_report(
+    rows: list[dict[str, Any]], out_dir: str | Path, *, command: str, commit: str
+) -> Path:
+    """Merges ``rows`` into ``out_dir/online_rl.csv`` (keyed on task, train_seed, env_steps) and
+    rewrites ``online_rl.md`` and ``online_rl.png`` (success vs env steps per task) from it."""
+    import io
+
+    from mpcot_rl.metrics import wilson_interval
+
+    out_dir = Path(out_dir)
+    path = out_dir / "online_rl.csv"
+    merged: dict[tuple, dict[str, Any]] = {}
+    if path.exists():
+        with open(path, newline="") as f:
+            for r in csv.DictReader(f):
+                merged[(r["task"], int(r["train_seed"]), int(r["env_steps"]))] = r
+    for r in rows:
+        merged[(r["task"], int(r["train_seed"]), int(r["env_steps"]))] = r
+    ordered = [merged[k] for k in sorted(merged)]
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=list(ONLINE_RL_COLUMNS), extrasaction="ignore")
+    writer.writeheader()
+    writer.writerows(ordered)
+    atomic_write_text(path, buf.getvalue())
+    lines = [
+        "# Online path RL (`mpcot finetune`)",
+        "",
+        f"Rows added by `{command}` (commit `{commit}`); evaluation seeds 10000+, the row with",
+        "env_steps = 0 is the offline checkpoint. success_once with its Wilson 95 % interval.",
+        "",
+        "| task | train seed | env steps | (K, M) | success_once |",
+        "|---|---|---|---|---|",
+    ]
+    for r in ordered:
+        x, n = int(r["successes_once"]), int(r["episodes"])
+        lo, hi = wilson_interval(x, n)
+        lines.append(
+            f"| {r['task']} | {r['train_seed']} | {r['env_steps']} | ({r['K']}, {r['M']}) | "
+            f"{x}/{n} = {100 * x / n:.0f} % [{100 * lo:.0f}, {100 * hi:.0f}] |"
+        )
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        fig, ax = plt.subplots(figsize=(5, 3.2))
+        for task, seed in sorted({(r["task"], int(r["train_seed"])) for r in ordered}):
+            pts = [
+                (int(r["env_steps"]), 100 * int(r["successes_once"]) / int(r["episodes"]))
+                for r in ordered
+                if (r["task"], int(r["train_seed"])) == (task, seed)
+            ]
+            ax.plot(*zip(*pts, strict=True), marker="o", label=f"{task} seed {seed}")
+        ax.set_xlabel("env steps of fine-tuning")
+        ax.set_ylabel("success_once (%)")
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        fig.savefig(out_dir / "online_rl.png", dpi=120)
+        plt.close(fig)
+        lines += ["", "![success vs env steps](online_rl.png)"]
+    except ImportError:  # matplotlib is optional
+        pass
+    md = out_dir / "online_rl.md"
+    atomic_write_text(md, "\n".join(lines) + "\n")
+    return md
+
+
 # --------------------------------------------------------------------------- CLI
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``mpcot finetune``."""
@@ -612,6 +682,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "overrides",
         nargs="*",
         help="FinetuneConfig fields as key=value, e.g. frames=20000 train=scorer budget=5,4",
+    )
+    parser.add_argument(
+        "--report",
+        default=None,
+        metavar="DIR",
+        help="merge the evaluation rows into DIR/online_rl.{csv,md,png} (e.g. docs/results)",
     )
     parser.add_argument("--no-progress", action="store_true")
 
@@ -650,6 +726,15 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as err:
         print(f"mpcot finetune: {err}")
         return 2
+    if args.report:
+        import shlex
+        import sys
+
+        from mpcot_rl.study import _git_commit
+
+        cmd = "mpcot " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+        md = write_online_report(out["rows"], args.report, command=cmd, commit=_git_commit())
+        print(f"report: {md}")
     for r in out["rows"]:
         print(
             f"{r['task']} seed {r['train_seed']} after {r['env_steps']} env steps at "

@@ -11,10 +11,16 @@ predict-8/execute-8 consecutive queries are 8 env steps apart). Each sampled win
 ``(T - 1) * stride + H`` env steps so that every control step's expert chunk (TorchRL's
 ``ActionChunkTransform``) is complete unless the *episode* ends, where it is padded and masked.
 
+Library pieces. The learning-rate schedule is PyTorch's ``LinearLR`` (:func:`make_scheduler`), the
+logger comes from TorchRL's ``get_logger`` factory (:func:`make_logger`), and validation and
+periodic evaluation run inside ``torch.random.fork_rng`` so that they never move the training RNG
+stream. The only global seeding is :func:`seed_everything`, called once by :func:`train`.
+
 Exact resume. A checkpoint holds the model, optimiser, scheduler, step and every RNG state
 (python, numpy, torch) — the replay buffer's sampler draws from torch's global RNG, so restoring it
 restores the sampler position. A run killed at any point and resumed ends with the same weights as
-an uninterrupted run on the CPU (see ``tests/test_training.py``).
+an uninterrupted run on the CPU (see ``tests/test_training.py``). Checkpoints of format 1 (written
+when the schedule was a ``LambdaLR``) still load: :func:`load_checkpoint` upgrades them.
 
 Scale. Under ``torchrun`` (``WORLD_SIZE > 1``) the loss module is wrapped in
 ``DistributedDataParallel`` (gloo on CPU, NCCL on GPU); each rank samples with its own seed and
@@ -32,9 +38,9 @@ import logging
 import os
 import random
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -43,12 +49,18 @@ from tensordict import TensorDictBase
 
 # demonstration sampling lives in mpcot_rl.data (re-exported: public names stay importable)
 from mpcot_rl.data import DemoSequences, split_episodes
+from mpcot_rl.device import resolve_device  # re-exported (one device resolver)
 from mpcot_rl.metrics import atomic_write_text
+
+if TYPE_CHECKING:
+    from torchrl.record.loggers import Logger
 
 logger = logging.getLogger(__name__)
 
 CHECKPOINT_NAME = "checkpoint.pt"
-CHECKPOINT_FORMAT = "mpcot-rl/train-checkpoint/1"
+CHECKPOINT_FORMAT = "mpcot-rl/train-checkpoint/2"
+# format 1: the scheduler state was a LambdaLR's (upgraded on load, see load_checkpoint)
+_CHECKPOINT_FORMAT_1 = "mpcot-rl/train-checkpoint/1"
 
 
 # --------------------------------------------------------------------------- configuration
@@ -81,13 +93,6 @@ def load_config(overrides: Sequence[str] = (), *, config_path: str | None = None
     return cfg
 
 
-def resolve_device(name: str) -> torch.device:
-    """``"auto"`` -> CUDA when available, else CPU; anything else is passed to ``torch.device``."""
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(name)
-
-
 # --------------------------------------------------------------------------- reproducibility
 def rng_state() -> dict[str, Any]:
     """Every RNG state the training loop draws from."""
@@ -109,10 +114,31 @@ def set_rng_state(state: dict[str, Any]) -> None:
 
 
 def seed_everything(seed: int) -> None:
-    """Seeds python, numpy and torch."""
+    """Seeds python, numpy and torch (the training entry point's only global seeding)."""
     random.seed(seed)
     np.random.seed(seed % 2**32)
     torch.manual_seed(seed)
+
+
+@contextlib.contextmanager
+def _global_rng_untouched() -> Iterator[None]:
+    """Runs a block without moving the global RNG streams the training loop draws from.
+
+    torch's CPU and CUDA generators are forked with ``torch.random.fork_rng`` (every visible CUDA
+    device, as :func:`rng_state` saves them); python's and numpy's global states, which
+    ``fork_rng`` does not cover, are put back as well. Restored on exceptions too.
+
+    Yields:
+        Nothing; the streams are as they were once the block exits.
+    """
+    devices = list(range(torch.cuda.device_count())) if torch.cuda.is_available() else []
+    python_state, numpy_state = random.getstate(), np.random.get_state()
+    try:
+        with torch.random.fork_rng(devices=devices, device_type="cuda"):
+            yield
+    finally:
+        random.setstate(python_state)
+        np.random.set_state(numpy_state)
 
 
 # --------------------------------------------------------------------------- data
@@ -126,10 +152,32 @@ def save_checkpoint(path: Path, payload: dict[str, Any]) -> None:
 
 
 def load_checkpoint(path: Path) -> dict[str, Any]:
-    """Reads a training checkpoint written by :func:`save_checkpoint`."""
+    """Reads a training checkpoint written by :func:`save_checkpoint`.
+
+    A format-1 checkpoint (its scheduler a ``LambdaLR``) is upgraded to the current format: the
+    ``LinearLR`` of :func:`make_scheduler` restores the same fields (``last_epoch``, ``base_lrs``,
+    ``_last_lr``, ...) and continues from the optimiser's current learning rate, so only
+    ``LambdaLR``'s ``lr_lambdas`` entry is dropped.
+
+    Args:
+        path: the checkpoint file.
+
+    Returns:
+        The checkpoint payload, in format :data:`CHECKPOINT_FORMAT`.
+
+    Raises:
+        ValueError: for a file that is not an mpcot-rl training checkpoint of a known format.
+    """
     payload = torch.load(path, map_location="cpu", weights_only=False)
-    if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
-        raise ValueError(f"{path} is not an mpcot-rl training checkpoint ({CHECKPOINT_FORMAT})")
+    fmt = payload.get("format") if isinstance(payload, dict) else None
+    if fmt == _CHECKPOINT_FORMAT_1:
+        sched = {k: v for k, v in payload["sched"].items() if k != "lr_lambdas"}
+        payload = {**payload, "format": CHECKPOINT_FORMAT, "sched": sched}
+    elif fmt != CHECKPOINT_FORMAT:
+        raise ValueError(
+            f"{path} is not an mpcot-rl training checkpoint ({CHECKPOINT_FORMAT}, or "
+            f"{_CHECKPOINT_FORMAT_1}); its format is {fmt!r}"
+        )
     return payload
 
 
@@ -293,11 +341,32 @@ def build_loss(cfg: DictConfig, policy: torch.nn.Module) -> torch.nn.Module:
     )
 
 
-def lr_lambda(cfg: DictConfig):
-    """Linear decay from ``optim.lr`` to ``optim.lr_final`` over ``optim.decay_steps``."""
+def _schedule_settings(cfg: DictConfig) -> tuple[float, float, int]:
+    """``(optim.lr, optim.lr_final, optim.decay_steps)``, the rates checked to be positive."""
     lr, final, steps = float(cfg.optim.lr), float(cfg.optim.lr_final), int(cfg.optim.decay_steps)
     if lr <= 0 or final <= 0:
         raise ValueError(f"optim.lr and optim.lr_final must be > 0, got {lr} and {final}")
+    return lr, final, steps
+
+
+def lr_lambda(cfg: DictConfig) -> Callable[[int], float]:
+    """The learning-rate factor of step ``t`` as a closed formula (kept for compatibility).
+
+    Training no longer uses it (:func:`make_scheduler` is PyTorch's ``LinearLR``, which gives the
+    same rates); it stays importable for code that wired it into a ``LambdaLR`` and as the
+    reference the tests compare the scheduler with.
+
+    Args:
+        cfg: a training config; reads ``optim.lr``, ``optim.lr_final`` and ``optim.decay_steps``.
+
+    Returns:
+        ``fn(step)``: the factor on ``optim.lr``, falling linearly from 1 to
+        ``lr_final / lr`` over ``decay_steps`` steps and constant afterwards.
+
+    Raises:
+        ValueError: when ``optim.lr`` or ``optim.lr_final`` is not positive.
+    """
+    lr, final, steps = _schedule_settings(cfg)
 
     def fn(step: int) -> float:
         frac = min(1.0, step / max(1, steps))
@@ -306,17 +375,75 @@ def lr_lambda(cfg: DictConfig):
     return fn
 
 
-def make_logger(cfg: DictConfig, out_dir: Path):
-    """A TorchRL logger (CSV by default, TensorBoard with ``logger.backend=tensorboard``)."""
-    from torchrl.record.loggers import CSVLogger
+def make_scheduler(
+    cfg: DictConfig, optim: torch.optim.Optimizer
+) -> torch.optim.lr_scheduler.LRScheduler:
+    """Linear decay from ``optim.lr`` to ``optim.lr_final`` over ``optim.decay_steps``, then flat.
 
-    if cfg.logger.backend == "csv":
-        return CSVLogger(exp_name="logs", log_dir=str(out_dir))
-    if cfg.logger.backend == "tensorboard":
-        from torchrl.record.loggers import TensorboardLogger
+    PyTorch's ``LinearLR`` (which holds its end factor after ``total_iters``). ``LinearLR`` takes
+    factors in ``(0, 1]`` of the optimiser's rate, so the optimiser's groups are set to the peak,
+    ``max(lr, lr_final)``, and the factors run from ``lr / peak`` to ``lr_final / peak``: a rising
+    schedule (``lr_final > lr``) works as well. ``decay_steps < 1`` counts as one step, as in
+    :func:`lr_lambda`, whose rates this gives to float tolerance.
 
-        return TensorboardLogger(exp_name="logs", log_dir=str(out_dir))
-    raise ValueError(f"logger.backend must be 'csv' or 'tensorboard', got {cfg.logger.backend!r}")
+    Args:
+        cfg: a training config; reads ``optim.lr``, ``optim.lr_final`` and ``optim.decay_steps``.
+        optim: a freshly built optimiser (its learning rate is replaced by the peak).
+
+    Returns:
+        The scheduler, already at step 0 (``optim``'s rate is ``optim.lr``).
+
+    Raises:
+        ValueError: when ``optim.lr`` or ``optim.lr_final`` is not positive.
+
+    Example:
+        >>> from omegaconf import OmegaConf
+        >>> cfg = OmegaConf.create({"optim": {"lr": 1e-3, "lr_final": 1e-4, "decay_steps": 3}})
+        >>> opt = torch.optim.SGD([torch.nn.Parameter(torch.zeros(1))], lr=1.0)
+        >>> sched = make_scheduler(cfg, opt)
+        >>> rates = []
+        >>> for _ in range(5):
+        ...     rates.append(round(sched.get_last_lr()[0], 6))
+        ...     opt.step()
+        ...     sched.step()
+        >>> rates
+        [0.001, 0.0007, 0.0004, 0.0001, 0.0001]
+    """
+    lr, final, steps = _schedule_settings(cfg)
+    peak = max(lr, final)
+    for group in optim.param_groups:
+        group["lr"] = peak
+    return torch.optim.lr_scheduler.LinearLR(
+        optim, start_factor=lr / peak, end_factor=final / peak, total_iters=max(1, steps)
+    )
+
+
+def make_logger(cfg: DictConfig, out_dir: Path) -> Logger:
+    """A TorchRL logger from ``torchrl.record.loggers.get_logger`` writing under ``out_dir/logs``.
+
+    The logger type is ``logger.backend`` (``csv`` when unset or empty; ``tensorboard`` and the
+    factory's other types work too). The CSV logger writes ``out_dir/logs/scalars/<name>.csv``.
+
+    Args:
+        cfg: a training config.
+        out_dir: the run folder.
+
+    Returns:
+        A ``torchrl.record.loggers.Logger``.
+
+    Raises:
+        ValueError: for a logger type TorchRL does not know.
+    """
+    from torchrl.record.loggers import get_logger
+
+    backend = str(cfg.logger.get("backend", None) or "csv")
+    try:
+        return get_logger(backend, logger_name=str(out_dir), experiment_name="logs")
+    except NotImplementedError as err:
+        raise ValueError(
+            "logger.backend must be a TorchRL logger type "
+            f"(csv, tensorboard, wandb, mlflow, trackio), got {backend!r}"
+        ) from err
 
 
 def total_loss(losses: TensorDictBase) -> torch.Tensor:
@@ -444,7 +571,7 @@ def train(
     optim = torch.optim.AdamW(
         trainable, lr=float(cfg.optim.lr), weight_decay=float(cfg.optim.weight_decay)
     )
-    sched = torch.optim.lr_scheduler.LambdaLR(optim, lr_lambda(cfg))
+    sched = make_scheduler(cfg, optim)
     step = 0
     signature = architecture_signature(cfg)
     if ckpt_path.exists() and cfg.checkpoint.resume:
@@ -507,12 +634,11 @@ def train(
 
     def periodic_eval(path: Path | None = None) -> dict[str, Any]:
         """Success on *validation* seeds (never the evaluation seeds); keeps the best policy."""
-        state = rng_state()  # evaluation runs in worker processes; training RNG stays exact
-        if path is None:
-            path = out_dir / "eval_policy"
-            export(path)
-        summary = _evaluate(cfg, path, inference_budget)
-        set_rng_state(state)
+        with _global_rng_untouched():  # training RNG stays exact
+            if path is None:
+                path = out_dir / "eval_policy"
+                export(path)
+            summary = _evaluate(cfg, path, inference_budget)
         if log is not None:
             for key in ("success_once", "success_at_end"):
                 log.log_scalar(f"eval/{key}", summary[key], step=step)
@@ -606,19 +732,28 @@ def _validate(
     policy: torch.nn.Module,
     device: torch.device,
 ) -> dict[str, float]:
-    """Validation BC loss on held-out episodes (RNG state preserved, so training is unaffected)."""
-    state = rng_state()
+    """Validation losses on held-out episodes, run in a forked RNG: training is unaffected.
+
+    Args:
+        loss_module: the training loss.
+        data: the validation episodes' sampler.
+        policy: the policy inside ``loss_module`` (its mode is restored afterwards).
+        device: where the batch goes.
+
+    Returns:
+        ``{"val/<key>": value}`` for every scalar the loss returns.
+    """
     was_training, decode = policy.training, policy.decode_paths
     try:
-        policy.eval()  # no dropout, no jitter, inference codes
-        policy.decode_paths = True  # the loss also scores the branches
-        batch = data.sample().to(device)
-        out = loss_module(batch)
-        return {f"val/{k}": float(v) for k, v in out.items() if v.numel() == 1}
+        with _global_rng_untouched():
+            policy.eval()  # no dropout, no jitter, inference codes
+            policy.decode_paths = True  # the loss also scores the branches
+            batch = data.sample().to(device)
+            out = loss_module(batch)
+            return {f"val/{k}": float(v) for k, v in out.items() if v.numel() == 1}
     finally:
         policy.train(was_training)
         policy.decode_paths = decode
-        set_rng_state(state)
 
 
 def _evaluate(cfg: DictConfig, policy_path: Path, budget: tuple[int, ...]) -> dict[str, Any]:

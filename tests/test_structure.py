@@ -169,6 +169,7 @@ def _definitions(name: str) -> list[str]:
         ("__version__", "mpcot_rl._version"),
         ("AGGREGATIONS", "mpcot_rl.reasoning"),
         ("categorical_entropy", "mpcot_rl.functional"),
+        ("resolve_device", "mpcot_rl.device"),
     ],
 )
 def test_one_home_for_each_thing(name: str, home: str) -> None:

@@ -476,3 +476,254 @@ def test_periodic_evaluation_on_validation_seeds_keeps_the_best(
     assert (tmp_path / "run" / "policy_best" / "model.safetensors").exists()
     best = json.loads((tmp_path / "run" / "policy_best" / "eval.json").read_text())
     assert best["step"] in (4, 8) and best["episodes"] == 2
+
+
+# ------------------------------------------------- library schedule, RNG, logger (issue 11)
+def _lr_csv(run_dir: Path) -> dict[int, float]:
+    """``logs/scalars/lr.csv`` as ``{step: lr}`` (a resumed run rewrites lost steps: last wins)."""
+    rows = (run_dir / "logs" / "scalars" / "lr.csv").read_text().split()
+    return {int(step): float(value) for step, value in (row.split(",") for row in rows)}
+
+
+def _old_schedule(cfg, steps: int) -> list[float]:
+    """The rates of the hand-written schedule: ``LambdaLR`` over ``training.lr_lambda``."""
+    opt = torch.optim.SGD([torch.nn.Parameter(torch.zeros(1))], lr=float(cfg.optim.lr))
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, training.lr_lambda(cfg))
+    rates = []
+    for _ in range(steps):
+        rates.append(sched.get_last_lr()[0])
+        opt.step()
+        sched.step()
+    return rates
+
+
+@pytest.mark.parametrize(
+    ("lr", "lr_final", "decay_steps"),
+    [
+        (1e-3, 1e-4, 100),  # decay shorter than the 300 steps, then flat
+        (5e-4, 5e-5, 100000),  # decay longer than training (the paper's setting)
+        (5e-4, 5e-5, 300),  # decay ends on the last step
+        (1e-3, 1e-4, 0),  # degenerate: counts as one step
+        (1e-4, 1e-3, 50),  # a rising schedule
+        (3e-4, 3e-4, 20),  # flat
+    ],
+)
+def test_scheduler_gives_the_hand_written_schedules_rates(
+    lr: float, lr_final: float, decay_steps: int
+) -> None:
+    cfg = training.load_config(
+        [f"optim.lr={lr}", f"optim.lr_final={lr_final}", f"optim.decay_steps={decay_steps}"]
+    )
+    steps = 300
+    params = [torch.nn.Parameter(torch.zeros(2))]
+    opt = torch.optim.AdamW(params, lr=float(cfg.optim.lr))
+    sched = training.make_scheduler(cfg, opt)
+    assert isinstance(sched, torch.optim.lr_scheduler.LinearLR)
+    new, in_optimiser = [], []
+    for _ in range(steps):
+        new.append(sched.get_last_lr()[0])
+        in_optimiser.append(opt.param_groups[0]["lr"])
+        params[0].grad = torch.ones(2)
+        opt.step()
+        sched.step()
+    fn = training.lr_lambda(cfg)
+    formula = [lr * fn(t) for t in range(steps)]
+    expected = torch.tensor(formula, dtype=torch.float64)
+    torch.testing.assert_close(torch.tensor(new, dtype=torch.float64), expected, rtol=1e-9, atol=0)
+    torch.testing.assert_close(
+        torch.tensor(in_optimiser, dtype=torch.float64), expected, rtol=1e-9, atol=0
+    )
+    old = torch.tensor(_old_schedule(cfg, steps), dtype=torch.float64)
+    torch.testing.assert_close(old, expected, rtol=1e-12, atol=0)
+    assert new[0] == pytest.approx(lr, rel=1e-12) and new[-1] == pytest.approx(
+        formula[-1], rel=1e-9
+    )
+
+
+def test_bad_learning_rates_are_a_clear_error() -> None:
+    opt = torch.optim.AdamW([torch.nn.Parameter(torch.zeros(1))])
+    for override in ("optim.lr=0", "optim.lr_final=-1e-5"):
+        cfg = training.load_config([override])
+        with pytest.raises(ValueError, match="must be > 0"):
+            training.make_scheduler(cfg, opt)
+        with pytest.raises(ValueError, match="must be > 0"):
+            training.lr_lambda(cfg)
+
+
+@pytest.fixture(scope="module")
+def straight_run(demos: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """An uninterrupted run of ``tiny_overrides`` (24 steps, checkpoints every 4)."""
+    out = tmp_path_factory.mktemp("straight") / "run"
+    training.train(training.load_config(tiny_overrides(demos, out)), show_progress=False)
+    return out
+
+
+def test_resume_restores_the_scheduler(demos: Path, tmp_path: Path, straight_run: Path) -> None:
+    cfg = training.load_config(tiny_overrides(demos, tmp_path / "broken"))
+    training.train(cfg, stop_after=10, show_progress=False)
+    payload = training.load_checkpoint(tmp_path / "broken" / training.CHECKPOINT_NAME)
+    assert payload["format"] == training.CHECKPOINT_FORMAT
+    assert payload["step"] == 8 and payload["sched"]["last_epoch"] == 8
+    assert payload["sched"]["total_iters"] == 24  # a LinearLR's state
+    training.train(cfg, show_progress=False)
+    resumed, straight = _lr_csv(tmp_path / "broken"), _lr_csv(straight_run)
+    assert resumed == straight and sorted(straight) == list(range(4, 25, 4))
+    fn = training.lr_lambda(cfg)  # logged after step t's update: the rate of step t
+    for step, value in straight.items():
+        assert value == pytest.approx(float(cfg.optim.lr) * fn(step), rel=1e-9), step
+    a, b = _weights(straight_run), _weights(tmp_path / "broken")
+    for name in a:
+        torch.testing.assert_close(a[name], b[name], rtol=0, atol=0, msg=name)
+
+
+def test_format_1_checkpoint_with_a_lambdalr_state_still_resumes(
+    demos: Path, tmp_path: Path, straight_run: Path
+) -> None:
+    """A checkpoint written when the schedule was ``LambdaLR(optim, lr_lambda(cfg))``."""
+    cfg = training.load_config(tiny_overrides(demos, tmp_path / "old"))
+    training.train(cfg, stop_after=10, show_progress=False)
+    ckpt = tmp_path / "old" / training.CHECKPOINT_NAME
+    payload = torch.load(ckpt, weights_only=False)
+    # what the old code saved at step 8: LambdaLR's state, the optimiser at the formula's rate
+    opt = torch.optim.AdamW([torch.nn.Parameter(torch.zeros(1))], lr=float(cfg.optim.lr))
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, training.lr_lambda(cfg))
+    for _ in range(payload["step"]):
+        opt.step()
+        sched.step()
+    payload["format"] = "mpcot-rl/train-checkpoint/1"
+    payload["sched"] = sched.state_dict()
+    for group in payload["optim"]["param_groups"]:
+        group["lr"], group["initial_lr"] = opt.param_groups[0]["lr"], float(cfg.optim.lr)
+    torch.save(payload, ckpt)
+    assert "lr_lambdas" in torch.load(ckpt, weights_only=False)["sched"]
+
+    loaded = training.load_checkpoint(ckpt)
+    assert loaded["format"] == training.CHECKPOINT_FORMAT and "lr_lambdas" not in loaded["sched"]
+    assert training.train(cfg, show_progress=False).steps == 24
+    resumed, straight = _lr_csv(tmp_path / "old"), _lr_csv(straight_run)
+    assert resumed.keys() == straight.keys()
+    for step in straight:
+        assert resumed[step] == pytest.approx(straight[step], rel=1e-9), step
+    a, b = _weights(straight_run), _weights(tmp_path / "old")
+    for name in a:
+        torch.testing.assert_close(a[name], b[name], msg=name)
+
+    torch.save({**payload, "format": "mpcot-rl/train-checkpoint/0"}, ckpt)
+    with pytest.raises(ValueError, match=r"not an mpcot-rl training checkpoint.*checkpoint/0"):
+        training.load_checkpoint(ckpt)
+
+
+def _draws() -> tuple[float, float, float]:
+    import random
+
+    import numpy as np
+
+    return float(torch.rand(())), random.random(), float(np.random.random())
+
+
+def test_validation_does_not_move_the_training_rng(demos: Path, tmp_path: Path) -> None:
+    cfg = training.load_config(tiny_overrides(demos, tmp_path / "run"))
+    parts = training.build_components(cfg, torch.device("cpu"))
+    assert parts.val_data is not None
+    training.seed_everything(3)
+    undisturbed = _draws()
+    training.seed_everything(3)
+    parts.val_data.sample()  # validation does draw from the global torch RNG ...
+    assert _draws() != undisturbed
+    training.seed_everything(3)
+    metrics = training._validate(parts.loss, parts.val_data, parts.policy, torch.device("cpu"))
+    assert metrics and all(key.startswith("val/") for key in metrics)
+    assert _draws() == undisturbed  # ... but inside a forked RNG
+    assert parts.policy.training  # and the policy's mode is restored
+
+    training.seed_everything(3)
+    with pytest.raises(RuntimeError, match="boom"), training._global_rng_untouched():
+        _draws()
+        raise RuntimeError("boom")
+    assert _draws() == undisturbed
+
+
+def test_periodic_evaluation_does_not_move_the_training_rng(
+    demos: Path, tmp_path: Path, straight_run: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """An in-process evaluation that draws random numbers leaves the weights as without it."""
+    calls = []
+
+    def evaluate(cfg, policy_path: Path, budget: tuple[int, ...]) -> dict:
+        calls.append(_draws())
+        return {"success_once": 0.5, "success_at_end": 0.25, "episodes": 2, "split": "validation"}
+
+    monkeypatch.setattr(training, "_evaluate", evaluate)
+    cfg = training.load_config(
+        tiny_overrides(demos, tmp_path / "run", "eval.every=8", "eval.episodes=2")
+    )
+    training.train(cfg, show_progress=False)
+    assert len(calls) == 3  # steps 8 and 16, then the final policy
+    a, b = _weights(straight_run), _weights(tmp_path / "run")
+    for name in a:
+        torch.testing.assert_close(a[name], b[name], rtol=0, atol=0, msg=name)
+
+
+def test_logger_comes_from_the_torchrl_factory_with_the_same_layout(tmp_path: Path) -> None:
+    from torchrl.record.loggers import CSVLogger
+
+    cfg = training.load_config([])
+    assert cfg.logger.backend == "csv"
+    direct = CSVLogger(exp_name="logs", log_dir=str(tmp_path / "direct"))  # the old make_logger
+    made = training.make_logger(cfg, tmp_path / "made")
+    assert isinstance(made, CSVLogger)
+    unset = training.make_logger(training.load_config(["logger.backend=null"]), tmp_path / "unset")
+    assert isinstance(unset, CSVLogger)
+    for log in (direct, made, unset):
+        log.log_scalar("loss_bc", 0.5, step=4)
+        log.log_scalar("loss_bc", 0.25, step=8)
+        log.log_scalar("val/loss_bc", 1.5, step=4)
+
+    def tree(root: Path) -> dict[str, str | None]:
+        return {
+            f.relative_to(root).as_posix(): f.read_text() if f.is_file() else None
+            for f in sorted(root.rglob("*"))
+        }
+
+    assert tree(tmp_path / "made") == tree(tmp_path / "direct") == tree(tmp_path / "unset")
+    scalars = tmp_path / "made" / "logs" / "scalars"
+    assert (scalars / "loss_bc.csv").read_text() == "4,0.5\n8,0.25\n"
+    assert (scalars / "val" / "loss_bc.csv").read_text() == "4,1.5\n"
+    with pytest.raises(ValueError, match=r"logger\.backend must be a TorchRL logger type"):
+        training.make_logger(training.load_config(["logger.backend=nope"]), tmp_path / "x")
+
+
+def test_training_writes_its_logs_under_out_dir_logs_scalars(straight_run: Path) -> None:
+    scalars = straight_run / "logs" / "scalars"
+    for name in ("loss_total", "loss_bc", "lr", "val/loss_bc"):
+        rows = (scalars / f"{name}.csv").read_text().split()
+        assert [int(row.split(",")[0]) for row in rows] == list(range(4, 25, 4)), name
+
+
+def test_no_global_seeding_outside_seed_everything() -> None:
+    """Library code draws from generators or forks the RNG; only the entry point seeds."""
+    import ast
+    import inspect
+
+    seeding = {
+        "torch.manual_seed",
+        "torch.seed",
+        "torch.cuda.manual_seed",
+        "torch.cuda.manual_seed_all",
+        "random.seed",
+        "np.random.seed",
+        "numpy.random.seed",
+    }
+    tree = ast.parse(inspect.getsource(training))
+    allowed = {
+        id(node)
+        for fn in ast.walk(tree)
+        if isinstance(fn, ast.FunctionDef) and fn.name == "seed_everything"
+        for node in ast.walk(fn)
+    }
+    found = []
+    for node in ast.walk(tree):
+        call = isinstance(node, ast.Call) and ast.unparse(node.func) in seeding
+        if call and id(node) not in allowed:
+            found.append(f"line {node.lineno}: {ast.unparse(node)}")
+    assert not found, found
