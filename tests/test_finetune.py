@@ -123,3 +123,31 @@ def test_finetune_trains_only_the_scorer_writes_rows_and_resumes(tmp_path) -> No
     scalars = tmp_path / "ft" / "logs" / "finetune" / "scalars"
     for name in ("path_entropy", "kl_to_start", "env_steps_per_s", "train_success"):
         assert (scalars / f"{name}.csv").exists(), name
+
+
+def test_online_report_merges_rows_by_task_seed_and_steps(tmp_path) -> None:
+    from mpcot_rl.finetune import write_online_report
+
+    def row(seed, steps, x):
+        return {
+            "task": "StackCube",
+            "train_seed": seed,
+            "env_steps": steps,
+            "K": 5,
+            "M": 4,
+            "episodes": 100,
+            "successes_once": x,
+        }
+
+    write_online_report([row(0, 0, 40), row(0, 800, 45)], tmp_path, command="c", commit="x")
+    md = write_online_report([row(0, 800, 47), row(1, 0, 38)], tmp_path, command="c", commit="x")
+    with open(tmp_path / "online_rl.csv") as f:
+        reader = csv.DictReader(f)
+        rows = list(reader)
+    assert tuple(reader.fieldnames) == ONLINE_RL_COLUMNS
+    assert [(r["train_seed"], r["env_steps"], r["successes_once"]) for r in rows] == [
+        ("0", "0", "40"),
+        ("0", "800", "47"),  # replaced, not duplicated
+        ("1", "0", "38"),
+    ]
+    assert "| StackCube | 0 | 800 | (5, 4) | 47/100 = 47 %" in md.read_text()
