@@ -427,6 +427,7 @@ class Study:
                         order = (si, priority(variant, cell), seed, vi, ci)
                         units.append((order, setting, variant, seed, extra, cell))
         units.sort(key=lambda u: u[0])
+        self.planned_cells = len(units)
         rows = []
         for _, setting, variant, seed, extra, (k, m, agg) in units:
             run = self.run_dir(setting, variant, seed)
@@ -976,7 +977,14 @@ def run(args: argparse.Namespace) -> int:
     diagnostics = study.diagnostics_stage() if "diagnostics" in stages else None
     if diagnostics is None and (study.work / "diagnostics.json").exists():
         diagnostics = json.loads((study.work / "diagnostics.json").read_text())
-    if "report" in stages and rows:
+    missing = getattr(study, "planned_cells", len(rows)) - len(rows)
+    if "report" in stages and rows and missing and "main" not in stages:
+        # a report from a partial cache would overwrite a complete one with fewer rows
+        print(
+            f"report not rewritten: {missing} of {study.planned_cells} main-stage cells are not "
+            "in the cache; run with --stages main,report to complete them"
+        )
+    elif "report" in stages and rows:
         cmd = "mpcot study" + (" --quick" if args.quick else "")
         report = write_report(plan, rows, design, diagnostics, command=cmd, commit=_git_commit())
         print(f"report: {report}")

@@ -240,3 +240,42 @@ def test_demo_path_statistics_on_a_trained_run(tiny_run) -> None:
         assert v["path_spread"] > 0 and v["branch_action_l1"] > 0, v  # relative codes: apart
         assert 0.0 <= v["path_consistency"] <= 1.0
         assert v["path_consistency_chance"] >= 1.0 / km[1] - 1e-6
+
+
+def test_report_from_a_partial_cache_does_not_overwrite(tmp_path, monkeypatch, capsys) -> None:
+    from mpcot_rl import study
+
+    def partial(self, chosen, *, run_missing=True):
+        self.planned_cells = 5
+        return [{"task": "PickCube"}] * 2
+
+    monkeypatch.setattr(study.Study, "main_stage", partial)
+    args = study_args(tmp_path, stages="report")
+    assert study.run(args) == 0
+    assert "report not rewritten: 3 of 5 main-stage cells are not in the cache" in (
+        capsys.readouterr().out
+    )
+    assert not (tmp_path / "out" / "test_time_scaling.csv").exists()
+
+
+def study_args(tmp_path, *, stages: str):
+    import argparse
+
+    from mpcot_rl import study
+
+    parser = argparse.ArgumentParser()
+    study.add_arguments(parser)
+    return parser.parse_args(
+        [
+            "--quick",
+            "--stages",
+            stages,
+            "--work-dir",
+            str(tmp_path / "work"),
+            "--out",
+            str(tmp_path / "out"),
+            "--data-dir",
+            str(tmp_path / "data"),
+            "--no-progress",
+        ]
+    )
