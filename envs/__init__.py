@@ -11,6 +11,8 @@ Examples:
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING, Any
+
 from .maniskill import (
     AssetsNotInstalledError,
     ChunkedActor,
@@ -31,11 +33,15 @@ from .tasks import (
     register_task,
 )
 
+if TYPE_CHECKING:
+    from .libero import LiberoEnv
+
 __all__ = [
     "CONTROL_CONVENTIONS",
     "ActionConvention",
     "AssetsNotInstalledError",
     "ChunkedActor",
+    "LiberoEnv",
     "ManiSkillEnv",
     "TaskSpec",
     "UnknownTaskError",
@@ -48,3 +54,13 @@ __all__ = [
     "parallel_env_kwargs",
     "register_task",
 ]
+
+
+def __getattr__(name: str) -> Any:
+    # LIBERO is an optional extra: its module loads on first use of LiberoEnv (and needs LIBERO
+    # itself only when an env is created).
+    if name == "LiberoEnv":
+        from .libero import LiberoEnv
+
+        return LiberoEnv
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -110,4 +110,11 @@ fi
 log "installing mpcot-rl[$EXTRAS]"
 "${pip[@]}" install -q -c "$here/constraints.txt" -e "$here[$EXTRAS]"
 "$VENV/bin/python" -c "import mpcot_rl, torch; print('[setup] mpcot_rl', mpcot_rl.__version__, 'torch', torch.__version__)"
+# LIBERO (optional extra, ~45 s and ~1.5 GB): on by default so that CI runs the LIBERO tests;
+# MPCOT_LIBERO=0 skips it (the LIBERO tests then skip, naming this script).
+if [ "${MPCOT_LIBERO:-1}" = "1" ]; then
+  log "installing the optional LIBERO extra (MPCOT_LIBERO=0 skips it)"
+  VENV="$VENV" bash "$here/scripts/setup_libero.sh" \
+    || log "LIBERO set-up failed (see above): the LIBERO tests will be skipped"
+fi
 log "done. Activate with: source $VENV/bin/activate"
