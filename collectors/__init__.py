@@ -21,6 +21,7 @@ from mpcot_rl.collectors.demos import (
     resolve_demo_task,
 )
 from mpcot_rl.collectors.lerobot import convert_lerobot, lerobot_camera_map
+from mpcot_rl.collectors.render import RenderMismatchError, render_demos
 from mpcot_rl.collectors.storage import (
     DemoFormatError,
     load_demos,
@@ -35,12 +36,14 @@ __all__ = [
     "DemoConfig",
     "DemoFormatError",
     "NoMotionPlannerError",
+    "RenderMismatchError",
     "convert_lerobot",
     "generate_demos",
     "lerobot_camera_map",
     "load_demos",
     "make_demo_replay_buffer",
     "read_metadata",
+    "render_demos",
     "resolve_demo_task",
     "write_demo_set",
 ]

@@ -741,6 +741,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="instead of planning, convert this local LeRobot dataset folder into --out "
         "(--task and --control-mode then only label the metadata)",
     )
+    from mpcot_rl.collectors.render import add_render_arguments
+
+    add_render_arguments(parser)  # --render-from SRC: images for a state set, no re-planning
 
 
 def _generate_from_args(args: argparse.Namespace) -> dict[str, Any]:
@@ -767,6 +770,10 @@ def run(args: argparse.Namespace) -> int:
         ``--max-attempts``, 130 when interrupted (Ctrl-C) and 143 when terminated (SIGTERM);
         finished episodes are kept, rerun to resume.
     """
+    if getattr(args, "render_from", None) is not None:
+        from mpcot_rl.collectors.render import run_render
+
+        return run_render(args)
     if args.from_lerobot is not None:
         from mpcot_rl.collectors.lerobot import convert_lerobot
 
