@@ -25,7 +25,7 @@ the last policy on evaluation seeds into ``out_dir/online_rl_rows.csv`` (the col
 
 Example:
     >>> from mpcot_rl.finetune import FinetuneConfig
-    >>> FinetuneConfig(task="StackCube", frames=64, frames_per_batch=32).batches
+    >>> FinetuneConfig(task="StackCube", frames=64, frames_per_batch=32, minibatch=16).batches
     2
 """
 
