@@ -367,7 +367,7 @@ def write_selection_report(
         ]
         std = {"task": task, "demos": demos, "protocol": "standard", "K": 5}
         lines.append(
-            "- fitted scorer vs checkpoint at (5, 4) soft: "
+            "- checkpoint vs fitted scorer at (5, 4) soft: "
             + _paired(
                 rs,
                 {**std, "selector": "checkpoint", "M": 4, "aggregation": "soft"},
@@ -375,7 +375,7 @@ def write_selection_report(
             )
         )
         lines.append(
-            "- fitted scorer vs checkpoint at (5, 4) hard: "
+            "- checkpoint vs fitted scorer at (5, 4) hard: "
             + _paired(
                 rs,
                 {**std, "selector": "checkpoint", "M": 4, "aggregation": "hard"},
@@ -385,7 +385,7 @@ def write_selection_report(
         oracle_n = min((r["episodes"] for r in rs if r["selector"] == "oracle"), default=None)
         for m in ORACLE_WIDTHS:
             lines.append(
-                f"- oracle vs checkpoint at (5, {m}), first {oracle_n} evaluation seeds: "
+                f"- checkpoint vs oracle at (5, {m}), first {oracle_n} evaluation seeds: "
                 + _paired(
                     rs,
                     {**std, "selector": "checkpoint", "M": m, "aggregation": "soft"},

@@ -165,9 +165,9 @@ def test_selection_report_has_exact_columns_and_paired_tests(tmp_path) -> None:
     text = md.read_text()
     # gt_fit solves the 4 episodes per seed the checkpoint failed half of: 4 discordant pairs
     assert (
-        "fitted scorer vs checkpoint at (5, 4) soft: 4/8 vs 8/8; only the first solved 0, "
+        "checkpoint vs fitted scorer at (5, 4) soft: 4/8 vs 8/8; only the first solved 0, "
         "only the second 4, McNemar p = 0.125" in text
     )
-    assert "oracle vs checkpoint at (5, 4), first 2 evaluation seeds: 2/4 vs 4/4" in text
+    assert "checkpoint vs oracle at (5, 4), first 2 evaluation seeds: 2/4 vs 4/4" in text
     assert "at (5, 4) hard: not run" in text
     assert "not fitted: only 3 states" in text and "| 0.300 | 0.500 | 0.330 |" in text
