@@ -36,7 +36,6 @@ Examples:
 from __future__ import annotations
 
 import argparse
-import ctypes
 import dataclasses
 import json
 import logging
@@ -45,7 +44,6 @@ import os
 import re
 import shutil
 import signal
-import sys
 import tempfile
 import threading
 import time
@@ -85,6 +83,7 @@ __all__ = [
 
 # one home each (re-exported): the convertible control modes with the tasks, seeds in mpcot_rl.seeds
 from mpcot_rl.envs.tasks import SUPPORTED_CONTROL_MODES
+from mpcot_rl.processes import exit_with_parent as _exit_with_parent
 from mpcot_rl.seeds import DEMO_SEED_START, EVAL_SEED_START
 
 logger = logging.getLogger(__name__)
@@ -217,36 +216,6 @@ def _make_config(
 # worker side (one ExpertEpisodeMaker per process)
 # --------------------------------------------------------------------------------------------- #
 _WORKER: dict[str, Any] = {}
-_PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
-
-
-def _exit_with_parent() -> None:
-    """Make this worker process die with the process that started it, even after a SIGKILL.
-
-    On Linux the kernel sends the worker SIGKILL when its parent dies (``PR_SET_PDEATHSIG``);
-    everywhere, a daemon thread also polls ``os.getppid()`` once a second. Episodes are written
-    atomically, so a killed worker leaves only a ``.tmp`` folder that the next run removes.
-    """
-    parent = multiprocessing.parent_process()
-    parent_pid = parent.pid if parent is not None else os.getppid()
-    if sys.platform.startswith("linux"):
-        try:
-            if ctypes.CDLL(None).prctl(_PR_SET_PDEATHSIG, int(signal.SIGKILL)) != 0:
-                logger.debug("prctl(PR_SET_PDEATHSIG) failed; polling the parent instead")
-        except (OSError, AttributeError) as err:
-            logger.debug("no prctl (%s); polling the parent instead", err)
-    if os.getppid() != parent_pid:  # the parent died before prctl: no signal will come
-        os._exit(1)
-    threading.Thread(
-        target=_watch_parent, args=(parent_pid,), name="mpcot-parent-watch", daemon=True
-    ).start()
-
-
-def _watch_parent(parent_pid: int, interval: float = 1.0) -> None:
-    """Exit the process as soon as it is re-parented (its parent died)."""
-    while os.getppid() == parent_pid:
-        time.sleep(interval)
-    os._exit(1)
 
 
 def _worker_init(config: dict[str, Any], episodes_dir: str, spawned: bool) -> None:

@@ -62,7 +62,6 @@ import os
 import shutil
 import signal
 import tempfile
-import threading
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -82,6 +81,7 @@ from mpcot_rl.collectors.storage import (
     read_metadata,
     write_json_atomic,
 )
+from mpcot_rl.processes import exit_with_parent as _exit_with_parent
 
 __all__ = [
     "CAMERAS",
@@ -391,24 +391,6 @@ class _EpisodeRenderer:
 
 
 _WORKER: dict[str, Any] = {}
-
-
-def _exit_with_parent() -> None:
-    """Exit this worker as soon as the process that spawned it dies, even by SIGKILL.
-
-    A pool worker otherwise outlives a killed main process (idle, holding its env); the
-    parent's sentinel becomes ready when the parent exits. Episodes are written atomically, so
-    an episode cut short leaves only a ``.tmp`` folder that the next run removes.
-    """
-    parent = multiprocessing.parent_process()
-    if parent is None:
-        return
-
-    def watch() -> None:
-        multiprocessing.connection.wait([parent.sentinel])
-        os._exit(1)
-
-    threading.Thread(target=watch, name="mpcot-render-parent-watch", daemon=True).start()
 
 
 def _worker_init(config: dict[str, Any], src: str, episodes_dir: str, spawned: bool) -> None:

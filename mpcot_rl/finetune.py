@@ -379,6 +379,10 @@ def finetune(
         best_batch = 0
         history.append({"batch": 0, "env_steps": 0, "val_successes": best_val})
 
+    def save() -> None:  # reads the loop's current counters
+        counters = (done_batches, env_steps, best_val, best_batch)
+        _save_state(state_path, policy, critic, optim, *counters, history)
+
     import functools
 
     env_fn = functools.partial(
@@ -456,38 +460,20 @@ def finetune(
                     if row["val_successes"] > best_val:
                         best_val, best_batch = row["val_successes"], done_batches
                 history.append(row)
-                _save_state(
-                    state_path,
-                    policy,
-                    critic,
-                    optim,
-                    done_batches,
-                    env_steps,
-                    best_val,
-                    best_batch,
-                    history,
-                )
+                save()
                 bar.update(1)
                 bar.set_postfix(success=f"{stats['train_success']:.2f}", env_steps=env_steps)
         finally:
             collector.shutdown()
             bar.close()
-    if not config.eval_every or done_batches % config.eval_every:
+    validated = bool(history) and history[-1].get("batch") == done_batches
+    validated = validated and "val_successes" in history[-1]
+    if not validated:  # the last batch was not validated yet (a resumed, finished run was)
         val = _validate_and_keep(policy, checkpoint, out_dir, task, config, done_batches, best_val)
         if val > best_val:
             best_val, best_batch = val, done_batches
         history.append({"batch": done_batches, "env_steps": env_steps, "val_successes": val})
-        _save_state(
-            state_path,
-            policy,
-            critic,
-            optim,
-            done_batches,
-            env_steps,
-            best_val,
-            best_batch,
-            history,
-        )
+        save()
     rows = _final_rows(checkpoint, out_dir, task, config, env_steps, best_batch, history)
     atomic_write_text(out_dir / "history.json", json.dumps(history, indent=2) + "\n")
     return {"best_val": best_val, "best_batch": best_batch, "env_steps": env_steps, "rows": rows}

@@ -130,6 +130,18 @@ def episode_outcomes(records: Sequence[EpisodeRecord]) -> dict[str, list[int]]:
     }
 
 
+def mean_sd(values: Sequence[float]) -> tuple[float, float]:
+    """Mean and sample standard deviation (0 for a single value), e.g. over training seeds.
+
+    Examples:
+        >>> mean_sd([1.0, 3.0])
+        (2.0, 1.4142135623730951)
+    """
+    import statistics
+
+    return statistics.fmean(values), statistics.stdev(values) if len(values) > 1 else 0.0
+
+
 def atomic_write_text(path: str | os.PathLike[str], text: str) -> None:
     """Writes ``text`` to ``path`` so that readers never see a half-written file."""
     path = Path(path)

@@ -38,7 +38,7 @@ from typing import TYPE_CHECKING, Any
 
 import torch
 
-from mpcot_rl.metrics import atomic_write_text, mcnemar_exact, wilson_interval
+from mpcot_rl.metrics import atomic_write_text, mcnemar_exact, mean_sd, wilson_interval
 
 if TYPE_CHECKING:
     from mpcot_rl.study import Setting, Study
@@ -272,12 +272,10 @@ def _pct(x: int, n: int) -> str:
 
 
 def _mean_sd(values: Sequence[float]) -> str:
-    import statistics
-
     if not values:
         return "-"
-    sd = statistics.stdev(values) if len(values) > 1 else 0.0
-    return f"{statistics.fmean(values):.1f} +- {sd:.1f}"
+    mean, sd = mean_sd(values)
+    return f"{mean:.1f} +- {sd:.1f}"
 
 
 def _paired(rows, a: dict, b: dict, n: int | None = None) -> str:

@@ -37,13 +37,12 @@ import dataclasses
 import itertools
 import json
 import logging
-import statistics
 import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from mpcot_rl.metrics import atomic_write_text, mcnemar_exact
+from mpcot_rl.metrics import atomic_write_text, mcnemar_exact, mean_sd
 
 logger = logging.getLogger(__name__)
 
@@ -527,9 +526,7 @@ def write_csv(rows: Sequence[dict[str, Any]], path: Path) -> None:
     atomic_write_text(path, buf.getvalue())
 
 
-def _mean_sd(values: Sequence[float]) -> tuple[float, float]:
-    """Mean and sample standard deviation (0 for a single value)."""
-    return statistics.fmean(values), statistics.stdev(values) if len(values) > 1 else 0.0
+_mean_sd = mean_sd  # kept for importers of the private name
 
 
 def summarize_rows(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
