@@ -778,7 +778,10 @@ class ChunkedActor(MultiStepActorWrapper):
     TorchRL's wrapper selects the rows to re-plan with a boolean mask, which adds a batch
     dimension of 1 to an unbatched TensorDict (actions would come out as [1, A]); one CPU
     :class:`ManiSkillEnv` is unbatched, so such inputs run as a batch of one and are squeezed
-    back. Build it with :func:`chunked_actor`.
+    back. Acting needs no gradients, so it runs under ``torch.no_grad()`` (envs such as
+    ManiSkill convert actions to numpy). This is the project's one chunked-execution wrapper:
+    :meth:`mpcot_rl.MPCoTPolicy.as_chunked_actor` and the server client's use it too. Build it
+    with :func:`chunked_actor`.
 
     Examples:
         >>> import torch
@@ -797,6 +800,7 @@ class ChunkedActor(MultiStepActorWrapper):
         ([1.0, 1.0], [2.0, 2.0])
     """
 
+    @torch.no_grad()
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         if tensordict.batch_dims == 0:
             out = super().forward(tensordict.unsqueeze(0))

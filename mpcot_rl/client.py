@@ -270,18 +270,10 @@ class RemotePolicy(TensorDictModuleBase):
     ) -> TensorDictModuleBase:
         """Under TorchRL's ``MultiStepActorWrapper``, like
         :meth:`mpcot_rl.MPCoTPolicy.as_chunked_actor` (predict H, execute H steps)."""
-        from torchrl.modules import MultiStepActorWrapper
+        from mpcot_rl.envs import chunked_actor
 
-        from mpcot_rl.policy import _ChunkedExecution
-
-        wrapper = MultiStepActorWrapper(
-            self,
-            n_steps=self.horizon if n_steps is None else n_steps,
-            chunk_keys=[("vla_action", "chunk")],
-            action_keys=["action"],
-            replan_interval=replan_interval,
-        )
-        return _ChunkedExecution(wrapper)
+        n = self.horizon if n_steps is None else n_steps
+        return chunked_actor(self, n, replan_interval=replan_interval)
 
 
 def remote_chunked_actor(url: str, budget: Sequence[int] | None = None) -> TensorDictModuleBase:

@@ -540,16 +540,10 @@ class MPCoTPolicy(TensorDictModuleBase):
             n_steps: steps executed per query (defaults to the chunk length H).
             replan_interval: re-query after this many steps (None: after all ``n_steps``).
         """
-        from torchrl.modules import MultiStepActorWrapper
+        from mpcot_rl.envs import chunked_actor
 
-        wrapper = MultiStepActorWrapper(
-            self,
-            n_steps=self.config.horizon if n_steps is None else n_steps,
-            chunk_keys=[("vla_action", "chunk")],
-            action_keys=["action"],
-            replan_interval=replan_interval,
-        )
-        return _ChunkedExecution(wrapper)
+        n = self.config.horizon if n_steps is None else n_steps
+        return chunked_actor(self, n, replan_interval=replan_interval)
 
     # ------------------------------------------------------------------------ checkpoints
     def save_pretrained(self, path: str | Path) -> Path:
@@ -657,22 +651,6 @@ def read_checkpoint_json(path: str | Path) -> dict[str, Any]:
             "re-export the checkpoint"
         )
     return data
-
-
-class _ChunkedExecution(TensorDictModuleBase):
-    """Acting-time wrapper: no autograd graph; unbatched TensorDicts run as a batch of one."""
-
-    def __init__(self, module: TensorDictModuleBase) -> None:
-        super().__init__()
-        self.module = module
-        self.in_keys = list(module.in_keys)
-        self.out_keys = list(module.out_keys)
-
-    @torch.no_grad()
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        if tensordict.batch_dims > 0:
-            return self.module(tensordict)
-        return self.module(tensordict.unsqueeze(0)).squeeze(0)
 
 
 # ------------------------------------------------------------------------ training-recipe glue
