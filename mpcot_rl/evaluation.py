@@ -729,6 +729,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="URL",
         help="evaluate the policy served by a running `mpcot serve` at URL",
     )
+    parser.add_argument(
+        "--suite",
+        default=None,
+        help="run the standard LIBERO protocol on this suite (libero_spatial, libero_object, "
+        "libero_goal, libero_10, libero_90) instead of ManiSkill seeds; needs --out",
+    )
+    parser.add_argument(
+        "--tasks", default=None, help="with --suite: task indices such as '0,3-5' (default all)"
+    )
+    parser.add_argument(
+        "--trials",
+        type=int,
+        default=None,
+        help="with --suite: episodes per task from the fixed initial states (default 50)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -741,6 +756,23 @@ def run(args: argparse.Namespace) -> int:
     videos = [int(v) for v in args.videos.split(",") if v.strip()]
     if args.policy is None and not getattr(args, "server", None):
         raise ValueError("give a checkpoint folder, 'expert' or 'random', or --server URL")
+    if getattr(args, "suite", None):
+        from mpcot_rl.libero_eval import evaluate_libero, format_libero_summary
+
+        if args.policy is None or not args.out:
+            raise ValueError("--suite needs a checkpoint folder (or 'random') and --out DIR")
+        summary = evaluate_libero(
+            args.policy,
+            args.suite,
+            tasks=args.tasks,
+            trials=args.trials,
+            budget=budget,
+            aggregation=args.aggregation,
+            workers=args.workers,
+            out_dir=args.out,
+        )
+        print(format_libero_summary(summary))
+        return 0
     if getattr(args, "server", None):
         summary, _ = evaluate_server(
             args.server,

@@ -369,3 +369,91 @@ def test_env_specs_pass_torchrl_check(env) -> None:
     assert env.action_spec.shape == (7,)
     assert env.action_spec.space.low.tolist() == [-1.0] * 7
     assert env.action_convention.gripper_index == 6
+
+
+# ------------------------------------------------------------------ the protocol runner
+def _libero_checkpoint(root: Path, *, state_dim: int = 8, action_dim: int = 7) -> Path:
+    from mpcot_rl.policy import ActionNormalizer, MPCoTPolicy, PolicyConfig
+
+    torch.manual_seed(0)
+    config = PolicyConfig(
+        state_dim=state_dim,
+        dim=16,
+        backbone_hidden=16,
+        instruction_dim=8,
+        horizon=CHUNK,
+        action_dim=action_dim,
+        head_hidden=16,
+        head_blocks=1,
+        inference_budget=(2, 2),
+    )
+    normalizer = ActionNormalizer(
+        action_dim, loc=torch.zeros(action_dim), scale=torch.full((action_dim,), 0.5)
+    )
+    MPCoTPolicy(config, normalizer=normalizer).eval().save_pretrained(root)
+    return root
+
+
+def test_task_lists_parse_and_are_checked() -> None:
+    from mpcot_rl.libero_eval import parse_task_ids
+
+    assert parse_task_ids(None, num_tasks=10) == list(range(10))
+    assert parse_task_ids("all", num_tasks=10) == list(range(10))
+    assert parse_task_ids("7,0-2,2", num_tasks=10) == [0, 1, 2, 7]
+    assert parse_task_ids([3, 1], num_tasks=10) == [1, 3]
+    with pytest.raises(ValueError, match=r"out of range; this suite has tasks 0\.\.9"):
+        parse_task_ids("9-10", num_tasks=10)
+    with pytest.raises(ValueError, match="bad task list"):
+        parse_task_ids("one", num_tasks=10)
+
+
+def test_protocol_runner_refuses_what_cannot_run_on_libero(tmp_path: Path) -> None:
+    from mpcot_rl.libero_eval import evaluate_libero
+
+    wrong = _libero_checkpoint(tmp_path / "wrong", state_dim=8, action_dim=4)
+    with pytest.raises(ValueError, match="decodes 4-D actions; LIBERO takes 7-D"):
+        evaluate_libero(wrong, "libero_object", tasks="0", out_dir=tmp_path / "a")
+    wrong_state = _libero_checkpoint(tmp_path / "ws", state_dim=42)
+    with pytest.raises(ValueError, match="reads a 42-D state"):
+        evaluate_libero(wrong_state, "libero_object", tasks="0", out_dir=tmp_path / "b")
+    with pytest.raises(ValueError, match="unknown LIBERO suite"):
+        evaluate_libero("random", "libero_nope", out_dir=tmp_path / "c")
+    with pytest.raises(ValueError, match=r"trials must be an int in 1\.\.50"):
+        evaluate_libero("random", "libero_object", trials=51, out_dir=tmp_path / "d")
+    with pytest.raises(ValueError, match="checkpoint folder or 'random'"):
+        evaluate_libero(tmp_path / "missing", "libero_object", out_dir=tmp_path / "e")
+
+
+@needs_libero
+@pytest.mark.slow
+def test_protocol_runner_evaluates_a_checkpoint_and_resumes(tmp_path: Path) -> None:
+    from mpcot_rl.libero_eval import evaluate_libero
+
+    ckpt = _libero_checkpoint(tmp_path / "policy")
+    out = tmp_path / "eval"
+    first = evaluate_libero(ckpt, SUITE, tasks=[TASK_ID], trials=1, max_steps=CHUNK, out_dir=out)
+    assert first["episodes"] == 1 and first["episodes_this_run"] == 1
+    assert first["per_task"][0]["instruction"].startswith("pick up the alphabet soup")
+    assert first["episodes_per_hour"] > 0
+    rows = (out / f"episodes_task{TASK_ID:02d}.csv").read_text().splitlines()
+    assert rows[0] == "suite,task_id,init_state_id,success,steps,seconds" and len(rows) == 2
+    assert rows[1].startswith(f"{SUITE},{TASK_ID},0,0,{CHUNK},")  # untrained: no success
+    # a second run with one more trial runs only the new initial state
+    second = evaluate_libero(ckpt, SUITE, tasks=[TASK_ID], trials=2, max_steps=CHUNK, out_dir=out)
+    assert second["episodes"] == 2 and second["episodes_this_run"] == 1
+    assert len((out / f"episodes_task{TASK_ID:02d}.csv").read_text().splitlines()) == 3
+    assert (out / "per_task.csv").exists() and "| suite |" in (out / "summary.md").read_text()
+    with pytest.raises(ValueError, match=r"different settings \(\['max_steps'\]"):
+        evaluate_libero(ckpt, SUITE, tasks=[TASK_ID], trials=2, max_steps=4, out_dir=out)
+
+
+def test_mpcot_eval_suite_needs_an_output_folder() -> None:
+    import argparse
+
+    from mpcot_rl import evaluation
+
+    parser = argparse.ArgumentParser()
+    evaluation.add_arguments(parser)
+    args = parser.parse_args(["random", "--suite", "libero_object", "--tasks", "0"])
+    with pytest.raises(ValueError, match="--suite needs a checkpoint folder"):
+        evaluation.run(args)
