@@ -191,6 +191,7 @@ def closed_loop_paths(
     aggregation: str | None = None,
     record: bool = False,
     max_control_steps: int | None = None,
+    lookahead: int = 1,
 ) -> ClosedLoopResult:
     """Whole episodes with every branch chunk scored by the ground truth at every control step.
 
@@ -213,6 +214,12 @@ def closed_loop_paths(
         aggregation: override the checkpoint's aggregation (``soft``, ``hard``, ``uniform``).
         record: keep every state's refined paths and branch progress (to fit a scorer to).
         max_control_steps: stop each episode after this many chunks (tests).
+        lookahead: chunks each branch is judged over. 1: the branch chunk alone (one-chunk
+            progress); L > 1: after the branch chunk the checkpoint itself goes on for L - 1
+            more chunks (its aggregated chunk, from the branch's states) and the branch's
+            ground truth is 1 if the task succeeded at any step of those L chunks, else the
+            dense reward after the last: a Monte-Carlo estimate of the branch's value under the
+            policy, the quantity an RL-trained scorer would learn.
 
     Returns:
         A :class:`ClosedLoopResult`.
@@ -225,6 +232,8 @@ def closed_loop_paths(
 
     if execute not in EXECUTE_MODES:
         raise ValueError(f"execute must be one of {EXECUTE_MODES}, got {execute!r}")
+    if isinstance(lookahead, bool) or not isinstance(lookahead, int) or lookahead < 1:
+        raise ValueError(f"lookahead must be a positive int (chunks), got {lookahead!r}")
     seeds = [int(s) for s in seeds]
     horizon = get_task(task).eval_horizon
     policy = load_policy(policy_path, budget=tuple(budget), aggregation=aggregation)
@@ -255,7 +264,12 @@ def closed_loop_paths(
                 out = policy(td.clone().unsqueeze(0))
                 chunks = out["paths", "chunk"][0]  # (M, H, A), env units
                 logits = out["paths", "logits"][0]  # (M,)
-                progress = torch.tensor([gt.execute(sim_state, c)[0] for c in chunks])
+                if lookahead == 1:
+                    progress = torch.tensor([gt.execute(sim_state, c)[0] for c in chunks])
+                else:
+                    progress = torch.tensor(
+                        [_branch_value(gt_env, policy, sim_state, td, c, lookahead) for c in chunks]
+                    )
                 best = progress >= progress.max() - 1e-9
                 pick = int(logits.argmax())
                 for name, value in (
@@ -305,6 +319,41 @@ def closed_loop_paths(
         progress=torch.stack(progresses) if progresses else None,
         state_seeds=torch.tensor(state_seeds, dtype=torch.long) if record else None,
     )
+
+
+@torch.no_grad()
+def _branch_value(
+    env: Any,
+    policy: Any,
+    sim_state: torch.Tensor,
+    td: Any,
+    chunk: torch.Tensor,
+    lookahead: int,
+) -> float:
+    """A branch chunk, then ``lookahead - 1`` chunks of the policy's own aggregate, from
+    ``sim_state`` in ``env``: 1.0 if the task succeeds at any step, else the final reward."""
+    state_key = ("observation", "state")
+    history = policy.config.state_history
+    obs = env.set_sim_state(sim_state)
+    prev = td.get(state_key)  # the state the branch starts from
+    reward = 0.0
+    for j in range(lookahead):
+        if j > 0:
+            query = obs.exclude(
+                "action", "reward", "done", "terminated", "truncated", "success"
+            ).clone()
+            if history:
+                query.set(("observation", "state_history"), torch.cat([prev, obs.get(state_key)]))
+            chunk = policy(query.unsqueeze(0))["vla_action", "chunk"][0]
+        for h in range(chunk.shape[0]):
+            prev = obs.get(state_key)
+            obs.set("action", chunk[h].to(torch.float32))
+            nxt = env.step(obs)["next"]
+            if bool(nxt.get("success").reshape(())):
+                return 1.0
+            reward = float(nxt.get("reward").reshape(()).clamp(0.0, 1.0))
+            obs = nxt
+    return reward
 
 
 def _closed_loop_worker(args: tuple) -> ClosedLoopResult:

@@ -9,7 +9,11 @@ the two on each MPCoT checkpoint of the study (the same training runs, reused fr
    ground-truth progress (restore the simulator state, run each branch's chunk; see
    :func:`~mpcot_rl.path_diagnostics.closed_loop_paths`). That is a perfect scorer with
    simulator lookahead: an upper bound of what selecting among these paths can give, not a
-   deployable policy. Run at K = 5 for each M of :data:`ORACLE_WIDTHS`.
+   deployable policy. Run at K = 5 for each M of :data:`ORACLE_WIDTHS`. One-chunk progress is
+   myopic, so a second oracle judges each branch over :data:`LOOKAHEAD_CHUNKS` chunks (the
+   branch chunk, then the checkpoint's own aggregate from the branch's states: a Monte-Carlo
+   value of the branch under the policy, success at any step counting 1), at each M of
+   :data:`LOOKAHEAD_WIDTHS` (protocol ``ground_truth_lookahead_3``).
 2. ``gt_fit``: a deployable scorer. The checkpoint runs in closed loop at (5, 4) on collection
    seeds (20000+, disjoint from validation and evaluation seeds) with every branch scored by the
    ground truth; only the scorer is then fitted to which branch did best
@@ -49,6 +53,8 @@ __all__ = [
     "COLLECT_SEED_START",
     "CSV_COLUMNS",
     "FITTED_CELLS",
+    "LOOKAHEAD_CHUNKS",
+    "LOOKAHEAD_WIDTHS",
     "ORACLE_WIDTHS",
     "SELECTORS",
     "STANDARD_CELLS",
@@ -61,6 +67,14 @@ COLLECT_SEED_START = 20_000
 
 ORACLE_WIDTHS: tuple[int, ...] = (2, 4, 8)
 """M of the oracle runs, at K = 5 (M = 1 has nothing to choose: it is the standard cell)."""
+
+LOOKAHEAD_CHUNKS = 3
+"""Chunks the lookahead oracle judges each branch over (the branch's, then the policy's)."""
+
+LOOKAHEAD_WIDTHS: tuple[int, ...] = (4, 8)
+"""M of the lookahead-oracle runs, at K = 5."""
+
+LOOKAHEAD_PROTOCOL = f"ground_truth_lookahead_{LOOKAHEAD_CHUNKS}"
 
 STANDARD_CELLS: tuple[tuple[int, int, str], ...] = (
     (5, 1, "soft"),
@@ -93,9 +107,11 @@ CSV_COLUMNS = (
     "chance",
 )
 """Columns of ``path_selection.csv``. ``protocol`` is ``standard`` (the evaluation of
-``mpcot eval``) or ``ground_truth_scored`` (closed loop with every branch executed from the
-restored state; ``states``/``top1_agreement``/``chance`` are filled only there). For the oracle
-the agreement is that of the checkpoint's own scorer on the states the oracle visits."""
+``mpcot eval``), ``ground_truth_scored`` (closed loop with every branch executed from the
+restored state; ``states``/``top1_agreement``/``chance`` are filled only in the ground-truth
+protocols) or ``ground_truth_lookahead_3`` (the same, each branch judged over 3 chunks). For
+the oracle the agreement is that of the checkpoint's own scorer on the states the oracle
+visits."""
 
 FITTED_SUBDIR = "policy_gt_scorer"
 
@@ -172,6 +188,7 @@ def selection_stage(
     oracle_episodes: int = 50,
     collect_episodes: int = 60,
     agreement_episodes: int = 25,
+    lookahead_episodes: int = 50,
 ) -> list[dict[str, Any]]:
     """Runs (or reads from the cache) the path-selection units; returns the CSV rows."""
     from mpcot_rl.evaluation import episode_seeds
@@ -238,6 +255,33 @@ def selection_stage(
                         seed,
                         "oracle",
                         "ground_truth_scored",
+                        5,
+                        m,
+                        "oracle",
+                        out["summary"],
+                        out["episode_success_once"],
+                    )
+                )
+            # 3b. the same with each branch judged over LOOKAHEAD_CHUNKS chunks
+            la_seeds = episode_seeds(lookahead_episodes)
+            for m in LOOKAHEAD_WIDTHS if lookahead_episodes > 0 else ():
+                path = cl / f"oracle_L{LOOKAHEAD_CHUNKS}_K5_M{m}_n{lookahead_episodes}.json"
+                out = _closed_loop_cached(
+                    path,
+                    policy,
+                    setting,
+                    (5, m),
+                    la_seeds,
+                    plan.workers,
+                    execute="oracle",
+                    lookahead=LOOKAHEAD_CHUNKS,
+                )
+                rows.append(
+                    _row(
+                        setting,
+                        seed,
+                        "oracle",
+                        LOOKAHEAD_PROTOCOL,
                         5,
                         m,
                         "oracle",
@@ -349,7 +393,7 @@ def write_selection_report(
             n = sum(r["episodes"] for r in g)
             rates = [100.0 * r["successes_once"] / r["episodes"] for r in g]
             agree = "-"
-            if key[1] == "ground_truth_scored":
+            if key[1].startswith("ground_truth"):
                 states = sum(r["states"] for r in g)
                 a = sum(r["top1_agreement"] * r["states"] for r in g) / max(states, 1)
                 c = sum(r["chance"] * r["states"] for r in g) / max(states, 1)
@@ -380,17 +424,27 @@ def write_selection_report(
                 {**std, "selector": "gt_fit", "M": 4, "aggregation": "hard"},
             )
         )
-        oracle_n = min((r["episodes"] for r in rs if r["selector"] == "oracle"), default=None)
-        for m in ORACLE_WIDTHS:
-            lines.append(
-                f"- checkpoint vs oracle at (5, {m}), first {oracle_n} evaluation seeds: "
-                + _paired(
-                    rs,
-                    {**std, "selector": "checkpoint", "M": m, "aggregation": "soft"},
-                    {"task": task, "demos": demos, "selector": "oracle", "M": m},
-                    n=oracle_n,
-                )
+        for protocol, widths, name in (
+            ("ground_truth_scored", ORACLE_WIDTHS, "oracle"),
+            (LOOKAHEAD_PROTOCOL, LOOKAHEAD_WIDTHS, f"{LOOKAHEAD_CHUNKS}-chunk lookahead oracle"),
+        ):
+            sel = {"task": task, "demos": demos, "selector": "oracle", "protocol": protocol}
+            oracle_n = min(
+                (r["episodes"] for r in rs if all(r[k] == v for k, v in sel.items())),
+                default=None,
             )
+            if oracle_n is None:
+                continue
+            for m in widths:
+                lines.append(
+                    f"- checkpoint vs {name} at (5, {m}), first {oracle_n} evaluation seeds: "
+                    + _paired(
+                        rs,
+                        {**std, "selector": "checkpoint", "M": m, "aggregation": "soft"},
+                        {**sel, "M": m},
+                        n=oracle_n,
+                    )
+                )
         lines.append("")
     if fits:
         lines += [

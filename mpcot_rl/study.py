@@ -172,6 +172,7 @@ class StudyPlan:
             "oracle_episodes": 50,
             "collect_episodes": 60,
             "agreement_episodes": 25,
+            "lookahead_episodes": 50,
         }
     )
     work_dir: Path = Path("outputs/study")
@@ -197,7 +198,12 @@ class StudyPlan:
             base_overrides=("experiment=tiny_cpu", "optim.steps=30", "checkpoint.every=10"),
             demos_total=10,
             gt_episodes=1,
-            selection={"oracle_episodes": 2, "collect_episodes": 6, "agreement_episodes": 1},
+            selection={
+                "oracle_episodes": 2,
+                "collect_episodes": 6,
+                "agreement_episodes": 1,
+                "lookahead_episodes": 1,
+            },
         )
 
 
@@ -241,12 +247,20 @@ def estimate_seconds(plan: StudyPlan) -> float:
 def _selection_seconds(plan: StudyPlan, task: str) -> float:
     """The selection stage per training seed: closed-loop runs execute 1 + M chunks per step."""
     from mpcot_rl.envs import get_task
-    from mpcot_rl.selection_study import FITTED_CELLS, ORACLE_WIDTHS, STANDARD_CELLS
+    from mpcot_rl.selection_study import (
+        FITTED_CELLS,
+        LOOKAHEAD_CHUNKS,
+        LOOKAHEAD_WIDTHS,
+        ORACLE_WIDTHS,
+        STANDARD_CELLS,
+    )
 
     horizon = get_task(task).eval_horizon
     sel = plan.selection
     closed = sel["collect_episodes"] * 5 + sel["agreement_episodes"] * 2 * 5
     closed += sum(sel["oracle_episodes"] * (1 + m) for m in ORACLE_WIDTHS)
+    la = sel.get("lookahead_episodes", 0)
+    closed += sum(la * (1 + m * LOOKAHEAD_CHUNKS) for m in LOOKAHEAD_WIDTHS)
     # 2 workers; a ground-truth chunk also pays a state restore (about 1.5x a plain step)
     closed_s = closed * horizon * _STEP_SECONDS * 1.5
     cells = (len(STANDARD_CELLS) + len(FITTED_CELLS)) * _cell_seconds(task, plan.episodes)

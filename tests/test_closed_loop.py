@@ -171,3 +171,67 @@ def test_selection_report_has_exact_columns_and_paired_tests(tmp_path) -> None:
     assert "checkpoint vs oracle at (5, 4), first 2 evaluation seeds: 2/4 vs 4/4" in text
     assert "at (5, 4) hard: not run" in text
     assert "not fitted: only 3 states" in text and "| 0.300 | 0.500 | 0.330 |" in text
+
+
+@pytest.mark.sim
+@pytest.mark.parametrize("history", [False, True])
+def test_lookahead_value_is_the_policys_own_future(tmp_path, history) -> None:
+    """The branch value over L chunks (the branch chunk, then the policy's aggregate) must be
+    what the real episode gets when the policy's own aggregate is the branch: the reward after
+    L chunks of the deployed policy, state history included."""
+    from torchrl.envs.utils import step_mdp
+
+    from mpcot_rl.envs import ManiSkillEnv
+    from mpcot_rl.evaluation import load_policy, make_eval_env
+    from mpcot_rl.path_diagnostics import _branch_value
+    from mpcot_rl.progress import GroundTruthProgressEvaluator
+
+    ckpt = tiny_checkpoint(tmp_path / "policy")
+    if history:  # the same tiny architecture reading [f_t; f_t - f_{t-1}]
+        import dataclasses
+
+        from mpcot_rl.policy import ActionNormalizer, PolicyConfig
+
+        base = MPCoTPolicy.from_pretrained(ckpt)
+        torch.manual_seed(0)
+        config = PolicyConfig(**{**dataclasses.asdict(base.config), "state_history": True})
+        norm = ActionNormalizer(4, loc=torch.zeros(4), scale=torch.full((4,), 0.5))
+        MPCoTPolicy(config, normalizer=norm).eval().save_pretrained(ckpt)
+    policy = load_policy(ckpt, budget=(3, 2))
+    policy.decode_paths = True
+    env = make_eval_env("PickCube", [5000], state_history=history)
+    gt_env = ManiSkillEnv(
+        "PickCube",
+        reward_mode="normalized_dense",
+        terminate_on_success=False,
+        reconfiguration_freq=1,
+        privileged=False,
+    )
+    gt = GroundTruthProgressEvaluator(env=gt_env)
+    try:
+        td = env.reset()
+        gt_env.set_seed(5000)
+        gt_env.reset()
+        values, rewards = [], []
+        with torch.no_grad():
+            for _ in range(4):
+                sim = env.base_env.get_sim_state()
+                out = policy(td.clone().unsqueeze(0))
+                agg, branch = out["vla_action", "chunk"][0], out["paths", "chunk"][0, 0]
+                assert _branch_value(gt_env, policy, sim, td, branch, 1) == pytest.approx(
+                    gt.execute(sim, branch)[0], abs=1e-6
+                )
+                values.append(_branch_value(gt_env, policy, sim, td, agg, 2))
+                for h in range(agg.shape[0]):
+                    td.set("action", agg[h])
+                    td = env.step(td)
+                    reward = float(td["next", "reward"])
+                    td = step_mdp(td)
+                rewards.append(reward)
+    finally:
+        env.close()
+        gt.close()
+    # value at control step t (2 chunks ahead) = the real reward after chunk t + 1
+    assert values[:3] == pytest.approx(rewards[1:], abs=1e-3)
+    with pytest.raises(ValueError, match="lookahead must be a positive int"):
+        closed_loop_paths(ckpt, "PickCube", (3, 2), [5000], lookahead=0)
