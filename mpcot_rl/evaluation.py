@@ -48,6 +48,7 @@ from mpcot_rl.metrics import (
     write_json,
     write_records_csv,
 )
+from mpcot_rl.policy import load_policy  # public here too: evaluation's loader
 from mpcot_rl.seeds import (  # the seed protocol, re-exported: public names stay importable here
     EVAL_SEED_START,
     SPLITS,
@@ -166,25 +167,6 @@ def history_transform() -> Transform:
         in_keys=[("observation", "state")],
         out_keys=[("observation", "state_history")],
     )
-
-
-def load_policy(
-    path: str | Path,
-    *,
-    budget: tuple[int, int] | None = None,
-    aggregation: str | None = None,
-    device: str = "cpu",
-):
-    """Loads a checkpoint for evaluation (eval mode, no branch decoding) at a given budget."""
-    from mpcot_rl.policy import MPCoTPolicy
-
-    policy = MPCoTPolicy.from_pretrained(path, device=device)
-    if budget is not None:
-        policy.set_budget(*budget)
-    if aggregation is not None:
-        policy.reasoner.set_aggregation(aggregation)
-    policy.decode_paths = False
-    return policy
 
 
 def _checkpoint_actor(path: str, budget, aggregation) -> torch.nn.Module:
@@ -523,8 +505,8 @@ def evaluate_checkpoint(
     path = Path(path)
     policy = load_policy(path, budget=budget, aggregation=aggregation)
     task = task or _checkpoint_task(path)
-    obs_mode = "rgb" if policy.config.backbone != "state" else "state"
-    image_size = int(policy.config.image_size or 128)
+    needs = policy.config.observation_needs()
+    obs_mode, image_size = needs.obs_mode, needs.image_size
     _check_trained_task(path, policy.config.state_dim, task, obs_mode, image_size)
     seeds = episode_seeds(episodes, split=split)
     k, m = policy.reasoner.depth, policy.reasoner.width
@@ -538,7 +520,7 @@ def evaluate_checkpoint(
         workers=workers,
         obs_mode=obs_mode,
         image_size=image_size,
-        state_history=policy.config.state_history,
+        state_history=needs.state_history,
         keep=(lambda s: s in video_seeds) if video_seeds else None,
         show_progress=show_progress,
     )
@@ -554,7 +536,7 @@ def evaluate_checkpoint(
         wall_seconds=time.perf_counter() - t0,
     )
     if latency:
-        example = _example_observation(task, obs_mode, image_size, policy.config.state_history)
+        example = _example_observation(task, obs_mode, image_size, needs.state_history)
         summary["latency_ms"] = measure_latency(policy, example, [(k, m)])[(k, m)]
     if out_dir is not None:
         write_outputs(out_dir, records, summary)

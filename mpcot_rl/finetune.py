@@ -388,7 +388,7 @@ def finetune(
     env_fn = functools.partial(
         make_finetune_env,
         task,
-        state_history=policy.config.state_history,
+        state_history=policy.config.observation_needs().state_history,
         reward_mode=config.reward_mode,
     )
     remaining = config.batches - done_batches

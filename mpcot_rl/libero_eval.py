@@ -95,7 +95,7 @@ def _load_actor(policy: str, budget: tuple[int, int] | None, aggregation: str | 
     if policy == "random":
         torch.manual_seed(0)
         return chunked_actor(_random_chunk_policy(8), 8), {"image_size": 128, "wrist": False}
-    from mpcot_rl.evaluation import load_policy
+    from mpcot_rl.policy import load_policy
 
     model = load_policy(policy, budget=budget, aggregation=aggregation)
     cfg = model.config
@@ -109,10 +109,11 @@ def _load_actor(policy: str, budget: tuple[int, int] | None, aggregation: str | 
             f"{policy} reads a {cfg.state_dim}-D state; LIBERO gives the "
             f"{LIBERO_STATE_DIM}-D proprioceptive state (eef position, axis-angle, gripper)"
         )
-    if getattr(cfg, "state_history", False):
+    needs = cfg.observation_needs()
+    if needs.state_history:
         raise ValueError(f"{policy} reads a state history; the LIBERO protocol runner does not")
-    needs = {"image_size": int(cfg.image_size or 128), "wrist": cfg.backbone != "state"}
-    return model.as_chunked_actor(), needs
+    wrist = "wrist_image" in needs.cameras
+    return model.as_chunked_actor(), {"image_size": needs.image_size, "wrist": wrist}
 
 
 def _done_episodes(path: Path) -> dict[int, dict[str, Any]]:

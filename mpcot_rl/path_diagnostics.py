@@ -238,7 +238,7 @@ def closed_loop_paths(
     horizon = get_task(task).eval_horizon
     policy = load_policy(policy_path, budget=tuple(budget), aggregation=aggregation)
     policy.decode_paths = True
-    env = make_eval_env(task, seeds, state_history=policy.config.state_history)
+    env = make_eval_env(task, seeds, state_history=policy.config.observation_needs().state_history)
     gt_env = ManiSkillEnv(
         task,
         reward_mode="normalized_dense",
@@ -333,7 +333,7 @@ def _branch_value(
     """A branch chunk, then ``lookahead - 1`` chunks of the policy's own aggregate, from
     ``sim_state`` in ``env``: 1.0 if the task succeeds at any step, else the final reward."""
     state_key = ("observation", "state")
-    history = policy.config.state_history
+    history = policy.config.observation_needs().state_history
     obs = env.set_sim_state(sim_state)
     prev = td.get(state_key)  # the state the branch starts from
     reward = 0.0

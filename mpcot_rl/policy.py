@@ -45,8 +45,10 @@ __all__ = [
     "NORMALIZATIONS",
     "ActionNormalizer",
     "MPCoTPolicy",
+    "ObservationNeeds",
     "PolicyConfig",
     "build_policy_from_config",
+    "load_policy",
 ]
 
 logger = logging.getLogger(__name__)
@@ -332,6 +334,41 @@ class PolicyConfig:
                 f"unknown PolicyConfig fields {unknown}; known fields: {sorted(known)}"
             )
         return cls(**dict(data))
+
+    def observation_needs(self) -> ObservationNeeds:
+        """What an environment must give this policy (the one place that works it out).
+
+        Examples:
+            >>> PolicyConfig(state_dim=9, state_history=True).observation_needs()
+            ObservationNeeds(obs_mode='state', image_size=128, state_history=True, cameras=())
+            >>> PolicyConfig(backbone="vision_language", image_size=64).observation_needs().cameras
+            ('image', 'wrist_image')
+        """
+        pixels = self.backbone != "state"
+        return ObservationNeeds(
+            obs_mode="rgb" if pixels else "state",
+            image_size=int(self.image_size or 128),
+            state_history=bool(self.state_history) and not pixels,
+            cameras=tuple(self.cameras) if self.backbone == "vision_language" else (),
+        )
+
+
+@dataclass(frozen=True)
+class ObservationNeeds:
+    """The observation a checkpoint reads (:meth:`PolicyConfig.observation_needs`).
+
+    Attributes:
+        obs_mode: ``"state"`` or ``"rgb"`` (ManiSkill's observation mode to build the env with).
+        image_size: side of the square camera images of an rgb env (128 when unset).
+        state_history: the env must add ``("observation", "state_history")``
+            (:func:`mpcot_rl.evaluation.history_transform`).
+        cameras: camera names under ``"observation"`` the backbone reads.
+    """
+
+    obs_mode: str
+    image_size: int
+    state_history: bool
+    cameras: tuple[str, ...]
 
 
 # ------------------------------------------------------------------------------------- policy
@@ -625,6 +662,26 @@ class MPCoTPolicy(TensorDictModuleBase):
         policy.to(device)
         policy.set_budget(*config.inference_budget)
         return policy.eval()
+
+
+def load_policy(
+    path: str | Path,
+    *,
+    budget: tuple[int, int] | None = None,
+    aggregation: str | None = None,
+    device: str = "cpu",
+) -> MPCoTPolicy:
+    """Loads a checkpoint for evaluation (eval mode, no branch decoding) at a given budget.
+
+    Also importable as ``mpcot_rl.evaluation.load_policy``.
+    """
+    policy = MPCoTPolicy.from_pretrained(path, device=device)
+    if budget is not None:
+        policy.set_budget(*budget)
+    if aggregation is not None:
+        policy.reasoner.set_aggregation(aggregation)
+    policy.decode_paths = False
+    return policy
 
 
 def read_checkpoint_json(path: str | Path) -> dict[str, Any]:

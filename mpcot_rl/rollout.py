@@ -73,14 +73,15 @@ def rollout(
     spec = get_task(task)
     actor = None
     actions = None
-    obs_mode = "state"
+    obs_mode, history = "state", False
     if policy == "expert":
         actions = _expert_actions(spec.name, seed)
     elif policy != "random":
         from mpcot_rl.evaluation import load_policy
 
         loaded = load_policy(policy)
-        obs_mode = "state" if loaded.config.backbone == "state" else "rgb"
+        needs = loaded.config.observation_needs()
+        obs_mode, history = needs.obs_mode, needs.state_history
         actor = loaded.as_chunked_actor()
     env = ManiSkillEnv(
         spec.name,
@@ -96,7 +97,7 @@ def rollout(
     from mpcot_rl.evaluation import history_transform
 
     transforms = [InitTracker()]
-    if actor is not None and loaded.config.state_history:
+    if history:
         transforms.append(history_transform())
     env = TransformedEnv(env, Compose(*transforms))
     frames, successes = [], []

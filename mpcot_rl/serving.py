@@ -205,7 +205,8 @@ class PolicyService:
                 logger.warning(
                     "task %r is not in the registry: instruction/control mode unknown", task
                 )
-        self.obs_mode = obs_mode or ("state" if self.config.backbone == "state" else "rgb")
+        needs = self.config.observation_needs()
+        self.obs_mode = obs_mode or needs.obs_mode
         self.image_size = self.config.image_size or image_size
         default = budget or (policy.reasoner.depth, policy.reasoner.width)
         self.default_budget = self._check_budget(list(default))

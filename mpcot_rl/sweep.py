@@ -352,8 +352,8 @@ def sweep_checkpoint(
     path, out_dir = Path(path), Path(out_dir)
     policy = evaluation.load_policy(path)
     task = task or evaluation._checkpoint_task(path)
-    obs_mode = "state" if policy.config.backbone == "state" else "rgb"
-    image_size = int(policy.config.image_size or 128)
+    needs = policy.config.observation_needs()
+    obs_mode, image_size = needs.obs_mode, needs.image_size
     grid = list(grid)
     fingerprint = {
         "checkpoint": str(path.resolve()),
@@ -369,7 +369,7 @@ def sweep_checkpoint(
         # measured once, for the whole grid, the first time a cell is not cached
         if not memo:
             example = evaluation._example_observation(
-                task, obs_mode, image_size, policy.config.state_history
+                task, obs_mode, image_size, needs.state_history
             )
             memo["latency"] = evaluation.measure_latency(policy, example, grid, iters=latency_iters)
             memo["paths"] = _path_facts(path, policy, demos, grid) if demos else {}
