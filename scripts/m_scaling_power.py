@@ -32,18 +32,20 @@ from mpcot_rl.metrics import atomic_write_text, mcnemar_exact, wilson_interval
 RUNS = Path("outputs/study/runs/StackCube-25")
 OUT = Path(os.environ.get("MPCOT_M_POWER_OUT", "outputs/m_power"))
 SEEDS = (0, 1, 2)
-WIDTHS = (1, 8)
+CELLS: tuple[tuple[int, str], ...] = ((1, "soft"), (8, "soft"), (8, "uniform"))
+"""(M, aggregation) at K = 5. Uniform at M = 8 averages the paths without the scorer: if it
+matches soft, the gain along M comes from averaging the paths, not from weighting them."""
 EPISODES = 300
 
 
-def cell_dir(seed: int, m: int) -> Path:
-    return OUT / f"s{seed}_M{m}"
+def cell_dir(seed: int, m: int, agg: str) -> Path:
+    return OUT / (f"s{seed}_M{m}" if agg == "soft" else f"s{seed}_M{m}_{agg}")
 
 
 def run_cells(episodes: int) -> None:
     for seed in SEEDS:
-        for m in WIDTHS:
-            out = cell_dir(seed, m)
+        for m, agg in CELLS:
+            out = cell_dir(seed, m, agg)
             if (out / "summary.json").exists():
                 continue
             evaluate_checkpoint(
@@ -51,30 +53,38 @@ def run_cells(episodes: int) -> None:
                 episodes=episodes,
                 workers=2,
                 budget=(5, m),
-                aggregation="soft",
+                aggregation=agg,
                 out_dir=out,
                 latency=False,
             )
 
 
-def outcomes(seed: int, m: int) -> tuple[list[int], list[int]]:
-    with open(cell_dir(seed, m) / "episodes.csv") as f:
+def outcomes(seed: int, m: int, agg: str) -> tuple[list[int], list[int]]:
+    with open(cell_dir(seed, m, agg) / "episodes.csv") as f:
         rows = sorted(csv.DictReader(f), key=lambda r: int(r["seed"]))
     return [int(r["seed"]) for r in rows], [
         int(r["success_once"] in ("True", "1", "1.0")) for r in rows
     ]
 
 
+def _test(a: list[int], b: list[int]) -> str:
+    t = mcnemar_exact(a, b)
+    return f"{t['n10']} / {t['n01']}, p = {t['p_value']:.3g}"
+
+
 def report() -> None:
-    rows, lines = [], []
-    pooled: dict[int, list[int]] = {m: [] for m in WIDTHS}
-    repro = []
+    cells = [c for c in CELLS if all((cell_dir(s, *c) / "episodes.csv").exists() for s in SEEDS)]
+    rows, lines, repro = [], [], []
+    pooled: dict[tuple[int, str], list[int]] = {c: [] for c in cells}
+    per: dict[tuple[int, tuple[int, str]], list[int]] = {}
     for seed in SEEDS:
-        per = {}
-        for m in WIDTHS:
-            seeds, ok = outcomes(seed, m)
-            per[m] = (seeds, ok)
-            pooled[m] += ok
+        seeds0 = None
+        for m, agg in cells:
+            seeds, ok = outcomes(seed, m, agg)
+            assert seeds0 is None or seeds == seeds0, "cells must share their evaluation seeds"
+            seeds0 = seeds
+            per[seed, (m, agg)] = ok
+            pooled[m, agg] += ok
             rows.append(
                 {
                     "task": "StackCube",
@@ -82,48 +92,53 @@ def report() -> None:
                     "train_seed": seed,
                     "K": 5,
                     "M": m,
-                    "aggregation": "soft",
+                    "aggregation": agg,
                     "episodes": len(ok),
                     "successes_once": sum(ok),
                 }
             )
-            cached = RUNS / f"mpcot-s{seed}" / "cells" / f"evaluation_K5_M{m}_soft_n100.json"
+            cached = RUNS / f"mpcot-s{seed}" / "cells" / f"evaluation_K5_M{m}_{agg}_n100.json"
             if cached.exists():
                 old = json.loads(cached.read_text())
                 pairs = list(zip(old["episode_success_once"], ok, strict=False))
                 same = sum(int(a == b) for a, b in pairs)
                 repro.append(
-                    f"s{seed} M={m}: {same}/{len(pairs)} episodes with the same outcome as the "
-                    "cached cell"
+                    f"s{seed} (5, {m}) {agg}: {same}/{len(pairs)} episodes with the same outcome "
+                    "as the cached cell"
                 )
-        assert per[1][0] == per[8][0], "cells must share their evaluation seeds"
-        t = mcnemar_exact(per[1][1], per[8][1])
-        lines.append(
-            f"| {seed} | {sum(per[1][1])}/{len(per[1][1])} | {sum(per[8][1])}/{len(per[8][1])} "
-            f"| {t['n10']} | {t['n01']} | {t['p_value']:.3g} |"
-        )
-    t = mcnemar_exact(pooled[1], pooled[8])
-    lo1, hi1 = wilson_interval(sum(pooled[1]), len(pooled[1]))
-    lo8, hi8 = wilson_interval(sum(pooled[8]), len(pooled[8]))
+    comparisons = [
+        (a, b)
+        for a, b in (((1, "soft"), (8, "soft")), ((8, "soft"), (8, "uniform")))
+        if a in cells and b in cells
+    ]
+    head = " | ".join(f"(5, {m}) {agg}" for m, agg in cells)
+    tests = " | ".join(f"{a[0]} {a[1]} vs {b[0]} {b[1]}" for a, b in comparisons)
+    for seed in SEEDS:
+        counts = " | ".join(f"{sum(per[seed, c])}/{len(per[seed, c])}" for c in cells)
+        ps = " | ".join(_test(per[seed, a], per[seed, b]) for a, b in comparisons)
+        lines.append(f"| {seed} | {counts} | {ps} |")
+    pooled_counts = []
+    for c in cells:
+        x, n = sum(pooled[c]), len(pooled[c])
+        lo, hi = wilson_interval(x, n)
+        pooled_counts.append(f"{x}/{n} ({100 * x / n:.1f} % [{100 * lo:.1f}, {100 * hi:.1f}])")
+    ps = " | ".join(_test(pooled[a], pooled[b]) for a, b in comparisons)
+    lines.append(f"| pooled | {' | '.join(pooled_counts)} | {ps} |")
     commit = subprocess.run(
         ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True
     ).stdout.strip()
+    n_seeds = len(pooled[cells[0]]) // len(SEEDS)
     md = [
-        "# Does more width help? A powered paired test of M = 1 vs M = 8 (StackCube-25)",
+        "# Does more width help? A powered paired test along M (StackCube-25)",
         "",
         f"Regenerate: `nice .venv/bin/python scripts/m_scaling_power.py` (commit `{commit}`; "
         "needs the selection stage's checkpoints in `outputs/study/runs/StackCube-25`). "
-        f"K = 5, soft aggregation, evaluation seeds 10000-{10000 + len(pooled[1]) // 3 - 1} "
-        "per training seed; success_once.",
+        f"K = 5, evaluation seeds 10000-{10000 + n_seeds - 1} per training seed; success_once. "
+        "Test columns: episodes only the first / only the second variant solved, exact McNemar p.",
         "",
-        "| train seed | M = 1 | M = 8 | only M = 1 solved | only M = 8 solved | McNemar p |",
-        "|---|---|---|---|---|---|",
+        f"| train seed | {head} | {tests} |",
+        "|---|" + "---|" * (len(cells) + len(comparisons)),
         *lines,
-        f"| pooled | {sum(pooled[1])}/{len(pooled[1])} "
-        f"({100 * sum(pooled[1]) / len(pooled[1]):.1f} % [{100 * lo1:.1f}, {100 * hi1:.1f}]) "
-        f"| {sum(pooled[8])}/{len(pooled[8])} "
-        f"({100 * sum(pooled[8]) / len(pooled[8]):.1f} % [{100 * lo8:.1f}, {100 * hi8:.1f}]) "
-        f"| {t['n10']} | {t['n01']} | {t['p_value']:.3g} |",
         "",
         "Determinism check (the first 100 seeds were evaluated before, in the selection stage):",
         "",
