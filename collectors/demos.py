@@ -179,7 +179,12 @@ def resolve_demo_task(task: str) -> TaskSpec:
 
 
 def _make_config(
-    task: str, obs_mode: str, control_mode: str | None, image_size: int, seed_start: int
+    task: str,
+    obs_mode: str,
+    control_mode: str | None,
+    image_size: int,
+    seed_start: int,
+    robot_uids: str | None = None,
 ) -> DemoConfig:
     spec = resolve_demo_task(task)
     if obs_mode not in _OBS_MODES:
@@ -197,7 +202,9 @@ def _make_config(
             f"seed_start must be in [0, {EVAL_SEED_START}) (evaluation seeds start at "
             f"{EVAL_SEED_START}), got {seed_start}"
         )
-    robot = spec.rgb_robot_uids if obs_mode == "rgb" else spec.robot_uids
+    if robot_uids is not None and (not isinstance(robot_uids, str) or not robot_uids):
+        raise ValueError(f"robot_uids must be a ManiSkill robot name, got {robot_uids!r}")
+    robot = robot_uids or (spec.rgb_robot_uids if obs_mode == "rgb" else spec.robot_uids)
     if not isinstance(robot, str):
         raise NoMotionPlannerError(f"{spec.name} is multi-robot; the Panda planners do not apply")
     return DemoConfig(
@@ -332,6 +339,7 @@ def generate_demos(
     max_attempts: int | None = None,
     overwrite: bool = False,
     progress: bool = True,
+    robot_uids: str | None = None,
 ) -> dict[str, Any]:
     """Generate (or complete) a demo set of ``num_episodes`` successful expert episodes.
 
@@ -349,6 +357,9 @@ def generate_demos(
             default ``4 * num_episodes + 10``.
         overwrite: delete an existing demo folder at ``out`` first.
         progress: show a tqdm progress bar.
+        robot_uids: ManiSkill robot to plan and record with (default: the registry's robot for
+            ``obs_mode``). Record a state set with the rgb robot (``"panda_wristcam"``) to
+            render its cameras later (``mpcot demos --render-from``) without a robot mismatch.
 
     Returns:
         The demo set's metadata (also in ``<out>/metadata.json``).
@@ -363,7 +374,7 @@ def generate_demos(
         raise ValueError(f"num_episodes must be >= 1, got {num_episodes}")
     if workers < 0:
         raise ValueError(f"workers must be >= 0, got {workers}")
-    config = _make_config(task, obs_mode, control_mode, image_size, seed_start)
+    config = _make_config(task, obs_mode, control_mode, image_size, seed_start, robot_uids)
     max_attempts = max_attempts if max_attempts is not None else 4 * num_episodes + 10
     out = Path(out)
     episodes_dir = _prepare_out(out, config, overwrite)
@@ -703,6 +714,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument(
+        "--robot",
+        default=None,
+        help="ManiSkill robot to record with (default: the task's robot for --obs-mode); "
+        "panda_wristcam makes a state set renderable with the wrist camera",
+    )
+    parser.add_argument(
         "--from-lerobot",
         type=Path,
         default=None,
@@ -728,6 +745,7 @@ def _generate_from_args(args: argparse.Namespace) -> dict[str, Any]:
         max_attempts=args.max_attempts,
         overwrite=args.overwrite,
         progress=not args.no_progress,
+        robot_uids=args.robot,
     )
 
 

@@ -323,3 +323,22 @@ def test_cli_renders_only_the_cameras_asked_for(
 
     assert main(["demos", "--render-from", str(src), "--out", str(out), "--no-progress"]) == 2
     assert "allow_robot_mismatch" in capsys.readouterr().err
+
+
+def test_recording_robot_is_checked() -> None:
+    with pytest.raises(ValueError, match="robot_uids must be a ManiSkill robot name"):
+        generate_demos(TASK, 1, "/nonexistent/never", robot_uids="", progress=False)
+
+
+@pytest.mark.sim
+@pytest.mark.slow
+def test_state_set_recorded_with_the_rgb_robot_renders_without_mismatch(tmp_path: Path) -> None:
+    src = tmp_path / "state_wristcam"
+    meta = generate_demos(TASK, 1, src, workers=0, robot_uids="panda_wristcam", progress=False)
+    assert meta["robot_uids"] == "panda_wristcam" and meta["obs_mode"] == "state"
+    out = tmp_path / "rgb"
+    render_demos(src, out, image_size=SIZE, workers=0, progress=False)  # no mismatch flag
+    rmeta = load_demos(out)[1]
+    assert rmeta["rendered_from"]["robot_uids"] == "panda_wristcam"
+    assert not rmeta["render"]["robot_mismatch"]
+    assert rmeta["render"]["restore_check"]["max_abs_diff"] <= 1e-4
