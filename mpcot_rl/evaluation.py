@@ -260,7 +260,18 @@ def rollout_episodes(
     if backend == "ray":
         from torchrl.collectors.distributed import RayCollector
 
-        collector = RayCollector(env_fns, num_collectors=workers, **common)
+        # One inner Collector per Ray actor, each assembling whole trajectories ("cat").
+        # RayCollector's iterators run while collected < total_frames, so -1 ("no limit", as
+        # for Collector) would yield nothing: bound it by every seed's episode at full length
+        # plus one spare episode per actor.
+        collector = RayCollector(
+            env_fns,
+            num_collectors=workers,
+            policy_factory=actor_factory,
+            frames_per_batch=horizon,
+            total_frames=horizon * (len(seeds) + workers),
+            collector_kwargs={"traj_format": "cat", "trajs_per_batch": 1},
+        )
     elif workers == 1:
         collector = Collector(env_fns[0], **common)
     else:

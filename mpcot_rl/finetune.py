@@ -72,6 +72,9 @@ ONLINE_RL_COLUMNS = ("task", "train_seed", "env_steps", "K", "M", "episodes", "s
 
 STATE_FILE = "finetune_state.pt"
 
+BACKENDS = ("process", "ray")
+"""Where :func:`finetune` collects (``FinetuneConfig.backend``)."""
+
 
 @dataclasses.dataclass
 class FinetuneConfig:
@@ -92,6 +95,9 @@ class FinetuneConfig:
         train: one of :data:`TRAINABLE`.
         reward_mode: ManiSkill reward, summed over each executed chunk.
         workers: collector env processes (1: in this process).
+        backend: ``"process"`` (TorchRL's ``Collector`` / ``MultiSyncCollector`` on this
+            machine) or ``"ray"`` (TorchRL's ``RayCollector``: one remote collector per worker
+            on the Ray cluster ``ray.init`` connects to; a local one if none is running).
         eval_every: batches between validation evaluations (0: only at the end).
         val_episodes: validation episodes per evaluation (seeds 5000+).
         test_episodes: evaluation episodes of the start, best and last policy (10000+).
@@ -113,6 +119,7 @@ class FinetuneConfig:
     train: str = "scorer"
     reward_mode: str = "normalized_dense"
     workers: int = 1
+    backend: str = "process"
     eval_every: int = 5
     val_episodes: int = 20
     test_episodes: int = 100
@@ -122,6 +129,8 @@ class FinetuneConfig:
         self.budget = (int(self.budget[0]), int(self.budget[1]))
         if self.budget[1] < 2 or self.budget[0] < 0:
             raise ValueError(f"budget must be (K >= 0, M >= 2) to choose a path, got {self.budget}")
+        if self.backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
         if self.train not in TRAINABLE:
             raise ValueError(f"train must be one of {TRAINABLE}, got {self.train!r}")
         for name in ("frames", "frames_per_batch", "epochs", "minibatch", "workers"):
@@ -396,7 +405,26 @@ def finetune(
     bar = tqdm(total=config.batches, initial=done_batches, disable=not show_progress)
     if remaining > 0:
         seed0 = config.seed * 1000 + done_batches
-        if config.workers == 1:
+        if config.backend == "ray":
+            from torchrl.collectors.distributed import RayCollector
+
+            if config.frames_per_batch % config.workers:
+                raise ValueError(
+                    f"with backend='ray' workers ({config.workers}) must divide "
+                    f"frames_per_batch ({config.frames_per_batch})"
+                )
+            # sync=True: one batch gathers every remote collector's share (frames_per_batch /
+            # workers each), as MultiSyncCollector does
+            collector = RayCollector(
+                [functools.partial(env_fn, seed=seed0 + w) for w in range(config.workers)],
+                collector_policy,
+                num_collectors=config.workers,
+                frames_per_batch=config.frames_per_batch,
+                total_frames=remaining * config.frames_per_batch,
+                sync=True,
+                ray_init_config={"num_cpus": max(config.workers, 1), "include_dashboard": False},
+            )
+        elif config.workers == 1:
             collector = Collector(
                 functools.partial(env_fn, seed=seed0),
                 collector_policy,

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # One-time, idempotent set-up for mpcot-rl on a fresh Debian/Ubuntu machine.
 #
-#   bash scripts/setup.sh            # system Vulkan driver (if needed) + .venv + package with [dev]
+#   bash scripts/setup.sh            # system Vulkan driver (if needed) + .venv + package with [dev,ray]
 #   EXTRAS=dev,vlm bash scripts/setup.sh
 #   VENV=/path/to/venv bash scripts/setup.sh
 #
@@ -19,7 +19,7 @@ set -euo pipefail
 
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 VENV="${VENV:-$here/.venv}"
-EXTRAS="${EXTRAS:-dev}"
+EXTRAS="${EXTRAS:-dev,ray}"
 PYTHON="${PYTHON:-python3.11}"
 TORCH_VERSION="2.13.0"
 

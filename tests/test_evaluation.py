@@ -220,3 +220,15 @@ def test_ray_collector_evaluation(checkpoint: Path) -> None:
     finally:
         ray.shutdown()
     assert [r.seed for r in records] == [10_000, 10_001]
+    local, _ = evaluation.rollout_episodes(
+        "PickCube",
+        functools.partial(evaluation._checkpoint_actor, str(checkpoint), (3, 2), "soft"),
+        evaluation.episode_seeds(2),
+        workers=2,
+        max_episode_steps=16,
+        show_progress=False,
+    )
+    # the same episodes as with local processes: the backend changes where, not what
+    assert [(r.seed, r.steps, r.success_once) for r in records] == [
+        (r.seed, r.steps, r.success_once) for r in local
+    ]

@@ -151,3 +151,40 @@ def test_online_report_merges_rows_by_task_seed_and_steps(tmp_path) -> None:
         ("1", "0", "38"),
     ]
     assert "| StackCube | 0 | 800 | (5, 4) | 47/100 = 47 %" in md.read_text()
+
+
+@pytest.mark.sim
+@pytest.mark.slow
+@pytest.mark.skipif(
+    __import__("importlib").util.find_spec("ray") is None,
+    reason="Ray is not installed (pip install 'mpcot-rl[ray]'; scripts/setup.sh installs it)",
+)
+def test_finetune_collects_with_torchrls_ray_collector(tmp_path) -> None:
+    import ray
+
+    ckpt = tiny_checkpoint(tmp_path / "policy")
+    cfg = FinetuneConfig(
+        task="PickCube",
+        budget=(3, 2),
+        frames=64,
+        frames_per_batch=32,
+        minibatch=16,
+        epochs=1,
+        eval_every=0,
+        val_episodes=1,
+        test_episodes=1,
+        workers=2,
+        backend="ray",
+    )
+    try:
+        out = finetune(ckpt, tmp_path / "ft", cfg, show_progress=False)
+    finally:
+        ray.shutdown()
+    assert out["env_steps"] == 64 * 8
+    history = json.loads((tmp_path / "ft" / "history.json").read_text())
+    assert [h["batch"] for h in history if "train_success" in h] == [1, 2]
+    start = MPCoTPolicy.from_pretrained(ckpt).state_dict()
+    state = torch.load(tmp_path / "ft" / "finetune_state.pt", weights_only=False)
+    assert any(not torch.equal(v, start[k]) for k, v in state["policy"].items())
+    with pytest.raises(ValueError, match="backend must be one of"):
+        FinetuneConfig(backend="slurm")
