@@ -292,8 +292,19 @@ def test_rgb_episode_has_front_and_wrist_images(tmp_path: Path) -> None:
 
 
 # ------------------------------------------------------------------------------ LeRobot
-def _write_lerobot(root: Path, *, version: str, lengths: list[int]) -> dict[str, torch.Tensor]:
+def _write_lerobot(
+    root: Path,
+    *,
+    version: str,
+    lengths: list[int],
+    cameras: tuple[str, str] = ("front", "wrist"),
+    state_dim: int = 3,
+    action_dim: int = 2,
+    tasks: tuple[str, str] = ("pick up the cube", "push the cube"),
+) -> dict[str, torch.Tensor]:
     """A tiny LeRobot dataset in the documented on-disk layout (v2.1 or v3.0).
+
+    ``cameras`` names the (PNG-in-parquet, MP4) camera features ``observation.images.<name>``.
 
     v2.1: one parquet per episode, a PNG "image" feature in the parquet, an MP4 "video" feature
     (one file per episode), tasks.jsonl / episodes.jsonl. v3.0: one parquet for all episodes,
@@ -307,19 +318,20 @@ def _write_lerobot(root: Path, *, version: str, lengths: list[int]) -> dict[str,
     fps, side = 10, 16
     total = sum(lengths)
     gen = torch.Generator().manual_seed(0)
-    state = torch.randn(total, 3, generator=gen)
-    action = torch.randn(total, 2, generator=gen)
+    state = torch.randn(total, state_dim, generator=gen)
+    action = torch.randn(total, action_dim, generator=gen)
     front = torch.randint(0, 255, (total, side, side, 3), dtype=torch.uint8, generator=gen)
     wrist_level = torch.arange(total) * 7 % 250  # flat grey frames survive lossy coding
     episode = torch.cat([torch.full((n,), i) for i, n in enumerate(lengths)])
     frame = torch.cat([torch.arange(n) for n in lengths])
-    tasks = ["pick up the cube", "push the cube"]
+    tasks = list(tasks)
+    front_key, wrist_key = (f"observation.images.{c}" for c in cameras)
     task_index = episode % 2
     features = {
-        "observation.state": {"dtype": "float32", "shape": [3]},
-        "action": {"dtype": "float32", "shape": [2]},
-        "observation.images.front": {"dtype": "image", "shape": [side, side, 3]},
-        "observation.images.wrist": {"dtype": "video", "shape": [side, side, 3]},
+        "observation.state": {"dtype": "float32", "shape": [state_dim]},
+        "action": {"dtype": "float32", "shape": [action_dim]},
+        front_key: {"dtype": "image", "shape": [side, side, 3]},
+        wrist_key: {"dtype": "video", "shape": [side, side, 3]},
         "timestamp": {"dtype": "float32", "shape": [1]},
         "frame_index": {"dtype": "int64", "shape": [1]},
         "episode_index": {"dtype": "int64", "shape": [1]},
@@ -332,7 +344,7 @@ def _write_lerobot(root: Path, *, version: str, lengths: list[int]) -> dict[str,
             {
                 "observation.state": state[sel].tolist(),
                 "action": action[sel].tolist(),
-                "observation.images.front": [
+                front_key: [
                     {"bytes": cv2.imencode(".png", f.numpy()[..., ::-1])[1].tobytes(), "path": None}
                     for f in front[sel]
                 ],
@@ -365,7 +377,7 @@ def _write_lerobot(root: Path, *, version: str, lengths: list[int]) -> dict[str,
             path.parent.mkdir(parents=True, exist_ok=True)
             pq.write_table(rows(sel), path)
             write_video(
-                root / f"videos/chunk-000/observation.images.wrist/episode_{i:06d}.mp4",
+                root / f"videos/chunk-000/{wrist_key}/episode_{i:06d}.mp4",
                 wrist_level[sel],
             )
         (root / "meta/tasks.jsonl").write_text(
@@ -383,13 +395,13 @@ def _write_lerobot(root: Path, *, version: str, lengths: list[int]) -> dict[str,
         path = root / "data/chunk-000/file-000.parquet"
         path.parent.mkdir(parents=True)
         pq.write_table(rows(torch.ones(total, dtype=torch.bool)), path)
-        write_video(root / "videos/observation.images.wrist/chunk-000/file-000.mp4", wrist_level)
+        write_video(root / f"videos/{wrist_key}/chunk-000/file-000.mp4", wrist_level)
         pq.write_table(
             pa.table({"task_index": [0, 1]}).append_column("__index_level_0__", [tasks]),
             root / "meta/tasks.parquet",
         )
         starts = torch.tensor([0, *lengths]).cumsum(0)[:-1]
-        key = "videos/observation.images.wrist"
+        key = f"videos/{wrist_key}"
         (root / "meta/episodes/chunk-000").mkdir(parents=True)
         pq.write_table(
             pa.table(
@@ -470,3 +482,40 @@ def test_failed_plans_are_dropped_counted_and_not_retried(tmp_path: Path) -> Non
         generate_demos("PegInsertionSide", 1, tmp_path, workers=0, max_attempts=2, progress=False)
     assert (tmp_path / "episodes" / "failed_0.json").stat().st_mtime_ns == stamp
     assert not (tmp_path / "storage").exists()
+
+
+@pytest.mark.parametrize("version", ["v2.1", "v3.0"])
+def test_convert_a_libero_set_in_lerobot_format(tmp_path: Path, version: str) -> None:
+    """LIBERO's LeRobot layout: ``observation.images.image`` (agent view) and
+    ``observation.images.wrist_image``, the 8-D state, 7-D delta-EE actions, task strings; the
+    converted set has the keys and widths :class:`mpcot_rl.envs.LiberoEnv` gives."""
+    from mpcot_rl.collectors import convert_lerobot
+
+    tasks = (
+        "pick up the alphabet soup and place it in the basket",
+        "pick up the cream cheese and place it in the basket",
+    )
+    truth = _write_lerobot(
+        tmp_path / "libero",
+        version=version,
+        lengths=[6, 3],
+        cameras=("image", "wrist_image"),
+        state_dim=8,
+        action_dim=7,
+        tasks=tasks,
+    )
+    meta = convert_lerobot(
+        tmp_path / "libero", tmp_path / "demos", task="libero_object", control_mode="libero_osc"
+    )
+    assert meta["num_episodes"] == 2 and meta["obs_mode"] == "rgb"
+    assert meta["task"] == "libero_object" and meta["control_mode"] == "libero_osc"
+    data = load_demos(tmp_path / "demos")[0][:]
+    assert data["observation", "state"].shape == (9, 8) and data["action"].shape == (9, 7)
+    torch.testing.assert_close(data["action"].clone(), truth["action"])
+    # the agent view is "image", the wrist camera "wrist_image", as LiberoEnv names them
+    assert torch.equal(data["observation", "image"], truth["front"].permute(0, 3, 1, 2))
+    wrist = data["observation", "wrist_image"].float().mean(dim=(1, 2, 3))
+    assert (wrist - truth["wrist"].float()).abs().max() < 6
+    texts = data.get("language_instruction").tolist()
+    assert texts[0] == tasks[0] and texts[6] == tasks[1]
+    assert data["next", "done"].squeeze(-1).nonzero().squeeze(-1).tolist() == [5, 8]
