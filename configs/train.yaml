@@ -2,6 +2,7 @@
 # Compose with overrides, e.g.  mpcot train task=stackcube model=direct optim.steps=2000
 #                          or   mpcot train experiment=tiny_cpu
 defaults:
+  - mpcot_train_schema  # policy / reasoner typed from PolicyConfig (mpcot_rl.config_schema)
   - task: pickcube
   - model: mpcot
   - ablation: full
@@ -22,31 +23,23 @@ data:
   max_episodes: null    # use only the first N demonstrations (low-data studies); null: all
   trim_after_success: ${oc.select:task.trim_after_success,null}  # keep N steps after first success
 
+# policy and reasoner: every PolicyConfig field exists here with the dataclass default
+# (mpcot_rl/policy.py documents each one: dim 512, horizon 8, tau 0.7, code_scale 0.02, ...);
+# the lines below are only where this training recipe differs from it, or reads the task.
 policy:
-  backbone: state       # state | vision_language | vlm
-  dim: 512              # latent width d
-  horizon: 8            # H: action chunk length (8 in simulation)
-  backbone_hidden: 512
-  backbone_layers: 3
+  backbone_hidden: 512  # recipe (dataclass: 256)
+  backbone_layers: 3    # recipe (dataclass: 2)
+  head_hidden: 512      # recipe (dataclass: null = dim)
+  image_size: 128       # recipe (dataclass: null = as the env gives them); vision_language only
   state_features: ${oc.select:task.state_features,null}  # task-relative features (mpcot_rl.features)
   state_history: ${oc.select:task.state_history,false}    # + change since the previous env step
   input_noise: ${oc.select:task.input_noise,0.0}          # train-time noise on standardised inputs
   normalization: ${oc.select:task.normalization,min_max}  # actions: min_max ([-1, 1]) | mean_std
-  head_hidden: 512
-  head_blocks: 2
-  instruction_dim: 64
-  image_size: 128       # vision_language backbone only
-  vlm_path: null        # vlm backbone only: local folder with transformers weights
-  lora_rank: 32         # vlm backbone only (paper: LoRA r=32); 0 disables LoRA
 
 reasoner:
-  tau: 0.7
-  code_scale: 0.02      # sigma_e (paper); with code_scale_mode=relative: code / context RMS
-  code_scale_mode: absolute  # absolute (paper) | relative (codes scaled by the context's RMS)
-  jitter_scale: 0.01    # per-step training jitter std (the paper leaves it unstated; see README)
-  dropout: 0.1          # refiner dropout; one mask per state, shared by its M paths
-  compute_dropout: true # training draws K_hat <= K, M_hat <= M per step
-  bypass_prob: 0.1      # P(a compute-dropout step is the (0, 1) bypass): the checkpoint decodes at (0, 1)
+  jitter_scale: 0.01    # recipe (dataclass: null = code_scale / 2); the paper leaves it unstated
+  compute_dropout: true # recipe (dataclass: false): training draws K_hat <= K, M_hat <= M per step
+  bypass_prob: 0.1      # recipe (dataclass: 0): P(a compute-dropout step is the (0, 1) bypass)
 
 loss:               # the reward weights, lambda_RL, lambda_div and aggregation come from `ablation`
   gamma_div: null       # null -> d / 4 (paper) | median (median pairwise squared path distance) | a number

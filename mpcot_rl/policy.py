@@ -42,13 +42,17 @@ from mpcot_rl.reasoning import (
 __all__ = [
     "BACKBONES",
     "CHECKPOINT_FORMAT",
+    "NODE_FIELDS",
     "NORMALIZATIONS",
+    "NOT_IN_NODES",
+    "REASONER_FIELDS",
     "ActionNormalizer",
     "MPCoTPolicy",
     "ObservationNeeds",
     "PolicyConfig",
     "build_policy_from_config",
     "load_policy",
+    "policy_config_kwargs",
 ]
 
 logger = logging.getLogger(__name__)
@@ -711,6 +715,69 @@ def read_checkpoint_json(path: str | Path) -> dict[str, Any]:
 
 
 # ------------------------------------------------------------------------ training-recipe glue
+REASONER_FIELDS: tuple[str, ...] = (
+    "tau",
+    "code_scale",
+    "code_scale_mode",
+    "jitter_scale",
+    "dropout",
+    "compute_dropout",
+    "bypass_prob",
+    "max_width",
+    "expansion",
+    "scorer_hidden",
+)
+"""``PolicyConfig`` fields under the config's ``reasoner`` node (the others: ``policy``)."""
+
+NOT_IN_NODES: dict[str, str] = {
+    "state_dim": "the demo set's state statistics",
+    "action_dim": "the demo set's action statistics",
+    "train_budget": "model.train_budget",
+    "inference_budget": "model.inference_budget",
+    "aggregation": "ablation.aggregation",
+    "decode_paths": "a runtime switch (MPCoTPolicy.decode_paths)",
+}
+"""``PolicyConfig`` fields set from elsewhere, and where from."""
+
+
+NODE_FIELDS: tuple[str, ...] = tuple(
+    f.name for f in dataclasses.fields(PolicyConfig) if f.name not in NOT_IN_NODES
+)
+"""``PolicyConfig`` fields set from the training config's ``policy`` / ``reasoner`` nodes."""
+
+
+def policy_config_kwargs(policy_node: Any, reasoner_node: Any) -> dict[str, Any]:
+    """``PolicyConfig`` keyword arguments from the composed ``policy`` and ``reasoner`` nodes.
+
+    A node may be a DictConfig, a mapping or ``None``; a field it lacks keeps the dataclass
+    default (there is no other default). A key that is not a field of its node raises.
+
+    Raises:
+        ValueError: for a key that is not a ``PolicyConfig`` field of that node.
+    """
+    from omegaconf import DictConfig, OmegaConf
+
+    out: dict[str, Any] = {}
+    for node, allowed, where in (
+        (policy_node, set(NODE_FIELDS) - set(REASONER_FIELDS), "policy"),
+        (reasoner_node, set(REASONER_FIELDS), "reasoner"),
+    ):
+        if node is None:
+            continue
+        values = (
+            OmegaConf.to_container(node, resolve=True) if isinstance(node, DictConfig) else node
+        )
+        unknown = sorted(set(values) - allowed)
+        if unknown:
+            raise ValueError(
+                f"{where} has keys that are not PolicyConfig fields: {unknown}; "
+                f"allowed: {sorted(allowed)}"
+            )
+        for key, value in values.items():
+            out[key] = tuple(value) if isinstance(value, list) else value
+    return out
+
+
 def _get(node: Any, name: str, default: Any = None) -> Any:
     if node is None:
         return default
@@ -732,36 +799,20 @@ def build_policy_from_config(cfg: Any, meta: Mapping[str, Any]) -> MPCoTPolicy:
     action_stats, state_stats = stats.get("action"), stats.get("state")
     if action_stats is None:
         raise ValueError("the demo metadata has no action statistics (meta['statistics'])")
-    lora_rank = _get(pol, "lora_rank", 32)
-    jitter = _get(rea, "jitter_scale", None)
+    kwargs = policy_config_kwargs(pol, rea)  # no defaults here: PolicyConfig's apply
+    if kwargs.get("lora_rank") == 0:
+        kwargs["lora_rank"] = None  # the config's "0 disables LoRA"
+    for name, where in (("train_budget", model), ("inference_budget", model)):
+        value = _get(where, name, None)
+        if value is not None:
+            kwargs[name] = tuple(int(x) for x in value)
+    aggregation = _get(_get(cfg, "ablation"), "aggregation", None)
+    if aggregation is not None:
+        kwargs["aggregation"] = str(aggregation)
     config = PolicyConfig(
-        backbone=str(_get(pol, "backbone", "state")),
         state_dim=len(state_stats["mean"]) if state_stats else 0,
-        backbone_hidden=int(_get(pol, "backbone_hidden", 256)),
-        backbone_layers=int(_get(pol, "backbone_layers", 2)),
-        instruction_dim=int(_get(pol, "instruction_dim", 64)),
-        image_size=_get(pol, "image_size", None),
-        vlm_path=_get(pol, "vlm_path", None),
-        lora_rank=int(lora_rank) if lora_rank else None,
-        dim=int(_get(pol, "dim", 512)),
-        horizon=int(_get(pol, "horizon", 8)),
         action_dim=len(action_stats["mean"]),
-        head_hidden=_get(pol, "head_hidden", None),
-        head_blocks=int(_get(pol, "head_blocks", 2)),
-        train_budget=tuple(int(x) for x in _get(model, "train_budget", (3, 2))),
-        inference_budget=tuple(int(x) for x in _get(model, "inference_budget", (5, 4))),
-        tau=float(_get(rea, "tau", 0.7)),
-        code_scale=float(_get(rea, "code_scale", 0.02)),
-        code_scale_mode=str(_get(rea, "code_scale_mode", "absolute")),
-        bypass_prob=float(_get(rea, "bypass_prob", 0.0)),
-        jitter_scale=None if jitter is None else float(jitter),
-        dropout=float(_get(rea, "dropout", 0.1)),
-        compute_dropout=bool(_get(rea, "compute_dropout", False)),
-        aggregation=str(_get(_get(cfg, "ablation"), "aggregation", "soft")),
-        state_features=_get(pol, "state_features", None),
-        state_history=bool(_get(pol, "state_history", False)),
-        input_noise=float(_get(pol, "input_noise", 0.0)),
-        normalization=str(_get(pol, "normalization", "min_max")),
+        **kwargs,
     )
     normalizer = ActionNormalizer.from_statistics(action_stats, mode=config.normalization)
     policy = MPCoTPolicy(config, normalizer=normalizer)

@@ -83,6 +83,9 @@ def load_config(overrides: Sequence[str] = (), *, config_path: str | None = None
     from hydra.errors import HydraException
     from omegaconf.errors import OmegaConfBaseException
 
+    from mpcot_rl.config_schema import register_schema
+
+    register_schema()  # the typed policy / reasoner nodes train.yaml extends
     folder = Path(config_path) if config_path else config_dir()
     try:
         with initialize_config_dir(config_dir=str(folder.resolve()), version_base=None):
