@@ -374,44 +374,44 @@ def batch_path_statistics(
 
     expert_n = policy.normalizer.normalize(batch["vla_action", "chunk"])
     valid = ~batch["action_is_pad"].bool()
-    previous = (policy.training, policy.decode_paths)
+    was_training = policy.training
     policy.eval()
-    policy.decode_paths = True
     out: dict[tuple[int, int], dict[str, float]] = {}
     try:
-        for k, m in grid:
-            acc: dict[str, list[float]] = {}
-            for code_seed in code_seeds if (k, m) != (0, 1) else code_seeds[:1]:
-                codes = (
-                    contextlib.nullcontext()
-                    if code_seed is None
-                    else policy.reasoner.code_seed_context(code_seed)
-                )
-                with policy.budget(k, m), codes:
-                    td = policy(batch.copy())
-                z, context = td["paths", "z"], td["context"]
-                chunks_n = policy.normalizer.normalize(td["paths", "chunk"])  # (..., M, H, A)
-                agg_n = policy.normalizer.normalize(td["vla_action", "chunk"])
-                err = ((agg_n - expert_n).abs().mean(-1) * valid).sum() / valid.sum().clamp_min(1)
-                est = batch.copy()  # the expert chunk, not the policy's prediction
-                est.set(("paths", "chunk"), td["paths", "chunk"])
-                estimator(est)
-                returns = est["paths", "return"]
-                best = returns >= returns.amax(-1, keepdim=True)
-                values = {
-                    "path_spread": F.path_spread(z).mean(),
-                    "refinement_similarity": F.refinement_similarity(z, context).mean(),
-                    "branch_action_l1": F.branch_action_spread(chunks_n).mean(),
-                    "aggregate_l1": err,
-                    "path_consistency": F.path_consistency(td["paths", "logits"], returns).mean(),
-                    "path_consistency_chance": best.float().mean(-1).mean(),
-                }
-                for name, value in values.items():
-                    acc.setdefault(name, []).append(float(value))
-            out[(k, m)] = {name: sum(v) / len(v) for name, v in acc.items()}
+        with policy.decoding_paths(True):
+            for k, m in grid:
+                acc: dict[str, list[float]] = {}
+                for code_seed in code_seeds if (k, m) != (0, 1) else code_seeds[:1]:
+                    codes = (
+                        contextlib.nullcontext()
+                        if code_seed is None
+                        else policy.reasoner.code_seed_context(code_seed)
+                    )
+                    with policy.budget(k, m), codes:
+                        td = policy(batch.copy())
+                    z, context, logits = td["paths", "z"], td["context"], td["paths", "logits"]
+                    chunks_n = policy.normalizer.normalize(td["paths", "chunk"])  # (..., M, H, A)
+                    agg_n = policy.normalizer.normalize(td["vla_action", "chunk"])
+                    per_step = (agg_n - expert_n).abs().mean(-1) * valid
+                    err = per_step.sum() / valid.sum().clamp_min(1)
+                    est = batch.copy()  # the expert chunk, not the policy's prediction
+                    est.set(("paths", "chunk"), td["paths", "chunk"])
+                    estimator(est)
+                    returns = est["paths", "return"]
+                    best = returns >= returns.amax(-1, keepdim=True)
+                    values = {
+                        "path_spread": F.path_spread(z).mean(),
+                        "refinement_similarity": F.refinement_similarity(z, context).mean(),
+                        "branch_action_l1": F.branch_action_spread(chunks_n).mean(),
+                        "aggregate_l1": err,
+                        "path_consistency": F.path_consistency(logits, returns).mean(),
+                        "path_consistency_chance": best.float().mean(-1).mean(),
+                    }
+                    for name, value in values.items():
+                        acc.setdefault(name, []).append(float(value))
+                out[(k, m)] = {name: sum(v) / len(v) for name, v in acc.items()}
     finally:
-        policy.train(previous[0])
-        policy.decode_paths = previous[1]
+        policy.train(was_training)
     return out
 
 

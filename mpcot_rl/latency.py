@@ -272,21 +272,17 @@ def benchmark_policy(
     policy = policy.to(device)
     observation = observation.to(device)
     rows: dict[tuple[int, int], tuple[LatencyStats, LatencyStats]] = {}
-    decode_paths = policy.decode_paths
-    policy.decode_paths = False
-    try:
-        with _eval_mode(policy), torch.inference_mode(), _autocast(device):
-            context = policy.backbone(observation.copy()).get("context")
-            ctx_td = TensorDict({"context": context}, batch_size=context.shape[:-1])
-            fns: list[Callable[[], Any]] = []
-            for depth, width in grid:
-                fns.append(_with_budget(policy.reasoner, depth, width, policy, observation))
-                fns.append(_with_budget(policy.reasoner, depth, width, policy.reasoner, ctx_td))
-            stats = measure_interleaved(fns, device=device, warmup=warmup, iters=iters, clock=clock)
-            for i, key in enumerate(grid):
-                rows[key] = (stats[2 * i], stats[2 * i + 1])
-    finally:
-        policy.decode_paths = decode_paths
+    no_branches = policy.decoding_paths(False)
+    with no_branches, _eval_mode(policy), torch.inference_mode(), _autocast(device):
+        context = policy.backbone(observation.copy()).get("context")
+        ctx_td = TensorDict({"context": context}, batch_size=context.shape[:-1])
+        fns: list[Callable[[], Any]] = []
+        for depth, width in grid:
+            fns.append(_with_budget(policy.reasoner, depth, width, policy, observation))
+            fns.append(_with_budget(policy.reasoner, depth, width, policy.reasoner, ctx_td))
+        stats = measure_interleaved(fns, device=device, warmup=warmup, iters=iters, clock=clock)
+        for i, key in enumerate(grid):
+            rows[key] = (stats[2 * i], stats[2 * i + 1])
     direct = rows[(0, 1)][0].value(statistic)
     return [
         GridRow(

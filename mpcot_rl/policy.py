@@ -516,6 +516,26 @@ class MPCoTPolicy(TensorDictModuleBase):
         with self.reasoner.budget(depth, width):
             yield self
 
+    @contextlib.contextmanager
+    def decoding_paths(self, on: bool | None = True) -> Iterator[MPCoTPolicy]:
+        """Temporarily decode every branch into ``("paths", "chunk")`` (``on=True``), never
+        (``False``), or as the mode says (``None``: in training mode only); restored on exit.
+
+        Examples:
+            >>> policy = MPCoTPolicy(PolicyConfig(state_dim=3, dim=8, action_dim=2)).eval()
+            >>> with policy.decoding_paths():
+            ...     policy.decode_paths
+            True
+            >>> policy.decode_paths is None
+            True
+        """
+        previous = self.decode_paths
+        self.decode_paths = on
+        try:
+            yield self
+        finally:
+            self.decode_paths = previous
+
     def parameter_overhead(self) -> ParameterOverhead:
         """Parameters the reasoner adds, relative to the backbone (the paper reports 2.7%)."""
         return parameter_overhead(self.reasoner, self.backbone)

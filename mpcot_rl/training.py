@@ -746,17 +746,16 @@ def _validate(
     Returns:
         ``{"val/<key>": value}`` for every scalar the loss returns.
     """
-    was_training, decode = policy.training, policy.decode_paths
+    was_training = policy.training
     try:
-        with _global_rng_untouched():
-            policy.eval()  # no dropout, no jitter, inference codes
-            policy.decode_paths = True  # the loss also scores the branches
+        # no dropout, no jitter, inference codes; the loss also scores the branches
+        with _global_rng_untouched(), policy.decoding_paths(True):
+            policy.eval()
             batch = data.sample().to(device)
             out = loss_module(batch)
             return {f"val/{k}": float(v) for k, v in out.items() if v.numel() == 1}
     finally:
         policy.train(was_training)
-        policy.decode_paths = decode
 
 
 def _evaluate(cfg: DictConfig, policy_path: Path, budget: tuple[int, ...]) -> dict[str, Any]:

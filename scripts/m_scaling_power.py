@@ -32,9 +32,10 @@ from mpcot_rl.metrics import atomic_write_text, mcnemar_exact, wilson_interval
 RUNS = Path("outputs/study/runs/StackCube-25")
 OUT = Path(os.environ.get("MPCOT_M_POWER_OUT", "outputs/m_power"))
 SEEDS = (0, 1, 2)
-CELLS: tuple[tuple[int, str], ...] = ((1, "soft"), (8, "soft"), (8, "uniform"))
-"""(M, aggregation) at K = 5. Uniform at M = 8 averages the paths without the scorer: if it
-matches soft, the gain along M comes from averaging the paths, not from weighting them."""
+CELLS: tuple[tuple[int, str], ...] = ((1, "soft"), (4, "soft"), (8, "soft"), (8, "uniform"))
+"""(M, aggregation) at K = 5. M = 4 is the training width; uniform at M = 8 averages the paths
+without the scorer: if it matches soft, the gain along M comes from averaging the paths, not
+from weighting them. A cell whose runs are missing is left out of the report."""
 EPISODES = 300
 
 
@@ -108,7 +109,11 @@ def report() -> None:
                 )
     comparisons = [
         (a, b)
-        for a, b in (((1, "soft"), (8, "soft")), ((8, "soft"), (8, "uniform")))
+        for a, b in (
+            ((1, "soft"), (8, "soft")),
+            ((4, "soft"), (8, "soft")),
+            ((8, "soft"), (8, "uniform")),
+        )
         if a in cells and b in cells
     ]
     head = " | ".join(f"(5, {m}) {agg}" for m, agg in cells)
