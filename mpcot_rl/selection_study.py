@@ -71,7 +71,7 @@ ORACLE_WIDTHS: tuple[int, ...] = (2, 4, 8)
 LOOKAHEAD_CHUNKS = 3
 """Chunks the lookahead oracle judges each branch over (the branch's, then the policy's)."""
 
-LOOKAHEAD_WIDTHS: tuple[int, ...] = (4, 8)
+LOOKAHEAD_WIDTHS: tuple[int, ...] = (2, 4)
 """M of the lookahead-oracle runs, at K = 5."""
 
 LOOKAHEAD_PROTOCOL = f"ground_truth_lookahead_{LOOKAHEAD_CHUNKS}"

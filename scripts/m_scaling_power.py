@@ -39,15 +39,36 @@ from weighting them. A cell whose runs are missing is left out of the report."""
 EPISODES = 300
 
 
+DIRECT = (0, "direct")
+"""The direct policy (no reasoning, (0, 1)) of the same seed, trained on the same 25 demos with
+the study's settings (``mpcot study``'s ``direct`` variant), as a cell of its own."""
+
+
 def cell_dir(seed: int, m: int, agg: str) -> Path:
+    if (m, agg) == DIRECT:
+        return OUT / f"s{seed}_direct"
     return OUT / (f"s{seed}_M{m}" if agg == "soft" else f"s{seed}_M{m}_{agg}")
+
+
+def direct_policy(seed: int) -> Path:
+    """Trains (or finds in the study's cache) the direct policy of ``seed``."""
+    from mpcot_rl.study import Setting, Study, StudyPlan
+
+    return Study(StudyPlan.default(), show_progress=False).train(
+        Setting("StackCube", 25), "direct", seed
+    )
 
 
 def run_cells(episodes: int) -> None:
     for seed in SEEDS:
-        for m, agg in CELLS:
+        for m, agg in (*CELLS, DIRECT):
             out = cell_dir(seed, m, agg)
             if (out / "summary.json").exists():
+                continue
+            if (m, agg) == DIRECT:
+                evaluate_checkpoint(
+                    direct_policy(seed), episodes=episodes, workers=2, out_dir=out, latency=False
+                )
                 continue
             evaluate_checkpoint(
                 RUNS / f"mpcot-s{seed}" / "policy",
@@ -74,7 +95,11 @@ def _test(a: list[int], b: list[int]) -> str:
 
 
 def report() -> None:
-    cells = [c for c in CELLS if all((cell_dir(s, *c) / "episodes.csv").exists() for s in SEEDS)]
+    cells = [
+        c
+        for c in (DIRECT, *CELLS)
+        if all((cell_dir(s, *c) / "episodes.csv").exists() for s in SEEDS)
+    ]
     rows, lines, repro = [], [], []
     pooled: dict[tuple[int, str], list[int]] = {c: [] for c in cells}
     per: dict[tuple[int, tuple[int, str]], list[int]] = {}
@@ -90,16 +115,17 @@ def report() -> None:
                 {
                     "task": "StackCube",
                     "demos": 25,
+                    "variant": "direct" if (m, agg) == DIRECT else "mpcot",
                     "train_seed": seed,
-                    "K": 5,
-                    "M": m,
-                    "aggregation": agg,
+                    "K": 0 if (m, agg) == DIRECT else 5,
+                    "M": 1 if (m, agg) == DIRECT else m,
+                    "aggregation": "soft" if (m, agg) == DIRECT else agg,
                     "episodes": len(ok),
                     "successes_once": sum(ok),
                 }
             )
             cached = RUNS / f"mpcot-s{seed}" / "cells" / f"evaluation_K5_M{m}_{agg}_n100.json"
-            if cached.exists():
+            if (m, agg) != DIRECT and cached.exists():
                 old = json.loads(cached.read_text())
                 pairs = list(zip(old["episode_success_once"], ok, strict=False))
                 same = sum(int(a == b) for a, b in pairs)
@@ -110,14 +136,19 @@ def report() -> None:
     comparisons = [
         (a, b)
         for a, b in (
+            (DIRECT, (8, "soft")),
             ((1, "soft"), (8, "soft")),
             ((4, "soft"), (8, "soft")),
             ((8, "soft"), (8, "uniform")),
         )
         if a in cells and b in cells
     ]
-    head = " | ".join(f"(5, {m}) {agg}" for m, agg in cells)
-    tests = " | ".join(f"{a[0]} {a[1]} vs {b[0]} {b[1]}" for a, b in comparisons)
+
+    def name(c: tuple[int, str]) -> str:
+        return "direct (0, 1)" if c == DIRECT else f"MPCoT (5, {c[0]}) {c[1]}"
+
+    head = " | ".join(name(c) for c in cells)
+    tests = " | ".join(f"{name(a)} vs {name(b)}" for a, b in comparisons)
     for seed in SEEDS:
         counts = " | ".join(f"{sum(per[seed, c])}/{len(per[seed, c])}" for c in cells)
         ps = " | ".join(_test(per[seed, a], per[seed, b]) for a, b in comparisons)
@@ -138,7 +169,9 @@ def report() -> None:
         "",
         f"Regenerate: `nice .venv/bin/python scripts/m_scaling_power.py` (commit `{commit}`; "
         "needs the selection stage's checkpoints in `outputs/study/runs/StackCube-25`). "
-        f"K = 5, evaluation seeds 10000-{10000 + n_seeds - 1} per training seed; success_once. "
+        f"MPCoT at K = 5; evaluation seeds 10000-{10000 + n_seeds - 1} per training seed; "
+        "success_once. The direct policy of each seed is trained on the same 25 demos with the "
+        "study's settings (`outputs/study/runs/StackCube-25/direct-s*`). "
         "Test columns: episodes only the first / only the second variant solved, exact McNemar p.",
         "",
         f"| train seed | {head} | {tests} |",

@@ -159,7 +159,7 @@ def test_quick_study_runs_end_to_end_and_resumes(tmp_path, capsys) -> None:
     one = [r for r in oracle if r["protocol"] == "ground_truth_scored"]
     assert sorted(int(r["M"]) for r in one) == [2, 4, 8]
     ahead = [r for r in oracle if r["protocol"] == "ground_truth_lookahead_3"]
-    assert sorted(int(r["M"]) for r in ahead) == [4, 8]
+    assert sorted(int(r["M"]) for r in ahead) == [2, 4]
     assert all(int(r["states"]) > 0 and int(r["episodes"]) == 1 for r in ahead)
     assert all(int(r["states"]) > 0 for r in oracle)
     assert {(r["K"], r["M"]) for r in sel if r["selector"] == "checkpoint"} >= {
