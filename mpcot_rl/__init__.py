@@ -20,6 +20,7 @@ from mpcot_rl._version import __version__
 _LAZY: dict[str, str] = {
     "LatentReasoner": "mpcot_rl.reasoning",
     "AdaptiveBudget": "mpcot_rl.reasoning",
+    "AdaptiveBudgetPolicy": "mpcot_rl.policy",
     "L1ActionHead": "mpcot_rl.heads",
     "StateBackbone": "mpcot_rl.backbones",
     "VisionLanguageBackbone": "mpcot_rl.backbones",
@@ -33,6 +34,7 @@ _LAZY: dict[str, str] = {
 __all__ = [
     "ActionNormalizer",
     "AdaptiveBudget",
+    "AdaptiveBudgetPolicy",
     "InstructionEncoder",
     "L1ActionHead",
     "LatentReasoner",
@@ -52,7 +54,12 @@ if TYPE_CHECKING:  # pragma: no cover
         VLMBackbone,
     )
     from mpcot_rl.heads import L1ActionHead
-    from mpcot_rl.policy import ActionNormalizer, MPCoTPolicy, PolicyConfig
+    from mpcot_rl.policy import (
+        ActionNormalizer,
+        AdaptiveBudgetPolicy,
+        MPCoTPolicy,
+        PolicyConfig,
+    )
     from mpcot_rl.reasoning import AdaptiveBudget, LatentReasoner
 
 

@@ -47,6 +47,7 @@ __all__ = [
     "NOT_IN_NODES",
     "REASONER_FIELDS",
     "ActionNormalizer",
+    "AdaptiveBudgetPolicy",
     "MPCoTPolicy",
     "ObservationNeeds",
     "PolicyConfig",
@@ -433,7 +434,8 @@ class MPCoTPolicy(TensorDictModuleBase):
         backbone: a prebuilt backbone module (e.g. a :class:`~mpcot_rl.VLMBackbone` around a model
             already in memory); by default it is built from ``config``.
         normalizer: action normalisation (identity by default; fit it to the demonstrations).
-        adaptive_budget: optional uncertainty-driven budget controller (evaluation mode only).
+        adaptive_budget: optional uncertainty-driven budget controller (evaluation mode only);
+            the same as wrapping the policy in :class:`AdaptiveBudgetPolicy`.
 
     Examples:
         >>> from tensordict import TensorDict
@@ -545,19 +547,15 @@ class MPCoTPolicy(TensorDictModuleBase):
         return self.training if self.decode_paths is None else bool(self.decode_paths)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        controller = self.adaptive_budget if not self.training else None
+        if self.adaptive_budget is not None and not self.training:
+            # the constructor's adaptive_budget= is AdaptiveBudgetPolicy around this policy
+            return _adaptive_call(self._forward, self, self.adaptive_budget, tensordict)
+        return self._forward(tensordict)
+
+    def _forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """backbone -> reasoner -> head, at the current budget."""
         self.backbone(tensordict)
-        if controller is not None:
-            is_init = tensordict.get("is_init", None)
-            if is_init is not None and bool(is_init.all()):
-                controller.reset()
-            budget = self.reasoner.budget(*controller.next_budget())
-        else:
-            budget = contextlib.nullcontext()
-        with budget:
-            self.reasoner(tensordict)
-        if controller is not None:
-            controller.observe(tensordict.get(("paths", "probs")))
+        self.reasoner(tensordict)
         latent = tensordict.get("latent")  # (*B, d)
         if self._decode_paths():
             paths_z = tensordict.get(("paths", "z"))  # (*B, M, d)
@@ -732,6 +730,66 @@ def read_checkpoint_json(path: str | Path) -> dict[str, Any]:
             "re-export the checkpoint"
         )
     return data
+
+
+def _adaptive_call(
+    forward: Any, policy: MPCoTPolicy, controller: AdaptiveBudget, tensordict: TensorDictBase
+) -> TensorDictBase:
+    """One query at the controller's budget; the controller then sees the path distribution."""
+    is_init = tensordict.get("is_init", None)
+    if is_init is not None and bool(is_init.all()):
+        controller.reset()
+    with policy.budget(*controller.next_budget()):
+        forward(tensordict)
+    controller.observe(tensordict.get(("paths", "probs")))
+    return tensordict
+
+
+class AdaptiveBudgetPolicy(TensorDictModuleBase):
+    """An :class:`MPCoTPolicy` whose ``(K, M)`` follows an :class:`~mpcot_rl.AdaptiveBudget`.
+
+    Each query in evaluation mode runs at the controller's budget for that step (the paper's
+    Eq. 17, from the previous step's path entropy; the default budget after ``"is_init"``), and
+    the policy's own budget is unchanged afterwards. In training mode it is the plain policy.
+    The wrapped policy's ``forward`` stays backbone -> reasoner -> head.
+
+    Args:
+        policy: the policy to drive.
+        controller: the budget controller (one per env: it keeps the previous step's entropy).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from mpcot_rl import AdaptiveBudget
+        >>> policy = MPCoTPolicy(PolicyConfig(state_dim=3, dim=8, action_dim=2)).eval()
+        >>> adaptive = AdaptiveBudgetPolicy(policy, AdaptiveBudget(default=(2, 3)))
+        >>> td = TensorDict({("observation", "state"): torch.zeros(1, 3),
+        ...                  "language_instruction": ["stack"]}, batch_size=[1])
+        >>> adaptive(td)["paths", "probs"].shape  # the default budget at the first step
+        torch.Size([1, 3])
+    """
+
+    def __init__(self, policy: MPCoTPolicy, controller: AdaptiveBudget) -> None:
+        super().__init__()
+        if not isinstance(controller, AdaptiveBudget):
+            raise TypeError(f"controller must be an AdaptiveBudget, got {type(controller)}")
+        self.policy, self.controller = policy, controller
+        self.in_keys = list(policy.in_keys)
+        self.out_keys = list(policy.out_keys)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if self.policy.training:
+            return self.policy(tensordict)
+        return _adaptive_call(self.policy._forward, self.policy, self.controller, tensordict)
+
+    def as_chunked_actor(
+        self, n_steps: int | None = None, *, replan_interval: int | None = None
+    ) -> TensorDictModuleBase:
+        """Chunked execution, as :meth:`MPCoTPolicy.as_chunked_actor`."""
+        from mpcot_rl.envs import chunked_actor
+
+        n = self.policy.config.horizon if n_steps is None else n_steps
+        return chunked_actor(self, n, replan_interval=replan_interval)
 
 
 # ------------------------------------------------------------------------ training-recipe glue

@@ -334,3 +334,24 @@ def test_chunked_execution_in_a_maniskill_env() -> None:
         torch.testing.assert_close(rollout["action"][8:], calls[1].reshape(8, action_dim))
     finally:
         env.close()
+
+
+def test_adaptive_budget_wrapper_matches_the_constructor_option() -> None:
+    from mpcot_rl.policy import AdaptiveBudgetPolicy
+
+    torch.manual_seed(0)
+    plain = MPCoTPolicy(_config()).eval()
+    kwargs = dict(default=(5, 4), k_min=1, k_max=7, m_min=1, m_max=6)
+    wrapped = AdaptiveBudgetPolicy(plain, AdaptiveBudget(**kwargs))
+    built = MPCoTPolicy(_config(), adaptive_budget=AdaptiveBudget(**kwargs)).eval()
+    built.load_state_dict(plain.state_dict())
+    for step in range(3):
+        td = _td()
+        td["is_init"] = torch.full((2, 1), step == 0, dtype=torch.bool)
+        a, b = wrapped(td.clone()), built(td.clone())
+        assert a["paths"].batch_size == b["paths"].batch_size
+        torch.testing.assert_close(a["vla_action", "chunk"], b["vla_action", "chunk"])
+    assert wrapped.controller.uncertainty == built.adaptive_budget.uncertainty
+    assert (plain.reasoner.depth, plain.reasoner.width) == (3, 2)  # its own budget is unchanged
+    with pytest.raises(TypeError, match="AdaptiveBudget"):
+        AdaptiveBudgetPolicy(plain, (5, 4))
