@@ -107,6 +107,7 @@ __all__ = [
     "ServerError",
     "ServerThread",
     "build_app",
+    "closed_loop_through_server",
     "encode_png",
     "evaluate_server",
     "free_port",
@@ -773,6 +774,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
             help="asynchronous execution: ask for a chunk at this many queued actions "
             "(default: H // 2)",
         )
+        parser.add_argument(
+            "--sim-episodes",
+            type=int,
+            default=0,
+            help="with --control-hz: also run this many simulated episodes (evaluation seeds "
+            "10000+) through the server at that rate, synchronous vs asynchronous, and report "
+            "their success (default: 0)",
+        )
         parser.add_argument("--out", default=None, help="also write the rows as JSON here")
 
 
@@ -890,6 +899,23 @@ def _bench(args: argparse.Namespace, stream: IO[str]) -> int:
                         args.control_steps,
                     )
                 loops.append({"mode": mode, "threshold": level, **row})
+        sims = []
+        if args.control_hz > 0 and args.sim_episodes > 0:
+            from mpcot_rl.seeds import episode_seeds
+
+            task = args.task or meta.get("task")
+            if not task:
+                raise ValueError("--sim-episodes needs a task: pass --task (no task.json)")
+            for mode, level in (("synchronous", 0), ("asynchronous", threshold)):
+                sim = closed_loop_through_server(
+                    url,
+                    task,
+                    episode_seeds(args.sim_episodes),
+                    threshold=level,
+                    control_hz=args.control_hz,
+                    budget=budget,
+                )
+                sims.append({"mode": mode, "threshold": level, "task": task, **sim})
         probe.close()
     finally:
         proc.terminate()
@@ -938,8 +964,30 @@ def _bench(args: argparse.Namespace, stream: IO[str]) -> int:
                 f"{r['stall_ms']:.1f} | {r['requests']} |",
                 file=stream,
             )
+    if sims:
+        print(
+            f"{sims[0]['task']}, {sims[0]['episodes']} simulated episodes per row (evaluation "
+            f"seeds) through the server at {args.control_hz:g} Hz, server delay "
+            f"{args.delay_ms:g} ms:",
+            file=stream,
+        )
+        print(
+            "| execution | threshold | success_once | success_at_end | period mean ms | "
+            "period std ms | period max ms | stalls | requests |",
+            file=stream,
+        )
+        print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |", file=stream)
+        for r in sims:
+            print(
+                f"| {r['mode']} | {r['threshold']} | {r['successes_once']}/{r['episodes']} | "
+                f"{r['successes_at_end']}/{r['episodes']} | {r['period_mean_ms']:.2f} | "
+                f"{r['period_std_ms']:.2f} | {r['period_max_ms']:.2f} | {r['stalls']} | "
+                f"{r['requests']} |",
+                file=stream,
+            )
     if args.out:
-        Path(args.out).write_text(json.dumps({"rows": rows, "control": loops}, indent=2) + "\n")
+        body = {"rows": rows, "control": loops, "simulated": sims}
+        Path(args.out).write_text(json.dumps(body, indent=2) + "\n")
     return 0
 
 
@@ -972,6 +1020,131 @@ def _control_jitter(
         "stall_ms": executor.stall_seconds * 1000.0,
         "requests": executor.requests,
     }
+
+
+def closed_loop_through_server(
+    url: str,
+    task: str,
+    seeds: Sequence[int],
+    *,
+    threshold: int,
+    control_hz: float,
+    budget: Sequence[int] | None = None,
+    max_episode_steps: int | None = None,
+    record_actions: bool = False,
+) -> dict[str, Any]:
+    """Simulated episodes driven through the server by a fixed-rate control loop.
+
+    A robot does not wait for its policy: here the ManiSkill env is stepped at ``control_hz``
+    (sleeping to the next tick), and its actions come from an :class:`AsyncChunkExecutor`
+    over ``PolicyClient.act``. ``threshold=0`` is synchronous execution (the loop stalls while
+    each chunk is computed, then executes it open loop: the same actions as the in-process
+    chunked actor); ``threshold > 0`` asks for the next chunk while actions are still queued,
+    so inference overlaps execution and each new chunk replaces the rest of the old one
+    (LeRobot's scheme). With a server delay (``mpcot serve --delay-ms``) the two differ in
+    control-loop timing (stalls, period jitter) and in which observations the executed actions
+    were computed from, so success can differ: this measures both.
+
+    Args:
+        url: a running ``mpcot serve``.
+        task: registry task the served checkpoint acts in.
+        seeds: one episode per seed (success is not terminal, as in evaluation).
+        threshold: ask for a chunk when at most this many actions are queued (0: synchronous).
+        control_hz: control rate of the loop.
+        budget: ``(K, M)`` of every request (default: the server's).
+        max_episode_steps: episode length (default: the task's evaluation horizon).
+        record_actions: also return every executed action, per episode.
+
+    Returns:
+        ``{"episodes", "successes_once", "successes_at_end", "period_mean_ms",
+        "period_std_ms", "period_max_ms", "stalls", "stall_ms", "requests", "per_episode"}``
+        (``"actions"`` too with ``record_actions``).
+    """
+    from torchrl.envs.utils import step_mdp
+
+    from mpcot_rl.envs import get_task
+    from mpcot_rl.evaluation import make_eval_env
+
+    if control_hz <= 0:
+        raise ValueError(f"control_hz must be > 0, got {control_hz}")
+    seeds = [int(x) for x in seeds]
+    period = 1.0 / control_hz
+    with PolicyClient(url) as client:
+        meta = client.metadata()
+        spec = meta["observation"]
+        history = bool(meta.get("state_history"))
+        names = [k for k in spec if k not in ("previous_state", "state_history")]
+        image = spec.get("image")
+        env = make_eval_env(
+            task,
+            seeds,
+            obs_mode="rgb" if image else "state",
+            image_size=int(image["shape"][-1] or 128) if image else 128,
+            max_episode_steps=max_episode_steps,
+        )
+        horizon = int(max_episode_steps or get_task(task).eval_horizon)
+        instruction = meta.get("instruction")
+
+        def request(obs: Mapping[str, Any]) -> torch.Tensor:
+            return client.act(obs, instruction, budget)
+
+        executor = AsyncChunkExecutor(request, threshold)
+        per_episode, periods, actions = [], [], []
+        try:
+            for seed in seeds:
+                td = env.reset()
+                executor.reset()
+                previous = td.get(("observation", "state"))
+                done, success_once, success = False, False, False
+                steps, episode_actions, ticks = 0, [], []
+                next_tick = time.perf_counter()
+                while not done and steps < horizon:
+                    obs = {k: td.get(("observation", k)) for k in names}
+                    if history:
+                        obs["previous_state"] = previous
+                    action = executor.step(obs)
+                    ticks.append(time.perf_counter())
+                    previous = td.get(("observation", "state"))
+                    td.set("action", action)
+                    td = env.step(td)
+                    success = bool(td["next", "success"].any())
+                    success_once = success_once or success
+                    done = bool(td["next", "done"].any())
+                    td = step_mdp(td)
+                    steps += 1
+                    if record_actions:
+                        episode_actions.append(action.clone())
+                    next_tick = max(next_tick + period, time.perf_counter())
+                    time.sleep(max(0.0, next_tick - time.perf_counter()))
+                periods += [(b - a) * 1000.0 for a, b in itertools.pairwise(ticks)]
+                per_episode.append(
+                    {
+                        "seed": seed,
+                        "success_once": int(success_once),
+                        "success_at_end": int(success),
+                        "steps": steps,
+                    }
+                )
+                if record_actions:
+                    actions.append(torch.stack(episode_actions))
+        finally:
+            executor.close()
+            env.close()
+    out: dict[str, Any] = {
+        "episodes": len(per_episode),
+        "successes_once": sum(e["success_once"] for e in per_episode),
+        "successes_at_end": sum(e["success_at_end"] for e in per_episode),
+        "period_mean_ms": statistics.fmean(periods) if periods else 0.0,
+        "period_std_ms": statistics.pstdev(periods) if periods else 0.0,
+        "period_max_ms": max(periods, default=0.0),
+        "stalls": executor.stalls,
+        "stall_ms": executor.stall_seconds * 1000.0,
+        "requests": executor.requests,
+        "per_episode": per_episode,
+    }
+    if record_actions:
+        out["actions"] = actions
+    return out
 
 
 def _wait_healthy(url: str, proc: subprocess.Popen, timeout: float) -> None:

@@ -527,3 +527,49 @@ def test_evaluation_through_the_server_matches_the_in_process_one(tmp_path: Path
     )
     for seed, traj in kept.items():
         torch.testing.assert_close(traj["action"], local_kept[seed]["action"], atol=1e-5, rtol=0)
+
+
+@pytest.mark.sim
+def test_simulated_control_loop_through_the_server(tmp_path: Path) -> None:
+    """Synchronous execution through the server at a fixed rate executes exactly the actions of
+    the in-process chunked actor; asynchronous execution asks for chunks while actions remain."""
+    from torchrl.envs.utils import step_mdp
+
+    from mpcot_rl.evaluation import make_eval_env
+    from mpcot_rl.serving import closed_loop_through_server
+
+    torch.manual_seed(0)
+    config = PolicyConfig(state_dim=42, dim=16, backbone_hidden=16, horizon=8, action_dim=4)
+    normalizer = ActionNormalizer.fit(torch.rand(64, 4) * 2 - 1)
+    policy = MPCoTPolicy(config, normalizer=normalizer).eval()
+    path = policy.save_pretrained(tmp_path / "p")
+    (path / "task.json").write_text(json.dumps({"task": "PickCube", "obs_mode": "state"}))
+    steps = 20
+    env = make_eval_env("PickCube", [10_000], max_episode_steps=steps)
+    actor = MPCoTPolicy.from_pretrained(path).eval().as_chunked_actor()
+    td, local = env.reset(), []
+    for _ in range(steps):
+        td = actor(td)
+        local.append(td["action"].clone())
+        td = step_mdp(env.step(td))
+    env.close()
+    with ServerThread(PolicyService.from_pretrained(path)) as server:
+        sync = closed_loop_through_server(
+            server.url,
+            "PickCube",
+            [10_000],
+            threshold=0,
+            control_hz=500.0,
+            max_episode_steps=steps,
+            record_actions=True,
+        )
+        overlap = closed_loop_through_server(
+            server.url, "PickCube", [10_000], threshold=4, control_hz=500.0, max_episode_steps=steps
+        )
+    assert sync["episodes"] == 1 and sync["per_episode"][0]["steps"] == steps
+    torch.testing.assert_close(sync["actions"][0], torch.stack(local))
+    assert sync["requests"] == 3  # 20 steps, H = 8: one request per chunk, waited for each
+    assert sync["stalls"] == sync["requests"]
+    assert overlap["requests"] >= sync["requests"] and overlap["period_mean_ms"] > 0
+    with pytest.raises(ValueError, match="control_hz must be > 0"):
+        closed_loop_through_server("http://127.0.0.1:1", "PickCube", [1], threshold=0, control_hz=0)
