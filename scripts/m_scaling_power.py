@@ -32,10 +32,19 @@ from mpcot_rl.metrics import atomic_write_text, mcnemar_exact, wilson_interval
 RUNS = Path("outputs/study/runs/StackCube-25")
 OUT = Path(os.environ.get("MPCOT_M_POWER_OUT", "outputs/m_power"))
 SEEDS = (0, 1, 2)
-CELLS: tuple[tuple[int, str], ...] = ((1, "soft"), (4, "soft"), (8, "soft"), (8, "uniform"))
+CELLS: tuple[tuple[int, str], ...] = (
+    (1, "soft"),
+    (4, "soft"),
+    (8, "soft"),
+    (8, "uniform"),
+    (1, "zero_code"),
+)
 """(M, aggregation) at K = 5. M = 4 is the training width; uniform at M = 8 averages the paths
 without the scorer: if it matches soft, the gain along M comes from averaging the paths, not
-from weighting them. A cell whose runs are missing is left out of the report."""
+from weighting them. ``zero_code`` is the control for what averaging does: one path at K = 5
+whose code is zero (the same checkpoint with ``code_scale = 0``; its inference codes are a pure
+function of it). If it matches M = 8, averaging more paths only cancels the code offset a
+single path carries. A cell whose runs are missing is left out of the report."""
 EPISODES = 300
 
 
@@ -48,6 +57,21 @@ def cell_dir(seed: int, m: int, agg: str) -> Path:
     if (m, agg) == DIRECT:
         return OUT / f"s{seed}_direct"
     return OUT / (f"s{seed}_M{m}" if agg == "soft" else f"s{seed}_M{m}_{agg}")
+
+
+def zero_code_policy(seed: int) -> Path:
+    """A copy of the seed's MPCoT checkpoint with ``code_scale = 0`` (same weights)."""
+    import shutil
+
+    src, dst = RUNS / f"mpcot-s{seed}" / "policy", OUT / "zero_code" / f"s{seed}"
+    if not (dst / "config.json").exists():
+        dst.mkdir(parents=True, exist_ok=True)
+        for name in ("model.safetensors", "task.json"):
+            shutil.copy2(src / name, dst / name)
+        cfg = json.loads((src / "config.json").read_text())
+        cfg["config"]["code_scale"] = 0.0
+        atomic_write_text(dst / "config.json", json.dumps(cfg, indent=2) + "\n")
+    return dst
 
 
 def direct_policy(seed: int) -> Path:
@@ -70,12 +94,13 @@ def run_cells(episodes: int) -> None:
                     direct_policy(seed), episodes=episodes, workers=2, out_dir=out, latency=False
                 )
                 continue
+            zero = agg == "zero_code"
             evaluate_checkpoint(
-                RUNS / f"mpcot-s{seed}" / "policy",
+                zero_code_policy(seed) if zero else RUNS / f"mpcot-s{seed}" / "policy",
                 episodes=episodes,
                 workers=2,
                 budget=(5, m),
-                aggregation=agg,
+                aggregation="soft" if zero else agg,
                 out_dir=out,
                 latency=False,
             )
@@ -139,13 +164,16 @@ def report() -> None:
             (DIRECT, (8, "soft")),
             ((1, "soft"), (8, "soft")),
             ((4, "soft"), (8, "soft")),
+            ((1, "zero_code"), (8, "soft")),
             ((8, "soft"), (8, "uniform")),
         )
         if a in cells and b in cells
     ]
 
     def name(c: tuple[int, str]) -> str:
-        return "direct (0, 1)" if c == DIRECT else f"MPCoT (5, {c[0]}) {c[1]}"
+        if c == DIRECT:
+            return "direct (0, 1)"
+        return f"MPCoT (5, {c[0]}) {c[1].replace('_', ' ')}"
 
     head = " | ".join(name(c) for c in cells)
     tests = " | ".join(f"{name(a)} vs {name(b)}" for a, b in comparisons)
