@@ -162,7 +162,7 @@ def _row(setting, seed, selector, protocol, k, m, agg, s, once=None) -> dict[str
         "chance": "",
         "_once": once,
     }
-    if protocol == "ground_truth_scored":
+    if protocol.startswith("ground_truth"):
         row.update(
             states=int(s["states"]),
             top1_agreement=round(float(s["top1_agreement"]), 4),

@@ -135,6 +135,17 @@ def _rows():
                 "chance": 0.3,
             }
             rows.append(_row(st, seed, "oracle", "ground_truth_scored", 5, m, "oracle", s, [1, 1]))
+        for m in (2, 4):  # the lookahead oracle: solves the first of its 2 seeds only
+            s = {
+                "episodes": 2,
+                "successes_once": 1,
+                "successes_at_end": 1,
+                "states": 40,
+                "top1_agreement": 0.5,
+                "chance": 0.25,
+            }
+            protocol = "ground_truth_lookahead_3"
+            rows.append(_row(st, seed, "oracle", protocol, 5, m, "oracle", s, [1, 0]))
     return rows
 
 
@@ -158,9 +169,11 @@ def test_selection_report_has_exact_columns_and_paired_tests(tmp_path) -> None:
         reader = csv.DictReader(f)
         rows = list(reader)
     assert tuple(reader.fieldnames) == CSV_COLUMNS
-    assert len(rows) == 2 * (4 + 1 + 3)
-    oracle = [r for r in rows if r["selector"] == "oracle"]
+    assert len(rows) == 2 * (4 + 1 + 3 + 2)
+    oracle = [r for r in rows if r["protocol"] == "ground_truth_scored"]
     assert all(r["top1_agreement"] == "0.4" and r["states"] == "50" for r in oracle)
+    ahead = [r for r in rows if r["protocol"] == "ground_truth_lookahead_3"]
+    assert all(r["top1_agreement"] == "0.5" and r["states"] == "40" for r in ahead)
     assert all(r["top1_agreement"] == "" for r in rows if r["protocol"] == "standard")
     text = md.read_text()
     # gt_fit solves the 4 episodes per seed the checkpoint failed half of: 4 discordant pairs
@@ -169,6 +182,12 @@ def test_selection_report_has_exact_columns_and_paired_tests(tmp_path) -> None:
         "only the second 4, McNemar p = 0.125" in text
     )
     assert "checkpoint vs oracle at (5, 4), first 2 evaluation seeds: 2/4 vs 4/4" in text
+    assert (
+        "checkpoint vs 3-chunk lookahead oracle at (5, 2), first 2 evaluation seeds: 2/4 vs 2/4"
+        in text
+    )
+    assert "| oracle | ground_truth_lookahead_3 | 5 | 4 | oracle | 2 |" in text
+    assert "0.500 (0.250), 80 states" in text
     assert "at (5, 4) hard: not run" in text
     assert "not fitted: only 3 states" in text and "| 0.300 | 0.500 | 0.330 |" in text
 
