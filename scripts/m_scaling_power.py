@@ -217,7 +217,39 @@ def report() -> None:
         w = csv.DictWriter(f, fieldnames=list(rows[0]))
         w.writeheader()
         w.writerows(rows)
+    _plot(per, cells, commit)
     print("\n".join(md))
+
+
+def _plot(per: dict, cells: list, commit: str) -> None:
+    """Success vs M per training seed (soft), the zero-code path and the direct policy."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    widths = [m for m, agg in cells if agg == "soft"]
+    for i, seed in enumerate(SEEDS):
+        color = f"C{i}"
+        rates = [100 * sum(per[seed, (m, "soft")]) / len(per[seed, (m, "soft")]) for m in widths]
+        ax.plot(widths, rates, "o-", color=color, label=f"MPCoT K = 5, seed {seed}")
+        if DIRECT in cells:
+            ok = per[seed, DIRECT]
+            ax.axhline(100 * sum(ok) / len(ok), color=color, ls="--", lw=1)
+        if (1, "zero_code") in cells:
+            ok = per[seed, (1, "zero_code")]
+            ax.plot([1], [100 * sum(ok) / len(ok)], "x", color=color, ms=9)
+    ax.set_xscale("log", base=2)
+    ax.set_xticks(widths, [str(m) for m in widths])
+    ax.set_xlabel("M (paths at test time)")
+    ax.set_ylabel("success_once % (300 evaluation episodes)")
+    ax.set_title(f"StackCube from 25 demos: dashed = direct, x = one zero-code path ({commit})")
+    ax.title.set_fontsize(9)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig("docs/results/m_scaling_power.png", dpi=110)
+    plt.close(fig)
 
 
 def main(argv: list[str] | None = None) -> int:
