@@ -424,6 +424,9 @@ def finetune(
                 sync=True,
                 ray_init_config={"num_cpus": max(config.workers, 1), "include_dashboard": False},
             )
+            # initialise the weight synchronisation before iterating (TorchRL's advice), so that
+            # every later update_policy_weights_() reaches the remote collectors
+            collector.update_policy_weights_()
         elif config.workers == 1:
             collector = Collector(
                 functools.partial(env_fn, seed=seed0),
