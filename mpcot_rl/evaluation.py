@@ -157,6 +157,24 @@ def make_eval_env(
     return TransformedEnv(env, Compose(*transforms))
 
 
+def step_with_action(
+    env: Any, tensordict: TensorDictBase, action: torch.Tensor
+) -> tuple[TensorDictBase, bool, bool]:
+    """One env step of a hand-run episode: ``(next tensordict, success, done)``.
+
+    The returned TensorDict is the next step's input (TorchRL's ``step_mdp``); ``success`` and
+    ``done`` are read from the step's ``"next"`` entries. Used by the closed loops that cannot run
+    through a collector (the ground-truth diagnostics, the server's fixed-rate control loop).
+    """
+    from torchrl.envs.utils import step_mdp
+
+    tensordict.set("action", action)
+    tensordict = env.step(tensordict)
+    success = bool(tensordict["next", "success"].any())
+    done = bool(tensordict["next", "done"].any())
+    return step_mdp(tensordict), success, done
+
+
 def history_transform() -> Transform:
     """``CatFrames(N=2)`` writing ``("observation", "state_history")`` = ``[s_{t-1}; s_t]``."""
     from torchrl.envs import CatFrames

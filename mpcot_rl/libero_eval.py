@@ -80,8 +80,11 @@ def parse_task_ids(spec: str | Sequence[int] | None, *, num_tasks: int) -> list[
 def _random_chunk_policy(horizon: int) -> Any:
     from tensordict.nn import TensorDictModule
 
+    gen = torch.Generator().manual_seed(0)  # its own stream: the caller's RNG is untouched
+
     def act(state: torch.Tensor) -> torch.Tensor:
-        return torch.rand(*state.shape[:-1], horizon, LIBERO_ACTION_DIM) * 2 - 1
+        shape = (*state.shape[:-1], horizon, LIBERO_ACTION_DIM)
+        return torch.rand(shape, generator=gen) * 2 - 1
 
     return TensorDictModule(
         act, in_keys=[("observation", "state")], out_keys=[("vla_action", "chunk")]
@@ -93,7 +96,6 @@ def _load_actor(policy: str, budget: tuple[int, int] | None, aggregation: str | 
     from mpcot_rl.envs import chunked_actor
 
     if policy == "random":
-        torch.manual_seed(0)
         return chunked_actor(_random_chunk_policy(8), 8), {"image_size": 128, "wrist": False}
     from mpcot_rl.policy import load_policy
 

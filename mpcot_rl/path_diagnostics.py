@@ -224,10 +224,8 @@ def closed_loop_paths(
     Returns:
         A :class:`ClosedLoopResult`.
     """
-    from torchrl.envs.utils import step_mdp
-
     from mpcot_rl.envs import ManiSkillEnv, get_task
-    from mpcot_rl.evaluation import load_policy, make_eval_env
+    from mpcot_rl.evaluation import load_policy, make_eval_env, step_with_action
     from mpcot_rl.progress import GroundTruthProgressEvaluator
 
     if execute not in EXECUTE_MODES:
@@ -290,12 +288,8 @@ def closed_loop_paths(
                 else:
                     chunk = out["vla_action", "chunk"][0]
                 for h in range(chunk.shape[0]):
-                    td.set("action", chunk[h])
-                    td = env.step(td)
-                    success = bool(td["next", "success"].any())
+                    td, success, done = step_with_action(env, td, chunk[h])
                     success_once = success_once or success
-                    done = bool(td["next", "done"].any())
-                    td = step_mdp(td)
                     steps += 1
                     if done or steps >= horizon:
                         break

@@ -1060,10 +1060,8 @@ def closed_loop_through_server(
         "period_std_ms", "period_max_ms", "stalls", "stall_ms", "requests", "per_episode"}``
         (``"actions"`` too with ``record_actions``).
     """
-    from torchrl.envs.utils import step_mdp
-
     from mpcot_rl.envs import get_task
-    from mpcot_rl.evaluation import make_eval_env
+    from mpcot_rl.evaluation import make_eval_env, step_with_action
 
     if control_hz <= 0:
         raise ValueError(f"control_hz must be > 0, got {control_hz}")
@@ -1105,12 +1103,8 @@ def closed_loop_through_server(
                     action = executor.step(obs)
                     ticks.append(time.perf_counter())
                     previous = td.get(("observation", "state"))
-                    td.set("action", action)
-                    td = env.step(td)
-                    success = bool(td["next", "success"].any())
+                    td, success, done = step_with_action(env, td, action)
                     success_once = success_once or success
-                    done = bool(td["next", "done"].any())
-                    td = step_mdp(td)
                     steps += 1
                     if record_actions:
                         episode_actions.append(action.clone())
