@@ -5,7 +5,11 @@ instruction, a natural-language success condition transcribed from the task's ow
 ``evaluate()`` method in ManiSkill 3.0.1 (``mani_skill/envs/tasks/tabletop/*.py``; thresholds
 included, nothing inferred from observed success), the action conventions of its default control
 mode, the evaluation horizon, and which simulator actors give the privileged object and goal
-poses.
+poses. Everything else that is about one task lives here too: its task-relative state feature sets
+(:class:`FeatureSet`, read by :mod:`mpcot_rl.features`), the scoring family of the privileged
+progress evaluator (``progress_family``) and the name of its training recipe in
+``configs/task/<config_name>.yaml``. Adding a task is one :func:`register_task` entry plus one
+YAML.
 
 Default control modes follow ManiSkill's own imitation-learning baselines (``pd_ee_delta_pos`` for
 PickCube, PushCube, PullCube and StackCube; ``pd_ee_delta_pose`` for PegInsertionSide and
@@ -33,14 +37,21 @@ from typing import Literal
 
 __all__ = [
     "CONTROL_CONVENTIONS",
+    "PROGRESS_FAMILIES",
     "SUPPORTED_CONTROL_MODES",
     "ActionConvention",
+    "FeatureSet",
     "TaskSpec",
     "UnknownTaskError",
     "get_task",
     "list_tasks",
     "register_task",
+    "task_config_names",
 ]
+
+ProgressFamily = Literal["pick_place", "stack", "push"]
+PROGRESS_FAMILIES: tuple[str, ...] = ("pick_place", "stack", "push")
+"""Scoring families of :class:`mpcot_rl.progress.PrivilegedProgressEvaluator`."""
 
 
 class UnknownTaskError(KeyError):
@@ -172,6 +183,38 @@ CONTROL_CONVENTIONS: dict[str, ActionConvention] = {
 
 
 @dataclass(frozen=True)
+class FeatureSet:
+    """A task-relative state feature set, linear in the task's flat ManiSkill state.
+
+    Each row is ``(feature name, {state index: coefficient})``, so the set is a fixed matrix
+    ``W`` [F, S] with ``f = W s`` (:func:`mpcot_rl.features.feature_matrix`).
+
+    Example:
+        >>> fs = FeatureSet("toy_relative", 4, (("a_minus_b", {0: 1.0, 2: -1.0}),))
+        >>> fs.names
+        ('a_minus_b',)
+    """
+
+    name: str
+    state_dim: int
+    rows: tuple[tuple[str, dict[int, float]], ...]
+
+    def __post_init__(self) -> None:
+        for row, coefs in self.rows:
+            bad = [i for i in coefs if not 0 <= i < self.state_dim]
+            if bad:
+                raise ValueError(
+                    f"feature set {self.name!r}: row {row!r} reads state indices {bad}, outside "
+                    f"the {self.state_dim}-D state"
+                )
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        """The features' names, in row order."""
+        return tuple(row for row, _ in self.rows)
+
+
+@dataclass(frozen=True)
 class TaskSpec:
     """One supported ManiSkill3 task.
 
@@ -212,6 +255,10 @@ class TaskSpec:
             the first is the default.
         supported_control_modes: control modes the registry vouches for.
         eval_kwargs: extra keyword arguments passed to ManiSkill's constructor.
+        feature_sets: the task's task-relative state feature sets (``policy.state_features``
+            names one of them).
+        progress_family: how the privileged progress evaluator scores the task (one of
+            :data:`PROGRESS_FAMILIES`), or None when it cannot.
     """
 
     name: str
@@ -239,8 +286,15 @@ class TaskSpec:
         "pd_joint_pos",
     )
     eval_kwargs: dict = field(default_factory=dict)
+    feature_sets: tuple[FeatureSet, ...] = ()
+    progress_family: ProgressFamily | None = None
 
     def __post_init__(self) -> None:
+        if self.progress_family is not None and self.progress_family not in PROGRESS_FAMILIES:
+            raise ValueError(
+                f"{self.name}: progress_family must be one of {PROGRESS_FAMILIES} or None, "
+                f"got {self.progress_family!r}"
+            )
         if self.default_control_mode not in self.supported_control_modes:
             raise ValueError(
                 f"{self.name}: default control mode {self.default_control_mode!r} is not in "
@@ -250,6 +304,11 @@ class TaskSpec:
             raise ValueError(f"{self.name}: eval_horizon must be positive, got {self.eval_horizon}")
         if self.num_arms not in (1, 2):
             raise ValueError(f"{self.name}: num_arms must be 1 or 2, got {self.num_arms}")
+
+    @property
+    def config_name(self) -> str:
+        """The task's recipe: ``configs/task/<config_name>.yaml`` (``task=<config_name>``)."""
+        return self.name.lower()
 
     @property
     def default_reward_mode(self) -> str:
@@ -330,12 +389,65 @@ def get_task(name: str | TaskSpec) -> TaskSpec:
     )
 
 
+def task_config_names() -> dict[str, str]:
+    """Registered task -> the name of its ``configs/task`` YAML, for tasks that ship one.
+
+    Example:
+        >>> task_config_names()["StackCube"]
+        'stackcube'
+    """
+    from importlib import resources
+
+    shipped = {
+        p.name[: -len(".yaml")]
+        for p in resources.files("mpcot_rl.configs.task").iterdir()
+        if p.name.endswith(".yaml")
+    }
+    return {name: spec.config_name for name, spec in _TASKS.items() if spec.config_name in shipped}
+
+
 def replace(spec: TaskSpec, **changes: object) -> TaskSpec:
     """A copy of ``spec`` with some fields changed (``dataclasses.replace``)."""
     return dataclasses.replace(spec, **changes)
 
 
 _PANDA_WRIST = "panda_wristcam"
+
+# PickCube-v1 state (42-D): qpos 0:9 (7 arm joints, 2 fingers), qvel 9:18, is_grasped 18,
+# tcp_pose 19:26 (pos 19:22), goal_pos 26:29, obj_pose 29:36 (pos 29:32), tcp_to_obj 36:39,
+# obj_to_goal 39:42. Differences between TCP, cube and goal (see mpcot_rl.features for why).
+_PICKCUBE_RELATIVE = FeatureSet(
+    "pickcube_relative",
+    42,
+    (
+        ("finger_1", {7: 1.0}),
+        ("finger_2", {8: 1.0}),
+        ("is_grasped", {18: 1.0}),
+        ("tcp_z", {21: 1.0}),
+        ("obj_z", {31: 1.0}),
+        *[(f"tcp_to_obj_{a}", {36 + i: 1.0}) for i, a in enumerate("xyz")],
+        *[(f"obj_to_goal_{a}", {39 + i: 1.0}) for i, a in enumerate("xyz")],
+        *[(f"tcp_to_goal_{a}", {36 + i: 1.0, 39 + i: 1.0}) for i, a in enumerate("xyz")],
+    ),
+)
+
+# StackCube-v1 state (48-D): qpos 0:9, qvel 9:18, tcp_pose 18:25 (pos 18:21), cubeA_pose 25:32
+# (pos 25:28), cubeB_pose 32:39 (pos 32:35), tcp_to_cubeA 39:42, tcp_to_cubeB 42:45,
+# cubeA_to_cubeB 45:48. The same construction as PickCube's, with cube B as the goal.
+_STACKCUBE_RELATIVE = FeatureSet(
+    "stackcube_relative",
+    48,
+    (
+        ("finger_1", {7: 1.0}),
+        ("finger_2", {8: 1.0}),
+        ("tcp_z", {20: 1.0}),
+        ("cubeA_z", {27: 1.0}),
+        ("cubeB_z", {34: 1.0}),
+        *[(f"tcp_to_cubeA_{a}", {39 + i: 1.0}) for i, a in enumerate("xyz")],
+        *[(f"tcp_to_cubeB_{a}", {42 + i: 1.0}) for i, a in enumerate("xyz")],
+        *[(f"cubeA_to_cubeB_{a}", {45 + i: 1.0}) for i, a in enumerate("xyz")],
+    ),
+)
 
 for _spec in (
     TaskSpec(
@@ -359,6 +471,8 @@ for _spec in (
         ),
         has_motion_planner=True,
         grasp_info_key="is_grasped",
+        feature_sets=(_PICKCUBE_RELATIVE,),
+        progress_family="pick_place",
     ),
     TaskSpec(
         name="PushCube",
@@ -377,6 +491,7 @@ for _spec in (
         obj_description="the blue cube (0.02 m half size)",
         goal_description="the centre of the red and white target disc on the table",
         has_motion_planner=True,
+        progress_family="push",
     ),
     TaskSpec(
         name="PullCube",
@@ -397,6 +512,8 @@ for _spec in (
         obj_description="the blue cube (0.02 m half size)",
         goal_description="the centre of the red and white target disc on the table",
         has_motion_planner=True,
+        # pulling toward a goal behind the cube is pushing it from its far side
+        progress_family="push",
     ),
     TaskSpec(
         name="StackCube",
@@ -418,6 +535,8 @@ for _spec in (
         goal_description="the green cube (cubeB) it must be stacked on",
         has_motion_planner=True,
         grasp_info_key="is_cubeA_grasped",
+        feature_sets=(_STACKCUBE_RELATIVE,),
+        progress_family="stack",
     ),
     TaskSpec(
         name="LiftPegUpright",

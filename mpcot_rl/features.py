@@ -9,6 +9,8 @@ generalise: on PickCube the 14-D set below took a plain MLP from 0.26-0.76 to 0.
 
 A feature set is linear in the raw state, so it is a fixed matrix ``W`` [F, S]: ``f = W s``.
 The backbone applies it (a buffer saved in the checkpoint, so training and deployment agree).
+Each set is declared with its task (``feature_sets`` of the task's
+:class:`~mpcot_rl.envs.TaskSpec`); this module turns a set's name into its matrix.
 
 Example:
     >>> from mpcot_rl.features import feature_matrix
@@ -19,41 +21,38 @@ Example:
 
 from __future__ import annotations
 
+from collections.abc import Iterator, Mapping
+
 import torch
 
-# PickCube-v1 state (42-D): qpos 0:9 (7 arm joints, 2 fingers), qvel 9:18, is_grasped 18,
-# tcp_pose 19:26 (pos 19:22), goal_pos 26:29, obj_pose 29:36 (pos 29:32), tcp_to_obj 36:39,
-# obj_to_goal 39:42.
-_PICKCUBE_RELATIVE: list[tuple[str, dict[int, float]]] = [
-    ("finger_1", {7: 1.0}),
-    ("finger_2", {8: 1.0}),
-    ("is_grasped", {18: 1.0}),
-    ("tcp_z", {21: 1.0}),
-    ("obj_z", {31: 1.0}),
-    *[(f"tcp_to_obj_{a}", {36 + i: 1.0}) for i, a in enumerate("xyz")],
-    *[(f"obj_to_goal_{a}", {39 + i: 1.0}) for i, a in enumerate("xyz")],
-    *[(f"tcp_to_goal_{a}", {36 + i: 1.0, 39 + i: 1.0}) for i, a in enumerate("xyz")],
-]
+from mpcot_rl.envs.tasks import FeatureSet
 
-# StackCube-v1 state (48-D): qpos 0:9, qvel 9:18, tcp_pose 18:25 (pos 18:21), cubeA_pose 25:32
-# (pos 25:28), cubeB_pose 32:39 (pos 32:35), tcp_to_cubeA 39:42, tcp_to_cubeB 42:45,
-# cubeA_to_cubeB 45:48. The same construction as PickCube's, with cube B as the goal.
-_STACKCUBE_RELATIVE: list[tuple[str, dict[int, float]]] = [
-    ("finger_1", {7: 1.0}),
-    ("finger_2", {8: 1.0}),
-    ("tcp_z", {20: 1.0}),
-    ("cubeA_z", {27: 1.0}),
-    ("cubeB_z", {34: 1.0}),
-    *[(f"tcp_to_cubeA_{a}", {39 + i: 1.0}) for i, a in enumerate("xyz")],
-    *[(f"tcp_to_cubeB_{a}", {42 + i: 1.0}) for i, a in enumerate("xyz")],
-    *[(f"cubeA_to_cubeB_{a}", {45 + i: 1.0}) for i, a in enumerate("xyz")],
-]
+
+class _FeatureSets(Mapping):
+    """name -> (raw state width, rows), read from the task registry on every access.
+
+    The feature sets live with their task (:class:`mpcot_rl.envs.TaskSpec`'s ``feature_sets``),
+    so a task registered later (:func:`mpcot_rl.envs.register_task`) brings its own.
+    """
+
+    def _sets(self) -> dict[str, FeatureSet]:
+        from mpcot_rl.envs.tasks import _TASKS
+
+        return {fs.name: fs for spec in _TASKS.values() for fs in spec.feature_sets}
+
+    def __getitem__(self, name: str) -> tuple[int, list[tuple[str, dict[int, float]]]]:
+        fs = self._sets()[name]
+        return fs.state_dim, list(fs.rows)
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._sets())
+
+    def __len__(self) -> int:
+        return len(self._sets())
+
 
 #: name -> (raw state width it applies to, rows of (feature name, {state index: coefficient}))
-FEATURE_SETS: dict[str, tuple[int, list[tuple[str, dict[int, float]]]]] = {
-    "pickcube_relative": (42, _PICKCUBE_RELATIVE),
-    "stackcube_relative": (48, _STACKCUBE_RELATIVE),
-}
+FEATURE_SETS: Mapping[str, tuple[int, list[tuple[str, dict[int, float]]]]] = _FeatureSets()
 
 
 def feature_names(name: str) -> list[str]:

@@ -61,16 +61,19 @@ CSV_COLUMNS = (
 )
 """The columns of ``docs/results/test_time_scaling.csv``, in this order (issue 9)."""
 
-TASK_CONFIGS = {
-    "PickCube": "pickcube",
-    "StackCube": "stackcube",
-    "PushCube": "pushcube",
-    "PullCube": "pullcube",
-    "LiftPegUpright": "liftpegupright",
-    "PegInsertionSide": "peginsertionside",
-    "PlugCharger": "plugcharger",
-    "StackPyramid": "stackpyramid",
-}
+
+def task_configs() -> dict[str, str]:
+    """Single-arm registered tasks that ship a ``configs/task/`` recipe -> its name.
+
+    Read from the task registry (:func:`mpcot_rl.envs.tasks.task_config_names`), so a task
+    registered with its YAML is a study setting without a change here.
+    """
+    from mpcot_rl.envs.tasks import get_task, task_config_names
+
+    return {n: c for n, c in task_config_names().items() if get_task(n).num_arms == 1}
+
+
+TASK_CONFIGS = task_configs()
 """Registry task name -> ``configs/task/`` entry."""
 
 MPCOT_GRID: tuple[tuple[int, int], ...] = (
@@ -311,7 +314,7 @@ class Study:
         if done.exists() and (run_dir / "policy" / "model.safetensors").exists():
             return run_dir / "policy"
         overrides = [
-            f"task={TASK_CONFIGS[setting.task]}",
+            f"task={task_configs()[setting.task]}",
             f"model={VARIANT_MODELS[variant]}",
             *self.plan.base_overrides,
             f"data.path={self.demo_path(setting.task)}",
@@ -920,9 +923,9 @@ def plan_from_args(args: argparse.Namespace) -> StudyPlan:
         settings = []
         for item in args.settings.split(","):
             task, _, demos = item.partition(":")
-            if task not in TASK_CONFIGS or not demos.isdigit() or int(demos) < 2:
+            if task not in task_configs() or not demos.isdigit() or int(demos) < 2:
                 raise ValueError(
-                    f"setting {item!r} must be TASK:DEMOS with TASK in {sorted(TASK_CONFIGS)} "
+                    f"setting {item!r} must be TASK:DEMOS with TASK in {sorted(task_configs())} "
                     "and DEMOS >= 2"
                 )
             settings.append(Setting(task, int(demos)))

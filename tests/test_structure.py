@@ -205,3 +205,59 @@ def test_device_resolver_names_what_it_accepts() -> None:
     if not torch.cuda.is_available():
         with pytest.raises(ValueError, match="no CUDA device is available"):
             resolve_device("cuda")
+
+
+# ---------------------------------------------------------------- a task lives in one place
+def test_every_registered_task_ships_one_matching_recipe() -> None:
+    """Registry entry + one YAML: each task's configs/task file names the task and its mode."""
+    import yaml
+
+    from mpcot_rl.envs import get_task, list_tasks
+
+    files = {p.stem: p for p in (ROOT / "configs" / "task").glob("*.yaml")}
+    names = {get_task(t).config_name: t for t in list_tasks()}
+    assert set(files) == set(names), "a YAML without a task, or a task without a YAML"
+    for stem, task in names.items():
+        cfg = yaml.safe_load(files[stem].read_text())
+        spec = get_task(task)
+        assert cfg["name"] == spec.name
+        assert cfg["control_mode"] == spec.default_control_mode, stem
+
+
+def test_a_new_task_brings_its_features_and_progress_family_in_its_registry_entry() -> None:
+    """No edit of features.py or progress/ is needed for a task that declares both."""
+    import torch
+
+    from mpcot_rl.envs import get_task, register_task
+    from mpcot_rl.envs.tasks import _TASKS, FeatureSet, replace
+    from mpcot_rl.features import FEATURE_SETS, feature_matrix, feature_names
+    from mpcot_rl.progress import TASK_FAMILIES, PrivilegedProgressEvaluator
+    from mpcot_rl.study import task_configs
+
+    fs = FeatureSet("toycube_relative", 42, (("tcp_minus_obj_x", {19: 1.0, 29: -1.0}),))
+    spec = replace(
+        get_task("PickCube"),
+        name="ToyCube",
+        env_id="ToyCube-v1",
+        feature_sets=(fs,),
+        progress_family="stack",
+    )
+    assert "toycube_relative" not in FEATURE_SETS and "ToyCube" not in TASK_FAMILIES
+    register_task(spec)
+    try:
+        assert feature_names("toycube_relative") == ["tcp_minus_obj_x"]
+        w = feature_matrix("toycube_relative", 42)
+        assert w[0, 19] == 1.0 and w[0, 29] == -1.0 and float(w.abs().sum()) == 2.0
+        assert TASK_FAMILIES["ToyCube"] == "stack"
+        assert PrivilegedProgressEvaluator("ToyCube").family == "stack"
+        assert "ToyCube" not in task_configs()  # no YAML shipped: not a study setting
+    finally:
+        del _TASKS["ToyCube"]
+    assert "toycube_relative" not in FEATURE_SETS
+    with pytest.raises(ValueError, match="outside the 4-D state"):
+        FeatureSet("bad", 4, (("x", {7: 1.0}),))
+    with pytest.raises(ValueError, match="progress_family must be one of"):
+        replace(get_task("PickCube"), name="Bad", progress_family="fly")
+    assert torch.equal(
+        feature_matrix("pickcube_relative", 42), feature_matrix("pickcube_relative", 42)
+    )

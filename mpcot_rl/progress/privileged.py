@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import re
+from collections.abc import Iterator, Mapping
 from typing import Literal
 
 import torch
@@ -17,13 +18,27 @@ logger = logging.getLogger(__name__)
 
 Family = Literal["pick_place", "stack", "push"]
 
-#: Task (registry name) -> scoring family.
-TASK_FAMILIES: dict[str, Family] = {
-    "PickCube": "pick_place",
-    "StackCube": "stack",
-    "PushCube": "push",
-    "PullCube": "push",  # pulling toward a goal behind the cube is pushing from its far side
-}
+
+class _TaskFamilies(Mapping):
+    """Task (registry name) -> scoring family, read from each task's ``progress_family``."""
+
+    def _families(self) -> dict[str, Family]:
+        from mpcot_rl.envs.tasks import _TASKS
+
+        return {n: s.progress_family for n, s in _TASKS.items() if s.progress_family is not None}
+
+    def __getitem__(self, name: str) -> Family:
+        return self._families()[name]
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._families())
+
+    def __len__(self) -> int:
+        return len(self._families())
+
+
+#: Task (registry name) -> scoring family (declared in the task registry, ``progress_family``).
+TASK_FAMILIES: Mapping[str, Family] = _TaskFamilies()
 
 _HALF = 0.02  # cube half size (m) in PickCube / PushCube / PullCube / StackCube
 _GRASP_RADIUS = 0.015  # TCP-to-cube distance (m) at which a closing gripper is taken to grasp

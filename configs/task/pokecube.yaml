@@ -1,0 +1,7 @@
+# PokeCube: Grab a peg and poke a cube onto a goal with it.
+# control_mode mirrors the task registry (mpcot_rl.envs.tasks) and ManiSkill's baselines.
+name: PokeCube
+obs_mode: state
+control_mode: pd_ee_delta_pose
+num_demos: 100
+action_interface: relative_ee      # C_h(a) = cumulative sum of relative actions

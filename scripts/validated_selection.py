@@ -1,0 +1,274 @@
+"""Is MPCoT's seed-to-seed collapse a checkpoint lottery? Checkpoints chosen on validation seeds.
+
+``docs/results/m_scaling_power.md`` evaluated the *last* checkpoint of each StackCube-25 run: MPCoT
+(5, 8) beat the direct policy on training seed 0 (152 vs 117 of 300), tied on seed 2 and
+collapsed on seed 1 (13 of 300) although its validation losses were like the other seeds'. A
+behaviour-cloned policy's closed-loop success can move a lot between checkpoints whose losses
+are alike, so the last checkpoint is a lottery ticket for both arms. This script retrains both
+arms with the same recipe (the study's settings; MPCoT with the design stage's choice
+``geometry_wta_deep``), evaluates every 500 steps on 50 *validation* seeds (5000-5049; MPCoT at
+(5, 8), direct at (0, 1)) and keeps the best checkpoint (``policy_best``, TorchRL-style periodic
+evaluation in ``mpcot train``), then evaluates the chosen checkpoints on 300 *evaluation* seeds
+(10000-10299): direct (0, 1), MPCoT (5, 8) and MPCoT (5, 1).
+
+Writes ``docs/results/validated_selection.{csv,md,png}``: the validation curves (what the
+last-checkpoint protocol hid) and the paired tests. Resumable: training resumes from its
+checkpoint, each evaluation cell writes ``outputs/validated/cells/<name>/summary.json`` and is
+skipped when it exists.
+
+Usage::
+
+    nice .venv/bin/python scripts/validated_selection.py            # ~100 min on 2 cores
+    .venv/bin/python scripts/validated_selection.py --report-only
+    .venv/bin/python scripts/validated_selection.py --quick         # a 3-minute smoke run
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+from mpcot_rl.evaluation import evaluate_checkpoint
+from mpcot_rl.metrics import atomic_write_text, mcnemar_exact, wilson_interval
+from mpcot_rl.study import DESIGN_CANDIDATES, Setting, Study, StudyPlan
+
+SETTING = Setting("StackCube", 25)
+SEEDS = (0, 1, 2)
+DESIGN = "geometry_wta_deep"
+VAL_EVERY, VAL_EPISODES, EPISODES = 500, 50, 300
+ARMS = {"direct": (0, 1), "mpcot": (5, 8)}
+"""Each arm with the budget its checkpoints are chosen at on validation seeds."""
+CELLS: tuple[tuple[str, int, int], ...] = (("direct", 0, 1), ("mpcot", 5, 8), ("mpcot", 5, 1))
+"""Evaluation cells of each seed's chosen checkpoints, in the order they are run."""
+
+
+class Plan:
+    def __init__(self, quick: bool) -> None:
+        self.quick = quick
+        root = Path(os.environ.get("MPCOT_VALIDATED_OUT", "outputs/validated"))
+        self.work = root / "quick" if quick else root
+        self.seeds = (0,) if quick else SEEDS
+        self.val_every, self.val_episodes = (10, 2) if quick else (VAL_EVERY, VAL_EPISODES)
+        self.episodes = 3 if quick else EPISODES
+        self.report_dir = self.work / "report" if quick else Path("docs/results")
+        plan = StudyPlan.quick() if quick else StudyPlan.default()
+        plan.work_dir = self.work
+        plan.data_dir = Path("data/study")
+        self.study = Study(plan, show_progress=not quick)
+        self.setting = Setting("StackCube", 5) if quick else SETTING
+
+    def run_dir(self, arm: str, seed: int) -> Path:
+        return self.study.run_dir(self.setting, arm, seed)
+
+    def cell_dir(self, arm: str, k: int, m: int, seed: int) -> Path:
+        return self.work / "cells" / f"{arm}-s{seed}_K{k}_M{m}"
+
+
+def train_all(p: Plan) -> None:
+    for seed in p.seeds:
+        for arm, (k, m) in ARMS.items():
+            extra = [
+                *(DESIGN_CANDIDATES[DESIGN] if arm == "mpcot" else ()),
+                f"eval.every={p.val_every}",
+                f"eval.episodes={p.val_episodes}",
+                f"eval.budget=[{k},{m}]",
+            ]
+            p.study.train(p.setting, arm, seed, extra)
+
+
+def eval_all(p: Plan) -> None:
+    for arm, k, m in CELLS:
+        for seed in p.seeds:
+            out = p.cell_dir(arm, k, m, seed)
+            if (out / "summary.json").exists():
+                continue
+            evaluate_checkpoint(
+                p.run_dir(arm, seed) / "policy_best",
+                episodes=p.episodes,
+                workers=2,
+                budget=(k, m),
+                out_dir=out,
+                latency=False,
+                show_progress=not p.quick,
+            )
+
+
+def val_curve(p: Plan, arm: str, seed: int) -> list[tuple[int, float]]:
+    path = p.run_dir(arm, seed) / "logs" / "scalars" / "eval" / "success_once.csv"
+    with open(path) as f:
+        return [(int(float(r[0])), float(r[1])) for r in csv.reader(f) if r and r[0] != "step"]
+
+
+def outcomes(p: Plan, arm: str, k: int, m: int, seed: int) -> tuple[list[int], list[int]]:
+    with open(p.cell_dir(arm, k, m, seed) / "episodes.csv") as f:
+        rows = sorted(csv.DictReader(f), key=lambda r: int(r["seed"]))
+    return [int(r["seed"]) for r in rows], [
+        int(r["success_once"] in ("True", "1", "1.0")) for r in rows
+    ]
+
+
+def _test(a: list[int], b: list[int]) -> str:
+    t = mcnemar_exact(a, b)
+    return f"{t['n10']} / {t['n01']}, p = {t['p_value']:.3g}"
+
+
+def _name(arm: str, k: int, m: int) -> str:
+    return "direct (0, 1)" if arm == "direct" else f"MPCoT ({k}, {m})"
+
+
+def report(p: Plan) -> str:
+    commit = subprocess.run(
+        ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True
+    ).stdout.strip()
+    regen = "scripts/validated_selection.py" + (" --quick" if p.quick else "")
+    md = [
+        "# Checkpoints chosen on validation seeds (StackCube-25, issue 9)",
+        "",
+        f"Regenerate: `nice .venv/bin/python {regen}` (commit `{commit}`). Both arms trained with "
+        "the study's settings (MPCoT: the design stage's `geometry_wta_deep`, trained at (5, 4)); "
+        f"every {p.val_every} steps each run is evaluated on {p.val_episodes} validation seeds "
+        "(5000+; MPCoT at (5, 8), direct at (0, 1)) and the best checkpoint is kept "
+        "(`eval.every`, `policy_best`; ties keep the earlier step). The chosen checkpoints are "
+        f"then evaluated on {p.episodes} evaluation seeds (10000+). success_once throughout.",
+        "",
+        "## Validation curves (successes of "
+        f"{p.val_episodes} validation episodes at each evaluated step)",
+        "",
+    ]
+    curves: dict[tuple[str, int], list[tuple[int, float]]] = {}
+    for arm in ARMS:
+        for seed in p.seeds:
+            try:
+                curves[arm, seed] = val_curve(p, arm, seed)
+            except FileNotFoundError:
+                continue
+    steps = sorted({s for c in curves.values() for s, _ in c})
+    if curves:
+        md += [
+            "| run | " + " | ".join(str(s) for s in steps) + " | chosen step | last / best |",
+            "|---|" + "---|" * (len(steps) + 2),
+        ]
+        for (arm, seed), c in curves.items():
+            by = dict(c)
+            best_rec = json.loads((p.run_dir(arm, seed) / "policy_best" / "eval.json").read_text())
+            cells = " | ".join(
+                f"{round(by[s] * p.val_episodes)}" if s in by else "-" for s in steps
+            )
+            last = round(c[-1][1] * p.val_episodes)
+            best = round(best_rec["success_once"] * p.val_episodes)
+            md.append(f"| {arm} s{seed} | {cells} | {best_rec['step']} | {last} / {best} |")
+        md.append("")
+    done = [c for c in CELLS if all((p.cell_dir(*c, s) / "episodes.csv").exists() for s in p.seeds)]
+    rows: list[dict] = []
+    if done:
+        per: dict[tuple[int, tuple[str, int, int]], list[int]] = {}
+        pooled: dict[tuple[str, int, int], list[int]] = {c: [] for c in done}
+        for seed in p.seeds:
+            ref = None
+            for c in done:
+                seeds, ok = outcomes(p, *c, seed)
+                assert ref is None or seeds == ref, "cells must share their evaluation seeds"
+                ref = seeds
+                per[seed, c] = ok
+                pooled[c] += ok
+                rows.append(
+                    {
+                        "task": p.setting.task,
+                        "demos": p.setting.demos,
+                        "variant": c[0],
+                        "train_seed": seed,
+                        "K": c[1],
+                        "M": c[2],
+                        "checkpoint": "best_on_validation",
+                        "episodes": len(ok),
+                        "successes_once": sum(ok),
+                    }
+                )
+        comparisons = [
+            (a, b)
+            for a, b in ((CELLS[0], CELLS[1]), (CELLS[2], CELLS[1]))
+            if a in done and b in done
+        ]
+        head = " | ".join(_name(*c) for c in done)
+        tests = " | ".join(f"{_name(*a)} vs {_name(*b)}" for a, b in comparisons)
+        md += [
+            f"## Evaluation seeds 10000-{10000 + p.episodes - 1} (chosen checkpoints)",
+            "",
+            "Test columns: episodes only the first / only the second variant solved, exact "
+            "McNemar p.",
+            "",
+            f"| train seed | {head} | {tests} |",
+            "|---|" + "---|" * (len(done) + len(comparisons)),
+        ]
+        for seed in p.seeds:
+            counts = " | ".join(f"{sum(per[seed, c])}/{len(per[seed, c])}" for c in done)
+            ps = " | ".join(_test(per[seed, a], per[seed, b]) for a, b in comparisons)
+            md.append(f"| {seed} | {counts} | {ps} |")
+        pooled_counts = []
+        for c in done:
+            x, n = sum(pooled[c]), len(pooled[c])
+            lo, hi = wilson_interval(x, n)
+            pooled_counts.append(f"{x}/{n} ({100 * x / n:.1f} % [{100 * lo:.1f}, {100 * hi:.1f}])")
+        ps = " | ".join(_test(pooled[a], pooled[b]) for a, b in comparisons)
+        md += [f"| pooled | {' | '.join(pooled_counts)} | {ps} |", ""]
+    missing = [c for c in CELLS if c not in done]
+    if missing:
+        md += [f"Not yet evaluated: {', '.join(_name(*c) for c in missing)}.", ""]
+    p.report_dir.mkdir(parents=True, exist_ok=True)
+    text = "\n".join(md)
+    atomic_write_text(p.report_dir / "validated_selection.md", text)
+    if rows:
+        with open(p.report_dir / "validated_selection.csv", "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=list(rows[0]))
+            w.writeheader()
+            w.writerows(rows)
+    if curves:
+        _plot(p, curves, commit)
+    return text
+
+
+def _plot(p: Plan, curves: dict, commit: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    for (arm, seed), c in curves.items():
+        ax.plot(
+            [s for s, _ in c],
+            [100 * v for _, v in c],
+            "o-" if arm == "mpcot" else "s--",
+            color=f"C{seed}",
+            label=f"{_name(arm, *ARMS[arm])} seed {seed}",
+        )
+    ax.set_xlabel("training step")
+    ax.set_ylabel(f"success_once % ({p.val_episodes} validation episodes)")
+    ax.set_title(f"{p.setting.name}: closed-loop success along training ({commit})")
+    ax.title.set_fontsize(9)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(p.report_dir / "validated_selection.png", dpi=110)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--report-only", action="store_true")
+    ap.add_argument("--quick", action="store_true", help="a few-minute smoke run (StackCube-5)")
+    args = ap.parse_args(argv)
+    p = Plan(args.quick)
+    if not args.report_only:
+        train_all(p)
+        eval_all(p)
+    print(report(p))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
