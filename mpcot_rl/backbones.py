@@ -10,6 +10,10 @@ Every backbone is a TensorDict module that reads TorchRL's VLA keys and writes `
 - :class:`VLMBackbone`: a transformers vision-language model whose last hidden states are pooled
   into the context, with optional LoRA (peft, rank 32 on all linear modules, as in Table I).
 
+Backbones are picked by name from a registry (:func:`register_backbone`): a new backbone is its
+class, one registered builder from a :class:`~mpcot_rl.PolicyConfig` next to it, and the name
+in ``policy.backbone``.
+
 Instructions are encoded by :class:`InstructionEncoder`, hashed word and character n-grams into a
 learned embedding bag: no tokenizer, no download, and the same ids in every process.
 """
@@ -21,7 +25,8 @@ import itertools
 import logging
 import math
 import re
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -37,11 +42,15 @@ __all__ = [
     "INSTRUCTION_KEY",
     "STATE_KEY",
     "WRIST_IMAGE_KEY",
+    "BackboneEntry",
     "InstructionEncoder",
     "StateBackbone",
     "VLMBackbone",
     "VisionLanguageBackbone",
+    "backbone_entry",
+    "backbone_names",
     "instruction_strings",
+    "register_backbone",
 ]
 
 logger = logging.getLogger(__name__)
@@ -645,3 +654,112 @@ class VLMBackbone(TensorDictModuleBase):
             )
         tensordict.set("context", self.encode(inputs))
         return tensordict
+
+
+# ------------------------------------------------------------------------------------ registry
+@dataclass(frozen=True)
+class BackboneEntry:
+    """A registered backbone: how to build it from a policy config and what it reads.
+
+    Attributes:
+        name: the ``policy.backbone`` value.
+        build: ``PolicyConfig -> module`` writing ``"context"``.
+        pixels: reads camera images (the env must run in ``obs_mode="rgb"``).
+        reads_cameras: reads the cameras named in ``PolicyConfig.cameras``.
+        needs_state: needs a proprioceptive state (``state_dim >= 1``).
+    """
+
+    name: str
+    build: Callable[[Any], nn.Module]
+    pixels: bool
+    reads_cameras: bool = False
+    needs_state: bool = False
+
+
+_BACKBONES: dict[str, BackboneEntry] = {}
+
+
+def register_backbone(
+    name: str,
+    *,
+    pixels: bool,
+    reads_cameras: bool = False,
+    needs_state: bool = False,
+    overwrite: bool = False,
+) -> Callable[[Callable[[Any], nn.Module]], Callable[[Any], nn.Module]]:
+    """Decorator: register ``builder(config) -> module`` as backbone ``name``.
+
+    Example:
+        >>> @register_backbone("toy_state", pixels=False, needs_state=True)
+        ... def _toy(config):
+        ...     return StateBackbone(config.state_dim, config.dim)
+        >>> "toy_state" in backbone_names()
+        True
+        >>> _ = _BACKBONES.pop("toy_state")
+
+    Raises:
+        ValueError: if ``name`` is taken and ``overwrite`` is False.
+    """
+
+    def decorate(builder: Callable[[Any], nn.Module]) -> Callable[[Any], nn.Module]:
+        if name in _BACKBONES and not overwrite:
+            raise ValueError(f"backbone {name!r} is already registered")
+        _BACKBONES[name] = BackboneEntry(name, builder, pixels, reads_cameras, needs_state)
+        return builder
+
+    return decorate
+
+
+def backbone_names() -> tuple[str, ...]:
+    """The registered backbone names, in registration order."""
+    return tuple(_BACKBONES)
+
+
+def backbone_entry(name: str) -> BackboneEntry:
+    """The registry entry of backbone ``name``.
+
+    Raises:
+        ValueError: naming the unknown backbone and the registered ones.
+    """
+    if name not in _BACKBONES:
+        raise ValueError(f"backbone must be one of {backbone_names()}, got {name!r}")
+    return _BACKBONES[name]
+
+
+@register_backbone("state", pixels=False, needs_state=True)
+def _build_state(config: Any) -> nn.Module:
+    return StateBackbone(
+        config.state_dim,
+        config.dim,
+        hidden=config.backbone_hidden,
+        num_layers=config.backbone_layers,
+        instruction_dim=config.instruction_dim,
+        num_buckets=config.instruction_buckets,
+        use_instruction=config.use_instruction,
+        features=config.state_features,
+        history=config.state_history,
+        input_noise=config.input_noise,
+    )
+
+
+@register_backbone("vision_language", pixels=True, reads_cameras=True)
+def _build_vision_language(config: Any) -> nn.Module:
+    return VisionLanguageBackbone(
+        config.state_dim,
+        config.dim,
+        cameras=[("observation", name) for name in config.cameras],
+        channels=config.conv_channels,
+        hidden=config.backbone_hidden,
+        instruction_dim=config.instruction_dim,
+        num_buckets=config.instruction_buckets,
+        image_size=config.image_size,
+    )
+
+
+@register_backbone("vlm", pixels=True)
+def _build_vlm(config: Any) -> nn.Module:
+    if config.vlm_path is None:
+        raise ValueError("backbone='vlm' needs vlm_path (a local folder) or a backbone= module")
+    return VLMBackbone.from_pretrained(
+        config.vlm_path, config.dim, lora_rank=config.lora_rank, pooling=config.vlm_pooling
+    )

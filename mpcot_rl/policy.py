@@ -28,7 +28,7 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
-from mpcot_rl.backbones import StateBackbone, VisionLanguageBackbone, VLMBackbone
+from mpcot_rl.backbones import backbone_entry, backbone_names
 from mpcot_rl.heads import L1ActionHead
 from mpcot_rl.reasoning import (
     AGGREGATIONS,
@@ -58,7 +58,8 @@ __all__ = [
 
 logger = logging.getLogger(__name__)
 
-BACKBONES = ("state", "vision_language", "vlm")
+BACKBONES = backbone_names()
+"""The built-in backbones (:func:`mpcot_rl.backbones.register_backbone` adds more)."""
 NORMALIZATIONS = ("min_max", "mean_std")
 CHECKPOINT_FORMAT = "mpcot-rl/policy"
 CHECKPOINT_VERSION = 1
@@ -275,9 +276,8 @@ class PolicyConfig:
         self.inference_budget = tuple(self.inference_budget)  # type: ignore[assignment]
         if self.lora_rank == 0:
             self.lora_rank = None
-        if self.backbone not in BACKBONES:
-            raise ValueError(f"backbone must be one of {BACKBONES}, got {self.backbone!r}")
-        _positive_int("state_dim", self.state_dim, minimum=1 if self.backbone == "state" else 0)
+        entry = backbone_entry(self.backbone)  # names the registered ones if unknown
+        _positive_int("state_dim", self.state_dim, minimum=1 if entry.needs_state else 0)
         for name in ("backbone_hidden", "backbone_layers", "instruction_dim"):
             _positive_int(name, getattr(self, name))
         _positive_int("instruction_buckets", self.instruction_buckets)
@@ -286,7 +286,7 @@ class PolicyConfig:
         for name in ("head_hidden", "scorer_hidden", "image_size", "lora_rank"):
             if getattr(self, name) is not None:
                 _positive_int(name, getattr(self, name))
-        if self.backbone == "vision_language":
+        if entry.reads_cameras:
             if not self.cameras:
                 raise ValueError(f"cameras must name at least one camera, got {self.cameras!r}")
             if not self.conv_channels or min(self.conv_channels) < 1:
@@ -349,12 +349,12 @@ class PolicyConfig:
             >>> PolicyConfig(backbone="vision_language", image_size=64).observation_needs().cameras
             ('image', 'wrist_image')
         """
-        pixels = self.backbone != "state"
+        entry = backbone_entry(self.backbone)
         return ObservationNeeds(
-            obs_mode="rgb" if pixels else "state",
+            obs_mode="rgb" if entry.pixels else "state",
             image_size=int(self.image_size or 128),
-            state_history=bool(self.state_history) and not pixels,
-            cameras=tuple(self.cameras) if self.backbone == "vision_language" else (),
+            state_history=bool(self.state_history) and not entry.pixels,
+            cameras=tuple(self.cameras) if entry.reads_cameras else (),
         )
 
 
@@ -378,36 +378,8 @@ class ObservationNeeds:
 
 # ------------------------------------------------------------------------------------- policy
 def build_backbone(config: PolicyConfig) -> nn.Module:
-    """The backbone a config describes (the VLM is loaded from ``config.vlm_path``)."""
-    if config.backbone == "state":
-        return StateBackbone(
-            config.state_dim,
-            config.dim,
-            hidden=config.backbone_hidden,
-            num_layers=config.backbone_layers,
-            instruction_dim=config.instruction_dim,
-            num_buckets=config.instruction_buckets,
-            use_instruction=config.use_instruction,
-            features=config.state_features,
-            history=config.state_history,
-            input_noise=config.input_noise,
-        )
-    if config.backbone == "vision_language":
-        return VisionLanguageBackbone(
-            config.state_dim,
-            config.dim,
-            cameras=[("observation", name) for name in config.cameras],
-            channels=config.conv_channels,
-            hidden=config.backbone_hidden,
-            instruction_dim=config.instruction_dim,
-            num_buckets=config.instruction_buckets,
-            image_size=config.image_size,
-        )
-    if config.vlm_path is None:
-        raise ValueError("backbone='vlm' needs vlm_path (a local folder) or a backbone= module")
-    return VLMBackbone.from_pretrained(
-        config.vlm_path, config.dim, lora_rank=config.lora_rank, pooling=config.vlm_pooling
-    )
+    """The backbone a config describes, from the backbone registry (``config.backbone``)."""
+    return backbone_entry(config.backbone).build(config)
 
 
 class MPCoTPolicy(TensorDictModuleBase):

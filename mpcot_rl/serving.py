@@ -213,9 +213,7 @@ class PolicyService:
         self.default_budget = self._check_budget(list(default))
         self.needs_instruction = INSTRUCTION_KEY in list(getattr(policy, "in_keys", []))
         self.history = bool(getattr(policy.backbone, "history", False))
-        self.cameras = (
-            tuple(self.config.cameras) if self.config.backbone == "vision_language" else ()
-        )
+        self.cameras = self.config.observation_needs().cameras
         if self.config.backbone == "vlm":
             raise ValueError("serving a 'vlm' backbone is not supported yet (state and rgb only)")
         self.stats: dict[str, Any] = {

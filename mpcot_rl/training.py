@@ -254,24 +254,21 @@ def build_policy(cfg: DictConfig, meta: dict[str, Any]) -> torch.nn.Module:
 
 
 def build_progress_evaluator(cfg: DictConfig) -> torch.nn.Module | None:
-    """The configured frozen progress evaluator (``loss.evaluator``), or ``None``."""
+    """The configured frozen progress evaluator (``loss.evaluator``), or ``None``.
+
+    Evaluators are looked up in the registry (:func:`mpcot_rl.progress.register_evaluator`):
+    ``privileged``, ``vlm`` (needs ``loss.evaluator_path``) and any registered later; ``none``
+    turns the progress reward off.
+    """
     kind = str(cfg.loss.evaluator)
     if kind == "none":
         return None
-    if kind == "privileged":
-        from mpcot_rl.progress import PrivilegedProgressEvaluator
+    from mpcot_rl.progress import build_evaluator
 
-        return PrivilegedProgressEvaluator(cfg.task.name, control_mode=cfg.task.control_mode)
-    if kind == "vlm":
-        from mpcot_rl.progress import CachedEvaluator, VLMProgressEvaluator
-
-        if not cfg.loss.evaluator_path:
-            raise ValueError("loss.evaluator=vlm needs loss.evaluator_path (a local model folder)")
-        vlm = VLMProgressEvaluator.from_pretrained(
-            cfg.loss.evaluator_path, task=cfg.task.name, control_mode=cfg.task.control_mode
-        )
-        return CachedEvaluator(vlm)
-    raise ValueError(f"loss.evaluator must be privileged, vlm or none, got {kind!r}")
+    path = cfg.loss.evaluator_path
+    return build_evaluator(
+        kind, cfg.task.name, control_mode=cfg.task.control_mode, path=str(path) if path else None
+    )
 
 
 def build_loss(cfg: DictConfig, policy: torch.nn.Module) -> torch.nn.Module:

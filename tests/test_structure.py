@@ -261,3 +261,67 @@ def test_a_new_task_brings_its_features_and_progress_family_in_its_registry_entr
     assert torch.equal(
         feature_matrix("pickcube_relative", 42), feature_matrix("pickcube_relative", 42)
     )
+
+
+# ------------------------------------------------------- backbones and evaluators by registry
+def test_a_registered_backbone_is_a_policy_config_choice() -> None:
+    """A new backbone is its own builder plus a name: PolicyConfig, build and needs follow."""
+    import torch
+    from tensordict import TensorDict
+
+    from mpcot_rl import MPCoTPolicy, PolicyConfig
+    from mpcot_rl.backbones import _BACKBONES, StateBackbone, backbone_names, register_backbone
+
+    with pytest.raises(ValueError, match=r"backbone must be one of \('state'.*got 'toy'"):
+        PolicyConfig(backbone="toy", state_dim=4)
+
+    @register_backbone("toy", pixels=False, needs_state=True)
+    def _toy(config):
+        return StateBackbone(config.state_dim, config.dim, hidden=8, use_instruction=False)
+
+    try:
+        assert "toy" in backbone_names()
+        with pytest.raises(ValueError, match="already registered"):
+            register_backbone("toy", pixels=False)(_toy)
+        config = PolicyConfig(backbone="toy", state_dim=4, dim=16, horizon=2, action_dim=3)
+        assert config.observation_needs().obs_mode == "state"
+        policy = MPCoTPolicy(config)
+        assert (
+            isinstance(policy.backbone, StateBackbone) and policy.backbone.mlp[0].out_features == 8
+        )
+        out = policy(TensorDict({"observation": {"state": torch.zeros(2, 4)}}, batch_size=[2]))
+        assert out["vla_action", "chunk"].shape == (2, 2, 3)
+    finally:
+        _BACKBONES.pop("toy")
+
+
+def test_a_registered_evaluator_is_a_loss_evaluator_choice() -> None:
+    from omegaconf import OmegaConf
+
+    from mpcot_rl.progress import PrivilegedProgressEvaluator, evaluator_names, register_evaluator
+    from mpcot_rl.progress.base import _EVALUATORS
+    from mpcot_rl.training import build_progress_evaluator
+
+    cfg = OmegaConf.create(
+        {
+            "task": {"name": "PickCube", "control_mode": "pd_ee_delta_pos"},
+            "loss": {"evaluator": "toy", "evaluator_path": "/some/where"},
+        }
+    )
+    with pytest.raises(ValueError, match=r"must be one of \['privileged', 'vlm', 'none'\]"):
+        build_progress_evaluator(cfg)
+    seen = []
+
+    @register_evaluator("toy")
+    def _toy(task, control_mode, path):
+        seen.append((task, control_mode, path))
+        return PrivilegedProgressEvaluator(task, control_mode=control_mode)
+
+    try:
+        assert evaluator_names()[:2] == ("privileged", "vlm") and "toy" in evaluator_names()
+        assert isinstance(build_progress_evaluator(cfg), PrivilegedProgressEvaluator)
+        assert seen == [("PickCube", "pd_ee_delta_pos", "/some/where")]
+    finally:
+        _EVALUATORS.pop("toy")
+    cfg.loss.evaluator = "none"
+    assert build_progress_evaluator(cfg) is None

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import abc
 import logging
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import torch
@@ -14,10 +14,14 @@ from tensordict.utils import NestedKey
 from torch import Tensor
 
 __all__ = [
+    "EvaluatorBuilder",
     "EvaluatorInputs",
     "PerStateEvaluator",
     "ProgressEvaluator",
+    "build_evaluator",
+    "evaluator_names",
     "gather_inputs",
+    "register_evaluator",
     "select_state",
 ]
 
@@ -26,6 +30,57 @@ logger = logging.getLogger(__name__)
 #: A flattened view of the keys an evaluator reads: each key maps to a tensor ``[N, ...]`` or,
 #: for non-tensor entries (strings such as the instruction), a list of N Python objects.
 EvaluatorInputs = dict[NestedKey, Any]
+
+
+#: ``builder(task, control_mode, path) -> evaluator``: ``path`` is ``loss.evaluator_path``.
+EvaluatorBuilder = Callable[[str, str | None, str | None], "ProgressEvaluator | torch.nn.Module"]
+_EVALUATORS: dict[str, EvaluatorBuilder] = {}
+
+
+def register_evaluator(
+    name: str, *, overwrite: bool = False
+) -> Callable[[EvaluatorBuilder], EvaluatorBuilder]:
+    """Decorator: register a progress-evaluator builder as ``loss.evaluator=<name>``.
+
+    Example:
+        >>> @register_evaluator("toy")
+        ... def _toy(task, control_mode, path):
+        ...     return None
+        >>> "toy" in evaluator_names()
+        True
+        >>> _ = _EVALUATORS.pop("toy")
+
+    Raises:
+        ValueError: if ``name`` is taken and ``overwrite`` is False.
+    """
+
+    def decorate(builder: EvaluatorBuilder) -> EvaluatorBuilder:
+        if name in _EVALUATORS and not overwrite:
+            raise ValueError(f"progress evaluator {name!r} is already registered")
+        _EVALUATORS[name] = builder
+        return builder
+
+    return decorate
+
+
+def evaluator_names() -> tuple[str, ...]:
+    """The registered progress evaluators (``loss.evaluator`` also accepts ``none``)."""
+    return tuple(_EVALUATORS)
+
+
+def build_evaluator(
+    name: str, task: str, control_mode: str | None = None, path: str | None = None
+) -> torch.nn.Module:
+    """Builds the registered evaluator ``name`` for ``task``.
+
+    Raises:
+        ValueError: naming the unknown evaluator and the registered ones.
+    """
+    if name not in _EVALUATORS:
+        raise ValueError(
+            f"loss.evaluator must be one of {[*evaluator_names(), 'none']}, got {name!r}"
+        )
+    return _EVALUATORS[name](task, control_mode, path)
 
 
 def _flatten(value: Any, depth: int) -> list[Any]:

@@ -10,7 +10,7 @@ from typing import Literal
 import torch
 from torch import Tensor
 
-from .base import EvaluatorInputs, ProgressEvaluator
+from .base import EvaluatorInputs, ProgressEvaluator, register_evaluator
 
 __all__ = ["TASK_FAMILIES", "PrivilegedProgressEvaluator", "predicted_tcp_path"]
 
@@ -267,3 +267,8 @@ class PrivilegedProgressEvaluator(ProgressEvaluator):
         place = torch.where(reached, 1 - torch.tanh(5 * d_goal), torch.zeros_like(d_goal))
         progress = (reach + 2 * place) / 3
         return torch.where(d_goal < _PLACE_TOL["push"], torch.ones_like(progress), progress)
+
+
+@register_evaluator("privileged")
+def _build_privileged(task: str, control_mode: str | None, path: str | None) -> ProgressEvaluator:
+    return PrivilegedProgressEvaluator(task, control_mode=control_mode)

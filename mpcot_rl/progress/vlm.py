@@ -22,7 +22,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from .base import EvaluatorInputs, PerStateEvaluator
+from .base import EvaluatorInputs, PerStateEvaluator, register_evaluator
 
 __all__ = [
     "ANCHORS",
@@ -484,3 +484,14 @@ class VLMProgressEvaluator(PerStateEvaluator):
         progress = torch.tensor([p if p is not None else 0.0 for p in parsed])
         valid = torch.tensor([p is not None for p in parsed])
         return progress, valid
+
+
+@register_evaluator("vlm")
+def _build_vlm(task: str, control_mode: str | None, path: str | None) -> torch.nn.Module:
+    """The VLM evaluator from local weights, each (state, candidate) scored once."""
+    from .cache import CachedEvaluator
+
+    if not path:
+        raise ValueError("loss.evaluator=vlm needs loss.evaluator_path (a local model folder)")
+    vlm = VLMProgressEvaluator.from_pretrained(path, task=task, control_mode=control_mode)
+    return CachedEvaluator(vlm)
