@@ -1,4 +1,4 @@
-"""The training config's ``policy`` and ``reasoner`` nodes, typed from :class:`PolicyConfig`.
+"""The training config's schema: every node typed; ``policy`` and ``reasoner`` from PolicyConfig.
 
 :class:`~mpcot_rl.policy.PolicyConfig` is the one place the policy's settings and their defaults
 are written down. This module derives Hydra structured-config nodes from it (same names, same
@@ -12,6 +12,11 @@ schema ``mpcot_train_schema``, which ``configs/train.yaml`` extends. So:
   ``policy.conv_channels=[16,32]`` works as an override without a ``+``;
 - :func:`~mpcot_rl.policy.build_policy_from_config` reads every field from the composed nodes,
   with no defaults of its own.
+
+The other nodes (``data``, ``loss``, ``optim``, ``logger``, ``checkpoint``, ``eval`` and the
+group nodes ``task``, ``model``, ``ablation``) are dataclasses here with their defaults, so a
+misspelt override (``optim.lrr=1e-3``) or a wrong type (``optim.steps=many``) is refused, and code
+reads ``cfg.loss.lambda_wta`` with no fallback of its own.
 
 Fields that are not set from these nodes: ``state_dim`` / ``action_dim`` (from the demo set's
 statistics), ``train_budget`` / ``inference_budget`` (``model``), ``aggregation``
@@ -33,6 +38,8 @@ import types
 import typing
 from typing import Any, Optional
 
+from omegaconf import MISSING
+
 from mpcot_rl.policy import (  # the field split lives with the dataclass
     NODE_FIELDS,
     NOT_IN_NODES,
@@ -48,6 +55,15 @@ __all__ = [
     "REASONER_NODE",
     "SCHEMA_NAME",
     "TRAIN_SCHEMA",
+    "AblationNode",
+    "CheckpointNode",
+    "DataNode",
+    "EvalNode",
+    "LoggerNode",
+    "LossNode",
+    "ModelNode",
+    "OptimNode",
+    "TaskNode",
     "policy_config_kwargs",
     "register_schema",
 ]
@@ -87,30 +103,135 @@ POLICY_NODE = _node("PolicyNode", [f for f in NODE_FIELDS if f not in REASONER_F
 REASONER_NODE = _node("ReasonerNode", [f for f in NODE_FIELDS if f in REASONER_FIELDS])
 """Structured ``reasoner`` node: the reasoner fields of ``PolicyConfig``."""
 
+
+@dataclasses.dataclass
+class DataNode:
+    """``data``: how the demonstration set is cut into training sequences."""
+
+    path: str = MISSING  # folder written by `mpcot demos` (train.yaml: data/<task>-<mode>)
+    seq_len: int = 4  # T control steps per training sequence (returns run over these)
+    stride: int = 8  # env steps between consecutive control steps (= executed chunk length)
+    val_fraction: float = 0.1  # episodes held out for the validation loss (never eval seeds)
+    max_episodes: Optional[int] = None  # noqa: UP045 - first N demonstrations only; None: all
+    trim_after_success: Optional[int] = None  # noqa: UP045 - keep N steps after first success
+
+
+@dataclasses.dataclass
+class LossNode:
+    """``loss``: the terms of :class:`~mpcot_rl.losses.MPCoTLoss` that ``ablation`` does not set."""
+
+    gamma_div: Any = None  # None -> d / 4 (paper) | "median" (of pairwise sq. distances) | float
+    lambda_bc: float = 1.0  # L1 BC on the decoded aggregate
+    lambda_wta: float = 0.0  # winner-takes-all: L1 of the best branch + scorer CE (0: off)
+    physical_units: bool = True  # action/endpoint rewards in m (rad); the gripper apart
+    beta_grip: float = 1.0  # weight of the gripper reward (with physical_units)
+    gamma: float = 0.9  # return discount over the T control steps (unstated in the paper)
+    rl_objective: str = "exact"  # exact expectation over the M paths | reinforce (one path)
+    evaluator: str = "privileged"  # a registered progress evaluator | none (reward off)
+    evaluator_path: Optional[str] = None  # noqa: UP045 - vlm evaluator: local model folder
+    reward_terms: Optional[list[Any]] = None  # noqa: UP045 - extra {name, fn, beta} rewards
+
+
+@dataclasses.dataclass
+class OptimNode:
+    """``optim``: AdamW with a linear learning-rate decay (Table I)."""
+
+    lr: float = 5.0e-4
+    lr_final: float = 5.0e-5
+    decay_steps: int = 100_000  # linear decay from lr to lr_final (Table I: 100K)
+    steps: int = 150_000
+    batch_size: int = 64  # sequences per step
+    weight_decay: float = 0.0
+    grad_clip: float = 1.0
+
+
+@dataclasses.dataclass
+class LoggerNode:
+    """``logger``: a TorchRL logger (csv | tensorboard | wandb | mlflow | trackio)."""
+
+    backend: Optional[str] = "csv"  # noqa: UP045 - None: csv
+    log_every: int = 50
+
+
+@dataclasses.dataclass
+class CheckpointNode:
+    """``checkpoint``: atomic checkpoints and resumption."""
+
+    every: int = 1000  # steps between checkpoints
+    resume: bool = True  # continue from out_dir/checkpoint.pt when it exists
+
+
+@dataclasses.dataclass
+class EvalNode:
+    """``eval``: closed-loop evaluation on validation seeds during and after training."""
+
+    every: int = 0  # steps between evaluations during training (0: only at the end)
+    episodes: int = 50
+    workers: int = 2
+    budget: Optional[list[int]] = None  # noqa: UP045 - (K, M); None -> model.inference_budget
+
+
+@dataclasses.dataclass
+class TaskNode:
+    """``task`` (``configs/task/<name>.yaml``): the task's recipe; unset keys keep these."""
+
+    name: str = MISSING  # registry name (mpcot_rl.envs.tasks)
+    obs_mode: str = "state"
+    control_mode: str = MISSING  # mirrors the registry's default control mode
+    num_demos: int = 100
+    action_interface: str = "relative_ee"  # relative_ee (cumulative) | absolute_joint
+    state_features: Optional[str] = None  # noqa: UP045 - a feature set of the task's TaskSpec
+    state_history: bool = False
+    input_noise: float = 0.0
+    trim_after_success: Optional[int] = None  # noqa: UP045
+    normalization: str = "min_max"
+
+
+@dataclasses.dataclass
+class ModelNode:
+    """``model`` (``configs/model``): the variant and its budgets."""
+
+    name: str = MISSING  # direct | latent_cot | mpcot
+    train_budget: list[int] = MISSING  # (K, M) at training
+    inference_budget: list[int] = MISSING  # (K, M) of the exported policy
+
+
+@dataclasses.dataclass
+class AblationNode:
+    """``ablation`` (``configs/ablation``): reward weights, RL and diversity, aggregation."""
+
+    name: str = MISSING
+    suffix: str = ""
+    beta_act: float = 1.0
+    beta_prog: float = 1.0
+    beta_end: float = 1.0
+    lambda_rl: float = 1.0
+    lambda_div: float = 0.05
+    aggregation: Optional[str] = "soft"  # noqa: UP045 - soft | hard | uniform
+
+
+def _sub(name: str, node: type) -> tuple[str, type, Any]:
+    return (name, node, dataclasses.field(default_factory=node))
+
+
 TRAIN_SCHEMA = dataclasses.make_dataclass(
     "TrainSchema",
     [
-        ("policy", POLICY_NODE, dataclasses.field(default_factory=POLICY_NODE)),
-        ("reasoner", REASONER_NODE, dataclasses.field(default_factory=REASONER_NODE)),
-    ]
-    + [
-        # the other nodes stay free-form (their YAML is their definition)
-        (key, Any, dataclasses.field(default=None))
-        for key in (
-            "seed",
-            "device",
-            "num_threads",
-            "out_dir",
-            "data",
-            "loss",
-            "optim",
-            "logger",
-            "checkpoint",
-            "eval",
-            "task",
-            "model",
-            "ablation",
-        )
+        ("seed", int, dataclasses.field(default=0)),
+        ("device", str, dataclasses.field(default="auto")),
+        ("num_threads", int, dataclasses.field(default=1)),
+        ("out_dir", str, dataclasses.field(default=MISSING)),
+        _sub("policy", POLICY_NODE),
+        _sub("reasoner", REASONER_NODE),
+        _sub("data", DataNode),
+        _sub("loss", LossNode),
+        _sub("optim", OptimNode),
+        _sub("logger", LoggerNode),
+        _sub("checkpoint", CheckpointNode),
+        _sub("eval", EvalNode),
+        _sub("task", TaskNode),
+        _sub("model", ModelNode),
+        _sub("ablation", AblationNode),
     ],
 )
 """The schema ``configs/train.yaml`` extends (registered as :data:`SCHEMA_NAME`)."""

@@ -301,7 +301,7 @@ def build_loss(cfg: DictConfig, policy: torch.nn.Module) -> torch.nn.Module:
         gamma_div = float(gamma_div)
     cumulative = cfg.task.action_interface == "relative_ee"
     action_scale, gripper_index = None, None
-    if bool(cfg.loss.get("physical_units", False)):
+    if bool(cfg.loss.physical_units):
         from mpcot_rl.envs import get_task
 
         convention = get_task(cfg.task.name).action_convention(cfg.task.control_mode)
@@ -312,9 +312,9 @@ def build_loss(cfg: DictConfig, policy: torch.nn.Module) -> torch.nn.Module:
         beta_act=float(abl.beta_act),
         beta_prog=beta_prog,
         beta_end=float(abl.beta_end),
-        beta_grip=float(cfg.loss.get("beta_grip", 1.0)),
+        beta_grip=float(cfg.loss.beta_grip),
     )
-    for entry in cfg.loss.get("reward_terms") or ():
+    for entry in cfg.loss.reward_terms or ():
         name = str(entry["name"])
         reward_terms.append(
             RewardTerm(name, str(entry.get("fn", name)), float(entry.get("beta", 1.0)))
@@ -326,8 +326,8 @@ def build_loss(cfg: DictConfig, policy: torch.nn.Module) -> torch.nn.Module:
         lambda_rl=float(abl.lambda_rl),
         lambda_div=float(abl.lambda_div),
         gamma_div=gamma_div,
-        lambda_bc=float(cfg.loss.get("lambda_bc", 1.0)),
-        lambda_wta=float(cfg.loss.get("lambda_wta", 0.0)),
+        lambda_bc=float(cfg.loss.lambda_bc),
+        lambda_wta=float(cfg.loss.lambda_wta),
         rl_mode=rl_mode,
     )
     return loss.make_value_estimator(
@@ -436,7 +436,7 @@ def make_logger(cfg: DictConfig, out_dir: Path) -> Logger:
     """
     from torchrl.record.loggers import get_logger
 
-    backend = str(cfg.logger.get("backend", None) or "csv")
+    backend = str(cfg.logger.backend or "csv")
     try:
         return get_logger(backend, logger_name=str(out_dir), experiment_name="logs")
     except NotImplementedError as err:
@@ -472,7 +472,7 @@ def build_components(cfg: DictConfig, device: torch.device) -> TrainingComponent
             f"but task {cfg.task.name} trains with {cfg.task.control_mode!r}"
         )
     num_episodes = int(meta.get("num_episodes") or int(storage[:]["episode"].max()) + 1)
-    limit = cfg.data.get("max_episodes", None)
+    limit = cfg.data.max_episodes
     if limit is not None:
         if int(limit) < 2:
             raise ValueError(f"data.max_episodes must be >= 2 or null, got {limit}")

@@ -100,3 +100,46 @@ def test_plain_mappings_work_and_unknown_keys_are_named() -> None:
         policy_config_kwargs({"dimm": 16}, None)
     with pytest.raises(ValueError, match=r"reasoner has keys .*\['dim'\]"):
         policy_config_kwargs(None, {"dim": 16})  # dim lives under policy
+
+
+# ------------------------------------------------- the other nodes: typed in config_schema
+def test_every_node_is_typed_and_train_yaml_writes_no_default_again() -> None:
+    """data / loss / optim / ... are dataclasses; train.yaml restates none of their defaults."""
+    from omegaconf import OmegaConf
+
+    from mpcot_rl.config_schema import TRAIN_SCHEMA
+
+    schema = OmegaConf.structured(TRAIN_SCHEMA)
+    raw = yaml.safe_load((config_dir() / "train.yaml").read_text())
+    for group in ("data", "loss", "optim", "logger", "checkpoint", "eval"):
+        assert OmegaConf.get_type(schema, group) is not dict, group
+        for key, value in (raw.get(group) or {}).items():
+            assert key in schema[group], f"{group}.{key} is not in the schema"
+            if not str(value).startswith("${"):
+                assert value != schema[group][key], f"{group}.{key} restates the schema default"
+    cfg = load_config()
+    assert cfg.loss.lambda_wta == 0.0 and cfg.optim.steps == 150_000 and cfg.eval.budget is None
+
+
+def test_misspelt_or_mistyped_keys_of_any_node_are_refused(tmp_path) -> None:
+    import shutil
+
+    # ("+key=value" is Hydra's explicit "add this key" and stays allowed)
+    for bad in ("optim.lrr=1", "optim.steps=many", "loss.lamda_wta=1", "eval.every=soon"):
+        with pytest.raises(ValueError, match="bad training config override"):
+            load_config([bad])
+    # a task recipe with a key the task node does not have is refused too
+    folder = tmp_path / "configs"
+    shutil.copytree(config_dir(), folder)
+    (folder / "task" / "pickcube.yaml").write_text(
+        "name: PickCube\ncontrol_mode: pd_ee_delta_pos\nstate_featurs: pickcube_relative\n"
+    )
+    with pytest.raises(ValueError, match="state_featurs"):
+        load_config([], config_path=str(folder))
+    # and a minimal recipe gets the node's defaults for everything it does not write
+    (folder / "task" / "pickcube.yaml").write_text(
+        "name: PickCube\ncontrol_mode: pd_ee_delta_pos\n"
+    )
+    cfg = load_config([], config_path=str(folder))
+    assert cfg.task.obs_mode == "state" and cfg.task.state_features is None
+    assert cfg.policy.state_features is None  # the recipe's interpolation reads the task node
