@@ -35,8 +35,12 @@ Robots:
 Output:
     ``DST`` is an ordinary demo set (:func:`mpcot_rl.collectors.load_demos`) with every key of
     the source plus ``("observation", <camera>)`` uint8 ``[3, H, W]`` per requested camera;
-    ``("observation", "state")`` stays the source's state-mode vector
-    (``metadata["state_obs_mode"] == "state"``). ``metadata["rendered_from"]`` names the source.
+    ``("observation", "state")`` becomes what ``ManiSkillEnv(obs_mode="rgb")`` gives a policy:
+    ManiSkill's rgb-mode state (qpos, qvel, TCP pose and the task's non-visual inputs such as
+    PickCube's goal position), which is the first ``R`` entries of the state-mode vector (checked
+    against the task's own rgb-mode layout; ``metadata["render"]["visual_state_dim"]``,
+    ``metadata["state_obs_mode"] == "rgb"``); the source's state-mode vector is kept as
+    ``("privileged", "state")``. ``metadata["rendered_from"]`` names the source.
 
 Resuming:
     Each rendered episode is written atomically to ``DST/episodes/ep_<seed>/`` (renamed into
@@ -291,6 +295,7 @@ class _EpisodeRenderer:
             logger.warning("unknown state-observation layout; comparing every entry")
         self._compare = keep
         self.obs_dim = obs_dim
+        self.visual_state_dim = self._visual_state_dim(layout)
         ranges = _sim_state_ranges(ms.get_state_dict())
         agents = getattr(ms.agent, "agents", [ms.agent])
         robot_names = {f"articulations/{a.robot.name}" for a in agents}
@@ -298,6 +303,31 @@ class _EpisodeRenderer:
         for name, (a, b) in ranges.items():
             if name in robot_names:
                 self._scene_mask[a:b] = False
+
+    def _visual_state_dim(self, layout: list[tuple[str, int, int]]) -> int:
+        """Width of ManiSkill's rgb-mode state, checked to be a prefix of the state-mode one.
+
+        ManiSkill's tabletop tasks build the rgb-mode ``agent`` + ``extra`` observation first and
+        append the state-only entries (object poses, relative vectors) after it, so the state
+        an rgb env gives is the first ``R`` entries of the state-mode vector. The layout of the
+        rgb-mode observation is read from the task itself (``_get_obs_extra`` with the
+        observation mode switched to ``rgb`` for the call) and compared name by name.
+        """
+        ms = self._ms
+        info = ms.get_info()
+        saved = ms._obs_mode
+        ms._obs_mode = "rgb"
+        try:
+            visual = {"agent": ms._get_obs_agent(), "extra": ms._get_obs_extra(info)}
+        finally:
+            ms._obs_mode = saved
+        names = [name for name, _, _ in state_layout(visual)]
+        if not names or [name for name, _, _ in layout[: len(names)]] != names:
+            raise RenderMismatchError(
+                f"{self.config['task']}: the rgb-mode state {names} is not a prefix of the "
+                f"state-mode one {[name for name, _, _ in layout]}; its layout is unknown"
+            )
+        return int(layout[len(names) - 1][2])
 
     def _capture(self) -> dict[str, torch.Tensor]:
         """Render the requested sensors at the current simulator state (as ManiSkill does)."""
@@ -382,6 +412,7 @@ class _EpisodeRenderer:
             "seconds": round(seconds, 4),
             "max_abs_diff": worst,
             "ignored": self.ignored,
+            "visual_state_dim": self.visual_state_dim,
         }
         return td, record
 
@@ -708,15 +739,28 @@ def _consolidate(
         return old_data[a:b].select(*image_keys)
 
     total = bounds[-1][1] if bounds else 0
+    widths = {int(r["visual_state_dim"]) for r in records.values() if "visual_state_dim" in r}
+    if len(widths) != 1:
+        raise RenderMismatchError(f"episodes disagree on the rgb-mode state width: {widths}")
+    visual = widths.pop()
+
+    def steps_of(a: int, b: int, seed: int) -> TensorDict:
+        part = source[a:b].exclude("language_instruction").to_tensordict()
+        # the policy's state is what an rgb env gives (the recorded grasp flags included); the
+        # source's state-mode vector stays under ("privileged", "state")
+        full = part.get(_STATE)
+        part.set(("privileged", "state"), full)
+        part.set(_STATE, full[..., :visual].clone())
+        part.update(images_of(seed)[: b - a].to_tensordict())
+        return part
+
     tmp = Path(tempfile.mkdtemp(dir=dst, prefix=f".{STORAGE_DIR}."))
     try:
-        template = source[:1].exclude("language_instruction").to_tensordict()
-        template.update(images_of(seeds[0])[:1].to_tensordict())
+        a0, b0 = bounds[0]
+        template = steps_of(a0, min(b0, a0 + 1), seeds[0])[:1]
         steps = template.expand(total).memmap_like(tmp)
         for seed, (a, b) in zip(seeds, bounds, strict=True):
-            part = source[a:b].exclude("language_instruction").to_tensordict()
-            part.update(images_of(seed).to_tensordict())
-            steps[a:b] = part
+            steps[a:b] = steps_of(a, b, seed)
         instructions = source.get("language_instruction", None)
         if instructions is not None:
             listed = instructions.tolist() if hasattr(instructions, "tolist") else instructions
@@ -731,7 +775,8 @@ def _consolidate(
             image_size=config["image_size"],
             cameras=list(cameras),
             robot_uids=config["robot_uids"],
-            state_obs_mode="state",
+            state_obs_mode="rgb",
+            state_dim=visual,
             rendered_from={
                 "path": str(src.resolve()),
                 "obs_mode": src_meta.get("obs_mode", "state"),
@@ -743,8 +788,11 @@ def _consolidate(
                 "renderer": "mpcot_rl.collectors.render_demos",
                 "note": (
                     "images rendered by restoring each stored ('privileged', 'sim_state'); "
-                    "('observation', 'state') is the source's state-mode vector"
+                    "('observation', 'state') is the rgb-mode state (the first "
+                    f"{visual} entries of the source's state-mode vector, which is kept as "
+                    "('privileged', 'state'))"
                 ),
+                "visual_state_dim": visual,
                 "cameras": list(cameras),
                 "image_size": config["image_size"],
                 "robot_uids": config["robot_uids"],

@@ -155,10 +155,19 @@ def test_rendered_set_matches_the_recording(state_demos: Path, rendered: Path) -
     assert len(storage) == n == meta["num_steps"]
     assert meta["num_episodes"] == src_meta["num_episodes"] == 2
     assert data["episode"].unique().tolist() == [0, 1]
-    # every key of the source, unchanged, plus the two cameras
-    assert set(meta["keys"]) == set(src_meta["keys"]) | {f"observation/{c}" for c in CAMERAS}
+    # every key of the source, plus the two cameras and the source's state-mode vector; the
+    # policy's state is the rgb-mode one: PickCube's qpos, qvel, is_grasped, TCP pose and goal
+    # position, the first 29 of the 42 state-mode entries (checked below against an rgb env)
+    assert set(meta["keys"]) == set(src_meta["keys"]) | {f"observation/{c}" for c in CAMERAS} | {
+        "privileged/state"
+    }
     for key in src.keys(include_nested=True, leaves_only=True):
-        assert torch.equal(data[key], src[key]), key
+        if key != ("observation", "state"):
+            assert torch.equal(data[key], src[key]), key
+    assert torch.equal(data["privileged", "state"], src["observation", "state"])
+    assert torch.equal(data["observation", "state"], src["observation", "state"][:, :29])
+    assert meta["state_dim"] == meta["render"]["visual_state_dim"] == 29
+    assert len(meta["statistics"]["state"]["mean"]) == 29
     assert data.get("language_instruction").tolist() == src.get("language_instruction").tolist()
     for camera in CAMERAS:
         image = data["observation", camera]
@@ -166,7 +175,7 @@ def test_rendered_set_matches_the_recording(state_demos: Path, rendered: Path) -
         assert (image.flatten(1).float().std(1) > 0).all()  # no constant frame
         assert not torch.equal(image[0], image[-1])  # the scene moves
     assert not torch.equal(data["observation", "image"], data["observation", "wrist_image"])
-    assert meta["obs_mode"] == "rgb" and meta["state_obs_mode"] == "state"
+    assert meta["obs_mode"] == "rgb" and meta["state_obs_mode"] == "rgb"
     assert meta["image_size"] == SIZE and meta["cameras"] == list(CAMERAS)
     assert meta["rendered_from"]["path"] == str(state_demos.resolve())
     assert meta["rendered_from"]["robot_uids"] == "panda"
@@ -200,9 +209,15 @@ def test_rendered_set_matches_the_recording(state_demos: Path, rendered: Path) -
                 # PickCube's rgb-mode state (qpos, qvel, is_grasped, TCP pose, goal position) is
                 # the first 29 entries of the stored state-mode vector
                 rgb_state = td["observation", "state"]
-                assert rgb_state.shape == (29,)
+                assert rgb_state.shape == data["observation", "state"][t].shape == (29,)
                 torch.testing.assert_close(
                     rgb_state[others[:29]], obs[:29][others[:29]], atol=1e-4, rtol=0
+                )
+                torch.testing.assert_close(
+                    rgb_state[others[:29]],
+                    data["observation", "state"][t][others[:29]],
+                    atol=1e-4,
+                    rtol=0,
                 )
     finally:
         state_env.close()
