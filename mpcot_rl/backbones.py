@@ -50,6 +50,7 @@ __all__ = [
     "backbone_entry",
     "backbone_names",
     "instruction_strings",
+    "random_shift",
     "register_backbone",
 ]
 
@@ -359,6 +360,28 @@ class StateBackbone(TensorDictModuleBase):
 
 
 # ----------------------------------------------------------------------- vision-language backbone
+def random_shift(images: torch.Tensor, pad: int) -> torch.Tensor:
+    """Shift each image [N, C, H, W] by a random whole number of pixels in [-pad, pad] per axis.
+
+    The image is padded by repeating its edge pixels and cropped back to H x W at a random
+    offset (the augmentation of DrQ, which keeps pixel policies from keying on exact pixel
+    positions).
+
+    Example:
+        >>> x = torch.arange(16.0).reshape(1, 1, 4, 4)
+        >>> random_shift(x, 0).equal(x), random_shift(x, 2).shape
+        (True, torch.Size([1, 1, 4, 4]))
+    """
+    if pad <= 0:
+        return images
+    n, _, h, w = images.shape
+    padded = F.pad(images, (pad, pad, pad, pad), mode="replicate")
+    dx, dy = torch.randint(0, 2 * pad + 1, (2, n)).tolist()
+    return torch.stack(
+        [padded[i, :, y : y + h, x : x + w] for i, (x, y) in enumerate(zip(dx, dy, strict=True))]
+    )
+
+
 class SpatialSoftmax(nn.Module):
     """Expected 2-D keypoint per channel (soft-argmax over H x W), as in robomimic's encoders."""
 
@@ -430,6 +453,10 @@ class VisionLanguageBackbone(TensorDictModuleBase):
         instruction_dim: instruction-embedding width.
         num_buckets: instruction hash buckets.
         image_size: resize images to this square size (None: use them as they come).
+        image_shift: random-shift augmentation in training mode (DrQ's): each image is padded
+            by this many pixels (edge pixels repeated) and cropped back at a random offset, a
+            shift of up to +/- ``image_shift`` pixels per axis; 0 turns it off. Evaluation mode
+            never shifts.
 
     Examples:
         >>> from tensordict import TensorDict
@@ -460,8 +487,12 @@ class VisionLanguageBackbone(TensorDictModuleBase):
         instruction_dim: int = 64,
         num_buckets: int = 4096,
         image_size: int | None = None,
+        image_shift: int = 0,
     ) -> None:
         super().__init__()
+        if image_shift < 0:
+            raise ValueError(f"image_shift must be >= 0 pixels, got {image_shift}")
+        self.image_shift = int(image_shift)
         if state_dim < 0 or dim < 1 or hidden < 1 or not channels or not cameras:
             raise ValueError(
                 f"need state_dim >= 0, dim >= 1, hidden >= 1, channels and cameras non-empty; "
@@ -491,6 +522,8 @@ class VisionLanguageBackbone(TensorDictModuleBase):
         x = x.float() / 255.0 if x.dtype == torch.uint8 else x.float()
         if self.image_size is not None and x.shape[-2:] != (self.image_size, self.image_size):
             x = F.interpolate(x, size=(self.image_size, self.image_size), mode="bilinear")
+        if self.training and self.image_shift:
+            x = random_shift(x, self.image_shift)
         return x - 0.5
 
     def encode(
@@ -753,6 +786,7 @@ def _build_vision_language(config: Any) -> nn.Module:
         instruction_dim=config.instruction_dim,
         num_buckets=config.instruction_buckets,
         image_size=config.image_size,
+        image_shift=config.image_shift,
     )
 
 

@@ -218,6 +218,8 @@ class PolicyConfig:
     """Conv channels per stride-2 stage (vision-language backbone)."""
     image_size: int | None = None
     """Resize camera images to this square size (None: as they come)."""
+    image_shift: int = 0
+    """Random-shift augmentation in training, in pixels (vision-language backbone; 0: off)."""
     vlm_path: str | None = None
     """Local folder with the transformers VLM weights ("vlm" backbone)."""
     lora_rank: int | None = 32
@@ -283,6 +285,8 @@ class PolicyConfig:
         _positive_int("instruction_buckets", self.instruction_buckets)
         for name in ("dim", "horizon", "action_dim", "head_blocks", "max_width", "expansion"):
             _positive_int(name, getattr(self, name), minimum=0 if name == "head_blocks" else 1)
+        if int(self.image_shift) < 0:
+            raise ValueError(f"image_shift must be >= 0 pixels, got {self.image_shift}")
         for name in ("head_hidden", "scorer_hidden", "image_size", "lora_rank"):
             if getattr(self, name) is not None:
                 _positive_int(name, getattr(self, name))

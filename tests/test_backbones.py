@@ -253,3 +253,25 @@ def test_vlm_policy_round_trip_with_lora(tmp_path) -> None:
     loaded = MPCoTPolicy.from_pretrained(policy.save_pretrained(tmp_path / "policy"))
     loaded.set_budget(policy.reasoner.depth, policy.reasoner.width)
     assert torch.equal(loaded(_vlm_td())["vla_action", "chunk"], expected)
+
+
+def test_random_shift_is_a_whole_pixel_shift_in_training_only() -> None:
+    from mpcot_rl.backbones import random_shift
+
+    torch.manual_seed(0)
+    x = torch.rand(64, 3, 8, 8)
+    y = random_shift(x, 2)
+    assert y.shape == x.shape and not torch.equal(x, y)
+    padded = torch.nn.functional.pad(x, (2, 2, 2, 2), mode="replicate")
+    for i in range(64):  # each output is one 8x8 crop of its padded input
+        crops = [padded[i, :, a : a + 8, b : b + 8] for a in range(5) for b in range(5)]
+        assert any(torch.equal(y[i], c) for c in crops)
+    backbone = VisionLanguageBackbone(0, 8, channels=(4,), hidden=8, image_shift=3)
+    images = torch.randint(0, 256, (4, 3, 16, 16), dtype=torch.uint8)
+    backbone.eval()
+    a, b = backbone._prepare(images), backbone._prepare(images)
+    assert torch.equal(a, b)  # evaluation: no shift
+    backbone.train()
+    assert not torch.equal(backbone._prepare(images), a)
+    with pytest.raises(ValueError, match="image_shift must be >= 0"):
+        VisionLanguageBackbone(0, 8, image_shift=-1)

@@ -357,3 +357,42 @@ def test_state_set_recorded_with_the_rgb_robot_renders_without_mismatch(tmp_path
     assert rmeta["rendered_from"]["robot_uids"] == "panda_wristcam"
     assert not rmeta["render"]["robot_mismatch"]
     assert rmeta["render"]["restore_check"]["max_abs_diff"] <= 1e-4
+
+
+@pytest.mark.sim
+@pytest.mark.slow
+def test_a_pixel_policy_trains_on_the_rendered_set_and_runs_in_an_rgb_env(
+    rendered: Path, tmp_path: Path
+) -> None:
+    """The pixel path end to end: rendered set -> `mpcot train` (vision_language) -> rgb eval."""
+    from mpcot_rl.evaluation import evaluate_checkpoint
+    from mpcot_rl.policy import load_policy
+    from mpcot_rl.training import load_config, train
+
+    cfg = load_config(
+        [
+            "experiment=tiny_cpu",
+            f"data.path={rendered}",
+            "task.obs_mode=rgb",
+            "policy.backbone=vision_language",
+            f"policy.image_size={SIZE}",
+            "policy.conv_channels=[8,8]",
+            "policy.image_shift=2",
+            "policy.state_features=null",
+            "policy.state_history=false",
+            "data.val_fraction=0",
+            "optim.steps=4",
+            "optim.batch_size=4",
+            "eval.episodes=0",
+            f"out_dir={tmp_path / 'run'}",
+        ]
+    )
+    result = train(cfg, show_progress=False)
+    policy = load_policy(result.policy_path)
+    assert policy.config.backbone == "vision_language" and policy.config.image_shift == 2
+    assert policy.config.state_dim == 29  # PickCube's rgb-mode state, as an rgb env gives it
+    assert policy.config.observation_needs().obs_mode == "rgb"
+    summary = evaluate_checkpoint(
+        result.policy_path, episodes=1, workers=1, latency=False, show_progress=False
+    )
+    assert summary["episodes"] == 1 and 0.0 <= summary["success_once"] <= 1.0
