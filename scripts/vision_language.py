@@ -1,0 +1,299 @@
+"""Pixel policies on CPU (issue 10): rgb PickCube from 100 demos, direct and MPCoT.
+
+Stages, each resumable (a finished stage is skipped):
+
+1. ``demos``: 100 motion-planned PickCube demos recorded in state mode with the rgb robot
+   (``panda_wristcam``), so that they render without a robot mismatch;
+2. ``render``: the front and wrist cameras at 64 px by restoring each stored simulator state
+   (no re-planning); the set's state becomes ManiSkill's rgb-mode state;
+3. ``train``: ``mpcot train experiment=rgb_cpu`` per variant and training seed (the last
+   checkpoint is evaluated: no checkpoint selection on this budget);
+4. ``eval``: 100 evaluation episodes (seeds 10000-10099) per checkpoint and budget.
+
+Writes ``docs/results/vision_language.{csv,md}`` (the issue's exact columns) and an example
+image strip ``docs/results/vision_language_frames.png``.
+
+Usage::
+
+    nice .venv/bin/python scripts/vision_language.py                    # direct, seed 0
+    nice .venv/bin/python scripts/vision_language.py --variants direct,mpcot
+    .venv/bin/python scripts/vision_language.py --report-only
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from mpcot_rl.metrics import atomic_write_text, wilson_interval
+
+TASK, DEMOS, SIZE = "PickCube", 100, 64
+COLUMNS = (
+    "task",
+    "obs_mode",
+    "policy",
+    "variant",
+    "train_seed",
+    "K",
+    "M",
+    "episodes",
+    "successes_once",
+    "successes_at_end",
+)
+BUDGETS = {"direct": ((0, 1),), "mpcot": ((5, 1), (5, 8))}
+MODEL = {"direct": "direct", "mpcot": "mpcot"}
+ROOT = Path(os.environ.get("MPCOT_VL_OUT", "outputs/vision_language"))
+DATA = Path(os.environ.get("MPCOT_VL_DATA", "data/vision_language"))
+
+
+def state_set() -> Path:
+    return DATA / f"{TASK}-state-wristcam"
+
+
+def rgb_set() -> Path:
+    return DATA / f"{TASK}-rgb{SIZE}"
+
+
+def run_dir(variant: str, seed: int) -> Path:
+    return ROOT / "runs" / f"{TASK}-rgb{SIZE}-{variant}-s{seed}"
+
+
+def cell_dir(variant: str, seed: int, k: int, m: int) -> Path:
+    return ROOT / "cells" / f"{TASK}-rgb{SIZE}-{variant}-s{seed}_K{k}_M{m}"
+
+
+def stage_data(demos: int) -> dict:
+    from mpcot_rl.collectors import generate_demos, render_demos
+    from mpcot_rl.collectors.storage import read_metadata
+
+    t0 = time.perf_counter()
+    generate_demos(TASK, demos, state_set(), workers=2, robot_uids="panda_wristcam")
+    plan_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    meta = render_demos(state_set(), rgb_set(), image_size=SIZE, workers=2)
+    render_s = time.perf_counter() - t0
+    cost_file = ROOT / "data_cost.json"
+    if not cost_file.exists() or plan_s + render_s > 60:  # keep the figures of the real run
+        ROOT.mkdir(parents=True, exist_ok=True)
+        storage_bytes = sum(
+            f.stat().st_size for f in (rgb_set() / "storage").rglob("*") if f.is_file()
+        )
+        state_bytes = sum(
+            f.stat().st_size for f in (state_set() / "storage").rglob("*") if f.is_file()
+        )
+        cost = {
+            "episodes": int(read_metadata(rgb_set())["num_episodes"]),
+            "frames": int(meta["num_steps"]),
+            "state_set_bytes": state_bytes,
+            "rgb_set_bytes": storage_bytes,
+            "plan_seconds_this_call": round(plan_s, 1),
+            "render_seconds_this_call": round(render_s, 1),
+            "render_last_run": meta["render"].get("last_run"),
+        }
+        atomic_write_text(cost_file, json.dumps(cost, indent=2) + "\n")
+    return json.loads(cost_file.read_text())
+
+
+QUICK: list[str] = []
+"""Extra training overrides (``--quick``: a few steps)."""
+
+
+def stage_train(variant: str, seed: int) -> Path:
+    from mpcot_rl.training import load_config, train
+
+    out = run_dir(variant, seed)
+    if (out / "DONE").exists():
+        return out / "policy"
+    cfg = load_config(
+        [
+            "experiment=rgb_cpu",
+            "task=pickcube",
+            f"model={MODEL[variant]}",
+            f"data.path={rgb_set()}",
+            f"seed={seed}",
+            "eval.episodes=0",
+            f"out_dir={out}",
+            *QUICK,
+        ]
+    )
+    t0 = time.perf_counter()
+    result = train(cfg, show_progress=True)
+    atomic_write_text(
+        out / "DONE",
+        json.dumps({"seconds": time.perf_counter() - t0, "sps": result.samples_per_second}) + "\n",
+    )
+    return result.policy_path
+
+
+def stage_eval(variant: str, seed: int, episodes: int) -> None:
+    from mpcot_rl.evaluation import evaluate_checkpoint
+
+    for k, m in BUDGETS[variant]:
+        out = cell_dir(variant, seed, k, m)
+        if (out / "summary.json").exists():
+            continue
+        evaluate_checkpoint(
+            run_dir(variant, seed) / "policy",
+            episodes=episodes,
+            workers=2,
+            budget=(k, m),
+            out_dir=out,
+            latency=False,
+        )
+
+
+def frames_strip(path: Path) -> None:
+    """Front and wrist camera of the first rendered demo at 6 moments."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from mpcot_rl.collectors import load_demos
+
+    storage, _ = load_demos(rgb_set())
+    ep = storage[:]["episode"]
+    rows = (ep == 0).nonzero().reshape(-1)
+    picks = [int(rows[int(i * (len(rows) - 1) / 5)]) for i in range(6)]
+    fig, axes = plt.subplots(2, 6, figsize=(9, 3.3))
+    for j, r in enumerate(picks):
+        for i, cam in enumerate(("image", "wrist_image")):
+            img = storage[r]["observation", cam].permute(1, 2, 0).numpy()
+            axes[i, j].imshow(img)
+            axes[i, j].set_xticks([])
+            axes[i, j].set_yticks([])
+            if j == 0:
+                axes[i, j].set_ylabel(cam, fontsize=8)
+        axes[0, j].set_title(f"step {int(storage[r]['frame'])}", fontsize=8)
+    fig.suptitle(f"{TASK} demo 0 as the policy sees it ({SIZE} px)", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def report(variants: list[str], seeds: list[int]) -> str:
+    commit = subprocess.run(
+        ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True
+    ).stdout.strip()
+    rows, lines = [], []
+    for variant in variants:
+        for seed in seeds:
+            for k, m in BUDGETS[variant]:
+                f = cell_dir(variant, seed, k, m) / "summary.json"
+                if not f.exists():
+                    continue
+                s = json.loads(f.read_text())
+                n, once = int(s["episodes"]), round(s["success_once"] * s["episodes"])
+                end = round(s["success_at_end"] * s["episodes"])
+                rows.append(
+                    dict(
+                        zip(
+                            COLUMNS,
+                            (
+                                TASK,
+                                "rgb",
+                                f"{TASK}-rgb{SIZE}-{variant}-s{seed}",
+                                variant,
+                                seed,
+                                k,
+                                m,
+                                n,
+                                once,
+                                end,
+                            ),
+                            strict=True,
+                        )
+                    )
+                )
+                lo, hi = wilson_interval(once, n)
+                steps_s = (
+                    f"{s['mean_steps'] * n / s['wall_seconds']:.0f}"
+                    if s.get("wall_seconds") and s.get("mean_steps")
+                    else "-"
+                )
+                lines.append(
+                    f"| {variant} | {seed} | ({k}, {m}) | {once}/{n} "
+                    f"({100 * lo:.0f}-{100 * hi:.0f} %) | {end}/{n} | {steps_s} |"
+                )
+    out = ROOT / "report" if QUICK else Path("docs/results")
+    out.mkdir(parents=True, exist_ok=True)
+    if rows:
+        with open(out / "vision_language.csv", "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=list(COLUMNS))
+            w.writeheader()
+            w.writerows(rows)
+    cost_file = ROOT / "data_cost.json"
+    cost = json.loads(cost_file.read_text()) if cost_file.exists() else None
+    md = [
+        f"# Pixel policies: rgb {TASK} from {DEMOS} demos ({SIZE} px, CPU)",
+        "",
+        f"Regenerate: `nice .venv/bin/python scripts/vision_language.py` (commit `{commit}`). "
+        f"Front and wrist cameras at {SIZE} px rendered from motion-planned state demos "
+        "(`mpcot demos --robot panda_wristcam`, then `--render-from`), ManiSkill's rgb-mode "
+        "proprioceptive state (qpos, qvel, TCP pose, goal position; no object pose), the "
+        "instruction through FiLM, random shifts of up to 4 px (`experiment=rgb_cpu`). The last "
+        "checkpoint is evaluated on evaluation seeds 10000+ (no checkpoint selection).",
+        "",
+        "| variant | train seed | (K, M) | success_once (95 % CI) | success_at_end | env steps/s |",
+        "|---|---|---|---|---|---|",
+        *lines,
+        "",
+    ]
+    if cost:
+        per100 = cost["rgb_set_bytes"] / cost["episodes"] * 100 / 2**20
+        md += [
+            "## Data cost",
+            "",
+            f"- {cost['episodes']} episodes, {cost['frames']} frames; the rgb set takes "
+            f"{per100:.0f} MiB per 100 demos at {SIZE} px (measured, uint8, both cameras, "
+            f"uncompressed memmap); at 128 px the images take 4x as much "
+            f"(~{(per100 - cost['state_set_bytes'] / cost['episodes'] * 100 / 2**20) * 4:.0f} MiB "
+            "per 100 demos, computed from the pixel count, not measured).",
+            f"- Render: {cost.get('render_last_run')}.",
+            "",
+        ]
+    md += ["![frames](vision_language_frames.png)", ""]
+    text = "\n".join(md)
+    atomic_write_text(out / "vision_language.md", text)
+    if rgb_set().exists():
+        frames_strip(out / "vision_language_frames.png")
+    return text
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--variants", default="direct")
+    ap.add_argument("--seeds", default="0")
+    ap.add_argument("--episodes", type=int, default=100)
+    ap.add_argument("--demos", type=int, default=DEMOS)
+    ap.add_argument("--report-only", action="store_true")
+    ap.add_argument("--quick", action="store_true", help="smoke run: 2 demos, 4 steps, 1 episode")
+    args = ap.parse_args(argv)
+    if args.quick:
+        global ROOT, DATA
+        ROOT, DATA = ROOT / "quick", DATA / "quick"
+        args.demos, args.episodes = 2, 1
+        QUICK.extend(["optim.steps=4", "optim.batch_size=4", "data.val_fraction=0"])
+    variants = [v for v in args.variants.split(",") if v]
+    seeds = [int(s) for s in args.seeds.split(",") if s]
+    for v in variants:
+        if v not in BUDGETS:
+            raise SystemExit(f"--variants: {v!r} is not one of {sorted(BUDGETS)}")
+    if not args.report_only:
+        stage_data(args.demos)
+        for v in variants:
+            for s in seeds:
+                stage_train(v, s)
+                stage_eval(v, s, args.episodes)
+    print(report(variants, seeds))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
