@@ -295,10 +295,16 @@ class AsyncChunkExecutor:
     executed meanwhile are dropped and the rest replace the queue. :meth:`step` waits only when
     the queue is dry (a *stall*). ``threshold=0`` is synchronous execution (predict H, execute H).
 
+    Chunk smoothing: with ``blend < 1`` the steps the new chunk shares with the actions still
+    queued get ``blend * new + (1 - blend) * old`` instead of the new action alone (LeRobot's
+    weighted-average aggregation, which uses 0.7 for the new chunk); steps only the new chunk
+    covers are taken as they are. ``blend=1`` replaces the queue.
+
     Args:
         request: ``observation -> chunk [H, A]`` (e.g. ``PolicyClient(url).act``).
         threshold: ask for the next chunk when at most this many actions remain queued.
         clock: time source (seconds) for the stall statistics.
+        blend: weight of the new chunk on the steps it shares with the queue, in (0, 1].
 
     Example:
         >>> ex = AsyncChunkExecutor(lambda t: torch.arange(4.0).add(t).unsqueeze(-1), 2)
@@ -313,9 +319,13 @@ class AsyncChunkExecutor:
         threshold: int,
         *,
         clock: Callable[[], float] = time.perf_counter,
+        blend: float = 1.0,
     ) -> None:
         if isinstance(threshold, bool) or not isinstance(threshold, int) or threshold < 0:
             raise ValueError(f"threshold must be an integer >= 0, got {threshold!r}")
+        if not 0.0 < float(blend) <= 1.0:
+            raise ValueError(f"blend must be in (0, 1] (1: replace the queue), got {blend!r}")
+        self.blend = float(blend)
         self.request, self.threshold, self.clock = request, threshold, clock
         self.queue: collections.deque[tuple[int, torch.Tensor]] = collections.deque()
         self.t = 0
@@ -339,8 +349,12 @@ class AsyncChunkExecutor:
             if error is not None:
                 self._error = error
             elif episode == self.episode:  # a chunk of a previous episode is dropped
+                old = dict(self.queue) if self.blend < 1.0 else {}
+                w = self.blend
                 self.queue = collections.deque(
-                    (t0 + i, a) for i, a in enumerate(chunk) if t0 + i >= self.t
+                    (t0 + i, w * a + (1.0 - w) * old[t0 + i] if t0 + i in old else a)
+                    for i, a in enumerate(chunk)
+                    if t0 + i >= self.t
                 )
             self._cond.notify_all()
 

@@ -780,6 +780,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
             "10000+) through the server at that rate, synchronous vs asynchronous, and report "
             "their success (default: 0)",
         )
+        parser.add_argument(
+            "--blend",
+            type=float,
+            default=1.0,
+            help="with --sim-episodes: also run asynchronous execution with chunk smoothing, "
+            "a new chunk weighted by this on the steps it shares with the queue (LeRobot: 0.7; "
+            "default 1: off)",
+        )
         parser.add_argument("--out", default=None, help="also write the rows as JSON here")
 
 
@@ -854,6 +862,8 @@ def _bench(args: argparse.Namespace, stream: IO[str]) -> int:
         command += ["--budget", f"{args.budget[0]},{args.budget[1]}"]
     if args.task:
         command += ["--task", args.task]
+    if not 0.0 < float(getattr(args, "blend", 1.0)) <= 1.0:
+        raise ValueError(f"--blend must be in (0, 1] (1: no smoothing), got {args.blend}")
     url = f"http://{args.host}:{port}"
     proc = subprocess.Popen(command)
     try:
@@ -904,7 +914,10 @@ def _bench(args: argparse.Namespace, stream: IO[str]) -> int:
             task = args.task or meta.get("task")
             if not task:
                 raise ValueError("--sim-episodes needs a task: pass --task (no task.json)")
-            for mode, level in (("synchronous", 0), ("asynchronous", threshold)):
+            modes = [("synchronous", 0, 1.0), ("asynchronous", threshold, 1.0)]
+            if args.blend < 1.0:
+                modes.append((f"asynchronous, blend {args.blend:g}", threshold, args.blend))
+            for mode, level, blend in modes:
                 sim = closed_loop_through_server(
                     url,
                     task,
@@ -912,8 +925,9 @@ def _bench(args: argparse.Namespace, stream: IO[str]) -> int:
                     threshold=level,
                     control_hz=args.control_hz,
                     budget=budget,
+                    blend=blend,
                 )
-                sims.append({"mode": mode, "threshold": level, "task": task, **sim})
+                sims.append({"mode": mode, "threshold": level, "blend": blend, "task": task, **sim})
         probe.close()
     finally:
         proc.terminate()
@@ -1030,6 +1044,7 @@ def closed_loop_through_server(
     budget: Sequence[int] | None = None,
     max_episode_steps: int | None = None,
     record_actions: bool = False,
+    blend: float = 1.0,
 ) -> dict[str, Any]:
     """Simulated episodes driven through the server by a fixed-rate control loop.
 
@@ -1052,6 +1067,8 @@ def closed_loop_through_server(
         budget: ``(K, M)`` of every request (default: the server's).
         max_episode_steps: episode length (default: the task's evaluation horizon).
         record_actions: also return every executed action, per episode.
+        blend: chunk smoothing of the executor (weight of a new chunk on the steps it shares
+            with the queue; 1: replace).
 
     Returns:
         ``{"episodes", "successes_once", "successes_at_end", "period_mean_ms",
@@ -1084,7 +1101,7 @@ def closed_loop_through_server(
         def request(obs: Mapping[str, Any]) -> torch.Tensor:
             return client.act(obs, instruction, budget)
 
-        executor = AsyncChunkExecutor(request, threshold)
+        executor = AsyncChunkExecutor(request, threshold, blend=blend)
         per_episode, periods, actions = [], [], []
         try:
             for seed in seeds:

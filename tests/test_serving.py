@@ -423,6 +423,33 @@ def test_async_execution_drops_stale_actions_and_chunks() -> None:
     assert log[:2] == [0, 1]
 
 
+def test_async_chunk_smoothing_blends_only_the_overlapping_steps() -> None:
+    import threading
+
+    gate, hold, calls = threading.Event(), threading.Event(), []
+
+    def request(t0: int) -> torch.Tensor:
+        calls.append(t0)
+        n = len(calls)
+        if n > 1:  # the second chunk arrives when the test says so, later ones after the test
+            (gate if n == 2 else hold).wait(5.0)
+        return torch.full((10, 1), 10.0 * (n - 1))  # chunk 0: all 0, chunk 1: all 10
+
+    ex = AsyncChunkExecutor(request, threshold=5, blend=0.7)
+    got = [float(ex.step(t)) for t in range(6)]  # step 5 launches the next chunk (t0 = 5)
+    assert got == [0.0] * 6 and calls == [0, 5]
+    gate.set()
+    with ex._cond:  # wait for the second chunk to be merged
+        ex._cond.wait_for(lambda: not ex._in_flight, timeout=5.0)
+    rest = [float(ex.step(t)) for t in range(6, 15)]
+    # steps 6-9 were queued from chunk 0: 0.7 * 10 + 0.3 * 0; steps 10-14 only chunk 1 has
+    assert rest == pytest.approx([7.0] * 4 + [10.0] * 5)
+    hold.set()
+    ex.close()
+    with pytest.raises(ValueError, match=r"blend must be in \(0, 1\]"):
+        AsyncChunkExecutor(request, threshold=1, blend=0.0)
+
+
 def test_async_execution_reraises_request_errors() -> None:
     def broken(obs):
         raise ConnectionError("server gone")
