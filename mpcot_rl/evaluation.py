@@ -457,9 +457,8 @@ def path_statistics(
     from mpcot_rl.losses import PathRewardEstimator
 
     storage, meta = load_demos(demos)
-    state = torch.get_rng_state()
-    torch.manual_seed(seed)
-    try:
+    with torch.random.fork_rng(devices=[]):  # the caller's RNG stream is left as it was
+        torch.manual_seed(seed)
         batch = DemoSequences(
             storage,
             seq_len=1,
@@ -468,8 +467,6 @@ def path_statistics(
             batch_size=sequences,
             instruction=meta.get("instruction"),
         ).sample()
-    finally:
-        torch.set_rng_state(state)
     stats = batch_path_statistics(policy, batch, grid, estimator=PathRewardEstimator(beta_prog=0.0))
     return {
         km: {

@@ -231,8 +231,9 @@ def make_benchmark_policy(
         backbone_hidden=dim,
         max_width=max_width,
     )
-    torch.manual_seed(0)
-    policy = MPCoTPolicy(config)
+    with torch.random.fork_rng(devices=[]):  # same weights every call, caller's RNG untouched
+        torch.manual_seed(0)
+        policy = MPCoTPolicy(config)
     return policy, synthetic_observation(config, image_size=image_size)
 
 
@@ -309,9 +310,10 @@ def benchmark_reasoner_scaling(
     clock: str = "wall",
 ) -> list[ScalingRow]:
     """Reasoner alone at batch 1: latency(K, width) / latency(K, 1) for each K."""
-    torch.manual_seed(0)
-    reasoner = LatentReasoner(dim, max_width=max(width, 1)).to(device).eval()
-    context = torch.randn(1, dim, device=device)
+    with torch.random.fork_rng(devices=[]):  # same weights every call, caller's RNG untouched
+        torch.manual_seed(0)
+        reasoner = LatentReasoner(dim, max_width=max(width, 1)).to(device).eval()
+        context = torch.randn(1, dim, device=device)
     td = TensorDict({"context": context}, batch_size=[1])
     rows = []
     with torch.inference_mode(), _autocast(device):

@@ -108,9 +108,8 @@ def demo_path_statistics(
     storage, meta = load_demos(cfg.data.path)
     num = int(cfg.data.get("max_episodes") or meta.get("num_episodes"))
     train_eps, val_eps = split_episodes(num, float(cfg.data.val_fraction), int(cfg.seed))
-    state = torch.get_rng_state()
-    torch.manual_seed(seed)
-    try:
+    with torch.random.fork_rng(devices=[]):  # the caller's RNG stream is left as it was
+        torch.manual_seed(seed)
         batch = DemoSequences(
             storage,
             seq_len=int(cfg.data.seq_len),
@@ -120,8 +119,6 @@ def demo_path_statistics(
             episodes=val_eps or train_eps,
             instruction=meta.get("instruction"),
         ).sample()
-    finally:
-        torch.set_rng_state(state)
     estimator = build_loss(cfg, policy).estimator
     return batch_path_statistics(policy, batch, grid, estimator=estimator, code_seeds=code_seeds)
 
