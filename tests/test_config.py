@@ -114,8 +114,8 @@ def test_every_node_is_typed_and_train_yaml_writes_no_default_again() -> None:
     for group in ("data", "loss", "optim", "logger", "checkpoint", "eval"):
         assert OmegaConf.get_type(schema, group) is not dict, group
         for key, value in (raw.get(group) or {}).items():
-            assert key in schema[group], f"{group}.{key} is not in the schema"
-            if not str(value).startswith("${"):
+            assert key in list(schema[group].keys()), f"{group}.{key} is not in the schema"
+            if not str(value).startswith("${") and not OmegaConf.is_missing(schema[group], key):
                 assert value != schema[group][key], f"{group}.{key} restates the schema default"
     cfg = load_config()
     assert cfg.loss.lambda_wta == 0.0 and cfg.optim.steps == 150_000 and cfg.eval.budget is None
