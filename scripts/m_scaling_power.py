@@ -27,7 +27,13 @@ import sys
 from pathlib import Path
 
 from mpcot_rl.evaluation import evaluate_checkpoint
-from mpcot_rl.metrics import atomic_write_text, mcnemar_exact, wilson_interval
+from mpcot_rl.metrics import (
+    atomic_write_text,
+    episode_outcomes,
+    mcnemar_exact,
+    read_records_csv,
+    wilson_interval,
+)
 
 RUNS = Path("outputs/study/runs/StackCube-25")
 OUT = Path(os.environ.get("MPCOT_M_POWER_OUT", "outputs/m_power"))
@@ -107,11 +113,8 @@ def run_cells(episodes: int) -> None:
 
 
 def outcomes(seed: int, m: int, agg: str) -> tuple[list[int], list[int]]:
-    with open(cell_dir(seed, m, agg) / "episodes.csv") as f:
-        rows = sorted(csv.DictReader(f), key=lambda r: int(r["seed"]))
-    return [int(r["seed"]) for r in rows], [
-        int(r["success_once"] in ("True", "1", "1.0")) for r in rows
-    ]
+    out = episode_outcomes(read_records_csv(cell_dir(seed, m, agg) / "episodes.csv"))
+    return out["episode_seeds"], out["episode_success_once"]
 
 
 def _test(a: list[int], b: list[int]) -> str:

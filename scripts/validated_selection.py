@@ -34,7 +34,13 @@ import sys
 from pathlib import Path
 
 from mpcot_rl.evaluation import evaluate_checkpoint
-from mpcot_rl.metrics import atomic_write_text, mcnemar_exact, wilson_interval
+from mpcot_rl.metrics import (
+    atomic_write_text,
+    episode_outcomes,
+    mcnemar_exact,
+    read_records_csv,
+    wilson_interval,
+)
 from mpcot_rl.study import DESIGN_CANDIDATES, Setting, Study, StudyPlan
 
 SETTING = Setting("StackCube", 25)
@@ -105,11 +111,8 @@ def val_curve(p: Plan, arm: str, seed: int) -> list[tuple[int, float]]:
 
 
 def outcomes(p: Plan, arm: str, k: int, m: int, seed: int) -> tuple[list[int], list[int]]:
-    with open(p.cell_dir(arm, k, m, seed) / "episodes.csv") as f:
-        rows = sorted(csv.DictReader(f), key=lambda r: int(r["seed"]))
-    return [int(r["seed"]) for r in rows], [
-        int(r["success_once"] in ("True", "1", "1.0")) for r in rows
-    ]
+    out = episode_outcomes(read_records_csv(p.cell_dir(arm, k, m, seed) / "episodes.csv"))
+    return out["episode_seeds"], out["episode_success_once"]
 
 
 def _test(a: list[int], b: list[int]) -> str:
