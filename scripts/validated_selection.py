@@ -87,6 +87,86 @@ def train_all(p: Plan) -> None:
             p.study.train(p.setting, arm, seed, extra)
 
 
+def long_dir(p: Plan, steps: int, seed: int) -> Path:
+    return p.study.run_dir(p.setting, "mpcot", seed, design=f"long{steps}")
+
+
+def long_cell(p: Plan, steps: int, seed: int) -> Path:
+    return p.work / "cells" / f"mpcot-long{steps}-s{seed}_K5_M8"
+
+
+def train_and_eval_long(p: Plan, steps: int, seeds: list[int]) -> None:
+    """MPCoT trained ``steps`` steps (learning rate decayed over them), evaluated every
+    ``steps / 6`` steps on validation seeds; its chosen checkpoint at (5, 8) on evaluation seeds."""
+    every = max(1, steps // 6)
+    for seed in seeds:
+        extra = [
+            *DESIGN_CANDIDATES[DESIGN],
+            f"optim.steps={steps}",
+            f"optim.decay_steps={steps}",
+            f"checkpoint.every={every}",
+            f"eval.every={every}",
+            f"eval.episodes={p.val_episodes}",
+            "eval.budget=[5,8]",
+        ]
+        p.study.train(p.setting, "mpcot", seed, extra, design=f"long{steps}")
+        out = long_cell(p, steps, seed)
+        if not (out / "summary.json").exists():
+            evaluate_checkpoint(
+                long_dir(p, steps, seed) / "policy_best",
+                episodes=p.episodes,
+                workers=2,
+                budget=(5, 8),
+                out_dir=out,
+                latency=False,
+                show_progress=not p.quick,
+            )
+
+
+def long_report(p: Plan, steps: int, seeds: list[int]) -> list[str]:
+    lines = []
+    for seed in seeds:
+        run = long_dir(p, steps, seed)
+        curve_file = run / "logs" / "scalars" / "eval" / "success_once.csv"
+        if not curve_file.exists():
+            continue
+        with open(curve_file) as f:
+            curve = [(int(float(r[0])), float(r[1])) for r in csv.reader(f) if r]
+        best = json.loads((run / "policy_best" / "eval.json").read_text())
+        row = [
+            f"| {seed} | "
+            + ", ".join(f"{st}: {round(v * p.val_episodes)}" for st, v in curve)
+            + f" | {best['step']} |"
+        ]
+        cell = long_cell(p, steps, seed) / "episodes.csv"
+        direct = p.cell_dir("direct", 0, 1, seed) / "episodes.csv"
+        short = p.cell_dir("mpcot", 5, 8, seed) / "episodes.csv"
+        if cell.exists() and direct.exists() and short.exists():
+            a = episode_outcomes(read_records_csv(cell))["episode_success_once"]
+            d = episode_outcomes(read_records_csv(direct))["episode_success_once"]
+            b = episode_outcomes(read_records_csv(short))["episode_success_once"]
+            row[0] += f" {sum(a)}/{len(a)} | {sum(b)}/{len(b)} | {sum(d)}/{len(d)} | "
+            row[0] += f"{_test(b, a)} | {_test(d, a)} |"
+        else:
+            row[0] += " - | - | - | - | - |"
+        lines += row
+    if not lines:
+        return []
+    return [
+        f"## MPCoT trained {steps} steps (learning rate decayed over them)",
+        "",
+        f"Validation successes of {p.val_episodes} at each evaluated step, the chosen step, and "
+        f"the chosen checkpoint at (5, 8) on the same {p.episodes} evaluation seeds as the "
+        "3000-step runs above. Tests: 3000-step MPCoT vs this one, direct vs this one.",
+        "",
+        f"| train seed | validation curve | chosen | MPCoT {steps} (5, 8) | MPCoT 3000 (5, 8) | "
+        f"direct (0, 1) | 3000 vs {steps} | direct vs {steps} |",
+        "|---|---|---|---|---|---|---|---|",
+        *lines,
+        "",
+    ]
+
+
 def eval_all(p: Plan) -> None:
     for arm, k, m in CELLS:
         for seed in p.seeds:
@@ -124,7 +204,7 @@ def _name(arm: str, k: int, m: int) -> str:
     return "direct (0, 1)" if arm == "direct" else f"MPCoT ({k}, {m})"
 
 
-def report(p: Plan) -> str:
+def report(p: Plan, long: tuple[int, list[int]] | None = None) -> str:
     commit = subprocess.run(
         ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True
     ).stdout.strip()
@@ -219,6 +299,8 @@ def report(p: Plan) -> str:
             pooled_counts.append(f"{x}/{n} ({100 * x / n:.1f} % [{100 * lo:.1f}, {100 * hi:.1f}])")
         ps = " | ".join(_test(pooled[a], pooled[b]) for a, b in comparisons)
         md += [f"| pooled | {' | '.join(pooled_counts)} | {ps} |", ""]
+    if long is not None:
+        md += long_report(p, *long)
     missing = [c for c in CELLS if c not in done]
     if missing:
         md += [f"Not yet evaluated: {', '.join(_name(*c) for c in missing)}.", ""]
@@ -264,12 +346,21 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--report-only", action="store_true")
     ap.add_argument("--quick", action="store_true", help="a few-minute smoke run (StackCube-5)")
+    ap.add_argument(
+        "--long-steps", type=int, default=0, help="also train MPCoT this many steps (e.g. 6000)"
+    )
+    ap.add_argument("--long-seeds", default="0", help="training seeds of the longer MPCoT runs")
     args = ap.parse_args(argv)
     p = Plan(args.quick)
+    long = None
+    if args.long_steps > 0:
+        long = (args.long_steps, [int(x) for x in args.long_seeds.split(",") if x])
     if not args.report_only:
         train_all(p)
         eval_all(p)
-    print(report(p))
+        if long is not None:
+            train_and_eval_long(p, *long)
+    print(report(p, long))
     return 0
 
 
