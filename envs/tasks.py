@@ -32,8 +32,10 @@ Examples:
 from __future__ import annotations
 
 import dataclasses
+import typing
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Any, Literal
 
 __all__ = [
     "CONTROL_CONVENTIONS",
@@ -41,6 +43,7 @@ __all__ = [
     "SUPPORTED_CONTROL_MODES",
     "ActionConvention",
     "FeatureSet",
+    "RegistryView",
     "TaskSpec",
     "UnknownTaskError",
     "get_task",
@@ -50,7 +53,7 @@ __all__ = [
 ]
 
 ProgressFamily = Literal["pick_place", "stack", "push"]
-PROGRESS_FAMILIES: tuple[str, ...] = ("pick_place", "stack", "push")
+PROGRESS_FAMILIES: tuple[str, ...] = typing.get_args(ProgressFamily)
 """Scoring families of :class:`mpcot_rl.progress.PrivilegedProgressEvaluator`."""
 
 
@@ -387,6 +390,34 @@ def get_task(name: str | TaskSpec) -> TaskSpec:
         f"unknown task {name!r}; registered tasks: {', '.join(list_tasks())} "
         "(short names or their ManiSkill ids with '-v1')"
     )
+
+
+class RegistryView(Mapping):
+    """A read-only mapping computed from the registered tasks on every access.
+
+    ``select(spec)`` yields the ``(key, value)`` pairs one task contributes, so a view built once
+    at import time (e.g. :data:`mpcot_rl.features.FEATURE_SETS`) also sees tasks registered later.
+
+    Example:
+        >>> arms = RegistryView(lambda spec: [(spec.name, spec.num_arms)])
+        >>> arms["TwoRobotStackCube"], arms["PickCube"]
+        (2, 1)
+    """
+
+    def __init__(self, select: Callable[[TaskSpec], Any]) -> None:
+        self._select = select
+
+    def _items(self) -> dict[Any, Any]:
+        return {k: v for spec in _TASKS.values() for k, v in self._select(spec)}
+
+    def __getitem__(self, key: Any) -> Any:
+        return self._items()[key]
+
+    def __iter__(self) -> Iterator[Any]:
+        return iter(self._items())
+
+    def __len__(self) -> int:
+        return len(self._items())
 
 
 def task_config_names() -> dict[str, str]:

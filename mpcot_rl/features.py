@@ -21,38 +21,17 @@ Example:
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Mapping
+from collections.abc import Mapping
 
 import torch
 
-from mpcot_rl.envs.tasks import FeatureSet
-
-
-class _FeatureSets(Mapping):
-    """name -> (raw state width, rows), read from the task registry on every access.
-
-    The feature sets live with their task (:class:`mpcot_rl.envs.TaskSpec`'s ``feature_sets``),
-    so a task registered later (:func:`mpcot_rl.envs.register_task`) brings its own.
-    """
-
-    def _sets(self) -> dict[str, FeatureSet]:
-        from mpcot_rl.envs.tasks import _TASKS
-
-        return {fs.name: fs for spec in _TASKS.values() for fs in spec.feature_sets}
-
-    def __getitem__(self, name: str) -> tuple[int, list[tuple[str, dict[int, float]]]]:
-        fs = self._sets()[name]
-        return fs.state_dim, list(fs.rows)
-
-    def __iter__(self) -> Iterator[str]:
-        return iter(self._sets())
-
-    def __len__(self) -> int:
-        return len(self._sets())
-
+from mpcot_rl.envs.tasks import RegistryView
 
 #: name -> (raw state width it applies to, rows of (feature name, {state index: coefficient}))
-FEATURE_SETS: Mapping[str, tuple[int, list[tuple[str, dict[int, float]]]]] = _FeatureSets()
+#: (a view of the task registry: each task's ``feature_sets``, later registrations included)
+FEATURE_SETS: Mapping[str, tuple[int, list[tuple[str, dict[int, float]]]]] = RegistryView(
+    lambda spec: [(fs.name, (fs.state_dim, list(fs.rows))) for fs in spec.feature_sets]
+)
 
 
 def feature_names(name: str) -> list[str]:

@@ -4,11 +4,12 @@ from __future__ import annotations
 
 import logging
 import re
-from collections.abc import Iterator, Mapping
-from typing import Literal
+from collections.abc import Mapping
 
 import torch
 from torch import Tensor
+
+from mpcot_rl.envs.tasks import ProgressFamily, RegistryView
 
 from .base import EvaluatorInputs, ProgressEvaluator, register_evaluator
 
@@ -16,29 +17,13 @@ __all__ = ["TASK_FAMILIES", "PrivilegedProgressEvaluator", "predicted_tcp_path"]
 
 logger = logging.getLogger(__name__)
 
-Family = Literal["pick_place", "stack", "push"]
-
-
-class _TaskFamilies(Mapping):
-    """Task (registry name) -> scoring family, read from each task's ``progress_family``."""
-
-    def _families(self) -> dict[str, Family]:
-        from mpcot_rl.envs.tasks import _TASKS
-
-        return {n: s.progress_family for n, s in _TASKS.items() if s.progress_family is not None}
-
-    def __getitem__(self, name: str) -> Family:
-        return self._families()[name]
-
-    def __iter__(self) -> Iterator[str]:
-        return iter(self._families())
-
-    def __len__(self) -> int:
-        return len(self._families())
+Family = ProgressFamily
 
 
 #: Task (registry name) -> scoring family (declared in the task registry, ``progress_family``).
-TASK_FAMILIES: Mapping[str, Family] = _TaskFamilies()
+TASK_FAMILIES: Mapping[str, Family] = RegistryView(
+    lambda spec: [(spec.name, spec.progress_family)] if spec.progress_family else []
+)
 
 _HALF = 0.02  # cube half size (m) in PickCube / PushCube / PullCube / StackCube
 _GRASP_RADIUS = 0.015  # TCP-to-cube distance (m) at which a closing gripper is taken to grasp
