@@ -794,7 +794,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace, stream: IO[str] | None = None) -> int:
     """Run ``mpcot serve`` (blocks until interrupted) or ``mpcot bench-serve``."""
     if getattr(args, "serving_command", "serve") == "bench-serve":
-        return _bench(args, stream or sys.stdout)
+        print(_bench(args), file=stream or sys.stdout)
+        return 0
     torch.set_num_threads(int(args.threads))
     service = PolicyService.from_pretrained(
         args.checkpoint,
@@ -847,7 +848,7 @@ def _in_process_ms(policy: Any, obs: Mapping[str, Any], instruction: str, budget
     return times
 
 
-def _bench(args: argparse.Namespace, stream: IO[str]) -> int:
+def _bench(args: argparse.Namespace) -> str:
     from mpcot_rl.evaluation import load_policy
 
     torch.set_num_threads(int(args.threads))
@@ -935,72 +936,64 @@ def _bench(args: argparse.Namespace, stream: IO[str]) -> int:
             proc.wait(15)
         except subprocess.TimeoutExpired:
             proc.kill()
+    out: list[str] = []
     base_med, base_p90 = statistics.median(baseline), _percentile(baseline, 0.9)
-    print(
+    out.append(
         f"bench-serve {args.checkpoint}: budget {list(budget)}, device {args.device}, "
         f"max_batch {args.max_batch}, max_wait_ms {args.max_wait_ms}, delay_ms {args.delay_ms}; "
-        f"in-process policy call (batch 1): median {base_med:.3f} ms, p90 {base_p90:.3f} ms",
-        file=stream,
+        f"in-process policy call (batch 1): median {base_med:.3f} ms, p90 {base_p90:.3f} ms"
     )
-    print(
-        "| clients | requests | median ms | p90 ms | req/s | mean batch | overhead ms | ratio |",
-        file=stream,
+    out.append(
+        "| clients | requests | median ms | p90 ms | req/s | mean batch | overhead ms | ratio |"
     )
-    print("| --- | --- | --- | --- | --- | --- | --- | --- |", file=stream)
+    out.append("| --- | --- | --- | --- | --- | --- | --- | --- |")
     for r in rows:
         r["in_process_median_ms"] = base_med
         r["overhead_ms"] = r["median_ms"] - base_med
         r["ratio"] = r["median_ms"] / base_med
-        print(
+        out.append(
             f"| {r['clients']} | {r['requests']} | {r['median_ms']:.3f} | {r['p90_ms']:.3f} | "
             f"{r['throughput_rps']:.0f} | {r['mean_batch']:.2f} | {r['overhead_ms']:.3f} | "
-            f"{r['ratio']:.1f}x |",
-            file=stream,
+            f"{r['ratio']:.1f}x |"
         )
     if loops:
-        print(
+        out.append(
             f"control loop at {args.control_hz:g} Hz ({1000 / args.control_hz:.1f} ms period), "
-            f"{args.control_steps} steps, server delay {args.delay_ms:g} ms:",
-            file=stream,
+            f"{args.control_steps} steps, server delay {args.delay_ms:g} ms:"
         )
-        print(
+        out.append(
             "| execution | threshold | period mean ms | period std ms | period max ms | "
-            "stalls | stall ms | requests |",
-            file=stream,
+            "stalls | stall ms | requests |"
         )
-        print("| --- | --- | --- | --- | --- | --- | --- | --- |", file=stream)
+        out.append("| --- | --- | --- | --- | --- | --- | --- | --- |")
         for r in loops:
-            print(
+            out.append(
                 f"| {r['mode']} | {r['threshold']} | {r['period_mean_ms']:.2f} | "
                 f"{r['period_std_ms']:.2f} | {r['period_max_ms']:.2f} | {r['stalls']} | "
-                f"{r['stall_ms']:.1f} | {r['requests']} |",
-                file=stream,
+                f"{r['stall_ms']:.1f} | {r['requests']} |"
             )
     if sims:
-        print(
+        out.append(
             f"{sims[0]['task']}, {sims[0]['episodes']} simulated episodes per row (evaluation "
             f"seeds) through the server at {args.control_hz:g} Hz, server delay "
-            f"{args.delay_ms:g} ms:",
-            file=stream,
+            f"{args.delay_ms:g} ms:"
         )
-        print(
+        out.append(
             "| execution | threshold | success_once | success_at_end | period mean ms | "
-            "period std ms | period max ms | stalls | requests |",
-            file=stream,
+            "period std ms | period max ms | stalls | requests |"
         )
-        print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |", file=stream)
+        out.append("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
         for r in sims:
-            print(
+            out.append(
                 f"| {r['mode']} | {r['threshold']} | {r['successes_once']}/{r['episodes']} | "
                 f"{r['successes_at_end']}/{r['episodes']} | {r['period_mean_ms']:.2f} | "
                 f"{r['period_std_ms']:.2f} | {r['period_max_ms']:.2f} | {r['stalls']} | "
-                f"{r['requests']} |",
-                file=stream,
+                f"{r['requests']} |"
             )
     if args.out:
         body = {"rows": rows, "control": loops, "simulated": sims}
         Path(args.out).write_text(json.dumps(body, indent=2) + "\n")
-    return 0
+    return "\n".join(out)
 
 
 def _control_jitter(
