@@ -920,12 +920,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def plan_from_args(args: argparse.Namespace) -> StudyPlan:
     plan = StudyPlan.quick() if args.quick else StudyPlan.default()
     if args.settings:
-        settings = []
+        settings, known = [], task_configs()
         for item in args.settings.split(","):
             task, _, demos = item.partition(":")
-            if task not in task_configs() or not demos.isdigit() or int(demos) < 2:
+            if task not in known or not demos.isdigit() or int(demos) < 2:
                 raise ValueError(
-                    f"setting {item!r} must be TASK:DEMOS with TASK in {sorted(task_configs())} "
+                    f"setting {item!r} must be TASK:DEMOS with TASK in {sorted(known)} "
                     "and DEMOS >= 2"
                 )
             settings.append(Setting(task, int(demos)))
