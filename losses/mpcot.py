@@ -164,6 +164,7 @@ class MPCoTLoss(LossModule):
                 ``expert`` by default (the copy keeps the two apart).
             pad_mask: padded expert steps ``[*B, H]``.
             z: refined path states written by the policy ``[*B, M, d]``.
+            latent: the aggregated latent ``[*B, d]`` (read when the head is generative).
             candidates: decoded branch chunks written by the policy ``[*B, M, H, A]``.
             advantage: precomputed per-path advantages ``[*B, M]`` (optional).
             reward: per-path rewards written by the estimator ``[*B, M]`` (diagnostic).
@@ -176,6 +177,7 @@ class MPCoTLoss(LossModule):
         prediction: NestedKey = ("vla_action", "chunk")
         pad_mask: NestedKey = "action_is_pad"
         z: NestedKey = ("paths", "z")
+        latent: NestedKey = "latent"
         candidates: NestedKey = ("paths", "chunk")
         advantage: NestedKey = ("paths", "advantage")
         reward: NestedKey = ("paths", "reward")
@@ -238,7 +240,9 @@ class MPCoTLoss(LossModule):
         self.lambda_div = float(lambda_div)
         self.lambda_bc = float(lambda_bc)
         self.lambda_wta = float(lambda_wta)
-        if self.lambda_wta > 0 and not hasattr(getattr(policy, "head", None), "decode"):
+        head = getattr(policy, "head", None)
+        self._generative = bool(getattr(head, "generative", False))
+        if self.lambda_wta > 0 and not hasattr(head, "decode"):
             raise TypeError("lambda_wta > 0 needs a policy with head.decode(z) (the L1 head)")
         self.rl_mode = rl_mode
         self.reduction = reduction
@@ -426,7 +430,13 @@ class MPCoTLoss(LossModule):
             raise RuntimeError(f"the policy did not write its prediction at {k.prediction!r}")
 
         out: dict[str, Tensor] = {}
-        bc = self._bc(pred, expert, pad)
+        if self._generative:
+            # a generative head learns from its flow-matching loss on the aggregated latent;
+            # the L1 of its sampled chunk stays as a diagnostic comparable with the L1 head's
+            bc = self._flow(work.get(k.latent), expert, pad)
+            out["bc_l1"] = self._bc(pred.detach(), expert, pad).detach()
+        else:
+            bc = self._bc(pred, expert, pad)
         if self.lambda_bc > 0:
             out["loss_bc"] = self.lambda_bc * bc
         else:
@@ -475,16 +485,32 @@ class MPCoTLoss(LossModule):
         out["path_spread"] = F.path_spread(zd).mean()
         return TensorDict(out, batch_size=[])
 
-    def _winner_takes_all(self, z: Tensor, expert: Tensor, pad: Tensor | None) -> dict[str, Tensor]:
-        """``loss_wta`` (L1 of the best branch) and ``loss_winner`` (scorer CE to the winner)."""
-        branches = self.policy.head.decode(z)  # (*B, M, H, A), normalised units, with grad
+    def _flow(self, latent: Tensor, expert: Tensor, pad: Tensor | None) -> Tensor:
+        """The generative head's flow-matching loss (per state with ``reduction="none"``)."""
         target = self._normalize(expert) if self._normalize is not None else expert
-        err = (branches - target.detach().unsqueeze(-3)).abs().mean(-1)  # (*B, M, H)
-        if pad is None:
-            per_path = err.mean(-1)
+        valid = None if pad is None else ~pad.bool()
+        per_state = self.policy.head.flow_loss(latent, target, valid)  # (*B)
+        return per_state if self.reduction == "none" else self._reduce_loss(per_state)
+
+    def _winner_takes_all(self, z: Tensor, expert: Tensor, pad: Tensor | None) -> dict[str, Tensor]:
+        """``loss_wta`` (the best branch's loss) and ``loss_winner`` (scorer CE to the winner).
+
+        The branch loss is the L1 of its decoded chunk for the L1 head; for a generative head it
+        is the flow-matching loss, every branch of a state on the same noisy point.
+        """
+        target = self._normalize(expert) if self._normalize is not None else expert
+        target = target.detach().unsqueeze(-3)  # (*B, 1, H, A)
+        if self._generative:
+            valid = None if pad is None else (~pad.bool()).unsqueeze(-2)  # (*B, 1, H)
+            per_path = self.policy.head.flow_loss(z, target, valid)  # (*B, M)
         else:
-            v = (~pad.bool()).unsqueeze(-2).to(err.dtype)  # (*B, 1, H)
-            per_path = (err * v).sum(-1) / v.sum(-1).clamp_min(1.0)  # (*B, M)
+            branches = self.policy.head.decode(z)  # (*B, M, H, A), normalised units, with grad
+            err = (branches - target).abs().mean(-1)  # (*B, M, H)
+            if pad is None:
+                per_path = err.mean(-1)
+            else:
+                v = (~pad.bool()).unsqueeze(-2).to(err.dtype)  # (*B, 1, H)
+                per_path = (err * v).sum(-1) / v.sum(-1).clamp_min(1.0)  # (*B, M)
         best, winner = per_path.min(-1)  # (*B,)
         logits = self.path_selection.logits(z)  # scorer on detached paths
         ce = torch.nn.functional.cross_entropy(

@@ -22,6 +22,7 @@ _LAZY: dict[str, str] = {
     "AdaptiveBudget": "mpcot_rl.reasoning",
     "AdaptiveBudgetPolicy": "mpcot_rl.policy",
     "L1ActionHead": "mpcot_rl.heads",
+    "FlowActionHead": "mpcot_rl.heads",
     "StateBackbone": "mpcot_rl.backbones",
     "VisionLanguageBackbone": "mpcot_rl.backbones",
     "VLMBackbone": "mpcot_rl.backbones",
@@ -35,6 +36,7 @@ __all__ = [
     "ActionNormalizer",
     "AdaptiveBudget",
     "AdaptiveBudgetPolicy",
+    "FlowActionHead",
     "InstructionEncoder",
     "L1ActionHead",
     "LatentReasoner",
@@ -53,7 +55,7 @@ if TYPE_CHECKING:  # pragma: no cover
         VisionLanguageBackbone,
         VLMBackbone,
     )
-    from mpcot_rl.heads import L1ActionHead
+    from mpcot_rl.heads import FlowActionHead, L1ActionHead
     from mpcot_rl.policy import (
         ActionNormalizer,
         AdaptiveBudgetPolicy,

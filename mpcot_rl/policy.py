@@ -29,7 +29,7 @@ from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
 from mpcot_rl.backbones import backbone_entry, backbone_names
-from mpcot_rl.heads import L1ActionHead
+from mpcot_rl.heads import HEADS, build_head
 from mpcot_rl.reasoning import (
     AGGREGATIONS,
     CODE_SCALE_MODES,
@@ -237,7 +237,11 @@ class PolicyConfig:
     head_hidden: int | None = None
     """MLP-ResNet width of the L1 head (None: d)."""
     head_blocks: int = 2
-    """Residual blocks of the L1 head."""
+    """Residual blocks of the head."""
+    head: str = "l1"
+    """Action head: "l1" (the paper's L1 regression) or "flow" (flow matching, fixed noise)."""
+    flow_steps: int = 10
+    """Euler steps of the flow head when decoding."""
     # --- reasoner
     train_budget: tuple[int, int] = (3, 2)
     """(K, M) set at construction (Table I training candidates)."""
@@ -283,6 +287,9 @@ class PolicyConfig:
         for name in ("backbone_hidden", "backbone_layers", "instruction_dim"):
             _positive_int(name, getattr(self, name))
         _positive_int("instruction_buckets", self.instruction_buckets)
+        if self.head not in HEADS:
+            raise ValueError(f"head must be one of {sorted(HEADS)}, got {self.head!r}")
+        _positive_int("flow_steps", self.flow_steps)
         for name in ("dim", "horizon", "action_dim", "head_blocks", "max_width", "expansion"):
             _positive_int(name, getattr(self, name), minimum=0 if name == "head_blocks" else 1)
         if int(self.image_shift) < 0:
@@ -387,7 +394,8 @@ def build_backbone(config: PolicyConfig) -> nn.Module:
 
 
 class MPCoTPolicy(TensorDictModuleBase):
-    """Backbone -> :class:`~mpcot_rl.LatentReasoner` -> :class:`~mpcot_rl.L1ActionHead`.
+    """Backbone -> :class:`~mpcot_rl.LatentReasoner` -> action head (``config.head``: the L1 head
+    :class:`~mpcot_rl.L1ActionHead`, or :class:`~mpcot_rl.FlowActionHead`).
 
     Reads the backbone's keys (``("observation", "state")`` and ``"language_instruction"`` for the
     state backbone; plus ``("observation", "image")``, ``("observation", "wrist_image")`` for the
@@ -454,13 +462,7 @@ class MPCoTPolicy(TensorDictModuleBase):
             expansion=config.expansion,
             scorer_hidden=config.scorer_hidden,
         )
-        self.head = L1ActionHead(
-            config.dim,
-            config.horizon,
-            config.action_dim,
-            hidden=config.head_hidden,
-            num_blocks=config.head_blocks,
-        )
+        self.head = build_head(config)
         if normalizer is None:
             normalizer = ActionNormalizer(config.action_dim, mode=config.normalization)
         if normalizer.action_dim != config.action_dim:
@@ -533,9 +535,15 @@ class MPCoTPolicy(TensorDictModuleBase):
         self.backbone(tensordict)
         self.reasoner(tensordict)
         latent = tensordict.get("latent")  # (*B, d)
+        generative = getattr(self.head, "generative", False)
         if self._decode_paths():
             paths_z = tensordict.get(("paths", "z"))  # (*B, M, d)
-            if self.training and torch.is_grad_enabled():
+            if self.training and torch.is_grad_enabled() and generative:
+                # a generative head learns from its flow loss on the latent, not from the
+                # decoded chunk: both are sampled without a graph, from the same noise
+                with torch.no_grad():
+                    chunk, paths_chunk = self.head.decode_with_paths(latent, paths_z)
+            elif self.training and torch.is_grad_enabled():
                 # The candidate chunks only feed the detached branch rewards, never a gradient
                 # (BC uses the aggregate): decode all M branches in one batched no-grad call and
                 # keep the backward pass to the aggregate. This halves the training cost of a
@@ -546,6 +554,9 @@ class MPCoTPolicy(TensorDictModuleBase):
             else:
                 chunk, paths_chunk = self.head.decode_with_paths(latent, paths_z)
             tensordict.set(("paths", "chunk"), self.normalizer.denormalize(paths_chunk))
+        elif self.training and torch.is_grad_enabled() and generative:
+            with torch.no_grad():
+                chunk = self.head.decode(latent)  # (*B, H, A), sampled
         else:
             chunk = self.head.decode(latent)  # (*B, H, A)
         vla_action = tensordict.get("vla_action", None)

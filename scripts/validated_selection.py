@@ -16,9 +16,16 @@ last-checkpoint protocol hid) and the paired tests. Resumable: training resumes 
 checkpoint, each evaluation cell writes ``outputs/validated/cells/<name>/summary.json`` and is
 skipped when it exists.
 
+With ``--head flow`` both arms use the generative flow-matching head (``policy.head=flow``,
+DESIGN.md point 5: every branch decoded from the same fixed noise) instead of the L1 head; the
+runs and cells go to ``outputs/validated_flow`` and the report to
+``docs/results/validated_selection_flow.{csv,md,png}``, with paired tests against the L1 head's
+cells on the same evaluation seeds where those exist.
+
 Usage::
 
     nice .venv/bin/python scripts/validated_selection.py            # ~100 min on 2 cores
+    nice .venv/bin/python scripts/validated_selection.py --head flow
     .venv/bin/python scripts/validated_selection.py --report-only
     .venv/bin/python scripts/validated_selection.py --quick         # a 3-minute smoke run
 """
@@ -54,10 +61,16 @@ CELLS: tuple[tuple[str, int, int], ...] = (("direct", 0, 1), ("mpcot", 5, 8), ("
 
 
 class Plan:
-    def __init__(self, quick: bool) -> None:
-        self.quick = quick
-        root = Path(os.environ.get("MPCOT_VALIDATED_OUT", "outputs/validated"))
+    def __init__(self, quick: bool, head: str = "l1") -> None:
+        self.quick, self.head = quick, head
+        default = "outputs/validated" if head == "l1" else f"outputs/validated_{head}"
+        root = Path(os.environ.get("MPCOT_VALIDATED_OUT", default))
         self.work = root / "quick" if quick else root
+        self.l1_work = Path(os.environ.get("MPCOT_VALIDATED_OUT", "outputs/validated"))
+        if quick:
+            self.l1_work = self.l1_work / "quick"
+        self.suffix = "" if head == "l1" else f"_{head}"
+        self.head_overrides = () if head == "l1" else (f"policy.head={head}",)
         self.seeds = (0,) if quick else SEEDS
         self.val_every, self.val_episodes = (10, 2) if quick else (VAL_EVERY, VAL_EPISODES)
         self.episodes = 3 if quick else EPISODES
@@ -74,11 +87,16 @@ class Plan:
     def cell_dir(self, arm: str, k: int, m: int, seed: int) -> Path:
         return self.work / "cells" / f"{arm}-s{seed}_K{k}_M{m}"
 
+    def l1_cell_dir(self, arm: str, k: int, m: int, seed: int) -> Path:
+        """The L1 head's cell of the same arm, budget and seed (for ``--head flow``)."""
+        return self.l1_work / "cells" / f"{arm}-s{seed}_K{k}_M{m}"
+
 
 def train_all(p: Plan) -> None:
     for seed in p.seeds:
         for arm, (k, m) in ARMS.items():
             extra = [
+                *p.head_overrides,
                 *(DESIGN_CANDIDATES[DESIGN] if arm == "mpcot" else ()),
                 f"eval.every={p.val_every}",
                 f"eval.episodes={p.val_episodes}",
@@ -209,10 +227,19 @@ def report(p: Plan, long: tuple[int, list[int]] | None = None) -> str:
         ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True
     ).stdout.strip()
     regen = "scripts/validated_selection.py" + (" --quick" if p.quick else "")
+    if p.head != "l1":
+        regen += f" --head {p.head}"
+    head_text = (
+        ""
+        if p.head == "l1"
+        else f" Action head: `{p.head}` (`policy.head={p.head}`) for both arms."
+    )
     md = [
-        "# Checkpoints chosen on validation seeds (StackCube-25, issue 9)",
+        "# Checkpoints chosen on validation seeds (StackCube-25, issue 9)"
+        + ("" if p.head == "l1" else f", {p.head} head"),
         "",
-        f"Regenerate: `nice .venv/bin/python {regen}` (commit `{commit}`). Both arms trained with "
+        f"Regenerate: `nice .venv/bin/python {regen}` (commit `{commit}`).{head_text} Both arms "
+        "trained with "
         "the study's settings (MPCoT: the design stage's `geometry_wta_deep`, trained at (5, 4)); "
         f"every {p.val_every} steps each run is evaluated on {p.val_episodes} validation seeds "
         "(5000+; MPCoT at (5, 8), direct at (0, 1)) and the best checkpoint is kept "
@@ -299,6 +326,8 @@ def report(p: Plan, long: tuple[int, list[int]] | None = None) -> str:
             pooled_counts.append(f"{x}/{n} ({100 * x / n:.1f} % [{100 * lo:.1f}, {100 * hi:.1f}])")
         ps = " | ".join(_test(pooled[a], pooled[b]) for a, b in comparisons)
         md += [f"| pooled | {' | '.join(pooled_counts)} | {ps} |", ""]
+    if p.head != "l1":
+        md += head_comparison(p, done)
     if long is not None:
         md += long_report(p, *long)
     missing = [c for c in CELLS if c not in done]
@@ -306,15 +335,54 @@ def report(p: Plan, long: tuple[int, list[int]] | None = None) -> str:
         md += [f"Not yet evaluated: {', '.join(_name(*c) for c in missing)}.", ""]
     p.report_dir.mkdir(parents=True, exist_ok=True)
     text = "\n".join(md)
-    atomic_write_text(p.report_dir / "validated_selection.md", text)
+    atomic_write_text(p.report_dir / f"validated_selection{p.suffix}.md", text)
     if rows:
-        with open(p.report_dir / "validated_selection.csv", "w", newline="") as f:
+        with open(p.report_dir / f"validated_selection{p.suffix}.csv", "w", newline="") as f:
             w = csv.DictWriter(f, fieldnames=list(rows[0]))
             w.writeheader()
             w.writerows(rows)
     if curves:
         _plot(p, curves, commit)
     return text
+
+
+def head_comparison(p: Plan, done: list[tuple[str, int, int]]) -> list[str]:
+    """This head's cells against the L1 head's on the same evaluation seeds (paired)."""
+    lines = []
+    for c in done:
+        per, pooled_a, pooled_b = [], [], []
+        for seed in p.seeds:
+            l1 = p.l1_cell_dir(*c, seed) / "episodes.csv"
+            if not l1.exists():
+                break
+            seeds_a, a = outcomes(p, *c, seed)
+            ref = episode_outcomes(read_records_csv(l1))
+            if ref["episode_seeds"] != seeds_a:
+                break
+            b = ref["episode_success_once"]
+            per.append(f"{sum(a)} vs {sum(b)} ({_test(a, b)})")
+            pooled_a += a
+            pooled_b += b
+        else:
+            lines.append(
+                f"| {_name(*c)} | {' | '.join(per)} | {sum(pooled_a)} vs {sum(pooled_b)} "
+                f"({_test(pooled_a, pooled_b)}) |"
+            )
+    if not lines:
+        return []
+    seeds = " | ".join(f"seed {s}" for s in p.seeds)
+    return [
+        f"## {p.head} head against the L1 head (same arm, budget, seeds and evaluation episodes)",
+        "",
+        f"Successes of {p.episodes} with the {p.head} head vs with the L1 head "
+        f"(`{p.l1_work}`); in brackets episodes only the {p.head} / only the L1 policy solved "
+        "and the exact McNemar p.",
+        "",
+        f"| cell | {seeds} | pooled |",
+        "|---|" + "---|" * (len(p.seeds) + 1),
+        *lines,
+        "",
+    ]
 
 
 def _plot(p: Plan, curves: dict, commit: str) -> None:
@@ -334,11 +402,12 @@ def _plot(p: Plan, curves: dict, commit: str) -> None:
         )
     ax.set_xlabel("training step")
     ax.set_ylabel(f"success_once % ({p.val_episodes} validation episodes)")
-    ax.set_title(f"{p.setting.name}: closed-loop success along training ({commit})")
+    head = "" if p.head == "l1" else f", {p.head} head"
+    ax.set_title(f"{p.setting.name}{head}: closed-loop success along training ({commit})")
     ax.title.set_fontsize(9)
     ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(p.report_dir / "validated_selection.png", dpi=110)
+    fig.savefig(p.report_dir / f"validated_selection{p.suffix}.png", dpi=110)
     plt.close(fig)
 
 
@@ -350,8 +419,14 @@ def main(argv: list[str] | None = None) -> int:
         "--long-steps", type=int, default=0, help="also train MPCoT this many steps (e.g. 6000)"
     )
     ap.add_argument("--long-seeds", default="0", help="training seeds of the longer MPCoT runs")
+    ap.add_argument(
+        "--head",
+        default="l1",
+        choices=("l1", "flow"),
+        help="action head of both arms (flow: the generative head; its own outputs and report)",
+    )
     args = ap.parse_args(argv)
-    p = Plan(args.quick)
+    p = Plan(args.quick, args.head)
     long = None
     if args.long_steps > 0:
         long = (args.long_steps, [int(x) for x in args.long_seeds.split(",") if x])
