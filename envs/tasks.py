@@ -462,6 +462,11 @@ _PICKCUBE_RELATIVE = FeatureSet(
     ),
 )
 
+# Absolute joint targets (pd_joint_pos) are positions, not increments: the policy has to know
+# where the arm is, so the joint sets add the 7 arm joint angles (qpos 0:7) to the relative ones.
+_ARM_JOINTS = tuple((f"q{i + 1}", {i: 1.0}) for i in range(7))
+_PICKCUBE_JOINT = FeatureSet("pickcube_joint", 42, (*_PICKCUBE_RELATIVE.rows, *_ARM_JOINTS))
+
 # StackCube-v1 state (48-D): qpos 0:9, qvel 9:18, tcp_pose 18:25 (pos 18:21), cubeA_pose 25:32
 # (pos 25:28), cubeB_pose 32:39 (pos 32:35), tcp_to_cubeA 39:42, tcp_to_cubeB 42:45,
 # cubeA_to_cubeB 45:48. The same construction as PickCube's, with cube B as the goal.
@@ -479,6 +484,7 @@ _STACKCUBE_RELATIVE = FeatureSet(
         *[(f"cubeA_to_cubeB_{a}", {45 + i: 1.0}) for i, a in enumerate("xyz")],
     ),
 )
+_STACKCUBE_JOINT = FeatureSet("stackcube_joint", 48, (*_STACKCUBE_RELATIVE.rows, *_ARM_JOINTS))
 
 for _spec in (
     TaskSpec(
@@ -502,7 +508,7 @@ for _spec in (
         ),
         has_motion_planner=True,
         grasp_info_key="is_grasped",
-        feature_sets=(_PICKCUBE_RELATIVE,),
+        feature_sets=(_PICKCUBE_RELATIVE, _PICKCUBE_JOINT),
         progress_family="pick_place",
     ),
     TaskSpec(
@@ -566,7 +572,7 @@ for _spec in (
         goal_description="the green cube (cubeB) it must be stacked on",
         has_motion_planner=True,
         grasp_info_key="is_cubeA_grasped",
-        feature_sets=(_STACKCUBE_RELATIVE,),
+        feature_sets=(_STACKCUBE_RELATIVE, _STACKCUBE_JOINT),
         progress_family="stack",
     ),
     TaskSpec(

@@ -508,6 +508,7 @@ def evaluate_checkpoint(
     videos: Sequence[int] = (),
     latency: bool = True,
     show_progress: bool = True,
+    control_mode: str | None = None,
 ) -> dict[str, Any]:
     """Evaluates a saved policy and returns (and optionally writes) the summary.
 
@@ -515,6 +516,8 @@ def evaluate_checkpoint(
         path: folder written by ``MPCoTPolicy.save_pretrained``.
         task: registry task name; default: the one recorded in the checkpoint folder's
             ``task.json`` (written by ``mpcot train``).
+        control_mode: the env's control mode; default: the one ``task.json`` records (the
+            training data's), else the task's registered default.
         episodes: number of episodes (seeds ``split``'s start + 0..episodes-1).
         workers: env processes.
         budget: ``(K, M)``; default: the checkpoint's inference budget.
@@ -534,6 +537,10 @@ def evaluate_checkpoint(
     needs = policy.config.observation_needs()
     obs_mode, image_size = needs.obs_mode, needs.image_size
     _check_trained_task(path, policy.config.state_dim, task, obs_mode, image_size)
+    if control_mode is None:
+        control_mode = _checkpoint_control_mode(path)
+    from mpcot_rl.envs import get_task
+
     seeds = episode_seeds(episodes, split=split)
     k, m = policy.reasoner.depth, policy.reasoner.width
     agg = policy.reasoner.aggregation
@@ -547,6 +554,7 @@ def evaluate_checkpoint(
         obs_mode=obs_mode,
         image_size=image_size,
         state_history=needs.state_history,
+        control_mode=control_mode,
         keep=(lambda s: s in video_seeds) if video_seeds else None,
         show_progress=show_progress,
     )
@@ -559,6 +567,7 @@ def evaluate_checkpoint(
         K=k,
         M=m,
         aggregation=agg,
+        control_mode=control_mode or get_task(task).default_control_mode,
         wall_seconds=time.perf_counter() - t0,
     )
     if latency:
@@ -643,6 +652,16 @@ def _checkpoint_task(path: Path) -> str:
     from mpcot_rl.policy import read_checkpoint_json
 
     return read_checkpoint_json(meta)["task"]
+
+
+def _checkpoint_control_mode(path: Path) -> str | None:
+    """The control mode ``task.json`` records (None: not recorded, the task's default)."""
+    meta = path / "task.json"
+    if not meta.is_file():
+        return None
+    from mpcot_rl.policy import read_checkpoint_json
+
+    return read_checkpoint_json(meta).get("control_mode")
 
 
 def _check_trained_task(

@@ -627,7 +627,14 @@ def train(
         policy.save_pretrained(path)
         atomic_write_text(
             path / "task.json",
-            json.dumps({"task": cfg.task.name, "obs_mode": cfg.task.obs_mode}) + "\n",
+            json.dumps(
+                {
+                    "task": cfg.task.name,
+                    "obs_mode": cfg.task.obs_mode,
+                    "control_mode": cfg.task.control_mode,
+                }
+            )
+            + "\n",
         )
         policy.reasoner.set_budget(*budget)
         policy.train(was_training)

@@ -1,0 +1,276 @@
+"""Absolute joint targets against the delta-EE recipe (issue 13), in simulation.
+
+The paper's robot takes absolute joint targets in 25-step chunks. Here, on one task and the same
+demonstration seeds, the direct policy is trained three ways, everything else equal (the task's
+delta-EE recipe: task-relative features, their change, input noise, z-scored actions,
+``experiment=tiny_cpu``):
+
+- ``delta_ee``: the task's default control mode (``pd_ee_delta_pos`` for PickCube), H = 8;
+- ``joint_h25``: ``pd_joint_pos`` (the motion planner's own actions: 7 arm joint targets in rad
+  and the gripper), ``action_interface=absolute_joint`` (rewards compare targets directly),
+  the features plus the 7 arm joint angles (``<task>_joint``), H = 25 (the paper's chunk);
+- ``joint_h8``: the same, H = 8, which separates the interface from the chunk length.
+
+Stages, each resumable: demos (motion planning, 100 successful episodes per control mode, the
+same seeds), training (checkpoints chosen on validation seeds 5000+: ``eval.every``), evaluation
+on seeds 10000-10099. Writes ``docs/results/absolute_joint.{csv,md}``.
+
+Usage::
+
+    nice .venv/bin/python scripts/absolute_joint.py                 # PickCube, seeds 0,1,2
+    nice .venv/bin/python scripts/absolute_joint.py --task StackCube --demos 100
+    .venv/bin/python scripts/absolute_joint.py --quick              # a 2-minute smoke run
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+from mpcot_rl.metrics import (
+    atomic_write_text,
+    episode_outcomes,
+    mcnemar_exact,
+    read_records_csv,
+    wilson_interval,
+)
+
+INTERFACES = ("delta_ee", "joint_h25", "joint_h8")
+COLUMNS = (
+    "task",
+    "demos",
+    "interface",
+    "control_mode",
+    "horizon",
+    "train_seed",
+    "chosen_step",
+    "validation_successes",
+    "episodes",
+    "successes_once",
+    "successes_at_end",
+)
+
+
+class Plan:
+    def __init__(self, task: str, demos: int, quick: bool) -> None:
+        from mpcot_rl.envs import get_task
+        from mpcot_rl.study import task_configs
+
+        self.spec = get_task(task)
+        self.task, self.demos, self.quick = self.spec.name, demos, quick
+        self.config = task_configs()[self.task]
+        root = Path(os.environ.get("MPCOT_JOINT_OUT", "outputs/absolute_joint"))
+        self.root = root / "quick" if quick else root
+        self.data = Path("data/absolute_joint") / ("quick" if quick else "")
+        self.val_every, self.val_episodes = (4, 2) if quick else (500, 50)
+        self.episodes = 2 if quick else 100
+        self.report_dir = self.root / "report" if quick else Path("docs/results")
+
+    def control_mode(self, interface: str) -> str:
+        return self.spec.default_control_mode if interface == "delta_ee" else "pd_joint_pos"
+
+    def horizon(self, interface: str) -> int:
+        return 25 if interface == "joint_h25" else 8
+
+    def demo_dir(self, interface: str) -> Path:
+        return self.data / f"{self.task}-{self.control_mode(interface)}"
+
+    def run_dir(self, interface: str, seed: int) -> Path:
+        return self.root / "runs" / f"{self.task}-{self.demos}-{interface}-s{seed}"
+
+    def cell_dir(self, interface: str, seed: int) -> Path:
+        return self.root / "cells" / f"{self.task}-{self.demos}-{interface}-s{seed}"
+
+    def overrides(self, interface: str, seed: int) -> list[str]:
+        out = [
+            "experiment=tiny_cpu",
+            f"task={self.config}",
+            "model=direct",
+            f"data.path={self.demo_dir(interface)}",
+            f"data.max_episodes={self.demos}",
+            f"seed={seed}",
+            f"out_dir={self.run_dir(interface, seed)}",
+            f"policy.horizon={self.horizon(interface)}",
+            f"eval.every={self.val_every}",
+            f"eval.episodes={self.val_episodes}",
+        ]
+        if interface != "delta_ee":
+            features = f"{self.config}_joint"
+            out += [
+                "task.control_mode=pd_joint_pos",
+                "task.action_interface=absolute_joint",
+                f"task.state_features={features}",
+            ]
+        if self.quick:
+            out += ["optim.steps=8", "optim.batch_size=4", "data.val_fraction=0"]
+        return out
+
+
+def stage_demos(p: Plan) -> None:
+    from mpcot_rl.collectors import generate_demos
+
+    for mode in dict.fromkeys(p.control_mode(i) for i in INTERFACES):
+        generate_demos(
+            p.task,
+            p.demos,
+            p.data / f"{p.task}-{mode}",
+            control_mode=mode,
+            workers=2,
+            progress=not p.quick,
+        )
+
+
+def stage_train(p: Plan, interface: str, seed: int) -> None:
+    from mpcot_rl.training import load_config, train
+
+    out = p.run_dir(interface, seed)
+    if (out / "DONE").exists():
+        return
+    result = train(load_config(p.overrides(interface, seed)), show_progress=not p.quick)
+    atomic_write_text(out / "DONE", json.dumps({"steps": result.steps}) + "\n")
+
+
+def stage_eval(p: Plan, interface: str, seed: int) -> None:
+    from mpcot_rl.evaluation import evaluate_checkpoint
+
+    out = p.cell_dir(interface, seed)
+    if (out / "summary.json").exists():
+        return
+    evaluate_checkpoint(
+        p.run_dir(interface, seed) / "policy_best",
+        episodes=p.episodes,
+        workers=2,
+        out_dir=out,
+        latency=False,
+        show_progress=not p.quick,
+    )
+
+
+def report(p: Plan, seeds: list[int]) -> str:
+    commit = subprocess.run(
+        ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True
+    ).stdout.strip()
+    rows, lines = [], []
+    outcomes: dict[tuple[str, int], list[int]] = {}
+    for interface in INTERFACES:
+        for seed in seeds:
+            cell = p.cell_dir(interface, seed)
+            if not (cell / "summary.json").exists():
+                continue
+            s = json.loads((cell / "summary.json").read_text())
+            best_file = p.run_dir(interface, seed) / "policy_best" / "eval.json"
+            best = json.loads(best_file.read_text())
+            recs = episode_outcomes(read_records_csv(cell / "episodes.csv"))
+            outcomes[interface, seed] = recs["episode_success_once"]
+            n = int(s["episodes"])
+            once, end = round(s["success_once"] * n), round(s["success_at_end"] * n)
+            row = dict(
+                zip(
+                    COLUMNS,
+                    (
+                        p.task,
+                        p.demos,
+                        interface,
+                        s.get("control_mode", p.control_mode(interface)),
+                        p.horizon(interface),
+                        seed,
+                        best["step"],
+                        round(best["success_once"] * p.val_episodes),
+                        n,
+                        once,
+                        end,
+                    ),
+                    strict=True,
+                )
+            )
+            rows.append(row)
+            lo, hi = wilson_interval(once, n)
+            test = "-"
+            ref = outcomes.get(("delta_ee", seed))
+            if interface != "delta_ee" and ref is not None:
+                t = mcnemar_exact(ref, outcomes[interface, seed])
+                test = f"{t['n10']} / {t['n01']}, p = {t['p_value']:.3g}"
+            lines.append(
+                f"| {interface} | {row['control_mode']} | {row['horizon']} | {seed} | "
+                f"{row['chosen_step']} ({row['validation_successes']}/{p.val_episodes}) | "
+                f"{once}/{n} ({100 * lo:.0f}-{100 * hi:.0f} %) | {end}/{n} | {test} |"
+            )
+    pooled = []
+    for interface in INTERFACES:
+        got = [outcomes[interface, s] for s in seeds if (interface, s) in outcomes]
+        if not got:
+            continue
+        x, n = sum(map(sum, got)), sum(map(len, got))
+        lo, hi = wilson_interval(x, n)
+        rates = [100 * sum(o) / len(o) for o in got]
+        spread = f"{min(rates):.0f}-{max(rates):.0f}"
+        pooled.append(
+            f"| {interface} | {len(got)} | {x}/{n} ({100 * x / n:.1f} % [{100 * lo:.1f}, "
+            f"{100 * hi:.1f}]) | {spread} |"
+        )
+    p.report_dir.mkdir(parents=True, exist_ok=True)
+    if rows:
+        with open(p.report_dir / "absolute_joint.csv", "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=list(COLUMNS))
+            w.writeheader()
+            w.writerows(rows)
+    regen = "scripts/absolute_joint.py" + (" --quick" if p.quick else "")
+    md = [
+        f"# Absolute joint targets vs the delta-EE recipe: {p.task} from {p.demos} demos",
+        "",
+        f"Regenerate: `nice .venv/bin/python {regen}` (commit `{commit}`). Direct policy "
+        "(`model=direct`, `experiment=tiny_cpu`), the task's recipe; `joint_*` adds the 7 arm "
+        "joint angles to the features and trains on `pd_joint_pos` demos of the same seeds with "
+        "`task.action_interface=absolute_joint`. Checkpoint chosen on "
+        f"{p.val_episodes} validation seeds every {p.val_every} steps; {p.episodes} evaluation "
+        "seeds (10000+). Test: episodes only delta-EE / only this interface solved, exact "
+        "McNemar p, same seeds.",
+        "",
+        "| interface | control mode | H | train seed | chosen step (validation) | "
+        "success_once (95 % CI) | success_at_end | vs delta_ee |",
+        "|---|---|---|---|---|---|---|---|",
+        *lines,
+        "",
+        "| interface | seeds | pooled success_once | per-seed range % |",
+        "|---|---|---|---|",
+        *pooled,
+        "",
+    ]
+    text = "\n".join(md)
+    atomic_write_text(p.report_dir / "absolute_joint.md", text)
+    return text
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--task", default="PickCube")
+    ap.add_argument("--demos", type=int, default=100)
+    ap.add_argument("--seeds", default="0,1,2")
+    ap.add_argument("--interfaces", default=",".join(INTERFACES))
+    ap.add_argument("--report-only", action="store_true")
+    ap.add_argument("--quick", action="store_true", help="smoke run: 2 demos, 8 steps")
+    args = ap.parse_args(argv)
+    demos = 2 if args.quick else args.demos
+    p = Plan(args.task, demos, args.quick)
+    seeds = [int(s) for s in args.seeds.split(",") if s]
+    interfaces = [i for i in args.interfaces.split(",") if i]
+    for i in interfaces:
+        if i not in INTERFACES:
+            raise SystemExit(f"--interfaces: {i!r} is not one of {INTERFACES}")
+    if not args.report_only:
+        stage_demos(p)
+        for seed in seeds:
+            for interface in interfaces:
+                stage_train(p, interface, seed)
+                stage_eval(p, interface, seed)
+    print(report(p, seeds))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
