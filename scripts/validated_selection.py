@@ -328,6 +328,7 @@ def report(p: Plan, long: tuple[int, list[int]] | None = None) -> str:
         md += [f"| pooled | {' | '.join(pooled_counts)} | {ps} |", ""]
     if p.head != "l1":
         md += head_comparison(p, done)
+        md += branch_diagnostics(p)
     if long is not None:
         md += long_report(p, *long)
     missing = [c for c in CELLS if c not in done]
@@ -380,6 +381,71 @@ def head_comparison(p: Plan, done: list[tuple[str, int, int]]) -> list[str]:
         "",
         f"| cell | {seeds} | pooled |",
         "|---|" + "---|" * (len(p.seeds) + 1),
+        *lines,
+        "",
+    ]
+
+
+def branch_diagnostics(p: Plan, sequences: int = 512) -> list[str]:
+    """Do the branches of the chosen MPCoT checkpoints decode different actions? (5, 8), on
+    held-out demonstration states (episodes the runs did not train on), the L1 head's runs
+    beside this head's: path spread, branch action spread (mean pairwise L1 between branch
+    chunks) and the aggregate's L1 to the expert, both in normalised action units."""
+    import torch
+
+    from mpcot_rl.collectors.storage import load_demos
+    from mpcot_rl.data import DemoSequences
+    from mpcot_rl.evaluation import batch_path_statistics
+    from mpcot_rl.losses import PathRewardEstimator
+    from mpcot_rl.policy import load_policy
+
+    demo_dir = p.study.demo_path(p.setting.task)
+    if not (demo_dir / "storage").exists():
+        return []
+    storage, meta = load_demos(demo_dir)
+    total = int(storage[:]["episode"].max()) + 1
+    held_out = list(range(p.setting.demos, total))
+    if not held_out:
+        return []
+    lines = []
+    for head, work in (("l1", p.l1_work), (p.head, p.work)):
+        for seed in p.seeds:
+            run = work / "runs" / p.setting.name / f"mpcot-s{seed}" / "policy_best"
+            if not (run / "model.safetensors").exists():
+                continue
+            policy = load_policy(run)
+            with torch.random.fork_rng(devices=[]):
+                torch.manual_seed(0)
+                batch = DemoSequences(
+                    storage,
+                    seq_len=1,
+                    stride=1,
+                    horizon=policy.config.horizon,
+                    batch_size=sequences,
+                    instruction=meta.get("instruction"),
+                    episodes=held_out,
+                ).sample()
+                v = batch_path_statistics(
+                    policy, batch, [(5, 8)], estimator=PathRewardEstimator(beta_prog=0.0)
+                )[(5, 8)]
+            lines.append(
+                f"| {head} | {seed} | {v['path_spread']:.2f} | {v['branch_action_l1']:.3f} | "
+                f"{v['aggregate_l1']:.3f} | {v['path_consistency']:.2f} "
+                f"({v['path_consistency_chance']:.2f}) |"
+            )
+    if not lines:
+        return []
+    return [
+        "## Do the branches decode different actions? (chosen MPCoT checkpoints, (5, 8))",
+        "",
+        f"{sequences} states of held-out demonstrations (episodes {held_out[0]}-{held_out[-1]}"
+        f" of the set; training used the first {p.setting.demos}). Branch action spread: mean "
+        "pairwise L1 between the 8 branch chunks; aggregate L1: the decoded aggregate against "
+        "the expert chunk (normalised units, both). Consistency: how often the scorer's top "
+        "path has the best action + endpoint return against the expert (chance in brackets).",
+        "",
+        "| head | train seed | path spread | branch action spread | aggregate L1 | consistency |",
+        "|---|---|---|---|---|---|",
         *lines,
         "",
     ]
