@@ -540,6 +540,20 @@ def evaluate_checkpoint(
     if control_mode is None:
         control_mode = _checkpoint_control_mode(path)
     from mpcot_rl.envs import get_task
+    from mpcot_rl.envs.tasks import CONTROL_CONVENTIONS
+
+    spec = get_task(task)
+    convention = CONTROL_CONVENTIONS.get(control_mode or spec.default_control_mode)
+    if (
+        convention is not None
+        and len(convention.layout) * spec.num_arms != policy.config.action_dim
+    ):
+        raise ValueError(
+            f"the checkpoint at {path} acts in {policy.config.action_dim}-D, but control mode "
+            f"{convention.control_mode!r} takes {len(convention.layout) * spec.num_arms}-D actions"
+            f" on {spec.name} ({', '.join(convention.layout)} per arm); evaluate it in the mode "
+            "it was trained in"
+        )
 
     seeds = episode_seeds(episodes, split=split)
     k, m = policy.reasoner.depth, policy.reasoner.width
@@ -744,6 +758,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--budget", default=None, help="K,M (default: the checkpoint's)")
     parser.add_argument("--aggregation", choices=["soft", "hard", "uniform"], default=None)
     parser.add_argument("--split", choices=sorted(SPLITS), default="evaluation")
+    parser.add_argument(
+        "--control-mode",
+        default=None,
+        help="env control mode (default: the one the checkpoint was trained in, from task.json)",
+    )
     parser.add_argument("--out", default=None, help="folder for episodes.csv and summary.json")
     parser.add_argument(
         "--videos", default="", help="comma-separated episode indices to save as videos (rgb)"
@@ -839,6 +858,7 @@ def run(args: argparse.Namespace) -> int:
             videos=videos,
             latency=not args.no_latency,
             show_progress=not args.no_progress,
+            control_mode=getattr(args, "control_mode", None),
         )
     print(format_summary(summary))
     return 0

@@ -80,3 +80,14 @@ def test_a_joint_policy_trains_on_planner_actions_and_is_evaluated_in_joint_mode
     )
     assert summary["control_mode"] == "pd_joint_pos"
     assert summary["episodes"] == 1 and 0.0 <= summary["success_once"] <= 1.0
+
+
+def test_a_checkpoint_in_the_wrong_control_mode_is_a_clear_error(tmp_path: Path) -> None:
+    from mpcot_rl.evaluation import evaluate_checkpoint
+    from mpcot_rl.policy import MPCoTPolicy, PolicyConfig
+
+    policy = MPCoTPolicy(PolicyConfig(state_dim=42, dim=8, action_dim=4, backbone_hidden=8))
+    policy.save_pretrained(tmp_path / "p")
+    (tmp_path / "p" / "task.json").write_text(json.dumps({"task": "PickCube"}))
+    with pytest.raises(ValueError, match=r"acts in 4-D, but control mode 'pd_joint_pos' takes 8-D"):
+        evaluate_checkpoint(tmp_path / "p", episodes=1, control_mode="pd_joint_pos")
