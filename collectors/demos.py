@@ -39,18 +39,14 @@ import argparse
 import dataclasses
 import json
 import logging
-import multiprocessing
 import os
 import re
 import shutil
 import signal
 import tempfile
-import threading
 import time
 from collections import Counter
 from collections.abc import Callable, Iterator
-from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
-from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -83,6 +79,7 @@ __all__ = [
 
 # one home each (re-exported): the convertible control modes with the tasks, seeds in mpcot_rl.seeds
 from mpcot_rl.envs.tasks import SUPPORTED_CONTROL_MODES
+from mpcot_rl.processes import Terminated, run_worker_pool
 from mpcot_rl.processes import exit_with_parent as _exit_with_parent
 from mpcot_rl.seeds import DEMO_SEED_START, EVAL_SEED_START
 
@@ -104,12 +101,7 @@ class NoDemonstrationsError(RuntimeError):
     """Every attempted seed was dropped, so there is nothing to store."""
 
 
-class _Terminated(KeyboardInterrupt):
-    """SIGTERM reached the main process: the workers are stopped at once, finished episodes kept.
-
-    A ``KeyboardInterrupt`` so that it unwinds like Ctrl-C, but the episodes in flight are not
-    waited for (a service manager sends SIGKILL soon after SIGTERM).
-    """
+_Terminated = Terminated  # SIGTERM: the workers are stopped at once, finished episodes kept
 
 
 @dataclasses.dataclass(frozen=True)
@@ -486,94 +478,34 @@ def _run_pool(
     account: Callable[[dict[str, Any]], None],
     max_restarts: int = 3,
 ) -> None:
-    """Feed seeds to ``workers`` spawned processes; survive a crashing worker (e.g. a segfault).
+    """Feed seeds to ``workers`` spawned processes (:func:`mpcot_rl.processes.run_worker_pool`)
+    until ``num_episodes`` have succeeded or the seeds run out.
 
     When a worker process dies, every seed in flight is recorded as ``worker_crash`` (the pool
     cannot tell which one killed it) and a fresh pool continues, at most ``max_restarts`` times.
     SIGTERM (in the main thread) terminates the workers and raises :class:`_Terminated`; Ctrl-C
     lets the episodes in flight finish.
     """
-    cfg = config.to_json()
 
-    def make_pool() -> ProcessPoolExecutor:
-        return ProcessPoolExecutor(
-            max_workers=workers,
-            mp_context=multiprocessing.get_context("spawn"),
-            initializer=_worker_init,
-            initargs=(cfg, str(episodes_dir), True),
-        )
+    def next_job(in_flight: int) -> int | None:
+        return next_seed() if n_ok() + in_flight < num_episodes else None
 
-    previous_sigterm = _raise_on_sigterm()
-    pool = make_pool()
-    restarts = 0
-    seed_of: dict[Future[dict[str, Any]], int] = {}
-    pending: set[Future[dict[str, Any]]] = set()
-    try:
-        while True:
-            while len(pending) < workers and n_ok() + len(pending) < num_episodes:
-                seed = next_seed()
-                if seed is None:
-                    break
-                fut = pool.submit(_worker_episode, seed)
-                seed_of[fut] = seed
-                pending.add(fut)
-            if not pending:
-                return
-            done, pending = wait(pending, return_when=FIRST_COMPLETED)
-            crashed = []
-            for fut in done:
-                try:
-                    account(fut.result())
-                except BrokenProcessPool:
-                    crashed.append(seed_of[fut])
-            if not crashed:
-                continue
-            crashed += [seed_of[f] for f in pending]
-            pending = set()
-            restarts += 1
-            logger.warning("a worker process died; seeds %s recorded as worker_crash", crashed)
-            for seed in sorted(crashed):
-                record = {"seed": seed, "ok": False, "reason": "worker_crash", "seconds": {}}
-                record["message"] = "the worker process died while this seed was in flight"
-                write_json_atomic(episodes_dir / f"failed_{seed}.json", record)
-                account(record)
-            pool.shutdown(wait=False, cancel_futures=True)
-            if restarts > max_restarts:
-                raise RuntimeError(f"worker processes died {restarts} times; giving up")
-            pool = make_pool()
-    except _Terminated:
-        _terminate_workers(pool)
-        raise
-    finally:
-        for fut in pending:
-            fut.cancel()
-        pool.shutdown(wait=True, cancel_futures=True)
-        if previous_sigterm is not None:
-            signal.signal(signal.SIGTERM, previous_sigterm)
+    def on_crash(seed: int) -> dict[str, Any]:
+        record = {"seed": seed, "ok": False, "reason": "worker_crash", "seconds": {}}
+        record["message"] = "the worker process died while this seed was in flight"
+        write_json_atomic(episodes_dir / f"failed_{seed}.json", record)
+        return record
 
-
-def _raise_on_sigterm() -> Any:
-    """Turn SIGTERM into :class:`_Terminated` in the main thread.
-
-    Returns:
-        The previous handler; None off the main thread, where Python cannot set handlers.
-    """
-    if threading.current_thread() is not threading.main_thread():
-        return None
-
-    def handler(signum: int, frame: Any) -> None:
-        raise _Terminated(f"received signal {signum}")
-
-    return signal.signal(signal.SIGTERM, handler)
-
-
-def _terminate_workers(pool: ProcessPoolExecutor) -> None:
-    """SIGTERM every worker of ``pool`` now, without waiting for the tasks they run."""
-    if hasattr(pool, "terminate_workers"):  # Python >= 3.14
-        pool.terminate_workers()
-        return
-    for process in list((pool._processes or {}).values()):  # private, but there since 3.2
-        process.terminate()
+    run_worker_pool(
+        _worker_episode,
+        next_job,
+        account,
+        workers=workers,
+        initializer=_worker_init,
+        initargs=(config.to_json(), str(episodes_dir), True),
+        on_crash=on_crash,
+        max_restarts=max_restarts,
+    )
 
 
 def _consolidate(

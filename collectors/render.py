@@ -60,15 +60,12 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import multiprocessing
-import multiprocessing.connection
 import os
 import shutil
 import signal
 import tempfile
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any
 
@@ -86,6 +83,7 @@ from mpcot_rl.collectors.storage import (
     write_json_atomic,
 )
 from mpcot_rl.processes import exit_with_parent as _exit_with_parent
+from mpcot_rl.processes import run_worker_pool
 
 __all__ = [
     "CAMERAS",
@@ -541,20 +539,17 @@ def _run_jobs(
         finally:
             _close_worker()
         return
-    pool = ProcessPoolExecutor(
-        max_workers=min(workers, len(jobs)),
-        mp_context=multiprocessing.get_context("spawn"),
+    if not jobs:
+        return
+    queue = iter(jobs)
+    run_worker_pool(
+        _worker_episode,
+        lambda in_flight: next(queue, None),
+        account,
+        workers=min(workers, len(jobs)),
         initializer=_worker_init,
         initargs=(*init_args, True),
-    )
-    futures = [pool.submit(_worker_episode, job) for job in jobs]
-    try:
-        for fut in as_completed(futures):
-            account(fut.result())
-    finally:
-        for fut in futures:
-            fut.cancel()
-        pool.shutdown(wait=True, cancel_futures=True)
+    )  # a job lost with a crashed worker is rendered again (rendering is deterministic)
 
 
 def render_demos(

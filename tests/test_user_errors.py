@@ -209,7 +209,7 @@ def test_demo_workers_do_not_outlive_their_parent(tmp_path: Path, sig: signal.Si
         assert not survivors, f"worker processes {survivors} outlived the parent"
         if sig == signal.SIGTERM:  # the main process stops its workers and unwinds cleanly
             assert parent.returncode == 143, err
-            assert out.strip() == "_Terminated"
+            assert out.strip() == "Terminated"
         else:
             assert parent.returncode == -signal.SIGKILL
     finally:
