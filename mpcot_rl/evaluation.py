@@ -440,8 +440,9 @@ def path_statistics(
     *,
     sequences: int = 256,
     seed: int = 0,
+    episodes: Sequence[int] | None = None,
 ) -> dict[tuple[int, int], dict[str, float]]:
-    """Path consistency, similarity and spread per budget on demonstration states.
+    """Path consistency, similarity, spread and branch action spread per budget on demo states.
 
     The fallback for policy folders that are not part of a training run (``mpcot sweep`` uses
     :func:`mpcot_rl.path_diagnostics.demo_path_statistics`, with the run's own training rewards
@@ -450,7 +451,10 @@ def path_statistics(
     expert chunk (no progress evaluator, so no simulator is needed), beside its chance level.
     Similarity: the mean pairwise cosine of what the paths add to the context (``z_m - c``; the
     cosine of the path states themselves reads ~1 whatever the paths do). Spread: mean pairwise
-    distance over the aggregate's norm. The same states and the deployed codes for every budget.
+    distance over the aggregate's norm. Branch action spread: mean pairwise L1 between the
+    branches' decoded chunks; aggregate L1: the decoded aggregate against the expert (normalised
+    action units, both). The same states and the deployed codes for every budget; ``episodes``
+    restricts the states to those episodes of the set (e.g. ones held out of training).
     """
     from mpcot_rl.collectors.storage import load_demos
     from mpcot_rl.data import DemoSequences
@@ -466,6 +470,7 @@ def path_statistics(
             horizon=policy.config.horizon,
             batch_size=sequences,
             instruction=meta.get("instruction"),
+            episodes=episodes,
         ).sample()
     stats = batch_path_statistics(policy, batch, grid, estimator=PathRewardEstimator(beta_prog=0.0))
     return {
@@ -474,6 +479,8 @@ def path_statistics(
             "path_consistency_chance": v["path_consistency_chance"],
             "path_similarity": v["refinement_similarity"],
             "path_spread": v["path_spread"],
+            "branch_action_l1": v["branch_action_l1"],
+            "aggregate_l1": v["aggregate_l1"],
         }
         for km, v in stats.items()
     }

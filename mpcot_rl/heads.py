@@ -26,6 +26,24 @@ if TYPE_CHECKING:  # pragma: no cover
 __all__ = ["HEADS", "FlowActionHead", "L1ActionHead", "MLPResNetBlock", "build_head"]
 
 
+def _check_sizes(
+    dim: int, horizon: int, action_dim: int, hidden: int | None, num_blocks: int, **more: int
+) -> int:
+    """Validate a head's sizes (positive integers); returns the MLP width (``dim`` if None)."""
+    for name, value in (
+        ("dim", dim),
+        ("horizon", horizon),
+        ("action_dim", action_dim),
+        *more.items(),
+    ):
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+    hidden = dim if hidden is None else hidden
+    if hidden < 1 or num_blocks < 0:
+        raise ValueError(f"need hidden >= 1 and num_blocks >= 0, got {hidden}, {num_blocks}")
+    return hidden
+
+
 class MLPResNetBlock(nn.Module):
     """Pre-norm residual MLP block ``x + ReLU(W LN(x))`` (OpenVLA-OFT's ``MLPResNetBlock``)."""
 
@@ -80,12 +98,7 @@ class L1ActionHead(TensorDictModuleBase):
         decode_paths: bool = False,
     ) -> None:
         super().__init__()
-        for name, value in (("dim", dim), ("horizon", horizon), ("action_dim", action_dim)):
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
-        hidden = dim if hidden is None else hidden
-        if hidden < 1 or num_blocks < 0:
-            raise ValueError(f"need hidden >= 1 and num_blocks >= 0, got {hidden}, {num_blocks}")
+        hidden = _check_sizes(dim, horizon, action_dim, hidden, num_blocks)
         self.dim, self.horizon, self.action_dim = dim, horizon, action_dim
         self.decode_paths = bool(decode_paths)
         self.input = nn.Sequential(nn.LayerNorm(dim), nn.Linear(dim, hidden), nn.ReLU())
@@ -183,19 +196,9 @@ class FlowActionHead(TensorDictModuleBase):
         time_dim: int = 32,
     ) -> None:
         super().__init__()
-        for name, value in (
-            ("dim", dim),
-            ("horizon", horizon),
-            ("action_dim", action_dim),
-            ("steps", steps),
-        ):
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+        hidden = _check_sizes(dim, horizon, action_dim, hidden, num_blocks, steps=steps)
         if time_dim < 2 or time_dim % 2:
             raise ValueError(f"time_dim must be an even integer >= 2, got {time_dim!r}")
-        hidden = dim if hidden is None else hidden
-        if hidden < 1 or num_blocks < 0:
-            raise ValueError(f"need hidden >= 1 and num_blocks >= 0, got {hidden}, {num_blocks}")
         self.dim, self.horizon, self.action_dim = dim, horizon, action_dim
         self.steps, self.time_dim = steps, time_dim
         flat = horizon * action_dim

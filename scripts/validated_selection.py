@@ -391,18 +391,14 @@ def branch_diagnostics(p: Plan, sequences: int = 512) -> list[str]:
     held-out demonstration states (episodes the runs did not train on), the L1 head's runs
     beside this head's: path spread, branch action spread (mean pairwise L1 between branch
     chunks) and the aggregate's L1 to the expert, both in normalised action units."""
-    import torch
-
     from mpcot_rl.collectors.storage import load_demos
-    from mpcot_rl.data import DemoSequences
-    from mpcot_rl.evaluation import batch_path_statistics
-    from mpcot_rl.losses import PathRewardEstimator
+    from mpcot_rl.evaluation import path_statistics
     from mpcot_rl.policy import load_policy
 
     demo_dir = p.study.demo_path(p.setting.task)
     if not (demo_dir / "storage").exists():
         return []
-    storage, meta = load_demos(demo_dir)
+    storage, _ = load_demos(demo_dir)
     total = int(storage[:]["episode"].max()) + 1
     held_out = list(range(p.setting.demos, total))
     if not held_out:
@@ -414,20 +410,9 @@ def branch_diagnostics(p: Plan, sequences: int = 512) -> list[str]:
             if not (run / "model.safetensors").exists():
                 continue
             policy = load_policy(run)
-            with torch.random.fork_rng(devices=[]):
-                torch.manual_seed(0)
-                batch = DemoSequences(
-                    storage,
-                    seq_len=1,
-                    stride=1,
-                    horizon=policy.config.horizon,
-                    batch_size=sequences,
-                    instruction=meta.get("instruction"),
-                    episodes=held_out,
-                ).sample()
-                v = batch_path_statistics(
-                    policy, batch, [(5, 8)], estimator=PathRewardEstimator(beta_prog=0.0)
-                )[(5, 8)]
+            v = path_statistics(policy, demo_dir, [(5, 8)], sequences=sequences, episodes=held_out)[
+                (5, 8)
+            ]
             lines.append(
                 f"| {head} | {seed} | {v['path_spread']:.2f} | {v['branch_action_l1']:.3f} | "
                 f"{v['aggregate_l1']:.3f} | {v['path_consistency']:.2f} "
