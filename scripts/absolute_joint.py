@@ -220,6 +220,10 @@ def report(p: Plan, seeds: list[int]) -> str:
             w.writeheader()
             w.writerows(rows)
     regen = "scripts/absolute_joint.py" + (" --quick" if p.quick else "")
+    if seeds != [0, 1, 2]:
+        regen += f" --seeds {','.join(map(str, seeds))}"
+    if p.task != "PickCube":
+        regen += f" --task {p.task}"
     md = [
         f"# Absolute joint targets vs the delta-EE recipe: {p.task} from {p.demos} demos",
         "",
