@@ -56,8 +56,14 @@ DESIGN = "geometry_wta_deep"
 VAL_EVERY, VAL_EPISODES, EPISODES = 500, 50, 300
 ARMS = {"direct": (0, 1), "mpcot": (5, 8)}
 """Each arm with the budget its checkpoints are chosen at on validation seeds."""
-CELLS: tuple[tuple[str, int, int], ...] = (("direct", 0, 1), ("mpcot", 5, 8), ("mpcot", 5, 1))
-"""Evaluation cells of each seed's chosen checkpoints, in the order they are run."""
+CELLS: tuple[tuple[str, int, int], ...] = (
+    ("direct", 0, 1),
+    ("mpcot", 5, 8),
+    ("mpcot", 5, 1),
+    ("mpcot", 5, 4),
+)
+"""Evaluation cells of each seed's chosen checkpoints, in the order they are run ((5, 4), the
+issue's headline budget, was added in session 6)."""
 
 
 class Plan:
@@ -301,7 +307,12 @@ def report(p: Plan, long: tuple[int, list[int]] | None = None) -> str:
                 )
         comparisons = [
             (a, b)
-            for a, b in ((CELLS[0], CELLS[1]), (CELLS[2], CELLS[1]))
+            for a, b in (
+                (CELLS[0], CELLS[1]),
+                (CELLS[2], CELLS[1]),
+                (CELLS[0], CELLS[3]),
+                (CELLS[2], CELLS[3]),
+            )
             if a in done and b in done
         ]
         head = " | ".join(_name(*c) for c in done)
