@@ -340,6 +340,8 @@ def report(p: Plan, long: tuple[int, list[int]] | None = None) -> str:
     if p.head != "l1":
         md += head_comparison(p, done)
         md += branch_diagnostics(p)
+        if _plot_width(p, commit):
+            md += [f"![success vs M](validated_selection{p.suffix}_width.png)", ""]
     if long is not None:
         md += long_report(p, *long)
     missing = [c for c in CELLS if c not in done]
@@ -445,6 +447,52 @@ def branch_diagnostics(p: Plan, sequences: int = 512) -> list[str]:
         *lines,
         "",
     ]
+
+
+def _plot_width(p: Plan, commit: str) -> bool:
+    """Success vs M at K = 5 per training seed, this head solid and the L1 head dashed, with
+    each head's direct policy as a dotted level; False when no cell is there yet."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    def rate(cell: Path) -> float | None:
+        f = cell / "summary.json"
+        return 100 * json.loads(f.read_text())["success_once"] if f.exists() else None
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    drawn = False
+    for seed in p.seeds:
+        for head, cell_dir, style in (
+            (p.head, p.cell_dir, "o-"),
+            ("l1", p.l1_cell_dir, "s--"),
+        ):
+            pts = [(m, rate(cell_dir("mpcot", 5, m, seed))) for m in (1, 4, 8)]
+            pts = [(m, r) for m, r in pts if r is not None]
+            if pts:
+                drawn = True
+                ax.plot(*zip(*pts, strict=True), style, color=f"C{seed}",
+                        label=f"MPCoT {head} seed {seed}")  # fmt: skip
+            direct = rate(cell_dir("direct", 0, 1, seed))
+            if direct is not None and head == p.head:
+                ax.axhline(direct, color=f"C{seed}", ls=":", lw=1)
+    if not drawn:
+        plt.close(fig)
+        return False
+    ax.set_xticks([1, 4, 8])
+    ax.set_xlabel("M (paths) at K = 5")
+    ax.set_ylabel(f"success_once % ({p.episodes} evaluation episodes)")
+    ax.set_title(
+        f"{p.setting.name}: {p.head} head (solid) vs L1 head (dashed); dotted: {p.head} "
+        f"direct ({commit})"
+    )
+    ax.title.set_fontsize(8)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(p.report_dir / f"validated_selection{p.suffix}_width.png", dpi=110)
+    plt.close(fig)
+    return True
 
 
 def _plot(p: Plan, curves: dict, commit: str) -> None:
