@@ -27,7 +27,9 @@ S, A, D = 6, 3, 16
 PICKCUBE_STATE_DIM = 42  # ("observation", "state") of PickCube in state mode; StackCube has 48
 
 
-def _save_tiny_policy(path: Path, *, state_dim: int = S, task: str | None = None) -> Path:
+def _save_tiny_policy(
+    path: Path, *, state_dim: int = S, task: str | None = None, action_dim: int = A
+) -> Path:
     torch.manual_seed(0)
     config = PolicyConfig(
         state_dim=state_dim,
@@ -35,12 +37,14 @@ def _save_tiny_policy(path: Path, *, state_dim: int = S, task: str | None = None
         backbone_hidden=16,
         instruction_dim=8,
         horizon=4,
-        action_dim=A,
+        action_dim=action_dim,
         head_hidden=16,
         head_blocks=1,
         inference_budget=(1, 1),
     )
-    normalizer = ActionNormalizer(A, loc=torch.zeros(A), scale=torch.ones(A))
+    normalizer = ActionNormalizer(
+        action_dim, loc=torch.zeros(action_dim), scale=torch.ones(action_dim)
+    )
     MPCoTPolicy(config, normalizer=normalizer).save_pretrained(path)
     if task is not None:
         (path / "task.json").write_text(json.dumps({"task": task, "obs_mode": "state"}))
@@ -92,7 +96,10 @@ def test_another_task_of_the_same_state_width_only_warns(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
 ) -> None:
     # recorded as trained on StackCube, but with PickCube's width: PickCube is evaluated
-    path = _save_tiny_policy(tmp_path / "ckpt", state_dim=PICKCUBE_STATE_DIM, task="StackCube")
+    # (4-D actions: PickCube's pd_ee_delta_pos, so the control-mode width check passes)
+    path = _save_tiny_policy(
+        tmp_path / "ckpt", state_dim=PICKCUBE_STATE_DIM, task="StackCube", action_dim=4
+    )
 
     class Reached(Exception):
         pass
