@@ -544,13 +544,12 @@ def evaluate_checkpoint(
     needs = policy.config.observation_needs()
     obs_mode, image_size = needs.obs_mode, needs.image_size
     _check_trained_task(path, policy.config.state_dim, task, obs_mode, image_size)
-    if control_mode is None:
-        control_mode = _checkpoint_control_mode(path)
     from mpcot_rl.envs import get_task
     from mpcot_rl.envs.tasks import CONTROL_CONVENTIONS
 
     spec = get_task(task)
-    convention = CONTROL_CONVENTIONS.get(control_mode or spec.default_control_mode)
+    control_mode = control_mode or _checkpoint_control_mode(path) or spec.default_control_mode
+    convention = CONTROL_CONVENTIONS.get(control_mode)
     if (
         convention is not None
         and len(convention.layout) * spec.num_arms != policy.config.action_dim
@@ -588,7 +587,7 @@ def evaluate_checkpoint(
         K=k,
         M=m,
         aggregation=agg,
-        control_mode=control_mode or get_task(task).default_control_mode,
+        control_mode=control_mode,
         wall_seconds=time.perf_counter() - t0,
     )
     if latency:

@@ -251,11 +251,8 @@ class FlowActionHead(TensorDictModuleBase):
     # ------------------------------------------------------------------------- decoding
     def decode(self, latent: torch.Tensor, noise: torch.Tensor | None = None) -> torch.Tensor:
         """Integrate from ``noise`` (broadcastable to [*, H, A]; default :meth:`sample_noise`)
-        to a normalised chunk [*, H, A], for latents [*, d] with any leading dims."""
-        if latent.shape[-1] != self.dim:
-            raise ValueError(
-                f"latent must have last dim {self.dim}, got shape {tuple(latent.shape)}"
-            )
+        to a normalised chunk [*, H, A], for latents [*, d] with any leading dims (the latent's
+        width is checked by :meth:`velocity`)."""
         x = self.sample_noise(latent.shape[:-1]) if noise is None else noise
         x = x.expand(*latent.shape[:-1], self.horizon, self.action_dim)
         dt = 1.0 / self.steps

@@ -535,30 +535,14 @@ class MPCoTPolicy(TensorDictModuleBase):
         self.backbone(tensordict)
         self.reasoner(tensordict)
         latent = tensordict.get("latent")  # (*B, d)
-        generative = getattr(self.head, "generative", False)
-        if self._decode_paths():
-            paths_z = tensordict.get(("paths", "z"))  # (*B, M, d)
-            if self.training and torch.is_grad_enabled() and generative:
-                # a generative head learns from its flow loss on the latent, not from the
-                # decoded chunk: both are sampled without a graph, from the same noise
-                with torch.no_grad():
-                    chunk, paths_chunk = self.head.decode_with_paths(latent, paths_z)
-            elif self.training and torch.is_grad_enabled():
-                # The candidate chunks only feed the detached branch rewards, never a gradient
-                # (BC uses the aggregate): decode all M branches in one batched no-grad call and
-                # keep the backward pass to the aggregate. This halves the training cost of a
-                # small policy at (3, 2); the values are identical to the joint call.
-                chunk = self.head.decode(latent)  # (*B, H, A)
-                with torch.no_grad():
-                    paths_chunk = self.head.decode(paths_z)  # (*B, M, H, A)
-            else:
-                chunk, paths_chunk = self.head.decode_with_paths(latent, paths_z)
-            tensordict.set(("paths", "chunk"), self.normalizer.denormalize(paths_chunk))
-        elif self.training and torch.is_grad_enabled() and generative:
-            with torch.no_grad():
-                chunk = self.head.decode(latent)  # (*B, H, A), sampled
-        else:
-            chunk = self.head.decode(latent)  # (*B, H, A)
+        # a generative head learns from its flow loss on the latent, not from a decoded chunk:
+        # in training its chunks are only sampled (no graph), the aggregate and the branches
+        # together so that they share their noise
+        sample_only = (
+            getattr(self.head, "generative", False) and self.training and torch.is_grad_enabled()
+        )
+        with torch.no_grad() if sample_only else contextlib.nullcontext():
+            chunk = self._decode(latent, tensordict)
         vla_action = tensordict.get("vla_action", None)
         if vla_action is None or vla_action.batch_size != tensordict.batch_size:
             # a stale entry of another batch shape (e.g. the chunk cache that TorchRL's
@@ -567,6 +551,24 @@ class MPCoTPolicy(TensorDictModuleBase):
             tensordict.set("vla_action", vla_action)
         vla_action.set("chunk", self.normalizer.denormalize(chunk))
         return tensordict
+
+    def _decode(self, latent: torch.Tensor, tensordict: TensorDictBase) -> torch.Tensor:
+        """The aggregate's chunk (normalised units); also ``("paths", "chunk")`` when on."""
+        if not self._decode_paths():
+            return self.head.decode(latent)  # (*B, H, A)
+        paths_z = tensordict.get(("paths", "z"))  # (*B, M, d)
+        if self.training and torch.is_grad_enabled():
+            # The candidate chunks only feed the detached branch rewards, never a gradient
+            # (BC uses the aggregate): decode all M branches in one batched no-grad call and
+            # keep the backward pass to the aggregate. This halves the training cost of a
+            # small policy at (3, 2); the values are identical to the joint call.
+            chunk = self.head.decode(latent)  # (*B, H, A)
+            with torch.no_grad():
+                paths_chunk = self.head.decode(paths_z)  # (*B, M, H, A)
+        else:
+            chunk, paths_chunk = self.head.decode_with_paths(latent, paths_z)
+        tensordict.set(("paths", "chunk"), self.normalizer.denormalize(paths_chunk))
+        return chunk
 
     def as_chunked_actor(
         self, n_steps: int | None = None, *, replan_interval: int | None = None
