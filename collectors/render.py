@@ -82,8 +82,8 @@ from mpcot_rl.collectors.storage import (
     read_metadata,
     write_json_atomic,
 )
+from mpcot_rl.processes import Terminated, run_worker_pool
 from mpcot_rl.processes import exit_with_parent as _exit_with_parent
-from mpcot_rl.processes import run_worker_pool
 
 __all__ = [
     "CAMERAS",
@@ -865,9 +865,9 @@ def run_render(args: argparse.Namespace) -> int:
             overwrite=args.overwrite,
             progress=not args.no_progress,
         )
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as err:
         print(f"interrupted: rendered episodes are kept in {args.out}; run again to continue")
-        return 130
+        return 143 if isinstance(err, Terminated) else 130
     run = meta["render"]["last_run"]
     per_frame = run["seconds_per_frame"]
     print(
