@@ -67,7 +67,17 @@ issue's headline budget, was added in session 6)."""
 
 
 class Plan:
-    def __init__(self, quick: bool, head: str = "l1") -> None:
+    def __init__(
+        self,
+        quick: bool,
+        head: str = "l1",
+        *,
+        setting: Setting | None = None,
+        data_dir: str | None = None,
+        extra: tuple[str, ...] = (),
+        episodes: int | None = None,
+        val_every: int | None = None,
+    ) -> None:
         self.quick, self.head = quick, head
         default = "outputs/validated" if head == "l1" else f"outputs/validated_{head}"
         root = Path(os.environ.get("MPCOT_VALIDATED_OUT", default))
@@ -75,27 +85,60 @@ class Plan:
         self.l1_work = Path(os.environ.get("MPCOT_VALIDATED_OUT", "outputs/validated"))
         if quick:
             self.l1_work = self.l1_work / "quick"
+        if quick:  # a few demonstrations of the same task
+            self.setting = Setting(setting.task, 4) if setting else Setting("StackCube", 5)
+        else:
+            self.setting = setting or SETTING
+        # the README's StackCube-25 protocol keeps its original file and cell names
+        self.default_setting = setting is None or setting == SETTING
         self.suffix = "" if head == "l1" else f"_{head}"
+        if not self.default_setting:
+            self.suffix += f"_{self.setting.name}"
+        self.cell_prefix = "" if self.default_setting else f"{self.setting.name}/"
         self.head_overrides = () if head == "l1" else (f"policy.head={head}",)
+        self.extra = tuple(extra)
+        from mpcot_rl.envs.tasks import get_task
+
+        # tasks the privileged progress evaluator has no scoring family for train without the
+        # progress reward (said in the report)
+        self.no_progress = get_task(self.setting.task).progress_family is None
+        if self.no_progress:
+            self.extra += ("loss.evaluator=none",)
         self.seeds = (0,) if quick else SEEDS
-        self.val_every, self.val_episodes = (10, 2) if quick else (VAL_EVERY, VAL_EPISODES)
-        self.episodes = 3 if quick else EPISODES
+        self.val_every, self.val_episodes = (
+            (10, 2) if quick else (val_every or VAL_EVERY, VAL_EPISODES)
+        )
+        self.episodes = 3 if quick else (episodes or EPISODES)
         self.report_dir = self.work / "report" if quick else Path("docs/results")
         plan = StudyPlan.quick() if quick else StudyPlan.default()
         plan.work_dir = self.work
-        plan.data_dir = Path("data/study")
+        plan.data_dir = Path(data_dir or "data/study")
+        plan.settings = [self.setting]
+        plan.demos_total = max(plan.demos_total, self.setting.demos)
         self.study = Study(plan, show_progress=not quick)
-        self.setting = Setting("StackCube", 5) if quick else SETTING
+        cli = []
+        if not self.default_setting:
+            cli += [
+                f"--setting {self.setting.task}:{self.setting.demos}",
+                f"--data-dir {plan.data_dir}",
+            ]
+        if extra:
+            cli.append("--extra '" + " ".join(extra) + "'")
+        if episodes:
+            cli.append(f"--episodes {episodes}")
+        if val_every:
+            cli.append(f"--val-every {val_every}")
+        self.cli_suffix = "".join(" " + c for c in cli)
 
     def run_dir(self, arm: str, seed: int) -> Path:
         return self.study.run_dir(self.setting, arm, seed)
 
     def cell_dir(self, arm: str, k: int, m: int, seed: int) -> Path:
-        return self.work / "cells" / f"{arm}-s{seed}_K{k}_M{m}"
+        return self.work / "cells" / f"{self.cell_prefix}{arm}-s{seed}_K{k}_M{m}"
 
     def l1_cell_dir(self, arm: str, k: int, m: int, seed: int) -> Path:
         """The L1 head's cell of the same arm, budget and seed (for ``--head flow``)."""
-        return self.l1_work / "cells" / f"{arm}-s{seed}_K{k}_M{m}"
+        return self.l1_work / "cells" / f"{self.cell_prefix}{arm}-s{seed}_K{k}_M{m}"
 
 
 def train_all(p: Plan) -> None:
@@ -103,6 +146,7 @@ def train_all(p: Plan) -> None:
         for arm, (k, m) in ARMS.items():
             extra = [
                 *p.head_overrides,
+                *p.extra,
                 *(DESIGN_CANDIDATES[DESIGN] if arm == "mpcot" else ()),
                 f"eval.every={p.val_every}",
                 f"eval.episodes={p.val_episodes}",
@@ -232,16 +276,25 @@ def report(p: Plan, long: tuple[int, list[int]] | None = None) -> str:
     commit = subprocess.run(
         ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True
     ).stdout.strip()
+    p.report_dir.mkdir(parents=True, exist_ok=True)
     regen = "scripts/validated_selection.py" + (" --quick" if p.quick else "")
     if p.head != "l1":
         regen += f" --head {p.head}"
+    regen += p.cli_suffix
     head_text = (
         ""
         if p.head == "l1"
         else f" Action head: `{p.head}` (`policy.head={p.head}`) for both arms."
     )
+    if p.extra:
+        head_text += f" Both arms also: `{' '.join(p.extra)}`."
+    if p.no_progress:
+        head_text += (
+            f" {p.setting.task} has no scoring family in the privileged progress evaluator, so "
+            "MPCoT trains without the progress reward (`loss.evaluator=none`)."
+        )
     md = [
-        "# Checkpoints chosen on validation seeds (StackCube-25, issue 9)"
+        f"# Checkpoints chosen on validation seeds ({p.setting.name}, issue 9)"
         + ("" if p.head == "l1" else f", {p.head} head"),
         "",
         f"Regenerate: `nice .venv/bin/python {regen}` (commit `{commit}`).{head_text} Both arms "
@@ -535,8 +588,37 @@ def main(argv: list[str] | None = None) -> int:
         choices=("l1", "flow"),
         help="action head of both arms (flow: the generative head; its own outputs and report)",
     )
+    ap.add_argument(
+        "--setting",
+        default=None,
+        help="TASK:DEMOS to run instead of StackCube:25 (its own cells and report)",
+    )
+    ap.add_argument("--data-dir", default=None, help="demonstration sets (data/study)")
+    ap.add_argument("--extra", default="", help="training overrides of both arms (the recipe)")
+    ap.add_argument("--episodes", type=int, default=None, help=f"evaluation episodes ({EPISODES})")
+    ap.add_argument(
+        "--val-every", type=int, default=None, help=f"steps between validations ({VAL_EVERY})"
+    )
     args = ap.parse_args(argv)
-    p = Plan(args.quick, args.head)
+    setting = None
+    if args.setting:
+        task, _, demos = args.setting.partition(":")
+        if not demos.isdigit() or int(demos) < 2:
+            ap.error(f"--setting must be TASK:DEMOS with DEMOS >= 2, got {args.setting!r}")
+        setting = Setting(task, int(demos))
+    for name in ("episodes", "val_every"):
+        value = getattr(args, name)
+        if value is not None and value < 1:
+            ap.error(f"--{name.replace('_', '-')} must be >= 1, got {value}")
+    p = Plan(
+        args.quick,
+        args.head,
+        setting=setting,
+        data_dir=args.data_dir,
+        extra=tuple(args.extra.split()),
+        episodes=args.episodes,
+        val_every=args.val_every,
+    )
     long = None
     if args.long_steps > 0:
         long = (args.long_steps, [int(x) for x in args.long_seeds.split(",") if x])

@@ -1,0 +1,214 @@
+"""A direct baseline for the headroom tasks of issue 9, chosen on validation seeds only.
+
+The issue's headroom tasks (LiftPegUpright, PullCubeTool, PegInsertionSide, ...) had no recipe:
+MPCoT can only improve on a direct policy that does something. This script trains the direct
+policy (``model=direct``, ``experiment=tiny_cpu``) from 100 motion-planned demonstrations of
+each task with each candidate recipe, evaluates it every ``--every`` steps on validation seeds
+(5000+, closed loop, ``eval.every``) and keeps the best checkpoint (``policy_best``). Nothing
+here touches the evaluation seeds (10000+): the chosen recipe is what the comparison of direct
+and MPCoT then uses.
+
+Every candidate uses the raw ManiSkill state (these tasks have no task-relative feature set;
+``policy.state_features`` stays null), the change since the previous step, input noise 0.1 and
+z-scored actions (StackCube's recipe); they differ in the action head and width:
+
+- ``l1``: the regression head (``policy.head=l1``);
+- ``flow``: the rectified-flow head (``policy.head=flow``, DESIGN.md point 5);
+- ``flow_wide``: the flow head at twice the width (``policy.dim=256``, 512-wide MLPs).
+
+The progress reward plays no part (direct policies have no paths to score). Demonstrations come
+from ``mpcot demos`` (``data/headroom/<task>``, generated here when missing). Resumable: a run
+with a ``DONE`` file is skipped, an interrupted run resumes from its checkpoint.
+
+Writes ``docs/results/headroom_recipes.{csv,md}``: per task and candidate the validation curve,
+the best step and its success with a Wilson interval.
+
+Usage::
+
+    nice .venv/bin/python scripts/headroom_recipes.py                 # ~15 min per task
+    nice .venv/bin/python scripts/headroom_recipes.py --tasks LiftPegUpright --candidates flow
+    .venv/bin/python scripts/headroom_recipes.py --report-only
+    .venv/bin/python scripts/headroom_recipes.py --quick              # a 2-minute smoke run
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+from mpcot_rl.metrics import atomic_write_text, wilson_interval
+from mpcot_rl.study import Setting, Study, StudyPlan
+
+TASKS = ("LiftPegUpright", "PullCubeTool", "PegInsertionSide")
+COMMON = (
+    "policy.state_history=true",
+    "policy.input_noise=0.1",
+    "policy.normalization=mean_std",
+)
+CANDIDATES: dict[str, tuple[str, ...]] = {
+    "l1": ("policy.head=l1",),
+    "flow": ("policy.head=flow",),
+    "flow_wide": (
+        "policy.head=flow",
+        "policy.dim=256",
+        "policy.backbone_hidden=512",
+        "policy.head_hidden=512",
+    ),
+}
+"""Recipe candidates (beside ``COMMON``); the first two run by default."""
+DEFAULT_CANDIDATES = ("l1", "flow")
+STEPS, EVERY, VAL_EPISODES, DEMOS = 6000, 1000, 30, 100
+COLUMNS = ("task", "candidate", "step", "val_episodes", "val_successes")
+
+
+class Plan:
+    def __init__(self, args: argparse.Namespace) -> None:
+        self.quick = args.quick
+        root = Path(os.environ.get("MPCOT_HEADROOM_OUT", "outputs/headroom"))
+        self.work = root / "quick" if self.quick else root
+        self.data = Path(os.environ.get("MPCOT_HEADROOM_DATA", "data/headroom"))
+        if self.quick:
+            self.data = self.data / "quick"
+        self.tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]
+        self.candidates = [c.strip() for c in args.candidates.split(",") if c.strip()]
+        for c in self.candidates:
+            if c not in CANDIDATES:
+                raise SystemExit(f"unknown candidate {c!r}; choose from {sorted(CANDIDATES)}")
+        self.demos = 4 if self.quick else DEMOS
+        self.steps, self.every = (20, 10) if self.quick else (args.steps, args.every)
+        self.val_episodes = 2 if self.quick else args.val_episodes
+        self.report_dir = self.work / "report" if self.quick else Path("docs/results")
+        plan = StudyPlan.default()
+        plan.settings = [Setting(t, self.demos) for t in self.tasks]
+        plan.demos_total = self.demos
+        plan.work_dir, plan.data_dir = self.work, self.data
+        self.study = Study(plan, show_progress=not self.quick)
+
+    def setting(self, task: str) -> Setting:
+        return Setting(task, self.demos)
+
+    def run_dir(self, task: str, candidate: str) -> Path:
+        return self.study.run_dir(self.setting(task), "direct", 0, design=candidate)
+
+
+def overrides(p: Plan, candidate: str) -> list[str]:
+    return [
+        *COMMON,
+        *CANDIDATES[candidate],
+        "loss.evaluator=none",
+        f"optim.steps={p.steps}",
+        f"optim.decay_steps={p.steps}",
+        f"checkpoint.every={p.every}",
+        f"eval.every={p.every}",
+        f"eval.episodes={p.val_episodes}",
+        "eval.budget=[0,1]",
+    ]
+
+
+def train_all(p: Plan) -> None:
+    p.study.ensure_demos()
+    for task in p.tasks:
+        for cand in p.candidates:
+            print(f"== {task} / {cand}", flush=True)
+            p.study.train(p.setting(task), "direct", 0, overrides(p, cand), design=cand)
+
+
+def curve(run: Path) -> list[tuple[int, float]]:
+    path = run / "logs" / "scalars" / "eval" / "success_once.csv"
+    if not path.exists():
+        return []
+    with open(path) as f:
+        return [(int(float(r[0])), float(r[1])) for r in csv.reader(f) if r and r[0] != "step"]
+
+
+def report(p: Plan) -> Path:
+    commit = subprocess.run(
+        ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True
+    ).stdout.strip()
+    rows, lines = [], []
+    for task in p.tasks:
+        for cand in CANDIDATES:
+            run = p.run_dir(task, cand)
+            points = curve(run)
+            if not points:
+                continue
+            n = p.val_episodes
+            for step, v in points:
+                rows.append(dict(zip(COLUMNS, (task, cand, step, n, round(v * n)), strict=True)))
+            best_file = run / "policy_best" / "eval.json"
+            best = json.loads(best_file.read_text()) if best_file.exists() else None
+            done = (run / "DONE").exists()
+            seconds = (
+                f"{json.loads((run / 'DONE').read_text())['seconds']:.0f}" if done else "running"
+            )
+            if best is not None:
+                k = round(best["success_once"] * best["episodes"])
+                lo, hi = wilson_interval(k, best["episodes"])
+                chosen = f"{best['step']}: {k}/{best['episodes']} [{lo:.2f}, {hi:.2f}]"
+            else:
+                chosen = "-"
+            lines.append(
+                f"| {task} | {cand} | "
+                + ", ".join(f"{s}: {round(v * n)}" for s, v in points)
+                + f" | {chosen} | {seconds} |"
+            )
+    p.report_dir.mkdir(parents=True, exist_ok=True)
+    with open(p.report_dir / "headroom_recipes.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=COLUMNS)
+        w.writeheader()
+        w.writerows(rows)
+    regen = "scripts/headroom_recipes.py" + (" --quick" if p.quick else "")
+    md = [
+        "# Direct baselines for the headroom tasks (issue 9), validation seeds only",
+        "",
+        f"Regenerate: `nice .venv/bin/python {regen}` (commit `{commit}`). The direct policy "
+        f"(`model=direct`, `experiment=tiny_cpu`, training seed 0) from {p.demos} "
+        f"motion-planned demonstrations, {p.steps} steps, evaluated every {p.every} steps on "
+        f"{p.val_episodes} validation seeds (5000+); the best checkpoint is kept. Every "
+        "candidate: raw ManiSkill state (no task-relative features exist for these tasks), "
+        "state history, input noise 0.1, z-scored actions. Candidates: "
+        + "; ".join(f"`{c}`: `{' '.join(CANDIDATES[c])}`" for c in CANDIDATES)
+        + ". success_once.",
+        "",
+        "| task | candidate | validation successes at each step | best step: successes "
+        "[95 % Wilson] | train s |",
+        "|---|---|---|---|---|",
+        *lines,
+        "",
+    ]
+    out = p.report_dir / "headroom_recipes.md"
+    atomic_write_text(out, "\n".join(md))
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--tasks", default=",".join(TASKS))
+    ap.add_argument("--candidates", default=",".join(DEFAULT_CANDIDATES))
+    ap.add_argument("--steps", type=int, default=STEPS)
+    ap.add_argument("--every", type=int, default=EVERY)
+    ap.add_argument("--val-episodes", type=int, default=VAL_EPISODES)
+    ap.add_argument("--report-only", action="store_true")
+    ap.add_argument("--quick", action="store_true")
+    args = ap.parse_args(argv)
+    p = Plan(args)
+    if not args.report_only:
+        per = p.steps / 3000 * 150 + p.steps / p.every * p.val_episodes * 2.0
+        print(
+            f"headroom recipes: {len(p.tasks)} task(s) x {len(p.candidates)} candidate(s); "
+            f"expected about {len(p.tasks) * len(p.candidates) * per / 60:.0f} min on 2 cores "
+            "(finished runs skipped; demos ~5 min per task when missing)",
+            flush=True,
+        )
+        train_all(p)
+    print(f"report: {report(p)}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
