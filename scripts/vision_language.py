@@ -17,6 +17,7 @@ Usage::
 
     nice .venv/bin/python scripts/vision_language.py                    # direct, seed 0
     nice .venv/bin/python scripts/vision_language.py --variants direct,mpcot
+    nice .venv/bin/python scripts/vision_language.py --variants mpcot --head flow
     .venv/bin/python scripts/vision_language.py --report-only
 """
 
@@ -48,6 +49,8 @@ COLUMNS = (
 )
 BUDGETS = {"direct": ((0, 1),), "mpcot": ((5, 1), (5, 8))}
 MODEL = {"direct": "direct", "mpcot": "mpcot"}
+HEADS = ("l1", "flow")
+"""Action heads (``--head``): the L1 regression head or the flow-matching head."""
 ROOT = Path(os.environ.get("MPCOT_VL_OUT", "outputs/vision_language"))
 DATA = Path(os.environ.get("MPCOT_VL_DATA", "data/vision_language"))
 
@@ -60,12 +63,18 @@ def rgb_set() -> Path:
     return DATA / f"{TASK}-rgb{SIZE}"
 
 
-def run_dir(variant: str, seed: int) -> Path:
-    return ROOT / "runs" / f"{TASK}-rgb{SIZE}-{variant}-s{seed}"
+def policy_name(variant: str, seed: int, head: str = "l1") -> str:
+    """The checkpoint's name (the CSV's ``policy``); the L1 head's keeps its original name."""
+    tag = "" if head == "l1" else f"{head}-"
+    return f"{TASK}-rgb{SIZE}-{tag}{variant}-s{seed}"
 
 
-def cell_dir(variant: str, seed: int, k: int, m: int) -> Path:
-    return ROOT / "cells" / f"{TASK}-rgb{SIZE}-{variant}-s{seed}_K{k}_M{m}"
+def run_dir(variant: str, seed: int, head: str = "l1") -> Path:
+    return ROOT / "runs" / policy_name(variant, seed, head)
+
+
+def cell_dir(variant: str, seed: int, k: int, m: int, head: str = "l1") -> Path:
+    return ROOT / "cells" / f"{policy_name(variant, seed, head)}_K{k}_M{m}"
 
 
 def stage_data(demos: int) -> dict:
@@ -104,10 +113,10 @@ QUICK: list[str] = []
 """Extra training overrides (``--quick``: a few steps)."""
 
 
-def stage_train(variant: str, seed: int) -> Path:
+def stage_train(variant: str, seed: int, head: str = "l1") -> Path:
     from mpcot_rl.training import load_config, train
 
-    out = run_dir(variant, seed)
+    out = run_dir(variant, seed, head)
     if (out / "DONE").exists():
         return out / "policy"
     cfg = load_config(
@@ -119,6 +128,7 @@ def stage_train(variant: str, seed: int) -> Path:
             f"seed={seed}",
             "eval.episodes=0",
             f"out_dir={out}",
+            f"policy.head={head}",
             *QUICK,
         ]
     )
@@ -131,15 +141,15 @@ def stage_train(variant: str, seed: int) -> Path:
     return result.policy_path
 
 
-def stage_eval(variant: str, seed: int, episodes: int) -> None:
+def stage_eval(variant: str, seed: int, episodes: int, head: str = "l1") -> None:
     from mpcot_rl.evaluation import evaluate_checkpoint
 
     for k, m in BUDGETS[variant]:
-        out = cell_dir(variant, seed, k, m)
+        out = cell_dir(variant, seed, k, m, head)
         if (out / "summary.json").exists():
             continue
         evaluate_checkpoint(
-            run_dir(variant, seed) / "policy",
+            run_dir(variant, seed, head) / "policy",
             episodes=episodes,
             workers=2,
             budget=(k, m),
@@ -182,45 +192,45 @@ def report(variants: list[str], seeds: list[int]) -> str:
         ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True
     ).stdout.strip()
     rows, lines = [], []
-    for variant in variants:
-        for seed in seeds:
-            for k, m in BUDGETS[variant]:
-                f = cell_dir(variant, seed, k, m) / "summary.json"
-                if not f.exists():
-                    continue
-                s = json.loads(f.read_text())
-                n, once = int(s["episodes"]), round(s["success_once"] * s["episodes"])
-                end = round(s["success_at_end"] * s["episodes"])
-                rows.append(
-                    dict(
-                        zip(
-                            COLUMNS,
-                            (
-                                TASK,
-                                "rgb",
-                                f"{TASK}-rgb{SIZE}-{variant}-s{seed}",
-                                variant,
-                                seed,
-                                k,
-                                m,
-                                n,
-                                once,
-                                end,
-                            ),
-                            strict=True,
-                        )
-                    )
+    for head, variant, seed, (k, m) in (
+        (h, v, s, b) for h in HEADS for v in variants for s in seeds for b in BUDGETS[v]
+    ):
+        f = cell_dir(variant, seed, k, m, head) / "summary.json"
+        if not f.exists():
+            continue
+        s = json.loads(f.read_text())
+        n, once = int(s["episodes"]), round(s["success_once"] * s["episodes"])
+        end = round(s["success_at_end"] * s["episodes"])
+        rows.append(
+            dict(
+                zip(
+                    COLUMNS,
+                    (
+                        TASK,
+                        "rgb",
+                        policy_name(variant, seed, head),
+                        variant,
+                        seed,
+                        k,
+                        m,
+                        n,
+                        once,
+                        end,
+                    ),
+                    strict=True,
                 )
-                lo, hi = wilson_interval(once, n)
-                steps_s = (
-                    f"{s['mean_steps'] * n / s['wall_seconds']:.0f}"
-                    if s.get("wall_seconds") and s.get("mean_steps")
-                    else "-"
-                )
-                lines.append(
-                    f"| {variant} | {seed} | ({k}, {m}) | {once}/{n} "
-                    f"({100 * lo:.0f}-{100 * hi:.0f} %) | {end}/{n} | {steps_s} |"
-                )
+            )
+        )
+        lo, hi = wilson_interval(once, n)
+        steps_s = (
+            f"{s['mean_steps'] * n / s['wall_seconds']:.0f}"
+            if s.get("wall_seconds") and s.get("mean_steps")
+            else "-"
+        )
+        lines.append(
+            f"| {variant} | {head} | {seed} | ({k}, {m}) | {once}/{n} "
+            f"({100 * lo:.0f}-{100 * hi:.0f} %) | {end}/{n} | {steps_s} |"
+        )
     out = ROOT / "report" if QUICK else Path("docs/results")
     out.mkdir(parents=True, exist_ok=True)
     if rows:
@@ -233,15 +243,18 @@ def report(variants: list[str], seeds: list[int]) -> str:
     md = [
         f"# Pixel policies: rgb {TASK} from {DEMOS} demos ({SIZE} px, CPU)",
         "",
-        f"Regenerate: `nice .venv/bin/python scripts/vision_language.py` (commit `{commit}`). "
+        "Regenerate: `nice .venv/bin/python scripts/vision_language.py` (direct, L1 head), "
+        "`--variants mpcot` and `--head flow` for the other rows "
+        f"(report at commit `{commit}`). "
         f"Front and wrist cameras at {SIZE} px rendered from motion-planned state demos "
         "(`mpcot demos --robot panda_wristcam`, then `--render-from`), ManiSkill's rgb-mode "
         "proprioceptive state (qpos, qvel, TCP pose, goal position; no object pose), the "
         "instruction through FiLM, random shifts of up to 4 px (`experiment=rgb_cpu`). The last "
         "checkpoint is evaluated on evaluation seeds 10000+ (no checkpoint selection).",
         "",
-        "| variant | train seed | (K, M) | success_once (95 % CI) | success_at_end | env steps/s |",
-        "|---|---|---|---|---|---|",
+        "| variant | head | train seed | (K, M) | success_once (95 % CI) | success_at_end | "
+        "env steps/s |",
+        "|---|---|---|---|---|---|---|",
         *lines,
         "",
     ]
@@ -272,6 +285,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seeds", default="0")
     ap.add_argument("--episodes", type=int, default=100)
     ap.add_argument("--demos", type=int, default=DEMOS)
+    ap.add_argument(
+        "--head", default="l1", choices=HEADS, help="action head of the trained policies (l1)"
+    )
     ap.add_argument("--report-only", action="store_true")
     ap.add_argument("--quick", action="store_true", help="smoke run: 2 demos, 4 steps, 1 episode")
     args = ap.parse_args(argv)
@@ -289,9 +305,10 @@ def main(argv: list[str] | None = None) -> int:
         stage_data(args.demos)
         for v in variants:
             for s in seeds:
-                stage_train(v, s)
-                stage_eval(v, s, args.episodes)
-    print(report(variants, seeds))
+                stage_train(v, s, args.head)
+                stage_eval(v, s, args.episodes, args.head)
+    # the report covers every cell on disk, not only this call's
+    print(report(list(BUDGETS), sorted({*seeds, 0, 1, 2})))
     return 0
 
 
