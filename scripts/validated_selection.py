@@ -77,6 +77,7 @@ class Plan:
         extra: tuple[str, ...] = (),
         episodes: int | None = None,
         val_every: int | None = None,
+        val_episodes: int | None = None,
     ) -> None:
         self.quick, self.head = quick, head
         default = "outputs/validated" if head == "l1" else f"outputs/validated_{head}"
@@ -106,7 +107,7 @@ class Plan:
             self.extra += ("loss.evaluator=none",)
         self.seeds = (0,) if quick else SEEDS
         self.val_every, self.val_episodes = (
-            (10, 2) if quick else (val_every or VAL_EVERY, VAL_EPISODES)
+            (10, 2) if quick else (val_every or VAL_EVERY, val_episodes or VAL_EPISODES)
         )
         self.episodes = 3 if quick else (episodes or EPISODES)
         self.report_dir = self.work / "report" if quick else Path("docs/results")
@@ -128,6 +129,8 @@ class Plan:
             cli.append(f"--episodes {episodes}")
         if val_every:
             cli.append(f"--val-every {val_every}")
+        if val_episodes:
+            cli.append(f"--val-episodes {val_episodes}")
         self.cli_suffix = "".join(" " + c for c in cli)
 
     def run_dir(self, arm: str, seed: int) -> Path:
@@ -141,8 +144,8 @@ class Plan:
         return self.l1_work / "cells" / f"{self.cell_prefix}{arm}-s{seed}_K{k}_M{m}"
 
 
-def train_all(p: Plan) -> None:
-    for seed in p.seeds:
+def train_all(p: Plan, seeds: tuple[int, ...] | None = None) -> None:
+    for seed in p.seeds if seeds is None else seeds:
         for arm, (k, m) in ARMS.items():
             extra = [
                 *p.head_overrides,
@@ -235,9 +238,9 @@ def long_report(p: Plan, steps: int, seeds: list[int]) -> list[str]:
     ]
 
 
-def eval_all(p: Plan) -> None:
+def eval_all(p: Plan, seeds: tuple[int, ...] | None = None) -> None:
     for arm, k, m in CELLS:
-        for seed in p.seeds:
+        for seed in p.seeds if seeds is None else seeds:
             out = p.cell_dir(arm, k, m, seed)
             if (out / "summary.json").exists():
                 continue
@@ -599,6 +602,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--val-every", type=int, default=None, help=f"steps between validations ({VAL_EVERY})"
     )
+    ap.add_argument(
+        "--val-episodes", type=int, default=None, help=f"validation episodes ({VAL_EPISODES})"
+    )
     args = ap.parse_args(argv)
     setting = None
     if args.setting:
@@ -606,7 +612,7 @@ def main(argv: list[str] | None = None) -> int:
         if not demos.isdigit() or int(demos) < 2:
             ap.error(f"--setting must be TASK:DEMOS with DEMOS >= 2, got {args.setting!r}")
         setting = Setting(task, int(demos))
-    for name in ("episodes", "val_every"):
+    for name in ("episodes", "val_every", "val_episodes"):
         value = getattr(args, name)
         if value is not None and value < 1:
             ap.error(f"--{name.replace('_', '-')} must be >= 1, got {value}")
@@ -618,13 +624,16 @@ def main(argv: list[str] | None = None) -> int:
         extra=tuple(args.extra.split()),
         episodes=args.episodes,
         val_every=args.val_every,
+        val_episodes=args.val_episodes,
     )
     long = None
     if args.long_steps > 0:
         long = (args.long_steps, [int(x) for x in args.long_seeds.split(",") if x])
     if not args.report_only:
-        train_all(p)
-        eval_all(p)
+        # seed by seed, so that an interrupted run leaves whole seeds (trained and evaluated)
+        for seed in p.seeds:
+            train_all(p, (seed,))
+            eval_all(p, (seed,))
         if long is not None:
             train_and_eval_long(p, *long)
     print(report(p, long))
