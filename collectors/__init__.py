@@ -1,4 +1,4 @@
-"""Data collection: expert demonstrations (ManiSkill motion planning) and their storage.
+"""Data collection: expert demonstrations (ManiSkill motion planning, scripted LIBERO) and storage.
 
 The storage side (:mod:`mpcot_rl.collectors.storage`) and the LeRobot converter
 (:mod:`mpcot_rl.collectors.lerobot`) need no simulator; the generation side
@@ -21,6 +21,7 @@ from mpcot_rl.collectors.demos import (
     resolve_demo_task,
 )
 from mpcot_rl.collectors.lerobot import convert_lerobot, lerobot_camera_map
+from mpcot_rl.collectors.libero_expert import generate_libero_demos
 from mpcot_rl.collectors.render import RenderMismatchError, render_demos
 from mpcot_rl.collectors.storage import (
     DemoFormatError,
@@ -39,6 +40,7 @@ __all__ = [
     "RenderMismatchError",
     "convert_lerobot",
     "generate_demos",
+    "generate_libero_demos",
     "lerobot_camera_map",
     "load_demos",
     "make_demo_replay_buffer",

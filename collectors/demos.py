@@ -24,6 +24,12 @@ Resuming:
     more episodes). The consolidated storage and ``metadata.json`` are rebuilt at the end of each
     run from the episode folders, which are kept.
 
+LIBERO:
+    ``--task libero_object --libero-task N`` scripts LIBERO-Object demonstrations from the
+    simulator's privileged object poses instead (:mod:`mpcot_rl.collectors.libero_expert`; no
+    download): the same storage, resumable per initial state, ``--obs-mode rgb`` for the
+    agent-view and wrist images at ``--image-size``, ``state`` for none.
+
 Examples:
     >>> import argparse
     >>> parser = argparse.ArgumentParser(prog="mpcot demos")
@@ -652,6 +658,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "panda_wristcam makes a state set renderable with the wrist camera",
     )
     parser.add_argument(
+        "--libero-task",
+        type=int,
+        default=None,
+        metavar="N",
+        help="with --task libero_object (a LIBERO suite): script demonstrations of the suite's "
+        "task N from privileged object poses (no download); --obs-mode rgb records the "
+        "agent-view and wrist images at --image-size, state records none (fast); "
+        "--seed-start is the first fixed initial state (0..49) and --max-attempts caps the "
+        "initial states tried",
+    )
+    parser.add_argument(
         "--from-lerobot",
         type=Path,
         default=None,
@@ -710,6 +727,8 @@ def run(args: argparse.Namespace) -> int:
         return 0
     if args.task is None:
         raise ValueError("--task is required (or --from-lerobot DIR to convert a dataset)")
+    if getattr(args, "libero_task", None) is not None or args.task.startswith("libero"):
+        return _run_libero(args)
     try:
         meta = _generate_from_args(args)
     except NoDemonstrationsError as err:
@@ -729,5 +748,50 @@ def run(args: argparse.Namespace) -> int:
         f"{args.out}; attempted {counts['attempted']} seeds, planned ok {counts['planned_ok']}, "
         f"dropped {counts['dropped']} {counts['dropped_by_reason']}; this run "
         f"{meta['last_run']['seconds']:.1f} s"
+    )
+    return 0 if counts["stored"] >= counts["requested"] else 1
+
+
+def _run_libero(args: argparse.Namespace) -> int:
+    """``mpcot demos --task libero_object --libero-task N``: scripted LIBERO demonstrations."""
+    from mpcot_rl.collectors.libero_expert import NoSuccessfulEpisodesError, generate_libero_demos
+
+    if args.libero_task is None:
+        raise ValueError(
+            f"--task {args.task} is a LIBERO suite: pass --libero-task N (the task index) to "
+            "script its demonstrations, or --from-lerobot DIR to convert a LeRobot set"
+        )
+    try:
+        meta = generate_libero_demos(
+            args.task,
+            args.libero_task,
+            args.num_episodes,
+            args.out,
+            images=args.obs_mode == "rgb",
+            image_size=args.image_size,
+            init_state_start=args.seed_start,
+            max_attempts=args.max_attempts,
+            overwrite=args.overwrite,
+            progress=not args.no_progress,
+        )
+    except NoSuccessfulEpisodesError as err:
+        print(f"mpcot demos: {err}")
+        return 1
+    except KeyboardInterrupt:
+        kept = len(list((Path(args.out) / EPISODES_DIR).glob("ep_*")))
+        print(
+            f"interrupted: {kept} finished episodes are kept in {args.out}; run the same "
+            "command again to continue"
+        )
+        return 130
+    counts, run = meta["counts"], meta["last_run"]
+    per_episode = run["seconds_per_episode"]
+    print(
+        f"{meta['task']} task {meta['task_id']} ({meta['instruction']!r}): stored "
+        f"{counts['stored']}/{counts['requested']} scripted episodes ({meta['num_steps']} steps, "
+        f"{meta['obs_mode']}, {meta['control_mode']}) in {args.out}; attempted "
+        f"{counts['attempted']} initial states, success rate {meta['success_rate']:.2f}; "
+        f"this run {run['seconds']:.1f} s"
+        + (f", {per_episode:.2f} s per successful episode" if per_episode else "")
     )
     return 0 if counts["stored"] >= counts["requested"] else 1

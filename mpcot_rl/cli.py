@@ -31,7 +31,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "mpcot_rl.rollout",
         "headless rollout of the scripted expert or a checkpoint; prints success, saves a strip",
     ),
-    "demos": ("mpcot_rl.collectors.demos", "generate expert demonstrations (motion planning)"),
+    "demos": (
+        "mpcot_rl.collectors.demos",
+        "generate expert demonstrations (ManiSkill motion planning; scripted LIBERO-Object)",
+    ),
     "train": ("mpcot_rl.training", "train a policy from demonstrations (Hydra overrides)"),
     "eval": ("mpcot_rl.evaluation", "success of a checkpoint (or expert/random) on fixed seeds"),
     "finetune": (
