@@ -131,7 +131,8 @@ def report(p: Plan) -> Path:
         ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True
     ).stdout.strip()
     rows, lines = [], []
-    for task in p.tasks:
+    # every task and candidate on disk, not only this call's
+    for task in dict.fromkeys([*TASKS, *p.tasks]):
         for cand in CANDIDATES:
             run = p.run_dir(task, cand)
             points = curve(run)
