@@ -396,8 +396,8 @@ def report(p: Plan, long: tuple[int, list[int]] | None = None) -> str:
     if p.head != "l1":
         md += head_comparison(p, done)
         md += branch_diagnostics(p)
-        if _plot_width(p, commit):
-            md += [f"![success vs M](validated_selection{p.suffix}_width.png)", ""]
+    if _plot_width(p, commit):
+        md += [f"![success vs M](validated_selection{p.suffix}_width.png)", ""]
     if long is not None:
         md += long_report(p, *long)
     missing = [c for c in CELLS if c not in done]
@@ -506,8 +506,9 @@ def branch_diagnostics(p: Plan, sequences: int = 512) -> list[str]:
 
 
 def _plot_width(p: Plan, commit: str) -> bool:
-    """Success vs M at K = 5 per training seed, this head solid and the L1 head dashed, with
-    each head's direct policy as a dotted level; False when no cell is there yet."""
+    """Success vs M at K = 5 per training seed, this head solid (and, for another head, the L1
+    head dashed), with this head's direct policy as a dotted level; False when no cell is there
+    yet."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -520,10 +521,10 @@ def _plot_width(p: Plan, commit: str) -> bool:
     fig, ax = plt.subplots(figsize=(6.4, 4.0))
     drawn = False
     for seed in p.seeds:
-        for head, cell_dir, style in (
-            (p.head, p.cell_dir, "o-"),
-            ("l1", p.l1_cell_dir, "s--"),
-        ):
+        heads = [(p.head, p.cell_dir, "o-")]
+        if p.head != "l1":
+            heads.append(("l1", p.l1_cell_dir, "s--"))
+        for head, cell_dir, style in heads:
             pts = [(m, rate(cell_dir("mpcot", 5, m, seed))) for m in (1, 4, 8)]
             pts = [(m, r) for m, r in pts if r is not None]
             if pts:
@@ -539,10 +540,8 @@ def _plot_width(p: Plan, commit: str) -> bool:
     ax.set_xticks([1, 4, 8])
     ax.set_xlabel("M (paths) at K = 5")
     ax.set_ylabel(f"success_once % ({p.episodes} evaluation episodes)")
-    ax.set_title(
-        f"{p.setting.name}: {p.head} head (solid) vs L1 head (dashed); dotted: {p.head} "
-        f"direct ({commit})"
-    )
+    vs = " (solid) vs L1 head (dashed)" if p.head != "l1" else ""
+    ax.set_title(f"{p.setting.name}: {p.head} head{vs}; dotted: {p.head} direct ({commit})")
     ax.title.set_fontsize(8)
     ax.legend(fontsize=7)
     fig.tight_layout()
