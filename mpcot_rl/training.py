@@ -265,6 +265,15 @@ def build_progress_evaluator(cfg: DictConfig) -> torch.nn.Module | None:
         return None
     from mpcot_rl.progress import build_evaluator
 
+    if kind == "privileged":
+        from mpcot_rl.progress import TASK_FAMILIES
+
+        if cfg.task.name not in TASK_FAMILIES:
+            raise ValueError(
+                f"loss.evaluator=privileged has no scoring family for task {cfg.task.name!r} "
+                f"(families exist for {sorted(TASK_FAMILIES)}): train it without the progress "
+                "reward (loss.evaluator=none) or register a progress_family for the task"
+            )
     path = cfg.loss.evaluator_path
     return build_evaluator(
         kind, cfg.task.name, control_mode=cfg.task.control_mode, path=str(path) if path else None

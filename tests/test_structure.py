@@ -295,6 +295,25 @@ def test_a_registered_backbone_is_a_policy_config_choice() -> None:
         _BACKBONES.pop("toy")
 
 
+def test_a_task_without_a_progress_family_says_to_train_without_the_progress_reward() -> None:
+    """LiftPegUpright has no privileged scoring family: the privileged evaluator is refused with
+    the way out (loss.evaluator=none), and the recipe trains with it off."""
+    from omegaconf import OmegaConf
+
+    from mpcot_rl.training import build_progress_evaluator
+
+    cfg = OmegaConf.create(
+        {
+            "task": {"name": "LiftPegUpright", "control_mode": "pd_ee_delta_pose"},
+            "loss": {"evaluator": "privileged", "evaluator_path": None},
+        }
+    )
+    with pytest.raises(ValueError, match=r"'LiftPegUpright'.*loss\.evaluator=none"):
+        build_progress_evaluator(cfg)
+    cfg.loss.evaluator = "none"
+    assert build_progress_evaluator(cfg) is None
+
+
 def test_a_registered_evaluator_is_a_loss_evaluator_choice() -> None:
     from omegaconf import OmegaConf
 
