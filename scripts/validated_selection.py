@@ -61,9 +61,11 @@ CELLS: tuple[tuple[str, int, int], ...] = (
     ("mpcot", 5, 8),
     ("mpcot", 5, 1),
     ("mpcot", 5, 4),
+    ("mpcot", 0, 1),
 )
 """Evaluation cells of each seed's chosen checkpoints, in the order they are run ((5, 4), the
-issue's headline budget, was added in session 6)."""
+issue's headline budget, was added in session 6; MPCoT's own (0, 1) bypass, which must come
+within 5 points of the direct policy, in session 7)."""
 
 
 class Plan:
@@ -368,6 +370,7 @@ def report(p: Plan, long: tuple[int, list[int]] | None = None) -> str:
                 (CELLS[2], CELLS[1]),
                 (CELLS[0], CELLS[3]),
                 (CELLS[2], CELLS[3]),
+                (CELLS[0], CELLS[4]),
             )
             if a in done and b in done
         ]
