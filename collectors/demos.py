@@ -43,10 +43,8 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import logging
 import os
-import re
 import shutil
 import signal
 import tempfile
@@ -61,9 +59,13 @@ from tensordict import NonTensorStack, TensorDict
 
 from mpcot_rl.collectors.storage import (
     DEMO_FORMAT_VERSION,
+    EPISODES_DIR,
     STORAGE_DIR,
     environment_versions,
     finalize_demo_set,
+    prepare_episode_folder,
+    scan_episodes,
+    write_episode_outcome,
     write_json_atomic,
 )
 
@@ -92,10 +94,6 @@ from mpcot_rl.seeds import DEMO_SEED_START, EVAL_SEED_START
 logger = logging.getLogger(__name__)
 
 
-EPISODES_DIR = "episodes"
-CONFIG_FILE = "config.json"
-_EP_RE = re.compile(r"^ep_(\d+)$")
-_FAILED_RE = re.compile(r"^failed_(\d+)\.json$")
 _OBS_MODES = ("state", "rgb")
 
 
@@ -249,73 +247,13 @@ def _worker_init(config: dict[str, Any], episodes_dir: str, spawned: bool) -> No
 
 def _worker_episode(seed: int) -> dict[str, Any]:
     outcome, steps = _WORKER["maker"].make(seed)
-    _write_outcome(_WORKER["episodes_dir"], outcome, steps)
+    write_episode_outcome(_WORKER["episodes_dir"], outcome, steps)
     return dataclasses.asdict(outcome)
-
-
-def _write_outcome(episodes_dir: Path, outcome: Any, steps: TensorDict | None) -> None:
-    """Write one seed's result atomically (a folder renamed into place / a JSON replaced)."""
-    record = dataclasses.asdict(outcome)
-    if steps is None:
-        write_json_atomic(episodes_dir / f"failed_{outcome.seed}.json", record)
-        return
-    tmp = Path(tempfile.mkdtemp(dir=episodes_dir, prefix=f".tmp_ep_{outcome.seed}."))
-    steps.memmap_(tmp / "steps")
-    (tmp / "outcome.json").write_text(json.dumps(record, indent=2))
-    os.chmod(tmp, 0o755)  # mkdtemp makes it private
-    final = episodes_dir / f"ep_{outcome.seed}"
-    if final.exists():  # a concurrent duplicate cannot happen, a leftover from a crash can
-        shutil.rmtree(final)
-    os.replace(tmp, final)
 
 
 # --------------------------------------------------------------------------------------------- #
 # main process
 # --------------------------------------------------------------------------------------------- #
-def _scan(episodes_dir: Path) -> tuple[dict[int, dict[str, Any]], dict[int, dict[str, Any]]]:
-    """Finished (ok) and dropped seeds found on disk; removes half-written leftovers."""
-    ok: dict[int, dict[str, Any]] = {}
-    failed: dict[int, dict[str, Any]] = {}
-    for entry in episodes_dir.iterdir():
-        if entry.name.startswith(".tmp"):
-            shutil.rmtree(entry, ignore_errors=True) if entry.is_dir() else entry.unlink()
-            continue
-        if (m := _EP_RE.match(entry.name)) and (entry / "outcome.json").is_file():
-            ok[int(m.group(1))] = json.loads((entry / "outcome.json").read_text())
-        elif m := _FAILED_RE.match(entry.name):
-            failed[int(m.group(1))] = json.loads(entry.read_text())
-    return ok, failed
-
-
-def _prepare_out(out: Path, config: DemoConfig, overwrite: bool) -> Path:
-    config_path = out / CONFIG_FILE
-    if out.exists() and overwrite:
-        if not config_path.is_file() and any(out.iterdir()):
-            raise ValueError(
-                f"refusing to overwrite {str(out)!r}: it is not empty and not a demo folder"
-            )
-        shutil.rmtree(out)
-    if out.exists() and any(out.iterdir()):
-        if not config_path.is_file():
-            raise ValueError(
-                f"{str(out)!r} is not empty and not a demo folder (no {CONFIG_FILE}); "
-                "choose another --out"
-            )
-        previous = json.loads(config_path.read_text())
-        if previous != config.to_json():
-            diff = {
-                k: (previous.get(k), v) for k, v in config.to_json().items() if previous.get(k) != v
-            }
-            raise ValueError(
-                f"{str(out)!r} holds demos made with different settings {diff} "
-                "(existing, requested); use another --out or --overwrite"
-            )
-    out.mkdir(parents=True, exist_ok=True)
-    write_json_atomic(config_path, config.to_json())
-    (out / EPISODES_DIR).mkdir(exist_ok=True)
-    return out / EPISODES_DIR
-
-
 def _seed_stream(start: int, done: set[int]) -> Iterator[int]:
     seed = start
     while True:
@@ -375,8 +313,8 @@ def generate_demos(
     config = _make_config(task, obs_mode, control_mode, image_size, seed_start, robot_uids)
     max_attempts = max_attempts if max_attempts is not None else 4 * num_episodes + 10
     out = Path(out)
-    episodes_dir = _prepare_out(out, config, overwrite)
-    ok, failed = _scan(episodes_dir)
+    episodes_dir = prepare_episode_folder(out, config.to_json(), overwrite)
+    ok, failed = scan_episodes(episodes_dir)
     if ok or failed:
         logger.info("resuming %s: %d episodes done, %d seeds dropped", out, len(ok), len(failed))
 
@@ -389,7 +327,7 @@ def generate_demos(
         )
     elapsed = time.perf_counter() - started
 
-    ok, failed = _scan(episodes_dir)
+    ok, failed = scan_episodes(episodes_dir)
     meta = _consolidate(out, config, ok, failed, num_episodes, elapsed, new)
     if meta["num_episodes"] < num_episodes:
         logger.warning(
@@ -735,12 +673,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"mpcot demos: {err}")
         return 1
     except KeyboardInterrupt as err:
-        kept = len(list((Path(args.out) / EPISODES_DIR).glob("ep_*")))
-        print(
-            f"interrupted: {kept} finished episodes are kept in {args.out}; run the same "
-            "command again to continue"
-        )
-        return 143 if isinstance(err, _Terminated) else 130
+        return _interrupted(args.out, err)
     counts = meta["counts"]
     print(
         f"{meta['task']}: stored {counts['stored']}/{counts['requested']} episodes "
@@ -750,6 +683,16 @@ def run(args: argparse.Namespace) -> int:
         f"{meta['last_run']['seconds']:.1f} s"
     )
     return 0 if counts["stored"] >= counts["requested"] else 1
+
+
+def _interrupted(out: str | os.PathLike[str], err: KeyboardInterrupt) -> int:
+    """Say what an interrupted collection kept; the exit status (143 on SIGTERM, 130 on Ctrl-C)."""
+    kept = len(list((Path(out) / EPISODES_DIR).glob("ep_*")))
+    print(
+        f"interrupted: {kept} finished episodes are kept in {out}; run the same "
+        "command again to continue"
+    )
+    return 143 if isinstance(err, _Terminated) else 130
 
 
 def _run_libero(args: argparse.Namespace) -> int:
@@ -777,13 +720,8 @@ def _run_libero(args: argparse.Namespace) -> int:
     except NoSuccessfulEpisodesError as err:
         print(f"mpcot demos: {err}")
         return 1
-    except KeyboardInterrupt:
-        kept = len(list((Path(args.out) / EPISODES_DIR).glob("ep_*")))
-        print(
-            f"interrupted: {kept} finished episodes are kept in {args.out}; run the same "
-            "command again to continue"
-        )
-        return 130
+    except KeyboardInterrupt as err:
+        return _interrupted(args.out, err)
     counts, run = meta["counts"], meta["last_run"]
     per_episode = run["seconds_per_episode"]
     print(

@@ -59,7 +59,6 @@ import itertools
 import json
 import logging
 import os
-import re
 import shutil
 import tempfile
 import time
@@ -74,10 +73,13 @@ from tensordict import NonTensorStack, TensorDict, TensorDictBase
 
 from mpcot_rl.collectors.storage import (
     DEMO_FORMAT_VERSION,
+    EPISODES_DIR,
     STORAGE_DIR,
     environment_versions,
     finalize_demo_set,
-    write_json_atomic,
+    prepare_episode_folder,
+    scan_episodes,
+    write_episode_outcome,
 )
 
 __all__ = [
@@ -753,76 +755,6 @@ class LiberoDemoConfig:
         }
 
 
-# ------------------------------------------------------------------ resumable episode folders
-# The layout of mpcot_rl.collectors.demos (episodes/ep_<k>/, episodes/failed_<k>.json,
-# config.json), kept here so that this module does not import the ManiSkill generator.
-EPISODES_DIR = "episodes"
-CONFIG_FILE = "config.json"
-_EP_RE = re.compile(r"^ep_(\d+)$")
-_FAILED_RE = re.compile(r"^failed_(\d+)\.json$")
-
-
-def _write_outcome(episodes_dir: Path, outcome: EpisodeOutcome, steps: TensorDict | None) -> None:
-    """Write one initial state's result atomically (a folder renamed into place / a JSON)."""
-    record = dataclasses.asdict(outcome)
-    if steps is None:
-        write_json_atomic(episodes_dir / f"failed_{outcome.seed}.json", record)
-        return
-    tmp = Path(tempfile.mkdtemp(dir=episodes_dir, prefix=f".tmp_ep_{outcome.seed}."))
-    steps.memmap_(tmp / "steps")
-    (tmp / "outcome.json").write_text(json.dumps(record, indent=2))
-    os.chmod(tmp, 0o755)  # mkdtemp makes it private
-    final = episodes_dir / f"ep_{outcome.seed}"
-    if final.exists():  # a leftover of a crash between the two writes
-        shutil.rmtree(final)
-    os.replace(tmp, final)
-
-
-def _scan(episodes_dir: Path) -> tuple[dict[int, dict[str, Any]], dict[int, dict[str, Any]]]:
-    """Finished (ok) and failed initial states found on disk; removes half-written leftovers."""
-    ok: dict[int, dict[str, Any]] = {}
-    failed: dict[int, dict[str, Any]] = {}
-    for entry in episodes_dir.iterdir():
-        if entry.name.startswith(".tmp"):
-            shutil.rmtree(entry, ignore_errors=True) if entry.is_dir() else entry.unlink()
-            continue
-        if (m := _EP_RE.match(entry.name)) and (entry / "outcome.json").is_file():
-            ok[int(m.group(1))] = json.loads((entry / "outcome.json").read_text())
-        elif m := _FAILED_RE.match(entry.name):
-            failed[int(m.group(1))] = json.loads(entry.read_text())
-    return ok, failed
-
-
-def _prepare_out(out: Path, config: LiberoDemoConfig, overwrite: bool) -> Path:
-    """Create (or check, to resume) the folder; returns its episodes folder."""
-    config_path = out / CONFIG_FILE
-    if out.exists() and overwrite:
-        if not config_path.is_file() and any(out.iterdir()):
-            raise ValueError(
-                f"refusing to overwrite {str(out)!r}: it is not empty and not a demo folder"
-            )
-        shutil.rmtree(out)
-    if out.exists() and any(out.iterdir()):
-        if not config_path.is_file():
-            raise ValueError(
-                f"{str(out)!r} is not empty and not a demo folder (no {CONFIG_FILE}); "
-                "choose another out folder"
-            )
-        previous = json.loads(config_path.read_text())
-        if previous != config.to_json():
-            diff = {
-                k: (previous.get(k), v) for k, v in config.to_json().items() if previous.get(k) != v
-            }
-            raise ValueError(
-                f"{str(out)!r} holds demos made with different settings {diff} "
-                "(existing, requested); use another out folder or overwrite"
-            )
-    out.mkdir(parents=True, exist_ok=True)
-    write_json_atomic(config_path, config.to_json())
-    (out / EPISODES_DIR).mkdir(exist_ok=True)
-    return out / EPISODES_DIR
-
-
 def _check_args(
     suite: str,
     task_id: int,
@@ -832,21 +764,14 @@ def _check_args(
     max_steps: int | None,
     max_attempts: int | None,
 ) -> Any:
-    from mpcot_rl.envs.libero import SUITES, libero_protocol
+    from mpcot_rl.envs.libero import SUITES, check_task_id
 
     if suite not in SUITES:
         raise ValueError(
             f"unknown LIBERO suite {suite!r}; allowed: {list(SUITES)} (the scripted expert is "
             f"tested on {list(SCRIPTED_SUITES)})"
         )
-    protocol = libero_protocol(suite)
-    if isinstance(task_id, bool) or not isinstance(task_id, int | np.integer):
-        raise ValueError(f"task_id must be an int, got {task_id!r}")
-    if not 0 <= int(task_id) < protocol.num_tasks:
-        raise ValueError(
-            f"task_id {task_id} is out of range for {suite} ({protocol.num_tasks} tasks: "
-            f"0..{protocol.num_tasks - 1})"
-        )
+    protocol = check_task_id(suite, task_id)
     for name, value, low in (
         ("num_episodes", num_episodes, 1),
         ("image_size", image_size, 16),
@@ -936,8 +861,8 @@ def generate_libero_demos(
         init_state_start=int(init_state_start),
     )
     out = Path(out)
-    episodes_dir = _prepare_out(out, config, overwrite)
-    ok, failed = _scan(episodes_dir)
+    episodes_dir = prepare_episode_folder(out, config.to_json(), overwrite)
+    ok, failed = scan_episodes(episodes_dir)
     if ok or failed:
         logger.info("resuming %s: %d episodes done, %d dropped", out, len(ok), len(failed))
     limit = protocol.trials_per_task - init_state_start
@@ -949,7 +874,7 @@ def generate_libero_demos(
             config, episodes_dir, ok, failed, num_episodes, max_attempts, progress, expert_config
         )
     elapsed = time.perf_counter() - started
-    ok, failed = _scan(episodes_dir)
+    ok, failed = scan_episodes(episodes_dir)
     meta = _consolidate(out, config, ok, failed, num_episodes, elapsed, new)
     if meta["num_episodes"] < num_episodes:
         logger.warning(
@@ -1009,7 +934,7 @@ def _collect(
                 )
                 steps = None
                 logger.warning("initial state %d failed with %r", index, err)
-            _write_outcome(episodes_dir, outcome, steps)
+            write_episode_outcome(episodes_dir, outcome, steps)
             record = dataclasses.asdict(outcome)
             results.append(record)
             if outcome.ok:

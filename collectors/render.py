@@ -74,6 +74,7 @@ from tensordict import NonTensorStack, TensorDict
 
 from mpcot_rl.collectors.storage import (
     DEMO_FORMAT_VERSION,
+    EPISODES_DIR,
     STORAGE_DIR,
     DemoFormatError,
     environment_versions,
@@ -106,7 +107,6 @@ CAMERAS: tuple[str, ...] = ("image", "wrist_image", "right_wrist_image")
 DEFAULT_CAMERAS: tuple[str, ...] = ("image", "wrist_image")
 
 RENDER_CONFIG_FILE = "render.json"
-EPISODES_DIR = "episodes"
 #: Largest |difference| allowed between a restored and a stored state or state observation.
 RESTORE_ATOL = 1e-4
 #: Observation entries derived from contact forces (not restored by ``set_state``).

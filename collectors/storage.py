@@ -62,9 +62,11 @@ Examples:
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import os
+import re
 import shutil
 import tempfile
 from collections.abc import Mapping
@@ -101,6 +103,10 @@ DEMO_FORMAT_VERSION = 1
 
 METADATA_FILE = "metadata.json"
 STORAGE_DIR = "storage"
+EPISODES_DIR = "episodes"
+CONFIG_FILE = "config.json"
+_EP_RE = re.compile(r"^ep_(\d+)$")
+_FAILED_RE = re.compile(r"^failed_(\d+)\.json$")
 
 
 class DemoFormatError(ValueError):
@@ -115,6 +121,85 @@ def write_json_atomic(path: str | os.PathLike[str], data: Mapping[str, Any]) -> 
         data: JSON-serialisable mapping.
     """
     write_json(path, data)
+
+
+# ----------------------------------------------------------- resumable episode folders (collection)
+# One layout for every collector (motion-planned demos, scripted LIBERO demos):
+# ``<out>/config.json`` with the settings, ``<out>/episodes/ep_<k>/`` (``steps`` memmap +
+# ``outcome.json``) per kept episode and ``<out>/episodes/failed_<k>.json`` per dropped one,
+# ``k`` the seed or initial state.
+def write_episode_outcome(episodes_dir: Path, outcome: Any, steps: TensorDict | None) -> None:
+    """Write one episode's result atomically (a folder renamed into place / a JSON replaced).
+
+    Args:
+        episodes_dir: the ``episodes`` folder.
+        outcome: a dataclass with a ``seed`` field (stored as ``outcome.json``).
+        steps: the episode's steps, or None for a dropped episode (``failed_<seed>.json``).
+    """
+    record = dataclasses.asdict(outcome)
+    if steps is None:
+        write_json_atomic(episodes_dir / f"failed_{outcome.seed}.json", record)
+        return
+    tmp = Path(tempfile.mkdtemp(dir=episodes_dir, prefix=f".tmp_ep_{outcome.seed}."))
+    steps.memmap_(tmp / "steps")
+    (tmp / "outcome.json").write_text(json.dumps(record, indent=2))
+    os.chmod(tmp, 0o755)  # mkdtemp makes it private
+    final = episodes_dir / f"ep_{outcome.seed}"
+    if final.exists():  # a concurrent duplicate cannot happen, a leftover from a crash can
+        shutil.rmtree(final)
+    os.replace(tmp, final)
+
+
+def scan_episodes(
+    episodes_dir: Path,
+) -> tuple[dict[int, dict[str, Any]], dict[int, dict[str, Any]]]:
+    """Kept and dropped episodes found on disk, by seed; removes half-written leftovers."""
+    ok: dict[int, dict[str, Any]] = {}
+    failed: dict[int, dict[str, Any]] = {}
+    for entry in episodes_dir.iterdir():
+        if entry.name.startswith(".tmp"):
+            shutil.rmtree(entry, ignore_errors=True) if entry.is_dir() else entry.unlink()
+            continue
+        if (m := _EP_RE.match(entry.name)) and (entry / "outcome.json").is_file():
+            ok[int(m.group(1))] = json.loads((entry / "outcome.json").read_text())
+        elif m := _FAILED_RE.match(entry.name):
+            failed[int(m.group(1))] = json.loads(entry.read_text())
+    return ok, failed
+
+
+def prepare_episode_folder(out: Path, config: Mapping[str, Any], overwrite: bool) -> Path:
+    """Create ``out`` (or check it, to resume: same ``config``); returns its episodes folder.
+
+    Raises:
+        ValueError: ``out`` is not empty and not a collection folder, or holds one made with
+            other settings (the differing keys are named).
+    """
+    config = dict(config)
+    config_path = out / CONFIG_FILE
+    if out.exists() and overwrite:
+        if not config_path.is_file() and any(out.iterdir()):
+            raise ValueError(
+                f"refusing to overwrite {str(out)!r}: it is not empty and not a demo folder"
+            )
+        shutil.rmtree(out)
+    if out.exists() and any(out.iterdir()):
+        if not config_path.is_file():
+            raise ValueError(
+                f"{str(out)!r} is not empty and not a demo folder (no {CONFIG_FILE}); "
+                "choose another output folder (--out)"
+            )
+        previous = json.loads(config_path.read_text())
+        if previous != config:
+            diff = {k: (previous.get(k), v) for k, v in config.items() if previous.get(k) != v}
+            raise ValueError(
+                f"{str(out)!r} holds demos made with different settings {diff} "
+                "(existing, requested); use another output folder (--out) or overwrite it "
+                "(--overwrite)"
+            )
+    out.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(config_path, config)
+    (out / EPISODES_DIR).mkdir(exist_ok=True)
+    return out / EPISODES_DIR
 
 
 def tensor_statistics(x: torch.Tensor) -> dict[str, list[float]]:

@@ -189,6 +189,27 @@ def _check_suite(suite: str) -> None:
         raise ValueError(f"unknown LIBERO suite {suite!r}; allowed: {list(SUITES)}")
 
 
+def check_task_id(suite: str, task_id: int) -> LiberoProtocol:
+    """The suite's protocol, after checking that ``task_id`` is an int naming one of its tasks.
+
+    Raises:
+        ValueError: for an unknown suite, a non-int task id or one out of range.
+
+    Examples:
+        >>> check_task_id("libero_object", 3).num_tasks
+        10
+    """
+    protocol = libero_protocol(suite)
+    if isinstance(task_id, bool) or not isinstance(task_id, int | np.integer):
+        raise ValueError(f"task_id must be an int, got {task_id!r}")
+    if not 0 <= int(task_id) < protocol.num_tasks:
+        raise ValueError(
+            f"task_id {task_id} is out of range for {suite} "
+            f"({protocol.num_tasks} tasks: 0..{protocol.num_tasks - 1})"
+        )
+    return protocol
+
+
 # ------------------------------------------------------------------ pure helpers
 def quat_to_axis_angle(quat: Any) -> np.ndarray:
     """Axis-angle vector from robosuite's (x, y, z, w) quaternion, as OpenVLA-OFT computes it.
@@ -591,15 +612,7 @@ class LiberoEnv(_TorchRLLiberoEnv):
         device: str | torch.device | None = None,
         env_kwargs: dict[str, Any] | None = None,
     ) -> None:
-        _check_suite(task_suite)
-        protocol = libero_protocol(task_suite)
-        if isinstance(task_id, bool) or not isinstance(task_id, int | np.integer):
-            raise ValueError(f"task_id must be an int, got {task_id!r}")
-        if not 0 <= int(task_id) < protocol.num_tasks:
-            raise ValueError(
-                f"task_id {task_id} is out of range for {task_suite} "
-                f"({protocol.num_tasks} tasks: 0..{protocol.num_tasks - 1})"
-            )
+        protocol = check_task_id(task_suite, task_id)
         for name, value in (
             ("image_size", image_size),
             ("render_size", render_size),

@@ -27,23 +27,7 @@ from mpcot_rl.collectors.libero_expert import (
     read_outcomes,
     rotation_error,
 )
-from mpcot_rl.envs import AssetsNotInstalledError
-from mpcot_rl.envs.libero import check_libero
-
-SUITE = "libero_object"
-TASK_ID = 0
-
-
-def _missing_reason() -> str | None:
-    try:
-        check_libero()
-    except (ImportError, AssetsNotInstalledError) as err:
-        return f"LIBERO extra not installed: {err}"
-    return None
-
-
-MISSING = _missing_reason()
-needs_libero = pytest.mark.skipif(MISSING is not None, reason=MISSING or "")
+from tests.test_libero import SUITE, TASK_ID, needs_libero  # one installation check
 
 
 # ------------------------------------------------------------------ pure helpers (no LIBERO)
