@@ -794,10 +794,10 @@ def write_report(
     return out / "test_time_scaling.md"
 
 
-def _last_mean(csv_path: Path, n: int = 5) -> float | None:
-    if not csv_path.is_file():
-        return None
-    values = [float(line.split(",")[1]) for line in csv_path.read_text().splitlines() if line]
+def _last_mean(run: Path, name: str, n: int = 5) -> float | None:
+    from mpcot_rl.training import read_scalar_log
+
+    values = [v for _, v in read_scalar_log(run, name)]
     return sum(values[-n:]) / len(values[-n:]) if values else None
 
 
@@ -824,11 +824,11 @@ def fit_lines(work_dir: Path) -> list[str]:
     for scalars in runs:
         run = scalars.parent.parent
         lines.append(
-            f"| {run.parent.name} | {run.name} | {fmt(_last_mean(scalars / 'loss_bc.csv'))} | "
-            f"{fmt(_last_mean(scalars / 'val' / 'loss_bc.csv'))} | "
-            f"{fmt(_last_mean(scalars / 'val' / 'path_spread.csv'), '.3f')} | "
-            f"{fmt(_last_mean(scalars / 'val' / 'path_similarity.csv'), '.3f')} | "
-            f"{fmt(_last_mean(scalars / 'val' / 'path_consistency.csv'), '.2f')} |"
+            f"| {run.parent.name} | {run.name} | {fmt(_last_mean(run, 'loss_bc'))} | "
+            f"{fmt(_last_mean(run, 'val/loss_bc'))} | "
+            f"{fmt(_last_mean(run, 'val/path_spread'), '.3f')} | "
+            f"{fmt(_last_mean(run, 'val/path_similarity'), '.3f')} | "
+            f"{fmt(_last_mean(run, 'val/path_consistency'), '.2f')} |"
         )
     return [*lines, ""]
 

@@ -455,6 +455,31 @@ def make_logger(cfg: DictConfig, out_dir: Path) -> Logger:
         ) from err
 
 
+def read_scalar_log(run_dir: str | os.PathLike[str], name: str) -> list[tuple[int, float]]:
+    """The ``(step, value)`` points the CSV logger wrote for ``name`` in a run (``[]`` if none).
+
+    ``name`` is the logged key, e.g. ``"eval/success_once"`` for the periodic closed-loop
+    evaluation on validation seeds (``eval.every``) or ``"loss_bc"``.
+
+    Examples:
+        >>> import tempfile
+        >>> run = Path(tempfile.mkdtemp())
+        >>> (run / "logs" / "scalars" / "eval").mkdir(parents=True)
+        >>> _ = (run / "logs" / "scalars" / "eval" / "success_once.csv").write_text("500,0.25\\n")
+        >>> read_scalar_log(run, "eval/success_once"), read_scalar_log(run, "loss_bc")
+        ([(500, 0.25)], [])
+    """
+    path = Path(run_dir) / "logs" / "scalars" / f"{name}.csv"
+    if not path.is_file():
+        return []
+    points = []
+    for line in path.read_text().splitlines():
+        step, _, value = line.partition(",")
+        if line and step != "step":
+            points.append((int(float(step)), float(value)))
+    return points
+
+
 def total_loss(losses: TensorDictBase) -> torch.Tensor:
     """The sum of a loss module's differentiable ``loss_*`` terms (TorchRL's convention)."""
     return sum(v for k, v in losses.items() if k.startswith("loss_"))

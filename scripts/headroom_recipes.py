@@ -43,6 +43,7 @@ from pathlib import Path
 
 from mpcot_rl.metrics import atomic_write_text, wilson_interval
 from mpcot_rl.study import Setting, Study, StudyPlan
+from mpcot_rl.training import read_scalar_log
 
 TASKS = ("LiftPegUpright", "PullCubeTool", "PegInsertionSide")
 COMMON = (
@@ -118,14 +119,6 @@ def train_all(p: Plan) -> None:
             p.study.train(p.setting(task), "direct", 0, overrides(p, cand), design=cand)
 
 
-def curve(run: Path) -> list[tuple[int, float]]:
-    path = run / "logs" / "scalars" / "eval" / "success_once.csv"
-    if not path.exists():
-        return []
-    with open(path) as f:
-        return [(int(float(r[0])), float(r[1])) for r in csv.reader(f) if r and r[0] != "step"]
-
-
 def report(p: Plan) -> Path:
     commit = subprocess.run(
         ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True
@@ -135,7 +128,7 @@ def report(p: Plan) -> Path:
     for task in dict.fromkeys([*TASKS, *p.tasks]):
         for cand in CANDIDATES:
             run = p.run_dir(task, cand)
-            points = curve(run)
+            points = read_scalar_log(run, "eval/success_once")
             if not points:
                 continue
             n = p.val_episodes

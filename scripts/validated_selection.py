@@ -49,6 +49,7 @@ from mpcot_rl.metrics import (
     wilson_interval,
 )
 from mpcot_rl.study import DESIGN_CANDIDATES, Setting, Study, StudyPlan
+from mpcot_rl.training import read_scalar_log
 
 SETTING = Setting("StackCube", 25)
 SEEDS = (0, 1, 2)
@@ -200,11 +201,9 @@ def long_report(p: Plan, steps: int, seeds: list[int]) -> list[str]:
     lines = []
     for seed in seeds:
         run = long_dir(p, steps, seed)
-        curve_file = run / "logs" / "scalars" / "eval" / "success_once.csv"
-        if not curve_file.exists():
+        curve = read_scalar_log(run, "eval/success_once")
+        if not curve:
             continue
-        with open(curve_file) as f:
-            curve = [(int(float(r[0])), float(r[1])) for r in csv.reader(f) if r]
         best = json.loads((run / "policy_best" / "eval.json").read_text())
         row = [
             f"| {seed} | "
@@ -255,12 +254,6 @@ def eval_all(p: Plan, seeds: tuple[int, ...] | None = None) -> None:
                 latency=False,
                 show_progress=not p.quick,
             )
-
-
-def val_curve(p: Plan, arm: str, seed: int) -> list[tuple[int, float]]:
-    path = p.run_dir(arm, seed) / "logs" / "scalars" / "eval" / "success_once.csv"
-    with open(path) as f:
-        return [(int(float(r[0])), float(r[1])) for r in csv.reader(f) if r and r[0] != "step"]
 
 
 def outcomes(p: Plan, arm: str, k: int, m: int, seed: int) -> tuple[list[int], list[int]]:
@@ -317,10 +310,9 @@ def report(p: Plan, long: tuple[int, list[int]] | None = None) -> str:
     curves: dict[tuple[str, int], list[tuple[int, float]]] = {}
     for arm in ARMS:
         for seed in p.seeds:
-            try:
-                curves[arm, seed] = val_curve(p, arm, seed)
-            except FileNotFoundError:
-                continue
+            curve = read_scalar_log(p.run_dir(arm, seed), "eval/success_once")
+            if curve:
+                curves[arm, seed] = curve
     steps = sorted({s for c in curves.values() for s, _ in c})
     if curves:
         md += [
