@@ -45,15 +45,46 @@ __all__ = [
     "ManiSkillEnv",
     "TaskSpec",
     "UnknownTaskError",
+    "action_convention_of",
     "check_assets",
     "chunked_actor",
     "get_task",
+    "is_libero_suite",
     "list_tasks",
     "make_env",
     "missing_assets",
     "parallel_env_kwargs",
     "register_task",
 ]
+
+
+def is_libero_suite(name: str) -> bool:
+    """Whether a training config's ``task.name`` is a LIBERO suite rather than a ManiSkill task.
+
+    Examples:
+        >>> is_libero_suite("libero_object"), is_libero_suite("PickCube")
+        (True, False)
+    """
+    from .libero import SUITES  # no LIBERO import: the module loads LIBERO on first env
+
+    return name in SUITES
+
+
+def action_convention_of(task: str, control_mode: str | None = None) -> ActionConvention:
+    """What an action means for a training config's task: a ManiSkill task in a control mode
+    (its registry entry) or a LIBERO suite (7-D OSC_POSE, LIBERO's gripper sign).
+
+    Examples:
+        >>> action_convention_of("libero_object").physical_scale()[:3]
+        (0.05, 0.05, 0.05)
+        >>> action_convention_of("PickCube", "pd_ee_delta_pos").layout
+        ('dx', 'dy', 'dz', 'gripper')
+    """
+    if is_libero_suite(task):
+        from .libero import action_convention
+
+        return action_convention()
+    return get_task(task).action_convention(control_mode)
 
 
 def __getattr__(name: str) -> Any:

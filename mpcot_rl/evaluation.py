@@ -502,6 +502,32 @@ def _example_observation(
         env.close()
 
 
+def checkpoint_latency(
+    path: str | Path,
+    budget: tuple[int, int],
+    *,
+    task: str | None = None,
+    aggregation: str | None = None,
+) -> float:
+    """Policy-query latency (ms, batch 1) of a saved policy at one budget, as
+    :func:`evaluate_checkpoint` measures it, without running episodes.
+
+    Args:
+        path: folder written by ``MPCoTPolicy.save_pretrained``.
+        budget: ``(K, M)``.
+        task: registry task name; default: the one the checkpoint records.
+        aggregation: "soft", "hard" or "uniform"; default: the checkpoint's.
+    """
+    path = Path(path)
+    policy = load_policy(path, budget=budget, aggregation=aggregation)
+    needs = policy.config.observation_needs()
+    example = _example_observation(
+        task or _checkpoint_task(path), needs.obs_mode, needs.image_size, needs.state_history
+    )
+    k, m = budget
+    return measure_latency(policy, example, [(k, m)])[(k, m)]
+
+
 def evaluate_checkpoint(
     path: str | Path,
     *,

@@ -13,9 +13,11 @@ gives: the 8-D proprioceptive state, the agent-view and wrist images at the chec
 size, and the task's instruction. ``"random"`` (uniform actions) is the reference policy.
 
 Interruption loses at most the episode in flight: every finished episode is appended to
-``out_dir/episodes_task{NN}.csv`` (one file per task, so that worker processes never share a
-file) and skipped when the command is run again with the same ``out_dir``; ``run.json`` records
-what the episodes were produced with, and a resume with anything different is refused.
+``out_dir/episodes_task{NN}.csv`` (one file per task, or per shard of a task's initial states
+``episodes_task{NN}_partJofN.csv`` when there are more workers than tasks, so that worker
+processes never share a file) and skipped when the command is run again with the same
+``out_dir``; ``run.json`` records what the episodes were produced with, and a resume with
+anything different is refused.
 
 Example:
     >>> from mpcot_rl.libero_eval import parse_task_ids
@@ -41,7 +43,13 @@ from mpcot_rl.metrics import atomic_write_text, wilson_interval, write_json
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["EPISODE_COLUMNS", "evaluate_libero", "format_libero_summary", "parse_task_ids"]
+__all__ = [
+    "EPISODE_COLUMNS",
+    "evaluate_libero",
+    "format_libero_summary",
+    "parse_task_ids",
+    "plan_work",
+]
 
 EPISODE_COLUMNS = ("suite", "task_id", "init_state_id", "success", "steps", "seconds")
 """Columns of the per-episode CSV files."""
@@ -118,16 +126,45 @@ def _load_actor(policy: str, budget: tuple[int, int] | None, aggregation: str | 
     return model.as_chunked_actor(), {"image_size": needs.image_size, "wrist": wrist}
 
 
-def _done_episodes(path: Path) -> dict[int, dict[str, Any]]:
-    if not path.exists():
-        return {}
-    with open(path, newline="") as f:
-        return {int(r["init_state_id"]): r for r in csv.DictReader(f)}
+def _done_episodes(out_dir: Path, task_id: int) -> dict[int, dict[str, Any]]:
+    """Finished episodes of one task: its CSV file and the files of its shards, if any."""
+    done: dict[int, dict[str, Any]] = {}
+    for path in sorted(Path(out_dir).glob(f"episodes_task{task_id:02d}*.csv")):
+        with open(path, newline="") as f:
+            done.update({int(r["init_state_id"]): r for r in csv.DictReader(f)})
+    return done
+
+
+def plan_work(
+    task_ids: Sequence[int], trials: int, workers: int
+) -> list[list[tuple[int, tuple[int, ...], str]]]:
+    """Split the episodes between workers: ``(task_id, initial states, file suffix)`` units.
+
+    With at least as many tasks as workers, whole tasks are dealt out. With fewer, each task's
+    initial states are dealt (interleaved) into shards, so that one task's evaluation also
+    runs in parallel; each shard appends to its own file ``episodes_taskNN_partJofN.csv``, so
+    that no two processes ever write one file, and a resume reads all of a task's files.
+
+    Examples:
+        >>> plan_work([0, 1, 2], 4, 2)
+        [[(0, (0, 1, 2, 3), ''), (2, (0, 1, 2, 3), '')], [(1, (0, 1, 2, 3), '')]]
+        >>> plan_work([3], 5, 2)
+        [[(3, (0, 2, 4), '_part0of2')], [(3, (1, 3), '_part1of2')]]
+    """
+    states = tuple(range(trials))
+    if workers <= len(task_ids):
+        return [[(t, states, "") for t in task_ids[w::workers]] for w in range(workers)]
+    shards = max(1, min(trials, workers // len(task_ids)))
+    return [
+        [(t, states[j::shards], f"_part{j}of{shards}" if shards > 1 else "")]
+        for t in task_ids
+        for j in range(shards)
+    ]
 
 
 def _run_tasks(args: tuple) -> list[dict[str, Any]]:
-    """Worker: the episodes of some tasks, appended to their CSV files as they finish."""
-    (policy, suite, task_ids, trials, budget, aggregation, out_dir, convention, max_steps) = args
+    """Worker: its units' episodes, appended to the units' CSV files as they finish."""
+    (policy, suite, units, budget, aggregation, out_dir, convention, max_steps) = args
     torch.set_num_threads(1)
     from torchrl.envs import InitTracker, TransformedEnv
 
@@ -135,11 +172,11 @@ def _run_tasks(args: tuple) -> list[dict[str, Any]]:
 
     actor, needs = _load_actor(policy, budget, aggregation)
     rows: list[dict[str, Any]] = []
-    for task_id in task_ids:
-        path = Path(out_dir) / f"episodes_task{task_id:02d}.csv"
-        done = _done_episodes(path)
-        todo = [k for k in range(trials) if k not in done]
-        rows.extend(done.values())
+    for task_id, states, suffix in units:
+        path = Path(out_dir) / f"episodes_task{task_id:02d}{suffix}.csv"
+        done = _done_episodes(Path(out_dir), task_id)
+        todo = [k for k in states if k not in done]
+        rows.extend(r for k, r in done.items() if k in states)
         if not todo:
             continue
         base = LiberoEnv(
@@ -279,22 +316,12 @@ def evaluate_libero(
                 "now); use another --out"
             )
     write_json(run_file, settings)
-    already = sum(len(_done_episodes(out / f"episodes_task{t:02d}.csv")) for t in task_ids)
-    workers = min(workers, len(task_ids))
+    already = sum(sum(1 for k in _done_episodes(out, t) if k < trials) for t in task_ids)
     jobs = [
-        (
-            policy,
-            suite,
-            task_ids[w::workers],
-            trials,
-            budget,
-            aggregation,
-            str(out),
-            gripper_convention,
-            max_steps,
-        )
-        for w in range(workers)
+        (policy, suite, units, budget, aggregation, str(out), gripper_convention, max_steps)
+        for units in plan_work(task_ids, trials, workers)
     ]
+    workers = len(jobs)
     t0 = time.perf_counter()
     if workers == 1:
         parts = [_run_tasks(jobs[0])]

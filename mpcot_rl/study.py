@@ -140,6 +140,49 @@ DESIGN_CELLS: tuple[tuple[int, int, str], ...] = (
 
 VARIANT_MODELS = {"direct": "direct", "latent_cot": "latent_cot", "mpcot": "mpcot"}
 
+VALIDATION_BUDGETS: dict[str, tuple[int, int]] = {
+    "direct": (0, 1),
+    "latent_cot": (5, 1),
+    "mpcot": (5, 8),
+}
+"""The budget each variant's checkpoints are chosen at on validation seeds (validated settings)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class ValidatedRecipe:
+    """A setting trained with its own recipe and evaluated at its best *validation* checkpoint.
+
+    Every variant of the setting trains with ``overrides`` (the direct recipe chosen on validation
+    seeds, applied to all variants alike), is evaluated every ``val_every`` steps on
+    ``val_episodes`` validation seeds at its :data:`VALIDATION_BUDGETS` budget, and the study
+    evaluates the kept ``policy_best`` checkpoint. The runs live under the plan's
+    ``validated_dir / "runs"``, where ``scripts/validated_selection.py`` trains the same direct
+    and MPCoT runs (one home for them), and a cell that script already evaluated on the same
+    checkpoint and seeds is adopted instead of re-run (evaluation is deterministic).
+    """
+
+    overrides: tuple[str, ...]
+    val_every: int
+    val_episodes: int
+
+
+VALIDATED_SETTINGS: dict[str, ValidatedRecipe] = {
+    "LiftPegUpright-100": ValidatedRecipe(
+        overrides=(
+            "policy.state_history=true",
+            "policy.input_noise=0.1",
+            "policy.normalization=mean_std",
+            "optim.steps=6000",
+            "optim.decay_steps=6000",
+            "checkpoint.every=1000",
+        ),
+        val_every=1000,
+        val_episodes=30,
+    ),
+}
+"""Settings with a validated recipe (``docs/results/headroom_recipes.md`` chose LiftPegUpright's;
+the study's first two settings keep their session-2 protocol: last checkpoint, tiny_cpu)."""
+
 
 @dataclasses.dataclass(frozen=True)
 class Setting:
@@ -181,6 +224,10 @@ class StudyPlan:
     work_dir: Path = Path("outputs/study")
     out_dir: Path = Path("docs/results")
     data_dir: Path = Path("data/study")
+    validated: dict[str, ValidatedRecipe] = dataclasses.field(
+        default_factory=lambda: dict(VALIDATED_SETTINGS)
+    )
+    validated_dir: Path = Path("outputs/validated")
 
     @classmethod
     def default(cls) -> StudyPlan:
@@ -215,11 +262,16 @@ _TRAIN_SECONDS = {"direct": 60.0, "latent_cot": 110.0, "mpcot": 150.0}  # tiny_c
 _STEP_SECONDS = 1.0 / 300.0  # seconds per env step of one evaluation cell, 2 workers (measured)
 
 
-def _train_scale(plan: StudyPlan) -> float:
-    for item in plan.base_overrides:
+def _train_scale(plan: StudyPlan, setting: Setting | None = None) -> float:
+    """Training length relative to 3000 steps (a validated setting's recipe counts last)."""
+    overrides = list(plan.base_overrides)
+    if setting is not None and setting.name in plan.validated:
+        overrides += plan.validated[setting.name].overrides
+    scale = 1.0
+    for item in overrides:
         if item.startswith("optim.steps="):
-            return int(item.split("=")[1]) / 3000.0
-    return 1.0
+            scale = int(item.split("=")[1]) / 3000.0
+    return scale
 
 
 def _cell_seconds(task: str, episodes: int) -> float:
@@ -238,7 +290,7 @@ def estimate_seconds(plan: StudyPlan) -> float:
     )
     for s in plan.settings:
         cells = 2 + len(plan.grid) + len(plan.aggregation_cells)
-        per_seed = sum(_TRAIN_SECONDS.values()) * scale + cells * _cell_seconds(
+        per_seed = sum(_TRAIN_SECONDS.values()) * _train_scale(plan, s) + cells * _cell_seconds(
             s.task, plan.episodes
         )
         per_seed += 60.0 + plan.gt_episodes * 2 * 20.0  # diagnostics
@@ -271,6 +323,13 @@ def _selection_seconds(plan: StudyPlan, task: str) -> float:
 
 
 # --------------------------------------------------------------------------- work units
+def setting_runs(plan: StudyPlan, setting: Setting) -> Path:
+    """The folder of a setting's main-stage runs: under ``validated_dir`` for a validated
+    setting (shared with ``scripts/validated_selection.py``), else under ``work_dir``."""
+    root = plan.validated_dir if setting.name in plan.validated else plan.work_dir
+    return Path(root) / "runs" / setting.name
+
+
 class Study:
     """Runs a :class:`StudyPlan`; every unit checks the disk first."""
 
@@ -301,18 +360,38 @@ class Study:
 
     # ----------------------------------------------------------------- training
     def run_dir(self, setting: Setting, variant: str, seed: int, design: str | None = None) -> Path:
-        tag = variant if design is None else f"design-{design}"
-        return self.work / "runs" / setting.name / f"{tag}-s{seed}"
+        if design is not None:
+            return self.work / "runs" / setting.name / f"design-{design}-s{seed}"
+        return setting_runs(self.plan, setting) / f"{variant}-s{seed}"
+
+    def policy_name(self, setting: Setting) -> str:
+        """The checkpoint the study evaluates: ``policy_best`` for validated settings."""
+        return "policy_best" if setting.name in self.plan.validated else "policy"
 
     def train(
         self, setting: Setting, variant: str, seed: int, extra: Sequence[str] = (), design=None
     ) -> Path:
+        from mpcot_rl.envs.tasks import get_task
         from mpcot_rl.training import load_config, train
 
         run_dir = self.run_dir(setting, variant, seed, design)
+        recipe = self.plan.validated.get(setting.name) if design is None else None
+        chosen = run_dir / ("policy" if recipe is None else "policy_best")
         done = run_dir / "DONE"
-        if done.exists() and (run_dir / "policy" / "model.safetensors").exists():
-            return run_dir / "policy"
+        if done.exists() and (chosen / "model.safetensors").exists():
+            return chosen
+        validation: list[str] = []
+        if recipe is not None:
+            k, m = VALIDATION_BUDGETS[variant]
+            validation = [
+                *recipe.overrides,
+                f"eval.every={recipe.val_every}",
+                f"eval.episodes={recipe.val_episodes}",
+                f"eval.budget=[{k},{m}]",
+            ]
+        if get_task(setting.task).progress_family is None:
+            # the privileged progress evaluator has no scoring family for this task
+            validation.insert(0, "loss.evaluator=none")
         overrides = [
             f"task={task_configs()[setting.task]}",
             f"model={VARIANT_MODELS[variant]}",
@@ -323,6 +402,7 @@ class Study:
             f"out_dir={run_dir}",
             "eval.episodes=0",
             *extra,
+            *validation,
         ]
         cfg = load_config(overrides)
         t0 = time.perf_counter()
@@ -339,7 +419,7 @@ class Study:
             )
             + "\n",
         )
-        return result.policy_path
+        return result.policy_path if recipe is None else chosen
 
     # ----------------------------------------------------------------- evaluation cells
     def cell(
@@ -366,6 +446,18 @@ class Study:
             cached = json.loads(path.read_text())
             if cached.get("fingerprint") == fingerprint:
                 return cached
+        adopted = self._adoptable(policy, setting, k, m, agg, split=split, episodes=episodes)
+        if adopted is not None:
+            summary, source = adopted
+            from mpcot_rl.evaluation import checkpoint_latency
+
+            summary["latency_ms"] = checkpoint_latency(
+                policy, (k, m), task=setting.task, aggregation=agg
+            )
+            summary["adopted_from"] = str(source)
+            summary["fingerprint"] = fingerprint
+            atomic_write_text(path, json.dumps(summary, indent=2, sort_keys=True) + "\n")
+            return summary
         summary = evaluate_checkpoint(
             policy,
             task=setting.task,
@@ -380,6 +472,46 @@ class Study:
         summary["fingerprint"] = fingerprint
         atomic_write_text(path, json.dumps(summary, indent=2, sort_keys=True) + "\n")
         return summary
+
+    def _adoptable(
+        self,
+        policy: Path,
+        setting: Setting,
+        k: int,
+        m: int,
+        agg: str,
+        *,
+        split: str,
+        episodes: int,
+    ) -> tuple[dict[str, Any], Path] | None:
+        """The summary ``scripts/validated_selection.py`` wrote for this very cell, if any.
+
+        Its cells are ``validated_dir/cells/<setting>/<run>_K<k>_M<m>/summary.json``; one is
+        adopted only if it evaluated the same checkpoint folder at the same budget, aggregation,
+        split and number of episodes (evaluation is deterministic, so re-running it would give
+        the same outcomes).
+        """
+        if setting.name not in self.plan.validated:
+            return None
+        source = (
+            Path(self.plan.validated_dir)
+            / "cells"
+            / setting.name
+            / f"{policy.parent.name}_K{k}_M{m}"
+            / "summary.json"
+        )
+        if not source.exists():
+            return None
+        summary = json.loads(source.read_text())
+        same = (
+            Path(summary.get("checkpoint", "")).resolve() == policy.resolve()
+            and (summary.get("K"), summary.get("M")) == (k, m)
+            and summary.get("aggregation") == agg
+            and summary.get("split") == split
+            and int(summary.get("episodes", -1)) == episodes
+            and summary.get("task") == setting.task
+        )
+        return (summary, source) if same else None
 
     # ----------------------------------------------------------------- stages
     def design_stage(self) -> dict[str, Any]:
@@ -448,7 +580,9 @@ class Study:
         for _, setting, variant, seed, extra, (k, m, agg) in units:
             run = self.run_dir(setting, variant, seed)
             if not run_missing:
-                cached = run / "cells" / f"evaluation_K{k}_M{m}_{agg}_n{self.plan.episodes}.json"
+                prefix = "" if self.policy_name(setting) == "policy" else "policy_best_"
+                name = f"{prefix}evaluation_K{k}_M{m}_{agg}_n{self.plan.episodes}.json"
+                cached = run / "cells" / name
                 if not cached.exists():
                     continue
                 rows.append(_row(setting, variant, seed, k, m, agg, json.loads(cached.read_text())))
@@ -496,9 +630,10 @@ class Study:
                 run = self.run_dir(setting, "mpcot", seed)
                 if key in out or not (run / "DONE").exists():
                     continue
-                stats = demo_path_statistics(run, grid)
+                chosen = self.policy_name(setting)
+                stats = demo_path_statistics(run, grid, policy_subdir=chosen)
                 gt = scorer_ground_truth_agreement(
-                    run / "policy",
+                    run / chosen,
                     setting.task,
                     [(5, 2), (5, 4)],
                     episodes=self.plan.gt_episodes,
@@ -685,11 +820,23 @@ def write_report(
     *,
     command: str,
     commit: str,
+    report_name: str = "test_time_scaling",
 ) -> Path:
-    """Writes the CSV, the Markdown report and one plot per setting into ``plan.out_dir``."""
+    """Writes the CSV, the Markdown report and one plot per setting into ``plan.out_dir``.
+
+    ``test_time_scaling.csv`` is shared by every study run: rows of settings this run does not
+    cover are kept from the file as it is, so a study of one new setting adds its rows without
+    dropping the others'. The Markdown report, ``<report_name>.md``, covers this run's settings.
+    """
     out = Path(plan.out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    write_csv(rows, out / "test_time_scaling.csv")
+    covered = {(r["task"], int(r["demos"])) for r in rows}
+    kept = [
+        r
+        for r in _read_csv_rows(out / "test_time_scaling.csv")
+        if (r["task"], int(r["demos"])) not in covered
+    ]
+    write_csv([*kept, *rows], out / "test_time_scaling.csv")
     summary = summarize_rows(rows)
     lines = [
         "# Test-time scaling study (issue 9)",
@@ -738,6 +885,24 @@ def write_report(
         lines += ["", f"Chosen for the main stage: **{design['chosen']}**.", ""]
     for task, demos in dict.fromkeys((r["task"], r["demos"]) for r in rows):
         lines += [f"## {task} from {demos} demonstrations", ""]
+        recipe = plan.validated.get(f"{task}-{demos}")
+        if recipe is not None:
+            budgets = ", ".join(f"{v} {b}" for v, b in VALIDATION_BUDGETS.items())
+            lines += [
+                f"Validated protocol: every variant trains with `{' '.join(recipe.overrides)}` "
+                f"(the direct recipe chosen on validation seeds), is evaluated every "
+                f"{recipe.val_every} steps on {recipe.val_episodes} validation seeds "
+                f"(5000-{5000 + recipe.val_episodes - 1}) at its own budget ({budgets}), and "
+                f"every cell below evaluates the kept best checkpoint (`policy_best`; runs under "
+                f"`{Path(plan.validated_dir) / 'runs' / f'{task}-{demos}'}`)."
+                + (
+                    " The task has no scoring family in the privileged progress evaluator, so "
+                    "MPCoT trains without the progress reward (`loss.evaluator=none`)."
+                    if _no_progress_family(task)
+                    else ""
+                ),
+                "",
+            ]
         lines += [
             "| variant | (K,M) | agg. | success_once % (mean ± sd) | per seed | "
             "success_at_end % | latency ms |",
@@ -789,9 +954,34 @@ def write_report(
             lines += ["", f"![{task} from {demos} demos]({fig.name})", ""]
     if diagnostics:
         lines += _diagnostics_lines(diagnostics)
-    lines += fit_lines(plan.work_dir)
-    atomic_write_text(out / "test_time_scaling.md", "\n".join(lines) + "\n")
-    return out / "test_time_scaling.md"
+    setting_dirs = sorted(setting_runs(plan, Setting(task, int(d))) for task, d in covered)
+    lines += fit_lines(plan.work_dir, setting_dirs)
+    others = sorted({f"{r['task']}-{r['demos']}" for r in kept})
+    if others:
+        lines += [
+            "",
+            "`test_time_scaling.csv` also holds the rows of "
+            + ", ".join(others)
+            + " from earlier study runs (their own reports name them).",
+        ]
+    atomic_write_text(out / f"{report_name}.md", "\n".join(lines) + "\n")
+    return out / f"{report_name}.md"
+
+
+def _no_progress_family(task: str) -> bool:
+    from mpcot_rl.envs.tasks import get_task
+
+    return get_task(task).progress_family is None
+
+
+def _read_csv_rows(path: Path) -> list[dict[str, Any]]:
+    """The rows of an existing ``test_time_scaling.csv`` (none if there is no file)."""
+    import csv
+
+    if not path.exists():
+        return []
+    with path.open(newline="") as f:
+        return list(csv.DictReader(f))
 
 
 def _last_mean(run: Path, name: str, n: int = 5) -> float | None:
@@ -801,9 +991,16 @@ def _last_mean(run: Path, name: str, n: int = 5) -> float | None:
     return sum(values[-n:]) / len(values[-n:]) if values else None
 
 
-def fit_lines(work_dir: Path) -> list[str]:
-    """Training-log figures per run: BC loss on training vs held-out demos, path geometry."""
-    runs = sorted(Path(work_dir).glob("runs/*/*/logs/scalars"))
+def fit_lines(work_dir: Path, setting_dirs: Sequence[Path] | None = None) -> list[str]:
+    """Training-log figures per run: BC loss on training vs held-out demos, path geometry.
+
+    The runs are those under ``work_dir/runs``, or, with ``setting_dirs``, the runs of those
+    setting folders only (``<runs>/<setting>``).
+    """
+    if setting_dirs is None:
+        runs = sorted(Path(work_dir).glob("runs/*/*/logs/scalars"))
+    else:
+        runs = sorted(r for d in setting_dirs for r in Path(d).glob("*/logs/scalars"))
     if not runs:
         return []
     lines = [
@@ -914,6 +1111,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default=None, help="report folder (docs/results)")
     parser.add_argument("--data-dir", default=None, help="demonstration sets (data/study)")
     parser.add_argument("--design", default=None, help="skip the design stage: use this candidate")
+    parser.add_argument(
+        "--report-name",
+        default="test_time_scaling",
+        help="Markdown report name in --out (test_time_scaling); the CSV is shared and merged",
+    )
     parser.add_argument("--no-progress", action="store_true")
 
 
@@ -1000,7 +1202,16 @@ def run(args: argparse.Namespace) -> int:
         )
     elif "report" in stages and rows:
         cmd = "mpcot study" + (" --quick" if args.quick else "")
-        report = write_report(plan, rows, design, diagnostics, command=cmd, commit=_git_commit())
+        for flag in ("settings", "seeds", "episodes", "data_dir", "design", "work_dir"):
+            value = getattr(args, flag, None)
+            if value is not None:
+                cmd += f" --{flag.replace('_', '-')} {value}"
+        name = getattr(args, "report_name", "test_time_scaling")
+        if name != "test_time_scaling":
+            cmd += f" --report-name {name}"
+        report = write_report(
+            plan, rows, design, diagnostics, command=cmd, commit=_git_commit(), report_name=name
+        )
         print(f"report: {report}")
     if "selection" in stages:
         from mpcot_rl.selection_study import selection_stage, write_selection_report

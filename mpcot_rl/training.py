@@ -311,9 +311,9 @@ def build_loss(cfg: DictConfig, policy: torch.nn.Module) -> torch.nn.Module:
     cumulative = cfg.task.action_interface == "relative_ee"
     action_scale, gripper_index = None, None
     if bool(cfg.loss.physical_units):
-        from mpcot_rl.envs import get_task
+        from mpcot_rl.envs import action_convention_of
 
-        convention = get_task(cfg.task.name).action_convention(cfg.task.control_mode)
+        convention = action_convention_of(cfg.task.name, cfg.task.control_mode)
         action_scale, gripper_index = convention.physical_scale(), convention.gripper_index
         if action_scale is not None and len(action_scale) != policy.config.action_dim:
             action_scale, gripper_index = None, None  # bimanual layouts: stay in env units
@@ -498,7 +498,14 @@ class TrainingComponents:
 def build_components(cfg: DictConfig, device: torch.device) -> TrainingComponents:
     """Data (train/validation episodes), policy and loss as the training recipe builds them."""
     from mpcot_rl.collectors.storage import load_demos
+    from mpcot_rl.envs import is_libero_suite
 
+    if is_libero_suite(cfg.task.name) and int(cfg.eval.every) > 0 and int(cfg.eval.episodes) > 0:
+        raise ValueError(
+            f"eval.every={cfg.eval.every}: periodic evaluation during training runs ManiSkill "
+            f"tasks, and {cfg.task.name} is a LIBERO suite; train with eval.every=0 and evaluate "
+            f"the checkpoint with `mpcot eval CKPT --suite {cfg.task.name} --tasks N`"
+        )
     storage, meta = load_demos(cfg.data.path)
     if meta.get("control_mode") not in (None, cfg.task.control_mode):
         raise ValueError(

@@ -445,6 +445,14 @@ def test_protocol_runner_evaluates_a_checkpoint_and_resumes(tmp_path: Path) -> N
     assert (out / "per_task.csv").exists() and "| suite |" in (out / "summary.md").read_text()
     with pytest.raises(ValueError, match=r"different settings \(\['max_steps'\]"):
         evaluate_libero(ckpt, SUITE, tasks=[TASK_ID], trials=2, max_steps=4, out_dir=out)
+    # two workers on one task: its new initial states are split into two shard files
+    third = evaluate_libero(
+        ckpt, SUITE, tasks=[TASK_ID], trials=4, max_steps=CHUNK, out_dir=out, workers=2
+    )
+    assert third["episodes"] == 4 and third["episodes_this_run"] == 2
+    for part, state in (("_part0of2", 2), ("_part1of2", 3)):
+        lines = (out / f"episodes_task{TASK_ID:02d}{part}.csv").read_text().splitlines()
+        assert len(lines) == 2 and lines[1].startswith(f"{SUITE},{TASK_ID},{state},"), lines
 
 
 def test_mpcot_eval_suite_needs_an_output_folder() -> None:

@@ -215,6 +215,11 @@ def test_every_registered_task_ships_one_matching_recipe() -> None:
     from mpcot_rl.envs import get_task, list_tasks
 
     files = {p.stem: p for p in (ROOT / "configs" / "task").glob("*.yaml")}
+    # LIBERO's suites are not ManiSkill registry entries: one YAML, its name a suite
+    from mpcot_rl.envs import is_libero_suite
+
+    libero = yaml.safe_load(files.pop("libero").read_text())
+    assert is_libero_suite(libero["name"]) and libero["control_mode"] == "libero_osc"
     names = {get_task(t).config_name: t for t in list_tasks()}
     assert set(files) == set(names), "a YAML without a task, or a task without a YAML"
     for stem, task in names.items():

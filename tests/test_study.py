@@ -283,3 +283,98 @@ def study_args(tmp_path, *, stages: str):
             "--no-progress",
         ]
     )
+
+
+def test_a_validated_setting_trains_with_its_recipe_and_evaluates_the_best_checkpoint(
+    tmp_path, monkeypatch
+) -> None:
+    """LiftPegUpright-100: recipe, validation every N steps at the variant's budget, no progress
+    reward (no scoring family), runs in the validated folder, and policy_best is evaluated."""
+    from mpcot_rl import training
+
+    seen = {}
+
+    def fake_train(cfg, show_progress=True):
+        seen["cfg"] = cfg
+        best = tmp_path / "validated" / "runs" / "LiftPegUpright-100" / "mpcot-s1" / "policy_best"
+        best.mkdir(parents=True)
+        (best / "model.safetensors").write_bytes(b"")
+
+        class Result:
+            steps = 6000
+            policy_path = best.parent / "policy"
+
+        return Result()
+
+    monkeypatch.setattr(training, "train", fake_train)
+    plan = study.StudyPlan.default()
+    plan.work_dir, plan.validated_dir = tmp_path / "work", tmp_path / "validated"
+    runner = study.Study(plan, show_progress=False)
+    setting = study.Setting("LiftPegUpright", 100)
+    policy = runner.train(setting, "mpcot", 1, study.DESIGN_CANDIDATES["geometry_wta_deep"])
+    assert policy == tmp_path / "validated" / "runs" / "LiftPegUpright-100" / "mpcot-s1" / (
+        "policy_best"
+    )
+    cfg = seen["cfg"]
+    assert list(cfg.eval.budget) == [5, 8] and cfg.eval.every == 1000 and cfg.eval.episodes == 30
+    assert cfg.optim.steps == 6000 and cfg.loss.evaluator == "none"
+    assert cfg.loss.lambda_wta == 1.0  # the design's overrides are kept
+    # trained once: a second call finds DONE and the best checkpoint
+    seen.clear()
+    assert runner.train(setting, "mpcot", 1) == policy and not seen
+    # a setting without a validated recipe keeps the study's own folder and last checkpoint
+    assert runner.run_dir(study.Setting("StackCube", 25), "mpcot", 0).parent.parent == (
+        tmp_path / "work" / "runs"
+    )
+    assert runner.policy_name(study.Setting("StackCube", 25)) == "policy"
+
+
+def test_a_validated_selection_cell_is_adopted_only_when_it_is_the_same_cell(tmp_path) -> None:
+    plan = study.StudyPlan.default()
+    plan.work_dir, plan.validated_dir = tmp_path / "work", tmp_path / "validated"
+    runner = study.Study(plan, show_progress=False)
+    setting = study.Setting("LiftPegUpright", 100)
+    policy = runner.run_dir(setting, "direct", 0) / "policy_best"
+    cell = tmp_path / "validated" / "cells" / "LiftPegUpright-100" / "direct-s0_K0_M1"
+    cell.mkdir(parents=True)
+    summary = {
+        "checkpoint": str(policy),
+        "K": 0,
+        "M": 1,
+        "aggregation": "soft",
+        "split": "evaluation",
+        "episodes": 100,
+        "task": "LiftPegUpright",
+        "success_once": 0.41,
+    }
+    (cell / "summary.json").write_text(json.dumps(summary))
+    kwargs = {"split": "evaluation", "episodes": 100}
+    found = runner._adoptable(policy, setting, 0, 1, "soft", **kwargs)
+    assert found is not None and found[0]["success_once"] == 0.41
+    assert runner._adoptable(policy, setting, 0, 1, "soft", split="evaluation", episodes=50) is None
+    assert runner._adoptable(policy, setting, 0, 1, "hard", **kwargs) is None
+    other = runner.run_dir(setting, "direct", 0) / "policy"
+    assert runner._adoptable(other, setting, 0, 1, "soft", **kwargs) is None
+    assert runner._adoptable(policy, study.Setting("StackCube", 25), 0, 1, "soft", **kwargs) is None
+
+
+def test_the_shared_csv_keeps_the_rows_of_settings_a_run_does_not_cover(tmp_path) -> None:
+    plan = study.StudyPlan.default()
+    plan.out_dir = plan.work_dir = tmp_path
+    study.write_report(plan, _rows(), None, None, command="mpcot study", commit="abc")
+    lift = [dict(r, task="LiftPegUpright", demos=100) for r in _rows() if r["variant"] != "mpcot"]
+    report = study.write_report(
+        plan, lift, None, None, command="x", commit="def", report_name="test_time_scaling_lift"
+    )
+    assert report.name == "test_time_scaling_lift.md"
+    with open(tmp_path / "test_time_scaling.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert [(r["task"], r["demos"]) for r in rows].count(("StackCube", "25")) == 9
+    assert [r["task"] for r in rows].count("LiftPegUpright") == 3
+    text = report.read_text()
+    assert "Validated protocol" in text and "loss.evaluator=none" in text
+    assert "also holds the rows of StackCube-25" in text
+    # rerunning the same setting replaces its rows instead of adding them again
+    study.write_report(plan, lift, None, None, command="x", commit="g", report_name="t2")
+    with open(tmp_path / "test_time_scaling.csv") as f:
+        assert len(list(csv.DictReader(f))) == 12

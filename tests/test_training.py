@@ -88,11 +88,24 @@ def test_every_ablation_and_task_config_composes() -> None:
         for file in sorted((folder / group).glob("*.yaml")):
             cfg = training.load_config([f"{group}={file.stem}"])
             assert cfg[group].name, file
-            if group == "task":  # task configs mirror the env registry
-                from mpcot_rl.envs import get_task
+            if group == "task":  # task configs mirror the env registry (or name a LIBERO suite)
+                from mpcot_rl.envs import get_task, is_libero_suite
 
+                if is_libero_suite(cfg.task.name):
+                    continue
                 spec = get_task(cfg.task.name)
                 assert cfg.task.control_mode == spec.default_control_mode, file
+
+
+def test_the_libero_experiment_composes_and_refuses_periodic_evaluation(tmp_path: Path) -> None:
+    cfg = training.load_config(["experiment=libero_cpu", "task.name=libero_spatial"])
+    assert cfg.task.name == "libero_spatial" and cfg.task.control_mode == "libero_osc"
+    assert cfg.policy.backbone == "vision_language" and cfg.loss.evaluator == "none"
+    cfg = training.load_config(
+        ["experiment=libero_cpu", "eval.every=100", "eval.episodes=5", f"data.path={tmp_path}"]
+    )
+    with pytest.raises(ValueError, match=r"eval.every=100: .* --suite libero_object"):
+        training.build_components(cfg, torch.device("cpu"))
 
 
 # ------------------------------------------------------------------------------ data
