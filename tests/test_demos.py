@@ -519,3 +519,49 @@ def test_convert_a_libero_set_in_lerobot_format(tmp_path: Path, version: str) ->
     texts = data.get("language_instruction").tolist()
     assert texts[0] == tasks[0] and texts[6] == tasks[1]
     assert data["next", "done"].squeeze(-1).nonzero().squeeze(-1).tolist() == [5, 8]
+
+
+def test_a_policy_trains_on_a_libero_set_and_fits_the_protocol_runner(tmp_path: Path) -> None:
+    """``mpcot train experiment=libero_cpu`` on a converted LIBERO set: the loss reads LIBERO's
+    OSC action convention (no ManiSkill registry entry), and the checkpoint is one the LIBERO
+    protocol runner accepts (8-D state, 7-D actions, both cameras, no state history)."""
+    from mpcot_rl import training
+    from mpcot_rl.collectors import convert_lerobot
+    from mpcot_rl.libero_eval import _load_actor
+
+    _write_lerobot(
+        tmp_path / "libero",
+        version="v3.0",
+        lengths=[20, 18, 19],
+        cameras=("image", "wrist_image"),
+        state_dim=8,
+        action_dim=7,
+        tasks=(
+            "pick up the alphabet soup and place it in the basket",
+            "pick up the cream cheese and place it in the basket",
+        ),
+    )
+    convert_lerobot(
+        tmp_path / "libero", tmp_path / "demos", task="libero_object", control_mode="libero_osc"
+    )
+    cfg = training.load_config(
+        [
+            "experiment=libero_cpu",
+            f"data.path={tmp_path / 'demos'}",
+            f"out_dir={tmp_path / 'run'}",
+            "optim.steps=2",
+            "optim.decay_steps=2",
+            "optim.batch_size=4",
+            "checkpoint.every=2",
+            "policy.dim=16",
+            "policy.backbone_hidden=16",
+            "policy.head_hidden=16",
+            "policy.conv_channels=[4,8]",
+            "num_threads=1",
+        ]
+    )
+    result = training.train(cfg, show_progress=False)
+    _, needs = _load_actor(str(result.policy_path), None, None)
+    assert needs == {"image_size": 64, "wrist": True}
+    task = json.loads((result.policy_path / "task.json").read_text())
+    assert task["task"] == "libero_object" and task["control_mode"] == "libero_osc"

@@ -1,0 +1,281 @@
+"""A LIBERO-Object task from scripted demonstrations, on held-out initial states (issue 14).
+
+Stages, each resumable (a finished stage is skipped, an interrupted evaluation resumes at the
+episode in flight):
+
+1. ``demos``: scripted demonstrations of one LIBERO-Object task from fixed initial states
+   25-49 (``mpcot demos --task libero_object --libero-task N --seed-start 25``), with the
+   agent-view and wrist images at 64 px;
+2. ``train``: ``mpcot train experiment=libero_cpu`` for the direct policy and for MPCoT (the
+   study's path mechanism, ``geometry_wta_deep``, trained at (5, 4)); the last checkpoint is
+   evaluated: LIBERO has no seeds outside its 50 fixed states to choose a checkpoint on;
+3. ``eval``: the standard protocol (``mpcot eval CKPT --suite libero_object --tasks N``) on the
+   *held-out* initial states 0-24, direct at (0, 1), MPCoT at (5, 4) and at its own (0, 1).
+
+Writes ``docs/results/libero_heldout.{csv,md}``: successes per cell with Wilson intervals, the
+paired test on the same initial states, the costs (seconds per demo, per training run, per
+evaluation episode).
+
+Usage::
+
+    MUJOCO_GL=egl nice .venv/bin/python scripts/libero_heldout.py          # ~50 min on 2 cores
+    .venv/bin/python scripts/libero_heldout.py --report-only
+    MUJOCO_GL=egl .venv/bin/python scripts/libero_heldout.py --quick       # a smoke run
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from mpcot_rl.metrics import atomic_write_text, mcnemar_exact, wilson_interval
+
+SUITE, TASK_ID, SIZE = "libero_object", 0, 64
+TRAIN_START, TRAIN_STATES, HELD_OUT = 25, 25, 25
+ROOT = Path(os.environ.get("MPCOT_LIBERO_OUT", "outputs/libero_heldout"))
+DATA = Path(os.environ.get("MPCOT_LIBERO_DATA", "data/libero_scripted"))
+MPCOT_DESIGN = (
+    "reasoner.code_scale=0.5",
+    "reasoner.code_scale_mode=relative",
+    "loss.gamma_div=median",
+    "loss.lambda_wta=1.0",
+    "model.train_budget=[5,4]",
+)
+"""The study's path mechanism (``mpcot_rl.study.DESIGN_CANDIDATES['geometry_wta_deep']``)."""
+CELLS: tuple[tuple[str, int, int], ...] = (("direct", 0, 1), ("mpcot", 5, 4), ("mpcot", 0, 1))
+COLUMNS = (
+    "suite",
+    "task_id",
+    "variant",
+    "train_seed",
+    "K",
+    "M",
+    "init_states",
+    "episodes",
+    "successes",
+)
+
+
+class Plan:
+    def __init__(self, quick: bool, task_id: int, seed: int) -> None:
+        self.quick, self.task_id, self.seed = quick, task_id, seed
+        self.root = ROOT / "quick" if quick else ROOT
+        self.demos = 2 if quick else TRAIN_STATES
+        self.held_out = 1 if quick else HELD_OUT
+        self.data = (self.root / "data" if quick else DATA) / (
+            f"object{task_id}_rgb{SIZE}_from{TRAIN_START}"
+        )
+        self.report_dir = self.root / "report" if quick else Path("docs/results")
+        self.quick_overrides = (
+            ["optim.steps=4", "optim.decay_steps=4", "checkpoint.every=2", "optim.batch_size=4"]
+            if quick
+            else []
+        )
+        self.max_steps = 16 if quick else None
+
+    def run_dir(self, variant: str) -> Path:
+        return self.root / "runs" / f"{SUITE}{self.task_id}-{variant}-s{self.seed}"
+
+    def cell_dir(self, variant: str, k: int, m: int) -> Path:
+        return self.root / "cells" / f"{SUITE}{self.task_id}-{variant}-s{self.seed}_K{k}_M{m}"
+
+
+def stage_demos(p: Plan) -> dict:
+    from mpcot_rl.collectors.libero_expert import generate_libero_demos
+    from mpcot_rl.collectors.storage import read_metadata
+
+    if (p.data / "metadata.json").exists():
+        meta = read_metadata(p.data)
+        if int(meta.get("num_episodes", 0)) >= p.demos:
+            return meta
+    return generate_libero_demos(
+        SUITE,
+        p.task_id,
+        p.demos,
+        p.data,
+        images=True,
+        image_size=SIZE,
+        init_state_start=TRAIN_START,
+        progress=True,
+    )
+
+
+def stage_train(p: Plan, variant: str) -> Path:
+    from mpcot_rl.training import load_config, train
+
+    out = p.run_dir(variant)
+    if (out / "DONE").exists():
+        return out / "policy"
+    cfg = load_config(
+        [
+            "experiment=libero_cpu",
+            f"task.name={SUITE}",
+            f"model={variant}",
+            f"data.path={p.data}",
+            f"seed={p.seed}",
+            f"out_dir={out}",
+            *(MPCOT_DESIGN if variant == "mpcot" else ()),
+            *p.quick_overrides,
+        ]
+    )
+    t0 = time.perf_counter()
+    result = train(cfg, show_progress=not p.quick)
+    atomic_write_text(
+        out / "DONE",
+        json.dumps(
+            {
+                "seconds": round(time.perf_counter() - t0, 1),
+                "steps": result.steps,
+                "samples_per_second": result.samples_per_second,
+            }
+        )
+        + "\n",
+    )
+    return result.policy_path
+
+
+def stage_eval(p: Plan, variant: str, k: int, m: int) -> dict:
+    from mpcot_rl.libero_eval import evaluate_libero
+
+    out = p.cell_dir(variant, k, m)
+    if (out / "summary.json").exists():
+        return json.loads((out / "summary.json").read_text())
+    return evaluate_libero(
+        p.run_dir(variant) / "policy",
+        SUITE,
+        tasks=[p.task_id],
+        trials=p.held_out,
+        budget=(k, m),
+        workers=2,
+        max_steps=p.max_steps,
+        out_dir=out,
+    )
+
+
+def outcomes(p: Plan, variant: str, k: int, m: int) -> dict[int, int]:
+    """Init state -> success of one cell, from its per-episode files."""
+    rows: dict[int, int] = {}
+    for f in sorted(p.cell_dir(variant, k, m).glob("episodes_task*.csv")):
+        with open(f, newline="") as fh:
+            rows.update({int(r["init_state_id"]): int(r["success"]) for r in csv.DictReader(fh)})
+    return {s: v for s, v in rows.items() if s < p.held_out}
+
+
+def report(p: Plan) -> str:
+    commit = subprocess.run(
+        ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True
+    ).stdout.strip()
+    rows, lines = [], []
+    for variant, k, m in CELLS:
+        got = outcomes(p, variant, k, m)
+        if len(got) < p.held_out:
+            lines.append(f"| {variant} | ({k}, {m}) | {len(got)}/{p.held_out} run | -- | -- |")
+            continue
+        n, s = len(got), sum(got.values())
+        lo, hi = wilson_interval(s, n)
+        summary = json.loads((p.cell_dir(variant, k, m) / "summary.json").read_text())
+        rows.append(
+            {
+                "suite": SUITE,
+                "task_id": p.task_id,
+                "variant": variant,
+                "train_seed": p.seed,
+                "K": k,
+                "M": m,
+                "init_states": f"0-{p.held_out - 1}",
+                "episodes": n,
+                "successes": s,
+            }
+        )
+        lines.append(
+            f"| {variant} | ({k}, {m}) | {s}/{n} | {100 * s / n:.0f} % "
+            f"[{100 * lo:.0f}, {100 * hi:.0f}] | {summary.get('episodes_per_hour', 0):.0f} |"
+        )
+    p.report_dir.mkdir(parents=True, exist_ok=True)
+    import io
+
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=list(COLUMNS))
+    writer.writeheader()
+    writer.writerows(rows)
+    atomic_write_text(p.report_dir / "libero_heldout.csv", buf.getvalue())
+    tests = []
+    for a, b in ((("direct", 0, 1), ("mpcot", 5, 4)), (("mpcot", 0, 1), ("mpcot", 5, 4))):
+        oa, ob = outcomes(p, *a), outcomes(p, *b)
+        if len(oa) == len(ob) == p.held_out:
+            keys = sorted(oa)
+            t = mcnemar_exact([oa[s] for s in keys], [ob[s] for s in keys])
+            tests.append(
+                f"- {a[0]} {a[1:]} vs {b[0]} {b[1:]}: only the first succeeds on {t['n10']} "
+                f"states, only the second on {t['n01']}, exact McNemar p = {t['p_value']:.3g}."
+            )
+    meta_file = p.data / "metadata.json"
+    meta = json.loads(meta_file.read_text()) if meta_file.exists() else {}
+    costs = []
+    if meta:
+        run = meta.get("last_run", {})
+        costs.append(
+            f"demos: {meta.get('num_episodes')} scripted episodes from initial states "
+            f"{TRAIN_START}-{TRAIN_START + p.demos - 1}, success rate "
+            f"{meta.get('success_rate', 0):.2f}, {run.get('seconds_per_episode', 0):.1f} s per "
+            f"episode with {SIZE} px images"
+        )
+    for variant in ("direct", "mpcot"):
+        done = p.run_dir(variant) / "DONE"
+        if done.exists():
+            d = json.loads(done.read_text())
+            costs.append(f"{variant} training: {d['steps']} steps in {d['seconds'] / 60:.1f} min")
+    regen = "scripts/libero_heldout.py" + (" --quick" if p.quick else "")
+    md = [
+        f"# {SUITE} task {p.task_id} from scripted demonstrations, held-out initial states "
+        "(issue 14)",
+        "",
+        f"Regenerate: `MUJOCO_GL=egl nice .venv/bin/python {regen}` (commit `{commit}`; "
+        f"resumable, runs and cells under `{p.root}`).",
+        "",
+        f"Protocol: {p.demos} scripted demonstrations (agent-view and wrist images at {SIZE} px, "
+        f"8-D proprioceptive state, the task's instruction) from the fixed initial states "
+        f"{TRAIN_START}-{TRAIN_START + p.demos - 1}; `mpcot train experiment=libero_cpu` "
+        "(the last checkpoint: LIBERO has no states outside its 50 fixed ones to "
+        "choose a checkpoint on); MPCoT with the study's path mechanism "
+        f"(`{' '.join(MPCOT_DESIGN)}`). Evaluation: the standard protocol (10 settle steps, "
+        f"the suite's step limit, success from the task's predicates) on the held-out initial "
+        f"states 0-{p.held_out - 1}, the same states for every cell; training seed {p.seed}.",
+        "",
+        "| variant | (K, M) | successes | rate [95 % CI] | episodes / hour |",
+        "|---|---|---|---|---|",
+        *lines,
+        "",
+        *(["Paired tests on the same initial states:", "", *tests, ""] if tests else []),
+        *(["Costs on this 2-core machine: " + "; ".join(costs) + ".", ""] if costs else []),
+    ]
+    atomic_write_text(p.report_dir / "libero_heldout.md", "\n".join(md) + "\n")
+    return "\n".join(md)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--report-only", action="store_true")
+    ap.add_argument("--quick", action="store_true", help="a smoke run (2 demos, 4 steps)")
+    ap.add_argument("--task-id", type=int, default=TASK_ID, help="LIBERO-Object task index")
+    ap.add_argument("--seed", type=int, default=0, help="training seed")
+    args = ap.parse_args(argv)
+    p = Plan(args.quick, args.task_id, args.seed)
+    if not args.report_only:
+        stage_demos(p)
+        for variant in ("direct", "mpcot"):
+            stage_train(p, variant)
+        for variant, k, m in CELLS:
+            stage_eval(p, variant, k, m)
+    print(report(p))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
