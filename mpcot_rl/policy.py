@@ -255,6 +255,8 @@ class PolicyConfig:
     """"absolute" (the paper's sigma_e) or "relative" (codes scaled by the context's RMS)."""
     bypass_prob: float = 0.0
     """Probability that a compute-dropout training call is the (0, 1) bypass."""
+    min_train_width: int = 2
+    """Smallest M_hat compute dropout draws: 2, or 1 to also train single refined paths."""
     jitter_scale: float | None = None
     """Per-step training jitter std (None: code_scale / 2, see LatentReasoner)."""
     aggregation: str = "soft"
@@ -327,6 +329,8 @@ class PolicyConfig:
             )
         if not 0.0 <= self.bypass_prob <= 1.0:
             raise ValueError(f"bypass_prob must be in [0, 1], got {self.bypass_prob!r}")
+        if self.min_train_width not in (1, 2):
+            raise ValueError(f"min_train_width must be 1 or 2, got {self.min_train_width!r}")
         if self.aggregation not in AGGREGATIONS:
             raise ValueError(f"aggregation must be one of {AGGREGATIONS}, got {self.aggregation!r}")
         if not 0 <= self.dropout < 1:
@@ -459,6 +463,7 @@ class MPCoTPolicy(TensorDictModuleBase):
             compute_dropout=config.compute_dropout,
             code_scale_mode=config.code_scale_mode,
             bypass_prob=config.bypass_prob,
+            min_train_width=config.min_train_width,
             expansion=config.expansion,
             scorer_hidden=config.scorer_hidden,
         )
@@ -790,6 +795,7 @@ REASONER_FIELDS: tuple[str, ...] = (
     "dropout",
     "compute_dropout",
     "bypass_prob",
+    "min_train_width",
     "max_width",
     "expansion",
     "scorer_hidden",

@@ -232,10 +232,13 @@ class LatentReasoner(TensorDictModuleBase):
     jitter's) while the refiner still sees fresh noise every step.
 
     Compute dropout (``compute_dropout=True``, training only): each call draws one
-    ``K_hat ~ U{1..K}`` (``K_hat = 0`` when ``K = 0``) and ``M_hat ~ U{min(2, M)..M}`` for the whole
-    batch (paths stay one batched call). ``M_hat`` stays >= 2 when ``M >= 2`` because with a single
-    path the path-average advantage and the diversity term are identically zero, so such a call
-    would give the scorer no training signal. Only the first ``M_hat`` codes are used. With
+    ``K_hat ~ U{1..K}`` (``K_hat = 0`` when ``K = 0``) and ``M_hat ~ U{min(m0, M)..M}`` for the
+    whole batch (paths stay one batched call), ``m0 = min_train_width``. By default ``m0 = 2``:
+    with a single path the path-average advantage and the diversity term are identically zero,
+    so such a call gives the scorer no training signal. ``m0 = 1`` also trains single refined
+    paths (behaviour cloning only on those calls), so that ``(K, 1)`` is a budget the head has
+    decoded in training rather than one it meets first at deployment. Only the first ``M_hat``
+    codes are used. With
     probability ``bypass_prob`` a call is instead the bypass ``(K_hat, M_hat) = (0, 1)``, so that
     the head also learns to decode the unrefined context and the same checkpoint can run at
     ``(0, 1)`` as a direct-decoding baseline (without it the head only ever sees refined latents).
@@ -266,6 +269,7 @@ class LatentReasoner(TensorDictModuleBase):
         bypass_prob: probability that a compute-dropout call is the (0, 1) bypass.
         code_seed: seed of the inference code bank (7, the paper's); other seeds give other,
             equally valid code sets (used to average path diagnostics over code draws).
+        min_train_width: smallest ``M_hat`` compute dropout draws (2, or 1: see above).
 
     Examples:
         >>> from tensordict import TensorDict
@@ -299,6 +303,7 @@ class LatentReasoner(TensorDictModuleBase):
         code_scale_mode: str = "absolute",
         bypass_prob: float = 0.0,
         code_seed: int = INFERENCE_CODE_SEED,
+        min_train_width: int = 2,
     ) -> None:
         super().__init__()
         if code_scale_mode not in CODE_SCALE_MODES:
@@ -307,6 +312,8 @@ class LatentReasoner(TensorDictModuleBase):
             )
         if not 0.0 <= bypass_prob <= 1.0:
             raise ValueError(f"bypass_prob must be in [0, 1], got {bypass_prob!r}")
+        if min_train_width not in (1, 2):
+            raise ValueError(f"min_train_width must be 1 or 2, got {min_train_width!r}")
         if isinstance(dim, bool) or not isinstance(dim, int) or dim < 1:
             raise ValueError(f"dim must be an integer >= 1, got {dim!r}")
         if isinstance(max_width, bool) or not isinstance(max_width, int) or max_width < 1:
@@ -329,6 +336,7 @@ class LatentReasoner(TensorDictModuleBase):
         self.check_inputs = bool(check_inputs)
         self.code_scale_mode = code_scale_mode
         self.bypass_prob = float(bypass_prob)
+        self.min_train_width = int(min_train_width)
         self.refiner = Refiner(dim, expansion=expansion, dropout=dropout)
         self.scorer = PathScorer(dim, hidden=scorer_hidden)
         # Inference codes: row m is drawn by the m-th call on a generator seeded with 7, so row m
@@ -435,7 +443,7 @@ class LatentReasoner(TensorDictModuleBase):
                 return 0, 1
             if depth > 0:
                 depth = int(torch.randint(1, depth + 1, ()).item())
-            low = min(2, width)
+            low = min(self.min_train_width, width)
             width = int(torch.randint(low, width + 1, ()).item())
         return depth, width
 

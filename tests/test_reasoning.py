@@ -236,6 +236,24 @@ def test_compute_dropout_draws_smaller_budgets_in_training_only() -> None:
     assert len(depths) == 3
 
 
+def test_min_train_width_one_also_trains_single_refined_paths() -> None:
+    reasoner = _reasoner(depth=3, width=4, compute_dropout=True, min_train_width=1)
+    depths: list[int] = []
+    step = reasoner.refiner.step
+    reasoner.refiner.step = lambda z, c: (depths.append(1), step(z, c))[1]  # type: ignore[method-assign]
+    c = torch.randn(2, D)
+    refined_widths = set()
+    torch.manual_seed(0)
+    for _ in range(60):
+        depths.clear()
+        width = reasoner.train()(_td(c))["paths"].batch_size[-1]
+        if depths:  # a refined call (K_hat >= 1)
+            refined_widths.add(width)
+    assert refined_widths == {1, 2, 3, 4}
+    with pytest.raises(ValueError, match=r"min_train_width must be 1 or 2, got 0"):
+        _reasoner(min_train_width=0)
+
+
 def test_batch_shapes() -> None:
     reasoner = _reasoner(depth=1, width=3).eval()
     out = reasoner(_td(torch.randn(D)))

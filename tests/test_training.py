@@ -740,3 +740,34 @@ def test_no_global_seeding_outside_seed_everything() -> None:
         if call and id(node) not in allowed:
             found.append(f"line {node.lineno}: {ast.unparse(node)}")
     assert not found, found
+
+
+def test_a_single_refined_path_trains_with_finite_losses(demos: Path, tmp_path: Path) -> None:
+    """reasoner.min_train_width=1: a (K_hat >= 1, M_hat = 1) call has no path-average advantage
+    and no diversity pair, but behaviour cloning still trains the refiner and head through it."""
+    cfg = training.load_config(
+        tiny_overrides(
+            demos,
+            tmp_path / "run",
+            "reasoner.min_train_width=1",
+            "reasoner.code_scale=0.5",
+            "reasoner.code_scale_mode=relative",
+            "loss.gamma_div=median",
+            "loss.lambda_wta=1.0",
+            "loss.evaluator=none",
+        )
+    )
+    parts = training.build_components(cfg, torch.device("cpu"))
+    policy, loss = parts.policy, parts.loss
+    assert policy.reasoner.min_train_width == 1
+    policy.train()
+    policy.reasoner.set_budget(3, 1)  # compute dropout can then only draw M_hat = 1, K_hat >= 1
+    policy.reasoner.bypass_prob = 0.0
+    torch.manual_seed(0)
+    out = loss(parts.train_data.sample())
+    total = training.total_loss(out)
+    assert torch.isfinite(total)
+    total.backward()
+    grads = [p.grad for p in policy.reasoner.refiner.parameters() if p.grad is not None]
+    assert grads and all(torch.isfinite(g).all() for g in grads)
+    assert any(g.abs().sum() > 0 for g in grads)
