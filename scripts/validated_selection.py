@@ -28,6 +28,10 @@ Usage::
     nice .venv/bin/python scripts/validated_selection.py --head flow
     .venv/bin/python scripts/validated_selection.py --report-only
     .venv/bin/python scripts/validated_selection.py --quick         # a 3-minute smoke run
+    # an MPCoT variant on a setting: its own runs, cells and report, the same direct runs
+    nice .venv/bin/python scripts/validated_selection.py --setting LiftPegUpright:100 \
+        --data-dir data/headroom --extra '...' --variant width1 \
+        --mpcot-extra 'reasoner.min_train_width=1'
 """
 
 from __future__ import annotations
@@ -81,8 +85,12 @@ class Plan:
         episodes: int | None = None,
         val_every: int | None = None,
         val_episodes: int | None = None,
+        variant: str | None = None,
+        mpcot_extra: tuple[str, ...] = (),
     ) -> None:
         self.quick, self.head = quick, head
+        # an MPCoT variant (its own runs and cells, the same direct runs and cells)
+        self.variant, self.mpcot_extra = variant, tuple(mpcot_extra)
         default = "outputs/validated" if head == "l1" else f"outputs/validated_{head}"
         root = Path(os.environ.get("MPCOT_VALIDATED_OUT", default))
         self.work = root / "quick" if quick else root
@@ -99,6 +107,8 @@ class Plan:
         if not self.default_setting:
             self.suffix += f"_{self.setting.name}"
         self.cell_prefix = "" if self.default_setting else f"{self.setting.name}/"
+        if variant:
+            self.suffix += f"_{variant}"
         self.head_overrides = () if head == "l1" else (f"policy.head={head}",)
         self.extra = tuple(extra)
         from mpcot_rl.envs.tasks import get_task
@@ -134,12 +144,21 @@ class Plan:
             cli.append(f"--val-every {val_every}")
         if val_episodes:
             cli.append(f"--val-episodes {val_episodes}")
+        if variant:
+            cli.append(f"--variant {variant} --mpcot-extra '" + " ".join(mpcot_extra) + "'")
         self.cli_suffix = "".join(" " + c for c in cli)
 
     def run_dir(self, arm: str, seed: int) -> Path:
+        if arm == "mpcot" and self.variant:
+            return self.study.run_dir(self.setting, arm, seed, design=self.variant)
         return self.study.run_dir(self.setting, arm, seed)
 
     def cell_dir(self, arm: str, k: int, m: int, seed: int) -> Path:
+        tag = f"{arm}-{self.variant}" if arm == "mpcot" and self.variant else arm
+        return self.work / "cells" / f"{self.cell_prefix}{tag}-s{seed}_K{k}_M{m}"
+
+    def base_cell_dir(self, arm: str, k: int, m: int, seed: int) -> Path:
+        """The same cell of the plain MPCoT runs (for ``--variant``)."""
         return self.work / "cells" / f"{self.cell_prefix}{arm}-s{seed}_K{k}_M{m}"
 
     def l1_cell_dir(self, arm: str, k: int, m: int, seed: int) -> Path:
@@ -154,11 +173,13 @@ def train_all(p: Plan, seeds: tuple[int, ...] | None = None) -> None:
                 *p.head_overrides,
                 *p.extra,
                 *(DESIGN_CANDIDATES[DESIGN] if arm == "mpcot" else ()),
+                *(p.mpcot_extra if arm == "mpcot" else ()),
                 f"eval.every={p.val_every}",
                 f"eval.episodes={p.val_episodes}",
                 f"eval.budget=[{k},{m}]",
             ]
-            p.study.train(p.setting, arm, seed, extra)
+            design = p.variant if arm == "mpcot" else None
+            p.study.train(p.setting, arm, seed, extra, design=design)
 
 
 def long_dir(p: Plan, steps: int, seed: int) -> Path:
@@ -286,6 +307,11 @@ def report(p: Plan, long: tuple[int, list[int]] | None = None) -> str:
     )
     if p.extra:
         head_text += f" Both arms also: `{' '.join(p.extra)}`."
+    if p.variant:
+        head_text += (
+            f" MPCoT variant `{p.variant}`: also `{' '.join(p.mpcot_extra)}` (its own runs and "
+            "cells; the direct arm's are those of the plain comparison)."
+        )
     if p.no_progress:
         head_text += (
             f" {p.setting.task} has no scoring family in the privileged progress evaluator, so "
@@ -391,6 +417,8 @@ def report(p: Plan, long: tuple[int, list[int]] | None = None) -> str:
     if p.head != "l1":
         md += head_comparison(p, done)
         md += branch_diagnostics(p)
+    if p.variant:
+        md += head_comparison(p, done, variant=True)
     if _plot_width(p, commit):
         md += [f"![success vs M](validated_selection{p.suffix}_width.png)", ""]
     if long is not None:
@@ -411,13 +439,18 @@ def report(p: Plan, long: tuple[int, list[int]] | None = None) -> str:
     return text
 
 
-def head_comparison(p: Plan, done: list[tuple[str, int, int]]) -> list[str]:
-    """This head's cells against the L1 head's on the same evaluation seeds (paired)."""
+def head_comparison(
+    p: Plan, done: list[tuple[str, int, int]], *, variant: bool = False
+) -> list[str]:
+    """This head's cells against the L1 head's on the same evaluation seeds (paired); with
+    ``variant``, the MPCoT variant's cells against the plain MPCoT runs' instead."""
     lines = []
     for c in done:
+        if variant and c[0] != "mpcot":
+            continue
         per, pooled_a, pooled_b = [], [], []
         for seed in p.seeds:
-            l1 = p.l1_cell_dir(*c, seed) / "episodes.csv"
+            l1 = (p.base_cell_dir if variant else p.l1_cell_dir)(*c, seed) / "episodes.csv"
             if not l1.exists():
                 break
             seeds_a, a = outcomes(p, *c, seed)
@@ -436,6 +469,19 @@ def head_comparison(p: Plan, done: list[tuple[str, int, int]]) -> list[str]:
     if not lines:
         return []
     seeds = " | ".join(f"seed {s}" for s in p.seeds)
+    if variant:
+        return [
+            f"## MPCoT `{' '.join(p.mpcot_extra)}` ({p.variant}) against plain MPCoT",
+            "",
+            f"Successes of {p.episodes} of the variant vs the plain MPCoT runs (same recipe, "
+            "arm, budget, seeds and evaluation episodes); in brackets episodes only the variant "
+            "/ only the plain runs solved and the exact McNemar p.",
+            "",
+            f"| cell | {seeds} | pooled |",
+            "|---|" + "---|" * (len(p.seeds) + 1),
+            *lines,
+            "",
+        ]
     return [
         f"## {p.head} head against the L1 head (same arm, budget, seeds and evaluation episodes)",
         "",
@@ -599,7 +645,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--val-episodes", type=int, default=None, help=f"validation episodes ({VAL_EPISODES})"
     )
+    ap.add_argument(
+        "--variant",
+        default=None,
+        help="name of an MPCoT variant (its own runs, cells and report; the direct arm is "
+        "shared), e.g. width1 with --mpcot-extra 'reasoner.min_train_width=1'",
+    )
+    ap.add_argument("--mpcot-extra", default="", help="the variant's MPCoT-only overrides")
     args = ap.parse_args(argv)
+    if bool(args.variant) != bool(args.mpcot_extra.strip()):
+        ap.error("--variant and --mpcot-extra go together")
+    if args.variant and not args.variant.replace("_", "").isalnum():
+        ap.error(f"--variant must be a short name of letters, digits and _, got {args.variant!r}")
     setting = None
     if args.setting:
         task, _, demos = args.setting.partition(":")
@@ -619,6 +676,8 @@ def main(argv: list[str] | None = None) -> int:
         episodes=args.episodes,
         val_every=args.val_every,
         val_episodes=args.val_episodes,
+        variant=args.variant,
+        mpcot_extra=tuple(args.mpcot_extra.split()),
     )
     long = None
     if args.long_steps > 0:
