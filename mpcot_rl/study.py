@@ -433,7 +433,7 @@ class Study:
         split: str,
         episodes: int,
     ) -> dict[str, Any]:
-        from mpcot_rl.evaluation import evaluate_checkpoint
+        from mpcot_rl.evaluation import checkpoint_latency, evaluate_checkpoint
         from mpcot_rl.sweep import weights_digest
 
         run = policy.parent
@@ -447,28 +447,24 @@ class Study:
             if cached.get("fingerprint") == fingerprint:
                 return cached
         adopted = self._adoptable(policy, setting, k, m, agg, split=split, episodes=episodes)
-        if adopted is not None:
+        if adopted is not None:  # the same episodes, already run: only the latency is timed
             summary, source = adopted
-            from mpcot_rl.evaluation import checkpoint_latency
-
             summary["latency_ms"] = checkpoint_latency(
                 policy, (k, m), task=setting.task, aggregation=agg
             )
             summary["adopted_from"] = str(source)
-            summary["fingerprint"] = fingerprint
-            atomic_write_text(path, json.dumps(summary, indent=2, sort_keys=True) + "\n")
-            return summary
-        summary = evaluate_checkpoint(
-            policy,
-            task=setting.task,
-            episodes=episodes,
-            workers=self.plan.workers,
-            budget=(k, m),
-            aggregation=agg,
-            split=split,
-            latency=True,
-            show_progress=False,
-        )
+        else:
+            summary = evaluate_checkpoint(
+                policy,
+                task=setting.task,
+                episodes=episodes,
+                workers=self.plan.workers,
+                budget=(k, m),
+                aggregation=agg,
+                split=split,
+                latency=True,
+                show_progress=False,
+            )
         summary["fingerprint"] = fingerprint
         atomic_write_text(path, json.dumps(summary, indent=2, sort_keys=True) + "\n")
         return summary
