@@ -35,24 +35,21 @@ import time
 from pathlib import Path
 
 from mpcot_rl.metrics import atomic_write_text, mcnemar_exact, wilson_interval
+from mpcot_rl.study import DESIGN_CANDIDATES
 
 SUITE, TASK_ID, SIZE = "libero_object", 0, 64
 TRAIN_START, TRAIN_STATES, HELD_OUT = 25, 25, 25
 ROOT = Path(os.environ.get("MPCOT_LIBERO_OUT", "outputs/libero_heldout"))
 DATA = Path(os.environ.get("MPCOT_LIBERO_DATA", "data/libero_scripted"))
-MPCOT_DESIGN = (
-    "reasoner.code_scale=0.5",
-    "reasoner.code_scale_mode=relative",
-    "loss.gamma_div=median",
-    "loss.lambda_wta=1.0",
-    "model.train_budget=[5,4]",
-)
-"""The study's path mechanism (``mpcot_rl.study.DESIGN_CANDIDATES['geometry_wta_deep']``)."""
+DESIGN = "geometry_wta_deep"
+"""The study's path mechanism (``mpcot_rl.study.DESIGN_CANDIDATES``); ``--design`` picks another
+candidate, whose runs and cells get its name."""
 CELLS: tuple[tuple[str, int, int], ...] = (("direct", 0, 1), ("mpcot", 5, 4), ("mpcot", 0, 1))
 COLUMNS = (
     "suite",
     "task_id",
     "variant",
+    "design",
     "train_seed",
     "K",
     "M",
@@ -63,8 +60,8 @@ COLUMNS = (
 
 
 class Plan:
-    def __init__(self, quick: bool, task_id: int, seed: int) -> None:
-        self.quick, self.task_id, self.seed = quick, task_id, seed
+    def __init__(self, quick: bool, task_id: int, seed: int, design: str = DESIGN) -> None:
+        self.quick, self.task_id, self.seed, self.design = quick, task_id, seed, design
         self.root = ROOT / "quick" if quick else ROOT
         self.demos = 2 if quick else TRAIN_STATES
         self.held_out = 1 if quick else HELD_OUT
@@ -79,11 +76,18 @@ class Plan:
         )
         self.max_steps = 16 if quick else None
 
-    def run_dir(self, variant: str) -> Path:
-        return self.root / "runs" / f"{SUITE}{self.task_id}-{variant}-s{self.seed}"
+    def tag(self, variant: str, design: str | None = None) -> str:
+        """Run name: the default design keeps the plain ``mpcot`` name."""
+        design = self.design if design is None else design
+        if variant == "mpcot" and design != DESIGN:
+            variant = f"mpcot-{design}"
+        return f"{SUITE}{self.task_id}-{variant}-s{self.seed}"
 
-    def cell_dir(self, variant: str, k: int, m: int) -> Path:
-        return self.root / "cells" / f"{SUITE}{self.task_id}-{variant}-s{self.seed}_K{k}_M{m}"
+    def run_dir(self, variant: str, design: str | None = None) -> Path:
+        return self.root / "runs" / self.tag(variant, design)
+
+    def cell_dir(self, variant: str, k: int, m: int, design: str | None = None) -> Path:
+        return self.root / "cells" / f"{self.tag(variant, design)}_K{k}_M{m}"
 
 
 def stage_demos(p: Plan) -> dict:
@@ -120,7 +124,7 @@ def stage_train(p: Plan, variant: str) -> Path:
             f"data.path={p.data}",
             f"seed={p.seed}",
             f"out_dir={out}",
-            *(MPCOT_DESIGN if variant == "mpcot" else ()),
+            *(DESIGN_CANDIDATES[p.design] if variant == "mpcot" else ()),
             *p.quick_overrides,
         ]
     )
@@ -158,33 +162,49 @@ def stage_eval(p: Plan, variant: str, k: int, m: int) -> dict:
     )
 
 
-def outcomes(p: Plan, variant: str, k: int, m: int) -> dict[int, int]:
+def outcomes(p: Plan, variant: str, k: int, m: int, design: str | None = None) -> dict[int, int]:
     """Init state -> success of one cell, from its per-episode files."""
     rows: dict[int, int] = {}
-    for f in sorted(p.cell_dir(variant, k, m).glob("episodes_task*.csv")):
+    for f in sorted(p.cell_dir(variant, k, m, design).glob("episodes_task*.csv")):
         with open(f, newline="") as fh:
             rows.update({int(r["init_state_id"]): int(r["success"]) for r in csv.DictReader(fh)})
     return {s: v for s, v in rows.items() if s < p.held_out}
+
+
+def designs_on_disk(p: Plan) -> list[str]:
+    """The MPCoT designs with a run on disk, the default first."""
+    found = [d for d in DESIGN_CANDIDATES if (p.run_dir("mpcot", d) / "DONE").exists()]
+    return sorted(found, key=lambda d: (d != DESIGN, list(DESIGN_CANDIDATES).index(d)))
 
 
 def report(p: Plan) -> str:
     commit = subprocess.run(
         ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True
     ).stdout.strip()
+    designs = designs_on_disk(p) or [p.design]
+    cells = [("direct", 0, 1, "")] + [
+        (v, k, m, d) for d in designs for v, k, m in CELLS if v == "mpcot"
+    ]
     rows, lines = [], []
-    for variant, k, m in CELLS:
-        got = outcomes(p, variant, k, m)
+    for variant, k, m, design in cells:
+        got = outcomes(p, variant, k, m, design or None)
+        name = design or "-"
         if len(got) < p.held_out:
-            lines.append(f"| {variant} | ({k}, {m}) | {len(got)}/{p.held_out} run | -- | -- |")
+            lines.append(
+                f"| {variant} | {name} | ({k}, {m}) | {len(got)}/{p.held_out} run | -- | -- |"
+            )
             continue
         n, s = len(got), sum(got.values())
         lo, hi = wilson_interval(s, n)
-        summary = json.loads((p.cell_dir(variant, k, m) / "summary.json").read_text())
+        summary = json.loads(
+            (p.cell_dir(variant, k, m, design or None) / "summary.json").read_text()
+        )
         rows.append(
             {
                 "suite": SUITE,
                 "task_id": p.task_id,
                 "variant": variant,
+                "design": design,
                 "train_seed": p.seed,
                 "K": k,
                 "M": m,
@@ -194,7 +214,7 @@ def report(p: Plan) -> str:
             }
         )
         lines.append(
-            f"| {variant} | ({k}, {m}) | {s}/{n} | {100 * s / n:.0f} % "
+            f"| {variant} | {name} | ({k}, {m}) | {s}/{n} | {100 * s / n:.0f} % "
             f"[{100 * lo:.0f}, {100 * hi:.0f}] | {summary.get('episodes_per_hour', 0):.0f} |"
         )
     p.report_dir.mkdir(parents=True, exist_ok=True)
@@ -206,14 +226,17 @@ def report(p: Plan) -> str:
     writer.writerows(rows)
     atomic_write_text(p.report_dir / "libero_heldout.csv", buf.getvalue())
     tests = []
-    for a, b in ((("direct", 0, 1), ("mpcot", 5, 4)), (("mpcot", 0, 1), ("mpcot", 5, 4))):
-        oa, ob = outcomes(p, *a), outcomes(p, *b)
+    pairs = [((("direct", 0, 1), None), (("mpcot", 5, 4), d)) for d in designs]
+    pairs += [((("mpcot", 0, 1), d), (("mpcot", 5, 4), d)) for d in designs]
+    for (a, da), (b, db) in pairs:
+        oa, ob = outcomes(p, *a, da), outcomes(p, *b, db)
         if len(oa) == len(ob) == p.held_out:
             keys = sorted(oa)
             t = mcnemar_exact([oa[s] for s in keys], [ob[s] for s in keys])
             tests.append(
-                f"- {a[0]} {a[1:]} vs {b[0]} {b[1:]}: only the first succeeds on {t['n10']} "
-                f"states, only the second on {t['n01']}, exact McNemar p = {t['p_value']:.3g}."
+                f"- {a[0]} {a[1:]}{f' ({da})' if da else ''} vs {b[0]} {b[1:]} ({db}): only the "
+                f"first succeeds on {t['n10']} states, only the second on {t['n01']}, exact "
+                f"McNemar p = {t['p_value']:.3g}."
             )
     meta_file = p.data / "metadata.json"
     meta = json.loads(meta_file.read_text()) if meta_file.exists() else {}
@@ -226,30 +249,34 @@ def report(p: Plan) -> str:
             f"{meta.get('success_rate', 0):.2f}, {run.get('seconds_per_episode', 0):.1f} s per "
             f"episode with {SIZE} px images"
         )
-    for variant in ("direct", "mpcot"):
-        done = p.run_dir(variant) / "DONE"
+    for variant, design in [("direct", None)] + [("mpcot", d) for d in designs]:
+        done = p.run_dir(variant, design) / "DONE"
         if done.exists():
             d = json.loads(done.read_text())
-            costs.append(f"{variant} training: {d['steps']} steps in {d['seconds'] / 60:.1f} min")
+            label = variant if design is None else f"{variant} {design}"
+            costs.append(f"{label} training: {d['steps']} steps in {d['seconds'] / 60:.1f} min")
     regen = "scripts/libero_heldout.py" + (" --quick" if p.quick else "")
+    regen_designs = "".join(f"; `... --design {d}`" for d in designs if d != DESIGN)
     md = [
         f"# {SUITE} task {p.task_id} from scripted demonstrations, held-out initial states "
         "(issue 14)",
         "",
-        f"Regenerate: `MUJOCO_GL=egl nice .venv/bin/python {regen}` (commit `{commit}`; "
-        f"resumable, runs and cells under `{p.root}`).",
+        f"Regenerate: `MUJOCO_GL=egl nice .venv/bin/python {regen}`{regen_designs} (commit "
+        f"`{commit}`; resumable, runs and cells under `{p.root}`).",
         "",
         f"Protocol: {p.demos} scripted demonstrations (agent-view and wrist images at {SIZE} px, "
         f"8-D proprioceptive state, the task's instruction) from the fixed initial states "
         f"{TRAIN_START}-{TRAIN_START + p.demos - 1}; `mpcot train experiment=libero_cpu` "
         "(the last checkpoint: LIBERO has no states outside its 50 fixed ones to "
-        "choose a checkpoint on); MPCoT with the study's path mechanism "
-        f"(`{' '.join(MPCOT_DESIGN)}`). Evaluation: the standard protocol (10 settle steps, "
+        "choose a checkpoint on); MPCoT with one of the study's path-mechanism candidates "
+        "(`mpcot_rl.study.DESIGN_CANDIDATES`: "
+        + "; ".join(f"{d}: `{' '.join(DESIGN_CANDIDATES[d])}`" for d in designs)
+        + "). Evaluation: the standard protocol (10 settle steps, "
         f"the suite's step limit, success from the task's predicates) on the held-out initial "
         f"states 0-{p.held_out - 1}, the same states for every cell; training seed {p.seed}.",
         "",
-        "| variant | (K, M) | successes | rate [95 % CI] | episodes / hour |",
-        "|---|---|---|---|---|",
+        "| variant | design | (K, M) | successes | rate [95 % CI] | episodes / hour |",
+        "|---|---|---|---|---|---|",
         *lines,
         "",
         *(["Paired tests on the same initial states:", "", *tests, ""] if tests else []),
@@ -265,8 +292,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="a smoke run (2 demos, 4 steps)")
     ap.add_argument("--task-id", type=int, default=TASK_ID, help="LIBERO-Object task index")
     ap.add_argument("--seed", type=int, default=0, help="training seed")
+    ap.add_argument(
+        "--design",
+        default=DESIGN,
+        choices=sorted(DESIGN_CANDIDATES),
+        help=f"MPCoT's path-mechanism candidate ({DESIGN}); the direct runs are shared",
+    )
     args = ap.parse_args(argv)
-    p = Plan(args.quick, args.task_id, args.seed)
+    p = Plan(args.quick, args.task_id, args.seed, args.design)
     if not args.report_only:
         stage_demos(p)
         for variant in ("direct", "mpcot"):
