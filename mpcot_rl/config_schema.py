@@ -114,6 +114,7 @@ class DataNode:
     val_fraction: float = 0.1  # episodes held out for the validation loss (never eval seeds)
     max_episodes: Optional[int] = None  # noqa: UP045 - first N demonstrations only; None: all
     trim_after_success: Optional[int] = None  # noqa: UP045 - keep N steps after first success
+    drop_noops: bool = False  # drop steps with no motion and an unchanged gripper (OpenVLA's)
 
 
 @dataclasses.dataclass

@@ -21,7 +21,7 @@ from typing import Any
 import torch
 from tensordict import TensorDictBase
 
-__all__ = ["DemoSequences", "split_episodes"]
+__all__ = ["DemoSequences", "noop_steps", "split_episodes"]
 
 
 class DemoSequences:
@@ -34,6 +34,9 @@ class DemoSequences:
         horizon: ``H``, the action chunk length.
         batch_size: ``B`` sequences per sample.
         episodes: if given, only these episode ids are sampled (train/validation split).
+        instruction: the set's instruction (default: the first step's, if stored).
+        trim_after_success: cut each episode this many steps after its first success.
+        drop_noops: drop the no-op steps of each episode (:func:`noop_steps`).
     """
 
     def __init__(
@@ -47,6 +50,7 @@ class DemoSequences:
         episodes: Sequence[int] | None = None,
         instruction: str | None = None,
         trim_after_success: int | None = None,
+        drop_noops: bool = False,
     ) -> None:
         from torchrl.envs.transforms import ActionChunkTransform
 
@@ -61,7 +65,9 @@ class DemoSequences:
             first = storage[:1]
             if "language_instruction" in first:
                 instruction = first[0]["language_instruction"]
-        storage = _training_view(storage, episodes, trim_after_success=trim_after_success)
+        storage = _training_view(
+            storage, episodes, trim_after_success=trim_after_success, drop_noops=drop_noops
+        )
         self.storage = storage
         longest = int(torch.bincount(storage[:]["episode"]).max())
         if longest < self.window:
@@ -89,8 +95,41 @@ class DemoSequences:
         return batch
 
 
+def noop_steps(action: torch.Tensor, episode: torch.Tensor, tol: float = 1e-4) -> torch.Tensor:
+    """Which steps are no-ops: no arm motion and the same gripper command as the step before.
+
+    OpenVLA's filter for its LIBERO data (a policy cloned from demonstrations that pause, e.g.
+    while the gripper closes, sees the same observation for several steps followed by different
+    actions and can stall there for ever): a step is a no-op when the norm of its arm dimensions
+    (all but the last, the gripper) is below ``tol`` and its gripper command equals the
+    previous step's in the same episode. The first and the last step of an episode are never
+    no-ops (the last one carries the episode's end). For single-arm relative (delta) actions
+    with the gripper last.
+
+    Args:
+        action: ``[N, A]`` actions of consecutive steps.
+        episode: ``[N]`` episode ids of the steps.
+        tol: largest arm-action norm of a no-op.
+
+    Examples:
+        >>> a = torch.tensor([[0.5, -1.0], [0.0, 1.0], [0.0, 1.0], [0.0, 1.0], [0.3, 1.0]])
+        >>> noop_steps(a, torch.zeros(5, dtype=torch.long)).tolist()
+        [False, False, True, True, False]
+    """
+    still = action[:, :-1].norm(dim=-1) < tol
+    same_gripper = torch.zeros_like(still)
+    same_gripper[1:] = (action[1:, -1] == action[:-1, -1]) & (episode[1:] == episode[:-1])
+    not_last = torch.zeros_like(still)
+    not_last[:-1] = episode[1:] == episode[:-1]
+    return still & same_gripper & not_last
+
+
 def _training_view(
-    storage: Any, episodes: Sequence[int] | None, *, trim_after_success: int | None = None
+    storage: Any,
+    episodes: Sequence[int] | None,
+    *,
+    trim_after_success: int | None = None,
+    drop_noops: bool = False,
 ) -> Any:
     """The rows to sample from, without per-step strings, in memory unless they hold images.
 
@@ -99,7 +138,9 @@ def _training_view(
     small (kilobytes per episode) and are copied out of the memmap, which makes indexing cheap;
     sets with images stay memory-mapped. ``("observation", "state_history")`` ``[s_{t-1}; s_t]``
     is added (``s_{-1} = s_0``, as TorchRL's ``CatFrames`` pads at a reset). With
-    ``trim_after_success=n`` each episode is cut ``n`` steps after its first success.
+    ``trim_after_success=n`` each episode is cut ``n`` steps after its first success; with
+    ``drop_noops`` the :func:`noop_steps` are removed (before the history is built, so that
+    ``s_{t-1}`` is the previous kept step).
     """
     from torchrl.data import TensorStorage
 
@@ -112,6 +153,8 @@ def _training_view(
         data = data.to_tensordict()
     if trim_after_success is not None:
         data = _trim_after_success(data, int(trim_after_success))
+    if drop_noops:
+        data = data[~noop_steps(data["action"], data["episode"])]
     if ("observation", "state") in keys:
         state = data["observation", "state"]
         first = torch.ones(data.shape[0], dtype=torch.bool)

@@ -506,6 +506,11 @@ def build_components(cfg: DictConfig, device: torch.device) -> TrainingComponent
             f"tasks, and {cfg.task.name} is a LIBERO suite; train with eval.every=0 and evaluate "
             f"the checkpoint with `mpcot eval CKPT --suite {cfg.task.name} --tasks N`"
         )
+    if bool(cfg.data.drop_noops) and cfg.task.action_interface != "relative_ee":
+        raise ValueError(
+            f"data.drop_noops needs relative (delta) actions; task.action_interface is "
+            f"{cfg.task.action_interface!r}, where a still arm is not a zero action"
+        )
     storage, meta = load_demos(cfg.data.path)
     if meta.get("control_mode") not in (None, cfg.task.control_mode):
         raise ValueError(
@@ -530,6 +535,7 @@ def build_components(cfg: DictConfig, device: torch.device) -> TrainingComponent
         batch_size=int(cfg.optim.batch_size),
         instruction=meta.get("instruction"),
         trim_after_success=cfg.data.trim_after_success,
+        drop_noops=bool(cfg.data.drop_noops),
     )
     train_data = DemoSequences(storage, episodes=train_eps, **sampler_kwargs)
     val_data = DemoSequences(storage, episodes=val_eps, **sampler_kwargs) if val_eps else None

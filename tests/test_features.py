@@ -116,6 +116,22 @@ def test_training_view_adds_the_state_history() -> None:
     assert hist[6].tolist() == [6.0, 6.0] and hist[7].tolist() == [6.0, 7.0]
 
 
+def test_training_view_drops_noop_steps_before_the_history() -> None:
+    data = _episodes()
+    action = torch.zeros(12, 2)  # [arm, gripper]
+    action[:, 0] = 0.5
+    action[1:4, 0] = 0.0  # episode 0: steps 1-3 still; 2 and 3 keep step 1's gripper command
+    action[1:4, 1] = 1.0
+    action[6:12, 0] = 0.0  # episode 1: still and constant throughout, last step kept
+    data["action"] = action
+    view = _training_view(data, None, drop_noops=True)[:]
+    assert view["frame"].tolist() == [0, 1, 4, 5, 0, 5]
+    hist = view["observation", "state_history"]
+    assert hist[2].tolist() == [1.0, 4.0]  # s_{t-1} is the previous kept step
+    assert view["next", "done"].squeeze(-1).tolist() == [0, 0, 0, 1, 0, 1]
+    assert _training_view(data, None)[:].shape == (12,)  # off by default
+
+
 @pytest.mark.sim
 def test_training_and_evaluation_build_the_same_state_history() -> None:
     """One real episode: the training view's ``[s_{t-1}; s_t]`` equals what ``CatFrames`` gives

@@ -106,6 +106,11 @@ def test_the_libero_experiment_composes_and_refuses_periodic_evaluation(tmp_path
     )
     with pytest.raises(ValueError, match=r"eval.every=100: .* --suite libero_object"):
         training.build_components(cfg, torch.device("cpu"))
+    cfg = training.load_config(
+        ["task.action_interface=absolute_joint", "data.drop_noops=true", f"data.path={tmp_path}"]
+    )
+    with pytest.raises(ValueError, match=r"data.drop_noops needs relative .* 'absolute_joint'"):
+        training.build_components(cfg, torch.device("cpu"))
 
 
 # ------------------------------------------------------------------------------ data
