@@ -50,6 +50,7 @@ COLUMNS = (
     "task_id",
     "variant",
     "design",
+    "drop_noops",
     "train_seed",
     "K",
     "M",
@@ -60,8 +61,11 @@ COLUMNS = (
 
 
 class Plan:
-    def __init__(self, quick: bool, task_id: int, seed: int, design: str = DESIGN) -> None:
+    def __init__(
+        self, quick: bool, task_id: int, seed: int, design: str = DESIGN, drop_noops: bool = False
+    ) -> None:
         self.quick, self.task_id, self.seed, self.design = quick, task_id, seed, design
+        self.drop_noops = drop_noops
         self.root = ROOT / "quick" if quick else ROOT
         self.demos = 2 if quick else TRAIN_STATES
         self.held_out = 1 if quick else HELD_OUT
@@ -76,18 +80,23 @@ class Plan:
         )
         self.max_steps = 16 if quick else None
 
-    def tag(self, variant: str, design: str | None = None) -> str:
-        """Run name: the default design keeps the plain ``mpcot`` name."""
+    def tag(self, variant: str, design: str | None = None, drop: bool | None = None) -> str:
+        """Run name: the default design and data keep the plain ``mpcot`` / ``direct`` names."""
         design = self.design if design is None else design
+        drop = self.drop_noops if drop is None else drop
         if variant == "mpcot" and design != DESIGN:
             variant = f"mpcot-{design}"
+        if drop:
+            variant += "-nonoop"
         return f"{SUITE}{self.task_id}-{variant}-s{self.seed}"
 
-    def run_dir(self, variant: str, design: str | None = None) -> Path:
-        return self.root / "runs" / self.tag(variant, design)
+    def run_dir(self, variant: str, design: str | None = None, drop: bool | None = None) -> Path:
+        return self.root / "runs" / self.tag(variant, design, drop)
 
-    def cell_dir(self, variant: str, k: int, m: int, design: str | None = None) -> Path:
-        return self.root / "cells" / f"{self.tag(variant, design)}_K{k}_M{m}"
+    def cell_dir(
+        self, variant: str, k: int, m: int, design: str | None = None, drop: bool | None = None
+    ) -> Path:
+        return self.root / "cells" / f"{self.tag(variant, design, drop)}_K{k}_M{m}"
 
 
 def stage_demos(p: Plan) -> dict:
@@ -125,6 +134,7 @@ def stage_train(p: Plan, variant: str) -> Path:
             f"seed={p.seed}",
             f"out_dir={out}",
             *(DESIGN_CANDIDATES[p.design] if variant == "mpcot" else ()),
+            *(["data.drop_noops=true"] if p.drop_noops else []),
             *p.quick_overrides,
         ]
     )
@@ -162,33 +172,44 @@ def stage_eval(p: Plan, variant: str, k: int, m: int) -> dict:
     )
 
 
-def outcomes(p: Plan, variant: str, k: int, m: int, design: str | None = None) -> dict[int, int]:
+def outcomes(
+    p: Plan, variant: str, k: int, m: int, design: str | None = None, drop: bool = False
+) -> dict[int, int]:
     """Init state -> success of one cell, from its per-episode files."""
     rows: dict[int, int] = {}
-    for f in sorted(p.cell_dir(variant, k, m, design).glob("episodes_task*.csv")):
+    for f in sorted(p.cell_dir(variant, k, m, design, drop).glob("episodes_task*.csv")):
         with open(f, newline="") as fh:
             rows.update({int(r["init_state_id"]): int(r["success"]) for r in csv.DictReader(fh)})
     return {s: v for s, v in rows.items() if s < p.held_out}
 
 
-def designs_on_disk(p: Plan) -> list[str]:
-    """The MPCoT designs with a run on disk, the default first."""
-    found = [d for d in DESIGN_CANDIDATES if (p.run_dir("mpcot", d) / "DONE").exists()]
-    return sorted(found, key=lambda d: (d != DESIGN, list(DESIGN_CANDIDATES).index(d)))
+def arms_on_disk(p: Plan) -> list[tuple[str, str | None, bool]]:
+    """``(variant, design, drop_noops)`` of every run on disk: the plain data first, direct
+    before MPCoT, the default design first."""
+    order = sorted(DESIGN_CANDIDATES, key=lambda d: (d != DESIGN, list(DESIGN_CANDIDATES).index(d)))
+    arms: list[tuple[str, str | None, bool]] = []
+    for drop in (False, True):
+        candidates = [("direct", None)] + [("mpcot", d) for d in order]
+        for variant, design in candidates:
+            if (p.run_dir(variant, design or DESIGN, drop) / "DONE").exists():
+                arms.append((variant, design, drop))
+    return arms
+
+
+def _label(variant: str, design: str | None, drop: bool) -> str:
+    return variant + (f" {design}" if design else "") + (" (no-ops dropped)" if drop else "")
 
 
 def report(p: Plan) -> str:
     commit = subprocess.run(
         ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True
     ).stdout.strip()
-    designs = designs_on_disk(p) or [p.design]
-    cells = [("direct", 0, 1, "")] + [
-        (v, k, m, d) for d in designs for v, k, m in CELLS if v == "mpcot"
-    ]
+    arms = arms_on_disk(p) or [("direct", None, p.drop_noops), ("mpcot", p.design, p.drop_noops)]
+    cells = [(v, k, m, d, drop) for v, d, drop in arms for cv, k, m in CELLS if cv == v]
     rows, lines = [], []
-    for variant, k, m, design in cells:
-        got = outcomes(p, variant, k, m, design or None)
-        name = design or "-"
+    for variant, k, m, design, drop in cells:
+        got = outcomes(p, variant, k, m, design or DESIGN, drop)
+        name = f"{design or '-'} | {'yes' if drop else 'no'}"
         if len(got) < p.held_out:
             lines.append(
                 f"| {variant} | {name} | ({k}, {m}) | {len(got)}/{p.held_out} run | -- | -- |"
@@ -196,15 +217,15 @@ def report(p: Plan) -> str:
             continue
         n, s = len(got), sum(got.values())
         lo, hi = wilson_interval(s, n)
-        summary = json.loads(
-            (p.cell_dir(variant, k, m, design or None) / "summary.json").read_text()
-        )
+        cell = p.cell_dir(variant, k, m, design or DESIGN, drop)
+        summary = json.loads((cell / "summary.json").read_text())
         rows.append(
             {
                 "suite": SUITE,
                 "task_id": p.task_id,
                 "variant": variant,
-                "design": design,
+                "design": design or "",
+                "drop_noops": int(drop),
                 "train_seed": p.seed,
                 "K": k,
                 "M": m,
@@ -226,18 +247,22 @@ def report(p: Plan) -> str:
     writer.writerows(rows)
     atomic_write_text(p.report_dir / "libero_heldout.csv", buf.getvalue())
     tests = []
-    pairs = [((("direct", 0, 1), None), (("mpcot", 5, 4), d)) for d in designs]
-    pairs += [((("mpcot", 0, 1), d), (("mpcot", 5, 4), d)) for d in designs]
-    for (a, da), (b, db) in pairs:
-        oa, ob = outcomes(p, *a, da), outcomes(p, *b, db)
-        if len(oa) == len(ob) == p.held_out:
-            keys = sorted(oa)
-            t = mcnemar_exact([oa[s] for s in keys], [ob[s] for s in keys])
-            tests.append(
-                f"- {a[0]} {a[1:]}{f' ({da})' if da else ''} vs {b[0]} {b[1:]} ({db}): only the "
-                f"first succeeds on {t['n10']} states, only the second on {t['n01']}, exact "
-                f"McNemar p = {t['p_value']:.3g}."
-            )
+    for variant, design, drop in arms:
+        if variant != "mpcot":
+            continue
+        pairs = [(("direct", 0, 1, DESIGN, drop), ("mpcot", 5, 4, design, drop))]
+        pairs.append((("mpcot", 0, 1, design, drop), ("mpcot", 5, 4, design, drop)))
+        for a, b in pairs:
+            oa, ob = outcomes(p, *a), outcomes(p, *b)
+            if len(oa) == len(ob) == p.held_out:
+                keys = sorted(oa)
+                t = mcnemar_exact([oa[s] for s in keys], [ob[s] for s in keys])
+                la = _label(a[0], a[3] if a[0] == "mpcot" else None, drop)
+                tests.append(
+                    f"- {la} {a[1:3]} vs {_label('mpcot', design, drop)} (5, 4): only the "
+                    f"first succeeds on {t['n10']} states, only the second on {t['n01']}, "
+                    f"exact McNemar p = {t['p_value']:.3g}."
+                )
     meta_file = p.data / "metadata.json"
     meta = json.loads(meta_file.read_text()) if meta_file.exists() else {}
     costs = []
@@ -249,19 +274,28 @@ def report(p: Plan) -> str:
             f"{meta.get('success_rate', 0):.2f}, {run.get('seconds_per_episode', 0):.1f} s per "
             f"episode with {SIZE} px images"
         )
-    for variant, design in [("direct", None)] + [("mpcot", d) for d in designs]:
-        done = p.run_dir(variant, design) / "DONE"
-        if done.exists():
-            d = json.loads(done.read_text())
-            label = variant if design is None else f"{variant} {design}"
-            costs.append(f"{label} training: {d['steps']} steps in {d['seconds'] / 60:.1f} min")
+    for variant, design, drop in arms:
+        done = p.run_dir(variant, design or DESIGN, drop) / "DONE"
+        d = json.loads(done.read_text())
+        costs.append(
+            f"{_label(variant, design, drop)} training: {d['steps']} steps in "
+            f"{d['seconds'] / 60:.1f} min"
+        )
     regen = "scripts/libero_heldout.py" + (" --quick" if p.quick else "")
-    regen_designs = "".join(f"; `... --design {d}`" for d in designs if d != DESIGN)
+    others = sorted(
+        {
+            (" --design " + d if d and d != DESIGN else "") + (" --drop-noops" if drop else "")
+            for _, d, drop in arms
+        }
+        - {""}
+    )
+    regen_more = "".join(f"; `... {o.strip()}`" for o in others)
+    designs = list(dict.fromkeys(d for _, d, _ in arms if d))
     md = [
         f"# {SUITE} task {p.task_id} from scripted demonstrations, held-out initial states "
         "(issue 14)",
         "",
-        f"Regenerate: `MUJOCO_GL=egl nice .venv/bin/python {regen}`{regen_designs} (commit "
+        f"Regenerate: `MUJOCO_GL=egl nice .venv/bin/python {regen}`{regen_more} (commit "
         f"`{commit}`; resumable, runs and cells under `{p.root}`).",
         "",
         f"Protocol: {p.demos} scripted demonstrations (agent-view and wrist images at {SIZE} px, "
@@ -271,12 +305,15 @@ def report(p: Plan) -> str:
         "choose a checkpoint on); MPCoT with one of the study's path-mechanism candidates "
         "(`mpcot_rl.study.DESIGN_CANDIDATES`: "
         + "; ".join(f"{d}: `{' '.join(DESIGN_CANDIDATES[d])}`" for d in designs)
-        + "). Evaluation: the standard protocol (10 settle steps, "
-        f"the suite's step limit, success from the task's predicates) on the held-out initial "
-        f"states 0-{p.held_out - 1}, the same states for every cell; training seed {p.seed}.",
+        + "); `no-ops dropped`: trained with `data.drop_noops=true` (OpenVLA's filter of steps "
+        "with no arm motion and an unchanged gripper command). Evaluation: the standard "
+        "protocol (10 settle steps, the suite's step limit, success from the task's predicates) "
+        f"on the held-out initial states 0-{p.held_out - 1}, the same states for every cell; "
+        f"training seed {p.seed}.",
         "",
-        "| variant | design | (K, M) | successes | rate [95 % CI] | episodes / hour |",
-        "|---|---|---|---|---|---|",
+        "| variant | design | no-ops dropped | (K, M) | successes | rate [95 % CI] | "
+        "episodes / hour |",
+        "|---|---|---|---|---|---|---|",
         *lines,
         "",
         *(["Paired tests on the same initial states:", "", *tests, ""] if tests else []),
@@ -298,8 +335,13 @@ def main(argv: list[str] | None = None) -> int:
         choices=sorted(DESIGN_CANDIDATES),
         help=f"MPCoT's path-mechanism candidate ({DESIGN}); the direct runs are shared",
     )
+    ap.add_argument(
+        "--drop-noops",
+        action="store_true",
+        help="train both arms with data.drop_noops=true (own runs and cells)",
+    )
     args = ap.parse_args(argv)
-    p = Plan(args.quick, args.task_id, args.seed, args.design)
+    p = Plan(args.quick, args.task_id, args.seed, args.design, args.drop_noops)
     if not args.report_only:
         stage_demos(p)
         for variant in ("direct", "mpcot"):
