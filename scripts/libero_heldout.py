@@ -196,6 +196,19 @@ def arms_on_disk(p: Plan) -> list[tuple[str, str | None, bool]]:
     return arms
 
 
+def cells_on_disk(p: Plan, variant: str, design: str, drop: bool) -> list[tuple[int, int]]:
+    """Budgets of an arm's evaluated cells on disk, e.g. extra ones run with
+    ``mpcot eval RUN/policy --suite libero_object --tasks N --trials 25 --budget K,M
+    --out CELLS/<run>_K<K>_M<M>``."""
+    prefix = p.tag(variant, design, drop) + "_K"
+    out = []
+    for cell in (p.root / "cells").glob(f"{prefix}*_M*"):
+        k, _, m = cell.name[len(prefix) :].partition("_M")
+        if k.isdigit() and m.isdigit() and (cell / "summary.json").exists():
+            out.append((int(k), int(m)))
+    return out
+
+
 def _label(variant: str, design: str | None, drop: bool) -> str:
     return variant + (f" {design}" if design else "") + (" (no-ops dropped)" if drop else "")
 
@@ -205,7 +218,11 @@ def report(p: Plan) -> str:
         ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True
     ).stdout.strip()
     arms = arms_on_disk(p) or [("direct", None, p.drop_noops), ("mpcot", p.design, p.drop_noops)]
-    cells = [(v, k, m, d, drop) for v, d, drop in arms for cv, k, m in CELLS if cv == v]
+    cells = []
+    for v, d, drop in arms:
+        budgets = [(k, m) for cv, k, m in CELLS if cv == v]
+        budgets += sorted(set(cells_on_disk(p, v, d or DESIGN, drop)) - set(budgets))
+        cells += [(v, k, m, d, drop) for k, m in budgets]
     rows, lines = [], []
     for variant, k, m, design, drop in cells:
         got = outcomes(p, variant, k, m, design or DESIGN, drop)
