@@ -520,12 +520,15 @@ def checkpoint_latency(
     """
     path = Path(path)
     policy = load_policy(path, budget=budget, aggregation=aggregation)
+    return _policy_latency(policy, task or _checkpoint_task(path), budget)
+
+
+def _policy_latency(policy: Any, task: str, budget: tuple[int, int]) -> float:
+    """Latency (ms, batch 1) of a loaded policy at ``budget`` on the task's first observation."""
     needs = policy.config.observation_needs()
-    example = _example_observation(
-        task or _checkpoint_task(path), needs.obs_mode, needs.image_size, needs.state_history
-    )
-    k, m = budget
-    return measure_latency(policy, example, [(k, m)])[(k, m)]
+    example = _example_observation(task, needs.obs_mode, needs.image_size, needs.state_history)
+    key = (int(budget[0]), int(budget[1]))
+    return measure_latency(policy, example, [key])[key]
 
 
 def evaluate_checkpoint(
@@ -617,8 +620,7 @@ def evaluate_checkpoint(
         wall_seconds=time.perf_counter() - t0,
     )
     if latency:
-        example = _example_observation(task, obs_mode, image_size, needs.state_history)
-        summary["latency_ms"] = measure_latency(policy, example, [(k, m)])[(k, m)]
+        summary["latency_ms"] = _policy_latency(policy, task, (k, m))
     if out_dir is not None:
         write_outputs(out_dir, records, summary)
         for seed, traj in kept.items():

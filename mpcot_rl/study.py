@@ -371,7 +371,6 @@ class Study:
     def train(
         self, setting: Setting, variant: str, seed: int, extra: Sequence[str] = (), design=None
     ) -> Path:
-        from mpcot_rl.envs.tasks import get_task
         from mpcot_rl.training import load_config, train
 
         run_dir = self.run_dir(setting, variant, seed, design)
@@ -389,7 +388,7 @@ class Study:
                 f"eval.episodes={recipe.val_episodes}",
                 f"eval.budget=[{k},{m}]",
             ]
-        if get_task(setting.task).progress_family is None:
+        if _no_progress_family(setting.task):
             # the privileged progress evaluator has no scoring family for this task
             validation.insert(0, "loss.evaluator=none")
         overrides = [
@@ -436,11 +435,7 @@ class Study:
         from mpcot_rl.evaluation import checkpoint_latency, evaluate_checkpoint
         from mpcot_rl.sweep import weights_digest
 
-        run = policy.parent
-        # the exported policy is run/policy; other policies of the run (a refitted scorer) get
-        # their own cache names
-        prefix = "" if policy.name == "policy" else f"{policy.name}_"
-        path = run / "cells" / f"{prefix}{split}_K{k}_M{m}_{agg}_n{episodes}.json"
+        path = self.cell_path(policy, k, m, agg, split=split, episodes=episodes)
         fingerprint = {"weights": weights_digest(policy), "task": setting.task, "split": split}
         if path.exists():
             cached = json.loads(path.read_text())
@@ -468,6 +463,14 @@ class Study:
         summary["fingerprint"] = fingerprint
         atomic_write_text(path, json.dumps(summary, indent=2, sort_keys=True) + "\n")
         return summary
+
+    @staticmethod
+    def cell_path(policy: Path, k: int, m: int, agg: str, *, split: str, episodes: int) -> Path:
+        """Where :meth:`cell` caches a policy's cell: ``run/cells/<name>.json``. The exported
+        policy is ``run/policy``; other policies of the run (``policy_best``, a refitted scorer)
+        get their own cache names."""
+        prefix = "" if policy.name == "policy" else f"{policy.name}_"
+        return policy.parent / "cells" / f"{prefix}{split}_K{k}_M{m}_{agg}_n{episodes}.json"
 
     def _adoptable(
         self,
@@ -576,9 +579,14 @@ class Study:
         for _, setting, variant, seed, extra, (k, m, agg) in units:
             run = self.run_dir(setting, variant, seed)
             if not run_missing:
-                prefix = "" if self.policy_name(setting) == "policy" else "policy_best_"
-                name = f"{prefix}evaluation_K{k}_M{m}_{agg}_n{self.plan.episodes}.json"
-                cached = run / "cells" / name
+                cached = self.cell_path(
+                    run / self.policy_name(setting),
+                    k,
+                    m,
+                    agg,
+                    split="evaluation",
+                    episodes=self.plan.episodes,
+                )
                 if not cached.exists():
                     continue
                 rows.append(_row(setting, variant, seed, k, m, agg, json.loads(cached.read_text())))
@@ -965,6 +973,7 @@ def write_report(
 
 
 def _no_progress_family(task: str) -> bool:
+    """Whether the privileged progress evaluator has no scoring family for ``task``."""
     from mpcot_rl.envs.tasks import get_task
 
     return get_task(task).progress_family is None
