@@ -46,6 +46,7 @@ logger = logging.getLogger(__name__)
 __all__ = [
     "EPISODE_COLUMNS",
     "evaluate_libero",
+    "finished_episodes",
     "format_libero_summary",
     "parse_task_ids",
     "plan_work",
@@ -126,8 +127,9 @@ def _load_actor(policy: str, budget: tuple[int, int] | None, aggregation: str | 
     return model.as_chunked_actor(), {"image_size": needs.image_size, "wrist": wrist}
 
 
-def _done_episodes(out_dir: Path, task_id: int) -> dict[int, dict[str, Any]]:
-    """Finished episodes of one task: its CSV file and the files of its shards, if any."""
+def finished_episodes(out_dir: str | Path, task_id: int) -> dict[int, dict[str, Any]]:
+    """Finished episodes of one task in a protocol run's ``out_dir``, by initial state: the
+    rows of its CSV file and of the files of its shards, if any (:data:`EPISODE_COLUMNS`)."""
     done: dict[int, dict[str, Any]] = {}
     for path in sorted(Path(out_dir).glob(f"episodes_task{task_id:02d}*.csv")):
         with open(path, newline="") as f:
@@ -174,7 +176,7 @@ def _run_tasks(args: tuple) -> list[dict[str, Any]]:
     rows: list[dict[str, Any]] = []
     for task_id, states, suffix in units:
         path = Path(out_dir) / f"episodes_task{task_id:02d}{suffix}.csv"
-        done = _done_episodes(Path(out_dir), task_id)
+        done = finished_episodes(Path(out_dir), task_id)
         todo = [k for k in states if k not in done]
         rows.extend(r for k, r in done.items() if k in states)
         if not todo:
@@ -316,7 +318,7 @@ def evaluate_libero(
                 "now); use another --out"
             )
     write_json(run_file, settings)
-    already = sum(sum(1 for k in _done_episodes(out, t) if k < trials) for t in task_ids)
+    already = sum(sum(1 for k in finished_episodes(out, t) if k < trials) for t in task_ids)
     jobs = [
         (policy, suite, units, budget, aggregation, str(out), gripper_convention, max_steps)
         for units in plan_work(task_ids, trials, workers)

@@ -176,11 +176,10 @@ def outcomes(
     p: Plan, variant: str, k: int, m: int, design: str | None = None, drop: bool = False
 ) -> dict[int, int]:
     """Init state -> success of one cell, from its per-episode files."""
-    rows: dict[int, int] = {}
-    for f in sorted(p.cell_dir(variant, k, m, design, drop).glob("episodes_task*.csv")):
-        with open(f, newline="") as fh:
-            rows.update({int(r["init_state_id"]): int(r["success"]) for r in csv.DictReader(fh)})
-    return {s: v for s, v in rows.items() if s < p.held_out}
+    from mpcot_rl.libero_eval import finished_episodes
+
+    rows = finished_episodes(p.cell_dir(variant, k, m, design, drop), p.task_id)
+    return {s: int(r["success"]) for s, r in rows.items() if s < p.held_out}
 
 
 def arms_on_disk(p: Plan) -> list[tuple[str, str | None, bool]]:
