@@ -81,6 +81,7 @@ from mpcot_rl.collectors.storage import (
     finalize_demo_set,
     load_demos,
     read_metadata,
+    refuse_other_settings,
     write_json_atomic,
 )
 from mpcot_rl.processes import Terminated, run_worker_pool
@@ -482,13 +483,9 @@ def _prepare_dst(dst: Path, config: dict[str, Any], overwrite: bool) -> Path:
     if dst.exists() and overwrite:
         shutil.rmtree(dst)
     if config_path.is_file():
-        previous = json.loads(config_path.read_text())
-        if previous != config:
-            diff = {k: (previous.get(k), v) for k, v in config.items() if previous.get(k) != v}
-            raise ValueError(
-                f"{str(dst)!r} holds images rendered with different settings {diff} "
-                "(existing, requested); use another --out or --overwrite"
-            )
+        refuse_other_settings(
+            config_path, config, made="images rendered", advice="use another --out or --overwrite"
+        )
     dst.mkdir(parents=True, exist_ok=True)
     write_json_atomic(config_path, config)
     episodes_dir = dst / EPISODES_DIR

@@ -167,6 +167,24 @@ def scan_episodes(
     return ok, failed
 
 
+def refuse_other_settings(
+    config_path: Path, config: Mapping[str, Any], *, made: str, advice: str
+) -> None:
+    """Resuming into a folder: refuse when its ``config_path`` records other settings.
+
+    Raises:
+        ValueError: naming the folder, each differing key as (existing, requested), and
+            ``advice``; ``made`` says what the folder holds (e.g. "demos made").
+    """
+    previous = json.loads(config_path.read_text())
+    if previous != dict(config):
+        diff = {k: (previous.get(k), v) for k, v in config.items() if previous.get(k) != v}
+        raise ValueError(
+            f"{str(config_path.parent)!r} holds {made} with different settings {diff} "
+            f"(existing, requested); {advice}"
+        )
+
+
 def prepare_episode_folder(out: Path, config: Mapping[str, Any], overwrite: bool) -> Path:
     """Create ``out`` (or check it, to resume: same ``config``); returns its episodes folder.
 
@@ -188,14 +206,12 @@ def prepare_episode_folder(out: Path, config: Mapping[str, Any], overwrite: bool
                 f"{str(out)!r} is not empty and not a demo folder (no {CONFIG_FILE}); "
                 "choose another output folder (--out)"
             )
-        previous = json.loads(config_path.read_text())
-        if previous != config:
-            diff = {k: (previous.get(k), v) for k, v in config.items() if previous.get(k) != v}
-            raise ValueError(
-                f"{str(out)!r} holds demos made with different settings {diff} "
-                "(existing, requested); use another output folder (--out) or overwrite it "
-                "(--overwrite)"
-            )
+        refuse_other_settings(
+            config_path,
+            config,
+            made="demos made",
+            advice="use another output folder (--out) or overwrite it (--overwrite)",
+        )
     out.mkdir(parents=True, exist_ok=True)
     write_json_atomic(config_path, config)
     (out / EPISODES_DIR).mkdir(exist_ok=True)
