@@ -418,7 +418,7 @@ class Study:
             )
             + "\n",
         )
-        return result.policy_path if recipe is None else chosen
+        return chosen  # run/policy (train's policy_path) or, validated, run/policy_best
 
     # ----------------------------------------------------------------- evaluation cells
     def cell(
