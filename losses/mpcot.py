@@ -428,6 +428,12 @@ class MPCoTLoss(LossModule):
         pred = work.get(k.prediction)
         if pred is expert:
             raise RuntimeError(f"the policy did not write its prediction at {k.prediction!r}")
+        reference = work.get(("vla_action", "reference"), None)  # (*B, A) or None
+        if reference is not None:
+            # a policy that predicts relative to a state reference (PolicyConfig.action_reference)
+            # is normalised in residual units: the targets lose the same reference
+            reference = reference.unsqueeze(-2)  # (*B, 1, A)
+            expert, pred = expert - reference, pred - reference
 
         out: dict[str, Tensor] = {}
         if self._generative:

@@ -21,7 +21,7 @@ from typing import Any
 import torch
 from tensordict import TensorDictBase
 
-__all__ = ["DemoSequences", "noop_steps", "split_episodes"]
+__all__ = ["DemoSequences", "noop_steps", "reference_residuals", "split_episodes"]
 
 
 class DemoSequences:
@@ -122,6 +122,44 @@ def noop_steps(action: torch.Tensor, episode: torch.Tensor, tol: float = 1e-4) -
     not_last = torch.zeros_like(still)
     not_last[:-1] = episode[1:] == episode[:-1]
     return still & same_gripper & not_last
+
+
+def reference_residuals(
+    action: torch.Tensor,
+    state: torch.Tensor,
+    episode: torch.Tensor,
+    indices: Sequence[int],
+    horizon: int,
+) -> torch.Tensor:
+    """Every chunk step's action relative to the chunk's first state, [N', A].
+
+    For each step ``t`` and offset ``h < horizon`` inside the same episode: ``a_{t+h}`` with the
+    state entries ``s_t[indices]`` taken off its first ``len(indices)`` dims (the targets of a
+    policy with ``PolicyConfig.action_reference``; the normaliser is fit to these).
+
+    Args:
+        action: actions [N, A], episodes stored one after another.
+        state: raw states [N, S] of the same steps.
+        episode: episode id per step [N].
+        indices: the state entries (one per leading action dim).
+        horizon: the chunk length H.
+
+    Examples:
+        >>> a = torch.tensor([[1.0], [2.0], [5.0]])
+        >>> s = torch.tensor([[0.5], [1.5], [4.0]])
+        >>> reference_residuals(a, s, torch.tensor([0, 0, 1]), [0], horizon=2).squeeze(-1)
+        tensor([0.5000, 0.5000, 1.0000, 1.5000])
+    """
+    if horizon < 1:
+        raise ValueError(f"horizon must be >= 1, got {horizon}")
+    idx = list(indices)
+    reference = torch.zeros_like(action, dtype=torch.float32)
+    reference[:, : len(idx)] = state[:, idx].float()
+    out = []
+    for h in range(horizon):
+        same = episode[h:] == episode[: episode.numel() - h]  # (N - h,) steps t with t + h valid
+        out.append((action[h:].float() - reference[: action.shape[0] - h])[same])
+    return torch.cat(out)
 
 
 def _training_view(

@@ -28,7 +28,7 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
-from mpcot_rl.backbones import backbone_entry, backbone_names
+from mpcot_rl.backbones import HISTORY_KEY, STATE_KEY, backbone_entry, backbone_names
 from mpcot_rl.heads import HEADS, build_head
 from mpcot_rl.reasoning import (
     AGGREGATIONS,
@@ -274,6 +274,13 @@ class PolicyConfig:
     # --- actions
     normalization: str = "min_max"
     """Action normalisation: "min_max" (to [-1, 1]) or "mean_std"."""
+    action_reference: tuple[int, ...] = ()
+    """State entries the first action dims are predicted relative to (``()``: none).
+
+    With ``(0, ..., 6)`` and ManiSkill's ``pd_joint_pos`` (qpos 0:7 lead the state vector) the
+    head predicts each chunk's 7 arm joint targets as offsets from the joints at the chunk's
+    first step, and the policy adds the joints back: absolute targets at the interface,
+    residuals inside (the normaliser is fit to the residuals)."""
     decode_paths: bool | None = None
     """Decode every branch into ("paths", "chunk"): None = in training mode only."""
 
@@ -281,6 +288,7 @@ class PolicyConfig:
         self.cameras = tuple(self.cameras)
         self.conv_channels = tuple(int(c) for c in self.conv_channels)
         self.train_budget = tuple(self.train_budget)  # type: ignore[assignment]
+        self.action_reference = tuple(self.action_reference)
         self.inference_budget = tuple(self.inference_budget)  # type: ignore[assignment]
         if self.lora_rank == 0:
             self.lora_rank = None
@@ -339,6 +347,25 @@ class PolicyConfig:
             raise ValueError(
                 f"normalization must be one of {NORMALIZATIONS}, got {self.normalization!r}"
             )
+        self._check_action_reference()
+
+    def _check_action_reference(self) -> None:
+        ref = self.action_reference
+        if not ref:
+            return
+        if len(ref) > self.action_dim:
+            raise ValueError(
+                f"action_reference names {len(ref)} state entries for {self.action_dim} action "
+                f"dims; it may name at most action_dim of them, got {ref!r}"
+            )
+        bad = [i for i in ref if isinstance(i, bool) or not isinstance(i, int) or i < 0]
+        if bad or (self.state_dim and max(ref) >= self.state_dim):
+            raise ValueError(
+                f"action_reference entries must be state indices in [0, {self.state_dim}), "
+                f"got {ref!r}"
+            )
+        if self.state_dim == 0:
+            raise ValueError("action_reference needs a state input (state_dim >= 1), got 0")
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dict (tuples become lists)."""
@@ -488,6 +515,7 @@ class MPCoTPolicy(TensorDictModuleBase):
             "latent",
             ("vla_action", "chunk"),
             ("paths", "chunk"),
+            *([("vla_action", "reference")] if config.action_reference else []),
         ]
 
     # ----------------------------------------------------------------------------- budget
@@ -546,18 +574,66 @@ class MPCoTPolicy(TensorDictModuleBase):
         sample_only = (
             getattr(self.head, "generative", False) and self.training and torch.is_grad_enabled()
         )
+        reference = self.action_reference(tensordict)
         with torch.no_grad() if sample_only else contextlib.nullcontext():
-            chunk = self._decode(latent, tensordict)
+            chunk = self._decode(latent, tensordict, reference)
         vla_action = tensordict.get("vla_action", None)
         if vla_action is None or vla_action.batch_size != tensordict.batch_size:
             # a stale entry of another batch shape (e.g. the chunk cache that TorchRL's
             # MultiStepActorWrapper keeps, re-indexed with the env's is_init mask) is replaced
             vla_action = TensorDict({}, batch_size=tensordict.batch_size, device=latent.device)
             tensordict.set("vla_action", vla_action)
-        vla_action.set("chunk", self.normalizer.denormalize(chunk))
+        vla_action.set("chunk", self._to_env_units(chunk, reference))
+        if reference is not None:
+            vla_action.set("reference", reference)
         return tensordict
 
-    def _decode(self, latent: torch.Tensor, tensordict: TensorDictBase) -> torch.Tensor:
+    def action_reference(self, tensordict: TensorDictBase) -> torch.Tensor | None:
+        """What ``config.action_reference`` adds to each chunk step, [*B, A] (None: nothing).
+
+        The named entries of the current raw state (``("observation", "state")``, else the
+        current half of ``("observation", "state_history")``) on the first action dims, 0 on
+        the others.
+
+        Examples:
+            >>> config = PolicyConfig(state_dim=3, dim=8, action_dim=2, action_reference=(2,))
+            >>> policy = MPCoTPolicy(config)
+            >>> td = TensorDict({"observation": {"state": torch.tensor([[1.0, 2.0, 3.0]])}}, [1])
+            >>> policy.action_reference(td)
+            tensor([[3., 0.]])
+        """
+        indices = self.config.action_reference
+        if not indices:
+            return None
+        state = tensordict.get(STATE_KEY, None)
+        if state is None:
+            history = tensordict.get(HISTORY_KEY, None)
+            if history is None:
+                raise KeyError(
+                    f"action_reference={indices} needs {STATE_KEY} or {HISTORY_KEY} in the input"
+                )
+            state = history[..., history.shape[-1] // 2 :]
+        state = state.float()
+        reference = state.new_zeros(*state.shape[:-1], self.config.action_dim)
+        reference[..., : len(indices)] = state[..., list(indices)]
+        return reference
+
+    def _to_env_units(
+        self, normalized: torch.Tensor, reference: torch.Tensor | None
+    ) -> torch.Tensor:
+        """Normalised chunks [*B, (M,) H, A] -> env units (plus the reference, if there is one)."""
+        chunk = self.normalizer.denormalize(normalized)
+        if reference is None:
+            return chunk
+        extra = chunk.dim() - reference.dim()  # 1 for [*B, H, A], 2 for [*B, M, H, A]
+        return chunk + reference.reshape(*reference.shape[:-1], *([1] * extra), -1)
+
+    def _decode(
+        self,
+        latent: torch.Tensor,
+        tensordict: TensorDictBase,
+        reference: torch.Tensor | None = None,
+    ) -> torch.Tensor:
         """The aggregate's chunk (normalised units); also ``("paths", "chunk")`` when on."""
         if not self._decode_paths():
             return self.head.decode(latent)  # (*B, H, A)
@@ -572,7 +648,7 @@ class MPCoTPolicy(TensorDictModuleBase):
                 paths_chunk = self.head.decode(paths_z)  # (*B, M, H, A)
         else:
             chunk, paths_chunk = self.head.decode_with_paths(latent, paths_z)
-        tensordict.set(("paths", "chunk"), self.normalizer.denormalize(paths_chunk))
+        tensordict.set(("paths", "chunk"), self._to_env_units(paths_chunk, reference))
         return chunk
 
     def as_chunked_actor(

@@ -159,6 +159,7 @@ class PolicyService:
         task: registry task name (gives the default instruction and the control mode).
         obs_mode: the observation mode the policy was trained with (default: from the backbone).
         checkpoint: the folder it was loaded from (reported in the metadata).
+        control_mode: the control mode the policy was trained in (default: the task's).
         budget: default ``(K, M)`` (default: the policy's current budget).
         max_depth: the largest admissible ``K``.
         max_batch: the most requests in one forward pass.
@@ -175,6 +176,7 @@ class PolicyService:
         task: str | None = None,
         obs_mode: str | None = None,
         checkpoint: str | None = None,
+        control_mode: str | None = None,
         budget: tuple[int, int] | None = None,
         max_depth: int = MAX_DEPTH,
         max_batch: int = 16,
@@ -196,7 +198,7 @@ class PolicyService:
         self.max_depth = int(max_depth)
         self.max_batch, self.max_wait_ms, self.delay_ms = int(max_batch), max_wait_ms, delay_ms
         self.checkpoint = checkpoint
-        self.task, self.spec = task, None
+        self.task, self.spec, self._control_mode = task, None, control_mode
         if task is not None:
             from mpcot_rl.envs import UnknownTaskError, get_task
 
@@ -244,6 +246,7 @@ class PolicyService:
             task=task or recorded.get("task"),
             obs_mode=recorded.get("obs_mode"),
             checkpoint=str(path),
+            control_mode=recorded.get("control_mode"),
             **kwargs,
         )
 
@@ -284,7 +287,11 @@ class PolicyService:
             "state_history": self.history,
             "action_dim": self.config.action_dim,
             "horizon": self.config.horizon,
-            "control_mode": self.spec.default_control_mode if self.spec else None,
+            # the mode the checkpoint was trained in (task.json), else the task's default
+            "control_mode": self._control_mode
+            or (self.spec.default_control_mode if self.spec else None),
+            # state entries added to the first action dims (the chunk is already absolute)
+            "action_reference": list(self.config.action_reference),
             "budget": {
                 "default": list(self.default_budget),
                 "depth": [0, self.max_depth],

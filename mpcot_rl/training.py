@@ -48,7 +48,7 @@ from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDictBase
 
 # demonstration sampling lives in mpcot_rl.data (re-exported: public names stay importable)
-from mpcot_rl.data import DemoSequences, split_episodes
+from mpcot_rl.data import DemoSequences, reference_residuals, split_episodes
 from mpcot_rl.device import resolve_device  # re-exported (one device resolver)
 from mpcot_rl.metrics import atomic_write_text
 
@@ -541,6 +541,19 @@ def build_components(cfg: DictConfig, device: torch.device) -> TrainingComponent
     val_data = DemoSequences(storage, episodes=val_eps, **sampler_kwargs) if val_eps else None
 
     policy = build_policy(cfg, meta)
+    if policy.config.action_reference:
+        # the head predicts residuals to the state reference: normalise in those units
+        from mpcot_rl.policy import ActionNormalizer
+
+        rows = train_data.storage[:]
+        residuals = reference_residuals(
+            rows["action"],
+            rows["observation", "state"],
+            rows["episode"],
+            policy.config.action_reference,
+            int(cfg.policy.horizon),
+        )
+        policy.normalizer = ActionNormalizer.fit(residuals, mode=policy.config.normalization)
     if hasattr(policy.backbone, "fit_input_statistics"):
         # standardise the state backbone's (feature) input with the training episodes' statistics
         rows = train_data.storage[:]

@@ -9,7 +9,10 @@ delta-EE recipe: task-relative features, their change, input noise, z-scored act
 - ``joint_h25``: ``pd_joint_pos`` (the motion planner's own actions: 7 arm joint targets in rad
   and the gripper), ``action_interface=absolute_joint`` (rewards compare targets directly),
   the features plus the 7 arm joint angles (``<task>_joint``), H = 25 (the paper's chunk);
-- ``joint_h8``: the same, H = 8, which separates the interface from the chunk length.
+- ``joint_h8``: the same, H = 8, which separates the interface from the chunk length;
+- ``joint_res_h25`` / ``joint_res_h8``: the same two with ``policy.action_reference=[0..6]``:
+  the head predicts each chunk's arm targets as offsets from the joints at the chunk's first
+  step and the policy adds them back (absolute targets at the interface, residuals inside).
 
 Stages, each resumable: demos (motion planning, 100 successful episodes per control mode, the
 same seeds), training (checkpoints chosen on validation seeds 5000+: ``eval.every``), evaluation
@@ -40,7 +43,7 @@ from mpcot_rl.metrics import (
     wilson_interval,
 )
 
-INTERFACES = ("delta_ee", "joint_h25", "joint_h8")
+INTERFACES = ("delta_ee", "joint_h25", "joint_h8", "joint_res_h25", "joint_res_h8")
 COLUMNS = (
     "task",
     "demos",
@@ -75,7 +78,7 @@ class Plan:
         return self.spec.default_control_mode if interface == "delta_ee" else "pd_joint_pos"
 
     def horizon(self, interface: str) -> int:
-        return 25 if interface == "joint_h25" else 8
+        return 25 if interface.endswith("_h25") else 8
 
     def demo_dir(self, interface: str) -> Path:
         return self.data / f"{self.task}-{self.control_mode(interface)}"
@@ -106,6 +109,8 @@ class Plan:
                 "task.action_interface=absolute_joint",
                 f"task.state_features={features}",
             ]
+        if interface.startswith("joint_res"):
+            out.append("policy.action_reference=[0,1,2,3,4,5,6]")  # qpos 0:7 lead the state
         if self.quick:
             out += ["optim.steps=8", "optim.batch_size=4", "data.val_fraction=0"]
         return out
@@ -230,7 +235,9 @@ def report(p: Plan, seeds: list[int]) -> str:
         f"Regenerate: `nice .venv/bin/python {regen}` (commit `{commit}`). Direct policy "
         "(`model=direct`, `experiment=tiny_cpu`), the task's recipe; `joint_*` adds the 7 arm "
         "joint angles to the features and trains on `pd_joint_pos` demos of the same seeds with "
-        "`task.action_interface=absolute_joint`. Checkpoint chosen on "
+        "`task.action_interface=absolute_joint`; `joint_res_*` predicts the arm targets relative "
+        "to the chunk's first joint angles (`policy.action_reference=[0,...,6]`). Checkpoint "
+        "chosen on "
         f"{p.val_episodes} validation seeds every {p.val_every} steps; {p.episodes} evaluation "
         "seeds (10000+). Test: episodes only delta-EE / only this interface solved, exact "
         "McNemar p, same seeds.",

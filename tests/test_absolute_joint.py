@@ -12,9 +12,13 @@ from pathlib import Path
 
 import pytest
 import torch
+from tensordict import TensorDict
 
 from mpcot_rl.evaluation import _checkpoint_control_mode
 from mpcot_rl.features import feature_matrix, feature_names
+from mpcot_rl.policy import ActionNormalizer, MPCoTPolicy, PolicyConfig
+
+ARM = (0, 1, 2, 3, 4, 5, 6)  # qpos 0:7 lead ManiSkill's Panda state vector
 
 
 def test_joint_feature_sets_add_the_seven_arm_joint_angles() -> None:
@@ -41,10 +45,93 @@ def test_the_recorded_control_mode_is_read_back(tmp_path: Path) -> None:
     assert _checkpoint_control_mode(tmp_path) == "pd_joint_pos"
 
 
+def _pair(head: str = "l1") -> tuple[MPCoTPolicy, MPCoTPolicy]:
+    """The same weights without and with the joint reference (state 12-D, actions 8-D)."""
+    kwargs = dict(state_dim=12, dim=16, backbone_hidden=16, horizon=3, action_dim=8, head=head)
+    torch.manual_seed(0)
+    norm = ActionNormalizer(8, loc=torch.linspace(-0.2, 0.2, 8), scale=torch.full((8,), 0.3))
+    plain = MPCoTPolicy(PolicyConfig(**kwargs), normalizer=norm)
+    residual = MPCoTPolicy(PolicyConfig(**kwargs, action_reference=ARM), normalizer=norm)
+    residual.load_state_dict(plain.state_dict())
+    return plain, residual
+
+
+def _batch(seed: int = 1) -> TensorDict:
+    g = torch.Generator().manual_seed(seed)
+    return TensorDict(
+        {
+            "observation": {"state": torch.randn(5, 12, generator=g)},
+            "language_instruction": "pick",
+            "vla_action": {"chunk": torch.randn(5, 3, 8, generator=g)},
+        },
+        batch_size=[5],
+    )
+
+
+def test_a_joint_reference_adds_the_current_joints_to_every_chunk_step() -> None:
+    plain, residual = _pair()
+    batch = _batch()
+    joints = batch["observation", "state"][:, :7]
+    for policy in (plain, residual):
+        policy.eval()
+    with plain.decoding_paths(), residual.decoding_paths():
+        a, b = plain(batch.copy()), residual(batch.copy())
+    offset = torch.zeros(5, 8)
+    offset[:, :7] = joints
+    torch.testing.assert_close(b["vla_action", "chunk"], a["vla_action", "chunk"] + offset[:, None])
+    torch.testing.assert_close(b["paths", "chunk"], a["paths", "chunk"] + offset[:, None, None])
+    torch.testing.assert_close(b["vla_action", "reference"], offset)
+    # the gripper (dim 7) has no reference; with state history the current half is read
+    history = torch.cat([torch.zeros(5, 12), batch["observation", "state"]], -1)
+    td = TensorDict({"observation": {"state_history": history}}, [5])
+    torch.testing.assert_close(residual.action_reference(td), offset)
+
+
+@pytest.mark.parametrize("head", ["l1", "flow"])
+def test_the_loss_of_a_referenced_policy_is_the_loss_of_its_residual_targets(head: str) -> None:
+    """BC, winner-takes-all and the flow target all see ``expert - reference``."""
+    from mpcot_rl.losses import MPCoTLoss
+
+    plain, residual = _pair(head)
+    batch = _batch()
+    offset = torch.zeros(5, 8)
+    offset[:, :7] = batch["observation", "state"][:, :7]
+    shifted = batch.copy()
+    shifted["vla_action", "chunk"] = batch["vla_action", "chunk"] - offset[:, None]
+    losses = []
+    for policy, data in ((residual, batch), (plain, shifted)):
+        policy.train()
+        loss = MPCoTLoss(policy, lambda_rl=0.0, lambda_div=0.0, lambda_wta=0.5)
+        torch.manual_seed(3)  # the same dropout, jitter and flow noise for both
+        losses.append(loss(data.copy()))
+    for key in ("loss_bc", "loss_wta", "loss_winner"):
+        torch.testing.assert_close(losses[0][key], losses[1][key])
+
+
+def test_reference_residuals_are_taken_against_the_chunks_first_state() -> None:
+    from mpcot_rl.data import reference_residuals
+
+    action = torch.tensor([[1.0, 9.0], [3.0, 9.0], [6.0, 9.0], [0.0, 9.0]])
+    state = torch.tensor([[0.5], [2.0], [5.0], [0.0]])
+    episode = torch.tensor([0, 0, 0, 1])
+    out = reference_residuals(action, state, episode, [0], horizon=2)
+    # h = 0: a_t - s_t; h = 1: a_{t+1} - s_t within an episode (never across 2 -> 3)
+    torch.testing.assert_close(out[:, 0], torch.tensor([0.5, 1.0, 1.0, 0.0, 2.5, 4.0]))
+    torch.testing.assert_close(out[:, 1], torch.full((6,), 9.0))  # the gripper is untouched
+
+
+def test_a_bad_action_reference_is_refused_with_what_is_allowed() -> None:
+    with pytest.raises(ValueError, match=r"state indices in \[0, 12\), got \(0, 12\)"):
+        PolicyConfig(state_dim=12, action_dim=8, action_reference=(0, 12))
+    with pytest.raises(ValueError, match="at most action_dim"):
+        PolicyConfig(state_dim=12, action_dim=2, action_reference=(0, 1, 2))
+
+
 @pytest.mark.sim
 @pytest.mark.slow
+@pytest.mark.parametrize("residual", [False, True], ids=["absolute", "residual"])
 def test_a_joint_policy_trains_on_planner_actions_and_is_evaluated_in_joint_mode(
-    tmp_path: Path,
+    tmp_path: Path, residual: bool
 ) -> None:
     from mpcot_rl.collectors import generate_demos
     from mpcot_rl.evaluation import evaluate_checkpoint
@@ -68,11 +155,19 @@ def test_a_joint_policy_trains_on_planner_actions_and_is_evaluated_in_joint_mode
             "optim.batch_size=4",
             "eval.episodes=0",
             f"out_dir={tmp_path / 'run'}",
+            *(["policy.action_reference=[0,1,2,3,4,5,6]"] if residual else []),
         ]
     )
     result = train(cfg, show_progress=False)
     policy = load_policy(result.policy_path)
     assert (policy.config.action_dim, policy.config.horizon) == (8, 25)
+    assert policy.config.action_reference == (ARM if residual else ())
+    # Panda's joint 4 works near -2 rad: the absolute normaliser is centred there; the residual
+    # one was fit to targets minus the chunk's first joints (radians of motion, near 0)
+    if residual:
+        assert policy.normalizer.loc[:7].abs().max() < 0.5
+    else:
+        assert policy.normalizer.loc[3] < -1.0
     record = json.loads((result.policy_path / "task.json").read_text())
     assert record["control_mode"] == "pd_joint_pos"
     summary = evaluate_checkpoint(

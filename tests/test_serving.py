@@ -116,6 +116,12 @@ def test_metadata_uses_task_json(tmp_path: Path) -> None:
     assert meta["task"] == "PickCube" and meta["control_mode"] == "pd_ee_delta_pos"
     assert meta["instruction"].startswith("pick up the red cube")
     assert meta["instruction_required"] is False and meta["obs_mode"] == "state"
+    assert meta["action_reference"] == []
+    # a checkpoint trained in another control mode is served in that mode, not the task's
+    (path / "task.json").write_text(
+        json.dumps({"task": "PickCube", "obs_mode": "state", "control_mode": "pd_joint_pos"})
+    )
+    assert PolicyService.from_pretrained(path).metadata()["control_mode"] == "pd_joint_pos"
 
 
 # ------------------------------------------------------------------------------------ /act
