@@ -40,6 +40,7 @@ from tensordict import TensorDictBase
 from torchrl.data import Composite, Unbounded
 from torchrl.envs import Transform
 
+from mpcot_rl.device import resolve_device
 from mpcot_rl.metrics import (
     EpisodeRecord,
     episode_outcomes,
@@ -187,10 +188,10 @@ def history_transform() -> Transform:
     )
 
 
-def _checkpoint_actor(path: str, budget, aggregation) -> torch.nn.Module:
+def _checkpoint_actor(path: str, budget, aggregation, device: str = "cpu") -> torch.nn.Module:
     """Built inside each collector worker: the checkpoint under chunked execution."""
     torch.set_num_threads(1)
-    policy = load_policy(path, budget=budget, aggregation=aggregation)
+    policy = load_policy(path, budget=budget, aggregation=aggregation, device=device)
     return policy.as_chunked_actor()
 
 
@@ -545,6 +546,7 @@ def evaluate_checkpoint(
     latency: bool = True,
     show_progress: bool = True,
     control_mode: str | None = None,
+    device: str = "cpu",
 ) -> dict[str, Any]:
     """Evaluates a saved policy and returns (and optionally writes) the summary.
 
@@ -563,12 +565,15 @@ def evaluate_checkpoint(
         videos: episode indices whose front/wrist camera videos are saved (rgb checkpoints).
         latency: also time the policy query (batch 1, the latency protocol).
         show_progress: progress bar.
+        device: where the policy runs (``cpu``, ``cuda``, ``cuda:N``, ``auto``); the envs stay on
+            the CPU and each query's inputs are moved (:func:`mpcot_rl.device.on_device`).
 
     Returns:
         The summary: success rates with 95 % Wilson intervals, mean steps, latency, budget.
     """
     path = Path(path)
-    policy = load_policy(path, budget=budget, aggregation=aggregation)
+    device = str(resolve_device(device))
+    policy = load_policy(path, budget=budget, aggregation=aggregation, device=device)
     task = task or _checkpoint_task(path)
     needs = policy.config.observation_needs()
     obs_mode, image_size = needs.obs_mode, needs.image_size
@@ -597,7 +602,7 @@ def evaluate_checkpoint(
     t0 = time.perf_counter()
     records, kept = rollout_episodes(
         task,
-        functools.partial(_checkpoint_actor, str(path), (k, m), agg),
+        functools.partial(_checkpoint_actor, str(path), (k, m), agg, device),
         seeds,
         workers=workers,
         obs_mode=obs_mode,
@@ -617,6 +622,7 @@ def evaluate_checkpoint(
         M=m,
         aggregation=agg,
         control_mode=control_mode,
+        device=device,
         wall_seconds=time.perf_counter() - t0,
     )
     if latency:
@@ -675,6 +681,7 @@ def evaluate_server(
         obs_mode=meta.get("obs_mode") or "state",
         image_size=int((meta["observation"].get("image") or {}).get("shape", [3, 128])[-1]),
         state_history=bool(meta.get("state_history")),
+        control_mode=meta.get("control_mode"),  # the checkpoint's, as the server reports it
         keep=keep,
         show_progress=show_progress,
     )
@@ -797,6 +804,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="env control mode (default: the one the checkpoint was trained in, from task.json)",
     )
+    parser.add_argument(
+        "--device",
+        default="cpu",
+        help="where the policy runs: cpu, cuda, cuda:N or auto (the simulator stays on the CPU)",
+    )
     parser.add_argument("--out", default=None, help="folder for episodes.csv and summary.json")
     parser.add_argument(
         "--videos", default="", help="comma-separated episode indices to save as videos (rgb)"
@@ -850,6 +862,7 @@ def run(args: argparse.Namespace) -> int:
             aggregation=args.aggregation,
             workers=args.workers,
             out_dir=args.out,
+            device=getattr(args, "device", "cpu"),
         )
         print(format_libero_summary(summary))
         return 0
@@ -893,6 +906,7 @@ def run(args: argparse.Namespace) -> int:
             latency=not args.no_latency,
             show_progress=not args.no_progress,
             control_mode=getattr(args, "control_mode", None),
+            device=getattr(args, "device", "cpu"),
         )
     print(format_summary(summary))
     return 0

@@ -100,7 +100,12 @@ def _random_chunk_policy(horizon: int) -> Any:
     )
 
 
-def _load_actor(policy: str, budget: tuple[int, int] | None, aggregation: str | None) -> Any:
+def _load_actor(
+    policy: str,
+    budget: tuple[int, int] | None,
+    aggregation: str | None,
+    device: str = "cpu",
+) -> Any:
     """The chunked actor for ``policy`` (a checkpoint folder or ``"random"``) and what it reads."""
     from mpcot_rl.envs import chunked_actor
 
@@ -108,7 +113,7 @@ def _load_actor(policy: str, budget: tuple[int, int] | None, aggregation: str | 
         return chunked_actor(_random_chunk_policy(8), 8), {"image_size": 128, "wrist": False}
     from mpcot_rl.policy import load_policy
 
-    model = load_policy(policy, budget=budget, aggregation=aggregation)
+    model = load_policy(policy, budget=budget, aggregation=aggregation, device=device)
     cfg = model.config
     if cfg.action_dim != LIBERO_ACTION_DIM:
         raise ValueError(
@@ -166,13 +171,13 @@ def plan_work(
 
 def _run_tasks(args: tuple) -> list[dict[str, Any]]:
     """Worker: its units' episodes, appended to the units' CSV files as they finish."""
-    (policy, suite, units, budget, aggregation, out_dir, convention, max_steps) = args
+    (policy, suite, units, budget, aggregation, out_dir, convention, max_steps, device) = args
     torch.set_num_threads(1)
     from torchrl.envs import InitTracker, TransformedEnv
 
     from mpcot_rl.envs import LiberoEnv
 
-    actor, needs = _load_actor(policy, budget, aggregation)
+    actor, needs = _load_actor(policy, budget, aggregation, device)
     rows: list[dict[str, Any]] = []
     for task_id, states, suffix in units:
         path = Path(out_dir) / f"episodes_task{task_id:02d}{suffix}.csv"
@@ -258,6 +263,7 @@ def evaluate_libero(
     max_steps: int | None = None,
     workers: int = 1,
     out_dir: str | Path,
+    device: str = "cpu",
 ) -> dict[str, Any]:
     """Runs the LIBERO protocol for ``policy`` on ``suite`` (resumable through ``out_dir``).
 
@@ -273,6 +279,8 @@ def evaluate_libero(
         max_steps: override the suite's step limit (tests, quick looks; not the protocol).
         workers: processes; tasks are split between them.
         out_dir: where the per-episode CSV files, ``per_task.csv`` and ``summary.json`` go.
+        device: where the policy runs (``cpu``, ``cuda``, ``cuda:N``, ``auto``); the simulator
+            stays on the CPU and each query's inputs are moved.
 
     Returns:
         The summary: per-task and per-suite successes with 95 % Wilson intervals, episodes per
@@ -295,7 +303,10 @@ def evaluate_libero(
     policy = str(policy)
     if policy != "random" and not Path(policy).is_dir():
         raise ValueError(f"policy must be a checkpoint folder or 'random', got {policy!r}")
-    _load_actor(policy, budget, aggregation)  # fail here, not in a worker
+    from mpcot_rl.device import resolve_device
+
+    device = str(resolve_device(device))  # a bad name or a missing GPU fails here
+    _load_actor(policy, budget, aggregation, device)  # fail here, not in a worker
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     settings = {
@@ -320,7 +331,7 @@ def evaluate_libero(
     write_json(run_file, settings)
     already = sum(sum(1 for k in finished_episodes(out, t) if k < trials) for t in task_ids)
     jobs = [
-        (policy, suite, units, budget, aggregation, str(out), gripper_convention, max_steps)
+        (policy, suite, units, budget, aggregation, str(out), gripper_convention, max_steps, device)
         for units in plan_work(task_ids, trials, workers)
     ]
     workers = len(jobs)

@@ -663,16 +663,20 @@ class MPCoTPolicy(TensorDictModuleBase):
         env): ``MultiStepActorWrapper`` alone re-indexes them to batch ``[1]`` and then writes
         ``[1, A]`` actions; here they are run as a batch of one and squeezed back. Acting
         needs no gradients, so the returned module runs under ``torch.no_grad()`` (envs such
-        as ManiSkill convert actions to numpy).
+        as ManiSkill convert actions to numpy). A policy on a GPU is queried from CPU env
+        TensorDicts (:func:`mpcot_rl.device.on_device`).
 
         Args:
             n_steps: steps executed per query (defaults to the chunk length H).
             replan_interval: re-query after this many steps (None: after all ``n_steps``).
         """
+        from mpcot_rl.device import on_device
         from mpcot_rl.envs import chunked_actor
 
         n = self.config.horizon if n_steps is None else n_steps
-        return chunked_actor(self, n, replan_interval=replan_interval)
+        # a policy on a GPU is fed from the env's CPU TensorDicts (the chunk cache stays there)
+        inner = on_device(self, next(self.parameters()).device)
+        return chunked_actor(inner, n, replan_interval=replan_interval)
 
     # ------------------------------------------------------------------------ checkpoints
     def save_pretrained(self, path: str | Path) -> Path:

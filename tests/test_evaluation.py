@@ -98,6 +98,36 @@ def test_evaluation_is_reproducible_and_writes_records(checkpoint: Path, tmp_pat
     assert 0.0 <= low <= summary["success_once"] <= high <= 1.0
 
 
+def test_the_device_bridge_runs_the_policy_there_and_writes_back_on_the_callers_device() -> None:
+    from tensordict import TensorDict
+
+    from mpcot_rl.device import DeviceBridge, on_device
+
+    config = PolicyConfig(state_dim=4, dim=8, backbone_hidden=8, horizon=2, action_dim=3)
+    policy = MPCoTPolicy(config).eval()
+    assert on_device(policy, "cpu") is policy  # nothing to bridge
+    td = TensorDict({"observation": {"state": torch.randn(2, 4)}, "language_instruction": "x"}, [2])
+    bridged = DeviceBridge(policy, torch.device("cpu"))
+    out = bridged(td)
+    assert out is td  # the caller's TensorDict carries the outputs (the chunk cache's home)
+    expected = policy(td.copy())["vla_action", "chunk"]
+    torch.testing.assert_close(td["vla_action", "chunk"], expected)
+    assert bridged.out_keys == policy.out_keys
+
+
+def test_evaluation_on_a_missing_gpu_is_a_clear_error(checkpoint: Path) -> None:
+    if torch.cuda.is_available():  # a GPU machine runs the same evaluation there
+        summary = evaluation.evaluate_checkpoint(
+            checkpoint, episodes=1, workers=1, latency=False, show_progress=False, device="cuda"
+        )
+        assert summary["device"].startswith("cuda") and summary["episodes"] == 1
+        return
+    with pytest.raises(ValueError, match="no CUDA device is available here"):
+        evaluation.evaluate_checkpoint(checkpoint, episodes=1, device="cuda")
+    with pytest.raises(ValueError, match="unknown device 'tpu'"):
+        evaluation.evaluate_checkpoint(checkpoint, episodes=1, device="tpu")
+
+
 @pytest.mark.sim
 @pytest.mark.slow
 def test_sweep_produces_every_cell_and_skips_cached_ones(
