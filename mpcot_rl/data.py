@@ -21,7 +21,13 @@ from typing import Any
 import torch
 from tensordict import TensorDictBase
 
-__all__ = ["DemoSequences", "noop_steps", "reference_residuals", "split_episodes"]
+__all__ = [
+    "DemoSequences",
+    "noop_steps",
+    "reference_residuals",
+    "split_episodes",
+    "state_reference",
+]
 
 
 class DemoSequences:
@@ -124,6 +130,24 @@ def noop_steps(action: torch.Tensor, episode: torch.Tensor, tol: float = 1e-4) -
     return still & same_gripper & not_last
 
 
+def state_reference(state: torch.Tensor, indices: Sequence[int], action_dim: int) -> torch.Tensor:
+    """The per-dimension action reference ``[*B, A]`` read from raw states ``[*B, S]``.
+
+    Action dim ``i < len(indices)`` gets ``state[..., indices[i]]``; an index of ``-1`` and the
+    dims past ``len(indices)`` get 0 (no reference: the gripper, say).
+
+    Examples:
+        >>> state_reference(torch.tensor([[1.0, 2.0, 3.0]]), [2, -1, 0], action_dim=4)
+        tensor([[3., 0., 1., 0.]])
+    """
+    state = state.float()
+    reference = state.new_zeros(*state.shape[:-1], action_dim)
+    for dim, index in enumerate(indices):
+        if index >= 0:
+            reference[..., dim] = state[..., index]
+    return reference
+
+
 def reference_residuals(
     action: torch.Tensor,
     state: torch.Tensor,
@@ -133,15 +157,15 @@ def reference_residuals(
 ) -> torch.Tensor:
     """Every chunk step's action relative to the chunk's first state, [N', A].
 
-    For each step ``t`` and offset ``h < horizon`` inside the same episode: ``a_{t+h}`` with the
-    state entries ``s_t[indices]`` taken off its first ``len(indices)`` dims (the targets of a
-    policy with ``PolicyConfig.action_reference``; the normaliser is fit to these).
+    For each step ``t`` and offset ``h < horizon`` inside the same episode: ``a_{t+h}`` minus
+    :func:`state_reference` of ``s_t`` (the targets of a policy with
+    ``PolicyConfig.action_reference``; the normaliser is fit to these).
 
     Args:
         action: actions [N, A], episodes stored one after another.
         state: raw states [N, S] of the same steps.
         episode: episode id per step [N].
-        indices: the state entries (one per leading action dim).
+        indices: the state entry per leading action dim (``-1``: none).
         horizon: the chunk length H.
 
     Examples:
@@ -152,9 +176,7 @@ def reference_residuals(
     """
     if horizon < 1:
         raise ValueError(f"horizon must be >= 1, got {horizon}")
-    idx = list(indices)
-    reference = torch.zeros_like(action, dtype=torch.float32)
-    reference[:, : len(idx)] = state[:, idx].float()
+    reference = state_reference(state, indices, action.shape[-1])
     out = []
     for h in range(horizon):
         same = episode[h:] == episode[: episode.numel() - h]  # (N - h,) steps t with t + h valid

@@ -29,6 +29,7 @@ from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
 from mpcot_rl.backbones import HISTORY_KEY, STATE_KEY, backbone_entry, backbone_names
+from mpcot_rl.data import state_reference
 from mpcot_rl.heads import HEADS, build_head
 from mpcot_rl.reasoning import (
     AGGREGATIONS,
@@ -275,7 +276,8 @@ class PolicyConfig:
     normalization: str = "min_max"
     """Action normalisation: "min_max" (to [-1, 1]) or "mean_std"."""
     action_reference: tuple[int, ...] = ()
-    """State entries the first action dims are predicted relative to (``()``: none).
+    """State entries the first action dims are predicted relative to (``()``: none; ``-1``: that
+    dim has none, e.g. a gripper between two arms).
 
     With ``(0, ..., 6)`` and ManiSkill's ``pd_joint_pos`` (qpos 0:7 lead the state vector) the
     head predicts each chunk's 7 arm joint targets as offsets from the joints at the chunk's
@@ -358,11 +360,11 @@ class PolicyConfig:
                 f"action_reference names {len(ref)} state entries for {self.action_dim} action "
                 f"dims; it may name at most action_dim of them, got {ref!r}"
             )
-        bad = [i for i in ref if isinstance(i, bool) or not isinstance(i, int) or i < 0]
+        bad = [i for i in ref if isinstance(i, bool) or not isinstance(i, int) or i < -1]
         if bad or (self.state_dim and max(ref) >= self.state_dim):
             raise ValueError(
-                f"action_reference entries must be state indices in [0, {self.state_dim}), "
-                f"got {ref!r}"
+                f"action_reference entries must be state indices in [0, {self.state_dim}) or -1 "
+                f"(no reference), got {ref!r}"
             )
         if self.state_dim == 0:
             raise ValueError("action_reference needs a state input (state_dim >= 1), got 0")
@@ -591,9 +593,9 @@ class MPCoTPolicy(TensorDictModuleBase):
     def action_reference(self, tensordict: TensorDictBase) -> torch.Tensor | None:
         """What ``config.action_reference`` adds to each chunk step, [*B, A] (None: nothing).
 
-        The named entries of the current raw state (``("observation", "state")``, else the
-        current half of ``("observation", "state_history")``) on the first action dims, 0 on
-        the others.
+        :func:`mpcot_rl.data.state_reference` of the current raw state
+        (``("observation", "state")``, else the current half of
+        ``("observation", "state_history")``).
 
         Examples:
             >>> config = PolicyConfig(state_dim=3, dim=8, action_dim=2, action_reference=(2,))
@@ -613,10 +615,7 @@ class MPCoTPolicy(TensorDictModuleBase):
                     f"action_reference={indices} needs {STATE_KEY} or {HISTORY_KEY} in the input"
                 )
             state = history[..., history.shape[-1] // 2 :]
-        state = state.float()
-        reference = state.new_zeros(*state.shape[:-1], self.config.action_dim)
-        reference[..., : len(indices)] = state[..., list(indices)]
-        return reference
+        return state_reference(state, indices, self.config.action_dim)
 
     def _to_env_units(
         self, normalized: torch.Tensor, reference: torch.Tensor | None

@@ -121,7 +121,7 @@ def test_reference_residuals_are_taken_against_the_chunks_first_state() -> None:
 
 
 def test_a_bad_action_reference_is_refused_with_what_is_allowed() -> None:
-    with pytest.raises(ValueError, match=r"state indices in \[0, 12\), got \(0, 12\)"):
+    with pytest.raises(ValueError, match=r"state indices in \[0, 12\) or -1 .*got \(0, 12\)"):
         PolicyConfig(state_dim=12, action_dim=8, action_reference=(0, 12))
     with pytest.raises(ValueError, match="at most action_dim"):
         PolicyConfig(state_dim=12, action_dim=2, action_reference=(0, 1, 2))
@@ -186,3 +186,54 @@ def test_a_checkpoint_in_the_wrong_control_mode_is_a_clear_error(tmp_path: Path)
     (tmp_path / "p" / "task.json").write_text(json.dumps({"task": "PickCube"}))
     with pytest.raises(ValueError, match=r"acts in 4-D, but control mode 'pd_joint_pos' takes 8-D"):
         evaluate_checkpoint(tmp_path / "p", episodes=1, control_mode="pd_joint_pos")
+
+
+@pytest.mark.sim
+def test_a_bimanual_joint_policy_holds_both_arms_with_a_zero_residual() -> None:
+    """TwoRobotStackCube in pd_joint_pos: 2 x (7 joints + gripper) absolute targets.
+
+    With each arm's chunk predicted relative to its own joints (``action_reference`` with -1 on
+    the grippers), a head that outputs zero residuals commands "stay where you are": after a
+    chunk the arms have barely moved; the same weights without the reference command 0 rad on
+    every joint and the arms swing away.
+    """
+    from mpcot_rl.envs import get_task, make_env
+
+    spec = get_task("TwoRobotStackCube")
+    env = make_env("TwoRobotStackCube", control_mode="pd_joint_pos", max_episode_steps=20)
+    try:
+        env.set_seed(0)
+        td = env.reset()
+        state = td["observation", "state"]
+        agents = env.base_env._agents
+        # ManiSkill flattens each agent's qpos (9) and qvel (9) in agent order: arm 2 at 18:25
+        qpos = [a.robot.get_qpos()[0, :7] for a in agents]
+        torch.testing.assert_close(state[0:7], qpos[0])
+        torch.testing.assert_close(state[18:25], qpos[1])
+        reference = (*range(7), -1, *range(18, 25), -1)
+        moved = {}
+        for name, ref in (("residual", reference), ("absolute", ())):
+            config = PolicyConfig(
+                state_dim=state.shape[-1],
+                dim=16,
+                backbone_hidden=16,
+                horizon=8,
+                action_dim=spec.action_dim(),
+                action_reference=ref,
+            )
+            policy = MPCoTPolicy(config).eval()
+            for p in policy.head.parameters():
+                torch.nn.init.zeros_(p)  # every chunk step decodes to 0 (normalised = env units)
+            actor = policy.as_chunked_actor()
+            env.set_seed(0)
+            traj = env.rollout(8, actor, auto_reset=True)
+            start = torch.cat(
+                [traj[0]["observation", "state"][i] for i in (slice(0, 7), slice(18, 25))]
+            )
+            end_td = traj[-1]["next", "observation", "state"]
+            end = torch.cat([end_td[0:7], end_td[18:25]])
+            moved[name] = (end - start).abs().max().item()
+        assert moved["residual"] < 0.05, moved  # radians: held in place
+        assert moved["absolute"] > 0.2, moved  # driven towards the 0-rad pose
+    finally:
+        env.close()

@@ -606,3 +606,37 @@ def test_simulated_control_loop_through_the_server(tmp_path: Path) -> None:
     assert overlap["requests"] >= sync["requests"] and overlap["period_mean_ms"] > 0
     with pytest.raises(ValueError, match="control_hz must be > 0"):
         closed_loop_through_server("http://127.0.0.1:1", "PickCube", [1], threshold=0, control_hz=0)
+
+
+def test_a_bimanual_absolute_joint_policy_is_served_as_it_acts_in_process(tmp_path: Path) -> None:
+    """TwoRobotStackCube's interface through the server: 2 x (7 joints + gripper) absolute
+    targets, each arm's predicted relative to its own joints (its qpos at 0:7 and 18:25)."""
+    torch.manual_seed(0)
+    reference = (*range(7), -1, *range(18, 25), -1)
+    config = PolicyConfig(
+        state_dim=58,
+        dim=D,
+        backbone_hidden=16,
+        horizon=25,
+        action_dim=16,
+        action_reference=reference,
+    )
+    path = MPCoTPolicy(config).save_pretrained(tmp_path / "p")
+    record = {"task": "TwoRobotStackCube", "obs_mode": "state", "control_mode": "pd_joint_pos"}
+    (path / "task.json").write_text(json.dumps(record))
+    state = torch.randn(58)
+    with (
+        ServerThread(PolicyService.from_pretrained(path)) as running,
+        PolicyClient(running.url) as c,
+    ):
+        meta = c.metadata()
+        assert (meta["action_dim"], meta["horizon"], meta["control_mode"]) == (
+            16,
+            25,
+            "pd_joint_pos",
+        )
+        assert meta["action_reference"] == list(reference)
+        chunk = c.act({"state": state}, budget=(0, 1))
+    expected = _in_process(path, {"state": state}, (0, 1), instruction=meta["instruction"])
+    assert chunk.shape == (25, 16)
+    torch.testing.assert_close(chunk, expected["chunk"], atol=1e-5, rtol=1e-5)
