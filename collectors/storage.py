@@ -69,7 +69,7 @@ import os
 import re
 import shutil
 import tempfile
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -88,6 +88,7 @@ __all__ = [
     "finalize_demo_set",
     "load_demos",
     "make_demo_replay_buffer",
+    "pool_statistics",
     "read_metadata",
     "tensor_statistics",
     "write_demo_set",
@@ -256,6 +257,38 @@ def action_state_statistics(steps: TensorDictBase) -> dict[str, Any]:
         if value is not None:
             out[name] = tensor_statistics(value)
     return out
+
+
+def pool_statistics(parts: Sequence[tuple[Mapping[str, Sequence[float]], int]]) -> dict:
+    """The :func:`tensor_statistics` of several sets pooled, from each set's and its size.
+
+    Args:
+        parts: ``(statistics, number of samples)`` per set, all of the same width.
+
+    Examples:
+        >>> a = tensor_statistics(torch.tensor([[0.0], [2.0]]))
+        >>> b = tensor_statistics(torch.tensor([[4.0], [6.0], [8.0]]))
+        >>> pooled = pool_statistics([(a, 2), (b, 3)])
+        >>> whole = tensor_statistics(torch.tensor([[0.0], [2.0], [4.0], [6.0], [8.0]]))
+        >>> [round(pooled[k][0], 9) == round(whole[k][0], 9) for k in ("mean", "std", "min", "max")]
+        [True, True, True, True]
+    """
+    n = torch.tensor([float(k) for _, k in parts], dtype=torch.float64)[:, None]  # (P, 1)
+    mean = torch.tensor([list(st["mean"]) for st, _ in parts], dtype=torch.float64)  # (P, D)
+    std = torch.tensor([list(st["std"]) for st, _ in parts], dtype=torch.float64)
+    total = n.sum(0)
+    pooled_mean = (n * mean).sum(0) / total
+    # E[x^2] pooled minus the pooled mean squared (population variance)
+    second = (n * (std**2 + mean**2)).sum(0) / total
+    pooled_std = (second - pooled_mean**2).clamp_min(0.0).sqrt()
+    low = torch.tensor([list(st["min"]) for st, _ in parts], dtype=torch.float64).min(0).values
+    high = torch.tensor([list(st["max"]) for st, _ in parts], dtype=torch.float64).max(0).values
+    return {
+        "mean": pooled_mean.tolist(),
+        "std": pooled_std.tolist(),
+        "min": low.tolist(),
+        "max": high.tolist(),
+    }
 
 
 def write_demo_set(

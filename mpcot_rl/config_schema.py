@@ -115,6 +115,8 @@ class DataNode:
     max_episodes: Optional[int] = None  # noqa: UP045 - first N demonstrations only; None: all
     trim_after_success: Optional[int] = None  # noqa: UP045 - keep N steps after first success
     drop_noops: bool = False  # drop steps with no motion and an unchanged gripper (OpenVLA's)
+    # more demo sets (other tasks) for one multi-task policy; each keeps its own instruction
+    extra_paths: list[str] = dataclasses.field(default_factory=list)
 
 
 @dataclasses.dataclass

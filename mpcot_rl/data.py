@@ -23,6 +23,7 @@ from tensordict import TensorDictBase
 
 __all__ = [
     "DemoSequences",
+    "MultiTaskSequences",
     "noop_steps",
     "reference_residuals",
     "split_episodes",
@@ -99,6 +100,87 @@ class DemoSequences:
         if self.instruction is not None:
             batch.set_non_tensor("language_instruction", self.instruction)
         return batch
+
+    def column(self, key: Any) -> torch.Tensor:
+        """One entry over every step this sampler draws from, ``[N, ...]`` (for statistics)."""
+        return self.storage[:].get(key)
+
+
+class MultiTaskSequences:
+    """Samples ``[B, T]`` sequences from several demonstration sets, each with its instruction.
+
+    One :class:`DemoSequences` per set; every batch holds a fixed share of each set (largest
+    remainders of ``B`` over the sets' step counts, at least one sequence each), concatenated
+    on the batch dimension with a ``[B, T]`` ``"language_instruction"`` stack, so that one
+    language-conditioned policy learns every task (LIBERO's multi-task suites, a ManiSkill
+    suite). The sets must agree on the entries they hold.
+
+    Args:
+        parts: one sampler per set (built with ``batch_size`` = its share, see :meth:`shares`).
+
+    Examples:
+        >>> MultiTaskSequences.shares([300, 100], batch_size=8)
+        [6, 2]
+    """
+
+    def __init__(self, parts: Sequence[DemoSequences]) -> None:
+        if not parts:
+            raise ValueError("MultiTaskSequences needs at least one demonstration set")
+        missing = [i for i, p in enumerate(parts) if p.instruction is None]
+        if missing:
+            raise ValueError(
+                f"demonstration sets {missing} record no instruction; a multi-task policy tells "
+                "its tasks apart by the instruction"
+            )
+        self.parts = list(parts)
+        self.instructions = [p.instruction for p in self.parts]
+
+    @staticmethod
+    def shares(sizes: Sequence[int], batch_size: int) -> list[int]:
+        """How many of ``batch_size`` sequences each set gives (proportional, each >= 1)."""
+        if batch_size < len(sizes):
+            raise ValueError(
+                f"optim.batch_size={batch_size} is smaller than the {len(sizes)} demonstration "
+                "sets of a multi-task run: every batch holds at least one sequence of each"
+            )
+        total = float(sum(sizes))
+        spare = batch_size - len(sizes)
+        raw = [spare * n / total for n in sizes]
+        out = [1 + math.floor(r) for r in raw]
+        order = sorted(range(len(sizes)), key=lambda i: raw[i] - math.floor(raw[i]), reverse=True)
+        for i in order[: batch_size - sum(out)]:
+            out[i] += 1
+        return out
+
+    @property
+    def storage(self) -> Any:
+        """The first set's training view (the layout every set shares)."""
+        return self.parts[0].storage
+
+    def sample(self) -> TensorDictBase:
+        """One batch ``[B, T]`` of every set's share, instructions per sequence."""
+        from tensordict import NonTensorStack
+
+        batches, texts = [], []
+        for part in self.parts:
+            batch = part.sample()
+            batch = batch.exclude("language_instruction")
+            batches.append(batch)
+            texts += [[part.instruction] * batch.shape[1]] * batch.shape[0]
+        out = torch.cat(batches, 0)
+        out.set("language_instruction", NonTensorStack.from_list(texts))
+        return out
+
+    def column(self, key: Any) -> torch.Tensor:
+        """One entry over every set's steps, ``[N, ...]``; episode ids are made distinct."""
+        values = [p.column(key) for p in self.parts]
+        if key == "episode":
+            offset, shifted = 0, []
+            for v in values:
+                shifted.append(v + offset)
+                offset += int(v.max()) + 1
+            values = shifted
+        return torch.cat(values, 0)
 
 
 def noop_steps(action: torch.Tensor, episode: torch.Tensor, tol: float = 1e-4) -> torch.Tensor:

@@ -188,11 +188,13 @@ def history_transform() -> Transform:
     )
 
 
-def _checkpoint_actor(path: str, budget, aggregation, device: str = "cpu") -> torch.nn.Module:
+def _checkpoint_actor(
+    path: str, budget, aggregation, device: str = "cpu", instruction: str | None = None
+) -> torch.nn.Module:
     """Built inside each collector worker: the checkpoint under chunked execution."""
     torch.set_num_threads(1)
     policy = load_policy(path, budget=budget, aggregation=aggregation, device=device)
-    return policy.as_chunked_actor()
+    return policy.as_chunked_actor(instruction=instruction)
 
 
 # --------------------------------------------------------------------------- rollouts
@@ -547,6 +549,7 @@ def evaluate_checkpoint(
     show_progress: bool = True,
     control_mode: str | None = None,
     device: str = "cpu",
+    instruction: str | None = None,
 ) -> dict[str, Any]:
     """Evaluates a saved policy and returns (and optionally writes) the summary.
 
@@ -567,6 +570,8 @@ def evaluate_checkpoint(
         show_progress: progress bar.
         device: where the policy runs (``cpu``, ``cuda``, ``cuda:N``, ``auto``); the envs stay on
             the CPU and each query's inputs are moved (:func:`mpcot_rl.device.on_device`).
+        instruction: query the policy with this instruction instead of the task's (the
+            language ablation of a multi-task policy); recorded in the summary.
 
     Returns:
         The summary: success rates with 95 % Wilson intervals, mean steps, latency, budget.
@@ -602,7 +607,7 @@ def evaluate_checkpoint(
     t0 = time.perf_counter()
     records, kept = rollout_episodes(
         task,
-        functools.partial(_checkpoint_actor, str(path), (k, m), agg, device),
+        functools.partial(_checkpoint_actor, str(path), (k, m), agg, device, instruction),
         seeds,
         workers=workers,
         obs_mode=obs_mode,
@@ -623,6 +628,7 @@ def evaluate_checkpoint(
         aggregation=agg,
         control_mode=control_mode,
         device=device,
+        instruction=instruction,
         wall_seconds=time.perf_counter() - t0,
     )
     if latency:
@@ -809,6 +815,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default="cpu",
         help="where the policy runs: cpu, cuda, cuda:N or auto (the simulator stays on the CPU)",
     )
+    parser.add_argument(
+        "--instruction",
+        default=None,
+        help="query the policy with this instruction instead of the task's (language ablation)",
+    )
     parser.add_argument("--out", default=None, help="folder for episodes.csv and summary.json")
     parser.add_argument(
         "--videos", default="", help="comma-separated episode indices to save as videos (rgb)"
@@ -863,6 +874,7 @@ def run(args: argparse.Namespace) -> int:
             workers=args.workers,
             out_dir=args.out,
             device=getattr(args, "device", "cpu"),
+            instruction=getattr(args, "instruction", None),
         )
         print(format_libero_summary(summary))
         return 0
@@ -907,6 +919,7 @@ def run(args: argparse.Namespace) -> int:
             show_progress=not args.no_progress,
             control_mode=getattr(args, "control_mode", None),
             device=getattr(args, "device", "cpu"),
+            instruction=getattr(args, "instruction", None),
         )
     print(format_summary(summary))
     return 0

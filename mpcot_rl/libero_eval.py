@@ -105,6 +105,7 @@ def _load_actor(
     budget: tuple[int, int] | None,
     aggregation: str | None,
     device: str = "cpu",
+    instruction: str | None = None,
 ) -> Any:
     """The chunked actor for ``policy`` (a checkpoint folder or ``"random"``) and what it reads."""
     from mpcot_rl.envs import chunked_actor
@@ -129,7 +130,8 @@ def _load_actor(
     if needs.state_history:
         raise ValueError(f"{policy} reads a state history; the LIBERO protocol runner does not")
     wrist = "wrist_image" in needs.cameras
-    return model.as_chunked_actor(), {"image_size": needs.image_size, "wrist": wrist}
+    actor = model.as_chunked_actor(instruction=instruction)
+    return actor, {"image_size": needs.image_size, "wrist": wrist}
 
 
 def finished_episodes(out_dir: str | Path, task_id: int) -> dict[int, dict[str, Any]]:
@@ -171,13 +173,13 @@ def plan_work(
 
 def _run_tasks(args: tuple) -> list[dict[str, Any]]:
     """Worker: its units' episodes, appended to the units' CSV files as they finish."""
-    (policy, suite, units, budget, aggregation, out_dir, convention, max_steps, device) = args
+    (policy, suite, units, budget, aggregation, out_dir, convention, max_steps, device, text) = args
     torch.set_num_threads(1)
     from torchrl.envs import InitTracker, TransformedEnv
 
     from mpcot_rl.envs import LiberoEnv
 
-    actor, needs = _load_actor(policy, budget, aggregation, device)
+    actor, needs = _load_actor(policy, budget, aggregation, device, text)
     rows: list[dict[str, Any]] = []
     for task_id, states, suffix in units:
         path = Path(out_dir) / f"episodes_task{task_id:02d}{suffix}.csv"
@@ -264,6 +266,7 @@ def evaluate_libero(
     workers: int = 1,
     out_dir: str | Path,
     device: str = "cpu",
+    instruction: str | None = None,
 ) -> dict[str, Any]:
     """Runs the LIBERO protocol for ``policy`` on ``suite`` (resumable through ``out_dir``).
 
@@ -281,6 +284,8 @@ def evaluate_libero(
         out_dir: where the per-episode CSV files, ``per_task.csv`` and ``summary.json`` go.
         device: where the policy runs (``cpu``, ``cuda``, ``cuda:N``, ``auto``); the simulator
             stays on the CPU and each query's inputs are moved.
+        instruction: query the policy with this instruction instead of each task's (the
+            language ablation); part of the run's settings.
 
     Returns:
         The summary: per-task and per-suite successes with 95 % Wilson intervals, episodes per
@@ -306,7 +311,7 @@ def evaluate_libero(
     from mpcot_rl.device import resolve_device
 
     device = str(resolve_device(device))  # a bad name or a missing GPU fails here
-    _load_actor(policy, budget, aggregation, device)  # fail here, not in a worker
+    _load_actor(policy, budget, aggregation, device, instruction)  # fail here, not in a worker
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     settings = {
@@ -317,6 +322,8 @@ def evaluate_libero(
         "gripper_convention": gripper_convention,
         "max_steps": max_steps or protocol.max_steps,
         "settle_steps": protocol.settle_steps,
+        # only when set: folders written before the option resume unchanged
+        **({"instruction": instruction} if instruction is not None else {}),
     }
     run_file = out / "run.json"
     if run_file.exists():
@@ -331,7 +338,18 @@ def evaluate_libero(
     write_json(run_file, settings)
     already = sum(sum(1 for k in finished_episodes(out, t) if k < trials) for t in task_ids)
     jobs = [
-        (policy, suite, units, budget, aggregation, str(out), gripper_convention, max_steps, device)
+        (
+            policy,
+            suite,
+            units,
+            budget,
+            aggregation,
+            str(out),
+            gripper_convention,
+            max_steps,
+            device,
+            instruction,
+        )
         for units in plan_work(task_ids, trials, workers)
     ]
     workers = len(jobs)

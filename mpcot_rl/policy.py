@@ -651,7 +651,11 @@ class MPCoTPolicy(TensorDictModuleBase):
         return chunk
 
     def as_chunked_actor(
-        self, n_steps: int | None = None, *, replan_interval: int | None = None
+        self,
+        n_steps: int | None = None,
+        *,
+        replan_interval: int | None = None,
+        instruction: str | None = None,
     ) -> TensorDictModuleBase:
         """This policy under TorchRL's ``MultiStepActorWrapper`` (predict H, execute H steps).
 
@@ -668,6 +672,8 @@ class MPCoTPolicy(TensorDictModuleBase):
         Args:
             n_steps: steps executed per query (defaults to the chunk length H).
             replan_interval: re-query after this many steps (None: after all ``n_steps``).
+            instruction: query the policy with this instruction instead of the env's (the
+                language ablation: :class:`InstructionOverride`).
         """
         from mpcot_rl.device import on_device
         from mpcot_rl.envs import chunked_actor
@@ -675,6 +681,8 @@ class MPCoTPolicy(TensorDictModuleBase):
         n = self.config.horizon if n_steps is None else n_steps
         # a policy on a GPU is fed from the env's CPU TensorDicts (the chunk cache stays there)
         inner = on_device(self, next(self.parameters()).device)
+        if instruction is not None:
+            inner = InstructionOverride(inner, instruction)
         return chunked_actor(inner, n, replan_interval=replan_interval)
 
     # ------------------------------------------------------------------------ checkpoints
@@ -757,6 +765,46 @@ class MPCoTPolicy(TensorDictModuleBase):
         policy.to(device)
         policy.set_budget(*config.inference_budget)
         return policy.eval()
+
+
+class InstructionOverride(TensorDictModuleBase):
+    """Runs ``module`` with ``"language_instruction"`` replaced by a fixed text.
+
+    For the language ablation: a multi-task policy evaluated on one task with another task's
+    instruction (or a blank one) shows how much it reads the instruction. The module sees the
+    new text; the caller's TensorDict gets the env's instruction back afterwards.
+
+    Args:
+        module: a TensorDict module that reads ``"language_instruction"``.
+        instruction: the text it gets instead.
+
+    Examples:
+        >>> policy = MPCoTPolicy(PolicyConfig(state_dim=3, dim=8, action_dim=2)).eval()
+        >>> td = TensorDict({"observation": {"state": torch.zeros(1, 3)}}, [1])
+        >>> _ = td.set_non_tensor("language_instruction", "pick")
+        >>> out = InstructionOverride(policy, "push")(td)
+        >>> out.get_non_tensor("language_instruction"), out["vla_action", "chunk"].shape
+        ('pick', torch.Size([1, 8, 2]))
+    """
+
+    def __init__(self, module: TensorDictModuleBase, instruction: str) -> None:
+        super().__init__()
+        if not isinstance(instruction, str):
+            raise TypeError(f"instruction must be a str, got {type(instruction).__name__}")
+        self.module, self.instruction = module, instruction
+        self.in_keys = list(getattr(module, "in_keys", []))
+        self.out_keys = list(getattr(module, "out_keys", []))
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        original = tensordict.get("language_instruction", None)
+        tensordict.set_non_tensor("language_instruction", self.instruction)
+        try:
+            return self.module(tensordict)
+        finally:
+            if original is None:
+                tensordict.del_("language_instruction")
+            else:
+                tensordict.set("language_instruction", original)
 
 
 def load_policy(
@@ -856,7 +904,11 @@ class AdaptiveBudgetPolicy(TensorDictModuleBase):
         return _adaptive_call(self.policy._forward, self.policy, self.controller, tensordict)
 
     def as_chunked_actor(
-        self, n_steps: int | None = None, *, replan_interval: int | None = None
+        self,
+        n_steps: int | None = None,
+        *,
+        replan_interval: int | None = None,
+        instruction: str | None = None,
     ) -> TensorDictModuleBase:
         """Chunked execution, as :meth:`MPCoTPolicy.as_chunked_actor`."""
         from mpcot_rl.envs import chunked_actor

@@ -48,7 +48,12 @@ from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDictBase
 
 # demonstration sampling lives in mpcot_rl.data (re-exported: public names stay importable)
-from mpcot_rl.data import DemoSequences, reference_residuals, split_episodes
+from mpcot_rl.data import (
+    DemoSequences,
+    MultiTaskSequences,
+    reference_residuals,
+    split_episodes,
+)
 from mpcot_rl.device import resolve_device  # re-exported (one device resolver)
 from mpcot_rl.metrics import atomic_write_text
 
@@ -489,15 +494,90 @@ def total_loss(losses: TensorDictBase) -> torch.Tensor:
 class TrainingComponents:
     """What :func:`build_components` returns."""
 
-    train_data: DemoSequences
-    val_data: DemoSequences | None
+    train_data: DemoSequences | MultiTaskSequences
+    val_data: DemoSequences | MultiTaskSequences | None
     policy: torch.nn.Module
     loss: torch.nn.Module
+    tasks: list[dict[str, Any]] | None = None  # a multi-task run's sets (task, instruction)
+
+
+def _open_demo_set(cfg: DictConfig, path: str) -> tuple[Any, dict[str, Any], list, list]:
+    """One demo set: its storage, metadata and train / validation episodes (checked)."""
+    from mpcot_rl.collectors.storage import load_demos
+
+    storage, meta = load_demos(path)
+    if meta.get("control_mode") not in (None, cfg.task.control_mode):
+        raise ValueError(
+            f"demonstrations at {path} use control mode {meta.get('control_mode')!r}, "
+            f"but task {cfg.task.name} trains with {cfg.task.control_mode!r}"
+        )
+    num_episodes = int(meta.get("num_episodes") or int(storage[:]["episode"].max()) + 1)
+    limit = cfg.data.max_episodes
+    if limit is not None:
+        if int(limit) < 2:
+            raise ValueError(f"data.max_episodes must be >= 2 or null, got {limit}")
+        if int(limit) > num_episodes:
+            raise ValueError(f"data.max_episodes={limit} but {path} holds {num_episodes} episodes")
+        num_episodes = int(limit)  # the first N demonstrations (nested low-data subsets)
+    train_eps, val_eps = split_episodes(num_episodes, float(cfg.data.val_fraction), int(cfg.seed))
+    return storage, meta, train_eps, val_eps
+
+
+def _multi_task_metadata(paths: list[str], metas: list[dict[str, Any]]) -> dict[str, Any]:
+    """One metadata record for several sets: pooled statistics, the tasks and instructions."""
+    from mpcot_rl.collectors.storage import pool_statistics
+
+    for name in ("action", "state"):
+        widths = {len(m.get("statistics", {}).get(name, {}).get("mean", [])) for m in metas}
+        if len(widths) > 1:
+            shown = ", ".join(
+                f"{p}: {len(m.get('statistics', {}).get(name, {}).get('mean', []))}"
+                for p, m in zip(paths, metas, strict=True)
+            )
+            raise ValueError(
+                f"a multi-task policy needs one {name} width for every demo set; got {shown}"
+            )
+    statistics = {}
+    for name in ("action", "state"):
+        parts = [
+            (m["statistics"][name], int(m["num_steps"]))
+            for m in metas
+            if name in m.get("statistics", {})
+        ]
+        if parts:
+            statistics[name] = pool_statistics(parts)
+    return {
+        **metas[0],
+        "statistics": statistics,
+        "instruction": None,
+        "tasks": [
+            {"path": p, "task": m.get("task"), "instruction": m.get("instruction")}
+            for p, m in zip(paths, metas, strict=True)
+        ],
+    }
+
+
+def _multi_task_samplers(
+    sets: list[tuple[Any, dict[str, Any], list, list]], kwargs: dict[str, Any], batch_size: int
+) -> tuple[MultiTaskSequences, MultiTaskSequences | None]:
+    """Train (and validation) samplers over several sets, each batch sharing between them."""
+    shares = MultiTaskSequences.shares([len(t) for _, _, t, _ in sets], batch_size)
+    train, val = [], []
+    for (storage, meta, train_eps, val_eps), share in zip(sets, shares, strict=True):
+        k = dict(kwargs, batch_size=share, instruction=meta.get("instruction"))
+        train.append(DemoSequences(storage, episodes=train_eps, **k))
+        if val_eps:
+            val.append(DemoSequences(storage, episodes=val_eps, **k))
+    val_data = MultiTaskSequences(val) if len(val) == len(sets) else None
+    return MultiTaskSequences(train), val_data
 
 
 def build_components(cfg: DictConfig, device: torch.device) -> TrainingComponents:
-    """Data (train/validation episodes), policy and loss as the training recipe builds them."""
-    from mpcot_rl.collectors.storage import load_demos
+    """Data (train/validation episodes), policy and loss as the training recipe builds them.
+
+    ``data.path`` and the sets of ``data.extra_paths`` (a multi-task run: each set keeps its
+    instruction, every batch holds a share of each, see :class:`MultiTaskSequences`).
+    """
     from mpcot_rl.envs import is_libero_suite
 
     if is_libero_suite(cfg.task.name) and int(cfg.eval.every) > 0 and int(cfg.eval.episodes) > 0:
@@ -511,58 +591,46 @@ def build_components(cfg: DictConfig, device: torch.device) -> TrainingComponent
             f"data.drop_noops needs relative (delta) actions; task.action_interface is "
             f"{cfg.task.action_interface!r}, where a still arm is not a zero action"
         )
-    storage, meta = load_demos(cfg.data.path)
-    if meta.get("control_mode") not in (None, cfg.task.control_mode):
-        raise ValueError(
-            f"demonstrations at {cfg.data.path} use control mode {meta.get('control_mode')!r}, "
-            f"but task {cfg.task.name} trains with {cfg.task.control_mode!r}"
-        )
-    num_episodes = int(meta.get("num_episodes") or int(storage[:]["episode"].max()) + 1)
-    limit = cfg.data.max_episodes
-    if limit is not None:
-        if int(limit) < 2:
-            raise ValueError(f"data.max_episodes must be >= 2 or null, got {limit}")
-        if int(limit) > num_episodes:
-            raise ValueError(
-                f"data.max_episodes={limit} but {cfg.data.path} holds {num_episodes} episodes"
-            )
-        num_episodes = int(limit)  # the first N demonstrations (nested low-data subsets)
-    train_eps, val_eps = split_episodes(num_episodes, float(cfg.data.val_fraction), int(cfg.seed))
+    paths = [str(cfg.data.path), *(str(p) for p in cfg.data.extra_paths or ())]
     sampler_kwargs = dict(
         seq_len=int(cfg.data.seq_len),
         stride=int(cfg.data.stride),
         horizon=int(cfg.policy.horizon),
-        batch_size=int(cfg.optim.batch_size),
-        instruction=meta.get("instruction"),
         trim_after_success=cfg.data.trim_after_success,
         drop_noops=bool(cfg.data.drop_noops),
     )
-    train_data = DemoSequences(storage, episodes=train_eps, **sampler_kwargs)
-    val_data = DemoSequences(storage, episodes=val_eps, **sampler_kwargs) if val_eps else None
+    sets = [_open_demo_set(cfg, path) for path in paths]
+    if len(sets) == 1:
+        storage, meta, train_eps, val_eps = sets[0]
+        batch = int(cfg.optim.batch_size)
+        kwargs = dict(sampler_kwargs, batch_size=batch, instruction=meta.get("instruction"))
+        train_data = DemoSequences(storage, episodes=train_eps, **kwargs)
+        val_data = DemoSequences(storage, episodes=val_eps, **kwargs) if val_eps else None
+    else:
+        meta = _multi_task_metadata(paths, [m for _, m, _, _ in sets])
+        train_data, val_data = _multi_task_samplers(sets, sampler_kwargs, int(cfg.optim.batch_size))
 
     policy = build_policy(cfg, meta)
     if policy.config.action_reference:
         # the head predicts residuals to the state reference: normalise in those units
         from mpcot_rl.policy import ActionNormalizer
 
-        rows = train_data.storage[:]
         residuals = reference_residuals(
-            rows["action"],
-            rows["observation", "state"],
-            rows["episode"],
+            train_data.column("action"),
+            train_data.column(("observation", "state")),
+            train_data.column("episode"),
             policy.config.action_reference,
             int(cfg.policy.horizon),
         )
         policy.normalizer = ActionNormalizer.fit(residuals, mode=policy.config.normalization)
     if hasattr(policy.backbone, "fit_input_statistics"):
         # standardise the state backbone's (feature) input with the training episodes' statistics
-        rows = train_data.storage[:]
-        policy.backbone.fit_input_statistics(rows.get(policy.backbone.state_key))
+        policy.backbone.fit_input_statistics(train_data.column(policy.backbone.state_key))
     policy = policy.to(device)
     loss_module = build_loss(cfg, policy).to(device)
     policy.reasoner.set_budget(*(int(x) for x in cfg.model.train_budget))
     policy.reasoner.set_aggregation(str(cfg.ablation.aggregation))
-    return TrainingComponents(train_data, val_data, policy, loss_module)
+    return TrainingComponents(train_data, val_data, policy, loss_module, meta.get("tasks"))
 
 
 # --------------------------------------------------------------------------- the recipe
@@ -692,6 +760,7 @@ def train(
                     "task": cfg.task.name,
                     "obs_mode": cfg.task.obs_mode,
                     "control_mode": cfg.task.control_mode,
+                    **({"tasks": parts.tasks} if parts.tasks else {}),
                 }
             )
             + "\n",

@@ -115,6 +115,33 @@ def test_the_device_bridge_runs_the_policy_there_and_writes_back_on_the_callers_
     assert bridged.out_keys == policy.out_keys
 
 
+def test_the_language_ablation_queries_the_policy_with_the_given_instruction(
+    checkpoint: Path,
+) -> None:
+    from tensordict import TensorDict
+
+    from mpcot_rl.policy import InstructionOverride
+
+    policy = evaluation.load_policy(checkpoint)
+    td = TensorDict({"observation": {"state": torch.randn(1, 42)}}, [1])
+    td.set_non_tensor("language_instruction", "pick up the red cube")
+    other = td.copy()
+    other.set_non_tensor("language_instruction", "stack the green cube")
+    out = InstructionOverride(policy, "stack the green cube")(td.copy())
+    torch.testing.assert_close(out["vla_action", "chunk"], policy(other)["vla_action", "chunk"])
+    assert not torch.allclose(out["vla_action", "chunk"], policy(td.copy())["vla_action", "chunk"])
+    assert out.get_non_tensor("language_instruction") == "pick up the red cube"  # the env's back
+    summary = evaluation.evaluate_checkpoint(
+        checkpoint,
+        episodes=1,
+        workers=1,
+        latency=False,
+        show_progress=False,
+        instruction="stack the green cube",
+    )
+    assert summary["instruction"] == "stack the green cube"
+
+
 def test_evaluation_on_a_missing_gpu_is_a_clear_error(checkpoint: Path) -> None:
     if torch.cuda.is_available():  # a GPU machine runs the same evaluation there
         summary = evaluation.evaluate_checkpoint(

@@ -8,6 +8,7 @@ plus the privileged keys the progress evaluator reads.
 from __future__ import annotations
 
 import json
+import math
 import os
 import subprocess
 import sys
@@ -776,3 +777,62 @@ def test_a_single_refined_path_trains_with_finite_losses(demos: Path, tmp_path: 
     grads = [p.grad for p in policy.reasoner.refiner.parameters() if p.grad is not None]
     assert grads and all(torch.isfinite(g).all() for g in grads)
     assert any(g.abs().sum() > 0 for g in grads)
+
+
+# ------------------------------------------------------------------------- multi-task training
+def _second_task(root: Path, instruction: str, *, state_dim: int = STATE_DIM) -> Path:
+    """A synthetic set of another 'task': other actions (scaled), its own instruction."""
+    from mpcot_rl.bench_train import synthetic_demo_set
+    from mpcot_rl.collectors.storage import METADATA_FILE
+
+    path = synthetic_demo_set(root, episodes=6, length=40, learnable=True, state_dim=state_dim)
+    meta_file = path / METADATA_FILE
+    meta = json.loads(meta_file.read_text())
+    meta["instruction"] = instruction
+    meta_file.write_text(json.dumps(meta))
+    return path
+
+
+def test_a_multi_task_batch_holds_each_set_with_its_instruction(
+    demos: Path, tmp_path: Path
+) -> None:
+    other = _second_task(tmp_path / "push", "push the cube to the goal")
+    cfg = training.load_config(
+        tiny_overrides(demos, tmp_path / "run", f"data.extra_paths=[{other}]", "optim.batch_size=7")
+    )
+    parts = training.build_components(cfg, torch.device("cpu"))
+    data = parts.train_data
+    assert isinstance(data, training.MultiTaskSequences)
+    batch = data.sample()
+    texts = batch.get("language_instruction").tolist()
+    first = [row[0] for row in texts]
+    assert all(len(set(row)) == 1 for row in texts)  # one instruction per sequence
+    pick = "pick up the red cube and move it to the goal position"
+    assert first.count(pick) == 4 and first.count("push the cube to the goal") == 3  # 7 = 4 + 3
+    assert batch.batch_size[0] == 7
+    assert [t["instruction"] for t in parts.tasks] == [pick, "push the cube to the goal"]
+    # episode ids of the two sets stay apart in the pooled columns (residuals, statistics)
+    episodes = data.column("episode")
+    assert episodes.unique().numel() == sum(
+        p.column("episode").unique().numel() for p in data.parts
+    )
+
+
+def test_a_multi_task_run_trains_and_records_its_tasks(demos: Path, tmp_path: Path) -> None:
+    other = _second_task(tmp_path / "push", "push the cube to the goal")
+    cfg = training.load_config(
+        tiny_overrides(demos, tmp_path / "run", f"data.extra_paths=[{other}]")
+    )
+    result = training.train(cfg, show_progress=False)
+    record = json.loads((result.policy_path / "task.json").read_text())
+    assert [t["path"] for t in record["tasks"]] == [str(demos), str(other)]
+    assert math.isfinite(result.final_loss)
+
+
+def test_multi_task_sets_of_different_widths_are_refused(demos: Path, tmp_path: Path) -> None:
+    other = _second_task(tmp_path / "wide", "another task", state_dim=STATE_DIM + 6)
+    cfg = training.load_config(
+        tiny_overrides(demos, tmp_path / "run", f"data.extra_paths=[{other}]")
+    )
+    with pytest.raises(ValueError, match=r"one state width for every demo set; got .*: 42, .*: 48"):
+        training.build_components(cfg, torch.device("cpu"))
