@@ -45,6 +45,8 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
+from torchrl.data import Unbounded
+from torchrl.envs import Transform
 
 from mpcot_rl.metrics import atomic_write_text
 
@@ -54,6 +56,7 @@ __all__ = [
     "ONLINE_RL_COLUMNS",
     "TRAINABLE",
     "FinetuneConfig",
+    "GroupReturns",
     "PathChoice",
     "add_arguments",
     "add_context",
@@ -71,6 +74,12 @@ ONLINE_RL_COLUMNS = ("task", "train_seed", "env_steps", "K", "M", "episodes", "s
 """Columns of ``docs/results/online_rl.csv`` (issue 12)."""
 
 STATE_FILE = "finetune_state.pt"
+
+ADVANTAGES = ("gae", "group")
+"""How :func:`finetune` estimates the path index's advantage (``FinetuneConfig.advantage``)."""
+
+GROUP_RETURNS_KEY = ("next", "group_returns")
+"""Where :class:`GroupReturns` writes each decision's M chunk returns."""
 
 BACKENDS = ("process", "ray")
 """Where :func:`finetune` collects (``FinetuneConfig.backend``)."""
@@ -92,6 +101,11 @@ class FinetuneConfig:
         entropy_coef: entropy bonus on the path distribution.
         gamma, lmbda: GAE discount and trace parameter (per decision).
         lambda_anchor: weight of the KL(current || start) of the path distribution.
+        advantage: ``"gae"`` (TorchRL's ``GAE`` with the value head) or ``"group"`` (the
+            paper's path-average baseline online: from the decision's own simulator state every
+            path's chunk is executed and restored, :class:`GroupReturns`, and the sampled
+            path's chunk return minus the mean over the M paths is its advantage; M x H extra
+            env steps per decision; the value head still learns from GAE's targets).
         train: one of :data:`TRAINABLE`.
         reward_mode: ManiSkill reward, summed over each executed chunk.
         workers: collector env processes (1: in this process).
@@ -116,6 +130,7 @@ class FinetuneConfig:
     gamma: float = 0.95
     lmbda: float = 0.9
     lambda_anchor: float = 0.0
+    advantage: str = "gae"
     train: str = "scorer"
     reward_mode: str = "normalized_dense"
     workers: int = 1
@@ -133,6 +148,8 @@ class FinetuneConfig:
             raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
         if self.train not in TRAINABLE:
             raise ValueError(f"train must be one of {TRAINABLE}, got {self.train!r}")
+        if self.advantage not in ADVANTAGES:
+            raise ValueError(f"advantage must be one of {ADVANTAGES}, got {self.advantage!r}")
         for name in ("frames", "frames_per_batch", "epochs", "minibatch", "workers"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -238,18 +255,96 @@ def add_context(batch: TensorDictBase, backbone: nn.Module) -> TensorDictBase:
     return batch
 
 
+class GroupReturns(Transform):
+    """Executes every path's chunk from the decision's simulator state, then restores it.
+
+    The paper's path-average baseline, online: at each decision the collector's TensorDict holds
+    ``("paths", "chunk")`` ``[M, H, A]``; before the executed chunk is stepped, this transform
+    saves the ManiSkill state, runs each of the M chunks on the base env (H steps each, the
+    rewards summed as ``MultiAction`` sums them), restores the state (and the step counter)
+    and writes the M returns to ``("next", "group_returns")``. Restoring is exact within an
+    episode, so the executed chunk then earns the return its group entry records. Place it
+    after ``MultiAction`` (it acts on whole chunks); it costs M x H env steps per decision.
+
+    Only for a single (unbatched) :class:`~mpcot_rl.envs.ManiSkillEnv` base env.
+    """
+
+    def __init__(self, num_paths: int) -> None:
+        super().__init__(in_keys=[], out_keys=[])
+        self.num_paths = int(num_paths)
+        self._pending: torch.Tensor | None = None
+
+    def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        chunks = tensordict.get(("paths", "chunk"), None)
+        self._pending = None if chunks is None else self._returns(chunks)
+        return tensordict
+
+    @torch.no_grad()
+    def _returns(self, chunks: torch.Tensor) -> torch.Tensor:
+        base = self.parent.base_env
+        if tuple(base.batch_size) != ():
+            raise ValueError("GroupReturns needs a single (unbatched) env")
+        state = base.get_sim_state()
+        elapsed = base._env._elapsed_steps.clone()
+        out = torch.zeros(chunks.shape[-3])
+        for m in range(chunks.shape[-3]):
+            td = base.set_sim_state(state)
+            for h in range(chunks.shape[-2]):
+                td.set("action", chunks[m, h].to(torch.float32))
+                nxt = base.step(td).get("next")
+                out[m] += float(nxt.get("reward").reshape(()))
+                if bool(nxt.get("done").any()):
+                    break  # success (or truncation) ends the chunk, as MultiAction does
+                td = nxt
+        base.set_sim_state(state, elapsed_steps=elapsed)
+        return out
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        if self._pending is not None:
+            next_tensordict.set(GROUP_RETURNS_KEY[1], self._pending)
+        return next_tensordict
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase):
+        self._pending = None
+        return tensordict_reset
+
+    def transform_observation_spec(self, observation_spec):
+        observation_spec[GROUP_RETURNS_KEY[1]] = Unbounded(
+            shape=(*observation_spec.shape, self.num_paths), device=observation_spec.device
+        )
+        return observation_spec
+
+
+def group_advantage(batch: TensorDictBase) -> torch.Tensor:
+    """The sampled path's chunk return minus the mean over the M paths, ``[*B, 1]``.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> td = TensorDict({"paths": {"index": torch.tensor([1])},
+        ...                  "next": {"group_returns": torch.tensor([[1.0, 3.0]])}}, [1])
+        >>> group_advantage(td)
+        tensor([[1.]])
+    """
+    returns = batch.get(GROUP_RETURNS_KEY)  # (*B, M)
+    index = batch.get(("paths", "index")).long()  # (*B,)
+    chosen = returns.gather(-1, index.unsqueeze(-1))  # (*B, 1)
+    return chosen - returns.mean(-1, keepdim=True)
+
+
 def make_finetune_env(
     task: str,
     *,
     state_history: bool = False,
     reward_mode: str = "normalized_dense",
     seed: int = 0,
+    group_paths: int = 0,
 ):
     """The training env: ManiSkill -> (CatFrames) -> MultiAction (sum) -> StepCounter, RewardSum.
 
     One step of this env executes a whole chunk ``[H, A]`` (TorchRL's ``MultiAction``), its reward
     is the sum of the H per-step rewards, and success terminates the episode. ``StepCounter``
-    counts decisions (chunks).
+    counts decisions (chunks). With ``group_paths=M`` a :class:`GroupReturns` transform also
+    records every path's chunk return from the decision's state.
     """
     from torchrl.envs import Compose, InitTracker, RewardSum, StepCounter, TransformedEnv
     from torchrl.envs.transforms import MultiAction
@@ -271,6 +366,7 @@ def make_finetune_env(
     transforms = [
         *inner,
         MultiAction(dim=1, stack_rewards=False, reward_aggregation="sum"),
+        *([GroupReturns(group_paths)] if group_paths else []),
         StepCounter(),
         RewardSum(),
     ]
@@ -399,6 +495,7 @@ def finetune(
         task,
         state_history=policy.config.observation_needs().state_history,
         reward_mode=config.reward_mode,
+        group_paths=config.budget[1] if config.advantage == "group" else 0,
     )
     remaining = config.batches - done_batches
     log = CSVLogger(exp_name="finetune", log_dir=str(out_dir / "logs"))
@@ -456,7 +553,9 @@ def finetune(
                 add_context(batch, policy.backbone)
                 for _ in range(config.epochs):
                     with torch.no_grad():
-                        gae(batch)
+                        gae(batch)  # value targets for the critic (and GAE's advantage)
+                        if config.advantage == "group":
+                            batch.set("advantage", group_advantage(batch))
                     buffer.extend(batch)
                     for _ in range(config.frames_per_batch // config.minibatch):
                         mb = buffer.sample()

@@ -12,7 +12,9 @@ delta-EE recipe: task-relative features, their change, input noise, z-scored act
 - ``joint_h8``: the same, H = 8, which separates the interface from the chunk length;
 - ``joint_res_h25`` / ``joint_res_h8``: the same two with ``policy.action_reference=[0..6]``:
   the head predicts each chunk's arm targets as offsets from the joints at the chunk's first
-  step and the policy adds them back (absolute targets at the interface, residuals inside).
+  step and the policy adds them back (absolute targets at the interface, residuals inside);
+- ``joint_res_rel_h8``: residual H = 8 with the delta-EE recipe's task-relative features only
+  (no joint angles in the input: the reference alone says where the arm is).
 
 Stages, each resumable: demos (motion planning, 100 successful episodes per control mode, the
 same seeds), training (checkpoints chosen on validation seeds 5000+: ``eval.every``), evaluation
@@ -43,7 +45,14 @@ from mpcot_rl.metrics import (
     wilson_interval,
 )
 
-INTERFACES = ("delta_ee", "joint_h25", "joint_h8", "joint_res_h25", "joint_res_h8")
+INTERFACES = (
+    "delta_ee",
+    "joint_h25",
+    "joint_h8",
+    "joint_res_h25",
+    "joint_res_h8",
+    "joint_res_rel_h8",
+)
 COLUMNS = (
     "task",
     "demos",
@@ -103,7 +112,7 @@ class Plan:
             f"eval.episodes={self.val_episodes}",
         ]
         if interface != "delta_ee":
-            features = f"{self.config}_joint"
+            features = f"{self.config}_{'relative' if '_rel_' in interface else 'joint'}"
             out += [
                 "task.control_mode=pd_joint_pos",
                 "task.action_interface=absolute_joint",

@@ -89,6 +89,60 @@ def test_the_env_executes_a_whole_chunk_per_step() -> None:
 
 
 @pytest.mark.sim
+def test_group_returns_execute_every_path_from_the_decisions_state() -> None:
+    """The executed chunk earns exactly its group entry (the state was restored), identical
+    chunks earn identical returns, and the advantage is the entry minus the group mean."""
+    from mpcot_rl.finetune import GROUP_RETURNS_KEY, group_advantage
+
+    env = make_finetune_env("PickCube", group_paths=3, seed=0)
+    try:
+        td = env.reset()
+        gen = torch.Generator().manual_seed(0)
+        chunks = torch.rand(3, 8, 4, generator=gen) * 2 - 1
+        td.set(("paths", "chunk"), chunks)
+        td.set(("paths", "index"), torch.tensor(1))
+        td.set("action", chunks[1])
+        out = env.step(td)
+        returns = out.get(GROUP_RETURNS_KEY)
+        assert returns.shape == (3,) and len(set(returns.tolist())) == 3
+        torch.testing.assert_close(returns[1:2], out["next", "reward"])
+        torch.testing.assert_close(group_advantage(out), returns[1:2] - returns.mean())
+        # the episode went on from where the executed chunk left it: 8 env steps, not 32
+        assert int(env.base_env._env.unwrapped.elapsed_steps.reshape(-1)[0]) == 8
+        nxt = out["next"].exclude("group_returns")
+        same = chunks[[2, 2, 2]]
+        nxt.set(("paths", "chunk"), same)
+        nxt.set(("paths", "index"), torch.tensor(0))
+        nxt.set("action", same[0])
+        again = env.step(nxt).get(GROUP_RETURNS_KEY)
+        assert torch.equal(again, again[:1].expand(3))
+    finally:
+        env.close()
+
+
+@pytest.mark.sim
+@pytest.mark.slow
+def test_finetune_with_the_group_baseline_runs_end_to_end(tmp_path) -> None:
+    ckpt = tiny_checkpoint(tmp_path / "policy")
+    cfg = FinetuneConfig(
+        task="PickCube",
+        budget=(3, 2),
+        frames=16,
+        frames_per_batch=16,
+        minibatch=8,
+        epochs=1,
+        eval_every=0,
+        val_episodes=1,
+        test_episodes=1,
+        advantage="group",
+    )
+    out = finetune(ckpt, tmp_path / "ft", cfg, show_progress=False)
+    assert out["env_steps"] == 16 * 8
+    with pytest.raises(ValueError, match="advantage must be one of"):
+        FinetuneConfig(advantage="vtrace")
+
+
+@pytest.mark.sim
 @pytest.mark.slow
 def test_finetune_trains_only_the_scorer_writes_rows_and_resumes(tmp_path) -> None:
     ckpt = tiny_checkpoint(tmp_path / "policy")
