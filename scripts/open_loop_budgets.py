@@ -1,0 +1,114 @@
+"""Open-loop error per budget on held-out demonstrations, beside closed-loop success (issue 9).
+
+On LiftPegUpright-100 a single refined path, MPCoT (5, 1), fails in closed loop on two of three
+training seeds while (0, 1), (5, 4) and (5, 8) of the same checkpoints do not. This asks whether
+the failure is visible open loop, on the demonstration states the run held out of training
+(its validation episodes): the decoded aggregate's L1 to the expert chunk (normalised action
+units), the branches' action spread and the path spread per budget, from
+:func:`mpcot_rl.evaluation.path_statistics` (the same states and deployed codes for every
+budget). If (5, 1) is as accurate as (5, 4) open loop, the closed-loop collapse is compounding
+at states the demos do not cover; if it is already worse, the single refined path is off the
+training distribution (compute dropout never trains M = 1 with K > 0 unless
+``reasoner.min_train_width=1``).
+
+Usage::
+
+    nice .venv/bin/python scripts/open_loop_budgets.py            # ~2 min
+    nice .venv/bin/python scripts/open_loop_budgets.py --runs mpcot-s0,design-width1-s0
+
+Writes ``docs/results/open_loop_budgets_LiftPegUpright-100.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import torch
+
+BUDGETS = ((0, 1), (5, 1), (5, 4), (5, 8))
+RUNS = (
+    "mpcot-s0",
+    "mpcot-s1",
+    "mpcot-s2",
+    "design-nowta-s0",
+    "design-nowta-s1",
+    "design-nowta-s2",
+)
+SETTING = "LiftPegUpright-100"
+ROOT = Path("outputs/validated")
+
+
+def cell_successes(run: str, k: int, m: int) -> int | None:
+    """Closed-loop successes of the run's chosen checkpoint (validated_selection's cells)."""
+    arm, _, seed = run.rpartition("-s")
+    name = f"mpcot-s{seed}" if arm == "mpcot" else f"mpcot-{arm.removeprefix('design-')}-s{seed}"
+    summary = ROOT / "cells" / SETTING / f"{name}_K{k}_M{m}" / "summary.json"
+    if not summary.exists():
+        return None
+    s = json.loads(summary.read_text())
+    return round(s["success_once"] * s["episodes"])
+
+
+def main(argv: list[str] | None = None) -> int:
+    from omegaconf import OmegaConf
+
+    from mpcot_rl.data import split_episodes
+    from mpcot_rl.evaluation import load_policy, path_statistics
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--runs", default=",".join(RUNS))
+    ap.add_argument("--sequences", type=int, default=1024, help="held-out states per budget")
+    args = ap.parse_args(argv)
+    torch.set_num_threads(1)
+    commit = subprocess.run(
+        ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True
+    ).stdout.strip()
+    lines = []
+    for run in [r for r in args.runs.split(",") if r]:
+        run_dir = ROOT / "runs" / SETTING / run
+        cfg = OmegaConf.load(run_dir / "config.yaml")
+        meta = json.loads((Path(cfg.data.path) / "metadata.json").read_text())
+        n = int(cfg.data.max_episodes or meta["num_episodes"])
+        _, val_eps = split_episodes(n, float(cfg.data.val_fraction), int(cfg.seed))
+        policy = load_policy(run_dir / "policy_best")
+        stats = path_statistics(
+            policy, cfg.data.path, BUDGETS, sequences=args.sequences, episodes=val_eps
+        )
+        for k, m in BUDGETS:
+            st = stats[k, m]
+            got = cell_successes(run, k, m)
+            lines.append(
+                f"| {run} | ({k}, {m}) | {st['aggregate_l1']:.4f} | "
+                f"{st['branch_action_l1']:.4f} | "
+                f"{st['path_spread']:.3f} | "
+                f"{'--' if got is None else f'{got}/100'} |"
+            )
+        print(f"{run}: done", flush=True)
+    md = [
+        f"# Open-loop error per budget on held-out demonstrations ({SETTING}, issue 9)",
+        "",
+        f"Regenerate: `nice .venv/bin/python scripts/open_loop_budgets.py` (commit `{commit}`). "
+        f"Each run's best validation checkpoint (`policy_best`), {args.sequences} states sampled "
+        "from the demonstration episodes the run held out of training (its validation split), "
+        "the deployed codes; aggregate L1: the decoded chunk against the expert's, normalised "
+        "action units; branch spread: mean pairwise L1 of the branches' chunks; path spread: "
+        "mean pairwise latent distance over the aggregate's norm; closed loop: successes of the "
+        "same checkpoint on evaluation seeds 10000-10099 (`validated_selection.py`'s cells).",
+        "",
+        "| run | (K, M) | aggregate L1 | branch spread | path spread | closed-loop success |",
+        "|---|---|---|---|---|---|",
+        *lines,
+        "",
+    ]
+    out = Path("docs/results") / f"open_loop_budgets_{SETTING}.md"
+    out.write_text("\n".join(md))
+    print("\n".join(md))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
