@@ -44,6 +44,8 @@ class DemoSequences:
         instruction: the set's instruction (default: the first step's, if stored).
         trim_after_success: cut each episode this many steps after its first success.
         drop_noops: drop the no-op steps of each episode (:func:`noop_steps`).
+        state_width: zero-pad ``("observation", "state")`` to this width (a multi-task run
+            whose sets differ in state width, with ``PolicyConfig.state_pad``).
     """
 
     def __init__(
@@ -58,6 +60,7 @@ class DemoSequences:
         instruction: str | None = None,
         trim_after_success: int | None = None,
         drop_noops: bool = False,
+        state_width: int | None = None,
     ) -> None:
         from torchrl.envs.transforms import ActionChunkTransform
 
@@ -73,7 +76,11 @@ class DemoSequences:
             if "language_instruction" in first:
                 instruction = first[0]["language_instruction"]
         storage = _training_view(
-            storage, episodes, trim_after_success=trim_after_success, drop_noops=drop_noops
+            storage,
+            episodes,
+            trim_after_success=trim_after_success,
+            drop_noops=drop_noops,
+            state_width=state_width,
         )
         self.storage = storage
         longest = int(torch.bincount(storage[:]["episode"]).max())
@@ -272,6 +279,7 @@ def _training_view(
     *,
     trim_after_success: int | None = None,
     drop_noops: bool = False,
+    state_width: int | None = None,
 ) -> Any:
     """The rows to sample from, without per-step strings, in memory unless they hold images.
 
@@ -299,6 +307,9 @@ def _training_view(
         data = data[~noop_steps(data["action"], data["episode"])]
     if ("observation", "state") in keys:
         state = data["observation", "state"]
+        if state_width is not None and state.shape[-1] < state_width:
+            state = torch.nn.functional.pad(state, (0, state_width - state.shape[-1]))
+            data["observation", "state"] = state
         first = torch.ones(data.shape[0], dtype=torch.bool)
         first[1:] = data["episode"][1:] != data["episode"][:-1]
         prev = torch.where(first.unsqueeze(-1), state, state.roll(1, dims=0))

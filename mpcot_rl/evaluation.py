@@ -582,7 +582,14 @@ def evaluate_checkpoint(
     task = task or _checkpoint_task(path)
     needs = policy.config.observation_needs()
     obs_mode, image_size = needs.obs_mode, needs.image_size
-    _check_trained_task(path, policy.config.state_dim, task, obs_mode, image_size)
+    _check_trained_task(
+        path,
+        policy.config.state_dim,
+        task,
+        obs_mode,
+        image_size,
+        state_pad=policy.config.state_pad,
+    )
     from mpcot_rl.envs import get_task
     from mpcot_rl.envs.tasks import CONTROL_CONVENTIONS
 
@@ -726,12 +733,19 @@ def _checkpoint_control_mode(path: Path) -> str | None:
 
 
 def _check_trained_task(
-    path: Path, state_dim: int, task: str, obs_mode: str, image_size: int
+    path: Path,
+    state_dim: int,
+    task: str,
+    obs_mode: str,
+    image_size: int,
+    *,
+    state_pad: bool = False,
 ) -> None:
     """Refuse a task whose state width is not the one the checkpoint was trained on.
 
-    Only runs when ``task.json`` records a training task other than ``task``; a task with the
-    same state width (e.g. the same features) is evaluated, with a warning.
+    Only runs when ``task.json`` records a training task other than ``task`` (a multi-task
+    checkpoint's ``tasks`` count as its own); a task with the same state width (e.g. the same
+    features), or a narrower one for a ``state_pad`` policy, is evaluated, with a warning.
 
     Raises:
         ValueError: the widths differ (the message names both tasks and both widths).
@@ -740,19 +754,22 @@ def _check_trained_task(
     from mpcot_rl.policy import read_checkpoint_json
 
     meta = path / "task.json"
-    trained = read_checkpoint_json(meta).get("task") if meta.is_file() else None
+    record = read_checkpoint_json(meta) if meta.is_file() else {}
+    trained = record.get("task")
     if trained is None:
         return
-    try:
-        if get_task(trained).name == get_task(task).name:  # "PickCube" is "PickCube-v1"
-            return
-    except UnknownTaskError:
-        if trained == task:
-            return
+    own = [trained, *(t.get("task") for t in record.get("tasks", []) if t.get("task"))]
+    for name in own:
+        try:
+            if get_task(name).name == get_task(task).name:  # "PickCube" is "PickCube-v1"
+                return
+        except UnknownTaskError:
+            if name == task:
+                return
     example = _example_observation(task, obs_mode, image_size)
     key = ("observation", "state")
     got = example.get(key).shape[-1] if key in example.keys(include_nested=True) else 0
-    if state_dim and got != state_dim:
+    if state_dim and (got > state_dim if state_pad else got != state_dim):
         raise ValueError(
             f"checkpoint {path} was trained on {trained} (state dim {state_dim}); {task} gives "
             f"state dim {got}: evaluate it with --task {trained}"

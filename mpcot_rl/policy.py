@@ -275,6 +275,9 @@ class PolicyConfig:
     # --- actions
     normalization: str = "min_max"
     """Action normalisation: "min_max" (to [-1, 1]) or "mean_std"."""
+    state_pad: bool = False
+    """Zero-pad a narrower state to ``state_dim`` (one multi-task policy over tasks whose states
+    differ in width: their leading proprioceptive entries line up, the rest is padded)."""
     action_reference: tuple[int, ...] = ()
     """State entries the first action dims are predicted relative to (``()``: none; ``-1``: that
     dim has none, e.g. a gripper between two arms).
@@ -350,6 +353,11 @@ class PolicyConfig:
                 f"normalization must be one of {NORMALIZATIONS}, got {self.normalization!r}"
             )
         self._check_action_reference()
+        if self.state_pad and self.state_features is not None:
+            raise ValueError(
+                f"state_pad pads the raw state; state_features={self.state_features!r} reads one "
+                "task's fixed layout: use state_features=None with state_pad"
+            )
 
     def _check_action_reference(self) -> None:
         ref = self.action_reference
@@ -567,7 +575,12 @@ class MPCoTPolicy(TensorDictModuleBase):
 
     def _forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """backbone -> reasoner -> head, at the current budget."""
-        self.backbone(tensordict)
+        if self.config.state_pad:
+            # the backbone reads a padded copy; the caller's observation is left as it came
+            padded = pad_state_entries(tensordict.copy(), self.config.state_dim)
+            tensordict.set("context", self.backbone(padded).get("context"))
+        else:
+            self.backbone(tensordict)
         self.reasoner(tensordict)
         latent = tensordict.get("latent")  # (*B, d)
         # a generative head learns from its flow loss on the latent, not from a decoded chunk:
@@ -765,6 +778,34 @@ class MPCoTPolicy(TensorDictModuleBase):
         policy.to(device)
         policy.set_budget(*config.inference_budget)
         return policy.eval()
+
+
+def pad_state_entries(tensordict: TensorDictBase, width: int) -> TensorDictBase:
+    """Zero-pads ``("observation", "state")`` [*B, w] to ``width`` (and each half of
+    ``("observation", "state_history")``), in place; wider states are an error.
+
+    Examples:
+        >>> td = TensorDict({"observation": {"state": torch.ones(1, 2)}}, [1])
+        >>> pad_state_entries(td, 3)["observation", "state"]
+        tensor([[1., 1., 0.]])
+    """
+    state = tensordict.get(STATE_KEY, None)
+    if state is not None:
+        tensordict.set(STATE_KEY, _pad_last(state, width))
+    history = tensordict.get(HISTORY_KEY, None)
+    if history is not None:
+        prev, cur = history.chunk(2, dim=-1)
+        tensordict.set(HISTORY_KEY, torch.cat([_pad_last(prev, width), _pad_last(cur, width)], -1))
+    return tensordict
+
+
+def _pad_last(x: torch.Tensor, width: int) -> torch.Tensor:
+    if x.shape[-1] > width:
+        raise ValueError(
+            f"{STATE_KEY} has {x.shape[-1]} entries; this policy reads at most {width} "
+            "(state_pad pads narrower states only)"
+        )
+    return torch.nn.functional.pad(x, (0, width - x.shape[-1]))
 
 
 class InstructionOverride(TensorDictModuleBase):

@@ -523,19 +523,27 @@ def _open_demo_set(cfg: DictConfig, path: str) -> tuple[Any, dict[str, Any], lis
     return storage, meta, train_eps, val_eps
 
 
-def _multi_task_metadata(paths: list[str], metas: list[dict[str, Any]]) -> dict[str, Any]:
-    """One metadata record for several sets: pooled statistics, the tasks and instructions."""
+def _multi_task_metadata(
+    paths: list[str], metas: list[dict[str, Any]], *, state_pad: bool = False
+) -> dict[str, Any]:
+    """One metadata record for several sets: pooled statistics, the tasks and instructions.
+
+    With ``state_pad`` the sets' states may differ in width: each set's state statistics are
+    zero-padded to the widest (its padded entries are constant 0) before pooling.
+    """
     from mpcot_rl.collectors.storage import pool_statistics
 
+    widest = max(len(m.get("statistics", {}).get("state", {}).get("mean", [])) for m in metas)
     for name in ("action", "state"):
         widths = {len(m.get("statistics", {}).get(name, {}).get("mean", [])) for m in metas}
-        if len(widths) > 1:
+        if len(widths) > 1 and not (name == "state" and state_pad):
             shown = ", ".join(
                 f"{p}: {len(m.get('statistics', {}).get(name, {}).get('mean', []))}"
                 for p, m in zip(paths, metas, strict=True)
             )
+            hint = " (or policy.state_pad=true to zero-pad narrower states)" * (name == "state")
             raise ValueError(
-                f"a multi-task policy needs one {name} width for every demo set; got {shown}"
+                f"a multi-task policy needs one {name} width for every demo set; got {shown}" + hint
             )
     statistics = {}
     for name in ("action", "state"):
@@ -544,6 +552,10 @@ def _multi_task_metadata(paths: list[str], metas: list[dict[str, Any]]) -> dict[
             for m in metas
             if name in m.get("statistics", {})
         ]
+        if name == "state" and state_pad:
+            parts = [
+                ({k: [*v, *[0.0] * (widest - len(v))] for k, v in st.items()}, n) for st, n in parts
+            ]
         if parts:
             statistics[name] = pool_statistics(parts)
     return {
@@ -607,7 +619,10 @@ def build_components(cfg: DictConfig, device: torch.device) -> TrainingComponent
         train_data = DemoSequences(storage, episodes=train_eps, **kwargs)
         val_data = DemoSequences(storage, episodes=val_eps, **kwargs) if val_eps else None
     else:
-        meta = _multi_task_metadata(paths, [m for _, m, _, _ in sets])
+        pad = bool(cfg.policy.state_pad)
+        meta = _multi_task_metadata(paths, [m for _, m, _, _ in sets], state_pad=pad)
+        if pad and "state" in meta["statistics"]:
+            sampler_kwargs["state_width"] = len(meta["statistics"]["state"]["mean"])
         train_data, val_data = _multi_task_samplers(sets, sampler_kwargs, int(cfg.optim.batch_size))
 
     policy = build_policy(cfg, meta)

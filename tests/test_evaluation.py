@@ -142,6 +142,23 @@ def test_the_language_ablation_queries_the_policy_with_the_given_instruction(
     assert summary["instruction"] == "stack the green cube"
 
 
+@pytest.mark.sim
+def test_a_multi_task_or_padded_checkpoint_is_evaluated_on_its_other_tasks(tmp_path: Path) -> None:
+    from mpcot_rl.evaluation import _check_trained_task
+
+    path = tmp_path / "p"
+    path.mkdir()
+    (path / "task.json").write_text(json.dumps({"task": "StackCube"}))
+    # a 48-D StackCube checkpoint on PickCube (42-D): refused, unless it pads narrower states
+    with pytest.raises(ValueError, match=r"trained on StackCube \(state dim 48\); PickCube gives"):
+        _check_trained_task(path, 48, "PickCube", "state", 128)
+    _check_trained_task(path, 48, "PickCube", "state", 128, state_pad=True)
+    # a multi-task checkpoint's own tasks are never questioned
+    record = {"task": "StackCube", "tasks": [{"task": "StackCube"}, {"task": "PickCube"}]}
+    (path / "task.json").write_text(json.dumps(record))
+    _check_trained_task(path, 48, "PickCube", "state", 128)
+
+
 def test_evaluation_on_a_missing_gpu_is_a_clear_error(checkpoint: Path) -> None:
     if torch.cuda.is_available():  # a GPU machine runs the same evaluation there
         summary = evaluation.evaluate_checkpoint(

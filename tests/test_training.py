@@ -830,9 +830,50 @@ def test_a_multi_task_run_trains_and_records_its_tasks(demos: Path, tmp_path: Pa
 
 
 def test_multi_task_sets_of_different_widths_are_refused(demos: Path, tmp_path: Path) -> None:
+    from mpcot_rl.policy import PolicyConfig
+
+    with pytest.raises(ValueError, match="state_pad pads the raw state"):
+        PolicyConfig(state_dim=42, state_pad=True, state_features="pickcube_relative")
     other = _second_task(tmp_path / "wide", "another task", state_dim=STATE_DIM + 6)
     cfg = training.load_config(
         tiny_overrides(demos, tmp_path / "run", f"data.extra_paths=[{other}]")
     )
     with pytest.raises(ValueError, match=r"one state width for every demo set; got .*: 42, .*: 48"):
         training.build_components(cfg, torch.device("cpu"))
+
+
+def test_state_pad_trains_one_policy_over_sets_of_different_state_widths(
+    demos: Path, tmp_path: Path
+) -> None:
+    from tensordict import TensorDict
+
+    other = _second_task(tmp_path / "wide", "another task", state_dim=STATE_DIM + 6)
+    cfg = training.load_config(
+        tiny_overrides(
+            demos,
+            tmp_path / "run",
+            f"data.extra_paths=[{other}]",
+            "policy.state_pad=true",
+            "task.state_features=null",  # raw states: a feature set reads one task's layout
+        )
+    )
+    parts = training.build_components(cfg, torch.device("cpu"))
+    policy = parts.policy
+    assert policy.config.state_dim == STATE_DIM + 6 and policy.config.state_pad
+    # the narrow set's states were padded with zeros in its training view
+    narrow = parts.train_data.parts[0].column(("observation", "state"))
+    assert narrow.shape[-1] == STATE_DIM + 6 and narrow[:, STATE_DIM:].abs().max() == 0
+    from mpcot_rl.policy import load_policy
+
+    policy = load_policy(training.train(cfg, show_progress=False).policy_path)
+    state = torch.randn(2, STATE_DIM)
+
+    def obs(s: torch.Tensor) -> TensorDict:  # the current state and its history [s; s]
+        td = TensorDict({"observation": {"state": s, "state_history": torch.cat([s, s], -1)}}, [2])
+        td.set_non_tensor("language_instruction", "another task")
+        return td
+
+    out = policy(obs(state))
+    assert out["observation", "state"].shape[-1] == STATE_DIM  # the caller's input untouched
+    padded = obs(torch.cat([state, torch.zeros(2, 6)], -1))
+    torch.testing.assert_close(out["vla_action", "chunk"], policy(padded)["vla_action", "chunk"])
