@@ -174,9 +174,25 @@ class MultiTaskSequences:
             batch = batch.exclude("language_instruction")
             batches.append(batch)
             texts += [[part.instruction] * batch.shape[1]] * batch.shape[0]
-        out = torch.cat(batches, 0)
+        keep = self._shared_keys(batches)
+        out = torch.cat([b.select(*keep) for b in batches], 0)
         out.set("language_instruction", NonTensorStack.from_list(texts))
         return out
+
+    def _shared_keys(self, batches: Sequence[TensorDictBase]) -> list:
+        """Leaf keys every set has with the same per-step shape (task-specific entries such as
+        each task's own source state vector, ``("privileged", "state")``, are left out)."""
+        if getattr(self, "_keep", None) is None:
+            first = batches[0]
+            keep = []
+            for key in first.keys(include_nested=True, leaves_only=True):
+                shape = first.get(key).shape[2:]
+                if all(
+                    key in b.keys(True, True) and b.get(key).shape[2:] == shape for b in batches
+                ):
+                    keep.append(key)
+            self._keep = keep
+        return self._keep
 
     def column(self, key: Any) -> torch.Tensor:
         """One entry over every set's steps, ``[N, ...]``; episode ids are made distinct."""

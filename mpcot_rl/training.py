@@ -619,6 +619,12 @@ def build_components(cfg: DictConfig, device: torch.device) -> TrainingComponent
         train_data = DemoSequences(storage, episodes=train_eps, **kwargs)
         val_data = DemoSequences(storage, episodes=val_eps, **kwargs) if val_eps else None
     else:
+        names = sorted({str(m.get("task")) for _, m, _, _ in sets})
+        if len(names) > 1 and str(cfg.loss.evaluator) != "none":
+            raise ValueError(
+                f"loss.evaluator={cfg.loss.evaluator!r} scores progress for one task "
+                f"({cfg.task.name}); this multi-task run mixes {names}: use loss.evaluator=none"
+            )
         pad = bool(cfg.policy.state_pad)
         meta = _multi_task_metadata(paths, [m for _, m, _, _ in sets], state_pad=pad)
         if pad and "state" in meta["statistics"]:

@@ -877,3 +877,20 @@ def test_state_pad_trains_one_policy_over_sets_of_different_state_widths(
     assert out["observation", "state"].shape[-1] == STATE_DIM  # the caller's input untouched
     padded = obs(torch.cat([state, torch.zeros(2, 6)], -1))
     torch.testing.assert_close(out["vla_action", "chunk"], policy(padded)["vla_action", "chunk"])
+
+
+def test_a_multi_task_run_over_other_tasks_refuses_a_one_task_progress_evaluator(
+    demos: Path, tmp_path: Path
+) -> None:
+    from mpcot_rl.collectors.storage import METADATA_FILE
+
+    other = _second_task(tmp_path / "push", "push the cube to the goal")
+    meta = json.loads((other / METADATA_FILE).read_text())
+    meta["task"] = "PushCube"
+    (other / METADATA_FILE).write_text(json.dumps(meta))
+    overrides = tiny_overrides(demos, tmp_path / "run", f"data.extra_paths=[{other}]")
+    cfg = training.load_config([*overrides, "loss.evaluator=privileged"])
+    with pytest.raises(ValueError, match=r"mixes \['PickCube', 'PushCube'\]: use loss.evaluator"):
+        training.build_components(cfg, torch.device("cpu"))
+    cfg = training.load_config([*overrides, "loss.evaluator=none"])
+    assert training.build_components(cfg, torch.device("cpu")).tasks[1]["task"] == "PushCube"
