@@ -141,6 +141,7 @@ class MultiTaskSequences:
             )
         self.parts = list(parts)
         self.instructions = [p.instruction for p in self.parts]
+        self._keep: list | None = None  # the entries every set's batches share (first sample)
 
     @staticmethod
     def shares(sizes: Sequence[int], batch_size: int) -> list[int]:
@@ -182,7 +183,7 @@ class MultiTaskSequences:
     def _shared_keys(self, batches: Sequence[TensorDictBase]) -> list:
         """Leaf keys every set has with the same per-step shape (task-specific entries such as
         each task's own source state vector, ``("privileged", "state")``, are left out)."""
-        if getattr(self, "_keep", None) is None:
+        if self._keep is None:
             first = batches[0]
             keep = []
             for key in first.keys(include_nested=True, leaves_only=True):
