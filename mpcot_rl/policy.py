@@ -688,15 +688,7 @@ class MPCoTPolicy(TensorDictModuleBase):
             instruction: query the policy with this instruction instead of the env's (the
                 language ablation: :class:`InstructionOverride`).
         """
-        from mpcot_rl.device import on_device
-        from mpcot_rl.envs import chunked_actor
-
-        n = self.config.horizon if n_steps is None else n_steps
-        # a policy on a GPU is fed from the env's CPU TensorDicts (the chunk cache stays there)
-        inner = on_device(self, next(self.parameters()).device)
-        if instruction is not None:
-            inner = InstructionOverride(inner, instruction)
-        return chunked_actor(inner, n, replan_interval=replan_interval)
+        return _chunked_actor(self, self, n_steps, replan_interval, instruction)
 
     # ------------------------------------------------------------------------ checkpoints
     def save_pretrained(self, path: str | Path) -> Path:
@@ -778,6 +770,25 @@ class MPCoTPolicy(TensorDictModuleBase):
         policy.to(device)
         policy.set_budget(*config.inference_budget)
         return policy.eval()
+
+
+def _chunked_actor(
+    module: TensorDictModuleBase,
+    policy: MPCoTPolicy,
+    n_steps: int | None,
+    replan_interval: int | None,
+    instruction: str | None,
+) -> TensorDictModuleBase:
+    """``module`` (the policy, or a wrapper around ``policy``) under chunked execution."""
+    from mpcot_rl.device import on_device
+    from mpcot_rl.envs import chunked_actor
+
+    n = policy.config.horizon if n_steps is None else n_steps
+    # a policy on a GPU is fed from the env's CPU TensorDicts (the chunk cache stays there)
+    inner = on_device(module, next(policy.parameters()).device)
+    if instruction is not None:
+        inner = InstructionOverride(inner, instruction)
+    return chunked_actor(inner, n, replan_interval=replan_interval)
 
 
 def pad_state_entries(tensordict: TensorDictBase, width: int) -> TensorDictBase:
@@ -952,10 +963,7 @@ class AdaptiveBudgetPolicy(TensorDictModuleBase):
         instruction: str | None = None,
     ) -> TensorDictModuleBase:
         """Chunked execution, as :meth:`MPCoTPolicy.as_chunked_actor`."""
-        from mpcot_rl.envs import chunked_actor
-
-        n = self.policy.config.horizon if n_steps is None else n_steps
-        return chunked_actor(self, n, replan_interval=replan_interval)
+        return _chunked_actor(self, self.policy, n_steps, replan_interval, instruction)
 
 
 # ------------------------------------------------------------------------ training-recipe glue

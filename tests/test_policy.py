@@ -355,3 +355,14 @@ def test_adaptive_budget_wrapper_matches_the_constructor_option() -> None:
     assert (plain.reasoner.depth, plain.reasoner.width) == (3, 2)  # its own budget is unchanged
     with pytest.raises(TypeError, match="AdaptiveBudget"):
         AdaptiveBudgetPolicy(plain, (5, 4))
+    # the wrapper's chunked actor takes the instruction override as the policy's does
+    td = _td(instruction="push the cube")
+    td["is_init"] = torch.ones(2, 1, dtype=torch.bool)
+    actor = AdaptiveBudgetPolicy(plain, AdaptiveBudget(**kwargs)).as_chunked_actor(
+        instruction="stack the cube"
+    )
+    reference = AdaptiveBudgetPolicy(plain, AdaptiveBudget(**kwargs))
+    told = _td(instruction="stack the cube")
+    told["is_init"] = td["is_init"].clone()
+    expected = reference(told)["vla_action", "chunk"][:, 0]
+    torch.testing.assert_close(actor(td)["action"], expected)
