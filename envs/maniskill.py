@@ -532,6 +532,32 @@ class ManiSkillEnv(EnvBase):
         info = self._env.get_info()
         return self._reset_td(self._env.get_obs(info), info)
 
+    @torch.no_grad()
+    def execute_chunk(
+        self, sim_state: torch.Tensor, chunk: torch.Tensor, *, stop_on_done: bool = False
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Restore ``sim_state`` and step the ``[H, A]`` chunk (one unbatched env).
+
+        Args:
+            sim_state: a state from :meth:`get_sim_state` / ``("privileged", "sim_state")``.
+            chunk: the actions, one per step.
+            stop_on_done: stop after a step that ends the episode (success or truncation).
+
+        Returns:
+            ``(rewards, successes)`` of the steps run, ``[h]`` each (``h <= H``).
+        """
+        td = self.set_sim_state(sim_state)
+        rewards, successes = [], []
+        for action in chunk:
+            td.set("action", action.to(torch.float32))
+            nxt = self.step(td).get("next")
+            rewards.append(nxt.get("reward").reshape(()))
+            successes.append(nxt.get("success").reshape(()))
+            if stop_on_done and bool(nxt.get("done").any()):
+                break
+            td = nxt
+        return torch.stack(rewards), torch.stack(successes)
+
     def close(self, *, raise_if_closed: bool = True) -> None:
         """Close the ManiSkill env (its SAPIEN scene and renderer) and this env."""
         if not self.is_closed:

@@ -284,18 +284,11 @@ class GroupReturns(Transform):
         base = self.parent.base_env
         if tuple(base.batch_size) != ():
             raise ValueError("GroupReturns needs a single (unbatched) env")
-        state = base.get_sim_state()
-        elapsed = base._env._elapsed_steps.clone()
-        out = torch.zeros(chunks.shape[-3])
-        for m in range(chunks.shape[-3]):
-            td = base.set_sim_state(state)
-            for h in range(chunks.shape[-2]):
-                td.set("action", chunks[m, h].to(torch.float32))
-                nxt = base.step(td).get("next")
-                out[m] += float(nxt.get("reward").reshape(()))
-                if bool(nxt.get("done").any()):
-                    break  # success (or truncation) ends the chunk, as MultiAction does
-                td = nxt
+        state, elapsed = base.get_sim_state(), base.elapsed_steps.clone()
+        # success (or truncation) ends a chunk, as MultiAction does
+        out = torch.stack(
+            [base.execute_chunk(state, chunk, stop_on_done=True)[0].sum() for chunk in chunks]
+        )
         base.set_sim_state(state, elapsed_steps=elapsed)
         return out
 

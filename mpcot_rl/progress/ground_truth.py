@@ -65,16 +65,9 @@ class GroundTruthProgressEvaluator(PerStateEvaluator):
 
     def execute(self, sim_state: Tensor, chunk: Tensor) -> tuple[float, bool]:
         """Run one ``[H, A]`` chunk from ``sim_state``; return ``(progress, success)``."""
-        td = self.env.set_sim_state(sim_state)
-        reward = torch.zeros(())
-        success = False
-        for h in range(chunk.shape[0]):
-            td.set("action", chunk[h].to(torch.float32))
-            nxt = self.env.step(td)["next"]
-            reward = nxt.get("reward").reshape(())
-            success = bool(nxt.get("success").reshape(()))
-            td = nxt
-        progress = 1.0 if success else float(reward.clamp(0.0, 1.0))
+        rewards, successes = self.env.execute_chunk(sim_state, chunk)
+        success = bool(successes[-1])
+        progress = 1.0 if success else float(rewards[-1].clamp(0.0, 1.0))
         return progress, success
 
     def score_state(self, inputs: EvaluatorInputs) -> tuple[Tensor, Tensor]:
