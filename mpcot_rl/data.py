@@ -140,7 +140,6 @@ class MultiTaskSequences:
                 "its tasks apart by the instruction"
             )
         self.parts = list(parts)
-        self.instructions = [p.instruction for p in self.parts]
         self._keep: list | None = None  # the entries every set's batches share (first sample)
 
     @staticmethod
@@ -159,11 +158,6 @@ class MultiTaskSequences:
         for i in order[: batch_size - sum(out)]:
             out[i] += 1
         return out
-
-    @property
-    def storage(self) -> Any:
-        """The first set's training view (the layout every set shares)."""
-        return self.parts[0].storage
 
     def sample(self) -> TensorDictBase:
         """One batch ``[B, T]`` of every set's share, instructions per sequence."""

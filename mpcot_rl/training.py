@@ -533,14 +533,13 @@ def _multi_task_metadata(
     """
     from mpcot_rl.collectors.storage import pool_statistics
 
-    widest = max(len(m.get("statistics", {}).get("state", {}).get("mean", [])) for m in metas)
+    def width(meta: dict[str, Any], name: str) -> int:
+        return len(meta.get("statistics", {}).get(name, {}).get("mean", []))
+
+    widest = max(width(m, "state") for m in metas)
     for name in ("action", "state"):
-        widths = {len(m.get("statistics", {}).get(name, {}).get("mean", [])) for m in metas}
-        if len(widths) > 1 and not (name == "state" and state_pad):
-            shown = ", ".join(
-                f"{p}: {len(m.get('statistics', {}).get(name, {}).get('mean', []))}"
-                for p, m in zip(paths, metas, strict=True)
-            )
+        if len({width(m, name) for m in metas}) > 1 and not (name == "state" and state_pad):
+            shown = ", ".join(f"{p}: {width(m, name)}" for p, m in zip(paths, metas, strict=True))
             hint = " (or policy.state_pad=true to zero-pad narrower states)" * (name == "state")
             raise ValueError(
                 f"a multi-task policy needs one {name} width for every demo set; got {shown}" + hint
