@@ -25,10 +25,11 @@ Resuming:
     run from the episode folders, which are kept.
 
 LIBERO:
-    ``--task libero_object --libero-task N`` scripts LIBERO-Object demonstrations from the
-    simulator's privileged object poses instead (:mod:`mpcot_rl.collectors.libero_expert`; no
-    download): the same storage, resumable per initial state, ``--obs-mode rgb`` for the
-    agent-view and wrist images at ``--image-size``, ``state`` for none.
+    ``--task libero_object|libero_spatial --libero-task N`` scripts LIBERO-Object or
+    LIBERO-Spatial demonstrations from the simulator's privileged object poses instead
+    (:mod:`mpcot_rl.collectors.libero_expert`; no download): the same storage, resumable per
+    initial state, ``--obs-mode rgb`` for the agent-view and wrist images at ``--image-size``,
+    ``state`` for none.
 
 Examples:
     >>> import argparse

@@ -11,8 +11,15 @@ world frame; gripper ``-1`` open, ``+1`` close, LIBERO's own sign).
 
 Phases: turn the fingers across the object's narrow side while moving above it, descend,
 close the gripper, lift (re-grasp when the object stayed down), carry above the target, lower
-into it, open, retreat upwards. The episode ends at the task's first success (its BDDL
-predicates, ``env.check_success()``), as LiberoEnv's episodes do.
+into it, open, retreat upwards; an object that slips out on the way is grasped again. The
+episode ends at the task's first success (its BDDL predicates, ``env.check_success()``), as
+LiberoEnv's episodes do.
+
+Grasps: an object whose narrow side fits between the fingers (LIBERO-Object's boxes, bottles,
+cans) is taken across its middle; a wider one (LIBERO-Spatial's bowls, about 0.11 m across) by
+its rim: the fingers straddle the wall on one side, closing along the radius, on the side nearest
+the robot whose outer finger clears the other objects, and the grasp offset is carried along so
+that the object's centre (not the grasp point) is placed over the target.
 
 :func:`generate_libero_demos` (``mpcot demos --task libero_object --libero-task N``) records
 episodes through :class:`~mpcot_rl.envs.LiberoEnv` itself, so the stored keys, shapes, image
@@ -106,7 +113,7 @@ logger = logging.getLogger(__name__)
 #: gives LIBERO's LeRobot sets (``--control-mode libero_osc``), so both train the same way.
 CONTROL_MODE = "libero_osc"
 #: Suites whose goals are single pick-and-place predicates this expert handles.
-SCRIPTED_SUITES: tuple[str, ...] = ("libero_object",)
+SCRIPTED_SUITES: tuple[str, ...] = ("libero_object", "libero_spatial")
 
 _GRIPPER_OPEN = -1.0  # LIBERO's convention (LiberoEnv's default "libero")
 _GRIPPER_CLOSE = 1.0
@@ -167,7 +174,7 @@ def parse_libero_goal(goal_state: Sequence[Sequence[str]]) -> LiberoGoal:
     if len(goal) != 1 or len(goal[0]) != 3 or goal[0][0].lower() not in ("in", "on"):
         raise UnsupportedGoalError(
             "the scripted expert handles one ('in' | 'on', object, target) goal predicate "
-            f"(LIBERO-Object's pick-and-place), got {goal}"
+            f"(LIBERO-Object's and LIBERO-Spatial's pick-and-place), got {goal}"
         )
     predicate, obj, target = goal[0]
     return LiberoGoal(predicate=predicate.lower(), obj=obj, target=target)
@@ -239,7 +246,8 @@ class ExpertConfig:
         max_rotation: largest rotation action (1 = 0.5 rad per step).
         position_tolerance: a waypoint is reached within this distance.
         carry_clearance: the held object's bottom clears the target's top by this much.
-        min_carry_height: lowest end-effector height while moving between waypoints.
+        min_carry_height: lowest end-effector height while moving between waypoints, above
+            the table (the goal object's resting bottom when the episode starts).
         grasp_depth: grasp this far below the object's top (at most half its height).
         close_steps: steps of closing the gripper before lifting.
         open_steps: steps of opening the gripper to release.
@@ -249,6 +257,18 @@ class ExpertConfig:
         stall_steps: a waypoint is given up (considered reached) after this many steps
             without progress (e.g. the fingers touch the table).
         square_ratio: footprints with a long/short side ratio below this are not turned to.
+        max_grasp_width: objects wider than this on their narrow side (bowls: the Panda's
+            fingers open to about 0.08 m) are grasped by the rim instead of across the middle.
+        rim_inset: the rim grasp point lies this far inside the object's outer edge.
+        rim_depth: the rim grasp point lies this far below the object's top.
+        rim_clearance: the outer finger of a rim grasp keeps this xy distance from other
+            objects (the side of the rim is chosen for it).
+        rim_carry_speed: largest translation action while carrying a rim-grasped object.
+        rim_carry_height: ``min_carry_height`` for a rim-grasped object (lower: a bowl held by
+            one side pulls the arm over, and high above a table close to the robot the arm
+            cannot hold it).
+        drop_margin: while carrying, the object's top sinking this much further below the
+            gripper than at the grasp counts as dropped (the expert re-grasps it).
     """
 
     gain: float = 1.0
@@ -265,6 +285,13 @@ class ExpertConfig:
     max_regrasps: int = 2
     stall_steps: int = 15
     square_ratio: float = 1.15
+    max_grasp_width: float = 0.07
+    rim_inset: float = 0.01
+    rim_depth: float = 0.02
+    rim_clearance: float = 0.03
+    rim_carry_speed: float = 1.0
+    rim_carry_height: float = 0.12
+    drop_margin: float = 0.04
 
 
 class ScriptedLiberoExpert:
@@ -306,7 +333,9 @@ class ScriptedLiberoExpert:
         self.phase = Phase.APPROACH
         self.goal: LiberoGoal | None = None
         self.regrasps = 0
+        self.rim_grasp = False  # the current grasp is on the object's rim (a bowl)
         self.trace: list[str] = []
+        self._table_z = 0.0  # the goal object's resting bottom at reset (the table)
         self._phase_steps = 0
         self._best = np.inf  # closest distance to the current waypoint so far
         self._since_best = 0  # steps without getting closer (a stall ends the waypoint)
@@ -356,17 +385,48 @@ class ScriptedLiberoExpert:
         points = self._body_points(name)
         return points.min(0), points.max(0)
 
-    def _narrow_axis(self, name: str) -> np.ndarray | None:
-        """World xy unit vector across the object's narrow side; ``None`` for round/square."""
+    def _footprint(self, name: str) -> tuple[np.ndarray, float, float]:
+        """The object's xy footprint: unit vector across its narrow side, narrow and long width."""
         xy = self._body_points(name)[:, :2]
         xy = xy - xy.mean(0)
         _, vectors = np.linalg.eigh(xy.T @ xy)  # ascending eigenvalues
         narrow, long = vectors[:, 0], vectors[:, 1]
-        width_narrow = np.ptp(xy @ narrow)
-        width_long = np.ptp(xy @ long)
+        return narrow, float(np.ptp(xy @ narrow)), float(np.ptp(xy @ long))
+
+    def _narrow_axis(self, name: str) -> np.ndarray | None:
+        """World xy unit vector across the object's narrow side; ``None`` for round/square."""
+        narrow, width_narrow, width_long = self._footprint(name)
         if width_long < self.config.square_ratio * width_narrow:
             return None
         return narrow
+
+    def _rim_direction(self, name: str, center: np.ndarray, radius: float) -> np.ndarray:
+        """World xy unit vector from ``center`` to the side of the rim to grasp.
+
+        Of eight directions, taken from the robot's side (-x, the shortest reach) outwards, the
+        first whose outer finger (just outside the rim) clears every other object's box by
+        ``rim_clearance`` in xy; when none does, the one with the largest clearance.
+        """
+        others = [self._object_box(o) for o in self.problem.objects_dict if o != name]
+        best, best_clearance = np.array([-1.0, 0.0]), -np.inf
+        for step in (0, 1, -1, 2, -2, 3, -3, 4):  # -x, then turning away from it
+            angle = np.pi + step * np.pi / 4
+            u = np.array([np.cos(angle), np.sin(angle)])
+            finger = center + (radius + 0.03) * u
+            clearance = min(
+                (
+                    float(
+                        np.linalg.norm(np.maximum(np.maximum(lo[:2] - finger, finger - hi[:2]), 0))
+                    )
+                    for lo, hi in others
+                ),
+                default=np.inf,
+            )
+            if clearance >= self.config.rim_clearance:
+                return u
+            if clearance > best_clearance:
+                best, best_clearance = u, clearance
+        return best
 
     def _target_region(self) -> tuple[np.ndarray, float, float]:
         """Target centre (xy), floor height and top height of the goal's target.
@@ -410,29 +470,41 @@ class ScriptedLiberoExpert:
         self._phase_steps = 0
         self._best = np.inf
         self._since_best = 0
+        self._table_z = float(self._object_box(self.goal.obj)[0][2])
         self._plan_grasp()
 
     def _plan_grasp(self) -> None:
         cfg = self.config
         lo, hi = self._object_box(self.goal.obj)
-        self._object_lo_z = float(lo[2])
+        self._object_lo_z, self._object_hi_z = float(lo[2]), float(hi[2])
         height = float(hi[2] - lo[2])
-        self._grasp_xy = (lo[:2] + hi[:2]) / 2.0
-        self._grasp_z = float(hi[2] - min(cfg.grasp_depth, height / 2.0))
+        center_xy = (lo[:2] + hi[:2]) / 2.0
+        _, width_narrow, _ = self._footprint(self.goal.obj)
+        self.rim_grasp = width_narrow > cfg.max_grasp_width
+        if self.rim_grasp:
+            # a bowl: the fingers straddle the wall on one side, closing along the radius
+            across = self._rim_direction(self.goal.obj, center_xy, width_narrow / 2.0)
+            self._grasp_xy = center_xy + (width_narrow / 2.0 - cfg.rim_inset) * across
+            self._grasp_z = float(hi[2] - min(cfg.rim_depth, height / 2.0))
+        else:
+            self._grasp_xy = center_xy
+            self._grasp_z = float(hi[2] - min(cfg.grasp_depth, height / 2.0))
+            across = self._narrow_axis(self.goal.obj)
         _, rot = self._eef()
-        narrow = self._narrow_axis(self.goal.obj)
         yaw = 0.0
-        if narrow is not None:
+        if across is not None:
             closing = self._closing_axis()
             yaw = _wrap_half_turn(
-                np.arctan2(narrow[1], narrow[0]) - np.arctan2(closing[1], closing[0])
+                np.arctan2(across[1], across[0]) - np.arctan2(closing[1], closing[0])
             )
         self._grasp_rotation = _rot_z(yaw) @ rot
         center, floor, top = self._target_region()
-        self._target_xy = center
+        # the grasp point goes where the object's centre is to go, shifted by the grasp offset
+        self._target_xy = center + (self._grasp_xy - center_xy)
         hold = self._grasp_z - self._object_lo_z  # grasp point above the object's bottom
-        self._carry_z = max(cfg.min_carry_height, top + cfg.carry_clearance + hold)
-        self._release_z = max(floor + cfg.release_height + hold, self._grasp_z)
+        lowest = self._table_z + (cfg.rim_carry_height if self.rim_grasp else cfg.min_carry_height)
+        self._carry_z = max(lowest, top + cfg.carry_clearance + hold)
+        self._release_z = floor + cfg.release_height + hold
 
     def _set_phase(self, phase: Phase) -> None:
         self.trace.append(f"{self.phase.value}:{self._phase_steps}")
@@ -442,14 +514,19 @@ class ScriptedLiberoExpert:
         self._since_best = 0
 
     def _move(
-        self, target: np.ndarray, rotation: np.ndarray, gripper: float
+        self,
+        target: np.ndarray,
+        rotation: np.ndarray,
+        gripper: float,
+        speed: float | None = None,
     ) -> tuple[np.ndarray, bool]:
         """The action towards ``target``/``rotation`` and whether the waypoint is reached."""
         cfg = self.config
+        speed = cfg.max_speed if speed is None else speed
         pos, rot = self._eef()
         error = target - pos
         distance = float(np.linalg.norm(error))
-        move = np.clip(cfg.gain * error / _TRANSLATION_SCALE, -cfg.max_speed, cfg.max_speed)
+        move = np.clip(cfg.gain * error / _TRANSLATION_SCALE, -speed, speed)
         turn = rotation_error(rotation, rot)
         spin = np.clip(turn / _ROTATION_SCALE, -cfg.max_rotation, cfg.max_rotation)
         if distance < self._best - 1e-3:
@@ -460,6 +537,16 @@ class ScriptedLiberoExpert:
             self._since_best >= cfg.stall_steps
         )
         return np.concatenate([move, spin, [gripper]]), bool(reached)
+
+    def _dropped(self) -> bool:
+        """The carried object's top fell further below the gripper than at the grasp.
+
+        The top (not the bottom) is compared: a bowl held by its rim tilts, and its far edge
+        sinks, while the rim in the fingers stays with them.
+        """
+        pos, _ = self._eef()
+        _, hi = self._object_box(self.goal.obj)
+        return float(pos[2] - hi[2]) > self._grasp_z - self._object_hi_z + self.config.drop_margin
 
     def act(self) -> np.ndarray:
         """The next action (float64 [7], LIBERO's convention) from the current simulation."""
@@ -523,14 +610,21 @@ class ScriptedLiberoExpert:
                     self._set_phase(Phase.APPROACH)
             return action
         above_target = np.array([*self._target_xy, self._carry_z])
+        carry_speed = cfg.rim_carry_speed if self.rim_grasp else cfg.max_speed
+        if self.phase in (Phase.TRANSPORT, Phase.LOWER) and self._dropped():
+            self._set_phase(Phase.REGRASP)  # it slipped out on the way: pick it up again
+            return self.act()
         if self.phase is Phase.TRANSPORT:
-            action, reached = self._move(above_target, grasp_rot, _GRIPPER_CLOSE)
+            action, reached = self._move(above_target, grasp_rot, _GRIPPER_CLOSE, carry_speed)
             if reached:
                 self._set_phase(Phase.LOWER)
             return action
         if self.phase is Phase.LOWER:
             action, reached = self._move(
-                np.array([*self._target_xy, self._release_z]), grasp_rot, _GRIPPER_CLOSE
+                np.array([*self._target_xy, self._release_z]),
+                grasp_rot,
+                _GRIPPER_CLOSE,
+                carry_speed,
             )
             if reached:
                 self._set_phase(Phase.RELEASE)
@@ -813,8 +907,8 @@ def generate_libero_demos(
     succeeded or ``max_attempts`` were tried; failed episodes are dropped and counted.
 
     Args:
-        suite: LIBERO suite (``"libero_object"``; other suites work where the goal is one
-            ``in`` / ``on`` predicate, untested).
+        suite: LIBERO suite (``"libero_object"`` or ``"libero_spatial"``; other suites work
+            where the goal is one ``in`` / ``on`` predicate, untested).
         task_id: task index in the suite.
         num_episodes: successful episodes to store.
         out: demo-set folder; an existing one made with the same settings is resumed.

@@ -1,9 +1,9 @@
-"""Tests for mpcot_rl.collectors.libero_expert: scripted LIBERO-Object demonstrations.
+"""Tests for mpcot_rl.collectors.libero_expert: scripted LIBERO-Object / -Spatial demonstrations.
 
 The goal parsing, rotation and argument tests run without LIBERO. The simulator tests solve
-LIBERO-Object task 0 from its first fixed initial states without images (a few seconds per
-episode); they are skipped, naming what is missing, when the optional LIBERO extra is not
-installed (``bash scripts/setup_libero.sh``).
+LIBERO-Object task 0 and LIBERO-Spatial task 0 from their first fixed initial states without
+images (a few seconds per episode); they are skipped, naming what is missing, when the optional
+LIBERO extra is not installed (``bash scripts/setup_libero.sh``).
 """
 
 from __future__ import annotations
@@ -19,7 +19,10 @@ from mpcot_rl.cli import main as cli_main
 from mpcot_rl.collectors import load_demos
 from mpcot_rl.collectors.libero_expert import (
     CONTROL_MODE,
+    ExpertConfig,
     LiberoGoal,
+    Phase,
+    ScriptedLiberoExpert,
     UnsupportedGoalError,
     generate_libero_demos,
     make_recording_env,
@@ -171,3 +174,51 @@ def test_scripted_set_solves_task_loads_like_liberoenv_data_and_resumes(
     with pytest.raises(ValueError, match="different settings"):
         generate_libero_demos(SUITE, TASK_ID, 2, out, images=True, progress=False)
     assert json.loads((out / "config.json").read_text())["obs_mode"] == "state"
+
+
+def _run_expert(env, expert: ScriptedLiberoExpert, init_state_id: int) -> tuple[bool, list]:
+    """Drive one episode; returns (success, the finger closing axis at each LIFT step)."""
+    td = env.reset(init_state_id=init_state_id)
+    expert.reset()
+    closing = []
+    for _ in range(int(env.max_episode_steps)):
+        td["action"] = torch.as_tensor(expert.act(), dtype=torch.float32).clamp(-1.0, 1.0)
+        td = env.step(td)["next"]
+        if expert.phase is Phase.LIFT:
+            closing.append(expert._closing_axis())
+        if td["done"].item():
+            break
+    return bool(td["success"].item()), closing
+
+
+@needs_libero
+@pytest.mark.slow
+def test_spatial_bowl_is_grasped_by_its_rim_and_placed_on_the_plate() -> None:
+    env = make_recording_env("libero_spatial", 0, images=False)
+    try:
+        expert = ScriptedLiberoExpert(env)
+        env.reset(init_state_id=0)
+        expert.reset()
+        assert expert.goal == LiberoGoal("on", "akita_black_bowl_1", "plate_1")
+        assert expert.rim_grasp  # 0.107 m across: wider than the fingers open
+        lo, hi = expert._object_box(expert.goal.obj)
+        offset = expert._grasp_xy - (lo[:2] + hi[:2]) / 2.0
+        radius = float(hi[0] - lo[0]) / 2.0  # the bowl is round: 0.053 m
+        assert np.linalg.norm(offset) == pytest.approx(radius - expert.config.rim_inset, abs=1e-3)
+        assert expert._grasp_z == pytest.approx(float(hi[2]) - expert.config.rim_depth)
+        # the grasp point goes to the plate's centre plus the same offset (bowl centred on it)
+        plate_center, _, _ = expert._target_region()
+        np.testing.assert_allclose(expert._target_xy - plate_center, offset, atol=1e-9)
+
+        success, closing = _run_expert(env, expert, 0)
+        assert success and expert.regrasps == 0
+        # the fingers closed along the radius: across the bowl's wall
+        radial = offset / np.linalg.norm(offset)
+        assert abs(float(closing[0] @ radial)) > 0.95
+
+        # the centre grasp (LIBERO-Object's rule, forced by a wide finger limit) holds nothing
+        centre = ScriptedLiberoExpert(env, ExpertConfig(max_grasp_width=1.0))
+        success, _ = _run_expert(env, centre, 0)
+        assert not centre.rim_grasp and not success and centre.regrasps >= 1
+    finally:
+        env.close()
