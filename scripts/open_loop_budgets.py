@@ -11,9 +11,14 @@ at states the demos do not cover; if it is already worse, the single refined pat
 training distribution (compute dropout never trains M = 1 with K > 0 unless
 ``reasoner.min_train_width=1``).
 
+The same L1 on the run's own training episodes asks whether the refiner adds fit at all: if
+(5, 4) fits the training demos better than the bypass but not the held-out ones, the refinement
+is capacity that does not generalise (overfitting); if it fits neither better, the refiner adds
+no function the bypass lacks. The direct runs give the reference for both.
+
 Usage::
 
-    nice .venv/bin/python scripts/open_loop_budgets.py            # ~2 min
+    nice .venv/bin/python scripts/open_loop_budgets.py            # ~5 min
     nice .venv/bin/python scripts/open_loop_budgets.py --runs mpcot-s0,design-width1-s0
 
 Writes ``docs/results/open_loop_budgets_LiftPegUpright-100.md``.
@@ -31,12 +36,18 @@ import torch
 
 BUDGETS = ((0, 1), (5, 1), (5, 4), (5, 8))
 RUNS = (
+    "direct-s0",
+    "direct-s1",
+    "direct-s2",
     "mpcot-s0",
     "mpcot-s1",
     "mpcot-s2",
     "design-nowta-s0",
     "design-nowta-s1",
     "design-nowta-s2",
+    "design-width1-s0",
+    "design-width1-s1",
+    "design-width1-s2",
 )
 SETTING = "LiftPegUpright-100"
 ROOT = Path("outputs/validated")
@@ -45,7 +56,7 @@ ROOT = Path("outputs/validated")
 def cell_successes(run: str, k: int, m: int) -> int | None:
     """Closed-loop successes of the run's chosen checkpoint (validated_selection's cells)."""
     arm, _, seed = run.rpartition("-s")
-    name = f"mpcot-s{seed}" if arm == "mpcot" else f"mpcot-{arm.removeprefix('design-')}-s{seed}"
+    name = run if arm in ("mpcot", "direct") else f"mpcot-{arm.removeprefix('design-')}-s{seed}"
     summary = ROOT / "cells" / SETTING / f"{name}_K{k}_M{m}" / "summary.json"
     if not summary.exists():
         return None
@@ -73,16 +84,21 @@ def main(argv: list[str] | None = None) -> int:
         cfg = OmegaConf.load(run_dir / "config.yaml")
         meta = json.loads((Path(cfg.data.path) / "metadata.json").read_text())
         n = int(cfg.data.max_episodes or meta["num_episodes"])
-        _, val_eps = split_episodes(n, float(cfg.data.val_fraction), int(cfg.seed))
+        train_eps, val_eps = split_episodes(n, float(cfg.data.val_fraction), int(cfg.seed))
         policy = load_policy(run_dir / "policy_best")
+        budgets = BUDGETS if run.startswith(("mpcot", "design")) else ((0, 1),)
         stats = path_statistics(
-            policy, cfg.data.path, BUDGETS, sequences=args.sequences, episodes=val_eps
+            policy, cfg.data.path, budgets, sequences=args.sequences, episodes=val_eps
         )
-        for k, m in BUDGETS:
+        fit = path_statistics(
+            policy, cfg.data.path, budgets, sequences=args.sequences, episodes=train_eps
+        )
+        for k, m in budgets:
             st = stats[k, m]
             got = cell_successes(run, k, m)
             lines.append(
-                f"| {run} | ({k}, {m}) | {st['aggregate_l1']:.4f} | "
+                f"| {run} | ({k}, {m}) | {fit[k, m]['aggregate_l1']:.4f} | "
+                f"{st['aggregate_l1']:.4f} | "
                 f"{st['branch_action_l1']:.4f} | "
                 f"{st['path_spread']:.3f} | "
                 f"{'--' if got is None else f'{got}/100'} |"
@@ -94,13 +110,16 @@ def main(argv: list[str] | None = None) -> int:
         f"Regenerate: `nice .venv/bin/python scripts/open_loop_budgets.py` (commit `{commit}`). "
         f"Each run's best validation checkpoint (`policy_best`), {args.sequences} states sampled "
         "from the demonstration episodes the run held out of training (its validation split), "
-        "the deployed codes; aggregate L1: the decoded chunk against the expert's, normalised "
-        "action units; branch spread: mean pairwise L1 of the branches' chunks; path spread: "
+        "and as many from its training episodes, the deployed codes; aggregate L1: the decoded "
+        "chunk against the expert's, normalised action units (train: on training episodes, "
+        "without the training input noise; held-out: on the held-out ones); branch spread: "
+        "mean pairwise L1 of the branches' chunks; path spread: "
         "mean pairwise latent distance over the aggregate's norm; closed loop: successes of the "
         "same checkpoint on evaluation seeds 10000-10099 (`validated_selection.py`'s cells).",
         "",
-        "| run | (K, M) | aggregate L1 | branch spread | path spread | closed-loop success |",
-        "|---|---|---|---|---|---|",
+        "| run | (K, M) | train L1 | held-out L1 | branch spread | path spread "
+        "| closed-loop success |",
+        "|---|---|---|---|---|---|---|",
         *lines,
         "",
     ]
