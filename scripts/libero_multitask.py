@@ -1,4 +1,4 @@
-"""One language-conditioned policy for several LIBERO-Object tasks, on held-out states.
+"""One language-conditioned policy for several LIBERO-Object or -Spatial tasks, on held-out states.
 
 Issues 14 and 10.
 
@@ -13,18 +13,24 @@ episode in flight):
    with its own instruction), for the direct policy and for MPCoT (the study's path mechanism),
    with OpenVLA's no-op filter (``data.drop_noops=true``: without it MPCoT stalls at the
    expert's pauses, see ``docs/results/libero_heldout.md``); the last checkpoint;
-3. ``eval``: the standard protocol (``mpcot eval CKPT --suite libero_object --tasks ...``) on
+3. ``eval``: the standard protocol (``mpcot eval CKPT --suite SUITE --tasks ...``) on
    the *held-out* initial states 0..N-1 of every task: direct (0, 1), MPCoT (5, 4) and its
    (0, 1); and the language ablation: each task run with the next task's instruction
    (``--instruction``), direct and MPCoT (5, 4).
 
-Writes ``docs/results/libero_multitask.{csv,md}``: successes per task and cell with Wilson
-intervals, pooled over tasks, paired tests on the same (task, state) episodes.
+Writes ``docs/results/libero_multitask.{csv,md}`` (``libero_multitask_spatial.{csv,md}`` with
+``--suite libero_spatial``): successes per task and cell with Wilson intervals, pooled over
+tasks, paired tests on the same (task, state) episodes.
+
+LIBERO-Spatial (``--suite libero_spatial``) is the suite where the instruction is the whole
+task: every task moves a black bowl onto the plate, and the scenes differ only in where the two
+bowls stand, so the language ablation asks whether the policy picks the bowl it is told to.
 
 Usage::
 
     MUJOCO_GL=egl nice .venv/bin/python scripts/libero_multitask.py           # 5 tasks, hours
     MUJOCO_GL=egl nice .venv/bin/python scripts/libero_multitask.py --tasks 0-9 --held-out 10
+    MUJOCO_GL=egl nice .venv/bin/python scripts/libero_multitask.py --suite libero_spatial
     .venv/bin/python scripts/libero_multitask.py --report-only
     MUJOCO_GL=egl .venv/bin/python scripts/libero_multitask.py --quick        # a smoke run
 """
@@ -44,7 +50,8 @@ from pathlib import Path
 from mpcot_rl.metrics import atomic_write_text, mcnemar_exact, wilson_interval
 from mpcot_rl.study import DESIGN_CANDIDATES
 
-SUITE, SIZE, TRAIN_START = "libero_object", 64, 25
+SUITES = ("libero_object", "libero_spatial")  # what the scripted expert covers
+SIZE, TRAIN_START = 64, 25
 ROOT = Path(os.environ.get("MPCOT_LIBERO_MT_OUT", "outputs/libero_multitask"))
 DATA = Path(os.environ.get("MPCOT_LIBERO_DATA", "data/libero_scripted"))
 DESIGN = "geometry_wta_deep"
@@ -72,8 +79,16 @@ COLUMNS = (
 
 class Plan:
     def __init__(
-        self, tasks: list[int], demos: int, held_out: int, steps: int, seed: int, quick: bool
+        self,
+        tasks: list[int],
+        demos: int,
+        held_out: int,
+        steps: int,
+        seed: int,
+        quick: bool,
+        suite: str = SUITES[0],
     ) -> None:
+        self.suite = suite
         self.tasks = tasks[:2] if quick else tasks
         self.seed, self.quick = seed, quick
         self.demos = 2 if quick else demos
@@ -83,10 +98,12 @@ class Plan:
         self.data_root = self.root / "data" if quick else DATA
         self.report_dir = self.root / "report" if quick else Path("docs/results")
         self.max_steps = 16 if quick else None
-        self.name = f"{SUITE}{self.tasks[0]}-{self.tasks[-1]}x{len(self.tasks)}"
+        self.name = f"{suite}{self.tasks[0]}-{self.tasks[-1]}x{len(self.tasks)}"
+        self.report_name = "libero_multitask" + ("" if suite == SUITES[0] else "_spatial")
 
     def data(self, task: int) -> Path:
-        return self.data_root / f"object{task}_rgb{SIZE}_from{TRAIN_START}"
+        short = self.suite.removeprefix("libero_")  # object0_..., spatial0_...
+        return self.data_root / f"{short}{task}_rgb{SIZE}_from{TRAIN_START}"
 
     def run_dir(self, variant: str) -> Path:
         return self.root / "runs" / f"{self.name}-{variant}-s{self.seed}"
@@ -112,7 +129,7 @@ def stage_demos(p: Plan) -> None:
         if meta.exists() and int(read_metadata(p.data(task)).get("num_episodes", 0)) >= p.demos:
             continue
         generate_libero_demos(
-            SUITE,
+            p.suite,
             task,
             p.demos,
             p.data(task),
@@ -133,7 +150,7 @@ def stage_train(p: Plan, variant: str) -> None:
     cfg = load_config(
         [
             "experiment=libero_cpu",
-            f"task.name={SUITE}",
+            f"task.name={p.suite}",
             f"model={variant}",
             f"data.path={p.data(p.tasks[0])}",
             f"data.extra_paths=[{extra}]",
@@ -163,7 +180,7 @@ def stage_eval(p: Plan, variant: str, k: int, m: int, instruction: str) -> None:
     if instruction == "own":
         evaluate_libero(
             policy,
-            SUITE,
+            p.suite,
             tasks=p.tasks,
             trials=p.held_out,
             budget=(k, m),
@@ -176,7 +193,7 @@ def stage_eval(p: Plan, variant: str, k: int, m: int, instruction: str) -> None:
     for task in p.tasks:
         evaluate_libero(
             policy,
-            SUITE,
+            p.suite,
             tasks=[task],
             trials=p.held_out,
             budget=(k, m),
@@ -218,7 +235,7 @@ def report(p: Plan) -> str:
             if len(vals) == p.held_out:
                 rows.append(
                     {
-                        "suite": SUITE,
+                        "suite": p.suite,
                         "tasks": p.name,
                         "task_id": task,
                         "variant": variant,
@@ -243,7 +260,7 @@ def report(p: Plan) -> str:
     writer.writeheader()
     writer.writerows(rows)
     p.report_dir.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(p.report_dir / "libero_multitask.csv", buf.getvalue())
+    atomic_write_text(p.report_dir / f"{p.report_name}.csv", buf.getvalue())
     tests = []
     for a, b in (
         (("direct", 0, 1, "own"), ("mpcot", 5, 4, "own")),
@@ -268,13 +285,14 @@ def report(p: Plan) -> str:
             costs.append(f"{variant} training: {d['steps']} steps in {d['seconds'] / 60:.1f} min")
     regen = "scripts/libero_multitask.py" + (" --quick" if p.quick else "")
     regen += f" --tasks {p.tasks[0]}-{p.tasks[-1]}" if not p.quick else ""
+    regen += f" --suite {p.suite}" if p.suite != SUITES[0] else ""
     instructions = []
     for task in p.tasks:
         meta = p.data(task) / "metadata.json"
         if meta.exists():
             instructions.append(f'{task}: "{json.loads(meta.read_text())["instruction"]}"')
     md = [
-        f"# One policy for LIBERO-Object tasks {p.tasks[0]}-{p.tasks[-1]}, held-out initial "
+        f"# One policy for {p.suite} tasks {p.tasks[0]}-{p.tasks[-1]}, held-out initial "
         "states (issues 14, 10)",
         "",
         f"Regenerate: `MUJOCO_GL=egl nice .venv/bin/python {regen}` (commit `{commit}`; "
@@ -288,7 +306,8 @@ def report(p: Plan) -> str:
         f"(`{' '.join(DESIGN_CANDIDATES[DESIGN])}`); the standard protocol on the held-out "
         f"states 0-{p.held_out - 1} of every task, the same episodes for every cell; training "
         f"seed {p.seed}. `next`: each task run with the next task's instruction (the language "
-        "ablation: what the policy does when told to fetch another object in this scene).",
+        "ablation: what the policy does when told to fetch another object, or another bowl, "
+        "in this scene).",
         "",
         "Instructions: " + "; ".join(instructions) + ".",
         "",
@@ -301,7 +320,7 @@ def report(p: Plan) -> str:
         *(["Paired tests on the same episodes:", "", *tests, ""] if tests else []),
         *(["Costs on this 2-core machine: " + "; ".join(costs) + ".", ""] if costs else []),
     ]
-    atomic_write_text(p.report_dir / "libero_multitask.md", "\n".join(md) + "\n")
+    atomic_write_text(p.report_dir / f"{p.report_name}.md", "\n".join(md) + "\n")
     return "\n".join(md)
 
 
@@ -309,7 +328,8 @@ def main(argv: list[str] | None = None) -> int:
     from mpcot_rl.libero_eval import parse_task_ids
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--tasks", default="0-4", help="LIBERO-Object task indices (default 0-4)")
+    ap.add_argument("--suite", default=SUITES[0], choices=SUITES, help="LIBERO suite")
+    ap.add_argument("--tasks", default="0-4", help="task indices in the suite (default 0-4)")
     ap.add_argument("--demos", type=int, default=25, help="scripted demos per task")
     ap.add_argument("--held-out", type=int, default=10, help="held-out initial states per task")
     ap.add_argument("--steps", type=int, default=6000, help="training steps")
@@ -324,7 +344,7 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit(
             f"--held-out must be in 1..{TRAIN_START} (states 0..24), got {args.held_out}"
         )
-    p = Plan(tasks, args.demos, args.held_out, args.steps, args.seed, args.quick)
+    p = Plan(tasks, args.demos, args.held_out, args.steps, args.seed, args.quick, args.suite)
     if not args.report_only:
         stage_demos(p)
         for variant in ("direct", "mpcot"):
