@@ -1,10 +1,11 @@
-"""A LIBERO-Object task from scripted demonstrations, on held-out initial states (issue 14).
+"""A LIBERO-Object or -Spatial task from scripted demonstrations, on held-out states (issue 14).
 
 Stages, each resumable (a finished stage is skipped, an interrupted evaluation resumes at the
 episode in flight):
 
-1. ``demos``: scripted demonstrations of one LIBERO-Object task from fixed initial states
-   25-49 (``mpcot demos --task libero_object --libero-task N --seed-start 25``), with the
+1. ``demos``: scripted demonstrations of one LIBERO-Object (or, with ``--suite
+   libero_spatial``, LIBERO-Spatial) task from fixed initial states 25-49 (``mpcot demos --task
+   libero_object --libero-task N --seed-start 25``), with the
    agent-view and wrist images at 64 px;
 2. ``train``: ``mpcot train experiment=libero_cpu`` for the direct policy and for MPCoT (the
    study's path mechanism, ``geometry_wta_deep``, trained at (5, 4)); the last checkpoint is
@@ -12,13 +13,15 @@ episode in flight):
 3. ``eval``: the standard protocol (``mpcot eval CKPT --suite libero_object --tasks N``) on the
    *held-out* initial states 0-24, direct at (0, 1), MPCoT at (5, 4) and at its own (0, 1).
 
-Writes ``docs/results/libero_heldout.{csv,md}``: successes per cell with Wilson intervals, the
+Writes ``docs/results/libero_heldout.{csv,md}`` (``libero_heldout_spatial.{csv,md}`` for
+LIBERO-Spatial): successes per cell with Wilson intervals, the
 paired test on the same initial states, the costs (seconds per demo, per training run, per
 evaluation episode).
 
 Usage::
 
     MUJOCO_GL=egl nice .venv/bin/python scripts/libero_heldout.py          # ~50 min on 2 cores
+    MUJOCO_GL=egl nice .venv/bin/python scripts/libero_heldout.py --suite libero_spatial
     .venv/bin/python scripts/libero_heldout.py --report-only
     MUJOCO_GL=egl .venv/bin/python scripts/libero_heldout.py --quick       # a smoke run
 """
@@ -37,7 +40,8 @@ from pathlib import Path
 from mpcot_rl.metrics import atomic_write_text, mcnemar_exact, wilson_interval
 from mpcot_rl.study import DESIGN_CANDIDATES
 
-SUITE, TASK_ID, SIZE = "libero_object", 0, 64
+SUITES = ("libero_object", "libero_spatial")  # what the scripted expert covers
+TASK_ID, SIZE = 0, 64
 TRAIN_START, TRAIN_STATES, HELD_OUT = 25, 25, 25
 ROOT = Path(os.environ.get("MPCOT_LIBERO_OUT", "outputs/libero_heldout"))
 DATA = Path(os.environ.get("MPCOT_LIBERO_DATA", "data/libero_scripted"))
@@ -62,15 +66,23 @@ COLUMNS = (
 
 class Plan:
     def __init__(
-        self, quick: bool, task_id: int, seed: int, design: str = DESIGN, drop_noops: bool = False
+        self,
+        quick: bool,
+        task_id: int,
+        seed: int,
+        design: str = DESIGN,
+        drop_noops: bool = False,
+        suite: str = SUITES[0],
     ) -> None:
         self.quick, self.task_id, self.seed, self.design = quick, task_id, seed, design
+        self.suite = suite
+        self.report_name = "libero_heldout" + ("" if suite == SUITES[0] else "_spatial")
         self.drop_noops = drop_noops
         self.root = ROOT / "quick" if quick else ROOT
         self.demos = 2 if quick else TRAIN_STATES
         self.held_out = 1 if quick else HELD_OUT
         self.data = (self.root / "data" if quick else DATA) / (
-            f"object{task_id}_rgb{SIZE}_from{TRAIN_START}"
+            f"{suite.removeprefix('libero_')}{task_id}_rgb{SIZE}_from{TRAIN_START}"
         )
         self.report_dir = self.root / "report" if quick else Path("docs/results")
         self.quick_overrides = (
@@ -88,7 +100,7 @@ class Plan:
             variant = f"mpcot-{design}"
         if drop:
             variant += "-nonoop"
-        return f"{SUITE}{self.task_id}-{variant}-s{self.seed}"
+        return f"{self.suite}{self.task_id}-{variant}-s{self.seed}"
 
     def run_dir(self, variant: str, design: str | None = None, drop: bool | None = None) -> Path:
         return self.root / "runs" / self.tag(variant, design, drop)
@@ -108,7 +120,7 @@ def stage_demos(p: Plan) -> dict:
         if int(meta.get("num_episodes", 0)) >= p.demos:
             return meta
     return generate_libero_demos(
-        SUITE,
+        p.suite,
         p.task_id,
         p.demos,
         p.data,
@@ -128,7 +140,7 @@ def stage_train(p: Plan, variant: str) -> Path:
     cfg = load_config(
         [
             "experiment=libero_cpu",
-            f"task.name={SUITE}",
+            f"task.name={p.suite}",
             f"model={variant}",
             f"data.path={p.data}",
             f"seed={p.seed}",
@@ -162,7 +174,7 @@ def stage_eval(p: Plan, variant: str, k: int, m: int) -> dict:
         return json.loads((out / "summary.json").read_text())
     return evaluate_libero(
         p.run_dir(variant) / "policy",
-        SUITE,
+        p.suite,
         tasks=[p.task_id],
         trials=p.held_out,
         budget=(k, m),
@@ -237,7 +249,7 @@ def report(p: Plan) -> str:
         summary = json.loads((cell / "summary.json").read_text())
         rows.append(
             {
-                "suite": SUITE,
+                "suite": p.suite,
                 "task_id": p.task_id,
                 "variant": variant,
                 "design": design or "",
@@ -261,7 +273,7 @@ def report(p: Plan) -> str:
     writer = csv.DictWriter(buf, fieldnames=list(COLUMNS))
     writer.writeheader()
     writer.writerows(rows)
-    atomic_write_text(p.report_dir / "libero_heldout.csv", buf.getvalue())
+    atomic_write_text(p.report_dir / f"{p.report_name}.csv", buf.getvalue())
     tests = []
     for variant, design, drop in arms:
         if variant != "mpcot":
@@ -298,6 +310,7 @@ def report(p: Plan) -> str:
             f"{d['seconds'] / 60:.1f} min"
         )
     regen = "scripts/libero_heldout.py" + (" --quick" if p.quick else "")
+    regen += f" --suite {p.suite}" if p.suite != SUITES[0] else ""
     others = sorted(
         {
             (" --design " + d if d and d != DESIGN else "") + (" --drop-noops" if drop else "")
@@ -308,7 +321,7 @@ def report(p: Plan) -> str:
     regen_more = "".join(f"; `... {o.strip()}`" for o in others)
     designs = list(dict.fromkeys(d for _, d, _ in arms if d))
     md = [
-        f"# {SUITE} task {p.task_id} from scripted demonstrations, held-out initial states "
+        f"# {p.suite} task {p.task_id} from scripted demonstrations, held-out initial states "
         "(issue 14)",
         "",
         f"Regenerate: `MUJOCO_GL=egl nice .venv/bin/python {regen}`{regen_more} (commit "
@@ -335,7 +348,7 @@ def report(p: Plan) -> str:
         *(["Paired tests on the same initial states:", "", *tests, ""] if tests else []),
         *(["Costs on this 2-core machine: " + "; ".join(costs) + ".", ""] if costs else []),
     ]
-    atomic_write_text(p.report_dir / "libero_heldout.md", "\n".join(md) + "\n")
+    atomic_write_text(p.report_dir / f"{p.report_name}.md", "\n".join(md) + "\n")
     return "\n".join(md)
 
 
@@ -343,7 +356,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--report-only", action="store_true")
     ap.add_argument("--quick", action="store_true", help="a smoke run (2 demos, 4 steps)")
-    ap.add_argument("--task-id", type=int, default=TASK_ID, help="LIBERO-Object task index")
+    ap.add_argument("--suite", default=SUITES[0], choices=SUITES, help="LIBERO suite")
+    ap.add_argument("--task-id", type=int, default=TASK_ID, help="task index in the suite")
     ap.add_argument("--seed", type=int, default=0, help="training seed")
     ap.add_argument(
         "--design",
@@ -357,7 +371,7 @@ def main(argv: list[str] | None = None) -> int:
         help="train both arms with data.drop_noops=true (own runs and cells)",
     )
     args = ap.parse_args(argv)
-    p = Plan(args.quick, args.task_id, args.seed, args.design, args.drop_noops)
+    p = Plan(args.quick, args.task_id, args.seed, args.design, args.drop_noops, args.suite)
     if not args.report_only:
         stage_demos(p)
         for variant in ("direct", "mpcot"):
