@@ -304,6 +304,8 @@ def report(p: Plan) -> str:
         )
     for variant, design, drop in arms:
         done = p.run_dir(variant, design or DESIGN, drop) / "DONE"
+        if not done.exists():  # --report-only before anything was trained
+            continue
         d = json.loads(done.read_text())
         costs.append(
             f"{_label(variant, design, drop)} training: {d['steps']} steps in "
