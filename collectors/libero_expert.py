@@ -407,21 +407,16 @@ class ScriptedLiberoExpert:
         first whose outer finger (just outside the rim) clears every other object's box by
         ``rim_clearance`` in xy; when none does, the one with the largest clearance.
         """
-        others = [self._object_box(o) for o in self.problem.objects_dict if o != name]
+        boxes = [self._object_box(o) for o in self.problem.objects_dict if o != name]
+        lows = np.array([lo[:2] for lo, _ in boxes]).reshape(-1, 2)  # [O, 2]
+        highs = np.array([hi[:2] for _, hi in boxes]).reshape(-1, 2)
         best, best_clearance = np.array([-1.0, 0.0]), -np.inf
         for step in (0, 1, -1, 2, -2, 3, -3, 4):  # -x, then turning away from it
             angle = np.pi + step * np.pi / 4
             u = np.array([np.cos(angle), np.sin(angle)])
             finger = center + (radius + 0.03) * u
-            clearance = min(
-                (
-                    float(
-                        np.linalg.norm(np.maximum(np.maximum(lo[:2] - finger, finger - hi[:2]), 0))
-                    )
-                    for lo, hi in others
-                ),
-                default=np.inf,
-            )
+            gaps = np.maximum(np.maximum(lows - finger, finger - highs), 0.0)  # [O, 2]
+            clearance = float(np.linalg.norm(gaps, axis=1).min(initial=np.inf))
             if clearance >= self.config.rim_clearance:
                 return u
             if clearance > best_clearance:
