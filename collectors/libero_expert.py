@@ -263,7 +263,6 @@ class ExpertConfig:
         rim_depth: the rim grasp point lies this far below the object's top.
         rim_clearance: the outer finger of a rim grasp keeps this xy distance from other
             objects (the side of the rim is chosen for it).
-        rim_carry_speed: largest translation action while carrying a rim-grasped object.
         rim_carry_height: ``min_carry_height`` for a rim-grasped object (lower: a bowl held by
             one side pulls the arm over, and high above a table close to the robot the arm
             cannot hold it).
@@ -289,7 +288,6 @@ class ExpertConfig:
     rim_inset: float = 0.01
     rim_depth: float = 0.02
     rim_clearance: float = 0.03
-    rim_carry_speed: float = 1.0
     rim_carry_height: float = 0.12
     drop_margin: float = 0.04
 
@@ -509,19 +507,14 @@ class ScriptedLiberoExpert:
         self._since_best = 0
 
     def _move(
-        self,
-        target: np.ndarray,
-        rotation: np.ndarray,
-        gripper: float,
-        speed: float | None = None,
+        self, target: np.ndarray, rotation: np.ndarray, gripper: float
     ) -> tuple[np.ndarray, bool]:
         """The action towards ``target``/``rotation`` and whether the waypoint is reached."""
         cfg = self.config
-        speed = cfg.max_speed if speed is None else speed
         pos, rot = self._eef()
         error = target - pos
         distance = float(np.linalg.norm(error))
-        move = np.clip(cfg.gain * error / _TRANSLATION_SCALE, -speed, speed)
+        move = np.clip(cfg.gain * error / _TRANSLATION_SCALE, -cfg.max_speed, cfg.max_speed)
         turn = rotation_error(rotation, rot)
         spin = np.clip(turn / _ROTATION_SCALE, -cfg.max_rotation, cfg.max_rotation)
         if distance < self._best - 1e-3:
@@ -605,21 +598,17 @@ class ScriptedLiberoExpert:
                     self._set_phase(Phase.APPROACH)
             return action
         above_target = np.array([*self._target_xy, self._carry_z])
-        carry_speed = cfg.rim_carry_speed if self.rim_grasp else cfg.max_speed
         if self.phase in (Phase.TRANSPORT, Phase.LOWER) and self._dropped():
             self._set_phase(Phase.REGRASP)  # it slipped out on the way: pick it up again
             return self.act()
         if self.phase is Phase.TRANSPORT:
-            action, reached = self._move(above_target, grasp_rot, _GRIPPER_CLOSE, carry_speed)
+            action, reached = self._move(above_target, grasp_rot, _GRIPPER_CLOSE)
             if reached:
                 self._set_phase(Phase.LOWER)
             return action
         if self.phase is Phase.LOWER:
             action, reached = self._move(
-                np.array([*self._target_xy, self._release_z]),
-                grasp_rot,
-                _GRIPPER_CLOSE,
-                carry_speed,
+                np.array([*self._target_xy, self._release_z]), grasp_rot, _GRIPPER_CLOSE
             )
             if reached:
                 self._set_phase(Phase.RELEASE)
