@@ -47,10 +47,10 @@ import sys
 import time
 from pathlib import Path
 
+from mpcot_rl.collectors.libero_expert import SCRIPTED_SUITES as SUITES  # the expert's suites
 from mpcot_rl.metrics import atomic_write_text, mcnemar_exact, wilson_interval
 from mpcot_rl.study import DESIGN_CANDIDATES
 
-SUITES = ("libero_object", "libero_spatial")  # what the scripted expert covers
 SIZE, TRAIN_START = 64, 25
 ROOT = Path(os.environ.get("MPCOT_LIBERO_MT_OUT", "outputs/libero_multitask"))
 DATA = Path(os.environ.get("MPCOT_LIBERO_DATA", "data/libero_scripted"))
