@@ -29,6 +29,7 @@ from mpcot_rl.collectors.libero_expert import (
     parse_libero_goal,
     read_outcomes,
     rotation_error,
+    run_scripted_episode,
 )
 from tests.test_libero import SUITE, TASK_ID, needs_libero  # one installation check
 
@@ -176,19 +177,17 @@ def test_scripted_set_solves_task_loads_like_liberoenv_data_and_resumes(
     assert json.loads((out / "config.json").read_text())["obs_mode"] == "state"
 
 
-def _run_expert(env, expert: ScriptedLiberoExpert, init_state_id: int) -> tuple[bool, list]:
-    """Drive one episode; returns (success, the finger closing axis at each LIFT step)."""
-    td = env.reset(init_state_id=init_state_id)
-    expert.reset()
-    closing = []
-    for _ in range(int(env.max_episode_steps)):
-        td["action"] = torch.as_tensor(expert.act(), dtype=torch.float32).clamp(-1.0, 1.0)
-        td = env.step(td)["next"]
-        if expert.phase is Phase.LIFT:
-            closing.append(expert._closing_axis())
-        if td["done"].item():
-            break
-    return bool(td["success"].item()), closing
+class _ClosingRecorder(ScriptedLiberoExpert):
+    """The expert, noting the fingers' closing axis at every LIFT step it acts in."""
+
+    def reset(self) -> None:
+        super().reset()
+        self.closing: list[np.ndarray] = []
+
+    def act(self) -> np.ndarray:
+        if self.phase is Phase.LIFT:
+            self.closing.append(self._closing_axis())
+        return super().act()
 
 
 @needs_libero
@@ -196,7 +195,7 @@ def _run_expert(env, expert: ScriptedLiberoExpert, init_state_id: int) -> tuple[
 def test_spatial_bowl_is_grasped_by_its_rim_and_placed_on_the_plate() -> None:
     env = make_recording_env("libero_spatial", 0, images=False)
     try:
-        expert = ScriptedLiberoExpert(env)
+        expert = _ClosingRecorder(env)
         env.reset(init_state_id=0)
         expert.reset()
         assert expert.goal == LiberoGoal("on", "akita_black_bowl_1", "plate_1")
@@ -210,15 +209,15 @@ def test_spatial_bowl_is_grasped_by_its_rim_and_placed_on_the_plate() -> None:
         plate_center, _, _ = expert._target_region()
         np.testing.assert_allclose(expert._target_xy - plate_center, offset, atol=1e-9)
 
-        success, closing = _run_expert(env, expert, 0)
-        assert success and expert.regrasps == 0
+        outcome, _ = run_scripted_episode(env, expert, 0)
+        assert outcome.ok and outcome.regrasps == 0
         # the fingers closed along the radius: across the bowl's wall
         radial = offset / np.linalg.norm(offset)
-        assert abs(float(closing[0] @ radial)) > 0.95
+        assert abs(float(expert.closing[0] @ radial)) > 0.95
 
         # the centre grasp (LIBERO-Object's rule, forced by a wide finger limit) holds nothing
         centre = ScriptedLiberoExpert(env, ExpertConfig(max_grasp_width=1.0))
-        success, _ = _run_expert(env, centre, 0)
-        assert not centre.rim_grasp and not success and centre.regrasps >= 1
+        outcome, _ = run_scripted_episode(env, centre, 0)
+        assert not centre.rim_grasp and not outcome.ok and outcome.regrasps >= 1
     finally:
         env.close()
