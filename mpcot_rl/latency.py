@@ -11,6 +11,13 @@ mode, no branch decoding), the reasoner's own time and share of it, and the rati
 query (K, M) = (0, 1) measured in the same run. A second table times the reasoner alone at each
 K with M = 1 and M = ``--scaling-width`` (paths batched: the ratio shows what extra paths cost).
 
+``--variants`` repeats both tables for the CPU options a user would try (:data:`VARIANTS`):
+``default`` (fp32 on CPU, bf16 autocast on GPU), ``fp32``, ``bf16`` (autocast), ``int8``
+(PyTorch's dynamic int8 quantisation of every ``nn.Linear``; CPU only) and ``compile``
+(``torch.compile`` of the reasoner), then prints one summary with each variant's direct
+and (5, 4) latency, the (5, 4) overhead, the width ratio and how far its (5, 4) chunk is from
+the first variant's on the same input.
+
 Example:
     >>> import argparse
     >>> parser = argparse.ArgumentParser()
@@ -29,6 +36,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import copy
 import json
 import logging
 import statistics
@@ -47,10 +55,12 @@ from mpcot_rl.policy import MPCoTPolicy, PolicyConfig
 from mpcot_rl.reasoning import LatentReasoner, parse_grid  # parse_grid re-exported
 
 __all__ = [
+    "VARIANTS",
     "GridRow",
     "LatencyStats",
     "ScalingRow",
     "add_arguments",
+    "apply_variant",
     "benchmark_policy",
     "benchmark_reasoner_scaling",
     "make_benchmark_policy",
@@ -59,12 +69,22 @@ __all__ = [
     "parse_grid",
     "run",
     "synthetic_observation",
+    "variant_context",
 ]
 
 
 logger = logging.getLogger(__name__)
 
 DEFAULT_GRID = "0x1,1x1,3x1,3x2,5x1,5x4,7x6"
+
+VARIANTS: dict[str, str] = {
+    "default": "fp32 on CPU, bf16 autocast on GPU (the paper's protocol)",
+    "fp32": "fp32, no autocast",
+    "bf16": "bf16 autocast on the device",
+    "int8": "dynamic int8 quantisation of every nn.Linear (torch.ao; CPU only)",
+    "compile": "torch.compile of the reasoner (one graph per budget; default precision)",
+}
+"""Inference options ``mpcot latency --variants`` times, with what each one does."""
 
 
 @dataclass(frozen=True)
@@ -117,6 +137,71 @@ def _autocast(device: torch.device) -> contextlib.AbstractContextManager:
     if device.type == "cuda":
         return torch.autocast("cuda", dtype=torch.bfloat16)
     return contextlib.nullcontext()  # fp32 on CPU
+
+
+def _check_variant(variant: str, device: torch.device) -> None:
+    if variant not in VARIANTS:
+        raise ValueError(f"unknown latency variant {variant!r}; choose from {sorted(VARIANTS)}")
+    if variant == "int8" and device.type != "cpu":
+        raise ValueError(f"the int8 variant runs on the CPU only, not on {device}")
+
+
+def variant_context(variant: str, device: torch.device) -> contextlib.AbstractContextManager:
+    """The precision context of a variant (:data:`VARIANTS`) on ``device``.
+
+    Examples:
+        >>> variant_context("fp32", torch.device("cpu"))  # doctest: +ELLIPSIS
+        <contextlib.nullcontext object at ...>
+        >>> variant_context("fp16", torch.device("cpu"))  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        ValueError: unknown latency variant 'fp16'; choose from ['bf16', 'compile', ...]
+    """
+    _check_variant(variant, device)
+    if variant == "bf16":
+        return torch.autocast(device.type, dtype=torch.bfloat16)
+    if variant == "fp32":
+        return contextlib.nullcontext()
+    return _autocast(device)
+
+
+def apply_variant(module: torch.nn.Module, variant: str, device: torch.device) -> torch.nn.Module:
+    """A copy of ``module`` (a policy or a reasoner, on ``device``) prepared for ``variant``.
+
+    ``int8`` replaces every ``nn.Linear`` by PyTorch's dynamically quantised one (weights int8,
+    activations quantised per call); ``compile`` wraps each :class:`LatentReasoner`'s
+    :meth:`~LatentReasoner.reason` (the K-step loop, scorer and aggregation) in
+    ``torch.compile``, one graph per budget, compiled at its first call (in the warm-up). The
+    other variants only change the precision context (:func:`variant_context`) and return the
+    module itself.
+
+    Examples:
+        >>> r = LatentReasoner(16, max_width=4).eval()
+        >>> q = apply_variant(r, "int8", torch.device("cpu"))
+        >>> type(q.refiner.in_z).__name__, type(r.refiner.in_z).__name__
+        ('Linear', 'Linear')
+        >>> type(q.refiner.in_z).__module__.startswith("torch.ao.nn.quantized")
+        True
+    """
+    _check_variant(variant, device)
+    if variant == "int8":
+        import warnings
+
+        with warnings.catch_warnings():  # torch.ao's deprecation notices, once per call
+            warnings.simplefilter("ignore")
+            return torch.ao.quantization.quantize_dynamic(
+                copy.deepcopy(module).cpu(), {torch.nn.Linear}, dtype=torch.qint8
+            )
+    if variant == "compile":
+        import torch._dynamo.config as dynamo_config
+
+        # One graph per (K, M): the grid and the width table need more than dynamo's default 8.
+        dynamo_config.recompile_limit = max(dynamo_config.recompile_limit, 64)
+        module = copy.deepcopy(module)
+        for sub in module.modules():
+            if isinstance(sub, LatentReasoner):
+                sub.reason = torch.compile(sub.reason, dynamic=False)  # type: ignore[method-assign]
+    return module
 
 
 CLOCKS: dict[str, Callable[[], float]] = {"wall": time.perf_counter, "cpu": time.thread_time}
@@ -267,14 +352,20 @@ def benchmark_policy(
     iters: int = 100,
     statistic: str = "mean",
     clock: str = "wall",
+    variant: str = "default",
 ) -> list[GridRow]:
-    """Time the full policy query and the reasoner for each (K, M); (0, 1) is always included."""
+    """Time the full policy query and the reasoner for each (K, M); (0, 1) is always included.
+
+    ``variant`` (:data:`VARIANTS`) is the precision context the calls run under; prepare the
+    policy's weights for it first with :func:`apply_variant`.
+    """
     grid = list(dict.fromkeys([(0, 1), *grid]))
     policy = policy.to(device)
     observation = observation.to(device)
     rows: dict[tuple[int, int], tuple[LatencyStats, LatencyStats]] = {}
     no_branches = policy.decoding_paths(False)
-    with no_branches, _eval_mode(policy), torch.inference_mode(), _autocast(device):
+    precision = variant_context(variant, device)
+    with no_branches, _eval_mode(policy), torch.inference_mode(), precision:
         context = policy.backbone(observation.copy()).get("context")
         ctx_td = TensorDict({"context": context}, batch_size=context.shape[:-1])
         fns: list[Callable[[], Any]] = []
@@ -308,15 +399,21 @@ def benchmark_reasoner_scaling(
     iters: int = 100,
     statistic: str = "mean",
     clock: str = "wall",
+    variant: str = "default",
 ) -> list[ScalingRow]:
-    """Reasoner alone at batch 1: latency(K, width) / latency(K, 1) for each K."""
+    """Reasoner alone at batch 1: latency(K, width) / latency(K, 1) for each K.
+
+    ``variant`` (:data:`VARIANTS`) prepares the reasoner (:func:`apply_variant`) and sets the
+    precision the calls run under.
+    """
     with torch.random.fork_rng(devices=[]):  # same weights every call, caller's RNG untouched
         torch.manual_seed(0)
         reasoner = LatentReasoner(dim, max_width=max(width, 1)).to(device).eval()
         context = torch.randn(1, dim, device=device)
+    reasoner = apply_variant(reasoner, variant, device)
     td = TensorDict({"context": context}, batch_size=[1])
     rows = []
-    with torch.inference_mode(), _autocast(device):
+    with torch.inference_mode(), variant_context(variant, device):
         fns = [
             _with_budget(reasoner, depth, m, reasoner, td) for depth in depths for m in (1, width)
         ]
@@ -384,7 +481,77 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)"
     )
+    parser.add_argument(
+        "--variants",
+        default="default",
+        help="comma list of inference options to time, each with both tables and one summary: "
+        + "; ".join(f"{k}: {v}" for k, v in VARIANTS.items())
+        + " (default: default)",
+    )
     parser.add_argument("--json", default=None, help="also write the results to this JSON file")
+
+
+def _dtype_label(variant: str, device: torch.device) -> str:
+    if variant == "default":
+        return "bf16 autocast" if device.type == "cuda" else "fp32"
+    return {"fp32": "fp32", "bf16": "bf16 autocast", "int8": "int8 dynamic"}.get(
+        variant, "fp32" if device.type == "cpu" else "bf16 autocast"
+    )
+
+
+def _probe_chunk(
+    policy: MPCoTPolicy,
+    observation: TensorDictBase,
+    budget: tuple[int, int],
+    variant: str,
+    device: torch.device,
+) -> torch.Tensor:
+    """The aggregate chunk [1, H, A] (fp32, CPU) a variant decodes at ``budget``."""
+    obs = observation.to(device)
+    with (
+        policy.decoding_paths(False),
+        _eval_mode(policy),
+        torch.inference_mode(),
+        variant_context(variant, device),
+        policy.reasoner.budget(*budget),
+    ):
+        chunk = policy(obs.copy()).get(("vla_action", "chunk"))
+    return chunk.float().cpu()
+
+
+def _write_variant_summary(
+    out: IO[str],
+    results: Sequence[dict[str, Any]],
+    probe: tuple[int, int],
+    statistic: str,
+    reference: str,
+    width: int,
+) -> None:
+    k, m = probe
+    key = "mean_ms" if statistic == "mean" else "median_ms"
+    first_direct = results[0]["grid"][0]["policy"][key]
+    out.write(
+        f"variants (each timed in its own interleaved block; chunk difference at ({k}, {m}) "
+        f"against {reference} on the same input)\n"
+    )
+    out.write(
+        f"{'variant':<10}{'(0,1) ms':>10}{f'({k},{m}) ms':>10}{'overhead':>10}"
+        f"{f'({k},{width})/({k},1)':>13}{'vs first (0,1)':>16}{'max |dchunk|':>14}\n"
+    )
+    for res in results:
+        cells = {(r["depth"], r["width"]): r for r in res["grid"]}
+        direct = cells[(0, 1)]["policy"][key]
+        probe_ms = cells[probe]["policy"][key]
+        widths = res["scaling"]
+        ratio = next((s["ratio"] for s in widths if s["depth"] == k), None)
+        if ratio is None and widths:
+            ratio = widths[-1]["ratio"]
+        ratio_text = "-" if ratio is None else f"{ratio:.3f}"
+        out.write(
+            f"{res['variant']:<10}{direct:>10.3f}{probe_ms:>10.3f}"
+            f"{100 * (probe_ms / direct - 1):>9.1f}%{ratio_text:>13}"
+            f"{direct / first_direct:>16.3f}{res['chunk_max_abs_diff']:>14.2e}\n"
+        )
 
 
 def run(args: argparse.Namespace, stream: IO[str] | None = None) -> int:
@@ -416,68 +583,99 @@ def run(args: argparse.Namespace, stream: IO[str] | None = None) -> int:
             max_width=max([16, args.scaling_width, *(m for _, m in grid)]),
         )
     config = policy.config
-    dtype = "bf16 autocast" if device.type == "cuda" else "fp32"
+    variants = [v.strip() for v in args.variants.split(",") if v.strip()]
+    if not variants:
+        raise ValueError(f"--variants: give at least one of {sorted(VARIANTS)}")
+    for v in variants:
+        _check_variant(v, device)
     size = ""
     if config.backbone == "vision_language":
         size = f" image={observation['observation', config.cameras[0]].shape[-1]}px"
-    out.write(
-        f"mpcot latency: backbone={config.backbone} d={config.dim}{size} H={config.horizon} "
-        f"A={config.action_dim} device={device} ({dtype}) threads={torch.get_num_threads()} "
-        f"batch=1 warmup={args.warmup} iters={args.iters} statistic={args.statistic} "
-        f"clock={args.clock}\n"
-    )
-    out.write(f"parameters: {policy.parameter_overhead()}\n\n")
-    rows = benchmark_policy(
-        policy,
-        observation,
-        grid,
-        device=device,
-        warmup=args.warmup,
-        iters=args.iters,
-        statistic=args.statistic,
-        clock=args.clock,
-    )
-    st = args.statistic
-    out.write("policy query (eval mode, aggregate decoded only)\n")
-    out.write(f"{'(K, M)':<9}{'policy ms':>20}{'reasoner ms':>14}{'share':>9}{'vs (0,1)':>10}\n")
-    for r in rows:
-        out.write(
-            f"{f'({r.depth}, {r.width})':<9}"
-            f"{f'{r.policy.value(st):.3f} +- {r.policy.std_ms:.3f}':>20}"
-            f"{r.reasoner.value(st):>14.3f}{100 * r.reasoner_share:>8.1f}%"
-            f"{r.ratio_vs_direct:>10.3f}\n"
-        )
-    scaling: list[ScalingRow] = []
     depths = [int(x) for x in args.scaling_depths.split(",") if x.strip()]
-    if depths:
-        scaling = benchmark_reasoner_scaling(
-            config.dim,
-            depths,
-            args.scaling_width,
+    st = args.statistic
+    probe = (5, 4) if (5, 4) in grid else max(grid, key=lambda km: km[0] * km[1])
+    results: list[dict[str, Any]] = []
+    for variant in variants:
+        prepared = apply_variant(policy, variant, device)
+        dtype = _dtype_label(variant, device)
+        out.write(
+            f"mpcot latency: backbone={config.backbone} d={config.dim}{size} H={config.horizon} "
+            f"A={config.action_dim} device={device} ({dtype}) threads={torch.get_num_threads()} "
+            f"batch=1 warmup={args.warmup} iters={args.iters} statistic={args.statistic} "
+            f"clock={args.clock} variant={variant}\n"
+        )
+        out.write(f"parameters: {policy.parameter_overhead()}\n\n")
+        rows = benchmark_policy(
+            prepared,
+            observation,
+            grid,
             device=device,
             warmup=args.warmup,
             iters=args.iters,
             statistic=st,
             clock=args.clock,
+            variant=variant,
         )
-        w = args.scaling_width
-        out.write(f"\nreasoner alone, d={config.dim}: width scaling (paths batched)\n")
-        out.write(f"{'K':<4}{'(K, 1) ms':>12}{f'(K, {w}) ms':>12}{'ratio':>9}\n")
-        for s in scaling:
+        out.write("policy query (eval mode, aggregate decoded only)\n")
+        out.write(
+            f"{'(K, M)':<9}{'policy ms':>20}{'reasoner ms':>14}{'share':>9}{'vs (0,1)':>10}\n"
+        )
+        for r in rows:
             out.write(
-                f"{s.depth:<4}{s.single.value(st):>12.3f}{s.multi.value(st):>12.3f}"
-                f"{s.ratio:>9.3f}\n"
+                f"{f'({r.depth}, {r.width})':<9}"
+                f"{f'{r.policy.value(st):.3f} +- {r.policy.std_ms:.3f}':>20}"
+                f"{r.reasoner.value(st):>14.3f}{100 * r.reasoner_share:>8.1f}%"
+                f"{r.ratio_vs_direct:>10.3f}\n"
             )
+        scaling: list[ScalingRow] = []
+        if depths:
+            scaling = benchmark_reasoner_scaling(
+                config.dim,
+                depths,
+                args.scaling_width,
+                device=device,
+                warmup=args.warmup,
+                iters=args.iters,
+                statistic=st,
+                clock=args.clock,
+                variant=variant,
+            )
+            w = args.scaling_width
+            out.write(f"\nreasoner alone, d={config.dim}: width scaling (paths batched)\n")
+            out.write(f"{'K':<4}{'(K, 1) ms':>12}{f'(K, {w}) ms':>12}{'ratio':>9}\n")
+            for s in scaling:
+                out.write(
+                    f"{s.depth:<4}{s.single.value(st):>12.3f}{s.multi.value(st):>12.3f}"
+                    f"{s.ratio:>9.3f}\n"
+                )
+        out.write("\n")
+        results.append(
+            {
+                "variant": variant,
+                "description": VARIANTS[variant],
+                "dtype": dtype,
+                "grid": [asdict(r) for r in rows],
+                "scaling": [asdict(s) for s in scaling],
+                "chunk": _probe_chunk(prepared, observation, probe, variant, device),
+            }
+        )
+    reference = results[0]["chunk"]
+    for res in results:
+        res["chunk_max_abs_diff"] = float((res.pop("chunk") - reference).abs().max())
+    if len(results) > 1:
+        _write_variant_summary(out, results, probe, st, variants[0], args.scaling_width)
     if args.json:
+        first = results[0]
         payload = {
             "device": str(device),
-            "dtype": dtype,
+            "dtype": first["dtype"],
             "threads": torch.get_num_threads(),
             "config": config.to_dict(),
             "statistic": st,
             "clock": args.clock,
-            "grid": [asdict(r) for r in rows],
-            "scaling": [asdict(s) for s in scaling],
+            "grid": first["grid"],
+            "scaling": first["scaling"],
+            "variants": results,
         }
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(payload, indent=2) + "\n")

@@ -24,6 +24,7 @@ Usage::
 
     nice .venv/bin/python scripts/absolute_joint.py                 # PickCube, seeds 0,1,2
     nice .venv/bin/python scripts/absolute_joint.py --task StackCube --demos 100
+    nice .venv/bin/python scripts/absolute_joint.py --interfaces delta_ee,joint_res_h8 --steps 8000
     .venv/bin/python scripts/absolute_joint.py --quick              # a 2-minute smoke run
 """
 
@@ -53,6 +54,7 @@ INTERFACES = (
     "joint_res_h8",
     "joint_res_rel_h8",
 )
+DEFAULT_STEPS = 3000  # experiment=tiny_cpu's optim.steps
 COLUMNS = (
     "task",
     "demos",
@@ -69,12 +71,15 @@ COLUMNS = (
 
 
 class Plan:
-    def __init__(self, task: str, demos: int, quick: bool) -> None:
+    def __init__(self, task: str, demos: int, quick: bool, steps: int = DEFAULT_STEPS) -> None:
         from mpcot_rl.envs import get_task
         from mpcot_rl.study import task_configs
 
         self.spec = get_task(task)
         self.task, self.demos, self.quick = self.spec.name, demos, quick
+        self.steps = steps
+        # Runs at a non-default training length live beside the default ones, never over them.
+        self.tag = "" if steps == DEFAULT_STEPS else f"-steps{steps}"
         self.config = task_configs()[self.task]
         root = Path(os.environ.get("MPCOT_JOINT_OUT", "outputs/absolute_joint"))
         self.root = root / "quick" if quick else root
@@ -93,10 +98,14 @@ class Plan:
         return self.data / f"{self.task}-{self.control_mode(interface)}"
 
     def run_dir(self, interface: str, seed: int) -> Path:
-        return self.root / "runs" / f"{self.task}-{self.demos}-{interface}-s{seed}"
+        return self.root / "runs" / f"{self.task}-{self.demos}-{interface}{self.tag}-s{seed}"
 
     def cell_dir(self, interface: str, seed: int) -> Path:
-        return self.root / "cells" / f"{self.task}-{self.demos}-{interface}-s{seed}"
+        return self.root / "cells" / f"{self.task}-{self.demos}-{interface}{self.tag}-s{seed}"
+
+    @property
+    def report_name(self) -> str:
+        return "absolute_joint" + self.tag.replace("-", "_")
 
     def overrides(self, interface: str, seed: int) -> list[str]:
         out = [
@@ -120,6 +129,9 @@ class Plan:
             ]
         if interface.startswith("joint_res"):
             out.append("policy.action_reference=[0,1,2,3,4,5,6]")  # qpos 0:7 lead the state
+        if self.steps != DEFAULT_STEPS:
+            # The learning-rate decay follows the training length.
+            out += [f"optim.steps={self.steps}", f"optim.decay_steps={self.steps}"]
         if self.quick:
             out += ["optim.steps=8", "optim.batch_size=4", "data.val_fraction=0"]
         return out
@@ -229,7 +241,7 @@ def report(p: Plan, seeds: list[int]) -> str:
         )
     p.report_dir.mkdir(parents=True, exist_ok=True)
     if rows:
-        with open(p.report_dir / "absolute_joint.csv", "w", newline="") as f:
+        with open(p.report_dir / f"{p.report_name}.csv", "w", newline="") as f:
             w = csv.DictWriter(f, fieldnames=list(COLUMNS))
             w.writeheader()
             w.writerows(rows)
@@ -238,8 +250,11 @@ def report(p: Plan, seeds: list[int]) -> str:
         regen += f" --seeds {','.join(map(str, seeds))}"
     if p.task != "PickCube":
         regen += f" --task {p.task}"
+    if p.steps != DEFAULT_STEPS:
+        regen += f" --steps {p.steps}"
     md = [
-        f"# Absolute joint targets vs the delta-EE recipe: {p.task} from {p.demos} demos",
+        f"# Absolute joint targets vs the delta-EE recipe: {p.task} from {p.demos} demos"
+        + (f", {p.steps} training steps" if p.steps != DEFAULT_STEPS else ""),
         "",
         f"Regenerate: `nice .venv/bin/python {regen}` (commit `{commit}`). Direct policy "
         "(`model=direct`, `experiment=tiny_cpu`), the task's recipe; `joint_*` adds the 7 arm "
@@ -262,7 +277,7 @@ def report(p: Plan, seeds: list[int]) -> str:
         "",
     ]
     text = "\n".join(md)
-    atomic_write_text(p.report_dir / "absolute_joint.md", text)
+    atomic_write_text(p.report_dir / f"{p.report_name}.md", text)
     return text
 
 
@@ -272,11 +287,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--demos", type=int, default=100)
     ap.add_argument("--seeds", default="0,1,2")
     ap.add_argument("--interfaces", default=",".join(INTERFACES))
+    ap.add_argument(
+        "--steps",
+        type=int,
+        default=DEFAULT_STEPS,
+        help="training steps per run (and its learning-rate decay); runs and report of a "
+        "non-default length get their own names (absolute_joint_steps<N>)",
+    )
     ap.add_argument("--report-only", action="store_true")
     ap.add_argument("--quick", action="store_true", help="smoke run: 2 demos, 8 steps")
     args = ap.parse_args(argv)
     demos = 2 if args.quick else args.demos
-    p = Plan(args.task, demos, args.quick)
+    if args.steps < 1:
+        raise SystemExit(f"--steps: {args.steps} is not a positive number of training steps")
+    p = Plan(args.task, demos, args.quick, args.steps)
     seeds = [int(s) for s in args.seeds.split(",") if s]
     interfaces = [i for i in args.interfaces.split(",") if i]
     for i in interfaces:

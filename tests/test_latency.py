@@ -63,3 +63,38 @@ def test_measure_and_grid_parsing() -> None:
     assert latency.parse_grid("0x1, 5x4") == [(0, 1), (5, 4)]
     with pytest.raises(ValueError, match="KxM"):
         latency.parse_grid("5-4")
+
+
+def test_variants_are_timed_and_compared_in_one_run(tmp_path) -> None:
+    args = _args(
+        "--backbone", "state", "--dim", "32", "--grid", "5x4", "--scaling-depths", "5",
+        "--scaling-width", "4", "--variants", "default,int8,compile",
+        "--json", str(tmp_path / "lat.json"),
+    )  # fmt: skip
+    out = io.StringIO()
+    assert latency.run(args, stream=out) == 0
+    text = out.getvalue()
+    assert "variant=int8" in text and "(int8 dynamic)" in text and "variants (each timed" in text
+    data = json.loads((tmp_path / "lat.json").read_text())
+    by_name = {v["variant"]: v for v in data["variants"]}
+    assert list(by_name) == ["default", "int8", "compile"]
+    assert data["grid"] == by_name["default"]["grid"]  # the top-level tables are the first's
+    assert by_name["default"]["chunk_max_abs_diff"] == 0.0
+    # int8 weights move the chunk a little; compiling the reasoner leaves it (numerically) alone
+    assert 0.0 < by_name["int8"]["chunk_max_abs_diff"] < 0.5
+    assert by_name["compile"]["chunk_max_abs_diff"] < 1e-4
+    for v in by_name.values():
+        assert [(r["depth"], r["width"]) for r in v["grid"]] == [(0, 1), (5, 4)]
+        assert v["scaling"][0]["ratio"] > 0
+
+
+def test_variant_errors_name_the_choices() -> None:
+    with pytest.raises(ValueError, match="unknown latency variant 'fp16'; choose from"):
+        latency.run(_args("--backbone", "state", "--dim", "8", "--variants", "fp16"))
+    with pytest.raises(ValueError, match="int8 variant runs on the CPU only"):
+        latency.variant_context("int8", torch.device("cuda"))
+    # the int8 copy is a new module; the original keeps its float weights
+    policy, _ = latency.make_benchmark_policy("state", dim=8, state_dim=3)
+    q = latency.apply_variant(policy, "int8", torch.device("cpu"))
+    assert q is not policy and isinstance(policy.reasoner.refiner.in_z, torch.nn.Linear)
+    assert type(q.reasoner.refiner.in_z).__module__.startswith("torch.ao.nn.quantized")
