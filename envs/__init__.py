@@ -14,6 +14,8 @@ from __future__ import annotations
 from typing import TYPE_CHECKING, Any
 
 from .maniskill import (
+    POSE_KEYS,
+    PRIVILEGED_KEYS,
     AssetsNotInstalledError,
     ChunkedActor,
     ManiSkillEnv,
@@ -38,6 +40,8 @@ if TYPE_CHECKING:
 
 __all__ = [
     "CONTROL_CONVENTIONS",
+    "POSE_KEYS",
+    "PRIVILEGED_KEYS",
     "ActionConvention",
     "AssetsNotInstalledError",
     "ChunkedActor",

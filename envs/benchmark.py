@@ -28,6 +28,7 @@ import argparse
 import logging
 import multiprocessing as mp
 import time
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -49,6 +50,8 @@ class BenchResult:
         obs_mode: ``"state"`` or ``"rgb"``.
         processes: number of env processes.
         privileged: whether the ``privileged`` sub-TensorDict was written.
+        privileged_entries: which of it: ``"all"``, ``"poses"`` (all but ``sim_state``),
+            ``"none"``, or the entries' names.
         steps: env steps timed per loop kind (all processes together).
         raw_steps_per_s: raw ManiSkill stepping (total steps / total time).
         env_steps_per_s: ManiSkillEnv (TorchRL) stepping (total steps / total time).
@@ -64,6 +67,7 @@ class BenchResult:
     raw_steps_per_s: float
     env_steps_per_s: float
     overhead: float
+    privileged_entries: str = "all"
 
     @property
     def overhead_total(self) -> float:
@@ -95,8 +99,25 @@ def _env_loop(env: Any, td: Any, actions: torch.Tensor) -> tuple[float, Any]:
     return time.perf_counter() - start, td
 
 
+def _entries_label(privileged: bool | Sequence[str]) -> str:
+    from .maniskill import POSE_KEYS, _privileged_keys
+
+    keys = _privileged_keys(privileged)
+    if not keys:
+        return "none"
+    if len(keys) == len(POSE_KEYS) + 1:
+        return "all"
+    return "poses" if keys == POSE_KEYS else "+".join(keys)
+
+
 def _result(
-    task: str, mode: str, procs: int, privileged: bool, steps: int, raw_t: list, env_t: list
+    task: str,
+    mode: str,
+    procs: int,
+    privileged: bool | Sequence[str],
+    steps: int,
+    raw_t: list,
+    env_t: list,
 ) -> BenchResult:
     ratios = sorted(e / r for e, r in zip(env_t, raw_t, strict=True))
     median = (
@@ -104,8 +125,17 @@ def _result(
         if len(ratios) % 2
         else 0.5 * sum(ratios[len(ratios) // 2 - 1 : len(ratios) // 2 + 1])
     )
+    label = _entries_label(privileged)
     return BenchResult(
-        task, mode, procs, privileged, steps, steps / sum(raw_t), steps / sum(env_t), median - 1
+        task,
+        mode,
+        procs,
+        label != "none",
+        steps,
+        steps / sum(raw_t),
+        steps / sum(env_t),
+        median - 1,
+        label,
     )
 
 
@@ -115,7 +145,7 @@ def bench_one_process(
     *,
     steps: int = 300,
     block: int = 10,
-    privileged: bool = True,
+    privileged: bool | Sequence[str] = True,
     image_size: int = 128,
     seed: int = 0,
 ) -> BenchResult:
@@ -129,7 +159,8 @@ def bench_one_process(
         obs_mode: ``"state"`` or ``"rgb"``.
         steps: env steps timed per loop kind.
         block: steps per alternating block.
-        privileged: write the privileged sub-TensorDict in the TorchRL env.
+        privileged: the privileged sub-TensorDict the TorchRL env writes (``ManiSkillEnv``'s
+            argument: all, none, or the entries).
         image_size: camera resolution in rgb mode.
         seed: seed for the scene and the random actions.
 
@@ -189,7 +220,7 @@ def bench_two_processes(
     *,
     steps: int = 300,
     rounds: int = 5,
-    privileged: bool = True,
+    privileged: bool | Sequence[str] = True,
     image_size: int = 128,
     seed: int = 0,
     start_method: str = "spawn",
@@ -290,6 +321,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
         action="store_true",
         help="also time ManiSkillEnv without the privileged sub-TensorDict",
     )
+    parser.add_argument(
+        "--also-poses",
+        action="store_true",
+        help="also time ManiSkillEnv with the privileged poses only (no sim_state: what the "
+        "privileged progress evaluator reads)",
+    )
     parser.add_argument("--seed", type=int, default=0)
     return parser
 
@@ -302,7 +339,7 @@ def _table(results: list[BenchResult]) -> str:
     lines = [head, "-" * len(head)]
     for r in results:
         lines.append(
-            f"{r.task:<14}{r.obs_mode:<7}{r.processes:>6}{r.privileged!s:>11}{r.steps:>7}"
+            f"{r.task:<14}{r.obs_mode:<7}{r.processes:>6}{r.privileged_entries:>11}{r.steps:>7}"
             f"{r.raw_steps_per_s:>13.1f}{r.env_steps_per_s:>17.1f}{100 * r.overhead:>9.1f}%"
             f"{100 * r.overhead_total:>9.1f}%"
         )
@@ -316,7 +353,13 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(
             f"--steps and --rgb-steps must be at least 6, got {args.steps}, {args.rgb_steps}"
         )
-    variants = [True, False] if args.also_unprivileged else [True]
+    from .maniskill import POSE_KEYS
+
+    variants: list[bool | Sequence[str]] = [True]
+    if args.also_poses:
+        variants.append(POSE_KEYS)
+    if args.also_unprivileged:
+        variants.append(False)
     results: list[BenchResult] = []
     for mode in args.modes:
         steps = args.steps if mode == "state" else args.rgb_steps

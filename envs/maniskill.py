@@ -16,6 +16,7 @@ import math
 from collections.abc import Callable, Sequence
 from typing import Any, Literal
 
+import numpy as np
 import torch
 from tensordict import NonTensorData, TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, NonTensor, Unbounded
@@ -25,6 +26,8 @@ from torchrl.modules import MultiStepActorWrapper
 from .tasks import TaskSpec, get_task
 
 __all__ = [
+    "POSE_KEYS",
+    "PRIVILEGED_KEYS",
     "AssetsNotInstalledError",
     "ChunkedActor",
     "ManiSkillEnv",
@@ -41,6 +44,10 @@ OBS_MODES = ("state", "rgb")
 SIM_BACKENDS = ("physx_cpu", "physx_cuda", "cpu", "gpu", "cuda")
 _CPU_BACKENDS = ("physx_cpu", "cpu")
 _IDENTITY_QUAT = (1.0, 0.0, 0.0, 0.0)
+PRIVILEGED_KEYS = ("tcp_pose", "tcp_poses", "obj_pose", "goal_pose", "is_grasped", "sim_state")
+"""Every entry of the ``privileged`` sub-TensorDict, in the order it is written."""
+POSE_KEYS = PRIVILEGED_KEYS[:-1]
+"""What the privileged progress evaluator reads: all but ``sim_state``, the costly one."""
 
 
 class AssetsNotInstalledError(RuntimeError):
@@ -108,8 +115,35 @@ class _DropUnsupportedRobotWarning(logging.Filter):
         return "not in the task's list of supported robots" not in record.getMessage()
 
 
+def _privileged_keys(privileged: bool | Sequence[str]) -> tuple[str, ...]:
+    """``ManiSkillEnv``'s ``privileged`` argument as the entries to write, in canonical order."""
+    if isinstance(privileged, bool):
+        return PRIVILEGED_KEYS if privileged else ()
+    if isinstance(privileged, str):
+        privileged = [privileged]
+    keys = list(privileged)
+    unknown = [k for k in keys if k not in PRIVILEGED_KEYS]
+    if unknown:
+        raise ValueError(
+            f"privileged: unknown entries {unknown}; choose from {list(PRIVILEGED_KEYS)}, or "
+            "pass True (all) or False (none)"
+        )
+    return tuple(k for k in PRIVILEGED_KEYS if k in keys)
+
+
 def _actor_pose(entity: Any) -> torch.Tensor:
-    """Raw pose [N, 7] (xyz + wxyz) of an actor/link or of a ManiSkill ``Pose``."""
+    """Raw pose [N, 7] (xyz + wxyz) of an actor/link or of a ManiSkill ``Pose``.
+
+    On the CPU simulator the poses are read from the SAPIEN objects directly: the same numbers
+    as ManiSkill's ``entity.pose.raw_pose``, at about a quarter of its cost (it builds a ``Pose``
+    through several tensor conversions), which matters once per step.
+    """
+    objs = getattr(entity, "_objs", None)
+    scene = getattr(entity, "scene", None)
+    if objs and scene is not None and not scene.gpu_sim_enabled:
+        poses = [o.entity_pose if hasattr(o, "entity_pose") else o.pose for o in objs]
+        rows = np.array([(*p.p, *p.q) for p in poses], dtype=np.float32)  # (N, 7)
+        return torch.from_numpy(rows)
     pose = entity.pose if hasattr(entity, "pose") else entity
     return pose.raw_pose
 
@@ -159,7 +193,10 @@ class ManiSkillEnv(EnvBase):
             does; ``None`` keeps the task's default).
         terminate_on_success: end the episode (``terminated``) when the task succeeds; set False
             to run fixed-length episodes for success-at-end evaluation.
-        privileged: write the ``privileged`` sub-TensorDict (costs a little per step).
+        privileged: write the ``privileged`` sub-TensorDict: ``True`` for all of
+            :data:`PRIVILEGED_KEYS`, ``False`` for none, or the entries to write (e.g.
+            :data:`POSE_KEYS`). ``sim_state`` is the costly one (ManiSkill's ``get_state()``, about
+            a tenth of a state-mode step): leave it out where nothing restores states.
         maniskill_kwargs: extra keyword arguments for the ManiSkill constructor.
 
     Raises:
@@ -201,10 +238,11 @@ class ManiSkillEnv(EnvBase):
         render_size: int | None = None,
         reconfiguration_freq: int | None = None,
         terminate_on_success: bool = True,
-        privileged: bool = True,
+        privileged: bool | Sequence[str] = True,
         maniskill_kwargs: dict[str, Any] | None = None,
     ) -> None:
         spec = get_task(task)
+        self.privileged_keys = _privileged_keys(privileged)
         kwargs = self._validate(
             spec,
             obs_mode=obs_mode,
@@ -223,7 +261,7 @@ class ManiSkillEnv(EnvBase):
         self.max_episode_steps = int(max_episode_steps or spec.eval_horizon)
         self.num_envs = int(num_envs)
         self.terminate_on_success = bool(terminate_on_success)
-        self.privileged = bool(privileged)
+        self.privileged = bool(self.privileged_keys)
         self.instruction = spec.instruction
         if robot_uids is None:
             robot_uids = spec.rgb_robot_uids if obs_mode == "rgb" else spec.robot_uids
@@ -446,16 +484,18 @@ class ManiSkillEnv(EnvBase):
             device=dev,
         )
         if self.privileged:
-            sim_dim = td["privileged", "sim_state"].shape[-1]
+            specs = {
+                "tcp_pose": Unbounded(shape=(*b, 7), device=dev),
+                "tcp_poses": Unbounded(shape=(*b, self.task.num_arms, 7), device=dev),
+                "obj_pose": Unbounded(shape=(*b, 7), device=dev),
+                "goal_pose": Unbounded(shape=(*b, 7), device=dev),
+                "is_grasped": Categorical(2, dtype=torch.bool, shape=(*b, 1), device=dev),
+            }
+            if "sim_state" in self.privileged_keys:
+                sim_dim = td["privileged", "sim_state"].shape[-1]
+                specs["sim_state"] = Unbounded(shape=(*b, sim_dim), device=dev)
             full["privileged"] = Composite(
-                tcp_pose=Unbounded(shape=(*b, 7), device=dev),
-                tcp_poses=Unbounded(shape=(*b, self.task.num_arms, 7), device=dev),
-                obj_pose=Unbounded(shape=(*b, 7), device=dev),
-                goal_pose=Unbounded(shape=(*b, 7), device=dev),
-                is_grasped=Categorical(2, dtype=torch.bool, shape=(*b, 1), device=dev),
-                sim_state=Unbounded(shape=(*b, sim_dim), device=dev),
-                shape=b,
-                device=dev,
+                {k: specs[k] for k in self.privileged_keys}, shape=b, device=dev
             )
         self.observation_spec = full
         self.action_spec = Bounded(
@@ -514,7 +554,9 @@ class ManiSkillEnv(EnvBase):
         """
         state = torch.as_tensor(sim_state, dtype=torch.float32)
         expected = (
-            self.observation_spec["privileged", "sim_state"].shape[-1] if self.privileged else None
+            self.observation_spec["privileged", "sim_state"].shape[-1]
+            if "sim_state" in self.privileged_keys
+            else None
         )
         n = self.num_envs
         if expected is None:
@@ -668,28 +710,34 @@ class ManiSkillEnv(EnvBase):
         return out
 
     def _privileged_td(self, info: dict) -> TensorDictBase:
+        keys = self.privileged_keys
         env = self._env
-        state = env.get_state()  # (N, D)
-        if len(self._agents) == 1:
-            tcps = _actor_pose(self._agents[0].tcp).unsqueeze(1)  # (N, 1, 7)
-        else:
-            tcps = torch.stack([_actor_pose(a.tcp) for a in self._agents], dim=1)  # (N, arms, 7)
-        off = self._obj_off
-        obj = state[:, off : off + 7] if off is not None else _actor_pose(self._obj)
-        goal = self._goal_pose(obj, state)
-        key = self.task.grasp_info_key
-        grasped = info[key] if key is not None else self._agents[0].is_grasping(self._obj)
-        fields = {
-            "tcp_pose": self._out(tcps[:, 0]),
-            "tcp_poses": self._out(tcps),
-            "obj_pose": self._out(obj),
-            "goal_pose": self._out(goal),
-            "is_grasped": self._col(grasped),
-            "sim_state": self._out(state),
-        }
-        return self._td(fields)
+        # The flat state holds the object's and goal's poses: read them from it when it is
+        # fetched anyway, query the two actors when it is not.
+        state = env.get_state() if "sim_state" in keys else None  # (N, D)
+        fields: dict[str, torch.Tensor] = {}
+        if "tcp_pose" in keys or "tcp_poses" in keys:
+            if len(self._agents) == 1:
+                tcps = _actor_pose(self._agents[0].tcp).unsqueeze(1)  # (N, 1, 7)
+            else:
+                tcps = torch.stack([_actor_pose(a.tcp) for a in self._agents], dim=1)
+            fields["tcp_pose"] = self._out(tcps[:, 0])
+            fields["tcp_poses"] = self._out(tcps)  # (N, arms, 7)
+        if "obj_pose" in keys or "goal_pose" in keys:
+            off = self._obj_off
+            use_state = state is not None and off is not None
+            obj = state[:, off : off + 7] if use_state else _actor_pose(self._obj)
+            fields["obj_pose"] = self._out(obj)
+            fields["goal_pose"] = self._out(self._goal_pose(obj, state))
+        if "is_grasped" in keys:
+            key = self.task.grasp_info_key
+            grasped = info[key] if key is not None else self._agents[0].is_grasping(self._obj)
+            fields["is_grasped"] = self._col(grasped)
+        if state is not None:
+            fields["sim_state"] = self._out(state)
+        return self._td({k: fields[k] for k in keys})
 
-    def _goal_pose(self, obj: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+    def _goal_pose(self, obj: torch.Tensor, state: torch.Tensor | None) -> torch.Tensor:
         spec = self.task
         env = self._env
         if spec.goal == "@upright_peg":
@@ -703,7 +751,9 @@ class ManiSkillEnv(EnvBase):
         else:
             off = self._goal_off
             pose = (
-                state[:, off : off + 7] if off is not None else _actor_pose(getattr(env, spec.goal))
+                state[:, off : off + 7]
+                if off is not None and state is not None
+                else _actor_pose(getattr(env, spec.goal))
             )
             if spec.goal_kind == "pose":
                 return pose

@@ -51,6 +51,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "mpcot_rl.bench_train",
         "training samples/s of MPCoT vs the direct baseline, same process",
     ),
+    "bench-eval": (
+        "mpcot_rl.bench_eval",
+        "closed-loop evaluation wall time of a checkpoint at 1 and 2 workers, same seeds",
+    ),
     "latency": ("mpcot_rl.latency", "policy-query latency over a (K, M) grid"),
     "rank-evaluators": (
         "mpcot_rl.progress.ranking",

@@ -250,6 +250,32 @@ def test_state_specs_and_contract_keys(state_env: ManiSkillEnv) -> None:
 
 
 @pytest.mark.sim
+def test_privileged_entries_can_be_chosen_and_match_the_full_set(state_env) -> None:
+    from torchrl.envs.utils import check_env_specs
+
+    from mpcot_rl.envs import POSE_KEYS
+
+    env = ManiSkillEnv(TASK, max_episode_steps=50, privileged=POSE_KEYS)
+    try:
+        check_env_specs(env, seed=0)
+        assert set(env.observation_spec["privileged"].keys()) == set(POSE_KEYS)
+        env.set_seed(3)
+        state_env.set_seed(3)
+        a, b = env.reset(), state_env.reset()
+        assert "sim_state" not in a["privileged"]
+        action = torch.full((4,), 0.3)
+        for _ in range(3):  # the poses queried directly equal those read from the flat state
+            for key in POSE_KEYS:
+                assert torch.allclose(a["privileged", key].float(), b["privileged", key].float())
+            a = env.step(a.set("action", action))["next"]
+            b = state_env.step(b.set("action", action))["next"]
+    finally:
+        env.close()
+    with pytest.raises(ValueError, match=r"unknown entries \['qpos'\]; choose from"):
+        ManiSkillEnv(TASK, privileged=["tcp_pose", "qpos"])
+
+
+@pytest.mark.sim
 def test_rgb_specs_and_images_are_not_blank(rgb_env: ManiSkillEnv) -> None:
     from torchrl.envs.utils import check_env_specs
 

@@ -44,6 +44,23 @@ def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return tiny_checkpoint(tmp_path_factory.mktemp("ckpt") / "policy")
 
 
+@pytest.mark.sim
+def test_bench_eval_times_both_worker_counts_on_the_same_seeds(checkpoint: Path, capsys) -> None:
+    from mpcot_rl import bench_eval
+
+    rows = bench_eval.benchmark_workers(checkpoint, episodes=2, workers=(1, 2))
+    assert [r["workers"] for r in rows] == [1, 2]
+    assert rows[0]["speedup"] == pytest.approx(1.0)
+    for r in rows:
+        assert r["wall_s"] > 0 and r["episodes_per_min"] > 0
+        assert r["same_outcomes"] is True  # seeded episodes do not depend on the worker count
+    parser = argparse.ArgumentParser()
+    bench_eval.add_arguments(parser)
+    with pytest.raises(SystemExit):
+        parser.parse_args([str(checkpoint), "--workers", "0,2"])
+    assert "must list counts >= 1" in capsys.readouterr().err
+
+
 def test_seed_splits_are_disjoint() -> None:
     ev = evaluation.episode_seeds(100)
     val = evaluation.episode_seeds(100, split="validation")
