@@ -715,6 +715,10 @@ class ManiSkillEnv(EnvBase):
         # The flat state holds the object's and goal's poses: read them from it when it is
         # fetched anyway, query the two actors when it is not.
         state = env.get_state() if "sim_state" in keys else None  # (N, D)
+        if state is None and self._unbatched and not self._copy_to_device:
+            sim = getattr(env, "scene", None)
+            if sim is not None and not sim.gpu_sim_enabled:
+                return self._cpu_poses_td(info)
         fields: dict[str, torch.Tensor] = {}
         if "tcp_pose" in keys or "tcp_poses" in keys:
             if len(self._agents) == 1:
@@ -735,6 +739,42 @@ class ManiSkillEnv(EnvBase):
             fields["is_grasped"] = self._col(grasped)
         if state is not None:
             fields["sim_state"] = self._out(state)
+        return self._td({k: fields[k] for k in keys})
+
+    def _cpu_poses_td(self, info: dict) -> TensorDictBase:
+        """The pose entries of one CPU-simulated env, read from SAPIEN in one array.
+
+        The same numbers as the general path (a test holds the two equal), at about half its
+        cost: every pose is copied into one (arms + 2, 7) array, turned into a tensor once.
+        """
+        keys = self.privileged_keys
+        spec = self.task
+        arms = len(self._agents)
+        entities = [a.tcp for a in self._agents] + [self._obj]
+        goal_actor = None if spec.goal.startswith("@") else getattr(self._env, spec.goal)
+        if goal_actor is not None:
+            entities.append(goal_actor)
+        rows = np.empty((len(entities), 7), dtype=np.float32)
+        for i, entity in enumerate(entities):
+            sapien_obj = entity._objs[0]
+            pose = sapien_obj.entity_pose if hasattr(sapien_obj, "entity_pose") else sapien_obj.pose
+            rows[i, :3] = pose.p
+            rows[i, 3:] = pose.q
+        if goal_actor is not None and spec.goal_kind != "pose":
+            rows[arms + 1, 3:] = _IDENTITY_QUAT  # the task constrains a position only
+        poses = torch.from_numpy(rows)
+        obj = poses[arms]
+        goal = poses[arms + 1] if goal_actor is not None else self._goal_pose(obj[None], None)[0]
+        fields = {
+            "tcp_pose": poses[0],
+            "tcp_poses": poses[:arms],
+            "obj_pose": obj,
+            "goal_pose": goal,
+        }
+        if "is_grasped" in keys:
+            key = spec.grasp_info_key
+            grasped = info[key] if key is not None else self._agents[0].is_grasping(self._obj)
+            fields["is_grasped"] = grasped.reshape(1)
         return self._td({k: fields[k] for k in keys})
 
     def _goal_pose(self, obj: torch.Tensor, state: torch.Tensor | None) -> torch.Tensor:

@@ -276,6 +276,25 @@ def test_privileged_entries_can_be_chosen_and_match_the_full_set(state_env) -> N
 
 
 @pytest.mark.sim
+@pytest.mark.parametrize("task", ["LiftPegUpright", "StackCube", "TwoRobotStackCube"])
+def test_pose_only_privileged_equals_the_full_set_on_other_goal_kinds(task: str) -> None:
+    # a computed goal (LiftPegUpright's upright peg), an object goal, two arms
+    from mpcot_rl.envs import POSE_KEYS
+
+    poses, full = ManiSkillEnv(task, privileged=POSE_KEYS), ManiSkillEnv(task)
+    try:
+        poses.set_seed(1)
+        full.set_seed(1)
+        a, b = poses.reset(), full.reset()
+        for key in POSE_KEYS:
+            assert a["privileged", key].shape == b["privileged", key].shape
+            assert torch.allclose(a["privileged", key].float(), b["privileged", key].float())
+    finally:
+        poses.close()
+        full.close()
+
+
+@pytest.mark.sim
 def test_rgb_specs_and_images_are_not_blank(rgb_env: ManiSkillEnv) -> None:
     from torchrl.envs.utils import check_env_specs
 
