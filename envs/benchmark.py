@@ -52,6 +52,8 @@ class BenchResult:
         privileged: whether the ``privileged`` sub-TensorDict was written.
         privileged_entries: which of it: ``"all"``, ``"poses"`` (all but ``sim_state``),
             ``"none"``, or the entries' names.
+        image_size: camera side in rgb mode (0 in state mode).
+        cameras: the cameras rendered in rgb mode (``"-"`` in state mode).
         steps: env steps timed per loop kind (all processes together).
         raw_steps_per_s: raw ManiSkill stepping (total steps / total time).
         env_steps_per_s: ManiSkillEnv (TorchRL) stepping (total steps / total time).
@@ -68,6 +70,8 @@ class BenchResult:
     env_steps_per_s: float
     overhead: float
     privileged_entries: str = "all"
+    image_size: int = 0
+    cameras: str = "-"
 
     @property
     def overhead_total(self) -> float:
@@ -148,6 +152,7 @@ def bench_one_process(
     privileged: bool | Sequence[str] = True,
     image_size: int = 128,
     seed: int = 0,
+    cameras: Sequence[str] | None = None,
 ) -> BenchResult:
     """Raw ManiSkill vs ManiSkillEnv stepping in this process, in alternating blocks.
 
@@ -163,13 +168,16 @@ def bench_one_process(
             argument: all, none, or the entries).
         image_size: camera resolution in rgb mode.
         seed: seed for the scene and the random actions.
+        cameras: cameras rendered in rgb mode (``ManiSkillEnv``'s argument; None: all).
 
     Returns:
         The measured throughputs.
     """
     from .maniskill import ManiSkillEnv
 
-    env = ManiSkillEnv(task, obs_mode=obs_mode, image_size=image_size, privileged=privileged)
+    env = ManiSkillEnv(
+        task, obs_mode=obs_mode, image_size=image_size, privileged=privileged, cameras=cameras
+    )
     try:
         raw = env.maniskill_env
         blocks = max(1, steps // block)
@@ -185,9 +193,17 @@ def bench_one_process(
             raw_t.append(_raw_loop(raw, chunk, env.max_episode_steps))
             dt, td = _env_loop(env, td, chunk)
             env_t.append(dt)
-        return _result(task, obs_mode, 1, privileged, block * blocks, raw_t, env_t)
+        res = _result(task, obs_mode, 1, privileged, block * blocks, raw_t, env_t)
+        return _with_cameras(res, image_size, cameras)
     finally:
         env.close()
+
+
+def _with_cameras(res: BenchResult, image_size: int, cameras: Sequence[str] | None) -> BenchResult:
+    if res.obs_mode == "rgb":
+        res.image_size = image_size
+        res.cameras = "all" if cameras is None else "+".join(cameras)
+    return res
 
 
 def _raw_worker(
@@ -199,11 +215,14 @@ def _raw_worker(
     seed: int,
     barrier: Any,
     queue: Any,
+    cameras: Sequence[str] | None = None,
 ) -> None:
     from .maniskill import ManiSkillEnv
 
     # the same construction path as the TorchRL env; only the stepping is raw
-    env = ManiSkillEnv(task, obs_mode=obs_mode, image_size=image_size, privileged=False)
+    env = ManiSkillEnv(
+        task, obs_mode=obs_mode, image_size=image_size, privileged=False, cameras=cameras
+    )
     raw = env.maniskill_env
     raw.reset(seed=seed)
     actions = _actions(steps, env.action_dim, seed)
@@ -224,6 +243,7 @@ def bench_two_processes(
     image_size: int = 128,
     seed: int = 0,
     start_method: str = "spawn",
+    cameras: Sequence[str] | None = None,
 ) -> BenchResult:
     """Two raw ManiSkill worker processes vs a TorchRL ``ParallelEnv`` of two ManiSkillEnvs.
 
@@ -241,6 +261,7 @@ def bench_two_processes(
         image_size: camera resolution in rgb mode.
         seed: seed for the scenes and the random actions.
         start_method: multiprocessing start method for both.
+        cameras: cameras rendered in rgb mode (None: all).
 
     Returns:
         Aggregate throughputs (both processes together).
@@ -258,7 +279,7 @@ def bench_two_processes(
     procs = [
         ctx.Process(
             target=_raw_worker,
-            args=(task, obs_mode, image_size, rounds, per_round, seed + i, barrier, queue),
+            args=(task, obs_mode, image_size, rounds, per_round, seed + i, barrier, queue, cameras),
             daemon=True,
         )
         for i in range(2)
@@ -268,7 +289,12 @@ def bench_two_processes(
     env = ParallelEnv(
         2,
         partial(
-            ManiSkillEnv, task, obs_mode=obs_mode, image_size=image_size, privileged=privileged
+            ManiSkillEnv,
+            task,
+            obs_mode=obs_mode,
+            image_size=image_size,
+            privileged=privileged,
+            cameras=cameras,
         ),
         mp_start_method=start_method,
         **parallel_env_kwargs(2),
@@ -288,7 +314,8 @@ def bench_two_processes(
         env.close()
         for p in procs:
             p.join(timeout=30)
-    return _result(task, obs_mode, 2, privileged, 2 * per_round * rounds, raw_t, env_t)
+    res = _result(task, obs_mode, 2, privileged, 2 * per_round * rounds, raw_t, env_t)
+    return _with_cameras(res, image_size, cameras)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
@@ -315,7 +342,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     parser.add_argument(
         "--rgb-steps", type=int, default=40, help="env steps per loop in rgb mode (per process)"
     )
-    parser.add_argument("--image-size", type=int, default=128, help="camera resolution")
+    parser.add_argument(
+        "--image-size",
+        type=int,
+        nargs="+",
+        default=[128],
+        help="camera resolution(s) in rgb mode (e.g. 64 96 128)",
+    )
+    parser.add_argument(
+        "--cameras",
+        nargs="+",
+        default=["all"],
+        help="camera sets rendered in rgb mode, each 'all' or a '+'-joined list of image, "
+        "wrist_image, right_wrist_image (e.g. all image)",
+    )
     parser.add_argument(
         "--also-unprivileged",
         action="store_true",
@@ -333,13 +373,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
 
 def _table(results: list[BenchResult]) -> str:
     head = (
-        f"{'task':<14}{'obs':<7}{'procs':>6}{'privileged':>11}{'steps':>7}"
+        f"{'task':<14}{'obs':<7}{'px':>5}{'cameras':>18}{'procs':>6}{'privileged':>11}{'steps':>7}"
         f"{'raw steps/s':>13}{'torchrl steps/s':>17}{'overhead':>10}{'(totals)':>10}"
     )
     lines = [head, "-" * len(head)]
     for r in results:
         lines.append(
-            f"{r.task:<14}{r.obs_mode:<7}{r.processes:>6}{r.privileged_entries:>11}{r.steps:>7}"
+            f"{r.task:<14}{r.obs_mode:<7}{r.image_size or '-':>5}{r.cameras:>18}{r.processes:>6}"
+            f"{r.privileged_entries:>11}{r.steps:>7}"
             f"{r.raw_steps_per_s:>13.1f}{r.env_steps_per_s:>17.1f}{100 * r.overhead:>9.1f}%"
             f"{100 * r.overhead_total:>9.1f}%"
         )
@@ -360,20 +401,27 @@ def run(args: argparse.Namespace) -> int:
         variants.append(POSE_KEYS)
     if args.also_unprivileged:
         variants.append(False)
+    camera_sets = [None if c == "all" else tuple(c.split("+")) for c in args.cameras]
     results: list[BenchResult] = []
     for mode in args.modes:
         steps = args.steps if mode == "state" else args.rgb_steps
-        for procs in args.processes:
-            for privileged in variants:
-                kw = dict(
-                    steps=steps, privileged=privileged, image_size=args.image_size, seed=args.seed
-                )
-                if procs == 1:
-                    res = bench_one_process(task, mode, **kw)
-                else:
-                    res = bench_two_processes(task, mode, **kw)
-                logger.debug("%s", asdict(res))
-                results.append(res)
+        looks = [(s, c) for s in args.image_size for c in camera_sets] if mode == "rgb" else []
+        for size, cams in looks or [(args.image_size[0], None)]:
+            for procs in args.processes:
+                for privileged in variants:
+                    kw: dict[str, Any] = dict(
+                        steps=steps,
+                        privileged=privileged,
+                        image_size=size,
+                        seed=args.seed,
+                        cameras=cams,
+                    )
+                    if procs == 1:
+                        res = bench_one_process(task, mode, **kw)
+                    else:
+                        res = bench_two_processes(task, mode, **kw)
+                    logger.debug("%s", asdict(res))
+                    results.append(res)
     print(_table(results))
     print(
         "overhead: median over alternating rounds of torchrl time / raw time - 1 (goal < 10%); "

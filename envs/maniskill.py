@@ -115,6 +115,41 @@ class _DropUnsupportedRobotWarning(logging.Filter):
         return "not in the task's list of supported robots" not in record.getMessage()
 
 
+CAMERAS = ("image", "wrist_image", "right_wrist_image")
+"""The camera entries an rgb ``ManiSkillEnv`` can write under ``"observation"``."""
+
+
+def _drop_sensors(raw: Any, uids: Sequence[str]) -> None:
+    """Take sensors out of a ManiSkill env's render list, now and after every reconfiguration.
+
+    ManiSkill renders every sensor in ``_sensors`` for each observation and rebuilds that dict in
+    ``_setup_sensors`` whenever the scene is reconfigured; wrapping that method on this instance
+    keeps the dropped sensors out. The camera entities stay in the scene, unrendered.
+    """
+    if not uids:
+        return
+    setup = raw._setup_sensors
+
+    def setup_without(options: dict) -> None:
+        setup(options)
+        for uid in uids:
+            raw._sensors.pop(uid, None)
+
+    raw._setup_sensors = setup_without
+    for uid in uids:
+        raw._sensors.pop(uid, None)
+
+
+def _camera_names(cameras: Sequence[str] | None) -> tuple[str, ...] | None:
+    if cameras is None:
+        return None
+    names = (cameras,) if isinstance(cameras, str) else tuple(cameras)
+    unknown = [c for c in names if c not in CAMERAS]
+    if unknown or not names:
+        raise ValueError(f"cameras: {list(names)} is not a non-empty subset of {list(CAMERAS)}")
+    return names
+
+
 def _privileged_keys(privileged: bool | Sequence[str]) -> tuple[str, ...]:
     """``ManiSkillEnv``'s ``privileged`` argument as the entries to write, in canonical order."""
     if isinstance(privileged, bool):
@@ -193,6 +228,10 @@ class ManiSkillEnv(EnvBase):
             does; ``None`` keeps the task's default).
         terminate_on_success: end the episode (``terminated``) when the task succeeds; set False
             to run fixed-length episodes for success-at-end evaluation.
+        cameras: the camera entries to output in rgb mode (``"image"``, ``"wrist_image"``,
+            ``"right_wrist_image"``); ``None`` for all the robot has. A camera left out is
+            rendered at 1 x 1 px (ManiSkill renders every sensor of the scene; the robot and
+            its camera mount stay the same, so images look as in training).
         privileged: write the ``privileged`` sub-TensorDict: ``True`` for all of
             :data:`PRIVILEGED_KEYS`, ``False`` for none, or the entries to write (e.g.
             :data:`POSE_KEYS`). ``sim_state`` is the costly one (ManiSkill's ``get_state()``, about
@@ -240,9 +279,11 @@ class ManiSkillEnv(EnvBase):
         terminate_on_success: bool = True,
         privileged: bool | Sequence[str] = True,
         maniskill_kwargs: dict[str, Any] | None = None,
+        cameras: Sequence[str] | None = None,
     ) -> None:
         spec = get_task(task)
         self.privileged_keys = _privileged_keys(privileged)
+        self.cameras = _camera_names(cameras)
         kwargs = self._validate(
             spec,
             obs_mode=obs_mode,
@@ -419,11 +460,24 @@ class ManiSkillEnv(EnvBase):
         if self.obs_mode == "rgb":
             if self._front_cam not in env.unwrapped._sensors:
                 raise ValueError(f"{spec.name} has no 'base_camera' sensor")
-            if not hand:
+            if not hand and (self.cameras is None or "wrist_image" in self.cameras):
                 raise ValueError(
                     f"robot {self._agents[0].uid!r} has no wrist camera; rgb mode needs "
                     "robot_uids='panda_wristcam' (the registry default)"
                 )
+        uids = {"image": self._front_cam, "wrist_image": hand[0] if hand else None}
+        if len(hand) > 1:
+            uids["right_wrist_image"] = hand[1]
+        wanted = self.cameras if self.cameras is not None else tuple(uids)
+        missing = [c for c in wanted if uids.get(c) is None]
+        if self.obs_mode == "rgb" and missing:
+            raise ValueError(f"cameras: {spec.name}'s robot has no {missing} camera(s)")
+        self._camera_uids = {c: uids[c] for c in uids if c in wanted and uids[c] is not None}
+        if self.obs_mode == "rgb" and self.cameras is not None:
+            _drop_sensors(
+                env.unwrapped,
+                [u for u in uids.values() if u not in self._camera_uids.values() and u is not None],
+            )
         self._sim_dev = env.device
         self._identity_quat = torch.tensor(_IDENTITY_QUAT, device=self._sim_dev)
         self._obj_off, self._goal_off = self._pose_offsets()
@@ -691,10 +745,8 @@ class ManiSkillEnv(EnvBase):
             state = flatten_state_dict(
                 {"agent": obs["agent"], "extra": obs["extra"]}, use_torch=True
             )
-            images = {"image": obs["sensor_data"][self._front_cam]["rgb"]}
-            images["wrist_image"] = obs["sensor_data"][self._wrist_cams[0]]["rgb"]
-            if len(self._wrist_cams) > 1:
-                images["right_wrist_image"] = obs["sensor_data"][self._wrist_cams[1]]["rgb"]
+            data = obs["sensor_data"]
+            images = {name: data[uid]["rgb"] for name, uid in self._camera_uids.items()}
             fields = {"state": self._out(state.to(torch.float32))}
             for key, rgb in images.items():
                 fields[key] = self._out(rgb.permute(0, 3, 1, 2))  # (N, H, W, 3) -> (N, 3, H, W)

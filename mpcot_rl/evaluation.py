@@ -128,6 +128,7 @@ def make_eval_env(
     control_mode: str | None = None,
     max_episode_steps: int | None = None,
     state_history: bool = False,
+    cameras: Sequence[str] | None = None,
 ):
     """One evaluation env: :class:`~mpcot_rl.envs.ManiSkillEnv` with seeded episodes.
 
@@ -135,7 +136,8 @@ def make_eval_env(
     every reset as in ManiSkill's evaluation protocol, and ``InitTracker`` marks episode starts
     for the chunked actor. With ``state_history`` TorchRL's ``CatFrames(N=2)`` adds
     ``("observation", "state_history")`` ``[s_{t-1}; s_t]`` for policies that read the change
-    since the previous step. Runs in the calling process (a collector worker), single-threaded.
+    since the previous step. In rgb mode only ``cameras`` are rendered (None: all; rendering
+    costs per camera). Runs in the calling process (a collector worker), single-threaded.
     """
     from torchrl.envs import Compose, InitTracker, TransformedEnv
 
@@ -146,6 +148,7 @@ def make_eval_env(
         task,
         obs_mode=obs_mode,
         image_size=image_size,
+        cameras=cameras if obs_mode == "rgb" else None,
         control_mode=control_mode,
         max_episode_steps=max_episode_steps,
         terminate_on_success=False,
@@ -233,6 +236,7 @@ def rollout_episodes(
     keep: Callable[[int], bool] | None = None,
     show_progress: bool = True,
     backend: str = "process",
+    cameras: Sequence[str] | None = None,
 ) -> tuple[list[EpisodeRecord], dict[int, TensorDictBase]]:
     """Runs one episode per seed with a TorchRL collector and returns their records.
 
@@ -245,6 +249,7 @@ def rollout_episodes(
         keep: ``seed -> bool``: whose trajectories to return (for videos); default none.
         show_progress: tqdm bar over episodes.
         backend: ``"process"`` (local processes) or ``"ray"`` (TorchRL's ``RayCollector``).
+        cameras: the cameras rgb envs render (the policy's; None: all).
 
     Returns:
         The episode records (sorted by episode) and the kept trajectories by seed.
@@ -263,6 +268,7 @@ def rollout_episodes(
         control_mode=control_mode,
         max_episode_steps=max_episode_steps,
         state_history=state_history,
+        cameras=cameras,
     )
     env_fns = [
         functools.partial(make_eval_env, task, seeds[w::workers], **env_kwargs)
@@ -623,6 +629,7 @@ def evaluate_checkpoint(
         control_mode=control_mode,
         keep=(lambda s: s in video_seeds) if video_seeds else None,
         show_progress=show_progress,
+        cameras=needs.cameras or None,  # render only the cameras the policy reads
     )
     summary = summarize(records)
     summary.update(

@@ -295,6 +295,29 @@ def test_pose_only_privileged_equals_the_full_set_on_other_goal_kinds(task: str)
 
 
 @pytest.mark.sim
+def test_rgb_env_renders_only_the_cameras_asked_for_across_scene_rebuilds() -> None:
+    from torchrl.envs.utils import check_env_specs
+
+    env = ManiSkillEnv(
+        TASK, obs_mode="rgb", image_size=32, cameras=["image"], reconfiguration_freq=1
+    )
+    try:
+        check_env_specs(env, seed=0)
+        for seed in (0, 1):  # every reset rebuilds the scene and its sensors
+            env.set_seed(seed)
+            td = env.reset()
+            assert set(td["observation"].keys()) == {"state", "image"}
+            assert td["observation", "image"].shape == (3, 32, 32)
+            assert list(env.maniskill_env.unwrapped._sensors) == ["base_camera"]
+            td = env.step(td.set("action", torch.zeros(4)))["next"]
+            assert td["observation", "image"].float().std() > 1.0  # a rendered scene
+    finally:
+        env.close()
+    with pytest.raises(ValueError, match=r"cameras: \['depth'\] is not a non-empty subset"):
+        ManiSkillEnv(TASK, obs_mode="rgb", cameras=["depth"])
+
+
+@pytest.mark.sim
 def test_rgb_specs_and_images_are_not_blank(rgb_env: ManiSkillEnv) -> None:
     from torchrl.envs.utils import check_env_specs
 
