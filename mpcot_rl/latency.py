@@ -605,10 +605,7 @@ def run(args: argparse.Namespace, stream: IO[str] | None = None) -> int:
             f"clock={args.clock} variant={variant}\n"
         )
         out.write(f"parameters: {policy.parameter_overhead()}\n\n")
-        rows = benchmark_policy(
-            prepared,
-            observation,
-            grid,
+        timing: dict[str, Any] = dict(
             device=device,
             warmup=args.warmup,
             iters=args.iters,
@@ -616,6 +613,7 @@ def run(args: argparse.Namespace, stream: IO[str] | None = None) -> int:
             clock=args.clock,
             variant=variant,
         )
+        rows = benchmark_policy(prepared, observation, grid, **timing)
         out.write("policy query (eval mode, aggregate decoded only)\n")
         out.write(
             f"{'(K, M)':<9}{'policy ms':>20}{'reasoner ms':>14}{'share':>9}{'vs (0,1)':>10}\n"
@@ -629,17 +627,7 @@ def run(args: argparse.Namespace, stream: IO[str] | None = None) -> int:
             )
         scaling: list[ScalingRow] = []
         if depths:
-            scaling = benchmark_reasoner_scaling(
-                config.dim,
-                depths,
-                args.scaling_width,
-                device=device,
-                warmup=args.warmup,
-                iters=args.iters,
-                statistic=st,
-                clock=args.clock,
-                variant=variant,
-            )
+            scaling = benchmark_reasoner_scaling(config.dim, depths, args.scaling_width, **timing)
             w = args.scaling_width
             out.write(f"\nreasoner alone, d={config.dim}: width scaling (paths batched)\n")
             out.write(f"{'K':<4}{'(K, 1) ms':>12}{f'(K, {w}) ms':>12}{'ratio':>9}\n")
