@@ -248,6 +248,7 @@ class StudyPlan:
             base_overrides=("experiment=tiny_cpu", "optim.steps=30", "checkpoint.every=10"),
             demos_total=10,
             gt_episodes=1,
+            workers=1,  # 4-episode cells: starting two worker processes per cell costs more
             selection={
                 "oracle_episodes": 2,
                 "collect_episodes": 6,
