@@ -104,12 +104,12 @@ def _env_loop(env: Any, td: Any, actions: torch.Tensor) -> tuple[float, Any]:
 
 
 def _entries_label(privileged: bool | Sequence[str]) -> str:
-    from .maniskill import POSE_KEYS, _privileged_keys
+    from .maniskill import POSE_KEYS, PRIVILEGED_KEYS, _privileged_keys
 
     keys = _privileged_keys(privileged)
     if not keys:
         return "none"
-    if len(keys) == len(POSE_KEYS) + 1:
+    if keys == PRIVILEGED_KEYS:
         return "all"
     return "poses" if keys == POSE_KEYS else "+".join(keys)
 

@@ -166,6 +166,16 @@ def _privileged_keys(privileged: bool | Sequence[str]) -> tuple[str, ...]:
     return tuple(k for k in PRIVILEGED_KEYS if k in keys)
 
 
+def _sapien_poses(objs: Sequence[Any]) -> np.ndarray:
+    """(N, 7) float32 xyz + wxyz of SAPIEN entities or link components (CPU simulator)."""
+    rows = np.empty((len(objs), 7), dtype=np.float32)
+    for i, obj in enumerate(objs):
+        pose = obj.entity_pose if hasattr(obj, "entity_pose") else obj.pose
+        rows[i, :3] = pose.p
+        rows[i, 3:] = pose.q
+    return rows
+
+
 def _actor_pose(entity: Any) -> torch.Tensor:
     """Raw pose [N, 7] (xyz + wxyz) of an actor/link or of a ManiSkill ``Pose``.
 
@@ -176,9 +186,7 @@ def _actor_pose(entity: Any) -> torch.Tensor:
     objs = getattr(entity, "_objs", None)
     scene = getattr(entity, "scene", None)
     if objs and scene is not None and not scene.gpu_sim_enabled:
-        poses = [o.entity_pose if hasattr(o, "entity_pose") else o.pose for o in objs]
-        rows = np.array([(*p.p, *p.q) for p in poses], dtype=np.float32)  # (N, 7)
-        return torch.from_numpy(rows)
+        return torch.from_numpy(_sapien_poses(objs))
     pose = entity.pose if hasattr(entity, "pose") else entity
     return pose.raw_pose
 
@@ -229,9 +237,10 @@ class ManiSkillEnv(EnvBase):
         terminate_on_success: end the episode (``terminated``) when the task succeeds; set False
             to run fixed-length episodes for success-at-end evaluation.
         cameras: the camera entries to output in rgb mode (``"image"``, ``"wrist_image"``,
-            ``"right_wrist_image"``); ``None`` for all the robot has. A camera left out is
-            rendered at 1 x 1 px (ManiSkill renders every sensor of the scene; the robot and
-            its camera mount stay the same, so images look as in training).
+            ``"right_wrist_image"``); ``None`` for all the robot has. A camera left out is not
+            rendered at all (its sensor leaves ManiSkill's render list, again after every scene
+            rebuild); the robot and its camera mount stay the same, so the images that remain
+            look as in training. Rendering costs per camera, almost not per pixel.
         privileged: write the ``privileged`` sub-TensorDict: ``True`` for all of
             :data:`PRIVILEGED_KEYS`, ``False`` for none, or the entries to write (e.g.
             :data:`POSE_KEYS`). ``sim_state`` is the costly one (ManiSkill's ``get_state()``, about
@@ -456,7 +465,6 @@ class ManiSkillEnv(EnvBase):
         # cameras (rgb mode)
         self._front_cam = "base_camera"
         hand = [n for n in env.unwrapped._sensors if n.endswith("hand_camera")]
-        self._wrist_cams = hand
         if self.obs_mode == "rgb":
             if self._front_cam not in env.unwrapped._sensors:
                 raise ValueError(f"{spec.name} has no 'base_camera' sensor")
@@ -479,6 +487,10 @@ class ManiSkillEnv(EnvBase):
                 [u for u in uids.values() if u not in self._camera_uids.values() and u is not None],
             )
         self._sim_dev = env.device
+        # one env on the CPU simulator, outputs on its device: poses can be read from SAPIEN
+        self._single_cpu_env = (
+            self._unbatched and not self._copy_to_device and not env.unwrapped.scene.gpu_sim_enabled
+        )
         self._identity_quat = torch.tensor(_IDENTITY_QUAT, device=self._sim_dev)
         self._obj_off, self._goal_off = self._pose_offsets()
 
@@ -767,10 +779,8 @@ class ManiSkillEnv(EnvBase):
         # The flat state holds the object's and goal's poses: read them from it when it is
         # fetched anyway, query the two actors when it is not.
         state = env.get_state() if "sim_state" in keys else None  # (N, D)
-        if state is None and self._unbatched and not self._copy_to_device:
-            sim = getattr(env, "scene", None)
-            if sim is not None and not sim.gpu_sim_enabled:
-                return self._cpu_poses_td(info)
+        if state is None and self._single_cpu_env:
+            return self._cpu_poses_td(info)
         fields: dict[str, torch.Tensor] = {}
         if "tcp_pose" in keys or "tcp_poses" in keys:
             if len(self._agents) == 1:
@@ -786,9 +796,7 @@ class ManiSkillEnv(EnvBase):
             fields["obj_pose"] = self._out(obj)
             fields["goal_pose"] = self._out(self._goal_pose(obj, state))
         if "is_grasped" in keys:
-            key = self.task.grasp_info_key
-            grasped = info[key] if key is not None else self._agents[0].is_grasping(self._obj)
-            fields["is_grasped"] = self._col(grasped)
+            fields["is_grasped"] = self._col(self._grasped(info))
         if state is not None:
             fields["sim_state"] = self._out(state)
         return self._td({k: fields[k] for k in keys})
@@ -806,12 +814,7 @@ class ManiSkillEnv(EnvBase):
         goal_actor = None if spec.goal.startswith("@") else getattr(self._env, spec.goal)
         if goal_actor is not None:
             entities.append(goal_actor)
-        rows = np.empty((len(entities), 7), dtype=np.float32)
-        for i, entity in enumerate(entities):
-            sapien_obj = entity._objs[0]
-            pose = sapien_obj.entity_pose if hasattr(sapien_obj, "entity_pose") else sapien_obj.pose
-            rows[i, :3] = pose.p
-            rows[i, 3:] = pose.q
+        rows = _sapien_poses([e._objs[0] for e in entities])
         if goal_actor is not None and spec.goal_kind != "pose":
             rows[arms + 1, 3:] = _IDENTITY_QUAT  # the task constrains a position only
         poses = torch.from_numpy(rows)
@@ -824,10 +827,13 @@ class ManiSkillEnv(EnvBase):
             "goal_pose": goal,
         }
         if "is_grasped" in keys:
-            key = spec.grasp_info_key
-            grasped = info[key] if key is not None else self._agents[0].is_grasping(self._obj)
-            fields["is_grasped"] = grasped.reshape(1)
+            fields["is_grasped"] = self._grasped(info).reshape(1)
         return self._td({k: fields[k] for k in keys})
+
+    def _grasped(self, info: dict) -> torch.Tensor:
+        """[N] bool: ManiSkill's own grasp flag where the task reports one, else the agent's."""
+        key = self.task.grasp_info_key
+        return info[key] if key is not None else self._agents[0].is_grasping(self._obj)
 
     def _goal_pose(self, obj: torch.Tensor, state: torch.Tensor | None) -> torch.Tensor:
         spec = self.task
