@@ -492,11 +492,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _dtype_label(variant: str, device: torch.device) -> str:
-    if variant == "default":
-        return "bf16 autocast" if device.type == "cuda" else "fp32"
-    return {"fp32": "fp32", "bf16": "bf16 autocast", "int8": "int8 dynamic"}.get(
-        variant, "fp32" if device.type == "cpu" else "bf16 autocast"
-    )
+    # default and compile run in the device's default precision (_autocast)
+    labels = {"fp32": "fp32", "bf16": "bf16 autocast", "int8": "int8 dynamic"}
+    return labels.get(variant, "bf16 autocast" if device.type == "cuda" else "fp32")
 
 
 def _probe_chunk(
