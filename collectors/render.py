@@ -271,9 +271,7 @@ class _EpisodeRenderer:
                 "the recording's robot (robot_uids=...) or record the demos with this one"
             )
         # the camera names are ManiSkillEnv's (one owner): front camera, then the wrist cameras
-        sensor_names = {"image": env._front_cam}
-        for key, name in zip(("wrist_image", "right_wrist_image"), env._wrist_cams, strict=False):
-            sensor_names[key] = name
+        sensor_names = dict(env._sensor_uids)
         missing = [c for c in cfg["cameras"] if sensor_names.get(c) not in ms._sensors]
         if missing:
             raise ValueError(

@@ -476,6 +476,8 @@ class ManiSkillEnv(EnvBase):
         uids = {"image": self._front_cam, "wrist_image": hand[0] if hand else None}
         if len(hand) > 1:
             uids["right_wrist_image"] = hand[1]
+        # every camera this robot has, rendered or not (the demo renderer reads it)
+        self._sensor_uids = {c: u for c, u in uids.items() if u is not None}
         wanted = self.cameras if self.cameras is not None else tuple(uids)
         missing = [c for c in wanted if uids.get(c) is None]
         if self.obs_mode == "rgb" and missing:
