@@ -461,7 +461,7 @@ class ManiSkillEnv(EnvBase):
         self._action_low = low.to(torch.float32)
         self._action_high = high.to(torch.float32)
         self.action_dim = int(low.numel())
-        self._obj = getattr(env, spec.obj_actor)
+        self._bind_actors()
         # cameras (rgb mode)
         self._front_cam = "base_camera"
         hand = [n for n in env.unwrapped._sensors if n.endswith("hand_camera")]
@@ -495,6 +495,27 @@ class ManiSkillEnv(EnvBase):
         )
         self._identity_quat = torch.tensor(_IDENTITY_QUAT, device=self._sim_dev)
         self._obj_off, self._goal_off = self._pose_offsets()
+
+    def _bind_actors(self) -> None:
+        """(Re)bind the robot, object and goal handles to ManiSkill's current scene.
+
+        ManiSkill builds new agent and actor objects whenever it reconfigures the scene
+        (``reconfiguration_freq``); handles kept from construction would then read the poses of
+        the first scene's removed entities. Called at construction and after every reset.
+        """
+        env = self._env
+        spec = self.task
+        agent = env.agent
+        self._agents = list(agent.agents) if hasattr(agent, "agents") else [agent]
+        self._obj = getattr(env, spec.obj_actor)
+        self._goal_actor = None if spec.goal.startswith("@") else getattr(env, spec.goal)
+        # the SAPIEN objects of the single-CPU-env pose read: the TCPs, the object, the goal
+        # (None where one of them is not an entity, e.g. a goal given as a bare Pose)
+        entities = [a.tcp for a in self._agents] + [self._obj]
+        if self._goal_actor is not None:
+            entities.append(self._goal_actor)
+        objs = [getattr(e, "_objs", None) for e in entities]
+        self._pose_objs = [o[0] for o in objs] if all(objs) else None
 
     def _pose_offsets(self) -> tuple[int | None, int | None]:
         """Where the object's and goal actor's poses sit in ManiSkill's flat state vector.
@@ -695,6 +716,7 @@ class ManiSkillEnv(EnvBase):
                 options["env_idx"] = mask.nonzero().squeeze(-1).to(self._sim_dev)
         seed, self._pending_seed = self._pending_seed, None
         obs, info = self._env.reset(seed=seed, options=options)
+        self._bind_actors()  # a reconfiguring reset builds new actors
         return self._reset_td(obs, info)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -781,7 +803,7 @@ class ManiSkillEnv(EnvBase):
         # The flat state holds the object's and goal's poses: read them from it when it is
         # fetched anyway, query the two actors when it is not.
         state = env.get_state() if "sim_state" in keys else None  # (N, D)
-        if state is None and self._single_cpu_env:
+        if state is None and self._single_cpu_env and self._pose_objs is not None:
             return self._cpu_poses_td(info)
         fields: dict[str, torch.Tensor] = {}
         if "tcp_pose" in keys or "tcp_poses" in keys:
@@ -810,14 +832,10 @@ class ManiSkillEnv(EnvBase):
         cost: every pose is copied into one (arms + 2, 7) array, turned into a tensor once.
         """
         keys = self.privileged_keys
-        spec = self.task
         arms = len(self._agents)
-        entities = [a.tcp for a in self._agents] + [self._obj]
-        goal_actor = None if spec.goal.startswith("@") else getattr(self._env, spec.goal)
-        if goal_actor is not None:
-            entities.append(goal_actor)
-        rows = _sapien_poses([e._objs[0] for e in entities])
-        if goal_actor is not None and spec.goal_kind != "pose":
+        goal_actor = self._goal_actor
+        rows = _sapien_poses(self._pose_objs)
+        if goal_actor is not None and self.task.goal_kind != "pose":
             rows[arms + 1, 3:] = _IDENTITY_QUAT  # the task constrains a position only
         poses = torch.from_numpy(rows)
         obj = poses[arms]

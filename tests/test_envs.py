@@ -276,9 +276,12 @@ def test_privileged_entries_can_be_chosen_and_match_the_full_set(state_env) -> N
 
 
 @pytest.mark.sim
-@pytest.mark.parametrize("task", ["LiftPegUpright", "StackCube", "TwoRobotStackCube"])
+@pytest.mark.parametrize(
+    "task", ["LiftPegUpright", "StackCube", "TwoRobotStackCube", "PlugCharger", "PegInsertionSide"]
+)
 def test_pose_only_privileged_equals_the_full_set_on_other_goal_kinds(task: str) -> None:
-    # a computed goal (LiftPegUpright's upright peg), an object goal, two arms
+    # a computed goal (LiftPegUpright's upright peg), an object goal, two arms, goals given
+    # as poses or actors of the insertion tasks
     from mpcot_rl.envs import POSE_KEYS
 
     poses, full = ManiSkillEnv(task, privileged=POSE_KEYS), ManiSkillEnv(task)
@@ -292,6 +295,32 @@ def test_pose_only_privileged_equals_the_full_set_on_other_goal_kinds(task: str)
     finally:
         poses.close()
         full.close()
+
+
+@pytest.mark.sim
+@pytest.mark.parametrize("task", ["PickCube", "StackCube"])
+def test_privileged_poses_follow_the_scene_across_reconfiguring_resets(task: str) -> None:
+    # ManiSkill builds new robot and actor objects at each reconfiguration: the privileged
+    # entries must read the live scene, not the first scene's removed entities
+    from mpcot_rl.envs import POSE_KEYS
+
+    for privileged in (POSE_KEYS, True):
+        env = ManiSkillEnv(task, privileged=privileged, reconfiguration_freq=1)
+        try:
+            raw = env.maniskill_env
+            seen = []
+            for seed in (1, 2, 3):
+                env.set_seed(seed)
+                td = env.reset()
+                td = env.step(td.set("action", torch.zeros(env.action_dim)))["next"]
+                obj = getattr(raw, env.task.obj_actor).pose.raw_pose[0]
+                assert torch.allclose(td["privileged", "obj_pose"], obj, atol=1e-6)
+                tcp = raw.agent.tcp.pose.raw_pose[0]
+                assert torch.allclose(td["privileged", "tcp_pose"], tcp, atol=1e-6)
+                seen.append(td["privileged", "obj_pose"][:2])
+            assert not torch.allclose(seen[0], seen[1])  # the seeds place the object apart
+        finally:
+            env.close()
 
 
 @pytest.mark.sim
