@@ -727,7 +727,8 @@ class ManiSkillEnv(EnvBase):
                 f"{self.control_mode} expects {self._action_shape} "
                 f"({self.task.num_arms} arm(s) x {self.action_dim // self.task.num_arms})"
             )
-        if not torch.isfinite(action).all():
+        # the sum is finite for finite actions (unless it overflows): one reduction per step
+        if not math.isfinite(float(action.sum())) and not torch.isfinite(action).all():
             bad = action[~torch.isfinite(action)]
             raise ValueError(
                 f"action contains non-finite values ({bad.tolist()[:4]}); expected finite "
