@@ -105,7 +105,9 @@ class Plan:
 
     @property
     def report_name(self) -> str:
-        return "absolute_joint" + self.tag.replace("-", "_")
+        # PickCube's report keeps its first name; another task's never overwrites it
+        task = "" if self.task == "PickCube" else f"_{self.task}"
+        return "absolute_joint" + task + self.tag.replace("-", "_")
 
     def overrides(self, interface: str, seed: int) -> list[str]:
         out = [
@@ -292,7 +294,8 @@ def main(argv: list[str] | None = None) -> int:
         type=int,
         default=DEFAULT_STEPS,
         help="training steps per run (and its learning-rate decay); runs and report of a "
-        "non-default length get their own names (absolute_joint_steps<N>)",
+        "non-default length get their own names (absolute_joint_steps<N>; another task than "
+        "PickCube: absolute_joint_<task>...)",
     )
     ap.add_argument("--report-only", action="store_true")
     ap.add_argument("--quick", action="store_true", help="smoke run: 2 demos, 8 steps")

@@ -237,3 +237,26 @@ def test_a_bimanual_joint_policy_holds_both_arms_with_a_zero_residual() -> None:
         assert moved["absolute"] > 0.2, moved  # driven towards the 0-rad pose
     finally:
         env.close()
+
+
+def test_the_study_script_gives_each_task_and_length_its_own_report() -> None:
+    # scripts/absolute_joint.py --task StackCube must not overwrite PickCube's report
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[1] / "scripts" / "absolute_joint.py"
+    spec = importlib.util.spec_from_file_location("absolute_joint_script", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    names = {
+        (task, steps): module.Plan(task, 100, quick=False, steps=steps).report_name
+        for task in ("PickCube", "StackCube")
+        for steps in (module.DEFAULT_STEPS, 8000)
+    }
+    assert names == {
+        ("PickCube", module.DEFAULT_STEPS): "absolute_joint",
+        ("PickCube", 8000): "absolute_joint_steps8000",
+        ("StackCube", module.DEFAULT_STEPS): "absolute_joint_StackCube",
+        ("StackCube", 8000): "absolute_joint_StackCube_steps8000",
+    }
+    stack = module.Plan("StackCube", 100, quick=False)
+    assert stack.run_dir("delta_ee", 0).name == "StackCube-100-delta_ee-s0"
