@@ -252,6 +252,9 @@ def report(p: Plan, seeds: list[int]) -> str:
         regen += f" --seeds {','.join(map(str, seeds))}"
     if p.task != "PickCube":
         regen += f" --task {p.task}"
+    present = [i for i in INTERFACES if any((i, s) in outcomes for s in seeds)]
+    if present and present != list(INTERFACES):
+        regen += f" --interfaces {','.join(present)}"
     if p.steps != DEFAULT_STEPS:
         regen += f" --steps {p.steps}"
     md = [
