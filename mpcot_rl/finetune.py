@@ -716,7 +716,11 @@ def write_online_report(
     rows: list[dict[str, Any]], out_dir: str | Path, *, command: str, commit: str
 ) -> Path:
     """Merges ``rows`` into ``out_dir/online_rl.csv`` (keyed on task, train_seed, env_steps) and
-    rewrites ``online_rl.md`` and ``online_rl.png`` (success vs env steps per task) from it."""
+    rewrites ``online_rl.md`` and ``online_rl.png`` (success vs env steps per task) from it.
+
+    ``command`` and ``commit`` are recorded for each (task, train seed) in ``rows``, in
+    ``online_rl_commands.json`` beside the CSV, and the Markdown lists every run's command.
+    """
     import io
 
     from mpcot_rl.metrics import wilson_interval
@@ -736,11 +740,20 @@ def write_online_report(
     writer.writeheader()
     writer.writerows(ordered)
     atomic_write_text(path, buf.getvalue())
+    # the command of each (task, train seed), kept beside the CSV: a later run adds its own
+    # line instead of taking the earlier rows' credit
+    commands_path = out_dir / "online_rl_commands.json"
+    commands = json.loads(commands_path.read_text()) if commands_path.exists() else {}
+    for task, seed in sorted({(r["task"], int(r["train_seed"])) for r in rows}):
+        commands[f"{task} seed {seed}"] = {"command": command, "commit": commit}
+    atomic_write_text(commands_path, json.dumps(commands, indent=2, sort_keys=True) + "\n")
     lines = [
         "# Online path RL (`mpcot finetune`)",
         "",
-        f"Rows added by `{command}` (commit `{commit}`); evaluation seeds 10000+, the row with",
-        "env_steps = 0 is the offline checkpoint. success_once with its Wilson 95 % interval.",
+        "Evaluation seeds 10000+, the row with env_steps = 0 is the offline checkpoint;",
+        "success_once with its Wilson 95 % interval. Each run's command:",
+        "",
+        *(f"- {name}: `{c['command']}` (commit `{c['commit']}`)" for name, c in commands.items()),
         "",
         "| task | train seed | env steps | (K, M) | success_once |",
         "|---|---|---|---|---|",

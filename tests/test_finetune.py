@@ -194,7 +194,7 @@ def test_online_report_merges_rows_by_task_seed_and_steps(tmp_path) -> None:
         }
 
     write_online_report([row(0, 0, 40), row(0, 800, 45)], tmp_path, command="c", commit="x")
-    md = write_online_report([row(0, 800, 47), row(1, 0, 38)], tmp_path, command="c", commit="x")
+    md = write_online_report([row(0, 800, 47), row(1, 0, 38)], tmp_path, command="d", commit="y")
     with open(tmp_path / "online_rl.csv") as f:
         reader = csv.DictReader(f)
         rows = list(reader)
@@ -204,7 +204,15 @@ def test_online_report_merges_rows_by_task_seed_and_steps(tmp_path) -> None:
         ("0", "800", "47"),  # replaced, not duplicated
         ("1", "0", "38"),
     ]
-    assert "| StackCube | 0 | 800 | (5, 4) | 47/100 = 47 %" in md.read_text()
+    text = md.read_text()
+    assert "| StackCube | 0 | 800 | (5, 4) | 47/100 = 47 %" in text
+    # each run keeps its own command line (the later one replaced seed 0's, added seed 1's)
+    assert "- StackCube seed 0: `d` (commit `y`)" in text
+    assert "- StackCube seed 1: `d` (commit `y`)" in text
+    write_online_report([row(2, 0, 30)], tmp_path, command="e", commit="z")
+    text = md.read_text()
+    assert "- StackCube seed 1: `d` (commit `y`)" in text
+    assert "- StackCube seed 2: `e` (commit `z`)" in text
 
 
 @pytest.mark.sim
