@@ -434,7 +434,7 @@ class ManiSkillEnv(EnvBase):
         env = self._env
         spec = self.task
         agent = env.agent
-        self._agents = list(agent.agents) if hasattr(agent, "agents") else [agent]
+        self._bind_actors()  # self._agents, the object and goal handles
         if len(self._agents) != spec.num_arms:
             raise ValueError(
                 f"{spec.name} is registered with {spec.num_arms} arm(s) but ManiSkill built "
@@ -461,7 +461,6 @@ class ManiSkillEnv(EnvBase):
         self._action_low = low.to(torch.float32)
         self._action_high = high.to(torch.float32)
         self.action_dim = int(low.numel())
-        self._bind_actors()
         # cameras (rgb mode)
         self._front_cam = "base_camera"
         hand = [n for n in env.unwrapped._sensors if n.endswith("hand_camera")]
@@ -532,7 +531,7 @@ class ManiSkillEnv(EnvBase):
                 continue
             offsets[actor.name] = start
             start += 13
-        goal = getattr(env, self.task.goal, None) if not self.task.goal.startswith("@") else None
+        goal = self._goal_actor
         candidates = []
         for entity in (self._obj, goal):
             name = getattr(entity, "name", None)
