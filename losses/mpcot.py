@@ -102,6 +102,13 @@ class MPCoTLoss(LossModule):
             instead of all being pulled to one answer through the aggregate), and
             ``loss_winner`` the cross-entropy of the scorer (on detached paths) against the
             winning branch, so the scorer learns to predict which branch fits.
+        lambda_bypass: weight of the bypass anchor (0: off). ``loss_bypass`` is the BC loss of
+            the head on the unrefined context ``c`` (the (0, 1) path: L1 of its decoded chunk,
+            or the flow-matching loss of a generative head) at *every* step, whatever budget
+            compute dropout drew. The backbone and head then get the direct policy's full
+            training signal, so the checkpoint holds a direct policy as good as a separately
+            trained one (its (0, 1) cell) and refinement has to improve on it; without it the
+            bypass is trained only on ``bypass_prob`` of the steps.
         reduction: ``"mean"`` | ``"sum"`` | ``"none"``. ``"none"`` returns per-state ``[*B]``
             terms (BC as the masked mean over a state's valid steps).
         aggregation: deprecated and never applied: it only checks the policy's rule. A value
@@ -202,6 +209,7 @@ class MPCoTLoss(LossModule):
         tau: float | None = None,
         lambda_bc: float = 1.0,
         lambda_wta: float = 0.0,
+        lambda_bypass: float = 0.0,
         reduction: Literal["mean", "sum", "none"] = "mean",
         aggregation: str | None = None,
         **deprecated: Any,
@@ -225,6 +233,7 @@ class MPCoTLoss(LossModule):
             ("lambda_div", lambda_div),
             ("lambda_bc", lambda_bc),
             ("lambda_wta", lambda_wta),
+            ("lambda_bypass", lambda_bypass),
         ):
             if not value >= 0:
                 raise ValueError(f"{name} must be >= 0, got {value}")
@@ -240,10 +249,13 @@ class MPCoTLoss(LossModule):
         self.lambda_div = float(lambda_div)
         self.lambda_bc = float(lambda_bc)
         self.lambda_wta = float(lambda_wta)
+        self.lambda_bypass = float(lambda_bypass)
         head = getattr(policy, "head", None)
         self._generative = bool(getattr(head, "generative", False))
         if self.lambda_wta > 0 and not hasattr(head, "decode"):
             raise TypeError("lambda_wta > 0 needs a policy with head.decode(z) (the L1 head)")
+        if self.lambda_bypass > 0 and not hasattr(head, "decode"):
+            raise TypeError("lambda_bypass > 0 needs a policy with head.decode(z)")
         self.rl_mode = rl_mode
         self.reduction = reduction
         normalizer = getattr(policy, "normalizer", None)
@@ -401,13 +413,27 @@ class MPCoTLoss(LossModule):
             )
 
     @property
+    def out_keys(self) -> list[str]:
+        """The ``loss_*`` terms this configuration writes (diagnostics come beside them)."""
+        keys = ["loss_bc"] if self.lambda_bc > 0 else []
+        keys += ["loss_wta", "loss_winner"] if self.lambda_wta > 0 else []
+        keys += ["loss_bypass"] if self.lambda_bypass > 0 else []
+        keys += ["loss_rl"] if self.lambda_rl > 0 else []
+        return keys + (["loss_div"] if self.lambda_div > 0 else [])
+
+    @property
     def in_keys(self) -> list[NestedKey]:
         k = self.tensor_keys
         return [*getattr(self.policy, "in_keys", []), k.expert, k.pad_mask]
 
-    def _bc(self, pred: Tensor, expert: Tensor, pad: Tensor | None) -> Tensor:
+    def _bc(
+        self, pred: Tensor, expert: Tensor, pad: Tensor | None, *, normalized: bool = False
+    ) -> Tensor:
+        """Masked L1 of ``pred`` to ``expert`` in normalised units (``normalized``: ``pred``
+        is already in them, as a head's ``decode`` output is)."""
         if self._normalize is not None:
-            pred, expert = self._normalize(pred), self._normalize(expert)
+            expert = self._normalize(expert)
+            pred = pred if normalized else self._normalize(pred)
         err = (pred - expert.detach()).abs()  # (*B, H, A)
         valid = (
             torch.ones(err.shape[:-1], dtype=torch.bool, device=err.device)
@@ -451,6 +477,8 @@ class MPCoTLoss(LossModule):
         width = z.shape[-2]
         if self.lambda_wta > 0:
             out.update(self._winner_takes_all(z, expert, pad))
+        if self.lambda_bypass > 0:
+            out["loss_bypass"] = self.lambda_bypass * self._bypass(work, expert, pad)
 
         if self.lambda_rl > 0 and width == 1:
             # One path (the direct model, or a (0, 1) compute-dropout draw): the path-average
@@ -498,6 +526,15 @@ class MPCoTLoss(LossModule):
         per_state = self.policy.head.flow_loss(latent, target, valid)  # (*B)
         return per_state if self.reduction == "none" else self._reduce_loss(per_state)
 
+    def _bypass(self, work: TensorDictBase, expert: Tensor, pad: Tensor | None) -> Tensor:
+        """The head's BC loss on the context itself, the (0, 1) path (``loss_bypass``)."""
+        context = work.get("context", None)
+        if context is None:
+            raise RuntimeError("lambda_bypass > 0 needs a policy that writes 'context'")
+        if self._generative:
+            return self._flow(context, expert, pad)
+        return self._bc(self.policy.head.decode(context), expert, pad, normalized=True)
+
     def _winner_takes_all(self, z: Tensor, expert: Tensor, pad: Tensor | None) -> dict[str, Tensor]:
         """``loss_wta`` (the best branch's loss) and ``loss_winner`` (scorer CE to the winner).
 
@@ -532,6 +569,7 @@ class MPCoTLoss(LossModule):
         return (
             f"lambda_rl={self.lambda_rl}, lambda_div={self.lambda_div}, "
             f"lambda_bc={self.lambda_bc}, lambda_wta={self.lambda_wta}, "
+            f"lambda_bypass={self.lambda_bypass}, "
             f"rl_mode={self.rl_mode!r}, reduction={self.reduction!r}"
         )
 

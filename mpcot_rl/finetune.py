@@ -53,6 +53,8 @@ from mpcot_rl.metrics import atomic_write_text
 logger = logging.getLogger(__name__)
 
 __all__ = [
+    "AGREEMENT_COLUMNS",
+    "CURVE_COLUMNS",
     "ONLINE_RL_COLUMNS",
     "TRAINABLE",
     "FinetuneConfig",
@@ -72,6 +74,35 @@ TRAINABLE = ("scorer", "scorer_refiner", "all")
 
 ONLINE_RL_COLUMNS = ("task", "train_seed", "env_steps", "K", "M", "episodes", "successes_once")
 """Columns of ``docs/results/online_rl.csv`` (issue 12)."""
+
+AGREEMENT_COLUMNS = (
+    "task",
+    "train_seed",
+    "env_steps",
+    "K",
+    "M",
+    "episodes",
+    "states",
+    "top1_agreement",
+    "chance",
+    "picked_progress",
+    "best_progress",
+    "mean_progress",
+)
+"""Columns of ``online_rl_agreement.csv``: the scorer's top-1 agreement with the ground truth
+(closed loop, evaluation seeds) of the start (``env_steps = 0``) and the best policy."""
+
+CURVE_COLUMNS = (
+    "task",
+    "train_seed",
+    "env_steps",
+    "train_success",
+    "path_entropy",
+    "kl_to_start",
+    "val_successes",
+    "val_episodes",
+)
+"""Columns of ``online_rl_curves.csv``: each run's training curves (one row per batch)."""
 
 STATE_FILE = "finetune_state.pt"
 
@@ -115,6 +146,10 @@ class FinetuneConfig:
         eval_every: batches between validation evaluations (0: only at the end).
         val_episodes: validation episodes per evaluation (seeds 5000+).
         test_episodes: evaluation episodes of the start, best and last policy (10000+).
+        agreement_episodes: closed-loop episodes (evaluation seeds 10000+) on which the start
+            and the best policy's scorer is checked against the ground truth at every control
+            step (every path's chunk executed from the restored state; top-1 agreement against
+            chance, :func:`~mpcot_rl.path_diagnostics.run_closed_loop`); 0: not measured.
         seed: training seed.
     """
 
@@ -138,6 +173,7 @@ class FinetuneConfig:
     eval_every: int = 5
     val_episodes: int = 20
     test_episodes: int = 100
+    agreement_episodes: int = 20
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -153,6 +189,8 @@ class FinetuneConfig:
         for name in ("frames", "frames_per_batch", "epochs", "minibatch", "workers"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if int(self.agreement_episodes) < 0:
+            raise ValueError(f"agreement_episodes must be >= 0, got {self.agreement_episodes}")
         if self.frames % self.frames_per_batch:
             raise ValueError(
                 f"frames ({self.frames}) must be a multiple of frames_per_batch "
@@ -410,8 +448,11 @@ def finetune(
     """Fine-tunes ``checkpoint``'s path choice online; resumes from ``out_dir`` if it holds a run.
 
     Returns:
-        ``{"best_val", "best_batch", "env_steps", "rows"}``: the best validation success count,
-        the batch it came from (0: the start), decisions collected, and the evaluation rows.
+        ``{"best_val", "best_batch", "env_steps", "rows", "agreement", "curves"}``: the best
+        validation success count, the batch it came from (0: the start), decisions collected,
+        the evaluation rows (:data:`ONLINE_RL_COLUMNS`), the scorer's agreement with the ground
+        truth before and after (:data:`AGREEMENT_COLUMNS`; empty with
+        ``agreement_episodes=0``) and the training curves (:data:`CURVE_COLUMNS`).
     """
     from torchrl.collectors import Collector, MultiSyncCollector
     from torchrl.data import LazyTensorStorage, ReplayBuffer
@@ -598,8 +639,16 @@ def finetune(
         history.append({"batch": done_batches, "env_steps": env_steps, "val_successes": val})
         save()
     rows = _final_rows(checkpoint, out_dir, task, config, env_steps, best_batch, history)
+    agreement = _agreement_rows(checkpoint, out_dir, task, config, best_batch, history)
     atomic_write_text(out_dir / "history.json", json.dumps(history, indent=2) + "\n")
-    return {"best_val": best_val, "best_batch": best_batch, "env_steps": env_steps, "rows": rows}
+    return {
+        "best_val": best_val,
+        "best_batch": best_batch,
+        "env_steps": env_steps,
+        "rows": rows,
+        "agreement": agreement,
+        "curves": _curve_rows(task, config, history),
+    }
 
 
 def _copy_task(src: Path, dst: Path) -> None:
@@ -679,7 +728,7 @@ def _final_rows(checkpoint, out_dir: Path, task, config, env_steps, best_batch, 
         cached = json.loads(cache.read_text())
         if cached.get("key") == key:
             return cached["rows"]
-    best_steps = next((h["env_steps"] for h in history if h["batch"] == best_batch), env_steps)
+    best_steps = _best_steps(history, best_batch, env_steps)
     # the start, the validation-selected best and the last policy (one row per env_steps)
     units = {0: checkpoint}
     if best_batch > 0:
@@ -711,40 +760,159 @@ def _final_rows(checkpoint, out_dir: Path, task, config, env_steps, best_batch, 
     return rows
 
 
+def _best_steps(history: list[dict[str, Any]], best_batch: int, env_steps: int) -> int:
+    return next((h["env_steps"] for h in history if h["batch"] == best_batch), env_steps)
+
+
+def _agreement_rows(checkpoint, out_dir: Path, task, config, best_batch, history):
+    """The start's and the best policy's top-1 agreement with the ground truth (cached)."""
+    from mpcot_rl.path_diagnostics import run_closed_loop
+    from mpcot_rl.seeds import EVAL_SEED_START
+
+    if config.agreement_episodes == 0:
+        return []
+    cache = out_dir / "agreement.json"
+    key = {"best_batch": best_batch, "episodes": config.agreement_episodes}
+    if cache.exists():
+        cached = json.loads(cache.read_text())
+        if cached.get("key") == key:
+            return cached["rows"]
+    units = {0: Path(checkpoint)}
+    if best_batch > 0:
+        units[_best_steps(history, best_batch, 0)] = out_dir / "best"
+    seeds = [EVAL_SEED_START + i for i in range(config.agreement_episodes)]
+    rows = []
+    for steps, folder in sorted(units.items()):
+        res = run_closed_loop(folder, task, config.budget, seeds, workers=2).summary()
+        rows.append(
+            {
+                "task": task,
+                "train_seed": config.seed,
+                "env_steps": steps,
+                "K": config.budget[0],
+                "M": config.budget[1],
+                "episodes": int(res["episodes"]),
+                "states": int(res["states"]),
+                **{k: round(float(res[k]), 4) for k in AGREEMENT_COLUMNS[7:]},
+            }
+        )
+        logger.info("finetune: scorer vs ground truth after %d env steps: %s", steps, rows[-1])
+    atomic_write_text(cache, json.dumps({"key": key, "rows": rows}, indent=2) + "\n")
+    return rows
+
+
+def _curve_rows(task: str, config: FinetuneConfig, history: list[dict[str, Any]]):
+    """One :data:`CURVE_COLUMNS` row per env-steps count (empty cells where not measured)."""
+    merged: dict[int, dict[str, Any]] = {}  # a resumed run's final validation joins its batch
+    for h in history:
+        merged.setdefault(int(h["env_steps"]), {}).update(h)
+    rows = []
+    for steps, h in sorted(merged.items()):
+        row = {"task": task, "train_seed": config.seed, "env_steps": steps}
+        for name in CURVE_COLUMNS[3:6]:
+            row[name] = round(float(h[name]), 4) if name in h else ""
+        row["val_successes"] = int(h["val_successes"]) if "val_successes" in h else ""
+        row["val_episodes"] = config.val_episodes if "val_successes" in h else ""
+        rows.append(row)
+    return rows
+
+
 # --------------------------------------------------------------------------- report
+def _read_csv(path: Path) -> list[dict[str, Any]]:
+    if not path.exists():
+        return []
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def _write_csv(path: Path, rows: list[dict[str, Any]], columns: tuple[str, ...]) -> None:
+    import io
+
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=list(columns), extrasaction="ignore")
+    writer.writeheader()
+    writer.writerows(rows)
+    atomic_write_text(path, buf.getvalue())
+
+
+def _run_key(r: dict[str, Any]) -> tuple[str, int]:
+    return r["task"], int(r["train_seed"])
+
+
+def _merge_by_step(path: Path, rows: list[dict[str, Any]], columns: tuple[str, ...]):
+    """Rows of ``path`` with ``rows`` merged in, keyed on (task, train_seed, env_steps)."""
+    merged = {(*_run_key(r), int(r["env_steps"])): r for r in _read_csv(path)}
+    merged.update({(*_run_key(r), int(r["env_steps"])): r for r in rows})
+    ordered = [merged[k] for k in sorted(merged)]
+    _write_csv(path, ordered, columns)
+    return ordered
+
+
+def _plot_curves(curves: list[dict[str, Any]], path: Path) -> bool:
+    """Training success, validation success and path entropy vs env steps, one line per run."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:  # matplotlib is optional
+        return False
+    panels = (
+        ("train_success", "training episodes' success"),
+        ("val_successes", "validation success"),
+        ("path_entropy", "path entropy (nats)"),
+    )
+    fig, axes = plt.subplots(1, 3, figsize=(11, 3.2))
+    for ax, (name, label) in zip(axes, panels, strict=True):
+        for run in sorted({_run_key(r) for r in curves}):
+            pts = []
+            for r in curves:
+                if _run_key(r) != run or r.get(name) in ("", None):
+                    continue
+                y = float(r[name])
+                if name == "val_successes":
+                    y /= max(float(r["val_episodes"] or 1), 1.0)
+                pts.append((int(r["env_steps"]), 100 * y if name != "path_entropy" else y))
+            if pts:
+                label_run = f"{run[0]} seed {run[1]}"
+                ax.plot(*zip(*sorted(pts), strict=True), marker=".", label=label_run)
+        ax.set_xlabel("env steps of fine-tuning")
+        ax.set_ylabel(label + (" (%)" if name != "path_entropy" else ""))
+        ax.set_ylim(bottom=0, top=100 if name != "path_entropy" else None)  # full scale
+    axes[0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return True
+
+
 def write_online_report(
-    rows: list[dict[str, Any]], out_dir: str | Path, *, command: str, commit: str
+    rows: list[dict[str, Any]],
+    out_dir: str | Path,
+    *,
+    command: str,
+    commit: str,
+    agreement: list[dict[str, Any]] | None = None,
+    curves: list[dict[str, Any]] | None = None,
 ) -> Path:
     """Merges ``rows`` into ``out_dir/online_rl.csv`` (keyed on task, train_seed, env_steps) and
     rewrites ``online_rl.md`` and ``online_rl.png`` (success vs env steps per task) from it.
 
     ``command`` and ``commit`` are recorded for each (task, train seed) in ``rows``, in
     ``online_rl_commands.json`` beside the CSV, and the Markdown lists every run's command.
+    ``agreement`` rows (:data:`AGREEMENT_COLUMNS`) are merged into ``online_rl_agreement.csv``
+    the same way; ``curves`` (:data:`CURVE_COLUMNS`) replace their runs' rows in
+    ``online_rl_curves.csv``, plotted in ``online_rl_curves.png``.
     """
-    import io
-
     from mpcot_rl.metrics import wilson_interval
 
     out_dir = Path(out_dir)
-    path = out_dir / "online_rl.csv"
-    merged: dict[tuple, dict[str, Any]] = {}
-    if path.exists():
-        with open(path, newline="") as f:
-            for r in csv.DictReader(f):
-                merged[(r["task"], int(r["train_seed"]), int(r["env_steps"]))] = r
-    for r in rows:
-        merged[(r["task"], int(r["train_seed"]), int(r["env_steps"]))] = r
-    ordered = [merged[k] for k in sorted(merged)]
-    buf = io.StringIO()
-    writer = csv.DictWriter(buf, fieldnames=list(ONLINE_RL_COLUMNS), extrasaction="ignore")
-    writer.writeheader()
-    writer.writerows(ordered)
-    atomic_write_text(path, buf.getvalue())
+    ordered = _merge_by_step(out_dir / "online_rl.csv", rows, ONLINE_RL_COLUMNS)
     # the command of each (task, train seed), kept beside the CSV: a later run adds its own
     # line instead of taking the earlier rows' credit
     commands_path = out_dir / "online_rl_commands.json"
     commands = json.loads(commands_path.read_text()) if commands_path.exists() else {}
-    for task, seed in sorted({(r["task"], int(r["train_seed"])) for r in rows}):
+    for task, seed in sorted({_run_key(r) for r in rows}):
         commands[f"{task} seed {seed}"] = {"command": command, "commit": commit}
     atomic_write_text(commands_path, json.dumps(commands, indent=2, sort_keys=True) + "\n")
     lines = [
@@ -772,11 +940,11 @@ def write_online_report(
         import matplotlib.pyplot as plt
 
         fig, ax = plt.subplots(figsize=(5, 3.2))
-        for task, seed in sorted({(r["task"], int(r["train_seed"])) for r in ordered}):
+        for task, seed in sorted({_run_key(r) for r in ordered}):
             pts = [
                 (int(r["env_steps"]), 100 * int(r["successes_once"]) / int(r["episodes"]))
                 for r in ordered
-                if (r["task"], int(r["train_seed"])) == (task, seed)
+                if _run_key(r) == (task, seed)
             ]
             ax.plot(*zip(*pts, strict=True), marker="o", label=f"{task} seed {seed}")
         ax.set_xlabel("env steps of fine-tuning")
@@ -788,6 +956,49 @@ def write_online_report(
         lines += ["", "![success vs env steps](online_rl.png)"]
     except ImportError:  # matplotlib is optional
         pass
+    agree_path = out_dir / "online_rl_agreement.csv"
+    agreed = _merge_by_step(agree_path, agreement, AGREEMENT_COLUMNS) if agreement else []
+    agreed = agreed or _read_csv(agree_path)
+    if agreed:
+        lines += [
+            "",
+            "## Does the scorer pick the truly best path? (before and after)",
+            "",
+            "Closed loop on evaluation seeds, the checkpoint's own aggregated chunk executed; at",
+            "every control step each path's chunk is executed from the restored simulator state",
+            "and the scorer's top path is compared with the path of best ground-truth progress",
+            "(ties count, in the chance level too). env_steps = 0 is the offline checkpoint, the",
+            "other row the validation-selected best.",
+            "",
+            "| task | train seed | env steps | (K, M) | episodes | states | top-1 agreement "
+            "| chance | picked / best / mean progress |",
+            "|---|---|---|---|---|---|---|---|---|",
+        ]
+        for r in agreed:
+            lines.append(
+                f"| {r['task']} | {r['train_seed']} | {r['env_steps']} | ({r['K']}, {r['M']}) "
+                f"| {r['episodes']} | {r['states']} | {float(r['top1_agreement']):.3f} "
+                f"| {float(r['chance']):.3f} | {float(r['picked_progress']):.3f} / "
+                f"{float(r['best_progress']):.3f} / {float(r['mean_progress']):.3f} |"
+            )
+    curves_path = out_dir / "online_rl_curves.csv"
+    kept = _read_csv(curves_path)
+    if curves:
+        runs = {_run_key(r) for r in curves}
+        kept = [r for r in kept if _run_key(r) not in runs] + list(curves)
+        kept.sort(key=lambda r: (*_run_key(r), int(r["env_steps"])))
+        _write_csv(curves_path, kept, CURVE_COLUMNS)
+    if kept and _plot_curves(kept, out_dir / "online_rl_curves.png"):
+        lines += [
+            "",
+            "## Training curves",
+            "",
+            "Per collected batch: the success of the training episodes that ended in it (paths",
+            "sampled from the scorer), validation success (seeds 5000+) at each evaluation, and",
+            "the path distribution's entropy (uniform over M paths: ln M, 1.386 nats at M = 4).",
+            "",
+            "![training curves](online_rl_curves.png)",
+        ]
     md = out_dir / "online_rl.md"
     atomic_write_text(md, "\n".join(lines) + "\n")
     return md
@@ -855,11 +1066,23 @@ def run(args: argparse.Namespace) -> int:
         from mpcot_rl.study import _git_commit
 
         cmd = "mpcot " + " ".join(shlex.quote(a) for a in sys.argv[1:])
-        md = write_online_report(out["rows"], args.report, command=cmd, commit=_git_commit())
+        md = write_online_report(
+            out["rows"],
+            args.report,
+            command=cmd,
+            commit=_git_commit(),
+            agreement=out["agreement"],
+            curves=out["curves"],
+        )
         print(f"report: {md}")
     for r in out["rows"]:
         print(
             f"{r['task']} seed {r['train_seed']} after {r['env_steps']} env steps at "
             f"({r['K']}, {r['M']}): {r['successes_once']}/{r['episodes']}"
+        )
+    for r in out["agreement"]:
+        print(
+            f"scorer vs ground truth after {r['env_steps']} env steps: top-1 agreement "
+            f"{r['top1_agreement']:.3f} (chance {r['chance']:.3f}) over {r['states']} states"
         )
     return 0

@@ -289,8 +289,8 @@ def build_loss(cfg: DictConfig, policy: torch.nn.Module) -> torch.nn.Module:
     """MPCoTLoss with the configured rewards, ablation switches and progress evaluator.
 
     The loss takes its own terms (``ablation.lambda_rl`` / ``lambda_div``, ``loss.gamma_div`` /
-    ``lambda_bc`` / ``lambda_wta`` / ``rl_objective``); its estimator, built with
-    ``make_value_estimator``, takes the discount, the reward terms (the ablation's betas,
+    ``lambda_bc`` / ``lambda_wta`` / ``lambda_bypass`` / ``rl_objective``); its estimator,
+    built with ``make_value_estimator``, takes the discount, the reward terms (the ablation's betas,
     ``loss.beta_grip`` and any ``loss.reward_terms`` entries ``{name, beta, fn}``, ``fn``
     defaulting to the function registered as ``name``), the progress evaluator and the physical
     units. ``ablation.aggregation`` is set on the policy here: the loss never changes the model.
@@ -342,6 +342,8 @@ def build_loss(cfg: DictConfig, policy: torch.nn.Module) -> torch.nn.Module:
         gamma_div=gamma_div,
         lambda_bc=float(cfg.loss.lambda_bc),
         lambda_wta=float(cfg.loss.lambda_wta),
+        # runs saved before the option have no entry (their config.yaml is read back as is)
+        lambda_bypass=float(cfg.loss.get("lambda_bypass", 0.0)),
         rl_mode=rl_mode,
     )
     return loss.make_value_estimator(

@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from mpcot_rl.finetune import (
+    AGREEMENT_COLUMNS,
     ONLINE_RL_COLUMNS,
     FinetuneConfig,
     _parse_overrides,
@@ -134,6 +135,7 @@ def test_finetune_with_the_group_baseline_runs_end_to_end(tmp_path) -> None:
         eval_every=0,
         val_episodes=1,
         test_episodes=1,
+        agreement_episodes=0,
         advantage="group",
     )
     out = finetune(ckpt, tmp_path / "ft", cfg, show_progress=False)
@@ -155,10 +157,19 @@ def test_finetune_trains_only_the_scorer_writes_rows_and_resumes(tmp_path) -> No
         eval_every=0,
         val_episodes=1,
         test_episodes=1,
+        agreement_episodes=1,
         lambda_anchor=0.1,
     )
     out = finetune(ckpt, tmp_path / "ft", FinetuneConfig(frames=32, **cfg), show_progress=False)
     assert out["env_steps"] == 32 * 8
+    # the scorer checked against the ground truth: the start first, a fraction of the states
+    first = out["agreement"][0]
+    assert tuple(first) == AGREEMENT_COLUMNS and first["env_steps"] == 0 and first["states"] > 0
+    assert 0.0 <= first["top1_agreement"] <= 1.0 and 0.0 < first["chance"] <= 1.0
+    assert first["picked_progress"] <= first["best_progress"] + 1e-6
+    assert [c["env_steps"] for c in out["curves"]] == [0, 32 * 8]  # the start's validation
+    assert out["curves"][1]["path_entropy"] > 0 and out["curves"][0]["path_entropy"] == ""
+    assert out["curves"][1]["val_successes"] != ""  # the last batch's validation, same row
     start = MPCoTPolicy.from_pretrained(ckpt).state_dict()
     state = torch.load(tmp_path / "ft" / "finetune_state.pt", weights_only=False)
     changed = {k for k, v in state["policy"].items() if not torch.equal(v, start[k])}
@@ -213,6 +224,26 @@ def test_online_report_merges_rows_by_task_seed_and_steps(tmp_path) -> None:
     text = md.read_text()
     assert "- StackCube seed 1: `d` (commit `y`)" in text
     assert "- StackCube seed 2: `e` (commit `z`)" in text
+    # the scorer's agreement merges by (task, seed, env_steps); a run's curves replace its own
+    agree = dict.fromkeys(AGREEMENT_COLUMNS, 0.5) | {"task": "StackCube", "train_seed": 2}
+    curve = {"task": "StackCube", "train_seed": 2, "train_success": 0.25, "path_entropy": 1.3}
+    curve |= {"kl_to_start": 0.01, "val_successes": "", "val_episodes": ""}
+    curves = [curve | {"env_steps": 0}, curve | {"env_steps": 400}]
+    agreement = [agree | {"env_steps": 0, "states": 90}, agree | {"env_steps": 400}]
+    write_online_report([], tmp_path, command="e", commit="z", agreement=agreement, curves=curves)
+    md = write_online_report(
+        [], tmp_path, command="e", commit="z", agreement=agreement[1:], curves=curves[1:]
+    )
+    with open(tmp_path / "online_rl_agreement.csv") as f:
+        reader = csv.DictReader(f)
+        assert tuple(reader.fieldnames) == AGREEMENT_COLUMNS
+        assert [r["env_steps"] for r in reader] == ["0", "400"]
+    with open(tmp_path / "online_rl_curves.csv") as f:
+        assert [r["env_steps"] for r in csv.DictReader(f)] == ["400"]
+    text = md.read_text()
+    assert "| StackCube | 2 | 0 | (0.5, 0.5) | 0.5 | 90 | 0.500 | 0.500 |" in text
+    assert "![training curves](online_rl_curves.png)" in text
+    assert (tmp_path / "online_rl_curves.png").stat().st_size > 0
 
 
 @pytest.mark.sim
@@ -235,6 +266,7 @@ def test_finetune_collects_with_torchrls_ray_collector(tmp_path) -> None:
         eval_every=0,
         val_episodes=1,
         test_episodes=1,
+        agreement_episodes=0,
         workers=2,
         backend="ray",
     )

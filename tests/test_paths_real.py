@@ -268,3 +268,29 @@ def test_winner_takes_all_pulls_only_the_best_branch() -> None:
     assert any(p.grad is not None for p in policy.reasoner.scorer.parameters())
     with pytest.raises(ValueError, match="lambda_wta must be >= 0"):
         MPCoTLoss(policy, lambda_wta=-1.0)
+
+
+# ---------------------------------------------------------------- bypass anchor option
+def test_bypass_anchor_is_the_heads_bc_loss_on_the_context_and_skips_the_reasoner() -> None:
+    policy = _policy(train_budget=(2, 3))
+    td = _batch()
+    loss = MPCoTLoss(policy, lambda_bypass=0.5, lambda_rl=0.0, lambda_div=0.0)
+    loss.policy.reasoner.compute_dropout = False
+    torch.manual_seed(9)
+    out = loss(td)
+    assert {k for k in out.keys() if k.startswith("loss_")} == {"loss_bc", "loss_bypass"}  # noqa: SIM118
+    assert loss.out_keys == ["loss_bc", "loss_bypass"]
+    assert "out_keys=['loss_bc', 'loss_bypass']" in repr(loss)  # the module prints
+    # recompute: L1 in normalised units of the context decoded directly, the (0, 1) path
+    torch.manual_seed(9)
+    work = policy(td.copy())
+    direct = policy.head.decode(work["context"])
+    target = policy.normalizer.normalize(td["vla_action", "chunk"])
+    torch.testing.assert_close(out["loss_bypass"], 0.5 * (direct - target).abs().mean())
+    assert not torch.allclose(out["loss_bypass"] / 0.5, out["loss_bc"])  # the paths differ
+    policy.zero_grad()
+    out["loss_bypass"].backward()
+    assert all(p.grad is None for p in policy.reasoner.parameters())  # head and backbone only
+    assert any(p.grad is not None for p in policy.head.parameters())
+    with pytest.raises(ValueError, match="lambda_bypass must be >= 0"):
+        MPCoTLoss(policy, lambda_bypass=-1.0)
