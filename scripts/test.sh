@@ -12,4 +12,5 @@ VENV="${VENV:-$here/.venv}"
 # Doctests of the installed package (envs/losses/collectors install inside mpcot_rl).
 "$VENV/bin/python" -m pytest --doctest-modules --pyargs mpcot_rl mpcot_rl.envs mpcot_rl.losses \
   mpcot_rl.collectors -q -p no:cacheprovider "$@"
-"$VENV/bin/python" -m pytest tests "$@"
+# --durations: the 25 slowest tests are listed (the CI run has a 30-minute budget)
+"$VENV/bin/python" -m pytest tests --durations=25 "$@"
