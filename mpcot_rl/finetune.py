@@ -90,7 +90,7 @@ AGREEMENT_COLUMNS = (
     "mean_progress",
 )
 """Columns of ``online_rl_agreement.csv``: the scorer's top-1 agreement with the ground truth
-(closed loop, evaluation seeds) of the start (``env_steps = 0``) and the best policy."""
+(closed loop, evaluation seeds) of the start (``env_steps = 0``), the best and the last policy."""
 
 CURVE_COLUMNS = (
     "task",
@@ -765,14 +765,19 @@ def _best_steps(history: list[dict[str, Any]], best_batch: int, env_steps: int) 
 
 
 def _agreement_rows(checkpoint, out_dir: Path, task, config, best_batch, history):
-    """The start's and the best policy's top-1 agreement with the ground truth (cached)."""
+    """Top-1 agreement with the ground truth of the start, the best and the last policy (cached).
+
+    One row per env-steps count, as in :func:`_final_rows`: the start (0), the validation-chosen
+    best (when it is not the start) and the last policy.
+    """
     from mpcot_rl.path_diagnostics import run_closed_loop
     from mpcot_rl.seeds import EVAL_SEED_START
 
     if config.agreement_episodes == 0:
         return []
     cache = out_dir / "agreement.json"
-    key = {"best_batch": best_batch, "episodes": config.agreement_episodes}
+    env_steps = max((int(h["env_steps"]) for h in history), default=0)
+    key = {"best_batch": best_batch, "episodes": config.agreement_episodes, "env_steps": env_steps}
     if cache.exists():
         cached = json.loads(cache.read_text())
         if cached.get("key") == key:
@@ -780,6 +785,8 @@ def _agreement_rows(checkpoint, out_dir: Path, task, config, best_batch, history
     units = {0: Path(checkpoint)}
     if best_batch > 0:
         units[_best_steps(history, best_batch, 0)] = out_dir / "best"
+    if env_steps > 0 and (out_dir / "last").is_dir():
+        units.setdefault(env_steps, out_dir / "last")
     seeds = [EVAL_SEED_START + i for i in range(config.agreement_episodes)]
     rows = []
     for steps, folder in sorted(units.items()):
@@ -968,7 +975,7 @@ def write_online_report(
             "every control step each path's chunk is executed from the restored simulator state",
             "and the scorer's top path is compared with the path of best ground-truth progress",
             "(ties count, in the chance level too). env_steps = 0 is the offline checkpoint, the",
-            "other row the validation-selected best.",
+            "others the validation-selected best (where it is not the start) and the last policy.",
             "",
             "| task | train seed | env steps | (K, M) | episodes | states | top-1 agreement "
             "| chance | picked / best / mean progress |",

@@ -167,6 +167,7 @@ def test_finetune_trains_only_the_scorer_writes_rows_and_resumes(tmp_path) -> No
     assert tuple(first) == AGREEMENT_COLUMNS and first["env_steps"] == 0 and first["states"] > 0
     assert 0.0 <= first["top1_agreement"] <= 1.0 and 0.0 < first["chance"] <= 1.0
     assert first["picked_progress"] <= first["best_progress"] + 1e-6
+    assert out["agreement"][-1]["env_steps"] == 32 * 8  # and the fine-tuned policy
     assert [c["env_steps"] for c in out["curves"]] == [0, 32 * 8]  # the start's validation
     assert out["curves"][1]["path_entropy"] > 0 and out["curves"][0]["path_entropy"] == ""
     assert out["curves"][1]["val_successes"] != ""  # the last batch's validation, same row
