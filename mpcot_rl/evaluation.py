@@ -383,6 +383,7 @@ def batch_path_statistics(
     *,
     estimator: Callable[[TensorDictBase], TensorDictBase],
     code_seeds: Sequence[int | None] = (None,),
+    sensitivity_sigma: float = 0.0,
 ) -> dict[tuple[int, int], dict[str, float]]:
     """Path diagnostics of a policy on a batch of demonstration sequences, per budget.
 
@@ -391,6 +392,13 @@ def batch_path_statistics(
     seed (``None``: the policy's current codes; (0, 1) is measured once) the policy decodes every
     branch in evaluation mode, ``estimator`` scores the branches against the batch's *expert*
     chunk, and the figures are averaged over states and code seeds.
+
+    With ``sensitivity_sigma > 0`` each budget also gets ``"input_sensitivity"``: the L1
+    (normalised action units) between the aggregate decoded from the states and from the same
+    states plus Gaussian noise of ``sensitivity_sigma`` times each state dimension's spread over
+    the batch (the state and, where present, the state history; one noise draw, the same for
+    every budget). It asks how much a budget's chunk moves when the state moves a little, as it
+    does when closed-loop execution drifts from the demonstrations.
 
     Returns:
         ``{(K, M): {"path_spread", "refinement_similarity", "branch_action_l1",
@@ -401,6 +409,7 @@ def batch_path_statistics(
 
     expert_n = policy.normalizer.normalize(batch["vla_action", "chunk"])
     valid = ~batch["action_is_pad"].bool()
+    noisy = _perturbed_states(batch, sensitivity_sigma) if sensitivity_sigma > 0 else None
     was_training = policy.training
     policy.eval()
     out: dict[tuple[int, int], dict[str, float]] = {}
@@ -416,6 +425,7 @@ def batch_path_statistics(
                     )
                     with policy.budget(k, m), codes:
                         td = policy(batch.copy())
+                        moved = None if noisy is None else policy(noisy.copy())
                     z, context, logits = td["paths", "z"], td["context"], td["paths", "logits"]
                     chunks_n = policy.normalizer.normalize(td["paths", "chunk"])  # (..., M, H, A)
                     agg_n = policy.normalizer.normalize(td["vla_action", "chunk"])
@@ -434,11 +444,29 @@ def batch_path_statistics(
                         "path_consistency": F.path_consistency(logits, returns).mean(),
                         "path_consistency_chance": best.float().mean(-1).mean(),
                     }
+                    if moved is not None:
+                        moved_n = policy.normalizer.normalize(moved["vla_action", "chunk"])
+                        shift = (moved_n - agg_n).abs().mean(-1) * valid
+                        values["input_sensitivity"] = shift.sum() / valid.sum().clamp_min(1)
                     for name, value in values.items():
                         acc.setdefault(name, []).append(float(value))
                 out[(k, m)] = {name: sum(v) / len(v) for name, v in acc.items()}
     finally:
         policy.train(was_training)
+    return out
+
+
+def _perturbed_states(batch: TensorDictBase, sigma: float, seed: int = 0) -> TensorDictBase:
+    """``batch`` with ``sigma`` x (per-dimension spread over the batch) Gaussian state noise."""
+    gen = torch.Generator().manual_seed(seed)
+    out = batch.copy()
+    for key in (("observation", "state"), ("observation", "state_history")):
+        x = batch.get(key, None)
+        if x is None:
+            continue
+        spread = x.reshape(-1, x.shape[-1]).std(0)  # (S,)
+        noise = torch.randn(x.shape, generator=gen, dtype=x.dtype)
+        out.set(key, x + sigma * spread * noise)
     return out
 
 
@@ -450,6 +478,7 @@ def path_statistics(
     sequences: int = 256,
     seed: int = 0,
     episodes: Sequence[int] | None = None,
+    sensitivity_sigma: float = 0.0,
 ) -> dict[tuple[int, int], dict[str, float]]:
     """Path consistency, similarity, spread and branch action spread per budget on demo states.
 
@@ -463,7 +492,8 @@ def path_statistics(
     distance over the aggregate's norm. Branch action spread: mean pairwise L1 between the
     branches' decoded chunks; aggregate L1: the decoded aggregate against the expert (normalised
     action units, both). The same states and the deployed codes for every budget; ``episodes``
-    restricts the states to those episodes of the set (e.g. ones held out of training).
+    restricts the states to those episodes of the set (e.g. ones held out of training);
+    ``sensitivity_sigma > 0`` adds ``"input_sensitivity"`` (see :func:`batch_path_statistics`).
     """
     from mpcot_rl.collectors.storage import load_demos
     from mpcot_rl.data import DemoSequences
@@ -481,9 +511,17 @@ def path_statistics(
             instruction=meta.get("instruction"),
             episodes=episodes,
         ).sample()
-    stats = batch_path_statistics(policy, batch, grid, estimator=PathRewardEstimator(beta_prog=0.0))
+    stats = batch_path_statistics(
+        policy,
+        batch,
+        grid,
+        estimator=PathRewardEstimator(beta_prog=0.0),
+        sensitivity_sigma=sensitivity_sigma,
+    )
+    extra = ("input_sensitivity",) if sensitivity_sigma > 0 else ()
     return {
         km: {
+            **{name: v[name] for name in extra},
             "path_consistency": v["path_consistency"],
             "path_consistency_chance": v["path_consistency_chance"],
             "path_similarity": v["refinement_similarity"],

@@ -225,6 +225,17 @@ def test_path_statistics_on_demo_states(checkpoint: Path, tmp_path: Path) -> Non
     assert 0.0 <= stats[(3, 4)]["path_consistency"] <= 1.0
     assert -1.0 <= stats[(3, 4)]["path_similarity"] <= 1.0
     assert policy.decode_paths is False  # restored
+    assert "input_sensitivity" not in stats[(3, 4)]  # only when asked for
+    # the input sensitivity grows with the state noise
+    small, large = (
+        evaluation.path_statistics(
+            policy, demos, [(0, 1), (3, 4)], sequences=32, sensitivity_sigma=sigma
+        )
+        for sigma in (1e-4, 0.5)
+    )
+    for budget in ((0, 1), (3, 4)):
+        assert 0.0 <= small[budget]["input_sensitivity"] < large[budget]["input_sensitivity"]
+        assert small[budget]["aggregate_l1"] == large[budget]["aggregate_l1"]  # the same states
 
 
 @pytest.mark.sim
