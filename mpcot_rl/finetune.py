@@ -102,7 +102,7 @@ CURVE_COLUMNS = (
     "val_successes",
     "val_episodes",
 )
-"""Columns of ``online_rl_curves.csv``: each run's training curves (one row per batch)."""
+"""Columns of ``online_rl_curves.csv``: each run's training curves (a row per env-steps count)."""
 
 STATE_FILE = "finetune_state.pt"
 
@@ -146,10 +146,11 @@ class FinetuneConfig:
         eval_every: batches between validation evaluations (0: only at the end).
         val_episodes: validation episodes per evaluation (seeds 5000+).
         test_episodes: evaluation episodes of the start, best and last policy (10000+).
-        agreement_episodes: closed-loop episodes (evaluation seeds 10000+) on which the start
-            and the best policy's scorer is checked against the ground truth at every control
-            step (every path's chunk executed from the restored state; top-1 agreement against
-            chance, :func:`~mpcot_rl.path_diagnostics.run_closed_loop`); 0: not measured.
+        agreement_episodes: closed-loop episodes (evaluation seeds 10000+) on which the scorer
+            of the start, the best and the last policy is checked against the ground truth at
+            every control step (every path's chunk executed from the restored state; top-1
+            agreement against chance, :func:`~mpcot_rl.path_diagnostics.run_closed_loop`);
+            0: not measured.
         seed: training seed.
     """
 
