@@ -640,7 +640,7 @@ def finetune(
         history.append({"batch": done_batches, "env_steps": env_steps, "val_successes": val})
         save()
     rows = _final_rows(checkpoint, out_dir, task, config, env_steps, best_batch, history)
-    agreement = _agreement_rows(checkpoint, out_dir, task, config, best_batch, history)
+    agreement = _agreement_rows(checkpoint, out_dir, task, config, env_steps, best_batch, history)
     atomic_write_text(out_dir / "history.json", json.dumps(history, indent=2) + "\n")
     return {
         "best_val": best_val,
@@ -725,47 +725,54 @@ def _final_rows(checkpoint, out_dir: Path, task, config, env_steps, best_batch, 
     """The start, the best and the last policy on evaluation seeds (cached in ``rows.json``)."""
     cache = out_dir / "rows.json"
     key = {"best_batch": best_batch, "episodes": config.test_episodes, "env_steps": env_steps}
-    if cache.exists():
-        cached = json.loads(cache.read_text())
-        if cached.get("key") == key:
-            return cached["rows"]
-    best_steps = _best_steps(history, best_batch, env_steps)
-    # the start, the validation-selected best and the last policy (one row per env_steps)
-    units = {0: checkpoint}
-    if best_batch > 0:
-        units.setdefault(best_steps, out_dir / "best")
-    if (out_dir / "last").is_dir():
-        units.setdefault(env_steps, out_dir / "last")
+    rows = _cached_rows(cache, key)
+    if rows is not None:
+        return rows
     rows = []
-    for steps, folder in sorted(units.items()):
+    for steps, folder in _policy_units(checkpoint, out_dir, env_steps, best_batch, history):
         x, n = _evaluate(folder, task, config.budget, config.test_episodes, "evaluation", 2)
-        rows.append(
-            {
-                "task": task,
-                "train_seed": config.seed,
-                "env_steps": steps,
-                "K": config.budget[0],
-                "M": config.budget[1],
-                "episodes": n,
-                "successes_once": x,
-            }
-        )
-    import io
-
-    buf = io.StringIO()
-    writer = csv.DictWriter(buf, fieldnames=list(ONLINE_RL_COLUMNS))
-    writer.writeheader()
-    writer.writerows(rows)
-    atomic_write_text(out_dir / "online_rl_rows.csv", buf.getvalue())
+        rows.append({**_row_head(task, config, steps), "episodes": n, "successes_once": x})
+    _write_csv(out_dir / "online_rl_rows.csv", rows, ONLINE_RL_COLUMNS)
     atomic_write_text(cache, json.dumps({"key": key, "rows": rows}, indent=2) + "\n")
     return rows
 
 
-def _best_steps(history: list[dict[str, Any]], best_batch: int, env_steps: int) -> int:
-    return next((h["env_steps"] for h in history if h["batch"] == best_batch), env_steps)
+def _cached_rows(cache: Path, key: dict[str, Any]) -> list[dict[str, Any]] | None:
+    """The rows cached in ``cache`` if they were computed for ``key``, else None."""
+    if cache.exists():
+        cached = json.loads(cache.read_text())
+        if cached.get("key") == key:
+            return cached["rows"]
+    return None
 
 
-def _agreement_rows(checkpoint, out_dir: Path, task, config, best_batch, history):
+def _policy_units(checkpoint, out_dir: Path, env_steps: int, best_batch: int, history):
+    """``(env_steps, folder)`` of the start, the validation-selected best and the last policy.
+
+    One entry per env-steps count, in order: the best is left out where it is the start, the
+    last where it is the best.
+    """
+    units = {0: Path(checkpoint)}
+    if best_batch > 0:
+        best_steps = next((h["env_steps"] for h in history if h["batch"] == best_batch), env_steps)
+        units.setdefault(best_steps, out_dir / "best")
+    if (out_dir / "last").is_dir():
+        units.setdefault(env_steps, out_dir / "last")
+    return sorted(units.items())
+
+
+def _row_head(task: str, config: FinetuneConfig, steps: int) -> dict[str, Any]:
+    """The columns every result row of a run starts with."""
+    return {
+        "task": task,
+        "train_seed": config.seed,
+        "env_steps": steps,
+        "K": config.budget[0],
+        "M": config.budget[1],
+    }
+
+
+def _agreement_rows(checkpoint, out_dir: Path, task, config, env_steps, best_batch, history):
     """Top-1 agreement with the ground truth of the start, the best and the last policy (cached).
 
     One row per env-steps count, as in :func:`_final_rows`: the start (0), the validation-chosen
@@ -777,28 +784,17 @@ def _agreement_rows(checkpoint, out_dir: Path, task, config, best_batch, history
     if config.agreement_episodes == 0:
         return []
     cache = out_dir / "agreement.json"
-    env_steps = max((int(h["env_steps"]) for h in history), default=0)
     key = {"best_batch": best_batch, "episodes": config.agreement_episodes, "env_steps": env_steps}
-    if cache.exists():
-        cached = json.loads(cache.read_text())
-        if cached.get("key") == key:
-            return cached["rows"]
-    units = {0: Path(checkpoint)}
-    if best_batch > 0:
-        units[_best_steps(history, best_batch, 0)] = out_dir / "best"
-    if env_steps > 0 and (out_dir / "last").is_dir():
-        units.setdefault(env_steps, out_dir / "last")
+    rows = _cached_rows(cache, key)
+    if rows is not None:
+        return rows
     seeds = [EVAL_SEED_START + i for i in range(config.agreement_episodes)]
     rows = []
-    for steps, folder in sorted(units.items()):
+    for steps, folder in _policy_units(checkpoint, out_dir, env_steps, best_batch, history):
         res = run_closed_loop(folder, task, config.budget, seeds, workers=2).summary()
         rows.append(
             {
-                "task": task,
-                "train_seed": config.seed,
-                "env_steps": steps,
-                "K": config.budget[0],
-                "M": config.budget[1],
+                **_row_head(task, config, steps),
                 "episodes": int(res["episodes"]),
                 "states": int(res["states"]),
                 **{k: round(float(res[k]), 4) for k in AGREEMENT_COLUMNS[7:]},
