@@ -852,14 +852,22 @@ def _merge_by_step(path: Path, rows: list[dict[str, Any]], columns: tuple[str, .
     return ordered
 
 
-def _plot_curves(curves: list[dict[str, Any]], path: Path) -> bool:
-    """Training success, validation success and path entropy vs env steps, one line per run."""
+def _pyplot() -> Any:
+    """``matplotlib.pyplot`` on the Agg backend, or None where matplotlib (optional) is absent."""
     try:
         import matplotlib
 
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
-    except ImportError:  # matplotlib is optional
+    except ImportError:
+        return None
+    return plt
+
+
+def _plot_curves(curves: list[dict[str, Any]], path: Path) -> bool:
+    """Training success, validation success and path entropy vs env steps, one line per run."""
+    plt = _pyplot()
+    if plt is None:
         return False
     panels = (
         ("train_success", "training episodes' success"),
@@ -937,12 +945,8 @@ def write_online_report(
             f"| {r['task']} | {r['train_seed']} | {r['env_steps']} | ({r['K']}, {r['M']}) | "
             f"{x}/{n} = {100 * x / n:.0f} % [{100 * lo:.0f}, {100 * hi:.0f}] |"
         )
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-
+    plt = _pyplot()
+    if plt is not None:
         fig, ax = plt.subplots(figsize=(5, 3.2))
         for task, seed in sorted({_run_key(r) for r in ordered}):
             pts = [
@@ -958,11 +962,12 @@ def write_online_report(
         fig.savefig(out_dir / "online_rl.png", dpi=120)
         plt.close(fig)
         lines += ["", "![success vs env steps](online_rl.png)"]
-    except ImportError:  # matplotlib is optional
-        pass
     agree_path = out_dir / "online_rl_agreement.csv"
-    agreed = _merge_by_step(agree_path, agreement, AGREEMENT_COLUMNS) if agreement else []
-    agreed = agreed or _read_csv(agree_path)
+    agreed = (
+        _merge_by_step(agree_path, agreement, AGREEMENT_COLUMNS)
+        if agreement
+        else _read_csv(agree_path)
+    )
     if agreed:
         lines += [
             "",
