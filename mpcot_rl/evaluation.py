@@ -536,6 +536,15 @@ def path_statistics(
 def _example_observation(
     task: str, obs_mode: str, image_size: int, state_history: bool = False
 ) -> TensorDictBase:
+    """The first evaluation observation (batch 1), a copy of it built once per process."""
+    return _first_observation(task, obs_mode, image_size, state_history).clone()
+
+
+@functools.lru_cache(maxsize=8)
+def _first_observation(
+    task: str, obs_mode: str, image_size: int, state_history: bool
+) -> TensorDictBase:
+    # Building the env costs about a second; a study times every cell on this same observation.
     env = make_eval_env(
         task,
         [EVAL_SEED_START],

@@ -75,6 +75,9 @@ TRAINABLE = ("scorer", "scorer_refiner", "all")
 ONLINE_RL_COLUMNS = ("task", "train_seed", "env_steps", "K", "M", "episodes", "successes_once")
 """Columns of ``docs/results/online_rl.csv`` (issue 12)."""
 
+EPISODE_COLUMNS = ("task", "train_seed", "env_steps", "episode_seed", "success_once")
+"""Columns of ``docs/results/online_rl_episodes.csv``: one evaluated episode each (paired test)."""
+
 AGREEMENT_COLUMNS = (
     "task",
     "train_seed",
@@ -436,7 +439,18 @@ def _evaluate(policy_dir: Path, task: str, budget, episodes: int, split: str, wo
         latency=False,
         show_progress=False,
     )
-    return int(sum(s["episode_success_once"])), int(s["episodes"])
+    return int(sum(s["episode_success_once"])), int(s["episodes"]), s
+
+
+def _episode_rows(row: dict[str, Any], summary: dict[str, Any]) -> list[dict[str, Any]]:
+    """One :data:`EPISODE_COLUMNS` row per evaluated episode of ``row``'s policy (seed order)."""
+    head = {k: row[k] for k in ("task", "train_seed", "env_steps")}
+    return [
+        {**head, "episode_seed": seed, "success_once": int(once)}
+        for seed, once in zip(
+            summary["episode_seeds"], summary["episode_success_once"], strict=True
+        )
+    ]
 
 
 def finetune(
@@ -449,9 +463,10 @@ def finetune(
     """Fine-tunes ``checkpoint``'s path choice online; resumes from ``out_dir`` if it holds a run.
 
     Returns:
-        ``{"best_val", "best_batch", "env_steps", "rows", "agreement", "curves"}``: the best
-        validation success count, the batch it came from (0: the start), decisions collected,
-        the evaluation rows (:data:`ONLINE_RL_COLUMNS`), the scorer's agreement with the ground
+        ``{"best_val", "best_batch", "env_steps", "rows", "episodes", "agreement", "curves"}``:
+        the best validation success count, the batch it came from (0: the start), decisions
+        collected, the evaluation rows (:data:`ONLINE_RL_COLUMNS`), their per-episode outcomes
+        (:data:`EPISODE_COLUMNS`, for the paired test), the scorer's agreement with the ground
         truth before and after (:data:`AGREEMENT_COLUMNS`; empty with
         ``agreement_episodes=0``) and the training curves (:data:`CURVE_COLUMNS`).
     """
@@ -513,7 +528,7 @@ def finetune(
     if best_batch < 0:  # the start on validation seeds
         policy.save_pretrained(out_dir / "best")
         _copy_task(checkpoint, out_dir / "best")
-        best_val, _ = _evaluate(
+        best_val, _, _ = _evaluate(
             out_dir / "best", task, config.budget, config.val_episodes, "validation", 2
         )
         best_batch = 0
@@ -639,7 +654,7 @@ def finetune(
             best_val, best_batch = val, done_batches
         history.append({"batch": done_batches, "env_steps": env_steps, "val_successes": val})
         save()
-    rows = _final_rows(checkpoint, out_dir, task, config, env_steps, best_batch, history)
+    rows, episodes = _final_rows(checkpoint, out_dir, task, config, env_steps, best_batch, history)
     agreement = _agreement_rows(checkpoint, out_dir, task, config, env_steps, best_batch, history)
     atomic_write_text(out_dir / "history.json", json.dumps(history, indent=2) + "\n")
     return {
@@ -647,6 +662,7 @@ def finetune(
         "best_batch": best_batch,
         "env_steps": env_steps,
         "rows": rows,
+        "episodes": episodes,
         "agreement": agreement,
         "curves": _curve_rows(task, config, history),
     }
@@ -694,7 +710,7 @@ def _validate_and_keep(policy, checkpoint, out_dir: Path, task, config, batch, b
     last = out_dir / "last"
     policy.save_pretrained(last)
     _copy_task(checkpoint, last)
-    val, _ = _evaluate(last, task, config.budget, config.val_episodes, "validation", 2)
+    val, _, _ = _evaluate(last, task, config.budget, config.val_episodes, "validation", 2)
     if val > best:
         policy.save_pretrained(out_dir / "best")
         _copy_task(checkpoint, out_dir / "best")
@@ -722,27 +738,33 @@ def _save_state(path, policy, critic, optim, batches, env_steps, best_val, best_
 
 
 def _final_rows(checkpoint, out_dir: Path, task, config, env_steps, best_batch, history):
-    """The start, the best and the last policy on evaluation seeds (cached in ``rows.json``)."""
+    """The start, the best and the last policy on evaluation seeds (cached in ``rows.json``).
+
+    Returns ``(rows, episodes)``: the :data:`ONLINE_RL_COLUMNS` rows and, for the paired test,
+    one :data:`EPISODE_COLUMNS` row per evaluated episode of each policy (the same seeds).
+    """
     cache = out_dir / "rows.json"
     key = {"best_batch": best_batch, "episodes": config.test_episodes, "env_steps": env_steps}
-    rows = _cached_rows(cache, key)
-    if rows is not None:
-        return rows
-    rows = []
+    key["per_episode"] = True  # a cache written before the paired test is recomputed
+    if (cached := _cached(cache, key)) is not None:
+        return cached["rows"], cached["episodes"]
+    rows, episodes = [], []
     for steps, folder in _policy_units(checkpoint, out_dir, env_steps, best_batch, history):
-        x, n = _evaluate(folder, task, config.budget, config.test_episodes, "evaluation", 2)
+        x, n, s = _evaluate(folder, task, config.budget, config.test_episodes, "evaluation", 2)
         rows.append({**_row_head(task, config, steps), "episodes": n, "successes_once": x})
+        episodes += _episode_rows(rows[-1], s)
     _write_csv(out_dir / "online_rl_rows.csv", rows, ONLINE_RL_COLUMNS)
-    atomic_write_text(cache, json.dumps({"key": key, "rows": rows}, indent=2) + "\n")
-    return rows
+    text = json.dumps({"key": key, "rows": rows, "episodes": episodes}, indent=2)
+    atomic_write_text(cache, text + "\n")
+    return rows, episodes
 
 
-def _cached_rows(cache: Path, key: dict[str, Any]) -> list[dict[str, Any]] | None:
-    """The rows cached in ``cache`` if they were computed for ``key``, else None."""
+def _cached(cache: Path, key: dict[str, Any]) -> dict[str, Any] | None:
+    """What ``cache`` holds (``{"key", "rows", ...}``) if it was computed for ``key``, else None."""
     if cache.exists():
         cached = json.loads(cache.read_text())
         if cached.get("key") == key:
-            return cached["rows"]
+            return cached
     return None
 
 
@@ -785,9 +807,8 @@ def _agreement_rows(checkpoint, out_dir: Path, task, config, env_steps, best_bat
         return []
     cache = out_dir / "agreement.json"
     key = {"best_batch": best_batch, "episodes": config.agreement_episodes, "env_steps": env_steps}
-    rows = _cached_rows(cache, key)
-    if rows is not None:
-        return rows
+    if (cached := _cached(cache, key)) is not None:
+        return cached["rows"]
     seeds = [EVAL_SEED_START + i for i in range(config.agreement_episodes)]
     rows = []
     for steps, folder in _policy_units(checkpoint, out_dir, env_steps, best_batch, history):
@@ -852,6 +873,72 @@ def _merge_by_step(path: Path, rows: list[dict[str, Any]], columns: tuple[str, .
     return ordered
 
 
+def _merge_episodes(path: Path, episodes: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The per-episode rows of ``path`` with ``episodes`` replacing their policies' rows."""
+
+    def policy(r: dict[str, Any]) -> tuple[str, int, int]:
+        return (*_run_key(r), int(r["env_steps"]))
+
+    new = {policy(r) for r in episodes}
+    kept = [r for r in _read_csv(path) if policy(r) not in new] + list(episodes)
+    kept.sort(key=lambda r: (*policy(r), int(r["episode_seed"])))
+    if episodes:
+        _write_csv(path, kept, EPISODE_COLUMNS)
+    return kept
+
+
+def _paired_lines(episodes: list[dict[str, Any]]) -> list[str]:
+    """Markdown: each fine-tuned policy against its offline checkpoint on the same seeds."""
+    from mpcot_rl.metrics import mcnemar_exact
+
+    outcomes: dict[tuple[str, int], dict[int, dict[int, int]]] = {}
+    for r in episodes:
+        steps = outcomes.setdefault(_run_key(r), {}).setdefault(int(r["env_steps"]), {})
+        steps[int(r["episode_seed"])] = int(r["success_once"])
+
+    def pair(run: dict[int, dict[int, int]], steps: int) -> tuple[list[int], list[int]]:
+        seeds = sorted(run[0].keys() & run[steps].keys())
+        return [run[0][i] for i in seeds], [run[steps][i] for i in seeds]
+
+    def cells(before: list[int], after: list[int]) -> str:
+        t = mcnemar_exact(before, after)
+        return (
+            f"{sum(before)}/{len(before)} | {sum(after)}/{len(after)} | "
+            f"{t['n10']} / {t['n01']} | {t['p_value']:.3g} |"
+        )
+
+    runs = {k: v for k, v in sorted(outcomes.items()) if 0 in v and len(v) > 1}
+    if not runs:
+        return []
+    lines = [
+        "",
+        "## Paired test: each fine-tuned policy against the offline checkpoint",
+        "",
+        "The same evaluation seeds; only before / only after: the episodes that one of the two",
+        "solved and the other did not; exact McNemar p (two-sided). Pooled: a task's runs at",
+        "their last step, every (run, seed) pair counted once.",
+        "",
+        "| task | train seed | env steps | before | after | only before / only after | p |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for (task, seed), run in runs.items():
+        for steps in sorted(run)[1:]:
+            lines.append(f"| {task} | {seed} | {steps} | " + cells(*pair(run, steps)))
+    lines += [
+        "",
+        "| task | runs | before | after | only before / only after | p |",
+        "|---|---|---|---|---|---|",
+    ]
+    for task in sorted({t for t, _ in runs}):
+        before, after = [], []
+        task_runs = [run for (t, _), run in runs.items() if t == task]
+        for run in task_runs:
+            b, a = pair(run, max(run))
+            before, after = before + b, after + a
+        lines.append(f"| {task} | {len(task_runs)} | " + cells(before, after))
+    return lines
+
+
 def _pyplot() -> Any:
     """``matplotlib.pyplot`` on the Agg backend, or None where matplotlib (optional) is absent."""
     try:
@@ -906,6 +993,7 @@ def write_online_report(
     commit: str,
     agreement: list[dict[str, Any]] | None = None,
     curves: list[dict[str, Any]] | None = None,
+    episodes: list[dict[str, Any]] | None = None,
 ) -> Path:
     """Merges ``rows`` into ``out_dir/online_rl.csv`` (keyed on task, train_seed, env_steps) and
     rewrites ``online_rl.md`` and ``online_rl.png`` (success vs env steps per task) from it.
@@ -914,7 +1002,10 @@ def write_online_report(
     ``online_rl_commands.json`` beside the CSV, and the Markdown lists every run's command.
     ``agreement`` rows (:data:`AGREEMENT_COLUMNS`) are merged into ``online_rl_agreement.csv``
     the same way; ``curves`` (:data:`CURVE_COLUMNS`) replace their runs' rows in
-    ``online_rl_curves.csv``, plotted in ``online_rl_curves.png``.
+    ``online_rl_curves.csv``, plotted in ``online_rl_curves.png``. ``episodes``
+    (:data:`EPISODE_COLUMNS`) replace their policies' rows in ``online_rl_episodes.csv``, from
+    which each later policy is compared with the offline checkpoint on the same seeds (exact
+    McNemar test, per run and pooled over a task's runs at their last step).
     """
     from mpcot_rl.metrics import wilson_interval
 
@@ -945,7 +1036,7 @@ def write_online_report(
             f"| {r['task']} | {r['train_seed']} | {r['env_steps']} | ({r['K']}, {r['M']}) | "
             f"{x}/{n} = {100 * x / n:.0f} % [{100 * lo:.0f}, {100 * hi:.0f}] |"
         )
-    plt = _pyplot()
+    plt = _pyplot() if ordered else None  # nothing to plot before the first run's rows
     if plt is not None:
         fig, ax = plt.subplots(figsize=(5, 3.2))
         for task, seed in sorted({_run_key(r) for r in ordered}):
@@ -990,6 +1081,7 @@ def write_online_report(
                 f"| {float(r['chance']):.3f} | {float(r['picked_progress']):.3f} / "
                 f"{float(r['best_progress']):.3f} / {float(r['mean_progress']):.3f} |"
             )
+    lines += _paired_lines(_merge_episodes(out_dir / "online_rl_episodes.csv", episodes or []))
     curves_path = out_dir / "online_rl_curves.csv"
     kept = _read_csv(curves_path)
     if curves:
@@ -1082,6 +1174,7 @@ def run(args: argparse.Namespace) -> int:
             commit=_git_commit(),
             agreement=out["agreement"],
             curves=out["curves"],
+            episodes=out["episodes"],
         )
         print(f"report: {md}")
     for r in out["rows"]:

@@ -250,8 +250,8 @@ class StudyPlan:
             gt_episodes=1,
             workers=1,  # 4-episode cells: starting two worker processes per cell costs more
             selection={
-                "oracle_episodes": 2,
-                "collect_episodes": 6,
+                "oracle_episodes": 1,
+                "collect_episodes": 4,
                 "agreement_episodes": 1,
                 "lookahead_episodes": 1,
             },
@@ -443,11 +443,14 @@ class Study:
             if cached.get("fingerprint") == fingerprint:
                 return cached
         adopted = self._adoptable(policy, setting, k, m, agg, split=split, episodes=episodes)
+        # only the reported (evaluation) cells are timed: validation cells choose, not report
+        timed = split == "evaluation"
         if adopted is not None:  # the same episodes, already run: only the latency is timed
             summary, source = adopted
-            summary["latency_ms"] = checkpoint_latency(
-                policy, (k, m), task=setting.task, aggregation=agg
-            )
+            if timed:
+                summary["latency_ms"] = checkpoint_latency(
+                    policy, (k, m), task=setting.task, aggregation=agg
+                )
             summary["adopted_from"] = str(source)
         else:
             summary = evaluate_checkpoint(
@@ -458,7 +461,7 @@ class Study:
                 budget=(k, m),
                 aggregation=agg,
                 split=split,
-                latency=True,
+                latency=timed,
                 show_progress=False,
             )
         summary["fingerprint"] = fingerprint

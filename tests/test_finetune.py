@@ -247,6 +247,39 @@ def test_online_report_merges_rows_by_task_seed_and_steps(tmp_path) -> None:
     assert (tmp_path / "online_rl_curves.png").stat().st_size > 0
 
 
+def test_online_report_pairs_each_policy_with_the_offline_checkpoint_on_the_same_seeds(
+    tmp_path,
+) -> None:
+    from mpcot_rl.finetune import EPISODE_COLUMNS, write_online_report
+
+    def eps(seed, steps, outcomes, first=10000):
+        head = {"task": "PickCube", "train_seed": seed, "env_steps": steps}
+        return [
+            head | {"episode_seed": first + i, "success_once": x} for i, x in enumerate(outcomes)
+        ]
+
+    # seed 0: 10 episodes only the fine-tuned policy solved, none the reverse -> p = 2 / 2^10
+    before = [0] * 10 + [1] * 5
+    write_online_report([], tmp_path, command="c", commit="x", episodes=eps(0, 0, before))
+    md = write_online_report([], tmp_path, command="c", commit="x", episodes=eps(0, 800, [1] * 15))
+    text = md.read_text()
+    assert "| PickCube | 0 | 800 | 5/15 | 15/15 | 0 / 10 | 0.00195 |" in text
+    # a second run: 2 lost, 1 gained; the pooled row counts every (run, seed) pair once
+    run1 = eps(1, 0, [1, 1, 0, 0]) + eps(1, 400, [0, 0, 1, 0]) + eps(1, 800, [0, 1, 1, 0])
+    md = write_online_report([], tmp_path, command="c", commit="x", episodes=run1)
+    text = md.read_text()
+    assert "| PickCube | 1 | 400 | 2/4 | 1/4 | 2 / 1 | 1 |" in text
+    assert "| PickCube | 2 | 7/19 | 17/19 | 1 / 11 | 0.00635 |" in text
+    with open(tmp_path / "online_rl_episodes.csv") as f:
+        reader = csv.DictReader(f)
+        rows = list(reader)
+    assert tuple(reader.fieldnames) == EPISODE_COLUMNS and len(rows) == 15 + 15 + 12
+    # a re-evaluated policy replaces its own rows, not the run's others
+    md = write_online_report([], tmp_path, command="c", commit="x", episodes=eps(1, 800, [1] * 4))
+    assert "| PickCube | 1 | 800 | 2/4 | 4/4 | 0 / 2 | 0.5 |" in md.read_text()
+    assert "| PickCube | 1 | 400 | 2/4 | 1/4 | 2 / 1 | 1 |" in md.read_text()
+
+
 @pytest.mark.sim
 @pytest.mark.slow
 @pytest.mark.skipif(
