@@ -1,0 +1,142 @@
+"""How much of the refinement helps? Decoding between the bypass and the refined latent (issue 9).
+
+Within one MPCoT checkpoint the refined budgets solve fewer episodes than the bypass (0, 1), yet
+open loop they fit the demos as well. This probe asks whether the refinement's *direction* is
+wrong or only its *size*: at inference the aggregated latent is replaced by
+
+    l_alpha = c + alpha * (l - c),
+
+the backbone context ``c`` and the reasoner's aggregate ``l`` at the budget, so ``alpha = 0`` is
+the bypass (bit for bit), ``alpha = 1`` the checkpoint as trained, and values between shrink the
+refinement (the paths and the scorer are untouched; only what the head decodes changes). The
+shrinkage is applied by a forward hook on the reasoner, inside each collector worker; nothing in
+the library changes. Success is monotone in alpha if the refinement points the wrong way; a
+peak inside (0, 1) above both ends says it points the right way but overshoots.
+
+Every cell runs the same seeds (validation seeds 5000+ by default: this chooses, it does not
+report). Resumable: finished cells are kept in the CSV.
+
+Usage::
+
+    nice .venv/bin/python scripts/refine_scale.py \\
+        outputs/validated/runs/PickCube-25/design-bypassbc-s0/policy_best ... \\
+        --budgets 5,4 --alphas 0,0.25,0.5,0.75,1 --episodes 50 \\
+        --out docs/results/refine_scale_PickCube-25.csv
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import functools
+import io
+import sys
+from pathlib import Path
+
+import torch
+
+COLUMNS = ("checkpoint", "K", "M", "alpha", "split", "episodes", "successes_once", "outcomes")
+
+
+def _shrink_hook(alpha: float):
+    def hook(module, args, tensordict):
+        latent, context = tensordict.get("latent"), tensordict.get("context")
+        tensordict.set("latent", context + alpha * (latent - context))
+        return tensordict
+
+    return hook
+
+
+def scaled_actor(path: str, budget: tuple[int, int], alpha: float) -> torch.nn.Module:
+    """The checkpoint's chunked actor with the reasoner's latent shrunk towards the context."""
+    from mpcot_rl.evaluation import _checkpoint_actor
+
+    actor = _checkpoint_actor(path, budget, None)
+    reasoners = [m for m in actor.modules() if type(m).__name__ == "LatentReasoner"]
+    if len(reasoners) != 1:
+        raise RuntimeError(f"expected one LatentReasoner in {path}, found {len(reasoners)}")
+    if alpha != 1.0:  # alpha = 1 is the checkpoint as trained, bit for bit
+        reasoners[0].register_forward_hook(_shrink_hook(alpha))
+    return actor
+
+
+def run_cell(path: str, budget, alpha: float, seeds: list[int], workers: int) -> list[int]:
+    from mpcot_rl.evaluation import _checkpoint_task, rollout_episodes
+    from mpcot_rl.metrics import episode_outcomes
+    from mpcot_rl.policy import load_policy
+
+    needs = load_policy(path, budget=budget).config.observation_needs()
+    records, _ = rollout_episodes(
+        _checkpoint_task(Path(path)),
+        functools.partial(scaled_actor, path, tuple(budget), float(alpha)),
+        seeds,
+        workers=workers,
+        state_history=needs.state_history,
+        show_progress=False,
+    )
+    return episode_outcomes(records)["episode_success_once"]
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("runs", nargs="+", help="policy folders")
+    ap.add_argument("--budgets", default="5,4", help="K,M[;K,M...]")
+    ap.add_argument("--alphas", default="0,0.25,0.5,0.75,1")
+    ap.add_argument("--episodes", type=int, default=50)
+    ap.add_argument("--split", default="validation", choices=("validation", "evaluation"))
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--out", required=True)
+    args = ap.parse_args(argv)
+    torch.set_num_threads(1)
+    from mpcot_rl.metrics import atomic_write_text
+    from mpcot_rl.seeds import episode_seeds
+
+    budgets = [tuple(int(x) for x in b.split(",")) for b in args.budgets.split(";")]
+    alphas = [float(a) for a in args.alphas.split(",")]
+    seeds = episode_seeds(args.episodes, split=args.split)
+    out = Path(args.out)
+    rows: list[dict] = []
+    if out.exists():
+        with open(out, newline="") as f:
+            rows = list(csv.DictReader(f))
+    done = {
+        (r["checkpoint"], int(r["K"]), int(r["M"]), float(r["alpha"]), r["split"]) for r in rows
+    }
+    for path in args.runs:
+        for k, m in budgets:
+            for alpha in alphas:
+                if (path, k, m, alpha, args.split) in done:
+                    continue
+                outcomes = run_cell(path, (k, m), alpha, seeds, args.workers)
+                rows.append(
+                    {
+                        "checkpoint": path,
+                        "K": k,
+                        "M": m,
+                        "alpha": alpha,
+                        "split": args.split,
+                        "episodes": len(outcomes),
+                        "successes_once": sum(outcomes),
+                        "outcomes": "".join(str(x) for x in outcomes),
+                    }
+                )
+                buf = io.StringIO()
+                w = csv.DictWriter(buf, fieldnames=list(COLUMNS))
+                w.writeheader()
+                w.writerows(rows)
+                out.parent.mkdir(parents=True, exist_ok=True)
+                atomic_write_text(out, buf.getvalue())
+                print(
+                    f"{path} ({k}, {m}) alpha {alpha}: {sum(outcomes)}/{len(outcomes)}", flush=True
+                )
+    # pooled over checkpoints, per (budget, alpha)
+    print("| (K, M) | alpha | successes (pooled) |\n|---|---|---|")
+    for key in sorted({(int(r["K"]), int(r["M"]), float(r["alpha"])) for r in rows}):
+        sel = [r for r in rows if (int(r["K"]), int(r["M"]), float(r["alpha"])) == key]
+        x, n = sum(int(r["successes_once"]) for r in sel), sum(int(r["episodes"]) for r in sel)
+        print(f"| ({key[0]}, {key[1]}) | {key[2]:g} | {x}/{n} |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
