@@ -129,13 +129,60 @@ def main(argv: list[str] | None = None) -> int:
                 print(
                     f"{path} ({k}, {m}) alpha {alpha}: {sum(outcomes)}/{len(outcomes)}", flush=True
                 )
-    # pooled over checkpoints, per (budget, alpha)
-    print("| (K, M) | alpha | successes (pooled) |\n|---|---|---|")
-    for key in sorted({(int(r["K"]), int(r["M"]), float(r["alpha"])) for r in rows}):
-        sel = [r for r in rows if (int(r["K"]), int(r["M"]), float(r["alpha"])) == key]
-        x, n = sum(int(r["successes_once"]) for r in sel), sum(int(r["episodes"]) for r in sel)
-        print(f"| ({key[0]}, {key[1]}) | {key[2]:g} | {x}/{n} |")
+    md = out.with_suffix(".md")
+    command = "nice .venv/bin/python scripts/refine_scale.py " + " ".join(argv or sys.argv[1:])
+    atomic_write_text(md, "\n".join(report_lines(rows, command)) + "\n")
+    print(f"report: {md}")
     return 0
+
+
+def report_lines(rows: list[dict], command: str) -> list[str]:
+    """Markdown: successes per (budget, alpha) per checkpoint and pooled, paired with alpha 0."""
+    import subprocess
+
+    from mpcot_rl.metrics import mcnemar_exact, wilson_interval
+
+    commit = subprocess.run(
+        ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True
+    ).stdout.strip()
+    ckpts = list(dict.fromkeys(r["checkpoint"] for r in rows))
+    keys = sorted({(int(r["K"]), int(r["M"]), float(r["alpha"]), r["split"]) for r in rows})
+    cell = {
+        (r["checkpoint"], int(r["K"]), int(r["M"]), float(r["alpha"]), r["split"]): r for r in rows
+    }
+    lines = [
+        "# Decoding between the bypass and the refined latent (`scripts/refine_scale.py`)",
+        "",
+        f"Regenerate: `{command}` (commit `{commit}`). The head decodes "
+        "`c + alpha * (l - c)`: alpha = 0 is the checkpoint's bypass, 1 the checkpoint as "
+        "trained. Successes (success_once) per checkpoint on the same seeds; paired: episodes "
+        "only alpha = 0 / only this alpha solved (pooled over checkpoints), exact McNemar p.",
+        "",
+        "| (K, M) | alpha | split | "
+        + " | ".join(Path(c).parent.name for c in ckpts)
+        + " | pooled | vs alpha = 0 |",
+        "|---" * (len(ckpts) + 5) + "|",
+    ]
+    for k, m, alpha, split in keys:
+        got = [cell.get((c, k, m, alpha, split)) for c in ckpts]
+        per = [f"{r['successes_once']}/{r['episodes']}" if r else "--" for r in got]
+        done = [r for r in got if r]
+        x, n = sum(int(r["successes_once"]) for r in done), sum(int(r["episodes"]) for r in done)
+        lo, hi = wilson_interval(x, n)
+        base = [cell.get((r["checkpoint"], k, m, 0.0, split)) for r in done]
+        if all(base) and alpha != 0.0:
+            a = [int(ch) for b in base for ch in b["outcomes"]]
+            b = [int(ch) for r in done for ch in r["outcomes"]]
+            t = mcnemar_exact(a, b)
+            vs = f"{t['n10']} / {t['n01']}, p = {t['p_value']:.3g}"
+        else:
+            vs = "--"
+        lines.append(
+            f"| ({k}, {m}) | {alpha:g} | {split} | "
+            + " | ".join(per)
+            + f" | {x}/{n} ({100 * lo:.0f}-{100 * hi:.0f} %) | {vs} |"
+        )
+    return lines
 
 
 if __name__ == "__main__":

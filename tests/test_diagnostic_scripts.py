@@ -84,3 +84,27 @@ def test_pick_failures_reads_the_phase_and_timing_of_an_episode() -> None:
     assert module.episode_row(_trajectory([0, 1, 1, 0], [0] * 4, 0.1))["phase"] == "dropped"
     carried = module.episode_row(_trajectory([0, 1, 1, 1], [0] * 4, 0.04))
     assert carried["phase"] == "carried_not_placed" and carried["success_step"] == -1
+
+
+def test_refine_scale_report_pairs_each_alpha_with_the_bypass_on_the_same_seeds() -> None:
+    module = _script("refine_scale")
+
+    def row(ckpt, alpha, outcomes):
+        return {
+            "checkpoint": f"runs/{ckpt}/policy_best",
+            "K": "5",
+            "M": "4",
+            "alpha": str(alpha),
+            "split": "validation",
+            "episodes": str(len(outcomes)),
+            "successes_once": str(outcomes.count("1")),
+            "outcomes": outcomes,
+        }
+
+    rows = [row("a-s0", 0.0, "1100"), row("a-s0", 1.0, "0110"), row("a-s1", 0.0, "1111")]
+    rows.append(row("a-s1", 1.0, "0000"))
+    text = "\n".join(module.report_lines(rows, "cmd"))
+    # pooled: 6/8 at alpha 0, 2/8 at alpha 1; 5 episodes only alpha 0 solved, 1 only alpha 1
+    assert "| (5, 4) | 1 | validation | 2/4 | 0/4 | 2/8 (" in text
+    assert "| 5 / 1, p = 0.219 |" in text
+    assert "| (5, 4) | 0 | validation | 2/4 | 4/4 | 6/8 (" in text
