@@ -187,8 +187,9 @@ def write_report(rows: list[dict], path: Path, command: str) -> None:
         "",
         *summary_lines(rows, key=arm_label, title="arm, budget"),
     ]
-    lines += ["", "## Per checkpoint: the episodes only its bypass solved", ""]
-    lines += paired_lines(rows)
+    paired = paired_lines(rows)  # only for checkpoints run at (0, 1) and a refined budget
+    if paired:
+        lines += ["", "## Per checkpoint: the episodes only its bypass solved", "", *paired]
     atomic_write_text(path, "\n".join(lines) + "\n")
 
 
