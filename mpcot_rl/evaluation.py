@@ -192,12 +192,17 @@ def history_transform() -> Transform:
 
 
 def _checkpoint_actor(
-    path: str, budget, aggregation, device: str = "cpu", instruction: str | None = None
+    path: str,
+    budget,
+    aggregation,
+    device: str = "cpu",
+    instruction: str | None = None,
+    replan_interval: int | None = None,
 ) -> torch.nn.Module:
     """Built inside each collector worker: the checkpoint under chunked execution."""
     torch.set_num_threads(1)
     policy = load_policy(path, budget=budget, aggregation=aggregation, device=device)
-    return policy.as_chunked_actor(instruction=instruction)
+    return policy.as_chunked_actor(instruction=instruction, replan_interval=replan_interval)
 
 
 # --------------------------------------------------------------------------- rollouts
@@ -603,6 +608,7 @@ def evaluate_checkpoint(
     control_mode: str | None = None,
     device: str = "cpu",
     instruction: str | None = None,
+    replan_interval: int | None = None,
 ) -> dict[str, Any]:
     """Evaluates a saved policy and returns (and optionally writes) the summary.
 
@@ -625,6 +631,8 @@ def evaluate_checkpoint(
             the CPU and each query's inputs are moved (:func:`mpcot_rl.device.on_device`).
         instruction: query the policy with this instruction instead of the task's (the
             language ablation of a multi-task policy); recorded in the summary.
+        replan_interval: query the policy again after this many executed steps of each chunk
+            (receding horizon, 1 <= r <= H); default None: execute the whole chunk of H.
 
     Returns:
         The summary: success rates with 95 % Wilson intervals, mean steps, latency, budget.
@@ -660,6 +668,12 @@ def evaluate_checkpoint(
             "it was trained in"
         )
 
+    horizon = int(policy.config.horizon)
+    if replan_interval is not None and not 1 <= int(replan_interval) <= horizon:
+        raise ValueError(
+            f"replan_interval must be between 1 and the chunk length {horizon}, "
+            f"got {replan_interval!r}"
+        )
     seeds = episode_seeds(episodes, split=split)
     k, m = policy.reasoner.depth, policy.reasoner.width
     agg = policy.reasoner.aggregation
@@ -667,7 +681,9 @@ def evaluate_checkpoint(
     t0 = time.perf_counter()
     records, kept = rollout_episodes(
         task,
-        functools.partial(_checkpoint_actor, str(path), (k, m), agg, device, instruction),
+        functools.partial(
+            _checkpoint_actor, str(path), (k, m), agg, device, instruction, replan_interval
+        ),
         seeds,
         workers=workers,
         obs_mode=obs_mode,
@@ -690,6 +706,7 @@ def evaluate_checkpoint(
         control_mode=control_mode,
         device=device,
         instruction=instruction,
+        replan_interval=replan_interval,
         wall_seconds=time.perf_counter() - t0,
     )
     if latency:
@@ -891,6 +908,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="query the policy with this instruction instead of the task's (language ablation)",
     )
+    parser.add_argument(
+        "--replan-interval",
+        type=int,
+        default=None,
+        metavar="R",
+        help="query the policy again after R executed steps of each chunk (receding horizon, "
+        "1 <= R <= H; default: execute the whole chunk)",
+    )
     parser.add_argument("--out", default=None, help="folder for episodes.csv and summary.json")
     parser.add_argument(
         "--videos", default="", help="comma-separated episode indices to save as videos (rgb)"
@@ -991,6 +1016,7 @@ def run(args: argparse.Namespace) -> int:
             control_mode=getattr(args, "control_mode", None),
             device=getattr(args, "device", "cpu"),
             instruction=getattr(args, "instruction", None),
+            replan_interval=getattr(args, "replan_interval", None),
         )
     print(format_summary(summary))
     return 0

@@ -334,3 +334,29 @@ def test_ray_collector_evaluation(checkpoint: Path) -> None:
     assert [(r.seed, r.steps, r.success_once) for r in records] == [
         (r.seed, r.steps, r.success_once) for r in local
     ]
+
+
+def test_receding_horizon_execution_requeries_the_policy_every_replan_interval(
+    checkpoint: Path,
+) -> None:
+    from tensordict import TensorDict
+
+    def queries(replan_interval):
+        actor = evaluation._checkpoint_actor(
+            str(checkpoint), (3, 2), None, "cpu", None, replan_interval
+        )
+        policy = next(m for m in actor.modules() if isinstance(m, MPCoTPolicy))
+        calls = []
+        policy.register_forward_hook(lambda *_: calls.append(1))
+        td = TensorDict(
+            {"observation": {"state": torch.randn(42)}, "language_instruction": "pick the cube"},
+            batch_size=[],
+        )
+        for t in range(6):  # six env steps of one episode, chunk length H = 8
+            td["is_init"] = torch.tensor([t == 0])
+            td = actor(td)
+        return len(calls)
+
+    assert [queries(r) for r in (None, 2, 1)] == [1, 3, 6]
+    with pytest.raises(ValueError, match="replan_interval must be between 1 and the chunk"):
+        evaluation.evaluate_checkpoint(checkpoint, episodes=1, replan_interval=9, latency=False)
