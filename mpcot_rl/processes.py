@@ -125,11 +125,22 @@ def run_worker_pool(
                 job = retry.pop(0) if retry else next_job(len(pending))
                 if job is None:
                     break
-                fut = pool.submit(worker, job)
+                try:
+                    fut = pool.submit(worker, job)
+                except BrokenProcessPool:
+                    # a worker died after the last wait returned: this job never ran; it goes
+                    # first into the fresh pool, and the crash is handled below, where the
+                    # jobs in flight come back broken
+                    retry.insert(0, job)
+                    break
                 job_of[fut] = job
                 pending.add(fut)
             if not pending:
-                return
+                if not retry:
+                    return
+                pool.shutdown(wait=False, cancel_futures=True)  # broken, nothing in flight
+                pool = make_pool()
+                continue
             done, pending = wait(pending, return_when=FIRST_COMPLETED)
             lost = []
             for fut in done:

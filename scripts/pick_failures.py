@@ -14,7 +14,9 @@ episode from the 42-D PickCube state the policy observed (``is_grasped`` 18, ``t
 - ``end_obj_goal_m``: cube-goal distance at the end; ``mean_action_norm``: mean norm of the
   executed translation actions (normalised controller units), which shows a slower policy.
 
-Writes one row per (checkpoint, budget, seed) and prints a summary table per budget.
+Writes one row per (checkpoint, budget, seed) to the CSV, prints a summary table per budget,
+and writes the Markdown report beside the CSV (``.md``: per arm, and where each refined
+budget fails the episodes its own bypass solved).
 
 Usage::
 
@@ -29,6 +31,7 @@ from __future__ import annotations
 import argparse
 import csv
 import functools
+import io
 import statistics
 import sys
 from pathlib import Path
@@ -225,8 +228,6 @@ def main(argv: list[str] | None = None) -> int:
             continue
         rows += run(path, budget, seeds, args.workers)
         out.parent.mkdir(parents=True, exist_ok=True)
-        import io
-
         buf = io.StringIO()
         w = csv.DictWriter(buf, fieldnames=list(COLUMNS))
         w.writeheader()
