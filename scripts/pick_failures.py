@@ -170,20 +170,14 @@ def paired_lines(rows: list[dict]) -> list[str]:
     return head + out
 
 
-def _commit() -> str:
-    import subprocess
-
-    out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True)
-    return out.stdout.strip() or "unknown"
-
-
 def write_report(rows: list[dict], path: Path, command: str) -> None:
     from mpcot_rl.metrics import atomic_write_text
+    from mpcot_rl.study import _git_commit
 
     lines = [
         "# Where PickCube episodes fail, per budget (`scripts/pick_failures.py`)",
         "",
-        f"Regenerate: `{command}` (commit `{_commit()}`; finished runs are read from the CSV).",
+        f"Regenerate: `{command}` (commit `{_git_commit()}`; finished runs are read from the CSV).",
         "Phases from the state the policy observed (see the script); seeds as in the CSV.",
         "",
         "## Pooled over the training seeds of each arm",

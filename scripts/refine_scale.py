@@ -138,13 +138,10 @@ def main(argv: list[str] | None = None) -> int:
 
 def report_lines(rows: list[dict], command: str) -> list[str]:
     """Markdown: successes per (budget, alpha) per checkpoint and pooled, paired with alpha 0."""
-    import subprocess
-
     from mpcot_rl.metrics import mcnemar_exact, wilson_interval
+    from mpcot_rl.study import _git_commit
 
-    commit = subprocess.run(
-        ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True
-    ).stdout.strip()
+    commit = _git_commit()
     ckpts = list(dict.fromkeys(r["checkpoint"] for r in rows))
     keys = sorted({(int(r["K"]), int(r["M"]), float(r["alpha"]), r["split"]) for r in rows})
     cell = {
