@@ -108,3 +108,81 @@ def test_refine_scale_report_pairs_each_alpha_with_the_bypass_on_the_same_seeds(
     assert "| (5, 4) | 1 | validation | 2/4 | 0/4 | 2/8 (" in text
     assert "| 5 / 1, p = 0.219 |" in text
     assert "| (5, 4) | 0 | validation | 2/4 | 4/4 | 6/8 (" in text
+
+
+def test_dagger_expert_solves_pickcube_from_a_reset_in_the_simulator() -> None:
+    """The relabelling expert is a real controller: alone it picks and places the cube."""
+    from mpcot_rl.envs import ManiSkillEnv
+
+    module = _script("dagger_carry")
+    env = ManiSkillEnv("PickCube", control_mode="pd_ee_delta_pos", terminate_on_success=False)
+    try:
+        for seed in (1000, 1001):
+            env.set_seed(seed)
+            td, solved, held = env.reset(), False, False
+            for _ in range(100):
+                held |= bool(td["observation", "state"][18] > 0.5)
+                td.set("action", module.expert_action(td["observation", "state"]))
+                nxt = env.step(td)["next"]
+                if bool(nxt["success"]):
+                    solved = True
+                    break
+                td = nxt
+            assert held and solved, f"seed {seed}: grasped {held}, solved {solved}"
+    finally:
+        env.close()
+
+
+def test_dagger_carry_relabels_a_rollout_into_a_demo_set_that_training_samples(tmp_path) -> None:
+    from mpcot_rl.collectors.storage import load_demos, write_demo_set
+    from mpcot_rl.data import DemoSequences
+
+    module = _script("dagger_carry")
+    steps = 60
+    traj = _trajectory([0] * 10 + [1] * 30 + [0] * 20, [0] * steps, 0.05)
+    traj["next", "reward"] = torch.rand(steps, 1)
+    traj["episode_seed"] = torch.full((steps, 1), 1003)
+    seg = module.carry_segment(traj["observation", "state"][:, 18] > 0.5, torch.zeros(steps).bool())
+    assert seg == (10, 60)  # from the grasp to the end, the drop at 40 included
+    rows = module.relabelled_steps(traj, *seg, episode=0, instruction="pick")
+    state = traj["observation", "state"][10:]
+    assert torch.equal(rows["action"], module.expert_action(state))
+    assert (rows["action"][:30, 3] == -1).all() and torch.equal(rows["observation", "state"], state)
+    assert torch.equal(rows["privileged", "obj_pose"], state[:, 29:36])
+    assert (
+        rows["privileged", "is_grasped"][:30].all()
+        and not rows["privileged", "is_grasped"][30:].any()
+    )
+    assert int(rows["seed"][0]) == 1003 and rows["next", "done"].sum() == 1
+    write_demo_set(tmp_path / "dagger", rows.exclude("language_instruction"), {"task": "PickCube"})
+    storage, meta = load_demos(tmp_path / "dagger")
+    assert meta["num_episodes"] == 1 and meta["num_steps"] == 50
+    batch = DemoSequences(storage, seq_len=4, stride=8, horizon=8, batch_size=3).sample()
+    assert batch["vla_action", "chunk"].shape == (3, 4, 8, 4)  # relabelled expert chunks
+    assert not batch["action_is_pad"].any()  # each window lies inside the one segment
+    assert module.carry_segment(torch.tensor([0, 1, 1]).bool(), torch.zeros(3).bool()) is None
+
+
+def test_dagger_carry_expert_actor_takes_over_from_the_first_grasp_until_the_reset() -> None:
+    module = _script("dagger_carry")
+
+    class Constant(torch.nn.Module):
+        def forward(self, td):
+            td["action"] = torch.full((1, 4), 0.5)
+            return td
+
+    actor = module.CarryExpertActor(Constant())
+
+    def act(grasped: float, init: bool) -> torch.Tensor:
+        state = torch.zeros(1, 42)
+        state[0, 18] = grasped
+        td = TensorDict(
+            {"observation": {"state": state}, "is_init": torch.tensor([[init]])}, batch_size=[1]
+        )
+        return actor(td)["action"][0]
+
+    policy = torch.full((4,), 0.5)
+    assert torch.equal(act(0.0, True), policy)
+    assert act(1.0, False)[3] == -1  # held: the carry expert
+    assert not torch.equal(act(0.0, False), policy)  # dropped: still the expert (re-grasp)
+    assert torch.equal(act(0.0, True), policy)  # a new episode: the policy again

@@ -1,0 +1,418 @@
+"""On-policy carry labels for the refined paths: one DAgger round on PickCube (issue 9).
+
+``pick_failures.py`` located the refined budgets' closed-loop deficit on the bypass-anchored
+PickCube-25 checkpoints: grasping is unaffected, the refined (5, 4) loses the episodes its own
+bypass solves in the carry (it drops the cube) and in the final placement (it stops 3-6 cm from
+the goal, the tolerance is 2.5 cm). The 25 motion-planned demos never visit those states: the
+planner's carry ends at the goal. This script gives the refined paths a training signal on the
+states the policy itself reaches there, DAgger's way (Ross et al., 2011):
+
+1. ``collect``: roll each checkpoint out at the refined budget on *training-range* seeds (1000+,
+   never the validation 5000+ or evaluation 10000+ seeds), keep every episode's carry segment
+   (from the first grasp to the first success plus ``TAIL`` steps, the first grasp loss or the
+   episode end), relabel every step with the carry expert below, and write the segments as a
+   demo set (:func:`mpcot_rl.collectors.storage.write_demo_set`: the same keys as ``mpcot
+   demos``, the privileged poses read from the observed state; rewards and successes are those
+   of the policy's executed step). Segments of the checkpoints are interleaved so that the
+   first ``N`` episodes hold each checkpoint's share (training reads the first
+   ``data.max_episodes`` of every set).
+2. Train with the set added to the demos (``data.extra_paths``; every batch holds a share of
+   each set by step count) through ``validated_selection.py --variant`` (checkpoint chosen on
+   validation seeds, cells on evaluation seeds, paired tests against the same direct runs).
+3. ``expert``: the carry expert's own ceiling: the checkpoint acts until the cube is grasped, the
+   expert from then on (validation seeds). It says how much of the deficit a perfect carry
+   could recover, and checks the expert.
+
+The carry expert is memoryless, so a label needs no simulator: with the cube held it commands
+``clip_norm(GAIN * (goal - obj), MAX_NORM)`` in normalised ``pd_ee_delta_pos`` units (1.0 is
+0.1 m) and keeps the gripper closed (-1). ``GAIN`` and ``MAX_NORM`` are read off the 25 demos'
+carry phase (their commands near the goal are 5-9 x the remaining distance, their peak carry
+command about 0.4), not tuned on any closed loop.
+
+Usage::
+
+    nice .venv/bin/python scripts/dagger_carry.py collect \\
+        outputs/validated/runs/PickCube-25/design-bypassbc-s{0,1,2}/policy_best \\
+        --budget 5,4 --seeds-per-run 12 --out data/dagger/PickCube-25
+    nice .venv/bin/python scripts/validated_selection.py --setting PickCube:25 \\
+        --data-dir data/lowdata --episodes 100 --variant bypassbc-dagger \\
+        --mpcot-extra 'loss.lambda_bypass=1.0 data.extra_paths=[data/dagger/PickCube-25]'
+    nice .venv/bin/python scripts/dagger_carry.py expert \\
+        outputs/validated/runs/PickCube-25/design-bypassbc-s{0,1,2}/policy_best \\
+        --budget 5,4 --episodes 50 --out docs/results/dagger_carry_expert_PickCube-25.csv
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import functools
+import io
+import json
+import sys
+from pathlib import Path
+
+import torch
+
+GAIN = 6.0
+"""Carry command per metre of cube-to-goal distance, in normalised action units."""
+MAX_NORM = 0.4
+"""Largest carry command (normalised units; the demos' carry peaks near it)."""
+TAIL = 3
+"""Steps kept after the first success (the demos run a few steps past it)."""
+HOVER = 0.05
+"""Height above the cube the re-grasp approaches from (m)."""
+MIN_STEPS = 32
+"""Shortest segment kept: one training window, ``(seq_len - 1) * stride + horizon`` = 3 * 8 + 8."""
+SEED_START = 1000
+"""Rollout seeds of the collection: training range, disjoint from validation and evaluation."""
+
+# PickCube's 42-D observed state: qpos 0:9, qvel 9:18, is_grasped 18, tcp pose 19:26,
+# goal position 26:29, cube pose 29:36, tcp-to-cube 36:39, cube-to-goal 39:42
+GRASPED, TCP, GOAL, OBJ = 18, slice(19, 26), slice(26, 29), slice(29, 36)
+EXPERT_COLUMNS = ("checkpoint", "K", "M", "arm", "seed", "success_once", "grasped")
+
+
+def carry_action(state: torch.Tensor) -> torch.Tensor:
+    """The carry expert's ``pd_ee_delta_pos`` action ``[..., 4]`` for PickCube states ``[..., 42]``.
+
+    Examples:
+        >>> s = torch.zeros(42)
+        >>> s[26:29] = torch.tensor([0.0, 0.0, 0.3]); s[29:32] = torch.tensor([0.0, 0.0, 0.29])
+        >>> carry_action(s)  # 1 cm below the goal: 6 x 0.01 upwards, gripper closed
+        tensor([ 0.0000,  0.0000,  0.0600, -1.0000])
+    """
+    return _command(state[..., GOAL] - state[..., OBJ][..., :3], -1.0)
+
+
+def expert_action(state: torch.Tensor) -> torch.Tensor:
+    """The memoryless expert: :func:`carry_action` while the cube is held, else a re-grasp.
+
+    The re-grasp (after a drop) moves the open gripper ``HOVER`` m above the cube until it is
+    within 1 cm of it in the plane, descends until the tool point is within 8 mm of the cube's
+    centre, and then closes without moving (the cube stays within 8 mm while the fingers close,
+    so no memory is needed).
+
+    Examples:
+        >>> s = torch.zeros(42); s[18] = 1.0  # held: the carry
+        >>> bool(torch.equal(expert_action(s), carry_action(s)))
+        True
+        >>> s[18] = 0.0; s[29:32] = torch.tensor([0.1, 0.0, 0.02])  # dropped 10 cm away
+        >>> expert_action(s)  # to the hover point above it, open
+        tensor([0.3277, 0.0000, 0.2294, 1.0000])
+    """
+    tcp, obj = state[..., TCP][..., :3], state[..., OBJ][..., :3]
+    offset = obj - tcp
+    hover = offset + torch.tensor([0.0, 0.0, HOVER], dtype=state.dtype)
+    planar = offset[..., :2].norm(dim=-1, keepdim=True)
+    near = offset.norm(dim=-1, keepdim=True) <= 0.008
+    target = torch.where(planar > 0.01, hover, torch.where(near, torch.zeros_like(offset), offset))
+    grip = torch.where(near & (planar <= 0.01), -1.0, 1.0)
+    regrasp = torch.cat([_command(target, 1.0)[..., :3], grip.to(state.dtype)], dim=-1)
+    held = state[..., GRASPED : GRASPED + 1] > 0.5
+    return torch.where(held, carry_action(state), regrasp)
+
+
+def _command(delta: torch.Tensor, grip: float) -> torch.Tensor:
+    delta = GAIN * delta
+    norm = delta.norm(dim=-1, keepdim=True).clamp_min(1e-9)
+    delta = delta * (MAX_NORM / norm).clamp(max=1.0)
+    return torch.cat([delta, torch.full_like(delta[..., :1], grip)], dim=-1)
+
+
+def carry_segment(grasped: torch.Tensor, success: torch.Tensor) -> tuple[int, int] | None:
+    """``[start, end)`` of an episode from its first grasp: to the first success + ``TAIL`` or the
+    end (a drop stays in, relabelled with the re-grasp); ``None`` when nothing is grasped or the
+    segment is under ``MIN_STEPS`` (a quick, successful carry).
+
+    Examples:
+        >>> g = torch.tensor([0] * 5 + [1] * 40 + [0] * 5).bool()
+        >>> carry_segment(g, torch.zeros(50, dtype=torch.bool))
+        (5, 50)
+        >>> carry_segment(g, torch.arange(50) >= 20)  # success 15 steps after the grasp
+    """
+    idx = grasped.nonzero().reshape(-1)
+    if idx.numel() == 0:
+        return None
+    start, end = int(idx[0]), int(grasped.numel())
+    won = success[start:].nonzero().reshape(-1)
+    if won.numel():
+        end = min(end, start + int(won[0]) + 1 + TAIL)
+    return (start, end) if end - start >= MIN_STEPS else None
+
+
+def relabelled_steps(traj, start: int, end: int, episode: int, instruction: str):
+    """The demo-set rows of one carry segment, the expert's action on every step."""
+    from tensordict import NonTensorStack, TensorDict
+
+    state = traj["observation", "state"].reshape(traj.shape[0], -1)[start:end]
+    n = state.shape[0]
+    goal = torch.cat([state[:, GOAL], torch.tensor([[1.0, 0, 0, 0]]).expand(n, 4)], -1)
+    last = torch.zeros(n, 1, dtype=torch.bool)
+    last[-1] = True
+    seed = int(traj["episode_seed"].reshape(-1)[0])
+    td = TensorDict(
+        {
+            "frame": torch.arange(n, dtype=torch.int64),
+            "seed": torch.full((n,), seed, dtype=torch.int64),
+            "episode": torch.full((n,), episode, dtype=torch.int64),
+            "action": expert_action(state),
+            "is_init": torch.arange(n)[:, None] == 0,
+            "observation": {"state": state.clone()},
+            "privileged": {
+                "tcp_pose": state[:, TCP].clone(),
+                "tcp_poses": state[:, None, TCP].clone(),
+                "obj_pose": state[:, OBJ].clone(),
+                "goal_pose": goal,
+                "is_grasped": state[:, GRASPED : GRASPED + 1] > 0.5,
+            },
+            "next": {
+                "reward": traj["next", "reward"].reshape(-1, 1)[start:end].float(),
+                "success": traj["next", "success"].reshape(-1, 1)[start:end].bool(),
+                "terminated": last.clone(),
+                "truncated": torch.zeros(n, 1, dtype=torch.bool),
+                "done": last.clone(),
+            },
+        },
+        batch_size=[n],
+    )
+    td.set("language_instruction", NonTensorStack.from_list([instruction] * n))
+    return td
+
+
+def _rollouts(policy_dir: str, budget: tuple[int, int], seeds: list[int], factory=None) -> dict:
+    from mpcot_rl.evaluation import _checkpoint_actor, _checkpoint_control_mode, rollout_episodes
+    from mpcot_rl.policy import load_policy
+
+    needs = load_policy(policy_dir, budget=budget).config.observation_needs()
+    records, kept = rollout_episodes(
+        "PickCube",
+        factory or functools.partial(_checkpoint_actor, policy_dir, budget, None),
+        seeds,
+        workers=2,
+        control_mode=_checkpoint_control_mode(Path(policy_dir)),
+        state_history=needs.state_history,
+        keep=lambda s: True,
+        show_progress=False,
+    )
+    return {"records": {r.seed: r for r in records}, "kept": kept}
+
+
+def collect(runs: list[str], budget: tuple[int, int], per_run: int, out: Path) -> dict:
+    """Roll every checkpoint out, relabel the carry segments, write the demo set at ``out``."""
+    from mpcot_rl.collectors.storage import environment_versions, write_demo_set
+    from mpcot_rl.envs import get_task
+
+    instruction = get_task("PickCube").instruction
+    seeds = list(range(SEED_START, SEED_START + per_run))
+    per_checkpoint, counts = [], []
+    for path in runs:
+        kept = _rollouts(path, budget, seeds)["kept"]
+        segments = []
+        for s in seeds:
+            traj = kept[s]
+            grasped = traj["observation", "state"].reshape(traj.shape[0], -1)[:, GRASPED] > 0.5
+            seg = carry_segment(grasped, traj["next", "success"].reshape(-1).bool())
+            if seg is not None:
+                segments.append((traj, *seg))
+        per_checkpoint.append(segments)
+        counts.append({"checkpoint": path, "rollouts": len(seeds), "segments": len(segments)})
+        print(f"{path}: {len(segments)} carry segments of {len(seeds)} rollouts", flush=True)
+    order = _interleave(per_checkpoint)
+    steps = torch.cat(
+        [relabelled_steps(t, a, b, i, instruction) for i, (t, a, b) in enumerate(order)]
+    )
+    lengths = [b - a for _, a, b in order]
+    meta = {
+        "source": "dagger_carry",
+        "task": "PickCube",
+        "env_id": get_task("PickCube").env_id,
+        "control_mode": "pd_ee_delta_pos",
+        "obs_mode": "state",
+        "instruction": instruction,
+        "num_episodes": len(order),
+        "budget": list(budget),
+        "expert": {"gain": GAIN, "max_norm": MAX_NORM, "tail": TAIL, "min_steps": MIN_STEPS},
+        "rollout_seeds": seeds,
+        "checkpoints": counts,
+        "episode_length": {
+            "mean": sum(lengths) / len(lengths),
+            "min": min(lengths),
+            "max": max(lengths),
+        },
+        "note": "observations are the policy's own; actions are the carry expert's labels; "
+        "rewards and successes are those of the policy's executed step",
+        "versions": environment_versions(),
+    }
+    write_demo_set(out, steps, meta)
+    return meta
+
+
+def _interleave(groups: list[list]) -> list:
+    out = []
+    for i in range(max(len(g) for g in groups)):
+        out += [g[i] for g in groups if i < len(g)]
+    return out
+
+
+class CarryExpertActor(torch.nn.Module):
+    """The checkpoint's chunked actor until the cube is first grasped, :func:`expert_action`
+    from then on (until the episode ends: a drop is re-grasped by the expert)."""
+
+    def __init__(self, actor: torch.nn.Module) -> None:
+        super().__init__()
+        self.actor = actor
+        self.held_once: torch.Tensor | None = None
+
+    def forward(self, tensordict):
+        tensordict = self.actor(tensordict)  # the policy's chunk queue runs on regardless
+        state = tensordict["observation", "state"]
+        held = state[..., GRASPED : GRASPED + 1] > 0.5
+        start = tensordict.get("is_init", torch.zeros_like(held)).reshape(held.shape)
+        if self.held_once is None or self.held_once.shape != held.shape:
+            self.held_once = torch.zeros_like(held)
+        self.held_once = (self.held_once & ~start) | held
+        action = tensordict["action"]
+        tensordict["action"] = torch.where(self.held_once, expert_action(state).to(action), action)
+        return tensordict
+
+
+def _expert_actor(path: str, budget: tuple[int, int]) -> torch.nn.Module:
+    from mpcot_rl.evaluation import _checkpoint_actor
+
+    return CarryExpertActor(_checkpoint_actor(path, budget, None))
+
+
+def expert_rows(runs: list[str], budget: tuple[int, int], episodes: int, done: set) -> list:
+    """Per seed, the checkpoint alone and with the carry expert (validation seeds 5000+)."""
+    from mpcot_rl.seeds import VALIDATION_SEED_START
+
+    seeds = list(range(VALIDATION_SEED_START, VALIDATION_SEED_START + episodes))
+    rows = []
+    for path in runs:
+        for arm in ("policy", "carry_expert"):
+            if (path, arm) in done:
+                continue
+            factory = functools.partial(_expert_actor, path, budget) if arm != "policy" else None
+            out = _rollouts(path, budget, seeds, factory)
+            for s in seeds:
+                state = out["kept"][s]["observation", "state"]
+                rows.append(
+                    {
+                        "checkpoint": path,
+                        "K": budget[0],
+                        "M": budget[1],
+                        "arm": arm,
+                        "seed": s,
+                        "success_once": int(out["records"][s].success_once),
+                        "grasped": int(bool((state[..., GRASPED] > 0.5).any())),
+                    }
+                )
+            yield rows
+            rows = []
+
+
+def expert_report(rows: list[dict], command: str) -> str:
+    from mpcot_rl.metrics import mcnemar_exact, wilson_interval
+    from mpcot_rl.study import _git_commit
+
+    lines = [
+        "# The carry expert's ceiling on PickCube-25 (issue 9)",
+        "",
+        f"Regenerate: `{command}` (commit `{_git_commit()}`). Validation seeds; `policy`: the "
+        "checkpoint at the budget alone; `carry_expert`: the same checkpoint until the cube is "
+        f"grasped, then `scripts/dagger_carry.py`'s carry expert (gain {GAIN}, max "
+        f"{MAX_NORM}). Paired McNemar on the same seeds.",
+        "",
+        "| checkpoint | (K, M) | policy | carry expert | 95% CI (expert) "
+        "| policy only / expert only | p |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    keys = sorted({(r["checkpoint"], int(r["K"]), int(r["M"])) for r in rows})
+    pooled = {"policy": [], "carry_expert": []}
+    for ckpt, k, m in keys:
+        arm = {
+            a: sorted(
+                (int(r["seed"]), int(r["success_once"]))
+                for r in rows
+                if r["checkpoint"] == ckpt and r["arm"] == a
+            )
+            for a in pooled
+        }
+        if not all(arm.values()):
+            continue
+        a, b = [x for _, x in arm["policy"]], [x for _, x in arm["carry_expert"]]
+        for name, v in (("policy", a), ("carry_expert", b)):
+            pooled[name] += v
+        lo, hi = wilson_interval(sum(b), len(b))
+        test = mcnemar_exact(a, b)
+        lines.append(
+            f"| {ckpt} | ({k}, {m}) | {sum(a)}/{len(a)} | {sum(b)}/{len(b)} | "
+            f"[{lo:.2f}, {hi:.2f}] | {test['n10']} / {test['n01']} | {test['p_value']:.3g} |"
+        )
+    a, b = pooled["policy"], pooled["carry_expert"]
+    if a and len(a) == len(b):
+        test = mcnemar_exact(a, b)
+        lines.append(
+            f"| pooled | | {sum(a)}/{len(a)} | {sum(b)}/{len(b)} | | "
+            f"{test['n10']} / {test['n01']} | {test['p_value']:.3g} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def _read(path: Path) -> list[dict]:
+    if not path.exists():
+        return []
+    with path.open(newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def _write(path: Path, rows: list[dict]) -> None:
+    from mpcot_rl.metrics import atomic_write_text
+
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=EXPERT_COLUMNS)
+    writer.writeheader()
+    writer.writerows(rows)
+    atomic_write_text(path, buf.getvalue())
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("stage", choices=("collect", "expert"))
+    ap.add_argument("runs", nargs="+", help="checkpoint folders (policy_best)")
+    ap.add_argument("--budget", default="5,4", help="K,M the checkpoints roll out at")
+    ap.add_argument("--seeds-per-run", type=int, default=12, help="collect: rollouts each")
+    ap.add_argument("--episodes", type=int, default=50, help="expert: validation episodes each")
+    ap.add_argument("--out", type=Path, required=True, help="collect: demo set; expert: CSV")
+    args = ap.parse_args(argv)
+    try:
+        budget = tuple(int(x) for x in args.budget.split(","))
+        if len(budget) != 2:
+            raise ValueError
+    except ValueError:
+        ap.error(f"--budget {args.budget!r}: expected K,M, e.g. 5,4")
+    for path in args.runs:
+        if not (Path(path) / "model.safetensors").is_file():
+            ap.error(f"{path} is not a policy folder (no model.safetensors)")
+    command = "nice .venv/bin/python scripts/dagger_carry.py " + " ".join(
+        argv if argv is not None else sys.argv[1:]
+    )
+    if args.stage == "collect":
+        meta = collect(args.runs, budget, args.seeds_per_run, args.out)
+        print(json.dumps({k: meta[k] for k in ("num_episodes", "checkpoints")}, indent=1))
+        return 0
+    rows = _read(args.out)
+    done = {(r["checkpoint"], r["arm"]) for r in rows}
+    for new in expert_rows(args.runs, budget, args.episodes, done):
+        rows += new
+        _write(args.out, rows)  # resumable: one (checkpoint, arm) cell at a time
+    from mpcot_rl.metrics import atomic_write_text
+
+    atomic_write_text(args.out.with_suffix(".md"), expert_report(rows, command))
+    print(args.out.with_suffix(".md").read_text())
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
