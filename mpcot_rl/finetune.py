@@ -33,7 +33,6 @@ from __future__ import annotations
 
 import argparse
 import copy
-import csv
 import dataclasses
 import json
 import logging
@@ -48,7 +47,7 @@ from torch import nn
 from torchrl.data import Unbounded
 from torchrl.envs import Transform
 
-from mpcot_rl.metrics import atomic_write_text
+from mpcot_rl.metrics import atomic_write_text, read_rows_csv, write_rows_csv
 
 logger = logging.getLogger(__name__)
 
@@ -753,7 +752,7 @@ def _final_rows(checkpoint, out_dir: Path, task, config, env_steps, best_batch, 
         x, n, s = _evaluate(folder, task, config.budget, config.test_episodes, "evaluation", 2)
         rows.append({**_row_head(task, config, steps), "episodes": n, "successes_once": x})
         episodes += _episode_rows(rows[-1], s)
-    _write_csv(out_dir / "online_rl_rows.csv", rows, ONLINE_RL_COLUMNS)
+    write_rows_csv(out_dir / "online_rl_rows.csv", rows, ONLINE_RL_COLUMNS)
     text = json.dumps({"key": key, "rows": rows, "episodes": episodes}, indent=2)
     atomic_write_text(cache, text + "\n")
     return rows, episodes
@@ -843,33 +842,16 @@ def _curve_rows(task: str, config: FinetuneConfig, history: list[dict[str, Any]]
 
 
 # --------------------------------------------------------------------------- report
-def _read_csv(path: Path) -> list[dict[str, Any]]:
-    if not path.exists():
-        return []
-    with open(path, newline="") as f:
-        return list(csv.DictReader(f))
-
-
-def _write_csv(path: Path, rows: list[dict[str, Any]], columns: tuple[str, ...]) -> None:
-    import io
-
-    buf = io.StringIO()
-    writer = csv.DictWriter(buf, fieldnames=list(columns), extrasaction="ignore")
-    writer.writeheader()
-    writer.writerows(rows)
-    atomic_write_text(path, buf.getvalue())
-
-
 def _run_key(r: dict[str, Any]) -> tuple[str, int]:
     return r["task"], int(r["train_seed"])
 
 
 def _merge_by_step(path: Path, rows: list[dict[str, Any]], columns: tuple[str, ...]):
     """Rows of ``path`` with ``rows`` merged in, keyed on (task, train_seed, env_steps)."""
-    merged = {(*_run_key(r), int(r["env_steps"])): r for r in _read_csv(path)}
+    merged = {(*_run_key(r), int(r["env_steps"])): r for r in read_rows_csv(path)}
     merged.update({(*_run_key(r), int(r["env_steps"])): r for r in rows})
     ordered = [merged[k] for k in sorted(merged)]
-    _write_csv(path, ordered, columns)
+    write_rows_csv(path, ordered, columns)
     return ordered
 
 
@@ -880,10 +862,10 @@ def _merge_episodes(path: Path, episodes: list[dict[str, Any]]) -> list[dict[str
         return (*_run_key(r), int(r["env_steps"]))
 
     new = {policy(r) for r in episodes}
-    kept = [r for r in _read_csv(path) if policy(r) not in new] + list(episodes)
+    kept = [r for r in read_rows_csv(path) if policy(r) not in new] + list(episodes)
     kept.sort(key=lambda r: (*policy(r), int(r["episode_seed"])))
     if episodes:
-        _write_csv(path, kept, EPISODE_COLUMNS)
+        write_rows_csv(path, kept, EPISODE_COLUMNS)
     return kept
 
 
@@ -1057,7 +1039,7 @@ def write_online_report(
     agreed = (
         _merge_by_step(agree_path, agreement, AGREEMENT_COLUMNS)
         if agreement
-        else _read_csv(agree_path)
+        else read_rows_csv(agree_path)
     )
     if agreed:
         lines += [
@@ -1083,12 +1065,12 @@ def write_online_report(
             )
     lines += _paired_lines(_merge_episodes(out_dir / "online_rl_episodes.csv", episodes or []))
     curves_path = out_dir / "online_rl_curves.csv"
-    kept = _read_csv(curves_path)
+    kept = read_rows_csv(curves_path)
     if curves:
         runs = {_run_key(r) for r in curves}
         kept = [r for r in kept if _run_key(r) not in runs] + list(curves)
         kept.sort(key=lambda r: (*_run_key(r), int(r["env_steps"])))
-        _write_csv(curves_path, kept, CURVE_COLUMNS)
+        write_rows_csv(curves_path, kept, CURVE_COLUMNS)
     if kept and _plot_curves(kept, out_dir / "online_rl_curves.png"):
         lines += [
             "",

@@ -14,7 +14,7 @@ import json
 import math
 import os
 import tempfile
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any
@@ -157,6 +157,46 @@ def atomic_write_text(path: str | os.PathLike[str], text: str) -> None:
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def write_rows_csv(
+    path: str | os.PathLike[str],
+    rows: Iterable[Mapping[str, Any]],
+    columns: Sequence[str],
+    *,
+    extrasaction: str = "ignore",
+) -> None:
+    """Writes dict rows as CSV with exactly ``columns`` (header first), atomically.
+
+    The one CSV writer of results tables (``test_time_scaling.csv``, ``online_rl.csv``, the
+    diagnostic scripts' tables): keys outside ``columns`` are dropped (``extrasaction="raise"``
+    refuses them), missing ones are written empty.
+
+    Examples:
+        >>> import tempfile, pathlib
+        >>> out = pathlib.Path(tempfile.mkdtemp()) / "t.csv"
+        >>> write_rows_csv(out, [{"task": "PickCube", "K": 5, "note": "dropped"}], ("task", "K"))
+        >>> out.read_text().splitlines()
+        ['task,K', 'PickCube,5']
+        >>> read_rows_csv(out)
+        [{'task': 'PickCube', 'K': '5'}]
+    """
+    import io
+
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=list(columns), extrasaction=extrasaction)
+    writer.writeheader()
+    writer.writerows(rows)
+    atomic_write_text(path, buf.getvalue())
+
+
+def read_rows_csv(path: str | os.PathLike[str]) -> list[dict[str, str]]:
+    """The rows of a CSV file as dicts of strings; ``[]`` when the file does not exist."""
+    path = Path(path)
+    if not path.exists():
+        return []
+    with path.open(encoding="utf-8", newline="") as f:
+        return list(csv.DictReader(f))
 
 
 def write_records_csv(path: str | os.PathLike[str], records: Iterable[EpisodeRecord]) -> None:

@@ -42,7 +42,13 @@ from typing import TYPE_CHECKING, Any
 
 import torch
 
-from mpcot_rl.metrics import atomic_write_text, mcnemar_exact, mean_sd, wilson_interval
+from mpcot_rl.metrics import (
+    atomic_write_text,
+    mcnemar_exact,
+    mean_sd,
+    wilson_interval,
+    write_rows_csv,
+)
 
 if TYPE_CHECKING:
     from mpcot_rl.study import Setting, Study
@@ -351,16 +357,8 @@ def write_selection_report(
     rows: Sequence[dict[str, Any]], out_dir: Path, *, command: str, commit: str, fits=None
 ) -> Path:
     """``path_selection.csv`` (exact :data:`CSV_COLUMNS`) and ``path_selection.md``."""
-    import csv
-    import io
-
     out_dir = Path(out_dir)
-    buf = io.StringIO()
-    writer = csv.DictWriter(buf, fieldnames=list(CSV_COLUMNS), extrasaction="ignore")
-    writer.writeheader()
-    for r in rows:
-        writer.writerow(r)
-    atomic_write_text(out_dir / "path_selection.csv", buf.getvalue())
+    write_rows_csv(out_dir / "path_selection.csv", rows, CSV_COLUMNS)
 
     lines = [
         "# Path selection: can choosing among the M paths help?",

@@ -42,7 +42,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from mpcot_rl.metrics import atomic_write_text, mcnemar_exact, mean_sd
+from mpcot_rl.metrics import atomic_write_text, mcnemar_exact, mean_sd, write_rows_csv
 
 logger = logging.getLogger(__name__)
 
@@ -675,15 +675,7 @@ def _row(setting: Setting, variant: str, seed: int, k: int, m: int, agg: str, s:
 # --------------------------------------------------------------------------- report
 def write_csv(rows: Sequence[dict[str, Any]], path: Path) -> None:
     """``test_time_scaling.csv`` with exactly :data:`CSV_COLUMNS`."""
-    import csv
-    import io
-
-    buf = io.StringIO()
-    writer = csv.DictWriter(buf, fieldnames=list(CSV_COLUMNS), extrasaction="ignore")
-    writer.writeheader()
-    for row in rows:
-        writer.writerow(row)
-    atomic_write_text(path, buf.getvalue())
+    write_rows_csv(path, rows, CSV_COLUMNS)
 
 
 _mean_sd = mean_sd  # kept for importers of the private name

@@ -45,9 +45,7 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import csv
 import functools
-import io
 import json
 import sys
 from pathlib import Path
@@ -360,23 +358,6 @@ def expert_report(rows: list[dict], command: str) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _read(path: Path) -> list[dict]:
-    if not path.exists():
-        return []
-    with path.open(newline="") as f:
-        return list(csv.DictReader(f))
-
-
-def _write(path: Path, rows: list[dict]) -> None:
-    from mpcot_rl.metrics import atomic_write_text
-
-    buf = io.StringIO()
-    writer = csv.DictWriter(buf, fieldnames=EXPERT_COLUMNS)
-    writer.writeheader()
-    writer.writerows(rows)
-    atomic_write_text(path, buf.getvalue())
-
-
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("stage", choices=("collect", "expert"))
@@ -402,13 +383,14 @@ def main(argv: list[str] | None = None) -> int:
         meta = collect(args.runs, budget, args.seeds_per_run, args.out)
         print(json.dumps({k: meta[k] for k in ("num_episodes", "checkpoints")}, indent=1))
         return 0
-    rows = _read(args.out)
+    from mpcot_rl.metrics import atomic_write_text, read_rows_csv, write_rows_csv
+
+    rows = read_rows_csv(args.out)
     done = {(r["checkpoint"], r["arm"]) for r in rows}
     for new in expert_rows(args.runs, budget, args.episodes, done):
         rows += new
-        _write(args.out, rows)  # resumable: one (checkpoint, arm) cell at a time
-    from mpcot_rl.metrics import atomic_write_text
-
+        # resumable: one (checkpoint, arm) cell at a time
+        write_rows_csv(args.out, rows, EXPERT_COLUMNS, extrasaction="raise")
     atomic_write_text(args.out.with_suffix(".md"), expert_report(rows, command))
     print(args.out.with_suffix(".md").read_text())
     return 0

@@ -29,7 +29,6 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import os
 import subprocess
@@ -38,7 +37,7 @@ import time
 from pathlib import Path
 
 from mpcot_rl.collectors.libero_expert import SCRIPTED_SUITES as SUITES  # the expert's suites
-from mpcot_rl.metrics import atomic_write_text, mcnemar_exact, wilson_interval
+from mpcot_rl.metrics import atomic_write_text, mcnemar_exact, wilson_interval, write_rows_csv
 from mpcot_rl.study import DESIGN_CANDIDATES
 
 TASK_ID, SIZE = 0, 64
@@ -266,14 +265,7 @@ def report(p: Plan) -> str:
             f"| {variant} | {name} | ({k}, {m}) | {s}/{n} | {100 * s / n:.0f} % "
             f"[{100 * lo:.0f}, {100 * hi:.0f}] | {summary.get('episodes_per_hour', 0):.0f} |"
         )
-    p.report_dir.mkdir(parents=True, exist_ok=True)
-    import io
-
-    buf = io.StringIO()
-    writer = csv.DictWriter(buf, fieldnames=list(COLUMNS))
-    writer.writeheader()
-    writer.writerows(rows)
-    atomic_write_text(p.report_dir / f"{p.report_name}.csv", buf.getvalue())
+    write_rows_csv(p.report_dir / f"{p.report_name}.csv", rows, COLUMNS, extrasaction="raise")
     tests = []
     for variant, design, drop in arms:
         if variant != "mpcot":

@@ -38,8 +38,6 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import csv
-import io
 import json
 import os
 import subprocess
@@ -48,7 +46,7 @@ import time
 from pathlib import Path
 
 from mpcot_rl.collectors.libero_expert import SCRIPTED_SUITES as SUITES  # the expert's suites
-from mpcot_rl.metrics import atomic_write_text, mcnemar_exact, wilson_interval
+from mpcot_rl.metrics import atomic_write_text, mcnemar_exact, wilson_interval, write_rows_csv
 from mpcot_rl.study import DESIGN_CANDIDATES
 
 SIZE, TRAIN_START = 64, 25
@@ -255,12 +253,7 @@ def report(p: Plan) -> str:
         lines.append(
             f"| {variant} | ({k}, {m}) | {instruction} | {' | '.join(per_task)} | {pooled} |"
         )
-    buf = io.StringIO()
-    writer = csv.DictWriter(buf, fieldnames=list(COLUMNS))
-    writer.writeheader()
-    writer.writerows(rows)
-    p.report_dir.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(p.report_dir / f"{p.report_name}.csv", buf.getvalue())
+    write_rows_csv(p.report_dir / f"{p.report_name}.csv", rows, COLUMNS, extrasaction="raise")
     tests = []
     for a, b in (
         (("direct", 0, 1, "own"), ("mpcot", 5, 4, "own")),

@@ -31,8 +31,6 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import csv
-import io
 import json
 import os
 import subprocess
@@ -48,6 +46,7 @@ from mpcot_rl.metrics import (
     mcnemar_exact,
     read_records_csv,
     wilson_interval,
+    write_rows_csv,
 )
 from mpcot_rl.study import DESIGN_CANDIDATES
 
@@ -244,12 +243,7 @@ def report(p: Plan) -> str:
             lines.append(
                 f"| {variant} | ({k}, {m}) | {text} | {seed} | {' | '.join(per_task)} | {summary} |"
             )
-    buf = io.StringIO()
-    writer = csv.DictWriter(buf, fieldnames=list(COLUMNS))
-    writer.writeheader()
-    writer.writerows(rows)
-    p.report_dir.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(p.report_dir / "vision_language_suite.csv", buf.getvalue())
+    write_rows_csv(p.report_dir / "vision_language_suite.csv", rows, COLUMNS, extrasaction="raise")
     tests = []
     for a, b in (
         (("direct", 0, 1, "own"), ("mpcot", 5, 4, "own")),

@@ -31,7 +31,6 @@ from __future__ import annotations
 import argparse
 import csv
 import functools
-import io
 import statistics
 import sys
 from pathlib import Path
@@ -199,7 +198,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", required=True, help="CSV path (resumable: finished runs are kept)")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
-    from mpcot_rl.metrics import atomic_write_text
+    from mpcot_rl.metrics import write_rows_csv
     from mpcot_rl.seeds import episode_seeds
 
     seeds = episode_seeds(args.episodes, split=args.split)
@@ -221,12 +220,7 @@ def main(argv: list[str] | None = None) -> int:
         if any((r["checkpoint"], r["K"], r["M"]) == (path, *budget) for r in rows):
             continue
         rows += run(path, budget, seeds, args.workers)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        buf = io.StringIO()
-        w = csv.DictWriter(buf, fieldnames=list(COLUMNS))
-        w.writeheader()
-        w.writerows(rows)
-        atomic_write_text(out, buf.getvalue())
+        write_rows_csv(out, rows, COLUMNS, extrasaction="raise")
         print(item, "done", flush=True)
     print("\n".join(summary_lines(rows)))
     md = out.with_suffix(".md")

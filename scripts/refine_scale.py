@@ -29,7 +29,6 @@ from __future__ import annotations
 import argparse
 import csv
 import functools
-import io
 import sys
 from pathlib import Path
 
@@ -88,7 +87,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", required=True)
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
-    from mpcot_rl.metrics import atomic_write_text
+    from mpcot_rl.metrics import atomic_write_text, write_rows_csv
     from mpcot_rl.seeds import episode_seeds
 
     budgets = [tuple(int(x) for x in b.split(",")) for b in args.budgets.split(";")]
@@ -120,12 +119,7 @@ def main(argv: list[str] | None = None) -> int:
                         "outcomes": "".join(str(x) for x in outcomes),
                     }
                 )
-                buf = io.StringIO()
-                w = csv.DictWriter(buf, fieldnames=list(COLUMNS))
-                w.writeheader()
-                w.writerows(rows)
-                out.parent.mkdir(parents=True, exist_ok=True)
-                atomic_write_text(out, buf.getvalue())
+                write_rows_csv(out, rows, COLUMNS, extrasaction="raise")
                 print(
                     f"{path} ({k}, {m}) alpha {alpha}: {sum(outcomes)}/{len(outcomes)}", flush=True
                 )
