@@ -358,14 +358,143 @@ def expert_report(rows: list[dict], command: str) -> str:
     return "\n".join(lines) + "\n"
 
 
+RUNS = Path("outputs/validated/runs/PickCube-25")
+CELLS = Path("outputs/validated/cells/PickCube-25")
+ARMS = (
+    ("direct", "direct", (0, 1)),
+    ("direct + DAgger", "direct_dagger", (0, 1)),
+    ("MPCoT bypass-anchored", "mpcot-bypassbc", (0, 1)),
+    ("MPCoT bypass-anchored", "mpcot-bypassbc", (5, 4)),
+    ("MPCoT bypass-anchored", "mpcot-bypassbc", (5, 8)),
+    ("MPCoT bypass-anchored + DAgger", "mpcot-bypassbc_dagger", (0, 1)),
+    ("MPCoT bypass-anchored + DAgger", "mpcot-bypassbc_dagger", (5, 1)),
+    ("MPCoT bypass-anchored + DAgger", "mpcot-bypassbc_dagger", (5, 4)),
+    ("MPCoT bypass-anchored + DAgger", "mpcot-bypassbc_dagger", (5, 8)),
+)
+"""The report's rows: label, cell prefix under :data:`CELLS`, budget."""
+PAIRS = (
+    ("mpcot-bypassbc_dagger", (5, 4), "mpcot-bypassbc_dagger", (0, 1)),
+    ("mpcot-bypassbc", (5, 4), "mpcot-bypassbc", (0, 1)),
+    ("mpcot-bypassbc_dagger", (5, 4), "mpcot-bypassbc", (5, 4)),
+    ("mpcot-bypassbc_dagger", (0, 1), "mpcot-bypassbc", (0, 1)),
+    ("direct_dagger", (0, 1), "direct", (0, 1)),
+    ("mpcot-bypassbc_dagger", (5, 4), "direct_dagger", (0, 1)),
+)
+"""Paired comparisons (a, b) on the same evaluation seeds."""
+
+
+def train_direct_control(data: Path, seeds: tuple[int, ...], episodes: int) -> None:
+    """The data control: each direct run's exact recipe with the DAgger set added, its checkpoint
+    chosen on validation seeds, then one evaluation cell (seeds 10000+)."""
+    from mpcot_rl.evaluation import evaluate_checkpoint
+    from mpcot_rl.metrics import atomic_write_text
+    from mpcot_rl.study import _git_commit
+    from mpcot_rl.training import load_config, train
+
+    for seed in seeds:
+        run = RUNS / f"direct_dagger-s{seed}"
+        base = json.loads((RUNS / f"direct-s{seed}" / "DONE").read_text())["overrides"]
+        if not (run / "DONE").exists():
+            overrides = [o for o in base if not o.startswith("out_dir=")]
+            overrides += [f"out_dir={run}", f"data.extra_paths=[{data}]"]
+            result = train(load_config(overrides), show_progress=False)
+            record = {"overrides": overrides, "steps": result.steps, "commit": _git_commit()}
+            atomic_write_text(run / "DONE", json.dumps(record) + "\n")
+        cell = CELLS / f"direct_dagger-s{seed}_K0_M1"
+        if not (cell / "summary.json").exists():
+            evaluate_checkpoint(
+                run / "policy_best",
+                episodes=episodes,
+                workers=2,
+                budget=(0, 1),
+                out_dir=cell,
+                latency=False,
+                show_progress=False,
+            )
+        print(f"direct + DAgger seed {seed}: done", flush=True)
+
+
+def _outcomes(prefix: str, budget: tuple[int, int], seed: int) -> dict[int, int] | None:
+    from mpcot_rl.metrics import read_records_csv
+
+    path = CELLS / f"{prefix}-s{seed}_K{budget[0]}_M{budget[1]}" / "episodes.csv"
+    if not path.exists():
+        return None
+    return {r.seed: int(r.success_once) for r in read_records_csv(path)}
+
+
+def comparison_report(seeds: tuple[int, ...], command: str) -> str:
+    """The DAgger round against the runs it starts from, per seed and pooled, with paired tests."""
+    from mpcot_rl.metrics import mcnemar_exact, wilson_interval
+    from mpcot_rl.study import _git_commit
+
+    head = " | ".join(f"seed {s}" for s in seeds)
+    lines = [
+        "# One DAgger round on the carry: PickCube-25 (issue 9)",
+        "",
+        f"Regenerate: `{command}` (commit `{_git_commit()}`; the runs' own commits are in their "
+        "`DONE` files). Successes (`success_once`) on evaluation seeds 10000-10099 per training "
+        "seed; every checkpoint chosen on validation seeds 5000-5049 during training. DAgger "
+        "set: `data/dagger/PickCube-25` (`scripts/dagger_carry.py collect`), the carry segments "
+        "of the three bypass-anchored checkpoints' own (5, 4) rollouts on training-range seeds, "
+        "relabelled by the carry expert; added to the 25 demos with `data.extra_paths`.",
+        "",
+        f"| arm | (K, M) | {head} | pooled | 95% CI |",
+        "|---|---|" + "---|" * len(seeds) + "---|---|",
+    ]
+    for label, prefix, budget in ARMS:
+        cells = [_outcomes(prefix, budget, s) for s in seeds]
+        per_seed = [f"{sum(c.values())}/{len(c)}" if c else "--" for c in cells]
+        done = [c for c in cells if c]
+        succ, n = sum(sum(c.values()) for c in done), sum(len(c) for c in done)
+        ci = wilson_interval(succ, n) if n else None
+        lines.append(
+            f"| {label} | {budget} | {' | '.join(per_seed)} | "
+            + (f"{succ}/{n} | [{ci[0]:.2f}, {ci[1]:.2f}] |" if n else "-- | |")
+        )
+    lines += [
+        "",
+        "Paired tests, pooled over the seeds where both cells exist (exact McNemar; "
+        "`a only / b only`: episodes only one of the two solved).",
+        "",
+        "| a | b | a | b | a only / b only | p |",
+        "|---|---|---|---|---|---|",
+    ]
+    for pa, ba, pb, bb in PAIRS:
+        xa, xb = [], []
+        for s in seeds:
+            ca, cb = _outcomes(pa, ba, s), _outcomes(pb, bb, s)
+            if ca and cb:
+                common = sorted(set(ca) & set(cb))
+                xa += [ca[e] for e in common]
+                xb += [cb[e] for e in common]
+        if not xa:
+            continue
+        t = mcnemar_exact(xa, xb)
+        lines.append(
+            f"| {pa} {ba} | {pb} {bb} | {sum(xa)}/{len(xa)} | {sum(xb)}/{len(xb)} | "
+            f"{t['n10']} / {t['n01']} | {t['p_value']:.3g} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("stage", choices=("collect", "expert"))
-    ap.add_argument("runs", nargs="+", help="checkpoint folders (policy_best)")
+    ap.add_argument("stage", choices=("collect", "expert", "control", "report"))
+    ap.add_argument("runs", nargs="*", help="collect / expert: checkpoint folders (policy_best)")
+    ap.add_argument("--data", type=Path, default=Path("data/dagger/PickCube-25"))
+    ap.add_argument("--seeds", default="0,1,2", help="control / report: training seeds")
     ap.add_argument("--budget", default="5,4", help="K,M the checkpoints roll out at")
     ap.add_argument("--seeds-per-run", type=int, default=12, help="collect: rollouts each")
-    ap.add_argument("--episodes", type=int, default=50, help="expert: validation episodes each")
-    ap.add_argument("--out", type=Path, required=True, help="collect: demo set; expert: CSV")
+    ap.add_argument(
+        "--episodes",
+        type=int,
+        default=50,
+        help="expert: validation episodes each; control: evaluation episodes (use 100)",
+    )
+    ap.add_argument(
+        "--out", type=Path, default=None, help="collect: demo set; expert: CSV; report: Markdown"
+    )
     args = ap.parse_args(argv)
     try:
         budget = tuple(int(x) for x in args.budget.split(","))
@@ -379,6 +508,19 @@ def main(argv: list[str] | None = None) -> int:
     command = "nice .venv/bin/python scripts/dagger_carry.py " + " ".join(
         argv if argv is not None else sys.argv[1:]
     )
+    seeds = tuple(int(x) for x in args.seeds.split(","))
+    if args.stage == "control":
+        train_direct_control(args.data, seeds, args.episodes)
+        return 0
+    if args.stage == "report":
+        from mpcot_rl.metrics import atomic_write_text
+
+        out = args.out or Path("docs/results/dagger_carry_PickCube-25.md")
+        atomic_write_text(out, comparison_report(seeds, command))
+        print(out.read_text())
+        return 0
+    if not args.runs or args.out is None:
+        ap.error(f"{args.stage} needs checkpoint folders and --out")
     if args.stage == "collect":
         meta = collect(args.runs, budget, args.seeds_per_run, args.out)
         print(json.dumps({k: meta[k] for k in ("num_episodes", "checkpoints")}, indent=1))
