@@ -414,16 +414,18 @@ def train_direct_control(data: Path, seeds: tuple[int, ...], episodes: int) -> N
         print(f"direct + DAgger seed {seed}: done", flush=True)
 
 
-def _outcomes(prefix: str, budget: tuple[int, int], seed: int) -> dict[int, int] | None:
+def _outcomes(
+    prefix: str, budget: tuple[int, int], seed: int, cells: Path = CELLS
+) -> dict[int, int] | None:
     from mpcot_rl.metrics import read_records_csv
 
-    path = CELLS / f"{prefix}-s{seed}_K{budget[0]}_M{budget[1]}" / "episodes.csv"
+    path = cells / f"{prefix}-s{seed}_K{budget[0]}_M{budget[1]}" / "episodes.csv"
     if not path.exists():
         return None
     return {r.seed: int(r.success_once) for r in read_records_csv(path)}
 
 
-def comparison_report(seeds: tuple[int, ...], command: str) -> str:
+def comparison_report(seeds: tuple[int, ...], command: str, cells: Path = CELLS) -> str:
     """The DAgger round against the runs it starts from, per seed and pooled, with paired tests."""
     from mpcot_rl.metrics import mcnemar_exact, wilson_interval
     from mpcot_rl.study import _git_commit
@@ -443,9 +445,9 @@ def comparison_report(seeds: tuple[int, ...], command: str) -> str:
         "|---|---|" + "---|" * len(seeds) + "---|---|",
     ]
     for label, prefix, budget in ARMS:
-        cells = [_outcomes(prefix, budget, s) for s in seeds]
-        per_seed = [f"{sum(c.values())}/{len(c)}" if c else "--" for c in cells]
-        done = [c for c in cells if c]
+        found = [_outcomes(prefix, budget, s, cells) for s in seeds]
+        per_seed = [f"{sum(c.values())}/{len(c)}" if c else "--" for c in found]
+        done = [c for c in found if c]
         succ, n = sum(sum(c.values()) for c in done), sum(len(c) for c in done)
         ci = wilson_interval(succ, n) if n else None
         lines.append(
@@ -463,7 +465,7 @@ def comparison_report(seeds: tuple[int, ...], command: str) -> str:
     for pa, ba, pb, bb in PAIRS:
         xa, xb = [], []
         for s in seeds:
-            ca, cb = _outcomes(pa, ba, s), _outcomes(pb, bb, s)
+            ca, cb = _outcomes(pa, ba, s, cells), _outcomes(pb, bb, s, cells)
             if ca and cb:
                 common = sorted(set(ca) & set(cb))
                 xa += [ca[e] for e in common]

@@ -186,3 +186,30 @@ def test_dagger_carry_expert_actor_takes_over_from_the_first_grasp_until_the_res
     assert act(1.0, False)[3] == -1  # held: the carry expert
     assert not torch.equal(act(0.0, False), policy)  # dropped: still the expert (re-grasp)
     assert torch.equal(act(0.0, True), policy)  # a new episode: the policy again
+
+
+def test_dagger_carry_report_pools_the_cells_and_pairs_them_on_the_same_seeds(tmp_path) -> None:
+    from mpcot_rl.metrics import EpisodeRecord, write_records_csv
+
+    module = _script("dagger_carry")
+
+    def cell(name: str, outcomes: str) -> None:
+        records = [
+            EpisodeRecord("PickCube", i, 10000 + i, x == "1", x == "1", 100)
+            for i, x in enumerate(outcomes)
+        ]
+        write_records_csv(tmp_path / name / "episodes.csv", records)
+
+    cell("mpcot-bypassbc_dagger-s0_K5_M4", "1110")
+    cell("mpcot-bypassbc_dagger-s0_K0_M1", "1000")
+    cell("mpcot-bypassbc_dagger-s1_K5_M4", "0111")
+    cell("mpcot-bypassbc_dagger-s1_K0_M1", "0000")  # seed 1: 3 episodes only (5, 4) solved
+    text = module.comparison_report((0, 1), "cmd", cells=tmp_path)
+    assert "| MPCoT bypass-anchored + DAgger | (5, 4) | 3/4 | 3/4 | 6/8 |" in text
+    assert "| MPCoT bypass-anchored + DAgger | (0, 1) | 1/4 | 0/4 | 1/8 |" in text
+    assert "| direct | (0, 1) | -- | -- | -- | |" in text  # a missing cell stays visible
+    # pooled pairs: 5 episodes only (5, 4) solved, none only (0, 1): p = 2 / 2**5
+    assert (
+        "| mpcot-bypassbc_dagger (5, 4) | mpcot-bypassbc_dagger (0, 1) | 6/8 | 1/8 | 5 / 0 | 0.0625"
+        in text
+    )
