@@ -40,6 +40,10 @@ Usage::
     nice .venv/bin/python scripts/dagger_carry.py expert \\
         outputs/validated/runs/PickCube-25/design-bypassbc-s{0,1,2}/policy_best \\
         --budget 5,4 --episodes 50 --out docs/results/dagger_carry_expert_PickCube-25.csv
+    # the data control: each direct run's recipe plus the same set, one evaluation cell each
+    nice .venv/bin/python scripts/dagger_carry.py control --episodes 100
+    # docs/results/dagger_carry_PickCube-25.md: every cell per seed and pooled, paired tests
+    .venv/bin/python scripts/dagger_carry.py report
 """
 
 from __future__ import annotations
