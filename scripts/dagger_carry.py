@@ -200,13 +200,22 @@ def _rollouts(policy_dir: str, budget: tuple[int, int], seeds: list[int], factor
     return {"records": {r.seed: r for r in records}, "kept": kept}
 
 
-def collect(runs: list[str], budget: tuple[int, int], per_run: int, out: Path) -> dict:
+def collect(
+    runs: list[str], budget: tuple[int, int], per_run: int, out: Path, seed_start: int = SEED_START
+) -> dict:
     """Roll every checkpoint out, relabel the carry segments, write the demo set at ``out``."""
     from mpcot_rl.collectors.storage import environment_versions, write_demo_set
     from mpcot_rl.envs import get_task
+    from mpcot_rl.seeds import VALIDATION_SEED_START
 
     instruction = get_task("PickCube").instruction
-    seeds = list(range(SEED_START, SEED_START + per_run))
+    if seed_start < 0 or seed_start + per_run > VALIDATION_SEED_START:
+        raise ValueError(
+            f"rollout seeds {seed_start}..{seed_start + per_run - 1} must stay in the training "
+            f"range [0, {VALIDATION_SEED_START}): validation and evaluation seeds only choose "
+            "and report"
+        )
+    seeds = list(range(seed_start, seed_start + per_run))
     per_checkpoint, counts = [], []
     for path in runs:
         kept = _rollouts(path, budget, seeds)["kept"]
@@ -493,6 +502,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--budget", default="5,4", help="K,M the checkpoints roll out at")
     ap.add_argument("--seeds-per-run", type=int, default=12, help="collect: rollouts each")
     ap.add_argument(
+        "--seed-start",
+        type=int,
+        default=SEED_START,
+        help="collect: first rollout seed (a later round takes fresh ones; below 5000)",
+    )
+    ap.add_argument(
         "--episodes",
         type=int,
         default=50,
@@ -528,7 +543,10 @@ def main(argv: list[str] | None = None) -> int:
     if not args.runs or args.out is None:
         ap.error(f"{args.stage} needs checkpoint folders and --out")
     if args.stage == "collect":
-        meta = collect(args.runs, budget, args.seeds_per_run, args.out)
+        try:
+            meta = collect(args.runs, budget, args.seeds_per_run, args.out, args.seed_start)
+        except ValueError as err:
+            ap.error(str(err))
         print(json.dumps({k: meta[k] for k in ("num_episodes", "checkpoints")}, indent=1))
         return 0
     from mpcot_rl.metrics import atomic_write_text, read_rows_csv, write_rows_csv

@@ -213,3 +213,16 @@ def test_dagger_carry_report_pools_the_cells_and_pairs_them_on_the_same_seeds(tm
         "| mpcot-bypassbc_dagger (5, 4) | mpcot-bypassbc_dagger (0, 1) | 6/8 | 1/8 | 5 / 0 | 0.0625"
         in text
     )
+
+
+def test_dagger_carry_refuses_rollout_seeds_outside_the_training_range(tmp_path, capsys) -> None:
+    import pytest
+
+    module = _script("dagger_carry")
+    policy = tiny_checkpoint(tmp_path / "policy")
+    argv = ["collect", str(policy), "--seed-start", "4990", "--seeds-per-run", "16"]
+    with pytest.raises(SystemExit):
+        module.main([*argv, "--out", str(tmp_path / "set")])
+    err = capsys.readouterr().err
+    assert "4990..5005" in err and "[0, 5000)" in err
+    assert not (tmp_path / "set").exists()  # nothing rolled out, nothing written
