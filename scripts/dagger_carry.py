@@ -9,8 +9,9 @@ states the policy itself reaches there, DAgger's way (Ross et al., 2011):
 
 1. ``collect``: roll each checkpoint out at the refined budget on *training-range* seeds (1000+,
    never the validation 5000+ or evaluation 10000+ seeds), keep every episode's carry segment
-   (from the first grasp to the first success plus ``TAIL`` steps, the first grasp loss or the
-   episode end), relabel every step with the carry expert below, and write the segments as a
+   (from the first grasp to the first success plus ``TAIL`` steps or the episode end; a drop
+   stays in and is relabelled with the expert's re-grasp), relabel every step with the expert
+   below, and write the segments as a
    demo set (:func:`mpcot_rl.collectors.storage.write_demo_set`: the same keys as ``mpcot
    demos``, the privileged poses read from the observed state; rewards and successes are those
    of the policy's executed step). Segments of the checkpoints are interleaved so that the
@@ -33,9 +34,9 @@ Usage::
 
     nice .venv/bin/python scripts/dagger_carry.py collect \\
         outputs/validated/runs/PickCube-25/design-bypassbc-s{0,1,2}/policy_best \\
-        --budget 5,4 --seeds-per-run 12 --out data/dagger/PickCube-25
+        --budget 5,4 --seeds-per-run 16 --out data/dagger/PickCube-25
     nice .venv/bin/python scripts/validated_selection.py --setting PickCube:25 \\
-        --data-dir data/lowdata --episodes 100 --variant bypassbc-dagger \\
+        --data-dir data/lowdata --episodes 100 --variant bypassbc_dagger \\
         --mpcot-extra 'loss.lambda_bypass=1.0 data.extra_paths=[data/dagger/PickCube-25]'
     nice .venv/bin/python scripts/dagger_carry.py expert \\
         outputs/validated/runs/PickCube-25/design-bypassbc-s{0,1,2}/policy_best \\
@@ -52,6 +53,7 @@ import argparse
 import functools
 import json
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 
 import torch
@@ -294,18 +296,21 @@ def _expert_actor(path: str, budget: tuple[int, int]) -> torch.nn.Module:
     return CarryExpertActor(_checkpoint_actor(path, budget, None))
 
 
-def expert_rows(runs: list[str], budget: tuple[int, int], episodes: int, done: set) -> list:
-    """Per seed, the checkpoint alone and with the carry expert (validation seeds 5000+)."""
+def expert_rows(
+    runs: list[str], budget: tuple[int, int], episodes: int, done: set
+) -> Iterator[list[dict]]:
+    """Per (checkpoint, arm) cell not in ``done``, its rows: one per validation seed (5000+),
+    the checkpoint alone (``policy``) or with the carry expert (``carry_expert``)."""
     from mpcot_rl.seeds import VALIDATION_SEED_START
 
     seeds = list(range(VALIDATION_SEED_START, VALIDATION_SEED_START + episodes))
-    rows = []
     for path in runs:
         for arm in ("policy", "carry_expert"):
             if (path, arm) in done:
                 continue
             factory = functools.partial(_expert_actor, path, budget) if arm != "policy" else None
             out = _rollouts(path, budget, seeds, factory)
+            rows = []
             for s in seeds:
                 state = out["kept"][s]["observation", "state"]
                 rows.append(
@@ -320,7 +325,6 @@ def expert_rows(runs: list[str], budget: tuple[int, int], episodes: int, done: s
                     }
                 )
             yield rows
-            rows = []
 
 
 def expert_report(rows: list[dict], command: str) -> str:

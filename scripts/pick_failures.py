@@ -29,7 +29,6 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import csv
 import functools
 import statistics
 import sys
@@ -198,20 +197,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", required=True, help="CSV path (resumable: finished runs are kept)")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
-    from mpcot_rl.metrics import write_rows_csv
+    from mpcot_rl.metrics import read_rows_csv, write_rows_csv
     from mpcot_rl.seeds import episode_seeds
 
     seeds = episode_seeds(args.episodes, split=args.split)
     out = Path(args.out)
-    rows: list[dict] = []
-    if out.exists():
-        with open(out, newline="") as f:
-            for r in csv.DictReader(f):
-                for c in ("K", "M", "seed", "first_grasp_step", "success_step", "grasp_losses"):
-                    r[c] = int(r[c])
-                for c in ("reach_min_m", "end_obj_goal_m", "mean_action_norm"):
-                    r[c] = float(r[c])
-                rows.append(r)
+    rows: list[dict] = read_rows_csv(out)
+    for r in rows:
+        for c in ("K", "M", "seed", "first_grasp_step", "success_step", "grasp_losses"):
+            r[c] = int(r[c])
+        for c in ("reach_min_m", "end_obj_goal_m", "mean_action_norm"):
+            r[c] = float(r[c])
     for item in args.runs:
         path, _, spec = item.partition(":")
         if not spec:

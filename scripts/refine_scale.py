@@ -27,7 +27,6 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import csv
 import functools
 import sys
 from pathlib import Path
@@ -87,17 +86,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", required=True)
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
-    from mpcot_rl.metrics import atomic_write_text, write_rows_csv
+    from mpcot_rl.metrics import atomic_write_text, read_rows_csv, write_rows_csv
     from mpcot_rl.seeds import episode_seeds
 
     budgets = [tuple(int(x) for x in b.split(",")) for b in args.budgets.split(";")]
     alphas = [float(a) for a in args.alphas.split(",")]
     seeds = episode_seeds(args.episodes, split=args.split)
     out = Path(args.out)
-    rows: list[dict] = []
-    if out.exists():
-        with open(out, newline="") as f:
-            rows = list(csv.DictReader(f))
+    rows: list[dict] = read_rows_csv(out)
     done = {
         (r["checkpoint"], int(r["K"]), int(r["M"]), float(r["alpha"]), r["split"]) for r in rows
     }
