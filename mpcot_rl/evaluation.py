@@ -337,6 +337,63 @@ def rollout_episodes(
     return with_cumulative_rate(list(records.values())), kept
 
 
+def checkpoint_trajectories(
+    path: str | Path,
+    budget: tuple[int, int],
+    seeds: Sequence[int],
+    *,
+    task: str | None = None,
+    workers: int = 2,
+    actor_factory: Callable[[], torch.nn.Module] | None = None,
+    keep: Callable[[int], bool] | None = lambda seed: True,
+    show_progress: bool = False,
+) -> tuple[list[EpisodeRecord], dict[int, TensorDictBase]]:
+    """Rolls a checkpoint out on ``seeds`` at ``budget`` in the env it was trained for.
+
+    The one place diagnostics get a checkpoint's closed-loop episodes: the task, the control mode
+    (e.g. ``pd_joint_pos``) and the observations (history, pixels, cameras) are the checkpoint's
+    own, read as :func:`evaluate_checkpoint` reads them, so a diagnostic cannot roll a policy out
+    in an env it was not trained for.
+
+    Args:
+        path: a policy folder (``policy_best``, ``policy``).
+        budget: ``(K, M)`` to decode at.
+        seeds: one reset seed per episode.
+        task: default: the one the checkpoint's ``task.json`` records.
+        workers: env processes.
+        actor_factory: builds the acting module in each worker (picklable); default the
+            checkpoint at ``budget`` under chunked execution. Diagnostics that change the actor
+            (an expert that takes over, a hook on the reasoner) pass their own.
+        keep: ``seed -> bool``: whose full trajectories to return; default all of them.
+        show_progress: tqdm bar over episodes.
+
+    Returns:
+        The episode records (sorted by episode) and the kept trajectories by seed.
+
+    Example:
+        >>> from mpcot_rl.evaluation import checkpoint_trajectories
+        >>> ckpt = "outputs/runs/mpcot/policy"  # any folder ``mpcot train`` wrote
+        >>> records, kept = checkpoint_trajectories(ckpt, (5, 4), [1000])  # doctest: +SKIP
+        >>> kept[1000]["next", "success"].any()  # doctest: +SKIP
+    """
+    path = Path(path)
+    budget = (int(budget[0]), int(budget[1]))
+    needs = load_policy(path, budget=budget).config.observation_needs()
+    return rollout_episodes(
+        task or _checkpoint_task(path),
+        actor_factory or functools.partial(_checkpoint_actor, str(path), budget, None),
+        seeds,
+        workers=workers,
+        obs_mode=needs.obs_mode,
+        image_size=needs.image_size,
+        control_mode=_checkpoint_control_mode(path),
+        state_history=needs.state_history,
+        keep=keep,
+        show_progress=show_progress,
+        cameras=needs.cameras or None,
+    )
+
+
 def evaluate_expert(task: str, seeds: Sequence[int], *, show_progress: bool = True) -> list:
     """The scripted expert (ManiSkill's motion planner, converted to the task's control mode).
 

@@ -185,19 +185,10 @@ def relabelled_steps(traj, start: int, end: int, episode: int, instruction: str)
 
 
 def _rollouts(policy_dir: str, budget: tuple[int, int], seeds: list[int], factory=None) -> dict:
-    from mpcot_rl.evaluation import _checkpoint_actor, _checkpoint_control_mode, rollout_episodes
-    from mpcot_rl.policy import load_policy
+    from mpcot_rl.evaluation import checkpoint_trajectories
 
-    needs = load_policy(policy_dir, budget=budget).config.observation_needs()
-    records, kept = rollout_episodes(
-        "PickCube",
-        factory or functools.partial(_checkpoint_actor, policy_dir, budget, None),
-        seeds,
-        workers=2,
-        control_mode=_checkpoint_control_mode(Path(policy_dir)),
-        state_history=needs.state_history,
-        keep=lambda s: True,
-        show_progress=False,
+    records, kept = checkpoint_trajectories(
+        policy_dir, budget, seeds, task="PickCube", actor_factory=factory
     )
     return {"records": {r.seed: r for r in records}, "kept": kept}
 

@@ -29,7 +29,6 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import functools
 import statistics
 import sys
 from pathlib import Path
@@ -87,20 +86,10 @@ def episode_row(traj) -> dict:
 
 
 def run(policy_dir: str, budget: tuple[int, int], seeds: list[int], workers: int) -> list[dict]:
-    from mpcot_rl.evaluation import _checkpoint_actor, _checkpoint_control_mode, rollout_episodes
-    from mpcot_rl.policy import load_policy
+    from mpcot_rl.evaluation import checkpoint_trajectories
 
-    needs = load_policy(policy_dir, budget=budget).config.observation_needs()
-    _, kept = rollout_episodes(
-        "PickCube",
-        functools.partial(_checkpoint_actor, policy_dir, budget, None),
-        seeds,
-        workers=workers,
-        control_mode=_checkpoint_control_mode(Path(policy_dir)),  # e.g. pd_joint_pos
-        state_history=needs.state_history,
-        keep=lambda s: True,
-        show_progress=False,
-    )
+    # the checkpoint's own env: its control mode (e.g. pd_joint_pos) and observations
+    _, kept = checkpoint_trajectories(policy_dir, budget, seeds, task="PickCube", workers=workers)
     head = {"checkpoint": policy_dir, "K": budget[0], "M": budget[1]}
     return [{**head, "seed": s, **episode_row(kept[s])} for s in seeds]
 

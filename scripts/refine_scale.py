@@ -59,18 +59,16 @@ def scaled_actor(path: str, budget: tuple[int, int], alpha: float) -> torch.nn.M
 
 
 def run_cell(path: str, budget, alpha: float, seeds: list[int], workers: int) -> list[int]:
-    from mpcot_rl.evaluation import _checkpoint_task, rollout_episodes
+    from mpcot_rl.evaluation import checkpoint_trajectories
     from mpcot_rl.metrics import episode_outcomes
-    from mpcot_rl.policy import load_policy
 
-    needs = load_policy(path, budget=budget).config.observation_needs()
-    records, _ = rollout_episodes(
-        _checkpoint_task(Path(path)),
-        functools.partial(scaled_actor, path, tuple(budget), float(alpha)),
+    records, _ = checkpoint_trajectories(
+        path,
+        tuple(budget),
         seeds,
         workers=workers,
-        state_history=needs.state_history,
-        show_progress=False,
+        actor_factory=functools.partial(scaled_actor, path, tuple(budget), float(alpha)),
+        keep=None,
     )
     return episode_outcomes(records)["episode_success_once"]
 

@@ -175,6 +175,13 @@ def test_a_joint_policy_trains_on_planner_actions_and_is_evaluated_in_joint_mode
     )
     assert summary["control_mode"] == "pd_joint_pos"
     assert summary["episodes"] == 1 and 0.0 <= summary["success_once"] <= 1.0
+    if not residual:
+        # the diagnostics' rollouts run in the checkpoint's own mode too (8-D joint targets)
+        from mpcot_rl.evaluation import checkpoint_trajectories
+
+        records, kept = checkpoint_trajectories(result.policy_path, (0, 1), [7], workers=1)
+        assert [r.seed for r in records] == [7] and kept[7]["action"].shape[-1] == 8
+        assert kept[7].shape[0] == records[0].steps
 
 
 def test_a_checkpoint_in_the_wrong_control_mode_is_a_clear_error(tmp_path: Path) -> None:
