@@ -43,6 +43,16 @@ Usage::
         --budget 5,4 --episodes 50 --out docs/results/dagger_carry_expert_PickCube-25.csv
     # the data control: each direct run's recipe plus the same set, one evaluation cell each
     nice .venv/bin/python scripts/dagger_carry.py control --episodes 100
+    # a second round: the round-1 checkpoints' rollouts on fresh training-range seeds
+    nice .venv/bin/python scripts/dagger_carry.py collect \\
+        outputs/validated/runs/PickCube-25/design-bypassbc_dagger-s{0,1,2}/policy_best \\
+        --budget 5,4 --seeds-per-run 16 --seed-start 2000 --out data/dagger/PickCube-25-r2
+    SETS=data/dagger/PickCube-25,data/dagger/PickCube-25-r2
+    nice .venv/bin/python scripts/validated_selection.py --setting PickCube:25 \\
+        --data-dir data/lowdata --episodes 100 --variant bypassbc_dagger2 \\
+        --mpcot-extra "loss.lambda_bypass=1.0 data.extra_paths=[$SETS]"
+    nice .venv/bin/python scripts/dagger_carry.py control --episodes 100 \\
+        --name direct_dagger2 --data $SETS
     # docs/results/dagger_carry_PickCube-25.md: every cell per seed and pooled, paired tests
     .venv/bin/python scripts/dagger_carry.py report
 """
@@ -378,6 +388,11 @@ ARMS = (
     ("MPCoT bypass-anchored + DAgger", "mpcot-bypassbc_dagger", (5, 1)),
     ("MPCoT bypass-anchored + DAgger", "mpcot-bypassbc_dagger", (5, 4)),
     ("MPCoT bypass-anchored + DAgger", "mpcot-bypassbc_dagger", (5, 8)),
+    ("direct + 2 DAgger rounds", "direct_dagger2", (0, 1)),
+    ("MPCoT bypass-anchored + 2 DAgger rounds", "mpcot-bypassbc_dagger2", (0, 1)),
+    ("MPCoT bypass-anchored + 2 DAgger rounds", "mpcot-bypassbc_dagger2", (5, 1)),
+    ("MPCoT bypass-anchored + 2 DAgger rounds", "mpcot-bypassbc_dagger2", (5, 4)),
+    ("MPCoT bypass-anchored + 2 DAgger rounds", "mpcot-bypassbc_dagger2", (5, 8)),
 )
 """The report's rows: label, cell prefix under :data:`CELLS`, budget."""
 PAIRS = (
@@ -387,28 +402,39 @@ PAIRS = (
     ("mpcot-bypassbc_dagger", (0, 1), "mpcot-bypassbc", (0, 1)),
     ("direct_dagger", (0, 1), "direct", (0, 1)),
     ("mpcot-bypassbc_dagger", (5, 4), "direct_dagger", (0, 1)),
+    ("mpcot-bypassbc_dagger2", (5, 4), "mpcot-bypassbc_dagger2", (0, 1)),
+    ("mpcot-bypassbc_dagger2", (5, 8), "mpcot-bypassbc_dagger2", (5, 1)),
+    ("mpcot-bypassbc_dagger2", (5, 4), "mpcot-bypassbc_dagger", (5, 4)),
+    ("mpcot-bypassbc_dagger2", (0, 1), "mpcot-bypassbc_dagger", (0, 1)),
+    ("direct_dagger2", (0, 1), "direct_dagger", (0, 1)),
+    ("mpcot-bypassbc_dagger2", (5, 4), "direct_dagger2", (0, 1)),
 )
 """Paired comparisons (a, b) on the same evaluation seeds."""
 
 
-def train_direct_control(data: Path, seeds: tuple[int, ...], episodes: int) -> None:
-    """The data control: each direct run's exact recipe with the DAgger set added, its checkpoint
-    chosen on validation seeds, then one evaluation cell (seeds 10000+)."""
+def train_direct_control(
+    data: Path | list[Path], seeds: tuple[int, ...], episodes: int, name: str = "direct_dagger"
+) -> None:
+    """The data control: each direct run's exact recipe with the DAgger sets added, its checkpoint
+    chosen on validation seeds, then one evaluation cell (seeds 10000+), as run ``name``."""
+    sets = [data] if isinstance(data, Path) else list(data)
+    if not sets:
+        raise ValueError("the data control needs at least one DAgger set (--data)")
     from mpcot_rl.evaluation import evaluate_checkpoint
     from mpcot_rl.metrics import atomic_write_text
     from mpcot_rl.study import _git_commit
     from mpcot_rl.training import load_config, train
 
     for seed in seeds:
-        run = RUNS / f"direct_dagger-s{seed}"
+        run = RUNS / f"{name}-s{seed}"
         base = json.loads((RUNS / f"direct-s{seed}" / "DONE").read_text())["overrides"]
         if not (run / "DONE").exists():
             overrides = [o for o in base if not o.startswith("out_dir=")]
-            overrides += [f"out_dir={run}", f"data.extra_paths=[{data}]"]
+            overrides += [f"out_dir={run}", f"data.extra_paths=[{','.join(map(str, sets))}]"]
             result = train(load_config(overrides), show_progress=False)
             record = {"overrides": overrides, "steps": result.steps, "commit": _git_commit()}
             atomic_write_text(run / "DONE", json.dumps(record) + "\n")
-        cell = CELLS / f"direct_dagger-s{seed}_K0_M1"
+        cell = CELLS / f"{name}-s{seed}_K0_M1"
         if not (cell / "summary.json").exists():
             evaluate_checkpoint(
                 run / "policy_best",
@@ -419,7 +445,7 @@ def train_direct_control(data: Path, seeds: tuple[int, ...], episodes: int) -> N
                 latency=False,
                 show_progress=False,
             )
-        print(f"direct + DAgger seed {seed}: done", flush=True)
+        print(f"{name} seed {seed}: done", flush=True)
 
 
 def _outcomes(
@@ -440,14 +466,17 @@ def comparison_report(seeds: tuple[int, ...], command: str, cells: Path = CELLS)
 
     head = " | ".join(f"seed {s}" for s in seeds)
     lines = [
-        "# One DAgger round on the carry: PickCube-25 (issue 9)",
+        "# DAgger rounds on the carry: PickCube-25 (issue 9)",
         "",
         f"Regenerate: `{command}` (commit `{_git_commit()}`; the runs' own commits are in their "
         "`DONE` files). Successes (`success_once`) on evaluation seeds 10000-10099 per training "
         "seed; every checkpoint chosen on validation seeds 5000-5049 during training. DAgger "
-        "set: `data/dagger/PickCube-25` (`scripts/dagger_carry.py collect`), the carry segments "
-        "of the three bypass-anchored checkpoints' own (5, 4) rollouts on training-range seeds, "
-        "relabelled by the carry expert; added to the 25 demos with `data.extra_paths`.",
+        "sets (`scripts/dagger_carry.py collect`): round 1, `data/dagger/PickCube-25`, the carry "
+        "segments of the three bypass-anchored checkpoints' own (5, 4) rollouts on training-range "
+        "seeds 1000-1015, relabelled by the carry expert; round 2, `data/dagger/PickCube-25-r2`, "
+        "the same from the three round-1 (`+ DAgger`) checkpoints on seeds 2000-2015. Each is "
+        "added to the 25 demos with `data.extra_paths` (25 episodes read from each set); the "
+        "direct arms of a round train the same sets (the data control).",
         "",
         f"| arm | (K, M) | {head} | pooled | 95% CI |",
         "|---|---|" + "---|" * len(seeds) + "---|---|",
@@ -492,7 +521,14 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("stage", choices=("collect", "expert", "control", "report"))
     ap.add_argument("runs", nargs="*", help="collect / expert: checkpoint folders (policy_best)")
-    ap.add_argument("--data", type=Path, default=Path("data/dagger/PickCube-25"))
+    ap.add_argument(
+        "--data",
+        default="data/dagger/PickCube-25",
+        help="control: the DAgger sets, comma-separated (a later round adds its set)",
+    )
+    ap.add_argument(
+        "--name", default="direct_dagger", help="control: the run / cell name (direct_dagger2)"
+    )
     ap.add_argument("--seeds", default="0,1,2", help="control / report: training seeds")
     ap.add_argument("--budget", default="5,4", help="K,M the checkpoints roll out at")
     ap.add_argument("--seeds-per-run", type=int, default=12, help="collect: rollouts each")
@@ -526,7 +562,11 @@ def main(argv: list[str] | None = None) -> int:
     )
     seeds = tuple(int(x) for x in args.seeds.split(","))
     if args.stage == "control":
-        train_direct_control(args.data, seeds, args.episodes)
+        sets = [Path(p) for p in args.data.split(",") if p]
+        for path in sets:
+            if not (path / "metadata.json").is_file():
+                ap.error(f"--data {str(path)!r} is not a demo set (no metadata.json)")
+        train_direct_control(sets, seeds, args.episodes, args.name)
         return 0
     if args.stage == "report":
         from mpcot_rl.metrics import atomic_write_text

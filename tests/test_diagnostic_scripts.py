@@ -226,3 +226,14 @@ def test_dagger_carry_refuses_rollout_seeds_outside_the_training_range(tmp_path,
     err = capsys.readouterr().err
     assert "4990..5005" in err and "[0, 5000)" in err
     assert not (tmp_path / "set").exists()  # nothing rolled out, nothing written
+
+
+def test_dagger_carry_control_refuses_a_data_path_that_is_not_a_demo_set(tmp_path, capsys) -> None:
+    import pytest
+
+    module = _script("dagger_carry")
+    with pytest.raises(SystemExit):
+        module.main(["control", "--data", str(tmp_path / "nothing")])
+    assert f"{tmp_path / 'nothing'}' is not a demo set (no metadata.json)" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="at least one DAgger set"):
+        module.train_direct_control([], (0,), 100)
