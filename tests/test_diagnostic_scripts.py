@@ -234,6 +234,7 @@ def test_dagger_carry_control_refuses_a_data_path_that_is_not_a_demo_set(tmp_pat
     module = _script("dagger_carry")
     with pytest.raises(SystemExit):
         module.main(["control", "--data", str(tmp_path / "nothing")])
-    assert f"{tmp_path / 'nothing'}' is not a demo set (no metadata.json)" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert f"{tmp_path / 'nothing'}' is not a demo set (no metadata.json)" in err
     with pytest.raises(ValueError, match="at least one DAgger set"):
         module.train_direct_control([], (0,), 100)
