@@ -382,6 +382,7 @@ ARMS = (
     ("direct", "direct", (0, 1)),
     ("direct + DAgger", "direct_dagger", (0, 1)),
     ("MPCoT bypass-anchored", "mpcot-bypassbc", (0, 1)),
+    ("MPCoT bypass-anchored", "mpcot-bypassbc", (5, 1)),
     ("MPCoT bypass-anchored", "mpcot-bypassbc", (5, 4)),
     ("MPCoT bypass-anchored", "mpcot-bypassbc", (5, 8)),
     ("MPCoT bypass-anchored + DAgger", "mpcot-bypassbc_dagger", (0, 1)),
@@ -517,6 +518,65 @@ def comparison_report(seeds: tuple[int, ...], command: str, cells: Path = CELLS)
     return "\n".join(lines) + "\n"
 
 
+ROUNDS = (
+    ("no DAgger", "mpcot-bypassbc", "direct"),
+    ("1 round", "mpcot-bypassbc_dagger", "direct_dagger"),
+    ("2 rounds", "mpcot-bypassbc_dagger2", "direct_dagger2"),
+)
+"""The figure's rounds: label, MPCoT cell prefix, the direct arm trained on the same data."""
+BUDGETS = ((0, 1), (5, 1), (5, 4), (5, 8))
+
+
+def plot_rounds(seeds: tuple[int, ...], path: Path, commit: str, cells: Path = CELLS) -> bool:
+    """Pooled success vs budget, one line per DAgger round (95 % Wilson bars), the direct arm
+    trained on the same data as a dotted level; False when no cell exists yet."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from mpcot_rl.metrics import wilson_interval
+
+    def pooled(prefix: str, budget: tuple[int, int]) -> tuple[int, int] | None:
+        found = [c for c in (_outcomes(prefix, budget, s, cells) for s in seeds) if c]
+        if len(found) != len(seeds):
+            return None  # a point is drawn only when every seed's cell is there
+        return sum(sum(c.values()) for c in found), sum(len(c) for c in found)
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    drawn = False
+    for i, (label, prefix, direct) in enumerate(ROUNDS):
+        pts = [(j, pooled(prefix, b)) for j, b in enumerate(BUDGETS)]
+        pts = [(j, c) for j, c in pts if c is not None]
+        if pts:
+            drawn = True
+            x = [j + 0.06 * (i - 1) for j, _ in pts]
+            rate = [100 * k / n for _, (k, n) in pts]
+            ci = [wilson_interval(k, n) for _, (k, n) in pts]
+            lo = [r - 100 * c[0] for r, c in zip(rate, ci, strict=True)]
+            hi = [100 * c[1] - r for r, c in zip(rate, ci, strict=True)]
+            ax.errorbar(x, rate, yerr=[lo, hi], fmt="o-", color=f"C{i}", capsize=3,
+                        label=f"MPCoT bypass-anchored, {label}")  # fmt: skip
+        d = pooled(direct, (0, 1))
+        if d is not None:
+            ax.axhline(100 * d[0] / d[1], color=f"C{i}", ls=":", lw=1.2,
+                       label=f"direct, {label}")  # fmt: skip
+    if not drawn:
+        plt.close(fig)
+        return False
+    ax.set_xticks(range(len(BUDGETS)), [f"({k}, {m})" for k, m in BUDGETS])
+    ax.set_xlabel("test-time budget (K, M)")
+    n = len(seeds)
+    ax.set_ylabel(f"success_once % ({n} seeds x 100 evaluation episodes)")
+    ax.set_title(f"PickCube-25: DAgger rounds on the carry (commit {commit})", fontsize=9)
+    ax.set_ylim(bottom=max(0.0, ax.get_ylim()[0] - 12))  # room for the legend below the points
+    ax.legend(fontsize=7, loc="lower center", ncol=2)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return True
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("stage", choices=("collect", "expert", "control", "report"))
@@ -573,6 +633,10 @@ def main(argv: list[str] | None = None) -> int:
 
         out = args.out or Path("docs/results/dagger_carry_PickCube-25.md")
         atomic_write_text(out, comparison_report(seeds, command))
+        from mpcot_rl.study import _git_commit
+
+        if plot_rounds(seeds, out.with_suffix(".png"), _git_commit()):
+            print(f"figure: {out.with_suffix('.png')}")
         print(out.read_text())
         return 0
     if not args.runs or args.out is None:

@@ -213,6 +213,11 @@ def test_dagger_carry_report_pools_the_cells_and_pairs_them_on_the_same_seeds(tm
         "| mpcot-bypassbc_dagger (5, 4) | mpcot-bypassbc_dagger (0, 1) | 6/8 | 1/8 | 5 / 0 | 0.0625"
         in text
     )
+    # the figure draws a round only where every seed's cell exists, and nothing without cells
+    assert module.plot_rounds((0, 1), tmp_path / "rounds.png", "abc", cells=tmp_path)
+    assert (tmp_path / "rounds.png").stat().st_size > 0
+    assert not module.plot_rounds((0, 1), tmp_path / "none.png", "abc", cells=tmp_path / "x")
+    assert not (tmp_path / "none.png").exists()
 
 
 def test_dagger_carry_refuses_rollout_seeds_outside_the_training_range(tmp_path, capsys) -> None:
