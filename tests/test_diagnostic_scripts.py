@@ -243,3 +243,25 @@ def test_dagger_carry_control_refuses_a_data_path_that_is_not_a_demo_set(tmp_pat
     assert f"{tmp_path / 'nothing'}' is not a demo set (no metadata.json)" in err
     with pytest.raises(ValueError, match="at least one DAgger set"):
         module.train_direct_control([], (0,), 100)
+
+
+def test_path_oracle_runs_a_unit_and_pairs_it_with_the_checkpoints_own_cell(tmp_path) -> None:
+    from mpcot_rl.metrics import EpisodeRecord, write_records_csv
+
+    module = _script("path_oracle")
+    run = tmp_path / "runs" / "design-bypassbc_dagger2-s0"
+    ckpt = str(tiny_checkpoint(run / "policy_best"))
+    assert module.cell_name(ckpt, (3, 2)) == "mpcot-bypassbc_dagger2-s0_K3_M2"
+    seeds = [10000, 10001]
+    rows = module.oracle_rows(ckpt, "PickCube", (3, 2), 1, seeds, workers=1, max_control_steps=2)
+    assert [r["seed"] for r in rows] == seeds and set(rows[0]) == set(module.COLUMNS)
+    assert 0.0 <= rows[0]["top1_agreement"] <= 1.0 and 0.0 < rows[0]["chance"] <= 1.0
+    # the checkpoint's own cell on the same seeds: it solved the first, the oracle (made up
+    # here) the second: one discordant pair each way
+    cells = tmp_path / "cells"
+    own = [EpisodeRecord("PickCube", i, s, i == 0, i == 0, 100) for i, s in enumerate(seeds)]
+    write_records_csv(cells / "mpcot-bypassbc_dagger2-s0_K3_M2" / "episodes.csv", own)
+    rows = [{**r, "success_once": int(r["seed"] == 10001)} for r in rows]
+    text = module.report(rows, cells, "cmd", "abc")
+    assert "| design-bypassbc_dagger2-s0 | (3, 2) | 1 | 1/2 | 1/2 | 1 / 1 | 1 |" in text
+    assert "| (3, 2) | 1 | 1/2 | 1/2 |" in text

@@ -1,0 +1,208 @@
+"""How much choosing among a checkpoint's M paths could give: the ground-truth oracle (issue 9).
+
+The DAgger checkpoints of ``dagger_carry.py`` are the first whose refined paths disagree where
+it matters (31 / 37 PickCube-25 evaluation episodes solved by only one of (5, 4) and the bypass,
+against 4 / 29 before), so selection might now be where test-time compute pays, as it was not on
+session 3's StackCube checkpoints. This script measures the ceiling of any scorer on them: at
+every chunk boundary the simulator state is restored, each of the M branch chunks is executed
+(:func:`mpcot_rl.path_diagnostics.run_closed_loop`, ``execute="oracle"``), judged over
+``lookahead`` chunks (1: the branch's own chunk; L > 1: then the checkpoint's aggregate for
+L - 1 more, a Monte-Carlo value of the branch under the policy), and the episode goes on with
+the best branch. Not deployable; an upper bound on what a scorer trained on those states could
+reach with these paths.
+
+Each (checkpoint, budget, lookahead) unit writes one row per evaluation seed to ``--out``
+(resumable unit by unit); the report pairs every unit with the checkpoint's own soft cell on the
+same seeds (``--cells``, the ``validated_selection.py`` cells) by exact McNemar.
+
+Usage::
+
+    nice .venv/bin/python scripts/path_oracle.py \\
+        outputs/validated/runs/PickCube-25/design-bypassbc_dagger2-s{0,1,2}/policy_best \\
+        --budget 5,4 --lookahead 1,3 --episodes 50 \\
+        --out docs/results/path_oracle_PickCube-25_dagger2.csv
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import torch
+
+COLUMNS = [
+    "checkpoint",
+    "K",
+    "M",
+    "lookahead",
+    "seed",
+    "success_once",
+    "top1_agreement",
+    "chance",
+    "progress_spread",
+]
+"""One row per evaluation episode; the last three are the unit's per-state means (the
+checkpoint's own scorer against the oracle's pick, a random pick, best minus worst branch)."""
+CELLS = Path("outputs/validated/cells/PickCube-25")
+
+
+def cell_name(checkpoint: str, budget: tuple[int, int]) -> str:
+    """``mpcot-bypassbc_dagger2-s0_K5_M4`` for ``.../design-bypassbc_dagger2-s0/policy_best``:
+    the name ``validated_selection.py`` gives the checkpoint's own cell."""
+    run = Path(checkpoint).parent.name
+    if run.startswith("design-"):
+        run = "mpcot-" + run[len("design-") :]
+    return f"{run}_K{budget[0]}_M{budget[1]}"
+
+
+def oracle_rows(
+    checkpoint: str,
+    task: str,
+    budget: tuple[int, int],
+    lookahead: int,
+    seeds: list[int],
+    workers: int = 2,
+    **kwargs,
+) -> list[dict]:
+    """One oracle unit: the rows of :data:`COLUMNS` for ``seeds``."""
+    from mpcot_rl.path_diagnostics import run_closed_loop
+
+    res = run_closed_loop(
+        checkpoint,
+        task,
+        budget,
+        seeds,
+        workers=workers,
+        execute="oracle",
+        lookahead=lookahead,
+        **kwargs,
+    )
+    summary = res.summary()
+    means = {k: round(summary.get(k, float("nan")), 4) for k in COLUMNS[-3:]}
+    return [
+        {
+            "checkpoint": checkpoint,
+            "K": budget[0],
+            "M": budget[1],
+            "lookahead": lookahead,
+            "seed": e["seed"],
+            "success_once": int(e["success_once"]),
+            **means,
+        }
+        for e in res.episodes
+    ]
+
+
+def report(rows: list[dict], cells: Path, command: str, commit: str) -> str:
+    """Per unit and pooled over checkpoints: the oracle against the checkpoint's own soft cell
+    on the same seeds (exact McNemar)."""
+    from mpcot_rl.metrics import mcnemar_exact, read_records_csv, wilson_interval
+
+    lines = [
+        "# The path oracle: what choosing among the M paths could give (issue 9)",
+        "",
+        f"Regenerate: `{command}` (commit `{commit}`). Evaluation seeds; `oracle`: at every "
+        "chunk boundary each branch chunk is executed from the restored simulator state, judged "
+        "over `L` chunks (L > 1: the checkpoint's own aggregate after the branch), and the best "
+        "is executed (not deployable: an upper bound for a scorer on these paths). `soft`: the "
+        "checkpoint as deployed, its own evaluation cell, on the same seeds. `agreement`: how "
+        "often the checkpoint's scorer's top path is a best branch (chance: a random pick); "
+        "`spread`: best minus worst branch ground truth, per state.",
+        "",
+        "| checkpoint | (K, M) | L | soft | oracle | soft only / oracle only | p "
+        "| agreement (chance) | spread |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    units: dict[tuple, list[dict]] = {}
+    for r in rows:
+        key = (r["checkpoint"], int(r["K"]), int(r["M"]), int(r["lookahead"]))
+        units.setdefault(key, []).append(r)
+    pooled: dict[tuple, tuple[list[int], list[int]]] = {}
+    for (ckpt, k, m, la), sel in units.items():
+        path = cells / cell_name(ckpt, (k, m)) / "episodes.csv"
+        own = {r.seed: int(r.success_once) for r in read_records_csv(path)} if path.exists() else {}
+        common = [r for r in sel if int(r["seed"]) in own]
+        xa = [own[int(r["seed"])] for r in common]
+        xb = [int(r["success_once"]) for r in common]
+        pa, pb = pooled.setdefault((k, m, la), ([], []))
+        pa += xa
+        pb += xb
+        first = sel[0]
+        if common:
+            t = mcnemar_exact(xa, xb)
+            paired = f"{sum(xa)}/{len(xa)} | {sum(xb)}/{len(xb)} | {t['n10']} / {t['n01']} | "
+            paired += f"{t['p_value']:.3g}"
+        else:
+            paired = f"-- | {sum(int(r['success_once']) for r in sel)}/{len(sel)} | -- | --"
+        lines.append(
+            f"| {Path(ckpt).parent.name} | ({k}, {m}) | {la} | {paired} | "
+            f"{float(first['top1_agreement']):.2f} ({float(first['chance']):.2f}) | "
+            f"{float(first['progress_spread']):.3f} |"
+        )
+    lines += ["", "Pooled over the checkpoints (paired on the same seeds):", ""]
+    lines += ["| (K, M) | L | soft | oracle | 95% CI (oracle) | soft only / oracle only | p |"]
+    lines += ["|---|---|---|---|---|---|---|"]
+    for (k, m, la), (xa, xb) in sorted(pooled.items()):
+        if not xa:
+            continue
+        t = mcnemar_exact(xa, xb)
+        lo, hi = wilson_interval(sum(xb), len(xb))
+        lines.append(
+            f"| ({k}, {m}) | {la} | {sum(xa)}/{len(xa)} | {sum(xb)}/{len(xb)} | "
+            f"[{lo:.2f}, {hi:.2f}] | {t['n10']} / {t['n01']} | {t['p_value']:.3g} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("runs", nargs="+", help="checkpoint folders (policy_best)")
+    ap.add_argument("--task", default="PickCube")
+    ap.add_argument("--budget", default="5,4", help="K,M")
+    ap.add_argument("--lookahead", default="1,3", help="chunks each branch is judged over")
+    ap.add_argument("--episodes", type=int, default=50, help="evaluation seeds 10000+")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--cells", type=Path, default=CELLS, help="the checkpoints' own cells")
+    ap.add_argument("--out", type=Path, required=True, help="CSV; the report beside it (.md)")
+    args = ap.parse_args(argv)
+    try:
+        budget = tuple(int(x) for x in args.budget.split(","))
+        lookaheads = [int(x) for x in args.lookahead.split(",")]
+        if len(budget) != 2 or min(lookaheads) < 1:
+            raise ValueError
+    except ValueError:
+        ap.error(f"--budget {args.budget!r} / --lookahead {args.lookahead!r}: expected K,M and "
+                 "chunk counts >= 1, e.g. --budget 5,4 --lookahead 1,3")  # fmt: skip
+    if args.episodes < 1:
+        ap.error(f"--episodes must be >= 1, got {args.episodes}")
+    for path in args.runs:
+        if not (Path(path) / "model.safetensors").is_file():
+            ap.error(f"{path} is not a policy folder (no model.safetensors)")
+    torch.set_num_threads(1)
+    from mpcot_rl.metrics import atomic_write_text, read_rows_csv, write_rows_csv
+    from mpcot_rl.seeds import episode_seeds
+    from mpcot_rl.study import _git_commit
+
+    seeds = episode_seeds(args.episodes)
+    rows = read_rows_csv(args.out)
+    done = {(r["checkpoint"], int(r["K"]), int(r["M"]), int(r["lookahead"])) for r in rows}
+    for path in args.runs:
+        for la in lookaheads:
+            if (path, *budget, la) in done:
+                continue
+            rows += oracle_rows(path, args.task, budget, la, seeds, workers=args.workers)
+            write_rows_csv(args.out, rows, COLUMNS, extrasaction="raise")  # one unit at a time
+            print(f"{path} L={la}: {sum(int(r['success_once']) for r in rows[-len(seeds):])}/"
+                  f"{len(seeds)}", flush=True)  # fmt: skip
+    command = "nice .venv/bin/python scripts/path_oracle.py " + " ".join(
+        argv if argv is not None else sys.argv[1:]
+    )
+    md = args.out.with_suffix(".md")
+    atomic_write_text(md, report(rows, args.cells, command, _git_commit()))
+    print(md.read_text())
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
