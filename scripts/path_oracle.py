@@ -19,13 +19,14 @@ Usage::
 
     nice .venv/bin/python scripts/path_oracle.py \\
         outputs/validated/runs/PickCube-25/design-bypassbc_dagger2-s{0,1,2}/policy_best \\
-        --budget 5,4 --lookahead 1,3 --episodes 50 \\
+        --budget '5,4;5,8' --lookahead 3 --episodes 30 \\
         --out docs/results/path_oracle_PickCube-25_dagger2.csv
 """
 
 from __future__ import annotations
 
 import argparse
+import shlex
 import sys
 from pathlib import Path
 
@@ -94,10 +95,25 @@ def oracle_rows(
     ]
 
 
+def _own(cells: Path, checkpoint: str, budget: tuple[int, int]) -> dict[int, int]:
+    """The checkpoint's own cell at ``budget``: success_once by evaluation seed ({} if none)."""
+    from mpcot_rl.metrics import read_records_csv
+
+    path = cells / cell_name(checkpoint, budget) / "episodes.csv"
+    return {r.seed: int(r.success_once) for r in read_records_csv(path)} if path.exists() else {}
+
+
+def _pair(xa: list[int], xb: list[int]) -> str:
+    from mpcot_rl.metrics import mcnemar_exact
+
+    t = mcnemar_exact(xa, xb)
+    return f"{sum(xa)}/{len(xa)} | {t['n10']} / {t['n01']} | {t['p_value']:.3g}"
+
+
 def report(rows: list[dict], cells: Path, command: str, commit: str) -> str:
     """Per unit and pooled over checkpoints: the oracle against the checkpoint's own soft cell
-    on the same seeds (exact McNemar)."""
-    from mpcot_rl.metrics import mcnemar_exact, read_records_csv, wilson_interval
+    at the same budget and against its bypass (0, 1), on the same seeds (exact McNemar)."""
+    from mpcot_rl.metrics import wilson_interval
 
     lines = [
         "# The path oracle: what choosing among the M paths could give (issue 9)",
@@ -106,51 +122,56 @@ def report(rows: list[dict], cells: Path, command: str, commit: str) -> str:
         "chunk boundary each branch chunk is executed from the restored simulator state, judged "
         "over `L` chunks (L > 1: the checkpoint's own aggregate after the branch), and the best "
         "is executed (not deployable: an upper bound for a scorer on these paths). `soft`: the "
-        "checkpoint as deployed, its own evaluation cell, on the same seeds. `agreement`: how "
-        "often the checkpoint's scorer's top path is a best branch (chance: a random pick); "
-        "`spread`: best minus worst branch ground truth, per state.",
+        "checkpoint as deployed at the same budget, its own evaluation cell; `bypass`: the same "
+        "checkpoint at (0, 1); both on the same seeds (`x only / oracle only`: discordant "
+        "episodes, exact McNemar p). `agreement`: how often the checkpoint's scorer's top path "
+        "is a best branch (chance: a random pick); `spread`: best minus worst branch ground "
+        "truth, per state.",
         "",
-        "| checkpoint | (K, M) | L | soft | oracle | soft only / oracle only | p "
-        "| agreement (chance) | spread |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| checkpoint | (K, M) | L | oracle | soft | soft only / oracle only | p | bypass "
+        "| bypass only / oracle only | p | agreement (chance) | spread |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     units: dict[tuple, list[dict]] = {}
     for r in rows:
         key = (r["checkpoint"], int(r["K"]), int(r["M"]), int(r["lookahead"]))
         units.setdefault(key, []).append(r)
-    pooled: dict[tuple, tuple[list[int], list[int]]] = {}
+    pooled: dict[tuple, dict[str, list[int]]] = {}
     for (ckpt, k, m, la), sel in units.items():
-        path = cells / cell_name(ckpt, (k, m)) / "episodes.csv"
-        own = {r.seed: int(r.success_once) for r in read_records_csv(path)} if path.exists() else {}
-        common = [r for r in sel if int(r["seed"]) in own]
-        xa = [own[int(r["seed"])] for r in common]
-        xb = [int(r["success_once"]) for r in common]
-        pa, pb = pooled.setdefault((k, m, la), ([], []))
-        pa += xa
-        pb += xb
+        mine = {int(r["seed"]): int(r["success_once"]) for r in sel}
+        cols = []
+        agg = pooled.setdefault((k, m, la), {})
+        for name, budget in (("soft", (k, m)), ("bypass", (0, 1))):
+            own = _own(cells, ckpt, budget)
+            common = sorted(set(mine) & set(own))
+            xa, xb = [own[s] for s in common], [mine[s] for s in common]
+            agg.setdefault(name, []).extend(xa)
+            agg.setdefault(f"oracle_vs_{name}", []).extend(xb)
+            cols.append(_pair(xa, xb) if common else "-- | -- | --")
         first = sel[0]
-        if common:
-            t = mcnemar_exact(xa, xb)
-            paired = f"{sum(xa)}/{len(xa)} | {sum(xb)}/{len(xb)} | {t['n10']} / {t['n01']} | "
-            paired += f"{t['p_value']:.3g}"
-        else:
-            paired = f"-- | {sum(int(r['success_once']) for r in sel)}/{len(sel)} | -- | --"
         lines.append(
-            f"| {Path(ckpt).parent.name} | ({k}, {m}) | {la} | {paired} | "
-            f"{float(first['top1_agreement']):.2f} ({float(first['chance']):.2f}) | "
-            f"{float(first['progress_spread']):.3f} |"
+            f"| {Path(ckpt).parent.name} | ({k}, {m}) | {la} | {sum(mine.values())}/{len(mine)} "
+            f"| {cols[0]} | {cols[1]} | {float(first['top1_agreement']):.2f} "
+            f"({float(first['chance']):.2f}) | {float(first['progress_spread']):.3f} |"
         )
     lines += ["", "Pooled over the checkpoints (paired on the same seeds):", ""]
-    lines += ["| (K, M) | L | soft | oracle | 95% CI (oracle) | soft only / oracle only | p |"]
-    lines += ["|---|---|---|---|---|---|---|"]
-    for (k, m, la), (xa, xb) in sorted(pooled.items()):
-        if not xa:
+    lines += [
+        "| (K, M) | L | oracle | 95% CI (oracle) | soft | soft only / oracle only | p | bypass "
+        "| bypass only / oracle only | p |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for (k, m, la), agg in sorted(pooled.items()):
+        xb = agg["oracle_vs_soft"] or agg["oracle_vs_bypass"]
+        if not xb:
             continue
-        t = mcnemar_exact(xa, xb)
         lo, hi = wilson_interval(sum(xb), len(xb))
+        cols = [
+            _pair(agg[n], agg[f"oracle_vs_{n}"]) if agg[n] else "-- | -- | --"
+            for n in ("soft", "bypass")
+        ]
         lines.append(
-            f"| ({k}, {m}) | {la} | {sum(xa)}/{len(xa)} | {sum(xb)}/{len(xb)} | "
-            f"[{lo:.2f}, {hi:.2f}] | {t['n10']} / {t['n01']} | {t['p_value']:.3g} |"
+            f"| ({k}, {m}) | {la} | {sum(xb)}/{len(xb)} | [{lo:.2f}, {hi:.2f}] | {cols[0]} | "
+            f"{cols[1]} |"
         )
     return "\n".join(lines) + "\n"
 
@@ -159,7 +180,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("runs", nargs="+", help="checkpoint folders (policy_best)")
     ap.add_argument("--task", default="PickCube")
-    ap.add_argument("--budget", default="5,4", help="K,M")
+    ap.add_argument("--budget", default="5,4", help="K,M[;K,M...]")
     ap.add_argument("--lookahead", default="1,3", help="chunks each branch is judged over")
     ap.add_argument("--episodes", type=int, default=50, help="evaluation seeds 10000+")
     ap.add_argument("--workers", type=int, default=2)
@@ -167,13 +188,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, required=True, help="CSV; the report beside it (.md)")
     args = ap.parse_args(argv)
     try:
-        budget = tuple(int(x) for x in args.budget.split(","))
+        budgets = [tuple(int(x) for x in b.split(",")) for b in args.budget.split(";") if b]
         lookaheads = [int(x) for x in args.lookahead.split(",")]
-        if len(budget) != 2 or min(lookaheads) < 1:
+        if not budgets or any(len(b) != 2 for b in budgets) or min(lookaheads) < 1:
             raise ValueError
     except ValueError:
-        ap.error(f"--budget {args.budget!r} / --lookahead {args.lookahead!r}: expected K,M and "
-                 "chunk counts >= 1, e.g. --budget 5,4 --lookahead 1,3")  # fmt: skip
+        ap.error(
+            f"--budget {args.budget!r} / --lookahead {args.lookahead!r}: expected K,M[;K,M] "
+            "and chunk counts >= 1, e.g. --budget '5,4;5,8' --lookahead 1,3"
+        )
     if args.episodes < 1:
         ap.error(f"--episodes must be >= 1, got {args.episodes}")
     for path in args.runs:
@@ -187,16 +210,17 @@ def main(argv: list[str] | None = None) -> int:
     seeds = episode_seeds(args.episodes)
     rows = read_rows_csv(args.out)
     done = {(r["checkpoint"], int(r["K"]), int(r["M"]), int(r["lookahead"])) for r in rows}
-    for path in args.runs:
-        for la in lookaheads:
-            if (path, *budget, la) in done:
-                continue
-            rows += oracle_rows(path, args.task, budget, la, seeds, workers=args.workers)
-            write_rows_csv(args.out, rows, COLUMNS, extrasaction="raise")  # one unit at a time
-            print(f"{path} L={la}: {sum(int(r['success_once']) for r in rows[-len(seeds):])}/"
-                  f"{len(seeds)}", flush=True)  # fmt: skip
+    for budget in budgets:
+        for path in args.runs:
+            for la in lookaheads:
+                if (path, *budget, la) in done:
+                    continue
+                rows += oracle_rows(path, args.task, budget, la, seeds, workers=args.workers)
+                write_rows_csv(args.out, rows, COLUMNS, extrasaction="raise")  # one unit a time
+                solved = sum(int(r["success_once"]) for r in rows[-len(seeds):])
+                print(f"{path} {budget} L={la}: {solved}/{len(seeds)}", flush=True)
     command = "nice .venv/bin/python scripts/path_oracle.py " + " ".join(
-        argv if argv is not None else sys.argv[1:]
+        shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:])
     )
     md = args.out.with_suffix(".md")
     atomic_write_text(md, report(rows, args.cells, command, _git_commit()))

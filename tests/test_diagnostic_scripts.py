@@ -261,7 +261,11 @@ def test_path_oracle_runs_a_unit_and_pairs_it_with_the_checkpoints_own_cell(tmp_
     cells = tmp_path / "cells"
     own = [EpisodeRecord("PickCube", i, s, i == 0, i == 0, 100) for i, s in enumerate(seeds)]
     write_records_csv(cells / "mpcot-bypassbc_dagger2-s0_K3_M2" / "episodes.csv", own)
+    bypass = [EpisodeRecord("PickCube", i, s, True, True, 100) for i, s in enumerate(seeds)]
+    write_records_csv(cells / "mpcot-bypassbc_dagger2-s0_K0_M1" / "episodes.csv", bypass)
     rows = [{**r, "success_once": int(r["seed"] == 10001)} for r in rows]
     text = module.report(rows, cells, "cmd", "abc")
-    assert "| design-bypassbc_dagger2-s0 | (3, 2) | 1 | 1/2 | 1/2 | 1 / 1 | 1 |" in text
-    assert "| (3, 2) | 1 | 1/2 | 1/2 |" in text
+    # oracle 1/2; soft 1/2 (1 / 1 discordant); the bypass solved both (1 / 0)
+    unit = "| design-bypassbc_dagger2-s0 | (3, 2) | 1 | 1/2 | 1/2 | 1 / 1 | 1 | 2/2 | 1 / 0 | 1 |"
+    assert unit in text
+    assert "| (3, 2) | 1 | 1/2 | [0.09, 0.91] | 1/2 | 1 / 1 | 1 | 2/2 | 1 / 0 | 1 |" in text
