@@ -217,7 +217,7 @@ def main(argv: list[str] | None = None) -> int:
                     continue
                 rows += oracle_rows(path, args.task, budget, la, seeds, workers=args.workers)
                 write_rows_csv(args.out, rows, COLUMNS, extrasaction="raise")  # one unit a time
-                solved = sum(int(r["success_once"]) for r in rows[-len(seeds):])
+                solved = sum(int(r["success_once"]) for r in rows[-len(seeds) :])
                 print(f"{path} {budget} L={la}: {solved}/{len(seeds)}", flush=True)
     command = "nice .venv/bin/python scripts/path_oracle.py " + " ".join(
         shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:])
