@@ -21,12 +21,18 @@ Usage::
         outputs/validated/runs/PickCube-25/design-bypassbc_dagger2-s{0,1,2}/policy_best \\
         --budget '5,4;5,8' --lookahead 3 --episodes 30 \\
         --out docs/results/path_oracle_PickCube-25_dagger2.csv
+    # what a scorer fitted to that ground truth makes of it (deployable: no simulator at test)
+    nice .venv/bin/python scripts/path_oracle.py \\
+        outputs/validated/runs/PickCube-25/design-bypassbc_dagger2-s{0,1,2}/policy_best \\
+        --budget 5,8 --lookahead 3 --fit-episodes 30 --episodes 100 \\
+        --out docs/results/path_scorer_fit_PickCube-25_dagger2.csv
 """
 
 from __future__ import annotations
 
 import argparse
 import shlex
+import shutil
 import sys
 from pathlib import Path
 
@@ -176,6 +182,146 @@ def report(rows: list[dict], cells: Path, command: str, commit: str) -> str:
     return "\n".join(lines) + "\n"
 
 
+FIT_COLUMNS = [
+    "checkpoint",
+    "K",
+    "M",
+    "lookahead",
+    "aggregation",
+    "seed",
+    "success_once",
+    "val_agreement_before",
+    "val_agreement",
+    "val_chance",
+]
+"""``--fit-episodes``: one row per evaluation episode of the checkpoint with the fitted scorer;
+the last three are the fit's held-out top-1 agreement before / after and by chance."""
+
+
+def fit_scorer(
+    checkpoint: str,
+    task: str,
+    budget: tuple[int, int],
+    lookahead: int,
+    episodes: int,
+    workers: int = 2,
+    **kwargs,
+) -> tuple[Path, dict]:
+    """The checkpoint with only its scorer fitted to ``lookahead``-chunk ground truth.
+
+    The checkpoint runs as deployed (its soft aggregate executed) on ``episodes`` collection
+    seeds (20000+, never validation or evaluation seeds); at every chunk boundary each branch is
+    judged over ``lookahead`` chunks in the simulator, and
+    :func:`mpcot_rl.path_diagnostics.fit_scorer_to_ground_truth` fits the scorer to prefer the
+    best branches (held-out states: whole episodes). Saved beside the checkpoint as
+    ``policy_la{L}_M{M}_scorer`` (its ``FIT.json`` records the fit); reused when present.
+    """
+    import json
+
+    from mpcot_rl.metrics import atomic_write_text
+    from mpcot_rl.path_diagnostics import fit_scorer_to_ground_truth, run_closed_loop
+    from mpcot_rl.seeds import COLLECT_SEED_START
+
+    out = Path(checkpoint).parent / f"policy_la{lookahead}_M{budget[1]}_scorer"
+    if (out / "FIT.json").exists():
+        return out, json.loads((out / "FIT.json").read_text())
+    seeds = [COLLECT_SEED_START + i for i in range(episodes)]
+    res = run_closed_loop(
+        checkpoint, task, budget, seeds, workers=workers, record=True, lookahead=lookahead, **kwargs
+    )
+    stats = fit_scorer_to_ground_truth(checkpoint, res.z, res.progress, out, groups=res.state_seeds)
+    stats.update(collection_seeds=[seeds[0], seeds[-1]], lookahead=lookahead, budget=list(budget))
+    if (Path(checkpoint) / "task.json").is_file():  # the task and control mode it was trained in
+        shutil.copyfile(Path(checkpoint) / "task.json", out / "task.json")
+    atomic_write_text(out / "FIT.json", json.dumps(stats, indent=2) + "\n")
+    return out, stats
+
+
+def fit_report(rows: list[dict], cells: Path, command: str, commit: str) -> str:
+    """The fitted scorer's checkpoints against the original's soft cell and bypass, pooled."""
+    from mpcot_rl.metrics import wilson_interval
+
+    lines = [
+        "# A scorer fitted to multi-chunk ground truth (issue 9)",
+        "",
+        f"Regenerate: `{command}` (commit `{commit}`). Only the scorer is refitted (paths, "
+        "refiner and head are the checkpoint's own), on collection seeds 20000+ "
+        "(`fit_scorer`); evaluated on evaluation seeds and paired with the original "
+        "checkpoint's soft cell at the same budget and its bypass (0, 1) on the same seeds.",
+        "",
+        "| (K, M) | L | aggregation | fitted | 95% CI | held-out agreement before -> after "
+        "(chance) | original soft | original only / fitted only | p | bypass "
+        "| bypass only / fitted only | p |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    groups: dict[tuple, list[dict]] = {}
+    for r in rows:
+        groups.setdefault((int(r["K"]), int(r["M"]), int(r["lookahead"]), r["aggregation"]), [])
+        groups[(int(r["K"]), int(r["M"]), int(r["lookahead"]), r["aggregation"])].append(r)
+    for (k, m, la, agg), sel in sorted(groups.items()):
+        fitted = [int(r["success_once"]) for r in sel]
+        lo, hi = wilson_interval(sum(fitted), len(fitted))
+        fits = {r["checkpoint"]: r for r in sel}.values()
+        agree = " / ".join(
+            f"{float(f['val_agreement_before']):.2f} -> {float(f['val_agreement']):.2f} "
+            f"({float(f['val_chance']):.2f})"
+            for f in fits
+        )
+        cols = []
+        for budget in ((k, m), (0, 1)):
+            xa, xb = [], []
+            for r in sel:
+                own = _own(cells, r["checkpoint"], budget)
+                if int(r["seed"]) in own:
+                    xa.append(own[int(r["seed"])])
+                    xb.append(int(r["success_once"]))
+            cols.append(_pair(xa, xb) if xa else "-- | -- | --")
+        lines.append(
+            f"| ({k}, {m}) | {la} | {agg} | {sum(fitted)}/{len(fitted)} | [{lo:.2f}, {hi:.2f}] "
+            f"| {agree} | {cols[0]} | {cols[1]} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def run_fit(args, budgets, lookaheads, command: str) -> None:
+    """``--fit-episodes``: fit, then evaluate each of ``--aggregations``; resumable per
+    (checkpoint, cell)."""
+    import functools
+
+    from mpcot_rl.evaluation import _checkpoint_actor, checkpoint_trajectories
+    from mpcot_rl.metrics import atomic_write_text, read_rows_csv, write_rows_csv
+    from mpcot_rl.seeds import episode_seeds
+    from mpcot_rl.study import _git_commit
+
+    seeds = episode_seeds(args.episodes)
+    rows = read_rows_csv(args.out)
+    done = {(r["checkpoint"], r["K"], r["M"], r["lookahead"], r["aggregation"]) for r in rows}
+    for budget in budgets:
+        for path in args.runs:
+            for la in lookaheads:
+                fitted, stats = fit_scorer(path, args.task, budget, la, args.fit_episodes)
+                for agg in args.aggregations.split(","):
+                    if (path, str(budget[0]), str(budget[1]), str(la), agg) in done:
+                        continue
+                    factory = functools.partial(_checkpoint_actor, str(fitted), budget, agg)
+                    records, _ = checkpoint_trajectories(
+                        fitted, budget, seeds, task=args.task, actor_factory=factory, keep=None
+                    )
+                    head = {"checkpoint": path, "K": budget[0], "M": budget[1]}
+                    head.update(lookahead=la, aggregation=agg)
+                    fit = {k: round(float(stats[k]), 4) for k in FIT_COLUMNS[-3:]}
+                    rows += [
+                        {**head, "seed": r.seed, "success_once": int(r.success_once), **fit}
+                        for r in records
+                    ]
+                    write_rows_csv(args.out, rows, FIT_COLUMNS, extrasaction="raise")
+                    solved = sum(r.success_once for r in records)
+                    print(f"{path} {budget} L={la} {agg}: {solved}/{len(seeds)}", flush=True)
+    md = args.out.with_suffix(".md")
+    atomic_write_text(md, fit_report(rows, args.cells, command, _git_commit()))
+    print(md.read_text())
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("runs", nargs="+", help="checkpoint folders (policy_best)")
@@ -186,6 +332,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--cells", type=Path, default=CELLS, help="the checkpoints' own cells")
     ap.add_argument("--out", type=Path, required=True, help="CSV; the report beside it (.md)")
+    ap.add_argument(
+        "--fit-episodes",
+        type=int,
+        default=0,
+        help="instead of the oracle: fit the scorer to L-chunk ground truth on this many "
+        "collection episodes (20000+), then evaluate it soft and hard on --episodes",
+    )
+    ap.add_argument(
+        "--aggregations", default="soft,hard", help="--fit-episodes: the cells evaluated"
+    )
     args = ap.parse_args(argv)
     try:
         budgets = [tuple(int(x) for x in b.split(",")) for b in args.budget.split(";") if b]
@@ -207,6 +363,17 @@ def main(argv: list[str] | None = None) -> int:
     from mpcot_rl.seeds import episode_seeds
     from mpcot_rl.study import _git_commit
 
+    command = "nice .venv/bin/python scripts/path_oracle.py " + " ".join(
+        shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:])
+    )
+    if args.fit_episodes < 0:
+        ap.error(f"--fit-episodes must be >= 0, got {args.fit_episodes}")
+    bad = sorted(set(args.aggregations.split(",")) - {"soft", "hard", "uniform"})
+    if bad:
+        ap.error(f"--aggregations: unknown {bad}; choose from soft, hard, uniform")
+    if args.fit_episodes:
+        run_fit(args, budgets, lookaheads, command)
+        return 0
     seeds = episode_seeds(args.episodes)
     rows = read_rows_csv(args.out)
     done = {(r["checkpoint"], int(r["K"]), int(r["M"]), int(r["lookahead"])) for r in rows}
@@ -219,9 +386,6 @@ def main(argv: list[str] | None = None) -> int:
                 write_rows_csv(args.out, rows, COLUMNS, extrasaction="raise")  # one unit a time
                 solved = sum(int(r["success_once"]) for r in rows[-len(seeds) :])
                 print(f"{path} {budget} L={la}: {solved}/{len(seeds)}", flush=True)
-    command = "nice .venv/bin/python scripts/path_oracle.py " + " ".join(
-        shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:])
-    )
     md = args.out.with_suffix(".md")
     atomic_write_text(md, report(rows, args.cells, command, _git_commit()))
     print(md.read_text())

@@ -269,3 +269,45 @@ def test_path_oracle_runs_a_unit_and_pairs_it_with_the_checkpoints_own_cell(tmp_
     unit = "| design-bypassbc_dagger2-s0 | (3, 2) | 1 | 1/2 | 1/2 | 1 / 1 | 1 | 2/2 | 1 / 0 | 1 |"
     assert unit in text
     assert "| (3, 2) | 1 | 1/2 | [0.09, 0.91] | 1/2 | 1 / 1 | 1 | 2/2 | 1 / 0 | 1 |" in text
+
+
+def test_path_oracle_fits_only_the_scorer_to_lookahead_ground_truth_and_reports_it(
+    tmp_path,
+) -> None:
+    import json
+
+    from safetensors.torch import load_file
+
+    from mpcot_rl.metrics import EpisodeRecord, write_records_csv
+
+    module = _script("path_oracle")
+    run = tmp_path / "runs" / "design-x-s0"
+    ckpt = str(tiny_checkpoint(run / "policy_best"))
+    out, stats = module.fit_scorer(ckpt, "PickCube", (3, 2), 2, 6, workers=1, max_control_steps=3)
+    assert out == run / "policy_la2_M2_scorer" and stats["informative"] >= 10
+    assert stats["collection_seeds"] == [20000, 20005]  # collection seeds, never 5000+ / 10000+
+    before = load_file(Path(ckpt) / "model.safetensors")
+    after = load_file(out / "model.safetensors")
+    # only the scorer may change (the epoch of best held-out agreement is kept: 0 = unchanged)
+    assert set(before) == set(after) and any("scorer" in k for k in before)
+    assert all(torch.equal(before[k], after[k]) for k in before if "scorer" not in k)
+    assert stats["val_agreement"] >= stats["val_agreement_before"]
+    assert json.loads((out / "FIT.json").read_text())["lookahead"] == 2
+    src = Path(ckpt) / "task.json"
+    assert (out / "task.json").read_text() == src.read_text()  # the task it was trained in
+    assert module.fit_scorer(ckpt, "PickCube", (3, 2), 2, 6)[1] == stats  # reused, not refitted
+    # the report pairs the fitted checkpoint with the original's soft cell and bypass
+    cells = tmp_path / "cells"
+    for name, x in (("mpcot-x-s0_K3_M2", "01"), ("mpcot-x-s0_K0_M1", "11")):
+        recs = [EpisodeRecord("PickCube", i, 10000 + i, c == "1", c == "1", 9)
+                for i, c in enumerate(x)]  # fmt: skip
+        write_records_csv(cells / name / "episodes.csv", recs)
+    fit = {"val_agreement_before": 0.3, "val_agreement": 0.6, "val_chance": 0.5}
+    rows = [
+        {"checkpoint": ckpt, "K": 3, "M": 2, "lookahead": 2, "aggregation": "hard",
+         "seed": 10000 + i, "success_once": 1, **fit}
+        for i in range(2)
+    ]  # fmt: skip
+    text = module.fit_report(rows, cells, "cmd", "abc")
+    assert "| (3, 2) | 2 | hard | 2/2 |" in text and "0.30 -> 0.60 (0.50)" in text
+    assert "| 1/2 | 0 / 1 | 1 | 2/2 | 0 / 0 | 1 |" in text
