@@ -414,11 +414,10 @@ PAIRS = (
 
 
 def train_direct_control(
-    data: Path | list[Path], seeds: tuple[int, ...], episodes: int, name: str = "direct_dagger"
+    sets: list[Path], seeds: tuple[int, ...], episodes: int, name: str = "direct_dagger"
 ) -> None:
     """The data control: each direct run's exact recipe with the DAgger sets added, its checkpoint
     chosen on validation seeds, then one evaluation cell (seeds 10000+), as run ``name``."""
-    sets = [data] if isinstance(data, Path) else list(data)
     if not sets:
         raise ValueError("the data control needs at least one DAgger set (--data)")
     from mpcot_rl.evaluation import evaluate_checkpoint

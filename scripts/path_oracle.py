@@ -109,6 +109,16 @@ def _own(cells: Path, checkpoint: str, budget: tuple[int, int]) -> dict[int, int
     return {r.seed: int(r.success_once) for r in read_records_csv(path)} if path.exists() else {}
 
 
+def _paired(
+    cells: Path, checkpoint: str, budget: tuple[int, int], mine: dict[int, int]
+) -> tuple[list[int], list[int]]:
+    """The checkpoint's own cell at ``budget`` and ``mine`` (seed -> success), on their common
+    seeds: the two outcome lists a paired test reads."""
+    own = _own(cells, checkpoint, budget)
+    common = sorted(set(mine) & set(own))
+    return [own[s] for s in common], [mine[s] for s in common]
+
+
 def _pair(xa: list[int], xb: list[int]) -> str:
     from mpcot_rl.metrics import mcnemar_exact
 
@@ -148,12 +158,10 @@ def report(rows: list[dict], cells: Path, command: str, commit: str) -> str:
         cols = []
         agg = pooled.setdefault((k, m, la), {})
         for name, budget in (("soft", (k, m)), ("bypass", (0, 1))):
-            own = _own(cells, ckpt, budget)
-            common = sorted(set(mine) & set(own))
-            xa, xb = [own[s] for s in common], [mine[s] for s in common]
+            xa, xb = _paired(cells, ckpt, budget, mine)
             agg.setdefault(name, []).extend(xa)
             agg.setdefault(f"oracle_vs_{name}", []).extend(xb)
-            cols.append(_pair(xa, xb) if common else "-- | -- | --")
+            cols.append(_pair(xa, xb) if xa else "-- | -- | --")
         first = sel[0]
         lines.append(
             f"| {Path(ckpt).parent.name} | ({k}, {m}) | {la} | {sum(mine.values())}/{len(mine)} "
@@ -256,8 +264,8 @@ def fit_report(rows: list[dict], cells: Path, command: str, commit: str) -> str:
     ]
     groups: dict[tuple, list[dict]] = {}
     for r in rows:
-        groups.setdefault((int(r["K"]), int(r["M"]), int(r["lookahead"]), r["aggregation"]), [])
-        groups[(int(r["K"]), int(r["M"]), int(r["lookahead"]), r["aggregation"])].append(r)
+        key = (int(r["K"]), int(r["M"]), int(r["lookahead"]), r["aggregation"])
+        groups.setdefault(key, []).append(r)
     for (k, m, la, agg), sel in sorted(groups.items()):
         fitted = [int(r["success_once"]) for r in sel]
         lo, hi = wilson_interval(sum(fitted), len(fitted))
@@ -267,14 +275,16 @@ def fit_report(rows: list[dict], cells: Path, command: str, commit: str) -> str:
             f"({float(f['val_chance']):.2f})"
             for f in fits
         )
+        by_checkpoint: dict[str, dict[int, int]] = {}
+        for r in sel:
+            by_checkpoint.setdefault(r["checkpoint"], {})[int(r["seed"])] = int(r["success_once"])
         cols = []
-        for budget in ((k, m), (0, 1)):
+        for budget in ((k, m), (0, 1)):  # each cell read once per checkpoint
             xa, xb = [], []
-            for r in sel:
-                own = _own(cells, r["checkpoint"], budget)
-                if int(r["seed"]) in own:
-                    xa.append(own[int(r["seed"])])
-                    xb.append(int(r["success_once"]))
+            for ckpt, mine in by_checkpoint.items():
+                own, fit = _paired(cells, ckpt, budget, mine)
+                xa += own
+                xb += fit
             cols.append(_pair(xa, xb) if xa else "-- | -- | --")
         lines.append(
             f"| ({k}, {m}) | {la} | {agg} | {sum(fitted)}/{len(fitted)} | [{lo:.2f}, {hi:.2f}] "
