@@ -11,8 +11,10 @@ grasp flag, restorable simulator state).
 
 from __future__ import annotations
 
+import gc
 import logging
 import math
+import os
 from collections.abc import Callable, Sequence
 from typing import Any, Literal
 
@@ -33,6 +35,7 @@ __all__ = [
     "ManiSkillEnv",
     "check_assets",
     "chunked_actor",
+    "freeze_long_lived_objects",
     "make_env",
     "missing_assets",
     "parallel_env_kwargs",
@@ -52,6 +55,44 @@ POSE_KEYS = PRIVILEGED_KEYS[:-1]
 
 class AssetsNotInstalledError(RuntimeError):
     """A ManiSkill task needs assets that are not on disk (ManiSkill would prompt on stdin)."""
+
+
+GC_FREEZE_ENV = "MPCOT_GC_FREEZE"
+"""Environment variable: ``0`` turns :func:`freeze_long_lived_objects` off (default on)."""
+
+
+def freeze_long_lived_objects() -> bool:
+    """Moves the objects alive now out of the cyclic garbage collector's sight (``gc.freeze``).
+
+    ManiSkill calls ``gc.collect()`` whenever it rebuilds a scene, which the evaluation protocol
+    does at every reset (``reconfiguration_freq=1``). A full collection walks every tracked
+    object of the process, and with torch, TorchRL and SAPIEN imported that is about half a
+    million objects: about 0.25 s per reset here, more than a PickCube episode's own
+    physics. Called just before each ManiSkill env is built, this function first collects
+    (after ``gc.unfreeze()``, so that anything frozen by an earlier call and since dropped is
+    freed now), then freezes what survives: the imported modules, a loaded policy, data sets.
+    The collections inside ManiSkill's resets then walk only the objects made since, the
+    scenes among them, which are freed as before. Results are unchanged. What is frozen and
+    later becomes garbage held only by reference cycles waits for the next call (the next env
+    built in the process) instead of the next collection; set ``MPCOT_GC_FREEZE=0`` to keep
+    Python's default behaviour.
+
+    Returns:
+        Whether the objects were frozen (False when ``MPCOT_GC_FREEZE=0``).
+
+    Example:
+        >>> import gc
+        >>> freeze_long_lived_objects() == (os.environ.get(GC_FREEZE_ENV, "1") != "0")
+        True
+        >>> gc.get_freeze_count() > 0 or os.environ.get(GC_FREEZE_ENV) == "0"
+        True
+    """
+    if os.environ.get(GC_FREEZE_ENV, "1") == "0":
+        return False
+    gc.unfreeze()
+    gc.collect()
+    gc.freeze()
+    return True
 
 
 def missing_assets(env_id: str) -> list[str]:
@@ -417,6 +458,7 @@ class ManiSkillEnv(EnvBase):
 
         quiet = _DropUnsupportedRobotWarning()
         ms_logger.addFilter(quiet)
+        freeze_long_lived_objects()  # ManiSkill's per-reset gc.collect() then walks the scenes only
         try:
             env = REGISTERED_ENVS[spec.env_id].make(**spec.eval_kwargs, **kwargs)
         except EOFError as err:  # ManiSkill asked on stdin whether to download something

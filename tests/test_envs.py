@@ -195,6 +195,36 @@ def test_parallel_env_kwargs_avoid_spin_polling_without_a_spare_core(monkeypatch
         make_env(TASK, num_workers=0)
 
 
+def test_freezing_long_lived_objects_frees_what_an_earlier_freeze_kept(monkeypatch) -> None:
+    """What one call froze and is now cyclic garbage is collected by the next call."""
+    import gc
+    import weakref
+
+    from mpcot_rl.envs import freeze_long_lived_objects
+
+    class Node:
+        pass
+
+    monkeypatch.delenv("MPCOT_GC_FREEZE", raising=False)
+    a, b = Node(), Node()
+    a.other, b.other = b, a  # a reference cycle: only the cyclic collector frees it
+    alive = weakref.ref(a)
+    try:
+        assert freeze_long_lived_objects() is True
+        assert gc.get_freeze_count() > 0
+        del a, b
+        gc.collect()
+        assert alive() is not None  # frozen: ordinary collections do not see it
+        assert freeze_long_lived_objects() is True
+        assert alive() is None  # unfrozen, collected, the survivors frozen again
+        monkeypatch.setenv("MPCOT_GC_FREEZE", "0")
+        gc.unfreeze()
+        assert freeze_long_lived_objects() is False
+        assert gc.get_freeze_count() == 0
+    finally:
+        gc.unfreeze()
+
+
 # ------------------------------------------------------------------ simulator
 @pytest.fixture(scope="module")
 def state_env():

@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import importlib.util
 import json
+import os
 from pathlib import Path
 
 import pytest
@@ -59,6 +60,13 @@ def test_bench_eval_times_both_worker_counts_on_the_same_seeds(checkpoint: Path,
     with pytest.raises(SystemExit):
         parser.parse_args([str(checkpoint), "--workers", "0,2"])
     assert "must list counts >= 1" in capsys.readouterr().err
+    # ManiSkill's per-reset gc.collect() with and without the frozen heap: same outcomes
+    rows = bench_eval.benchmark_workers(
+        checkpoint, episodes=2, workers=(1,), gc_freeze=(False, True)
+    )
+    assert [r["gc_freeze"] for r in rows] == [False, True]
+    assert all(r["same_outcomes"] for r in rows)
+    assert "MPCOT_GC_FREEZE" not in os.environ  # restored after the runs
 
 
 def test_seed_splits_are_disjoint() -> None:
