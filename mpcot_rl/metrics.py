@@ -232,6 +232,42 @@ def read_records_csv(path: str | os.PathLike[str]) -> list[EpisodeRecord]:
     return out
 
 
+def cell_dir(root: str | os.PathLike[str], run: str, budget: Sequence[int]) -> Path:
+    """The folder of one evaluation cell: ``root / f"{run}_K{K}_M{M}"``.
+
+    The layout every study script writes cells in (``evaluate_checkpoint(..., out_dir=...)``
+    puts ``episodes.csv`` and ``summary.json`` there); ``run`` may hold a sub-folder
+    (``"PickCube-25/mpcot-s0"``).
+
+    Examples:
+        >>> cell_dir("outputs/validated/cells", "PickCube-25/mpcot-s0", (5, 4)).as_posix()
+        'outputs/validated/cells/PickCube-25/mpcot-s0_K5_M4'
+    """
+    k, m = (int(x) for x in budget)
+    return Path(root) / f"{run}_K{k}_M{m}"
+
+
+def cell_success_once(cell: str | os.PathLike[str]) -> dict[int, int] | None:
+    """``{episode seed: success_once}`` of a cell's ``episodes.csv``; None if it has none yet.
+
+    What a paired test between two cells on the same seeds reads.
+
+    Examples:
+        >>> import tempfile
+        >>> d = Path(tempfile.mkdtemp()) / "mpcot-s0_K5_M4"
+        >>> print(cell_success_once(d))
+        None
+        >>> write_records_csv(d / "episodes.csv", [EpisodeRecord("PickCube", 0, 10000, True,
+        ...     False, 40, 1.0), EpisodeRecord("PickCube", 1, 10001, False, False, 50, 0.5)])
+        >>> cell_success_once(d)
+        {10000: 1, 10001: 0}
+    """
+    path = Path(cell) / "episodes.csv"
+    if not path.exists():
+        return None
+    return {r.seed: int(r.success_once) for r in read_records_csv(path)}
+
+
 def write_json(path: str | os.PathLike[str], obj: Any) -> None:
     """Writes ``obj`` as indented JSON, atomically."""
     atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=True) + "\n")

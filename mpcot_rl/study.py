@@ -42,7 +42,13 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from mpcot_rl.metrics import atomic_write_text, mcnemar_exact, mean_sd, write_rows_csv
+from mpcot_rl.metrics import (
+    atomic_write_text,
+    cell_dir,
+    mcnemar_exact,
+    mean_sd,
+    write_rows_csv,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -497,10 +503,9 @@ class Study:
         if setting.name not in self.plan.validated:
             return None
         source = (
-            Path(self.plan.validated_dir)
-            / "cells"
-            / setting.name
-            / f"{policy.parent.name}_K{k}_M{m}"
+            cell_dir(
+                Path(self.plan.validated_dir) / "cells" / setting.name, policy.parent.name, (k, m)
+            )
             / "summary.json"
         )
         if not source.exists():

@@ -451,12 +451,9 @@ def train_direct_control(
 def _outcomes(
     prefix: str, budget: tuple[int, int], seed: int, cells: Path = CELLS
 ) -> dict[int, int] | None:
-    from mpcot_rl.metrics import read_records_csv
+    from mpcot_rl.metrics import cell_dir, cell_success_once
 
-    path = cells / f"{prefix}-s{seed}_K{budget[0]}_M{budget[1]}" / "episodes.csv"
-    if not path.exists():
-        return None
-    return {r.seed: int(r.success_once) for r in read_records_csv(path)}
+    return cell_success_once(cell_dir(cells, f"{prefix}-s{seed}", budget))
 
 
 def comparison_report(seeds: tuple[int, ...], command: str, cells: Path = CELLS) -> str:

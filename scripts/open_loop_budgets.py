@@ -65,7 +65,9 @@ def cell_successes(run: str, k: int, m: int, setting: str = SETTING) -> int | No
     """Closed-loop successes of the run's chosen checkpoint (validated_selection's cells)."""
     arm, _, seed = run.rpartition("-s")
     name = run if arm in ("mpcot", "direct") else f"mpcot-{arm.removeprefix('design-')}-s{seed}"
-    summary = ROOT / "cells" / setting / f"{name}_K{k}_M{m}" / "summary.json"
+    from mpcot_rl.metrics import cell_dir
+
+    summary = cell_dir(ROOT / "cells" / setting, name, (k, m)) / "summary.json"
     if not summary.exists():
         return None
     s = json.loads(summary.read_text())

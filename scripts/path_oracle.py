@@ -57,10 +57,12 @@ CELLS = Path("outputs/validated/cells/PickCube-25")
 def cell_name(checkpoint: str, budget: tuple[int, int]) -> str:
     """``mpcot-bypassbc_dagger2-s0_K5_M4`` for ``.../design-bypassbc_dagger2-s0/policy_best``:
     the name ``validated_selection.py`` gives the checkpoint's own cell."""
+    from mpcot_rl.metrics import cell_dir
+
     run = Path(checkpoint).parent.name
     if run.startswith("design-"):
         run = "mpcot-" + run[len("design-") :]
-    return f"{run}_K{budget[0]}_M{budget[1]}"
+    return cell_dir("", run, budget).name
 
 
 def oracle_rows(
@@ -103,10 +105,9 @@ def oracle_rows(
 
 def _own(cells: Path, checkpoint: str, budget: tuple[int, int]) -> dict[int, int]:
     """The checkpoint's own cell at ``budget``: success_once by evaluation seed ({} if none)."""
-    from mpcot_rl.metrics import read_records_csv
+    from mpcot_rl.metrics import cell_success_once
 
-    path = cells / cell_name(checkpoint, budget) / "episodes.csv"
-    return {r.seed: int(r.success_once) for r in read_records_csv(path)} if path.exists() else {}
+    return cell_success_once(cells / cell_name(checkpoint, budget)) or {}
 
 
 def _paired(

@@ -47,6 +47,7 @@ from pathlib import Path
 from mpcot_rl.evaluation import evaluate_checkpoint
 from mpcot_rl.metrics import (
     atomic_write_text,
+    cell_dir,
     episode_outcomes,
     mcnemar_exact,
     read_records_csv,
@@ -155,15 +156,15 @@ class Plan:
 
     def cell_dir(self, arm: str, k: int, m: int, seed: int) -> Path:
         tag = f"{arm}-{self.variant}" if arm == "mpcot" and self.variant else arm
-        return self.work / "cells" / f"{self.cell_prefix}{tag}-s{seed}_K{k}_M{m}"
+        return cell_dir(self.work / "cells", f"{self.cell_prefix}{tag}-s{seed}", (k, m))
 
     def base_cell_dir(self, arm: str, k: int, m: int, seed: int) -> Path:
         """The same cell of the plain MPCoT runs (for ``--variant``)."""
-        return self.work / "cells" / f"{self.cell_prefix}{arm}-s{seed}_K{k}_M{m}"
+        return cell_dir(self.work / "cells", f"{self.cell_prefix}{arm}-s{seed}", (k, m))
 
     def l1_cell_dir(self, arm: str, k: int, m: int, seed: int) -> Path:
         """The L1 head's cell of the same arm, budget and seed (for ``--head flow``)."""
-        return self.l1_work / "cells" / f"{self.cell_prefix}{arm}-s{seed}_K{k}_M{m}"
+        return cell_dir(self.l1_work / "cells", f"{self.cell_prefix}{arm}-s{seed}", (k, m))
 
 
 def train_all(p: Plan, seeds: tuple[int, ...] | None = None) -> None:
@@ -565,8 +566,8 @@ def _plot_width(p: Plan, commit: str) -> bool:
         heads = [(p.head, p.cell_dir, "o-")]
         if p.head != "l1":
             heads.append(("l1", p.l1_cell_dir, "s--"))
-        for head, cell_dir, style in heads:
-            pts = [(m, rate(cell_dir("mpcot", 5, m, seed))) for m in (1, 4, 8)]
+        for head, cell_of, style in heads:
+            pts = [(m, rate(cell_of("mpcot", 5, m, seed))) for m in (1, 4, 8)]
             pts = [(m, r) for m, r in pts if r is not None]
             if pts:
                 drawn = True

@@ -74,7 +74,9 @@ def run_dir(variant: str, seed: int, head: str = "l1") -> Path:
 
 
 def cell_dir(variant: str, seed: int, k: int, m: int, head: str = "l1") -> Path:
-    return ROOT / "cells" / f"{policy_name(variant, seed, head)}_K{k}_M{m}"
+    from mpcot_rl.metrics import cell_dir as _cell_dir
+
+    return _cell_dir(ROOT / "cells", policy_name(variant, seed, head), (k, m))
 
 
 def stage_data(demos: int) -> dict:
