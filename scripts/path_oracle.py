@@ -31,6 +31,7 @@ Usage::
 from __future__ import annotations
 
 import argparse
+import itertools
 import shlex
 import shutil
 import sys
@@ -291,7 +292,37 @@ def fit_report(rows: list[dict], cells: Path, command: str, commit: str) -> str:
             f"| ({k}, {m}) | {la} | {agg} | {sum(fitted)}/{len(fitted)} | [{lo:.2f}, {hi:.2f}] "
             f"| {agree} | {cols[0]} | {cols[1]} |"
         )
-    return "\n".join(lines) + "\n"
+    return "\n".join(lines) + "\n" + "".join(_along_width(groups))
+
+
+def _along_width(groups: dict[tuple, list[dict]]) -> list[str]:
+    """Markdown: the fitted scorer at each width against the next wider one, paired on the same
+    (checkpoint, seed) episodes: whether selection pays more with more paths."""
+    by_width: dict[tuple, dict[int, dict[tuple[str, int], int]]] = {}
+    for (k, m, la, agg), sel in groups.items():
+        outcome = {(r["checkpoint"], int(r["seed"])): int(r["success_once"]) for r in sel}
+        by_width.setdefault((k, la, agg), {})[m] = outcome
+    lines: list[str] = []
+    for (k, la, agg), widths in sorted(by_width.items()):
+        ms = sorted(widths)
+        for narrow, wide in itertools.pairwise(ms):
+            common = sorted(widths[narrow].keys() & widths[wide].keys())
+            if common:
+                xa = [widths[narrow][c] for c in common]
+                xb = [widths[wide][c] for c in common]
+                lines.append(
+                    f"| {la} | {agg} | ({k}, {narrow}) -> ({k}, {wide}) | {_pair(xa, xb)} | "
+                    f"{sum(xb)}/{len(xb)} |"
+                )
+    if not lines:
+        return []
+    return [
+        "\n## Along the width: the fitted scorer at M against the next wider M\n\n",
+        "The same checkpoints and evaluation seeds; narrow only / wide only, exact McNemar p.\n\n",
+        "| L | aggregation | widths | narrow | narrow only / wide only | p | wide |\n",
+        "|---|---|---|---|---|---|---|\n",
+        *(line + "\n" for line in lines),
+    ]
 
 
 def run_fit(args, budgets, lookaheads, command: str) -> None:

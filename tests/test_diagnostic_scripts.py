@@ -311,3 +311,7 @@ def test_path_oracle_fits_only_the_scorer_to_lookahead_ground_truth_and_reports_
     text = module.fit_report(rows, cells, "cmd", "abc")
     assert "| (3, 2) | 2 | hard | 2/2 |" in text and "0.30 -> 0.60 (0.50)" in text
     assert "| 1/2 | 0 / 1 | 1 | 2/2 | 0 / 0 | 1 |" in text
+    assert "Along the width" not in text  # one width: nothing to pair along M
+    wider = [{**r, "M": 4, "success_once": int(r["seed"] == 10000)} for r in rows]
+    text = module.fit_report(rows + wider, cells, "cmd", "abc")
+    assert "| 2 | hard | (3, 2) -> (3, 4) | 2/2 | 1 / 0 | 1 | 1/2 |" in text
