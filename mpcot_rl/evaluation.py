@@ -378,15 +378,40 @@ def checkpoint_trajectories(
     """
     path = Path(path)
     budget = (int(budget[0]), int(budget[1]))
-    needs = load_policy(path, budget=budget).config.observation_needs()
-    return rollout_episodes(
+    return _rollout_for_needs(
         task or _checkpoint_task(path),
         actor_factory or functools.partial(_checkpoint_actor, str(path), budget, None),
+        seeds,
+        load_policy(path, budget=budget).config.observation_needs(),
+        _checkpoint_control_mode(path),
+        workers=workers,
+        keep=keep,
+        show_progress=show_progress,
+    )
+
+
+def _rollout_for_needs(
+    task: str,
+    actor_factory: Callable[[], torch.nn.Module],
+    seeds: Sequence[int],
+    needs: Any,
+    control_mode: str | None,
+    *,
+    workers: int,
+    keep: Callable[[int], bool] | None,
+    show_progress: bool,
+) -> tuple[list[EpisodeRecord], dict[int, TensorDictBase]]:
+    """:func:`rollout_episodes` in the env a policy's ``observation_needs()`` asks for (its
+    observation mode, image size, state history and cameras: only those are rendered), the one
+    mapping :func:`evaluate_checkpoint` and :func:`checkpoint_trajectories` share."""
+    return rollout_episodes(
+        task,
+        actor_factory,
         seeds,
         workers=workers,
         obs_mode=needs.obs_mode,
         image_size=needs.image_size,
-        control_mode=_checkpoint_control_mode(path),
+        control_mode=control_mode,
         state_history=needs.state_history,
         keep=keep,
         show_progress=show_progress,
@@ -736,20 +761,17 @@ def evaluate_checkpoint(
     agg = policy.reasoner.aggregation
     video_seeds = {seeds[i] for i in videos if 0 <= i < len(seeds)}
     t0 = time.perf_counter()
-    records, kept = rollout_episodes(
+    records, kept = _rollout_for_needs(
         task,
         functools.partial(
             _checkpoint_actor, str(path), (k, m), agg, device, instruction, replan_interval
         ),
         seeds,
+        needs,
+        control_mode,
         workers=workers,
-        obs_mode=obs_mode,
-        image_size=image_size,
-        state_history=needs.state_history,
-        control_mode=control_mode,
         keep=(lambda s: s in video_seeds) if video_seeds else None,
         show_progress=show_progress,
-        cameras=needs.cameras or None,  # render only the cameras the policy reads
     )
     summary = summarize(records)
     summary.update(
