@@ -67,15 +67,15 @@ def freeze_long_lived_objects() -> bool:
     ManiSkill calls ``gc.collect()`` whenever it rebuilds a scene, which the evaluation protocol
     does at every reset (``reconfiguration_freq=1``). A full collection walks every tracked
     object of the process, and with torch, TorchRL and SAPIEN imported that is about half a
-    million objects: about 0.25 s per reset here, more than a PickCube episode's own
-    physics. Called just before each ManiSkill env is built, this function first collects
-    (after ``gc.unfreeze()``, so that anything frozen by an earlier call and since dropped is
-    freed now), then freezes what survives: the imported modules, a loaded policy, data sets.
-    The collections inside ManiSkill's resets then walk only the objects made since, the
-    scenes among them, which are freed as before. Results are unchanged. What is frozen and
-    later becomes garbage held only by reference cycles waits for the next call (the next env
-    built in the process) instead of the next collection; set ``MPCOT_GC_FREEZE=0`` to keep
-    Python's default behaviour.
+    million objects: 0.25-0.37 s per reset on a 2-core CPU, about half of what a PickCube
+    episode's 100 steps take. Called just before each ManiSkill env is built, this function
+    first collects (after ``gc.unfreeze()``, so that anything frozen by an earlier call and
+    since dropped is freed now), then freezes what survives: the imported modules, a loaded
+    policy, data sets. The collections inside ManiSkill's resets then walk only the objects
+    made since, the scenes among them, which are freed as before. Results are unchanged. What
+    is frozen and later becomes garbage held only by reference cycles waits for the next call
+    (the next env built in the process) instead of the next collection; set
+    ``MPCOT_GC_FREEZE=0`` to keep Python's default behaviour.
 
     Returns:
         Whether the objects were frozen (False when ``MPCOT_GC_FREEZE=0``).
