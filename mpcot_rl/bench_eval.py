@@ -26,6 +26,7 @@ Example:
 from __future__ import annotations
 
 import argparse
+import gc
 import os
 from pathlib import Path
 from typing import Any
@@ -73,6 +74,8 @@ def benchmark_workers(
         for w in workers:
             for freeze in gc_freeze:
                 os.environ[GC_FREEZE_ENV] = "1" if freeze else "0"
+                if not freeze:
+                    gc.unfreeze()  # an earlier run in this process must not leave it frozen
                 summary = evaluate_checkpoint(
                     checkpoint,
                     episodes=episodes,
