@@ -232,19 +232,26 @@ def read_records_csv(path: str | os.PathLike[str]) -> list[EpisodeRecord]:
     return out
 
 
-def cell_dir(root: str | os.PathLike[str], run: str, budget: Sequence[int]) -> Path:
-    """The folder of one evaluation cell: ``root / f"{run}_K{K}_M{M}"``.
+def cell_dir(
+    root: str | os.PathLike[str], run: str, budget: Sequence[int], suffix: str = ""
+) -> Path:
+    """The folder of one evaluation cell: ``root / f"{run}_K{K}_M{M}{suffix}"``.
 
     The layout every study script writes cells in (``evaluate_checkpoint(..., out_dir=...)``
     puts ``episodes.csv`` and ``summary.json`` there); ``run`` may hold a sub-folder
-    (``"PickCube-25/mpcot-s0"``).
+    (``"PickCube-25/mpcot-s0"``). ``suffix`` tells apart cells of one run and budget that
+    differ in something else, e.g. the language ablation's ``"_wrong"`` instruction.
 
     Examples:
         >>> cell_dir("outputs/validated/cells", "PickCube-25/mpcot-s0", (5, 4)).as_posix()
         'outputs/validated/cells/PickCube-25/mpcot-s0_K5_M4'
+        >>> cell_dir("cells", "suite-mpcot-s0_PickCube", (5, 4), "_wrong").as_posix()
+        'cells/suite-mpcot-s0_PickCube_K5_M4_wrong'
     """
     k, m = (int(x) for x in budget)
-    return Path(root) / f"{run}_K{k}_M{m}"
+    if suffix and ("/" in suffix or "\\" in suffix):
+        raise ValueError(f"cell suffix {suffix!r} must not contain a path separator")
+    return Path(root) / f"{run}_K{k}_M{m}{suffix}"
 
 
 def cell_success_once(cell: str | os.PathLike[str]) -> dict[int, int] | None:

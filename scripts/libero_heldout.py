@@ -38,6 +38,7 @@ from pathlib import Path
 
 from mpcot_rl.collectors.libero_expert import SCRIPTED_SUITES as SUITES  # the expert's suites
 from mpcot_rl.metrics import atomic_write_text, mcnemar_exact, wilson_interval, write_rows_csv
+from mpcot_rl.metrics import cell_dir as metrics_cell_dir
 from mpcot_rl.study import DESIGN_CANDIDATES
 
 TASK_ID, SIZE = 0, 64
@@ -107,7 +108,7 @@ class Plan:
     def cell_dir(
         self, variant: str, k: int, m: int, design: str | None = None, drop: bool | None = None
     ) -> Path:
-        return self.root / "cells" / f"{self.tag(variant, design, drop)}_K{k}_M{m}"
+        return metrics_cell_dir(self.root / "cells", self.tag(variant, design, drop), (k, m))
 
 
 def stage_demos(p: Plan) -> dict:

@@ -47,6 +47,7 @@ from pathlib import Path
 
 from mpcot_rl.collectors.libero_expert import SCRIPTED_SUITES as SUITES  # the expert's suites
 from mpcot_rl.metrics import atomic_write_text, mcnemar_exact, wilson_interval, write_rows_csv
+from mpcot_rl.metrics import cell_dir as metrics_cell_dir
 from mpcot_rl.study import DESIGN_CANDIDATES
 
 SIZE, TRAIN_START = 64, 25
@@ -108,7 +109,9 @@ class Plan:
 
     def cell_dir(self, variant: str, k: int, m: int, instruction: str) -> Path:
         tag = "" if instruction == "own" else f"_{instruction}"
-        return self.root / "cells" / f"{self.name}-{variant}-s{self.seed}_K{k}_M{m}{tag}"
+        return metrics_cell_dir(
+            self.root / "cells", f"{self.name}-{variant}-s{self.seed}", (k, m), tag
+        )
 
     def instruction(self, task: int) -> str:
         return json.loads((self.data(task) / "metadata.json").read_text())["instruction"]

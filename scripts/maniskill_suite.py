@@ -48,6 +48,7 @@ from mpcot_rl.metrics import (
     wilson_interval,
     write_rows_csv,
 )
+from mpcot_rl.metrics import cell_dir as metrics_cell_dir
 from mpcot_rl.study import DESIGN_CANDIDATES
 
 ROOT = Path(os.environ.get("MPCOT_SUITE_OUT", "outputs/maniskill_suite"))
@@ -115,7 +116,8 @@ class Plan:
 
     def cell_dir(self, variant: str, seed: int, task: str, k: int, m: int, text: str) -> Path:
         tag = "" if text == "own" else f"_{text}"
-        return self.root / "cells" / f"{self.policy_name(variant, seed)}_{task}_K{k}_M{m}{tag}"
+        run = f"{self.policy_name(variant, seed)}_{task}"
+        return metrics_cell_dir(self.root / "cells", run, (k, m), tag)
 
     def next_task(self, task: str) -> str:
         return self.tasks[(self.tasks.index(task) + 1) % len(self.tasks)]

@@ -315,3 +315,20 @@ def test_path_oracle_fits_only_the_scorer_to_lookahead_ground_truth_and_reports_
     wider = [{**r, "M": 4, "success_once": int(r["seed"] == 10000)} for r in rows]
     text = module.fit_report(rows + wider, cells, "cmd", "abc")
     assert "| 2 | hard | (3, 2) -> (3, 4) | 2/2 | 1 / 0 | 1 | 1/2 |" in text
+
+
+def test_study_scripts_name_cells_through_the_one_layout(tmp_path):
+    """The LIBERO and suite scripts name cells with `metrics.cell_dir`: the names on disk of
+    earlier runs (run, budget, then the instruction tag for the language ablation) still hold."""
+    heldout = _script("libero_heldout").Plan(quick=True, task_id=0, seed=0)
+    assert heldout.cell_dir("mpcot", 5, 4).name == "libero_object0-mpcot-s0_K5_M4"
+    multitask = _script("libero_multitask").Plan(
+        tasks=[0, 1], demos=5, held_out=5, steps=10, seed=0, quick=True
+    )
+    assert multitask.cell_dir("mpcot", 5, 4, "own").name == "libero_object0-1x2-mpcot-s0_K5_M4"
+    assert multitask.cell_dir("direct", 0, 1, "wrong").name.endswith("direct-s0_K0_M1_wrong")
+    suite = _script("maniskill_suite").Plan(suite="maniskill6", seeds=[0], episodes=5, quick=True)
+    own = suite.cell_dir("mpcot", 1, "PickCube", 5, 8, "own")
+    assert own.name == "maniskill6-rgb32-mpcot-s1_PickCube_K5_M8"
+    wrong = suite.cell_dir("mpcot", 1, "PickCube", 5, 8, "wrong")
+    assert wrong == own.with_name(own.name + "_wrong")

@@ -82,3 +82,12 @@ def test_records_round_trip(tmp_path: Path) -> None:
     assert back == recs
     assert not math.isnan(back[-1].cumulative_success_rate)
     assert not list(path.parent.glob(".*.tmp"))  # no temporary file left behind
+
+
+def test_cell_dir_suffix_and_a_bad_suffix():
+    from mpcot_rl.metrics import cell_dir
+
+    assert cell_dir("c", "run", (5, 4), "_wrong").name == "run_K5_M4_wrong"
+    assert cell_dir("c", "a/run", ("0", "1")).as_posix() == "c/a/run_K0_M1"
+    with pytest.raises(ValueError, match="'_a/b'"):
+        cell_dir("c", "run", (5, 4), "_a/b")
