@@ -102,6 +102,11 @@ class MPCoTLoss(LossModule):
             instead of all being pulled to one answer through the aggregate), and
             ``loss_winner`` the cross-entropy of the scorer (on detached paths) against the
             winning branch, so the scorer learns to predict which branch fits.
+        lambda_branch: weight of the every-branch BC term (0: off). ``loss_branch`` is the mean
+            over the M branches of each decoded branch's loss to the expert (the L1 of its chunk,
+            or a generative head's flow-matching loss), so every refined path is trained to be
+            a good chunk on its own, not only their aggregate (``lambda_bc``) or the best of them
+            (``lambda_wta``): what a hard choice among paths, or a scorer, needs.
         lambda_bypass: weight of the bypass anchor (0: off). ``loss_bypass`` is the BC loss of
             the head on the unrefined context ``c`` (the (0, 1) path: L1 of its decoded chunk,
             or the flow-matching loss of a generative head) at *every* step, whatever budget
@@ -210,6 +215,7 @@ class MPCoTLoss(LossModule):
         lambda_bc: float = 1.0,
         lambda_wta: float = 0.0,
         lambda_bypass: float = 0.0,
+        lambda_branch: float = 0.0,
         reduction: Literal["mean", "sum", "none"] = "mean",
         aggregation: str | None = None,
         **deprecated: Any,
@@ -234,6 +240,7 @@ class MPCoTLoss(LossModule):
             ("lambda_bc", lambda_bc),
             ("lambda_wta", lambda_wta),
             ("lambda_bypass", lambda_bypass),
+            ("lambda_branch", lambda_branch),
         ):
             if not value >= 0:
                 raise ValueError(f"{name} must be >= 0, got {value}")
@@ -250,12 +257,15 @@ class MPCoTLoss(LossModule):
         self.lambda_bc = float(lambda_bc)
         self.lambda_wta = float(lambda_wta)
         self.lambda_bypass = float(lambda_bypass)
+        self.lambda_branch = float(lambda_branch)
         head = getattr(policy, "head", None)
         self._generative = bool(getattr(head, "generative", False))
         if self.lambda_wta > 0 and not hasattr(head, "decode"):
             raise TypeError("lambda_wta > 0 needs a policy with head.decode(z) (the L1 head)")
         if self.lambda_bypass > 0 and not hasattr(head, "decode"):
             raise TypeError("lambda_bypass > 0 needs a policy with head.decode(z)")
+        if self.lambda_branch > 0 and not hasattr(head, "decode"):
+            raise TypeError("lambda_branch > 0 needs a policy with head.decode(z)")
         self.rl_mode = rl_mode
         self.reduction = reduction
         normalizer = getattr(policy, "normalizer", None)
@@ -418,6 +428,7 @@ class MPCoTLoss(LossModule):
         keys = ["loss_bc"] if self.lambda_bc > 0 else []
         keys += ["loss_wta", "loss_winner"] if self.lambda_wta > 0 else []
         keys += ["loss_bypass"] if self.lambda_bypass > 0 else []
+        keys += ["loss_branch"] if self.lambda_branch > 0 else []
         keys += ["loss_rl"] if self.lambda_rl > 0 else []
         return keys + (["loss_div"] if self.lambda_div > 0 else [])
 
@@ -475,10 +486,17 @@ class MPCoTLoss(LossModule):
             out["bc_l1"] = bc.detach()
         z = work.get(k.z)  # (*B, M, d)
         width = z.shape[-2]
+        per_path = (
+            self._per_branch(z, expert, pad)
+            if self.lambda_wta > 0 or self.lambda_branch > 0
+            else None
+        )  # (*B, M), with grad: one decode serves both terms
         if self.lambda_wta > 0:
-            out.update(self._winner_takes_all(z, expert, pad))
+            out.update(self._winner_takes_all(z, per_path))
         if self.lambda_bypass > 0:
             out["loss_bypass"] = self.lambda_bypass * self._bypass(work, expert, pad)
+        if self.lambda_branch > 0:
+            out["loss_branch"] = self.lambda_branch * self._reduce_loss(per_path.mean(-1))
 
         if self.lambda_rl > 0 and width == 1:
             # One path (the direct model, or a (0, 1) compute-dropout draw): the path-average
@@ -535,11 +553,12 @@ class MPCoTLoss(LossModule):
             return self._flow(context, expert, pad)
         return self._bc(self.policy.head.decode(context), expert, pad, normalized=True)
 
-    def _winner_takes_all(self, z: Tensor, expert: Tensor, pad: Tensor | None) -> dict[str, Tensor]:
-        """``loss_wta`` (the best branch's loss) and ``loss_winner`` (scorer CE to the winner).
+    def _per_branch(self, z: Tensor, expert: Tensor, pad: Tensor | None) -> Tensor:
+        """Each branch's own loss to the expert, ``(*B, M)``, with grad.
 
-        The branch loss is the L1 of its decoded chunk for the L1 head; for a generative head it
-        is the flow-matching loss, every branch of a state on the same noisy point.
+        The L1 (normalised units, masked mean over valid steps) of its decoded chunk for the L1
+        head; for a generative head the flow-matching loss, every branch of a state on the same
+        noisy point.
         """
         target = self._normalize(expert) if self._normalize is not None else expert
         target = target.detach().unsqueeze(-3)  # (*B, 1, H, A)
@@ -554,6 +573,10 @@ class MPCoTLoss(LossModule):
             else:
                 v = (~pad.bool()).unsqueeze(-2).to(err.dtype)  # (*B, 1, H)
                 per_path = (err * v).sum(-1) / v.sum(-1).clamp_min(1.0)  # (*B, M)
+        return per_path
+
+    def _winner_takes_all(self, z: Tensor, per_path: Tensor) -> dict[str, Tensor]:
+        """``loss_wta`` (the best branch's loss) and ``loss_winner`` (scorer CE to the winner)."""
         best, winner = per_path.min(-1)  # (*B,)
         logits = self.path_selection.logits(z)  # scorer on detached paths
         ce = torch.nn.functional.cross_entropy(
@@ -569,7 +592,7 @@ class MPCoTLoss(LossModule):
         return (
             f"lambda_rl={self.lambda_rl}, lambda_div={self.lambda_div}, "
             f"lambda_bc={self.lambda_bc}, lambda_wta={self.lambda_wta}, "
-            f"lambda_bypass={self.lambda_bypass}, "
+            f"lambda_bypass={self.lambda_bypass}, lambda_branch={self.lambda_branch}, "
             f"rl_mode={self.rl_mode!r}, reduction={self.reduction!r}"
         )
 

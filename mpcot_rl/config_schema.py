@@ -127,6 +127,7 @@ class LossNode:
     lambda_bc: float = 1.0  # L1 BC on the decoded aggregate
     lambda_wta: float = 0.0  # winner-takes-all: L1 of the best branch + scorer CE (0: off)
     lambda_bypass: float = 0.0  # BC of the head on the context c at every step (0: off)
+    lambda_branch: float = 0.0  # BC of every decoded branch on its own, mean over M (0: off)
     physical_units: bool = True  # action/endpoint rewards in m (rad); the gripper apart
     beta_grip: float = 1.0  # weight of the gripper reward (with physical_units)
     gamma: float = 0.9  # return discount over the T control steps (unstated in the paper)

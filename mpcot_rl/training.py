@@ -289,11 +289,12 @@ def build_loss(cfg: DictConfig, policy: torch.nn.Module) -> torch.nn.Module:
     """MPCoTLoss with the configured rewards, ablation switches and progress evaluator.
 
     The loss takes its own terms (``ablation.lambda_rl`` / ``lambda_div``, ``loss.gamma_div`` /
-    ``lambda_bc`` / ``lambda_wta`` / ``lambda_bypass`` / ``rl_objective``); its estimator,
-    built with ``make_value_estimator``, takes the discount, the reward terms (the ablation's betas,
-    ``loss.beta_grip`` and any ``loss.reward_terms`` entries ``{name, beta, fn}``, ``fn``
-    defaulting to the function registered as ``name``), the progress evaluator and the physical
-    units. ``ablation.aggregation`` is set on the policy here: the loss never changes the model.
+    ``lambda_bc`` / ``lambda_wta`` / ``lambda_bypass`` / ``lambda_branch`` / ``rl_objective``);
+    its estimator, built with ``make_value_estimator``, takes the discount, the reward terms (the
+    ablation's betas, ``loss.beta_grip`` and any ``loss.reward_terms`` entries
+    ``{name, beta, fn}``, ``fn`` defaulting to the function registered as ``name``), the progress
+    evaluator and the physical units. ``ablation.aggregation`` is set on the policy here: the
+    loss never changes the model.
     """
     from mpcot_rl.losses import MPCoTLoss, RewardTerm, default_reward_terms
 
@@ -344,6 +345,7 @@ def build_loss(cfg: DictConfig, policy: torch.nn.Module) -> torch.nn.Module:
         lambda_wta=float(cfg.loss.lambda_wta),
         # runs saved before the option have no entry (their config.yaml is read back as is)
         lambda_bypass=float(cfg.loss.get("lambda_bypass", 0.0)),
+        lambda_branch=float(cfg.loss.get("lambda_branch", 0.0)),
         rl_mode=rl_mode,
     )
     return loss.make_value_estimator(

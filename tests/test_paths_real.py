@@ -294,3 +294,39 @@ def test_bypass_anchor_is_the_heads_bc_loss_on_the_context_and_skips_the_reasone
     assert any(p.grad is not None for p in policy.head.parameters())
     with pytest.raises(ValueError, match="lambda_bypass must be >= 0"):
         MPCoTLoss(policy, lambda_bypass=-1.0)
+
+
+# ---------------------------------------------------------------- every-branch BC option
+def test_branch_bc_is_the_mean_of_every_branchs_own_loss() -> None:
+    policy = _policy(train_budget=(2, 3))
+    td = _batch()
+    loss = MPCoTLoss(policy, lambda_branch=0.5, lambda_wta=1.0, lambda_rl=0.0, lambda_div=0.0)
+    loss.policy.reasoner.compute_dropout = False
+    td["paths", "code"] = policy.reasoner.sample_codes((B, 1), 3).expand(B, T, 3, D)
+    torch.manual_seed(9)
+    out = loss(td)
+    assert loss.out_keys == ["loss_bc", "loss_wta", "loss_winner", "loss_branch"]
+    assert "lambda_branch=0.5" in loss.extra_repr()
+    # recompute: L1 (normalised units) of every branch, mean (not min) over branches
+    torch.manual_seed(9)
+    work = policy(td.copy())
+    branches = policy.head.decode(work["paths", "z"])
+    target = policy.normalizer.normalize(td["vla_action", "chunk"]).unsqueeze(-3)
+    per_path = (branches - target).abs().mean((-2, -1))  # (B, T, M)
+    torch.testing.assert_close(out["loss_branch"], 0.5 * per_path.mean())
+    torch.testing.assert_close(out["loss_wta"], per_path.min(-1).values.mean())
+    assert out["loss_branch"] / 0.5 > out["loss_wta"]  # the branches differ: mean > min
+    policy.zero_grad()
+    out["loss_branch"].backward()
+    assert any(p.grad is not None for p in policy.reasoner.refiner.parameters())
+    assert all(p.grad is None for p in policy.reasoner.scorer.parameters())  # not the scorer
+    with pytest.raises(ValueError, match="lambda_branch must be >= 0"):
+        MPCoTLoss(policy, lambda_branch=-1.0)
+
+
+def test_branch_bc_is_wired_from_the_config() -> None:
+    from mpcot_rl.training import build_loss, load_config
+
+    cfg = load_config(["experiment=tiny_cpu", "loss.lambda_branch=0.25", "loss.evaluator=none"])
+    assert build_loss(cfg, _policy()).lambda_branch == 0.25
+    assert load_config(["experiment=tiny_cpu"]).loss.lambda_branch == 0.0
