@@ -167,9 +167,13 @@ class Plan:
         return cell_dir(self.l1_work / "cells", f"{self.cell_prefix}{arm}-s{seed}", (k, m))
 
 
-def train_all(p: Plan, seeds: tuple[int, ...] | None = None) -> None:
+def train_all(
+    p: Plan, seeds: tuple[int, ...] | None = None, arms: tuple[str, ...] = tuple(ARMS)
+) -> None:
     for seed in p.seeds if seeds is None else seeds:
         for arm, (k, m) in ARMS.items():
+            if arm not in arms:
+                continue
             extra = [
                 *p.head_overrides,
                 *p.extra,
@@ -261,8 +265,12 @@ def long_report(p: Plan, steps: int, seeds: list[int]) -> list[str]:
     ]
 
 
-def eval_all(p: Plan, seeds: tuple[int, ...] | None = None) -> None:
+def eval_all(
+    p: Plan, seeds: tuple[int, ...] | None = None, arms: tuple[str, ...] = tuple(ARMS)
+) -> None:
     for arm, k, m in CELLS:
+        if arm not in arms:
+            continue
         for seed in p.seeds if seeds is None else seeds:
             out = p.cell_dir(arm, k, m, seed)
             if (out / "summary.json").exists():
@@ -653,7 +661,17 @@ def main(argv: list[str] | None = None) -> int:
         "shared), e.g. width1 with --mpcot-extra 'reasoner.min_train_width=1'",
     )
     ap.add_argument("--mpcot-extra", default="", help="the variant's MPCoT-only overrides")
+    ap.add_argument(
+        "--arms",
+        default=",".join(ARMS),
+        help="arms to train and evaluate, comma-separated (default: both; 'mpcot' leaves the "
+        "direct arm's runs and cells as they are on disk, the report reads what exists)",
+    )
     args = ap.parse_args(argv)
+    arms = tuple(a for a in args.arms.split(",") if a)
+    bad = sorted(set(arms) - set(ARMS))
+    if bad or not arms:
+        ap.error(f"--arms must name some of {', '.join(ARMS)}, got {args.arms!r}")
     if bool(args.variant) != bool(args.mpcot_extra.strip()):
         ap.error("--variant and --mpcot-extra go together")
     if args.variant and not args.variant.replace("_", "").isalnum():
@@ -680,14 +698,16 @@ def main(argv: list[str] | None = None) -> int:
         variant=args.variant,
         mpcot_extra=tuple(args.mpcot_extra.split()),
     )
+    if set(arms) != set(ARMS):
+        p.cli_suffix += f" --arms {','.join(arms)}"
     long = None
     if args.long_steps > 0:
         long = (args.long_steps, [int(x) for x in args.long_seeds.split(",") if x])
     if not args.report_only:
         # seed by seed, so that an interrupted run leaves whole seeds (trained and evaluated)
         for seed in p.seeds:
-            train_all(p, (seed,))
-            eval_all(p, (seed,))
+            train_all(p, (seed,), arms)
+            eval_all(p, (seed,), arms)
         if long is not None:
             train_and_eval_long(p, *long)
     print(report(p, long))

@@ -332,3 +332,14 @@ def test_study_scripts_name_cells_through_the_one_layout(tmp_path):
     assert own.name == "maniskill6-rgb32-mpcot-s1_PickCube_K5_M8"
     wrong = suite.cell_dir("mpcot", 1, "PickCube", 5, 8, "wrong")
     assert wrong == own.with_name(own.name + "_wrong")
+
+
+def test_validated_selection_names_its_arms_or_refuses(capsys):
+    import pytest
+
+    module = _script("validated_selection")
+    for bad in ("bogus", "mpcot,critic", ","):
+        with pytest.raises(SystemExit) as err:
+            module.main(["--report-only", "--arms", bad])
+        assert err.value.code == 2
+        assert "--arms must name some of direct, mpcot" in capsys.readouterr().err
