@@ -198,10 +198,13 @@ def _checkpoint_actor(
     device: str = "cpu",
     instruction: str | None = None,
     replan_interval: int | None = None,
+    code_seed: int | None = None,
 ) -> torch.nn.Module:
     """Built inside each collector worker: the checkpoint under chunked execution."""
     torch.set_num_threads(1)
     policy = load_policy(path, budget=budget, aggregation=aggregation, device=device)
+    if code_seed is not None:
+        policy.reasoner.set_code_seed(code_seed)
     return policy.as_chunked_actor(instruction=instruction, replan_interval=replan_interval)
 
 
@@ -691,6 +694,7 @@ def evaluate_checkpoint(
     device: str = "cpu",
     instruction: str | None = None,
     replan_interval: int | None = None,
+    code_seed: int | None = None,
 ) -> dict[str, Any]:
     """Evaluates a saved policy and returns (and optionally writes) the summary.
 
@@ -715,6 +719,8 @@ def evaluate_checkpoint(
             language ablation of a multi-task policy); recorded in the summary.
         replan_interval: query the policy again after this many executed steps of each chunk
             (receding horizon, 1 <= r <= H); default None: execute the whole chunk of H.
+        code_seed: draw the inference code bank from this seed instead of the checkpoint's (7):
+            other, equally valid path codes (recorded in the summary).
 
     Returns:
         The summary: success rates with 95 % Wilson intervals, mean steps, latency, budget.
@@ -756,6 +762,8 @@ def evaluate_checkpoint(
             f"replan_interval must be between 1 and the chunk length {horizon}, "
             f"got {replan_interval!r}"
         )
+    if code_seed is not None and (isinstance(code_seed, bool) or not isinstance(code_seed, int)):
+        raise ValueError(f"code_seed must be an integer or None, got {code_seed!r}")
     seeds = episode_seeds(episodes, split=split)
     k, m = policy.reasoner.depth, policy.reasoner.width
     agg = policy.reasoner.aggregation
@@ -764,7 +772,14 @@ def evaluate_checkpoint(
     records, kept = _rollout_for_needs(
         task,
         functools.partial(
-            _checkpoint_actor, str(path), (k, m), agg, device, instruction, replan_interval
+            _checkpoint_actor,
+            str(path),
+            (k, m),
+            agg,
+            device,
+            instruction,
+            replan_interval,
+            code_seed,
         ),
         seeds,
         needs,
@@ -786,6 +801,7 @@ def evaluate_checkpoint(
         device=device,
         instruction=instruction,
         replan_interval=replan_interval,
+        code_seed=policy.reasoner.code_seed if code_seed is None else int(code_seed),
         wall_seconds=time.perf_counter() - t0,
     )
     if latency:
@@ -995,6 +1011,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="query the policy again after R executed steps of each chunk (receding horizon, "
         "1 <= R <= H; default: execute the whole chunk)",
     )
+    parser.add_argument(
+        "--code-seed",
+        type=int,
+        default=None,
+        metavar="S",
+        help="draw the inference path codes from seed S instead of the checkpoint's (7)",
+    )
     parser.add_argument("--out", default=None, help="folder for episodes.csv and summary.json")
     parser.add_argument(
         "--videos", default="", help="comma-separated episode indices to save as videos (rgb)"
@@ -1096,6 +1119,7 @@ def run(args: argparse.Namespace) -> int:
             device=getattr(args, "device", "cpu"),
             instruction=getattr(args, "instruction", None),
             replan_interval=getattr(args, "replan_interval", None),
+            code_seed=getattr(args, "code_seed", None),
         )
     print(format_summary(summary))
     return 0

@@ -368,3 +368,20 @@ def test_receding_horizon_execution_requeries_the_policy_every_replan_interval(
     assert [queries(r) for r in (None, 2, 1)] == [1, 3, 6]
     with pytest.raises(ValueError, match="replan_interval must be between 1 and the chunk"):
         evaluation.evaluate_checkpoint(checkpoint, episodes=1, replan_interval=9, latency=False)
+
+
+def test_code_seed_redraws_the_inference_codes_of_the_evaluated_actor(checkpoint: Path) -> None:
+    def codes(code_seed):
+        actor = evaluation._checkpoint_actor(
+            str(checkpoint), (3, 2), None, "cpu", None, None, code_seed
+        )
+        policy = next(m for m in actor.modules() if isinstance(m, MPCoTPolicy))
+        return policy.reasoner.code_seed, policy.reasoner.inference_codes(2)
+
+    default_seed, default = codes(None)
+    seed, other = codes(3)
+    assert default_seed == 7 and seed == 3
+    assert not torch.allclose(default, other)
+    torch.testing.assert_close(codes(7)[1], default)  # seed 7 is the checkpoint's own bank
+    with pytest.raises(ValueError, match=r"code_seed must be an integer or None, got 1\.5"):
+        evaluation.evaluate_checkpoint(checkpoint, episodes=1, code_seed=1.5, latency=False)
