@@ -343,3 +343,56 @@ def test_validated_selection_names_its_arms_or_refuses(capsys):
             module.main(["--report-only", "--arms", bad])
         assert err.value.code == 2
         assert "--arms must name some of direct, mpcot" in capsys.readouterr().err
+
+
+def test_single_path_codes_pools_cells_and_zeroes_the_codes(tmp_path):
+    from mpcot_rl.metrics import EpisodeRecord, cell_dir, write_records_csv
+    from mpcot_rl.policy import load_policy
+
+    module = _script("single_path_codes")
+    assert module.cell_tag(Path("runs/design-branchbc-s2")) == "mpcot-branchbc-s2"
+    assert module.cell_tag(Path("runs/mpcot-s0")) == "mpcot-s0"
+    assert module.family("mpcot-branchbc-s2") == "mpcot-branchbc"
+    # the zero-code copy decodes its one path from the context itself
+    copy = module.zero_code_copy(tiny_checkpoint(tmp_path / "ckpt"))
+    assert copy.name.endswith("_zerocode")
+    assert load_policy(copy).reasoner.inference_codes(2).abs().max() == 0
+
+    cells, runs = tmp_path / "cells", []
+    outcomes = {  # (code or budget) -> successes over 10 episodes, per training seed
+        "7": (2, 3),
+        "1": (5, 6),
+        "zero": (8, 9),
+        (0, 1): (9, 9),
+        (5, 4): (7, 7),
+        (5, 8): (8, 8),
+    }
+    for seed in (0, 1):
+        run = tmp_path / "runs" / f"design-x-s{seed}"
+        (run / "policy_best").mkdir(parents=True)
+        runs.append(str(run))
+        for key, wins in outcomes.items():
+            if isinstance(key, tuple):
+                cell = cell_dir(cells, f"mpcot-x-s{seed}", key)
+            else:
+                cell = module.code_cell(cells, f"mpcot-x-s{seed}", (5, 1), key)
+            write_records_csv(
+                cell / "episodes.csv",
+                [
+                    EpisodeRecord("PickCube", i, 10000 + i, i < wins[seed], False, 50, 0.0)
+                    for i in range(10)
+                ],
+            )
+    out = tmp_path / "report" / "codes"
+    args = [*runs, "--cells", str(cells), "--code-seeds", "7,1", "--out", str(out)]
+    assert module.main([*args, "--report-only"]) == 0
+    md = (out.with_suffix(".md")).read_text()
+    assert "| mpcot-x-s0 | 2 | 5 | 8 | 9 | 7 | 8 |" in md
+    assert "| zero | 17/20" in md and "| bypass (0, 1) | 18/20" in md
+    assert "(5, 1) code 7 vs zero | 0 / 12, p = 0.000488 |" in md
+    rows = (out.with_suffix(".csv")).read_text().splitlines()
+    assert rows[0] == "checkpoint,K,M,code,episodes,successes_once" and len(rows) == 1 + 2 * 3
+    import pytest
+
+    with pytest.raises(SystemExit):
+        module.main([*args, "--budget", "5,4", "--report-only"])
