@@ -581,7 +581,7 @@ def _plot_width(p: Plan, commit: str) -> bool:
                 drawn = True
                 ax.plot(*zip(*pts, strict=True), style, color=f"C{seed}",
                         label=f"MPCoT {head} seed {seed}")  # fmt: skip
-            direct = rate(cell_dir("direct", 0, 1, seed))
+            direct = rate(p.cell_dir("direct", 0, 1, seed))
             if direct is not None and head == p.head:
                 ax.axhline(direct, color=f"C{seed}", ls=":", lw=1)
     if not drawn:

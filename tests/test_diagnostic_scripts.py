@@ -396,3 +396,24 @@ def test_single_path_codes_pools_cells_and_zeroes_the_codes(tmp_path):
 
     with pytest.raises(SystemExit):
         module.main([*args, "--budget", "5,4", "--report-only"])
+
+
+def test_validated_selection_width_plot_draws_the_direct_level(tmp_path):
+    import json
+    import types
+
+    module = _script("validated_selection")
+    cells = tmp_path / "cells"
+
+    def cell_of(arm, k, m, seed):
+        return cells / f"{arm}-s{seed}_K{k}_M{m}"
+
+    for arm, k, m, rate in (("mpcot", 5, 1, 0.2), ("mpcot", 5, 8, 0.3), ("direct", 0, 1, 0.4)):
+        cell_of(arm, k, m, 0).mkdir(parents=True)
+        (cell_of(arm, k, m, 0) / "summary.json").write_text(json.dumps({"success_once": rate}))
+    plan = types.SimpleNamespace(
+        seeds=(0,), head="l1", cell_dir=cell_of, episodes=100, report_dir=tmp_path,
+        setting=types.SimpleNamespace(name="PickCube-25"), suffix="_x",
+    )  # fmt: skip
+    assert module._plot_width(plan, "abc1234")
+    assert (tmp_path / "validated_selection_x_width.png").stat().st_size > 0
