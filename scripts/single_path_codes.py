@@ -107,6 +107,13 @@ def evaluate(runs: list[Path], cells: Path, budget, seeds: list[int], zero: bool
             print(f"{tag} {budget} code {code}: {rate:.2f}")
 
 
+def _label(name: str, k: int, m: int) -> str:
+    """A pooled row's name: a code (``"7"``, ``"zero"``) or a reference cell's name."""
+    if name == "zero":
+        return f"({k}, {m}) zero code"
+    return f"({k}, {m}) code {name}" if name.isdigit() else name
+
+
 def _test(a: list[int], b: list[int]) -> str:
     t = mcnemar_exact(a, b)
     return f"{t['n10']} / {t['n01']}, p = {t['p_value']:.3g}"
@@ -182,7 +189,9 @@ def report(runs, cells: Path, budget, seeds: list[int], zero: bool, out: Path, r
     ]
     for fam, got in per_family.items():
         md += [f"### {fam}", "", "| cell | successes |", "|---|---|"]
-        md += [f"| {name} | {_count(x)} |" for name, x in got.items() if x is not None]
+        md += [
+            f"| {_label(name, k, m)} | {_count(x)} |" for name, x in got.items() if x is not None
+        ]
         md += ["", "| comparison | test |", "|---|---|"]
         pairs = []
         if "zero" in got:

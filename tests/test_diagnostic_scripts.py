@@ -388,7 +388,8 @@ def test_single_path_codes_pools_cells_and_zeroes_the_codes(tmp_path):
     assert module.main([*args, "--report-only"]) == 0
     md = (out.with_suffix(".md")).read_text()
     assert "| mpcot-x-s0 | 2 | 5 | 8 | 9 | 7 | 8 |" in md
-    assert "| zero | 17/20" in md and "| bypass (0, 1) | 18/20" in md
+    assert "| (5, 1) zero code | 17/20" in md and "| bypass (0, 1) | 18/20" in md
+    assert "| (5, 1) code 7 | 5/20" in md
     assert "(5, 1) code 7 vs zero | 0 / 12, p = 0.000488 |" in md
     rows = (out.with_suffix(".csv")).read_text().splitlines()
     assert rows[0] == "checkpoint,K,M,code,episodes,successes_once" and len(rows) == 1 + 2 * 3
