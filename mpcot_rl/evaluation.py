@@ -199,12 +199,15 @@ def _checkpoint_actor(
     instruction: str | None = None,
     replan_interval: int | None = None,
     code_seed: int | None = None,
+    code_redraw: bool = False,
 ) -> torch.nn.Module:
     """Built inside each collector worker: the checkpoint under chunked execution."""
     torch.set_num_threads(1)
     policy = load_policy(path, budget=budget, aggregation=aggregation, device=device)
     if code_seed is not None:
         policy.reasoner.set_code_seed(code_seed)
+    if code_redraw:
+        policy.reasoner.set_code_redraw(True)
     return policy.as_chunked_actor(instruction=instruction, replan_interval=replan_interval)
 
 
@@ -695,6 +698,7 @@ def evaluate_checkpoint(
     instruction: str | None = None,
     replan_interval: int | None = None,
     code_seed: int | None = None,
+    code_redraw: bool = False,
 ) -> dict[str, Any]:
     """Evaluates a saved policy and returns (and optionally writes) the summary.
 
@@ -721,6 +725,9 @@ def evaluate_checkpoint(
             (receding horizon, 1 <= r <= H); default None: execute the whole chunk of H.
         code_seed: draw the inference code bank from this seed instead of the checkpoint's (7):
             other, equally valid path codes (recorded in the summary).
+        code_redraw: draw fresh path codes at every query (every chunk) instead of the bank's
+            fixed ones (``LatentReasoner.set_code_redraw``; each worker's draws are seeded with
+            the code seed, so outcomes depend on the worker count).
 
     Returns:
         The summary: success rates with 95 % Wilson intervals, mean steps, latency, budget.
@@ -780,6 +787,7 @@ def evaluate_checkpoint(
             instruction,
             replan_interval,
             code_seed,
+            bool(code_redraw),
         ),
         seeds,
         needs,
@@ -802,6 +810,7 @@ def evaluate_checkpoint(
         instruction=instruction,
         replan_interval=replan_interval,
         code_seed=policy.reasoner.code_seed if code_seed is None else int(code_seed),
+        code_redraw=bool(code_redraw),
         wall_seconds=time.perf_counter() - t0,
     )
     if latency:
@@ -1018,6 +1027,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="S",
         help="draw the inference path codes from seed S instead of the checkpoint's (7)",
     )
+    parser.add_argument(
+        "--code-redraw",
+        action="store_true",
+        help="fresh path codes at every chunk instead of one fixed set for the whole episode",
+    )
     parser.add_argument("--out", default=None, help="folder for episodes.csv and summary.json")
     parser.add_argument(
         "--videos", default="", help="comma-separated episode indices to save as videos (rgb)"
@@ -1120,6 +1134,7 @@ def run(args: argparse.Namespace) -> int:
             instruction=getattr(args, "instruction", None),
             replan_interval=getattr(args, "replan_interval", None),
             code_seed=getattr(args, "code_seed", None),
+            code_redraw=getattr(args, "code_redraw", False),
         )
     print(format_summary(summary))
     return 0

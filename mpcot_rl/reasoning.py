@@ -346,6 +346,8 @@ class LatentReasoner(TensorDictModuleBase):
         self.register_buffer(
             "code_bank", self._make_bank(self.code_seed), persistent=False
         )  # (M_max, d)
+        self.code_redraw = False  # evaluation: fresh codes at every call (set_code_redraw)
+        self._redraw_generator: torch.Generator | None = None
         self.in_keys = ["context"]
         self.out_keys = [
             ("paths", "code"),
@@ -390,6 +392,29 @@ class LatentReasoner(TensorDictModuleBase):
         bank = self._make_bank(int(seed))
         self.code_bank = bank.to(device=self.code_bank.device, dtype=self.code_bank.dtype)
         self.code_seed = int(seed)
+
+    def set_code_redraw(self, enabled: bool = True) -> None:
+        """Evaluation codes redrawn at every call instead of read from the bank.
+
+        In closed loop a call is a chunk, so a path then carries a fresh offset at each query
+        (noise) instead of one offset for the whole episode (drift). The draws ``code_scale * u``,
+        ``u ~ N(0, I)`` of shape [M, d], are shared by the batch and come from a generator seeded
+        with ``code_seed``: a run is reproducible given the order of its calls. Training mode is
+        unchanged.
+
+        Examples:
+            >>> from tensordict import TensorDict
+            >>> reasoner = LatentReasoner(8, depth=2, width=3).eval()
+            >>> td = TensorDict({"context": torch.randn(1, 8)}, batch_size=[1])
+            >>> reasoner.set_code_redraw()
+            >>> a, b = reasoner(td.clone())["paths", "code"], reasoner(td.clone())["paths", "code"]
+            >>> bool(torch.allclose(a, b))
+            False
+        """
+        self.code_redraw = bool(enabled)
+        self._redraw_generator = (
+            torch.Generator().manual_seed(self.code_seed) if self.code_redraw else None
+        )
 
     @contextlib.contextmanager
     def code_seed_context(self, seed: int) -> Iterator[LatentReasoner]:
@@ -500,6 +525,12 @@ class LatentReasoner(TensorDictModuleBase):
             if codes is None:
                 codes = self.sample_codes((), width)  # (M, d), one set per call
             codes = codes.to(context.dtype).expand(*batch_shape, width, self.dim)
+        elif self.code_redraw:
+            if self._redraw_generator is None:  # e.g. set by attribute, not set_code_redraw
+                self.set_code_redraw(True)
+            u = torch.randn((width, self.dim), generator=self._redraw_generator)
+            codes = (u * self.code_scale).to(device=context.device, dtype=context.dtype)
+            codes = codes.expand(*batch_shape, width, self.dim)  # (*B, M, d), fresh per call
         else:
             codes = self.inference_codes(width).to(context.dtype)
             codes = codes.expand(*batch_shape, width, self.dim)  # (*B, M, d)

@@ -9,6 +9,8 @@ This script separates the two readings on the same evaluation seeds, per checkpo
 
 - (K, 1) with the inference code bank drawn from other seeds (``mpcot eval --code-seed``): if
   the code is what hurts, success moves with the code seed;
+- with ``--redraw``, (K, 1) with codes redrawn at every chunk (``mpcot eval --code-redraw``):
+  the offset then changes at each query, noise instead of one episode-long drift;
 - (K, 1) with a zero code (a copy of the checkpoint with ``code_scale = 0``, so the one path
   starts from the context itself and only the refinement acts): if the refinement itself hurts,
   the zero code is as bad as the others; if the code's offset hurts, it recovers towards the
@@ -73,22 +75,25 @@ def zero_code_copy(checkpoint: Path) -> Path:
     return out
 
 
-def codes_of(seeds: list[int], zero: bool) -> list[str]:
-    return [str(s) for s in seeds] + (["zero"] if zero else [])
+def codes_of(seeds: list[int], zero: bool, redraw: bool = False) -> list[str]:
+    return [str(s) for s in seeds] + (["zero"] if zero else []) + (["redraw"] if redraw else [])
 
 
 def code_cell(cells: Path, tag: str, budget: tuple[int, int], code: str) -> Path:
     if code == str(DEFAULT_SEED):
         return cell_dir(cells, tag, budget)
-    return cell_dir(cells, tag, budget, "_zerocode" if code == "zero" else f"_code{code}")
+    suffix = {"zero": "_zerocode", "redraw": "_coderedraw"}.get(code, f"_code{code}")
+    return cell_dir(cells, tag, budget, suffix)
 
 
-def evaluate(runs: list[Path], cells: Path, budget, seeds: list[int], zero: bool, episodes: int):
+def evaluate(
+    runs: list[Path], cells: Path, budget, seeds: list[int], zero: bool, episodes: int, redraw: bool
+) -> None:
     from mpcot_rl.evaluation import evaluate_checkpoint
 
     for run in runs:
         tag = cell_tag(run)
-        for code in codes_of(seeds, zero):
+        for code in codes_of(seeds, zero, redraw):
             out = code_cell(cells, tag, budget, code)
             if (out / "summary.json").exists():
                 continue
@@ -101,7 +106,8 @@ def evaluate(runs: list[Path], cells: Path, budget, seeds: list[int], zero: bool
                 out_dir=out,
                 latency=False,
                 show_progress=False,
-                code_seed=None if code in ("zero", str(DEFAULT_SEED)) else int(code),
+                code_seed=int(code) if code.isdigit() and code != str(DEFAULT_SEED) else None,
+                code_redraw=code == "redraw",
             )
             rate = json.loads((out / "summary.json").read_text())["success_once"]
             print(f"{tag} {budget} code {code}: {rate:.2f}")
@@ -111,6 +117,8 @@ def _label(name: str, k: int, m: int) -> str:
     """A pooled row's name: a code (``"7"``, ``"zero"``) or a reference cell's name."""
     if name == "zero":
         return f"({k}, {m}) zero code"
+    if name == "redraw":
+        return f"({k}, {m}) codes redrawn every chunk"
     return f"({k}, {m}) code {name}" if name.isdigit() else name
 
 
@@ -124,11 +132,13 @@ def _count(x: list[int]) -> str:
     return f"{sum(x)}/{len(x)} [{100 * lo:.0f}, {100 * hi:.0f}]"
 
 
-def report(runs, cells: Path, budget, seeds: list[int], zero: bool, out: Path, regen: str) -> str:
+def report(
+    runs, cells: Path, budget, seeds: list[int], zero: bool, out: Path, regen: str, redraw=False
+) -> str:
     from mpcot_rl.study import _git_commit
 
     k, m = budget
-    codes = codes_of(seeds, zero)
+    codes = codes_of(seeds, zero, redraw)
     refs = {"bypass (0, 1)": (0, 1), "(5, 4) soft": (5, 4), "(5, 8) soft": (5, 8)}
     rows, per_family = [], {}
     table = []
@@ -174,8 +184,10 @@ def report(runs, cells: Path, budget, seeds: list[int], zero: bool, out: Path, r
         f"Regenerate: `{regen}` (commit `{_git_commit()}`). success_once on the same evaluation "
         f"seeds for every cell; code S: the inference code bank drawn from seed S "
         f"(`mpcot eval --code-seed S`; {DEFAULT_SEED} is every checkpoint's own); zero: a copy "
-        "of the checkpoint with `code_scale = 0`, the one path starting from the context itself. "
-        "The bypass and (5, M) columns are the checkpoints' own cells where they exist.",
+        "of the checkpoint with `code_scale = 0`, the one path starting from the context itself; "
+        "redraw: fresh codes at every chunk (`mpcot eval --code-redraw`, each worker's draws "
+        f"seeded with {DEFAULT_SEED}). The bypass and (5, M) columns are the checkpoints' own "
+        "cells where they exist.",
         "",
         "| checkpoint | " + " | ".join([*code_names, *refs]) + " |",
         "|---|" + "---|" * (len(codes) + len(refs)),
@@ -197,9 +209,13 @@ def report(runs, cells: Path, budget, seeds: list[int], zero: bool, out: Path, r
         if "zero" in got:
             pairs += [(f"code {c}", "zero") for c in codes if c != "zero"]
             pairs += [("zero", "bypass (0, 1)")]
+        if "redraw" in got:
+            pairs += [(f"code {DEFAULT_SEED}", "redraw"), ("redraw", "bypass (0, 1)")]
         pairs += [(f"code {DEFAULT_SEED}", "bypass (0, 1)")]
         pairs += [
-            (f"code {a}", f"code {b}") for a, b in itertools.pairwise(codes) if "zero" not in (a, b)
+            (f"code {a}", f"code {b}")
+            for a, b in itertools.pairwise(codes)
+            if {a, b}.isdisjoint({"zero", "redraw"})
         ]
         for a, b in pairs:
             xa = got.get(a.removeprefix("code "))
@@ -219,6 +235,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--budget", default="5,1", help="K,M of the single path (5,1)")
     ap.add_argument("--code-seeds", default="7,1,2", help="inference code seeds (7 first)")
     ap.add_argument("--no-zero-code", action="store_true", help="skip the zero-code cells")
+    ap.add_argument(
+        "--redraw", action="store_true", help="also (K, 1) with codes redrawn at every chunk"
+    )
     ap.add_argument("--episodes", type=int, default=100)
     ap.add_argument("--out", type=Path, required=True, help="report path without suffix")
     ap.add_argument("--report-only", action="store_true")
@@ -240,14 +259,15 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"no policy_best in {', '.join(missing)}")
     zero = not args.no_zero_code
     if not args.report_only:
-        evaluate(args.runs, args.cells, (k, m), seeds, zero, args.episodes)
+        evaluate(args.runs, args.cells, (k, m), seeds, zero, args.episodes, args.redraw)
     regen = "nice .venv/bin/python scripts/single_path_codes.py " + " ".join(
         str(r) for r in args.runs
     )
     regen += f" --cells {args.cells} --budget {k},{m} --code-seeds {args.code_seeds}"
-    regen += (" --no-zero-code" if not zero else "") + f" --episodes {args.episodes}"
+    regen += (" --no-zero-code" if not zero else "") + (" --redraw" if args.redraw else "")
+    regen += f" --episodes {args.episodes}"
     regen += f" --out {args.out}"
-    print(report(args.runs, args.cells, (k, m), seeds, zero, args.out, regen))
+    print(report(args.runs, args.cells, (k, m), seeds, zero, args.out, regen, args.redraw))
     return 0
 
 

@@ -363,6 +363,7 @@ def test_single_path_codes_pools_cells_and_zeroes_the_codes(tmp_path):
         "7": (2, 3),
         "1": (5, 6),
         "zero": (8, 9),
+        "redraw": (4, 4),
         (0, 1): (9, 9),
         (5, 4): (7, 7),
         (5, 8): (8, 8),
@@ -385,14 +386,17 @@ def test_single_path_codes_pools_cells_and_zeroes_the_codes(tmp_path):
             )
     out = tmp_path / "report" / "codes"
     args = [*runs, "--cells", str(cells), "--code-seeds", "7,1", "--out", str(out)]
-    assert module.main([*args, "--report-only"]) == 0
+    assert module.main([*args, "--report-only", "--redraw"]) == 0
     md = (out.with_suffix(".md")).read_text()
-    assert "| mpcot-x-s0 | 2 | 5 | 8 | 9 | 7 | 8 |" in md
+    assert "| mpcot-x-s0 | 2 | 5 | 8 | 4 | 9 | 7 | 8 |" in md
+    assert "| (5, 1) codes redrawn every chunk | 8/20" in md
+    assert "(5, 1) code 7 vs redraw | 0 / 3, p = 0.25 |" in md
+    assert module.code_cell(cells, "t", (5, 1), "redraw").name == "t_K5_M1_coderedraw"
     assert "| (5, 1) zero code | 17/20" in md and "| bypass (0, 1) | 18/20" in md
     assert "| (5, 1) code 7 | 5/20" in md
     assert "(5, 1) code 7 vs zero | 0 / 12, p = 0.000488 |" in md
     rows = (out.with_suffix(".csv")).read_text().splitlines()
-    assert rows[0] == "checkpoint,K,M,code,episodes,successes_once" and len(rows) == 1 + 2 * 3
+    assert rows[0] == "checkpoint,K,M,code,episodes,successes_once" and len(rows) == 1 + 2 * 4
     import pytest
 
     with pytest.raises(SystemExit):

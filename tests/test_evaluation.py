@@ -385,3 +385,26 @@ def test_code_seed_redraws_the_inference_codes_of_the_evaluated_actor(checkpoint
     torch.testing.assert_close(codes(7)[1], default)  # seed 7 is the checkpoint's own bank
     with pytest.raises(ValueError, match=r"code_seed must be an integer or None, got 1\.5"):
         evaluation.evaluate_checkpoint(checkpoint, episodes=1, code_seed=1.5, latency=False)
+
+
+def test_code_redraw_gives_fresh_reproducible_codes_at_every_query(checkpoint: Path) -> None:
+    from tensordict import TensorDict
+
+    def chunks(code_redraw):
+        actor = evaluation._checkpoint_actor(
+            str(checkpoint), (3, 2), None, "cpu", None, None, None, code_redraw
+        )
+        policy = next(m for m in actor.modules() if isinstance(m, MPCoTPolicy))
+        assert policy.reasoner.code_redraw is code_redraw
+        td = TensorDict(
+            {"observation": {"state": torch.randn(42, generator=torch.Generator().manual_seed(0))},
+             "language_instruction": "pick the cube"},
+            batch_size=[],
+        )  # fmt: skip
+        with torch.no_grad():
+            return [policy(td.clone())["paths", "code"] for _ in range(3)]
+
+    fixed, fresh, again = chunks(False), chunks(True), chunks(True)
+    assert all(torch.equal(c, fixed[0]) for c in fixed)  # the bank: one set for the episode
+    assert not torch.allclose(fresh[0], fresh[1]) and not torch.allclose(fresh[1], fresh[2])
+    assert all(torch.equal(a, b) for a, b in zip(fresh, again, strict=True))  # seeded draws
