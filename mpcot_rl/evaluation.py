@@ -732,6 +732,8 @@ def evaluate_checkpoint(
     Returns:
         The summary: success rates with 95 % Wilson intervals, mean steps, latency, budget.
     """
+    if code_seed is not None and (isinstance(code_seed, bool) or not isinstance(code_seed, int)):
+        raise ValueError(f"code_seed must be an integer or None, got {code_seed!r}")
     path = Path(path)
     device = str(resolve_device(device))
     policy = load_policy(path, budget=budget, aggregation=aggregation, device=device)
@@ -769,8 +771,6 @@ def evaluate_checkpoint(
             f"replan_interval must be between 1 and the chunk length {horizon}, "
             f"got {replan_interval!r}"
         )
-    if code_seed is not None and (isinstance(code_seed, bool) or not isinstance(code_seed, int)):
-        raise ValueError(f"code_seed must be an integer or None, got {code_seed!r}")
     seeds = episode_seeds(episodes, split=split)
     k, m = policy.reasoner.depth, policy.reasoner.width
     agg = policy.reasoner.aggregation

@@ -308,3 +308,16 @@ def mcnemar_exact(a: Sequence[int | bool], b: Sequence[int | bool]) -> dict[str,
         return {"n01": 0, "n10": 0, "p_value": 1.0}
     tail = sum(math.comb(n, i) for i in range(min(n01, n10) + 1)) / 2**n
     return {"n01": n01, "n10": n10, "p_value": min(1.0, 2.0 * tail)}
+
+
+def mcnemar_text(a: Sequence[int | bool], b: Sequence[int | bool]) -> str:
+    """:func:`mcnemar_exact` as the reports print it: ``"n10 / n01, p = P"``.
+
+    ``n10`` episodes only ``a`` solved, ``n01`` only ``b``; ``P`` to three significant digits.
+
+    Examples:
+        >>> mcnemar_text([0] * 10 + [1] * 10, [1] * 20)
+        '0 / 10, p = 0.00195'
+    """
+    t = mcnemar_exact(a, b)
+    return f"{t['n10']} / {t['n01']}, p = {t['p_value']:.3g}"

@@ -346,7 +346,7 @@ class LatentReasoner(TensorDictModuleBase):
         self.register_buffer(
             "code_bank", self._make_bank(self.code_seed), persistent=False
         )  # (M_max, d)
-        self.code_redraw = False  # evaluation: fresh codes at every call (set_code_redraw)
+        # evaluation codes drawn afresh at every call from this generator (set_code_redraw)
         self._redraw_generator: torch.Generator | None = None
         self.in_keys = ["context"]
         self.out_keys = [
@@ -399,8 +399,8 @@ class LatentReasoner(TensorDictModuleBase):
         In closed loop a call is a chunk, so a path then carries a fresh offset at each query
         (noise) instead of one offset for the whole episode (drift). The draws ``code_scale * u``,
         ``u ~ N(0, I)`` of shape [M, d], are shared by the batch and come from a generator seeded
-        with ``code_seed``: a run is reproducible given the order of its calls. Training mode is
-        unchanged.
+        with ``code_seed`` (the one set when this is called): a run is reproducible given the
+        order of its calls. Training mode is unchanged.
 
         Examples:
             >>> from tensordict import TensorDict
@@ -411,10 +411,12 @@ class LatentReasoner(TensorDictModuleBase):
             >>> bool(torch.allclose(a, b))
             False
         """
-        self.code_redraw = bool(enabled)
-        self._redraw_generator = (
-            torch.Generator().manual_seed(self.code_seed) if self.code_redraw else None
-        )
+        self._redraw_generator = torch.Generator().manual_seed(self.code_seed) if enabled else None
+
+    @property
+    def code_redraw(self) -> bool:
+        """Whether evaluation codes are redrawn at every call (:meth:`set_code_redraw`)."""
+        return self._redraw_generator is not None
 
     @contextlib.contextmanager
     def code_seed_context(self, seed: int) -> Iterator[LatentReasoner]:
@@ -446,10 +448,10 @@ class LatentReasoner(TensorDictModuleBase):
         width = self.width if width is None else width
         _check_budget(0, width, self.max_width)
         bank = self.code_bank
-        u = torch.randn(
-            (*batch_shape, width, self.dim), generator=generator, device=bank.device
-        ).to(bank.dtype)
-        return u * self.code_scale
+        # drawn where the generator lives (a CPU generator on a GPU reasoner), then moved
+        device = bank.device if generator is None else generator.device
+        u = torch.randn((*batch_shape, width, self.dim), generator=generator, device=device)
+        return u.to(device=bank.device, dtype=bank.dtype) * self.code_scale
 
     # ------------------------------------------------------------------- maths
     def _check_context(self, context: torch.Tensor) -> None:
@@ -525,12 +527,9 @@ class LatentReasoner(TensorDictModuleBase):
             if codes is None:
                 codes = self.sample_codes((), width)  # (M, d), one set per call
             codes = codes.to(context.dtype).expand(*batch_shape, width, self.dim)
-        elif self.code_redraw:
-            if self._redraw_generator is None:  # e.g. set by attribute, not set_code_redraw
-                self.set_code_redraw(True)
-            u = torch.randn((width, self.dim), generator=self._redraw_generator)
-            codes = (u * self.code_scale).to(device=context.device, dtype=context.dtype)
-            codes = codes.expand(*batch_shape, width, self.dim)  # (*B, M, d), fresh per call
+        elif self._redraw_generator is not None:  # (M, d), fresh per call
+            codes = self.sample_codes((), width, generator=self._redraw_generator)
+            codes = codes.to(context.dtype).expand(*batch_shape, width, self.dim)
         else:
             codes = self.inference_codes(width).to(context.dtype)
             codes = codes.expand(*batch_shape, width, self.dim)  # (*B, M, d)

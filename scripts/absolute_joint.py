@@ -41,7 +41,7 @@ from pathlib import Path
 from mpcot_rl.metrics import (
     atomic_write_text,
     episode_outcomes,
-    mcnemar_exact,
+    mcnemar_text,
     read_records_csv,
     wilson_interval,
 )
@@ -221,8 +221,7 @@ def report(p: Plan, seeds: list[int]) -> str:
             test = "-"
             ref = outcomes.get(("delta_ee", seed))
             if interface != "delta_ee" and ref is not None:
-                t = mcnemar_exact(ref, outcomes[interface, seed])
-                test = f"{t['n10']} / {t['n01']}, p = {t['p_value']:.3g}"
+                test = mcnemar_text(ref, outcomes[interface, seed])
             lines.append(
                 f"| {interface} | {row['control_mode']} | {row['horizon']} | {seed} | "
                 f"{row['chosen_step']} ({row['validation_successes']}/{p.val_episodes}) | "

@@ -30,7 +30,7 @@ from mpcot_rl.evaluation import evaluate_checkpoint
 from mpcot_rl.metrics import (
     atomic_write_text,
     episode_outcomes,
-    mcnemar_exact,
+    mcnemar_text,
     read_records_csv,
     wilson_interval,
 )
@@ -117,11 +117,6 @@ def outcomes(seed: int, m: int, agg: str) -> tuple[list[int], list[int]]:
     return out["episode_seeds"], out["episode_success_once"]
 
 
-def _test(a: list[int], b: list[int]) -> str:
-    t = mcnemar_exact(a, b)
-    return f"{t['n10']} / {t['n01']}, p = {t['p_value']:.3g}"
-
-
 def report() -> None:
     cells = [
         c
@@ -182,14 +177,14 @@ def report() -> None:
     tests = " | ".join(f"{name(a)} vs {name(b)}" for a, b in comparisons)
     for seed in SEEDS:
         counts = " | ".join(f"{sum(per[seed, c])}/{len(per[seed, c])}" for c in cells)
-        ps = " | ".join(_test(per[seed, a], per[seed, b]) for a, b in comparisons)
+        ps = " | ".join(mcnemar_text(per[seed, a], per[seed, b]) for a, b in comparisons)
         lines.append(f"| {seed} | {counts} | {ps} |")
     pooled_counts = []
     for c in cells:
         x, n = sum(pooled[c]), len(pooled[c])
         lo, hi = wilson_interval(x, n)
         pooled_counts.append(f"{x}/{n} ({100 * x / n:.1f} % [{100 * lo:.1f}, {100 * hi:.1f}])")
-    ps = " | ".join(_test(pooled[a], pooled[b]) for a, b in comparisons)
+    ps = " | ".join(mcnemar_text(pooled[a], pooled[b]) for a, b in comparisons)
     lines.append(f"| pooled | {' | '.join(pooled_counts)} | {ps} |")
     commit = subprocess.run(
         ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True

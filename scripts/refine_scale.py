@@ -126,7 +126,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def report_lines(rows: list[dict], command: str) -> list[str]:
     """Markdown: successes per (budget, alpha) per checkpoint and pooled, paired with alpha 0."""
-    from mpcot_rl.metrics import mcnemar_exact, wilson_interval
+    from mpcot_rl.metrics import mcnemar_text, wilson_interval
     from mpcot_rl.study import _git_commit
 
     commit = _git_commit()
@@ -158,8 +158,7 @@ def report_lines(rows: list[dict], command: str) -> list[str]:
         if all(base) and alpha != 0.0:
             a = [int(ch) for b in base for ch in b["outcomes"]]
             b = [int(ch) for r in done for ch in r["outcomes"]]
-            t = mcnemar_exact(a, b)
-            vs = f"{t['n10']} / {t['n01']}, p = {t['p_value']:.3g}"
+            vs = mcnemar_text(a, b)
         else:
             vs = "--"
         lines.append(

@@ -42,13 +42,15 @@ from mpcot_rl.metrics import (
     atomic_write_text,
     cell_dir,
     cell_success_once,
-    mcnemar_exact,
+    mcnemar_text,
     wilson_interval,
+    write_json,
     write_rows_csv,
 )
+from mpcot_rl.reasoning import INFERENCE_CODE_SEED
 
-DEFAULT_SEED = 7
-"""The inference code bank's seed every checkpoint uses (``INFERENCE_CODE_SEED``)."""
+DEFAULT_SEED = INFERENCE_CODE_SEED
+"""The inference code bank's seed every checkpoint uses (7)."""
 COLUMNS = ("checkpoint", "K", "M", "code", "episodes", "successes_once")
 
 
@@ -71,7 +73,7 @@ def zero_code_copy(checkpoint: Path) -> Path:
         shutil.copytree(checkpoint, out, dirs_exist_ok=True)
         config = json.loads((checkpoint / "config.json").read_text())
         config["config"]["code_scale"] = 0.0  # the PolicyConfig inside the saved format
-        atomic_write_text(out / "config.json", json.dumps(config, indent=2) + "\n")
+        write_json(out / "config.json", config)
     return out
 
 
@@ -120,11 +122,6 @@ def _label(name: str, k: int, m: int) -> str:
     if name == "redraw":
         return f"({k}, {m}) codes redrawn every chunk"
     return f"({k}, {m}) code {name}" if name.isdigit() else name
-
-
-def _test(a: list[int], b: list[int]) -> str:
-    t = mcnemar_exact(a, b)
-    return f"{t['n10']} / {t['n01']}, p = {t['p_value']:.3g}"
 
 
 def _count(x: list[int]) -> str:
@@ -177,7 +174,7 @@ def report(
                 cols.append("-")
         table.append(f"| {tag} | " + " | ".join(cols) + " |")
     write_rows_csv(out.with_suffix(".csv"), rows, COLUMNS)
-    code_names = [f"({k}, {m}) code {c}" for c in codes]
+    code_names = [_label(c, k, m) for c in codes]
     md = [
         f"# One refined path: its code or the refinement? ({', '.join(per_family) or '-'})",
         "",
@@ -221,7 +218,7 @@ def report(
             xa = got.get(a.removeprefix("code "))
             xb = got.get(b.removeprefix("code "))
             if xa and xb:
-                md.append(f"| ({k}, {m}) {a} vs {b} | {_test(xa, xb)} |")
+                md.append(f"| ({k}, {m}) {a} vs {b} | {mcnemar_text(xa, xb)} |")
         md.append("")
     text = "\n".join(md)
     atomic_write_text(out.with_suffix(".md"), text)

@@ -49,7 +49,7 @@ from mpcot_rl.metrics import (
     atomic_write_text,
     cell_dir,
     episode_outcomes,
-    mcnemar_exact,
+    mcnemar_text,
     read_records_csv,
     wilson_interval,
 )
@@ -244,7 +244,7 @@ def long_report(p: Plan, steps: int, seeds: list[int]) -> list[str]:
             d = episode_outcomes(read_records_csv(direct))["episode_success_once"]
             b = episode_outcomes(read_records_csv(short))["episode_success_once"]
             row[0] += f" {sum(a)}/{len(a)} | {sum(b)}/{len(b)} | {sum(d)}/{len(d)} | "
-            row[0] += f"{_test(b, a)} | {_test(d, a)} |"
+            row[0] += f"{mcnemar_text(b, a)} | {mcnemar_text(d, a)} |"
         else:
             row[0] += " - | - | - | - | - |"
         lines += row
@@ -289,11 +289,6 @@ def eval_all(
 def outcomes(p: Plan, arm: str, k: int, m: int, seed: int) -> tuple[list[int], list[int]]:
     out = episode_outcomes(read_records_csv(p.cell_dir(arm, k, m, seed) / "episodes.csv"))
     return out["episode_seeds"], out["episode_success_once"]
-
-
-def _test(a: list[int], b: list[int]) -> str:
-    t = mcnemar_exact(a, b)
-    return f"{t['n10']} / {t['n01']}, p = {t['p_value']:.3g}"
 
 
 def _name(arm: str, k: int, m: int) -> str:
@@ -414,14 +409,14 @@ def report(p: Plan, long: tuple[int, list[int]] | None = None) -> str:
         ]
         for seed in p.seeds:
             counts = " | ".join(f"{sum(per[seed, c])}/{len(per[seed, c])}" for c in done)
-            ps = " | ".join(_test(per[seed, a], per[seed, b]) for a, b in comparisons)
+            ps = " | ".join(mcnemar_text(per[seed, a], per[seed, b]) for a, b in comparisons)
             md.append(f"| {seed} | {counts} | {ps} |")
         pooled_counts = []
         for c in done:
             x, n = sum(pooled[c]), len(pooled[c])
             lo, hi = wilson_interval(x, n)
             pooled_counts.append(f"{x}/{n} ({100 * x / n:.1f} % [{100 * lo:.1f}, {100 * hi:.1f}])")
-        ps = " | ".join(_test(pooled[a], pooled[b]) for a, b in comparisons)
+        ps = " | ".join(mcnemar_text(pooled[a], pooled[b]) for a, b in comparisons)
         md += [f"| pooled | {' | '.join(pooled_counts)} | {ps} |", ""]
     if p.head != "l1":
         md += head_comparison(p, done)
@@ -467,13 +462,13 @@ def head_comparison(
             if ref["episode_seeds"] != seeds_a:
                 break
             b = ref["episode_success_once"]
-            per.append(f"{sum(a)} vs {sum(b)} ({_test(a, b)})")
+            per.append(f"{sum(a)} vs {sum(b)} ({mcnemar_text(a, b)})")
             pooled_a += a
             pooled_b += b
         else:
             lines.append(
                 f"| {_name(*c)} | {' | '.join(per)} | {sum(pooled_a)} vs {sum(pooled_b)} "
-                f"({_test(pooled_a, pooled_b)}) |"
+                f"({mcnemar_text(pooled_a, pooled_b)}) |"
             )
     if not lines:
         return []
