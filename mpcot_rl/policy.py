@@ -33,6 +33,7 @@ from mpcot_rl.data import state_reference
 from mpcot_rl.heads import HEADS, build_head
 from mpcot_rl.reasoning import (
     AGGREGATIONS,
+    CODE_ENTRIES,
     CODE_SCALE_MODES,
     AdaptiveBudget,
     LatentReasoner,
@@ -258,6 +259,8 @@ class PolicyConfig:
     """Probability that a compute-dropout training call is the (0, 1) bypass."""
     min_train_width: int = 2
     """Smallest M_hat compute dropout draws: 2, or 1 to also train single refined paths."""
+    code_entry: str = "state"
+    """Where path codes enter: "state" (z_0 = c + e, the paper's) or "refiner" (learned input)."""
     jitter_scale: float | None = None
     """Per-step training jitter std (None: code_scale / 2, see LatentReasoner)."""
     aggregation: str = "soft"
@@ -344,6 +347,8 @@ class PolicyConfig:
             raise ValueError(f"bypass_prob must be in [0, 1], got {self.bypass_prob!r}")
         if self.min_train_width not in (1, 2):
             raise ValueError(f"min_train_width must be 1 or 2, got {self.min_train_width!r}")
+        if self.code_entry not in CODE_ENTRIES:
+            raise ValueError(f"code_entry must be one of {CODE_ENTRIES}, got {self.code_entry!r}")
         if self.aggregation not in AGGREGATIONS:
             raise ValueError(f"aggregation must be one of {AGGREGATIONS}, got {self.aggregation!r}")
         if not 0 <= self.dropout < 1:
@@ -501,6 +506,7 @@ class MPCoTPolicy(TensorDictModuleBase):
             code_scale_mode=config.code_scale_mode,
             bypass_prob=config.bypass_prob,
             min_train_width=config.min_train_width,
+            code_entry=config.code_entry,
             expansion=config.expansion,
             scorer_hidden=config.scorer_hidden,
         )
@@ -976,6 +982,7 @@ REASONER_FIELDS: tuple[str, ...] = (
     "compute_dropout",
     "bypass_prob",
     "min_train_width",
+    "code_entry",
     "max_width",
     "expansion",
     "scorer_hidden",

@@ -53,6 +53,9 @@ AGGREGATIONS = ("soft", "hard", "uniform")
 CODE_SCALE_MODES = ("absolute", "relative")
 """How ``code_scale`` is read: the paper's absolute ``sigma_e``, or relative to the context RMS."""
 
+CODE_ENTRIES = ("state", "refiner")
+"""Where a path's code enters: the initial path state (the paper's), or the refiner's input."""
+
 INFERENCE_CODE_SEED = 7
 """Seed of the generator that supplies the inference codes (paper, Sec. III-B)."""
 
@@ -133,7 +136,9 @@ class Refiner(nn.Module):
         torch.Size([2, 3, 8])
     """
 
-    def __init__(self, dim: int, *, expansion: int = 4, dropout: float = 0.1) -> None:
+    def __init__(
+        self, dim: int, *, expansion: int = 4, dropout: float = 0.1, code_input: bool = False
+    ) -> None:
         super().__init__()
         hidden = expansion * dim
         self.norm = nn.LayerNorm(dim)
@@ -142,10 +147,23 @@ class Refiner(nn.Module):
         self.act = nn.GELU()
         self.dropout = nn.Dropout(dropout)
         self.out = nn.Linear(hidden, dim)
+        # code_input: a third block of the first layer acting on the path code, zero at
+        # initialisation, so every path starts as the refinement of the context itself and
+        # the code's influence is learned (LatentReasoner(code_entry="refiner")).
+        self.in_e: nn.Linear | None = None
+        if code_input:
+            self.in_e = nn.Linear(dim, hidden, bias=False)
+            nn.init.zeros_(self.in_e.weight)
 
     def project_context(self, c: torch.Tensor) -> torch.Tensor:
         """The context's part of the first layer, ``W_c c`` (hoisted out of the refinement loop)."""
         return self.in_c(c)  # (*, 4d)
+
+    def project_code(self, e: torch.Tensor) -> torch.Tensor:
+        """The code's part of the first layer, ``W_e e`` (only with ``code_input=True``)."""
+        if self.in_e is None:
+            raise RuntimeError("this Refiner has no code input (built with code_input=False)")
+        return self.in_e(e)  # (*, M, 4d)
 
     def step(self, z: torch.Tensor, c_proj: torch.Tensor) -> torch.Tensor:
         """Residual from a pre-projected context (``c_proj`` broadcastable to ``z``'s hidden).
@@ -249,6 +267,14 @@ class LatentReasoner(TensorDictModuleBase):
     whatever the backbone's output scale: the paper's ``0.02`` on a LayerNorm-ed context moves a
     path by 2 % of the context's norm, too little for the paths to decode different actions.
 
+    Code entry. ``code_entry="state"`` (the paper's) starts path ``m`` at ``z_m^0 = c + e_m``: the
+    code is an offset on the context that the refiner must undo or use, and a single path carries
+    it for the whole episode. ``"refiner"`` starts every path at ``z_m^0 = c`` and feeds the code
+    to each refinement step through a third block of the refiner's first layer,
+    ``F([LN(z); c; e_m])``, that is zero at initialisation: the paths are identical until training
+    gives the code a use, and how far a code moves a path is learned rather than fixed by
+    ``code_scale``. At ``K = 0`` every path is the context (the bypass, whatever ``M``).
+
     Args:
         dim: latent width ``d`` (the backbone's context width).
 
@@ -270,6 +296,7 @@ class LatentReasoner(TensorDictModuleBase):
         code_seed: seed of the inference code bank (7, the paper's); other seeds give other,
             equally valid code sets (used to average path diagnostics over code draws).
         min_train_width: smallest ``M_hat`` compute dropout draws (2, or 1: see above).
+        code_entry: "state" (the paper's: ``z_m^0 = c + e_m``) or "refiner" (see "Code entry").
 
     Examples:
         >>> from tensordict import TensorDict
@@ -304,8 +331,11 @@ class LatentReasoner(TensorDictModuleBase):
         bypass_prob: float = 0.0,
         code_seed: int = INFERENCE_CODE_SEED,
         min_train_width: int = 2,
+        code_entry: str = "state",
     ) -> None:
         super().__init__()
+        if code_entry not in CODE_ENTRIES:
+            raise ValueError(f"code_entry must be one of {CODE_ENTRIES}, got {code_entry!r}")
         if code_scale_mode not in CODE_SCALE_MODES:
             raise ValueError(
                 f"code_scale_mode must be one of {CODE_SCALE_MODES}, got {code_scale_mode!r}"
@@ -337,7 +367,10 @@ class LatentReasoner(TensorDictModuleBase):
         self.code_scale_mode = code_scale_mode
         self.bypass_prob = float(bypass_prob)
         self.min_train_width = int(min_train_width)
-        self.refiner = Refiner(dim, expansion=expansion, dropout=dropout)
+        self.code_entry = code_entry
+        self.refiner = Refiner(
+            dim, expansion=expansion, dropout=dropout, code_input=code_entry == "refiner"
+        )
         self.scorer = PathScorer(dim, hidden=scorer_hidden)
         # Inference codes: row m is drawn by the m-th call on a generator seeded with 7, so row m
         # is the same whatever the bank size (prefix-stable in M). Not persistent: it is a pure
@@ -538,11 +571,14 @@ class LatentReasoner(TensorDictModuleBase):
         if self.code_scale_mode == "relative":
             rms = c.detach().pow(2).mean(-1, keepdim=True).sqrt()  # (*B, 1, 1)
             codes = codes * rms
-        z = c + codes  # (*B, M, d)
+        # (*B, M, d): "refiner" starts every path at c, "state" offsets each by its code
+        z = c.expand(*batch_shape, width, self.dim) if self.code_entry == "refiner" else c + codes
         if self.training and self.jitter_scale > 0:
             z = z + self.jitter_scale * torch.randn_like(z)
         if depth > 0:
             c_proj = self.refiner.project_context(c)  # (*B, 1, 4d), once per call
+            if self.code_entry == "refiner":
+                c_proj = c_proj + self.refiner.project_code(codes)  # (*B, M, 4d)
             for _ in range(depth):  # K weight-tied steps; all M paths in one call
                 z = z + self.refiner.step(z, c_proj)  # (*B, M, d)
         logits = self.scorer(z)  # (*B, M)
@@ -581,7 +617,7 @@ class LatentReasoner(TensorDictModuleBase):
         return (
             f"dim={self.dim}, depth={self.depth}, width={self.width}, tau={self.tau}, "
             f"aggregation={self.aggregation!r}, max_width={self.max_width}, "
-            f"code_scale={self.code_scale} ({self.code_scale_mode})"
+            f"code_scale={self.code_scale} ({self.code_scale_mode}), code_entry={self.code_entry}"
         )
 
 

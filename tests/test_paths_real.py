@@ -330,3 +330,51 @@ def test_branch_bc_is_wired_from_the_config() -> None:
     cfg = load_config(["experiment=tiny_cpu", "loss.lambda_branch=0.25", "loss.evaluator=none"])
     assert build_loss(cfg, _policy()).lambda_branch == 0.25
     assert load_config(["experiment=tiny_cpu"]).loss.lambda_branch == 0.0
+
+
+# ------------------------------------------------------------------ code entry
+def test_refiner_code_entry_starts_with_identical_paths_and_learns_the_code() -> None:
+    reasoner = LatentReasoner(D, depth=3, width=4, code_entry="refiner").eval()
+    assert reasoner.refiner.in_e is not None
+    context = torch.randn(5, D)
+    with torch.no_grad():
+        z = reasoner.reason(context).z  # (5, 4, D)
+        c = context.unsqueeze(-2)
+        z_ref = c
+        for _ in range(3):  # the refinement of the context itself, no code anywhere
+            z_ref = z_ref + reasoner.refiner(z_ref, c)
+    # zero-initialised code input: every path is the code-free refinement of c
+    torch.testing.assert_close(z, z_ref.expand_as(z), rtol=0, atol=1e-6)
+    # the code's block gets a gradient although it starts at zero
+    reasoner.train()
+    codes = reasoner.sample_codes((), 4)
+    out = reasoner.reason(context, codes=codes)
+    out.z.var(dim=-2).sum().backward()  # any loss that depends on how paths differ
+    out2 = reasoner.reason(context, codes=codes)
+    (out2.latent.pow(2).sum()).backward()
+    assert reasoner.refiner.in_e.weight.grad.abs().sum() > 0
+    # once the code has a use the paths differ, and at K = 0 they are all the context
+    with torch.no_grad():
+        reasoner.refiner.in_e.weight.normal_()
+    reasoner.eval()
+    with torch.no_grad():
+        z = reasoner.reason(context).z
+        assert (z[:, 0] - z[:, 1]).abs().max() > 1e-3
+        reasoner.set_budget(0, 4)
+        z0 = reasoner.reason(context).z
+    torch.testing.assert_close(z0, context.unsqueeze(-2).expand_as(z0), rtol=0, atol=0)
+
+
+def test_code_entry_is_checked_and_wired_from_the_config() -> None:
+    from mpcot_rl.policy import policy_config_kwargs
+    from mpcot_rl.training import load_config
+
+    with pytest.raises(ValueError, match=r"code_entry must be one of \('state', 'refiner'\)"):
+        LatentReasoner(D, code_entry="context")
+    with pytest.raises(ValueError, match="code_entry must be one of"):
+        PolicyConfig(state_dim=S, dim=D, code_entry="both")
+    assert _policy().reasoner.refiner.in_e is None  # the paper's entry builds no extra block
+    assert _policy(code_entry="refiner").reasoner.refiner.in_e is not None
+    cfg = load_config(["experiment=tiny_cpu", "reasoner.code_entry=refiner"])
+    assert policy_config_kwargs(cfg.policy, cfg.reasoner)["code_entry"] == "refiner"
+    assert load_config(["experiment=tiny_cpu"]).reasoner.code_entry == "state"
