@@ -7,7 +7,10 @@ runs its H steps and sums their rewards), and PPO (TorchRL's ``ClipPPOLoss``, ad
 TorchRL's ``GAE`` with a value head on the backbone's context) updates what
 ``FinetuneConfig.train`` names: the scorer (default), scorer and refiner, or everything. The
 backbone and head stay frozen unless ``train="all"``; with ``lambda_anchor > 0`` a KL term to the
-offline checkpoint's path distribution keeps the policy near where it started.
+offline checkpoint's path distribution keeps the policy near where it started, and with
+``lambda_chunk_anchor > 0`` an L1 term keeps every branch's decoded chunk near the offline
+checkpoint's on the collected states (what ``train="scorer_refiner"`` / ``"all"`` need: the
+path-index gradient reaches the refiner through the scorer and nothing else holds the chunks).
 
 Collected TensorDicts carry, per decision: ``("paths", "logits")`` ``[M]`` (scorer logits / tau),
 ``("paths", "index")`` (the sampled path), ``("paths", "index_log_prob")``, ``("paths",
@@ -134,6 +137,9 @@ class FinetuneConfig:
         entropy_coef: entropy bonus on the path distribution.
         gamma, lmbda: GAE discount and trace parameter (per decision).
         lambda_anchor: weight of the KL(current || start) of the path distribution.
+        lambda_chunk_anchor: weight of the mean L1 (env units) between every branch's chunk
+            and the start policy's chunk of the same branch, on the minibatch's states (a
+            chunk-level anchor; zero change when only the scorer trains).
         advantage: ``"gae"`` (TorchRL's ``GAE`` with the value head) or ``"group"`` (the
             paper's path-average baseline online: from the decision's own simulator state every
             path's chunk is executed and restored, :class:`GroupReturns`, and the sampled
@@ -168,6 +174,7 @@ class FinetuneConfig:
     gamma: float = 0.95
     lmbda: float = 0.9
     lambda_anchor: float = 0.0
+    lambda_chunk_anchor: float = 0.0
     advantage: str = "gae"
     train: str = "scorer"
     reward_mode: str = "normalized_dense"
@@ -189,6 +196,9 @@ class FinetuneConfig:
             raise ValueError(f"train must be one of {TRAINABLE}, got {self.train!r}")
         if self.advantage not in ADVANTAGES:
             raise ValueError(f"advantage must be one of {ADVANTAGES}, got {self.advantage!r}")
+        for name in ("lambda_anchor", "lambda_chunk_anchor"):
+            if not float(getattr(self, name)) >= 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)!r}")
         for name in ("frames", "frames_per_batch", "epochs", "minibatch", "workers"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -611,10 +621,10 @@ def finetune(
                         terms = loss(mb)
                         total = terms["loss_objective"] + terms["loss_critic"]
                         total = total + terms.get("loss_entropy", torch.zeros(()))
-                        if config.lambda_anchor > 0:
-                            total = total + config.lambda_anchor * _anchor_kl(
-                                mb, choice_now, start_choice
-                            )
+                        if config.lambda_anchor > 0 or config.lambda_chunk_anchor > 0:
+                            kl, chunk_l1 = _anchor_terms(mb, choice_now, start_choice)
+                            total = total + config.lambda_anchor * kl
+                            total = total + config.lambda_chunk_anchor * chunk_l1
                         optim.zero_grad()
                         total.backward()
                         torch.nn.utils.clip_grad_norm_([*params, *value_params], 1.0)
@@ -623,10 +633,13 @@ def finetune(
                 done_batches += 1
                 dt = time.perf_counter() - t0
                 t0 = time.perf_counter()
+                with torch.no_grad():
+                    kl, chunk_l1 = _anchor_terms(batch[:256], choice_now, start_choice)
                 stats.update(
                     loss_objective=float(terms["loss_objective"].detach()),
                     loss_critic=float(terms["loss_critic"].detach()),
-                    kl_to_start=float(_anchor_kl(batch[:256], choice_now, start_choice).detach()),
+                    kl_to_start=float(kl),
+                    chunk_l1_to_start=float(chunk_l1),
                     env_steps_per_s=n_steps / max(dt, 1e-9),
                 )
                 for k, v in stats.items():
@@ -694,14 +707,23 @@ def _batch_stats(batch: TensorDictBase) -> dict[str, float]:
     }
 
 
-def _anchor_kl(td: TensorDictBase, choice_now: PathChoice, start: PathChoice) -> torch.Tensor:
-    """KL(current || start) of the path distributions on the states of ``td`` (recomputed)."""
+def _anchor_terms(
+    td: TensorDictBase, choice_now: PathChoice, start: PathChoice
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(KL, chunk L1)`` of the current policy to the start on the states of ``td``.
+
+    KL(current || start) of the path distributions, and the mean absolute difference (env
+    units) between every branch's chunk ``[*B, M, H, A]`` and the start's chunk of the same
+    branch: both recomputed from ``td``'s observations, the start's without gradient.
+    """
     cur = choice_now(td.select(*choice_now.in_keys, strict=False).copy())
     with torch.no_grad():
         ref = start(td.select(*start.in_keys, strict=False).copy())
     logp = torch.log_softmax(cur.get(("paths", "logits")), -1)
     ref_logp = torch.log_softmax(ref.get(("paths", "logits")), -1)
-    return (logp.exp() * (logp - ref_logp)).sum(-1).mean()
+    kl = (logp.exp() * (logp - ref_logp)).sum(-1).mean()
+    chunk_l1 = (cur.get(("paths", "chunk")) - ref.get(("paths", "chunk"))).abs().mean()
+    return kl, chunk_l1
 
 
 def _validate_and_keep(policy, checkpoint, out_dir: Path, task, config, batch, best) -> int:

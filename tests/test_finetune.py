@@ -37,6 +37,9 @@ def test_config_is_checked() -> None:
     assert cfg.budget == (3, 2) and cfg.batches == 2 and cfg.lr == 0.01
     with pytest.raises(ValueError, match="key=value with key in"):
         _parse_overrides(["frame=3"])
+    with pytest.raises(ValueError, match=r"lambda_chunk_anchor must be >= 0, got -0.5"):
+        FinetuneConfig(lambda_chunk_anchor=-0.5)
+    assert _parse_overrides(["lambda_chunk_anchor=2"]).lambda_chunk_anchor == 2.0
 
 
 def test_cli_names_a_missing_checkpoint(tmp_path, capsys) -> None:
@@ -72,6 +75,38 @@ def test_actor_samples_a_path_and_acts_with_its_chunk(tmp_path) -> None:
     with policy.budget(3, 2):
         ref = policy(td.select("observation", "language_instruction").copy())
     torch.testing.assert_close(out["paths", "logits"], ref["paths", "logits"] / tau)
+
+
+def test_chunk_anchor_holds_every_branch_and_reaches_only_the_refiner(tmp_path) -> None:
+    import copy
+
+    from tensordict import TensorDict
+
+    from mpcot_rl.finetune import PathChoice, _anchor_terms
+
+    policy = MPCoTPolicy.from_pretrained(tiny_checkpoint(tmp_path / "p")).eval()
+    start = copy.deepcopy(policy)
+    td = TensorDict(
+        {"observation": {"state": torch.randn(6, 42)}, "language_instruction": "pick"},
+        batch_size=[6],
+    )
+    now, ref = PathChoice(policy, (3, 2)), PathChoice(start, (3, 2))
+    kl, chunk_l1 = _anchor_terms(td, now, ref)
+    assert float(kl) == pytest.approx(0.0, abs=1e-6) and float(chunk_l1) == 0.0
+    with torch.no_grad():  # a refiner that moved: the chunks move, by their mean |difference|
+        policy.reasoner.refiner.out.weight.add_(
+            0.5 * torch.randn_like(policy.reasoner.refiner.out.weight)
+        )
+    kl, chunk_l1 = _anchor_terms(td, now, ref)
+    chunks = now(td.clone()).get(("paths", "chunk"))
+    expected = (chunks - ref(td.clone()).get(("paths", "chunk"))).abs().mean()
+    torch.testing.assert_close(chunk_l1, expected)
+    assert float(chunk_l1) > 1e-3
+    policy.zero_grad()
+    chunk_l1.backward()
+    assert policy.reasoner.refiner.out.weight.grad.abs().sum() > 0
+    assert all(p.grad is None or not p.grad.any() for p in policy.reasoner.scorer.parameters())
+    assert all(p.grad is None for p in start.parameters())
 
 
 @pytest.mark.sim
