@@ -59,6 +59,7 @@ __all__ = [
     "CheckpointNode",
     "DataNode",
     "EvalNode",
+    "InitNode",
     "LoggerNode",
     "LossNode",
     "ModelNode",
@@ -193,6 +194,17 @@ class TaskNode:
 
 
 @dataclasses.dataclass
+class InitNode:
+    """``init``: start from an exported policy and freeze parts of it (an add-on reasoner)."""
+
+    from_policy: Optional[str] = None  # noqa: UP045 - exported policy folder (save_pretrained)
+    # which parts to copy from it: any of backbone, head, reasoner (the normaliser goes with head)
+    load: list[str] = dataclasses.field(default_factory=lambda: ["backbone", "head"])
+    # parts whose parameters are not optimised: any of backbone, head, refiner, scorer
+    freeze: list[str] = dataclasses.field(default_factory=list)
+
+
+@dataclasses.dataclass
 class ModelNode:
     """``model`` (``configs/model``): the variant and its budgets."""
 
@@ -233,6 +245,7 @@ TRAIN_SCHEMA = dataclasses.make_dataclass(
         _sub("optim", OptimNode),
         _sub("logger", LoggerNode),
         _sub("checkpoint", CheckpointNode),
+        _sub("init", InitNode),
         _sub("eval", EvalNode),
         _sub("task", TaskNode),
         _sub("model", ModelNode),

@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import copy
 import dataclasses
 import importlib.resources
 import json
@@ -650,11 +651,96 @@ def build_components(cfg: DictConfig, device: torch.device) -> TrainingComponent
     if hasattr(policy.backbone, "fit_input_statistics"):
         # standardise the state backbone's (feature) input with the training episodes' statistics
         policy.backbone.fit_input_statistics(train_data.column(policy.backbone.state_key))
+    if cfg.get("init") is not None and cfg.init.from_policy:
+        apply_init(policy, cfg.init.from_policy, load=cfg.init.load, freeze=cfg.init.freeze)
+    elif cfg.get("init") is not None and cfg.init.freeze:
+        freeze_parts(policy, cfg.init.freeze)
     policy = policy.to(device)
     loss_module = build_loss(cfg, policy).to(device)
     policy.reasoner.set_budget(*(int(x) for x in cfg.model.train_budget))
     policy.reasoner.set_aggregation(str(cfg.ablation.aggregation))
     return TrainingComponents(train_data, val_data, policy, loss_module, meta.get("tasks"))
+
+
+INIT_PARTS = ("backbone", "head", "reasoner")
+"""What ``init.load`` may copy from ``init.from_policy``."""
+
+FREEZE_PARTS = ("backbone", "head", "refiner", "scorer")
+"""What ``init.freeze`` may exclude from the optimiser."""
+
+
+def _part(policy: torch.nn.Module, name: str) -> torch.nn.Module:
+    return (
+        policy.reasoner.refiner
+        if name == "refiner"
+        else (policy.reasoner.scorer if name == "scorer" else getattr(policy, name))
+    )
+
+
+def freeze_parts(policy: torch.nn.Module, parts: Sequence[str]) -> None:
+    """Takes the named parts (:data:`FREEZE_PARTS`) out of the optimiser (``requires_grad``).
+
+    Frozen parts still run in training mode (their dropout and input noise stay on); only their
+    parameters are left alone.
+    """
+    bad = [p for p in parts if p not in FREEZE_PARTS]
+    if bad:
+        raise ValueError(f"init.freeze: {bad} not in {FREEZE_PARTS}")
+    for name in parts:
+        for param in _part(policy, name).parameters():
+            param.requires_grad_(False)
+
+
+def apply_init(
+    policy: torch.nn.Module,
+    source: str | os.PathLike[str],
+    *,
+    load: Sequence[str] = ("backbone", "head"),
+    freeze: Sequence[str] = (),
+) -> None:
+    """Copies parts of an exported policy into ``policy`` (``init.from_policy``), then freezes.
+
+    ``load`` names what is copied (:data:`INIT_PARTS`; ``head`` brings the action normaliser
+    with it, so the copied head decodes in the units it was trained in). When the reasoner is
+    not copied, the fresh refiner's output layer is zeroed: every refinement step then adds
+    nothing, so at step 0 every budget ``(K, M)`` decodes exactly the loaded policy's chunk and
+    training starts from the loaded policy rather than from a random perturbation of it
+    (the zero-initialised residual of ResNets and DiT's adaLN-Zero).
+
+    Raises:
+        ValueError: an unknown part, a folder that is not an exported policy, or a part whose
+            shapes do not match this policy's (naming the first mismatched tensor).
+    """
+    from mpcot_rl.policy import MPCoTPolicy
+
+    bad = [p for p in load if p not in INIT_PARTS]
+    if bad:
+        raise ValueError(f"init.load: {bad} not in {INIT_PARTS}")
+    try:
+        src = MPCoTPolicy.from_pretrained(source)
+    except (FileNotFoundError, ValueError) as err:
+        raise ValueError(f"init.from_policy={str(source)!r}: {err}") from err
+    for name in load:
+        mine, theirs = getattr(policy, name), getattr(src, name)
+        own = mine.state_dict()
+        for key, value in theirs.state_dict().items():
+            if key in own and own[key].shape != value.shape:
+                raise ValueError(
+                    f"init.from_policy={str(source)!r}: {name}.{key} has shape "
+                    f"{tuple(value.shape)}, this policy's {tuple(own[key].shape)}: the "
+                    f"{name} must be built with the same settings"
+                )
+        try:
+            mine.load_state_dict(theirs.state_dict())
+        except RuntimeError as err:
+            raise ValueError(f"init.from_policy={str(source)!r}: {name}: {err}") from err
+        if name == "head":
+            policy.normalizer = copy.deepcopy(src.normalizer)
+    if "reasoner" not in load:
+        torch.nn.init.zeros_(policy.reasoner.refiner.out.weight)
+        torch.nn.init.zeros_(policy.reasoner.refiner.out.bias)
+    logger.info("init: %s from %s; frozen: %s", ", ".join(load), source, ", ".join(freeze) or "-")
+    freeze_parts(policy, freeze)
 
 
 # --------------------------------------------------------------------------- the recipe
@@ -842,7 +928,8 @@ def train(
                 f"{ckpt_path if ckpt_path.exists() else 'not written yet'}"
             )
         optim.zero_grad(set_to_none=True)
-        total.backward()
+        if total.requires_grad:  # not on a bypass call when the backbone and head are frozen
+            total.backward()
         if float(cfg.optim.grad_clip) > 0:
             torch.nn.utils.clip_grad_norm_(trainable, float(cfg.optim.grad_clip))
         optim.step()

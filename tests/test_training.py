@@ -894,3 +894,73 @@ def test_a_multi_task_run_over_other_tasks_refuses_a_one_task_progress_evaluator
         training.build_components(cfg, torch.device("cpu"))
     cfg = training.load_config([*overrides, "loss.evaluator=none"])
     assert training.build_components(cfg, torch.device("cpu")).tasks[1]["task"] == "PushCube"
+
+
+# ------------------------------------------------------------------------- init from a policy
+def test_an_add_on_reasoner_starts_at_the_loaded_policy_and_trains_only_itself(
+    demos: Path, tmp_path: Path
+) -> None:
+    """init.from_policy + init.freeze: the loaded backbone and head stay bit for bit; at step 0
+    every budget decodes the loaded policy's chunk (the fresh refiner's output is zeroed)."""
+    from mpcot_rl.policy import MPCoTPolicy
+
+    training.train(
+        training.load_config(tiny_overrides(demos, tmp_path / "direct", "model=direct")),
+        show_progress=False,
+    )
+    source = tmp_path / "direct" / "policy"
+    extra = (
+        f"init.from_policy={source}",
+        "init.freeze=[backbone,head]",
+        "reasoner.code_entry=refiner",
+        "loss.evaluator=none",
+    )
+    cfg = training.load_config(tiny_overrides(demos, tmp_path / "addon", *extra))
+    parts = training.build_components(cfg, torch.device("cpu"))
+    loaded = MPCoTPolicy.from_pretrained(source).eval()
+    policy = parts.policy.eval()
+    batch = parts.train_data.sample()[:, 0]
+    with torch.no_grad():
+        want = loaded(batch.clone())["vla_action", "chunk"]
+        for k, m in ((0, 1), (3, 2), (5, 4)):
+            with policy.budget(k, m):
+                got = policy(batch.clone())["vla_action", "chunk"]
+            torch.testing.assert_close(got, want, rtol=0, atol=1e-6)
+    assert not any(p.requires_grad for p in policy.backbone.parameters())
+    assert not any(p.requires_grad for p in policy.head.parameters())
+    training.train(cfg, show_progress=False)
+    before = {k: v for k, v in _weights(tmp_path / "direct").items()}
+    after = _weights(tmp_path / "addon")
+    for key, value in before.items():  # backbone and head unchanged, bit for bit
+        if key.startswith(("backbone.", "head.")):
+            assert torch.equal(after[key], value), key
+    assert not torch.equal(
+        after["reasoner.refiner.out.weight"], torch.zeros_like(after["reasoner.refiner.out.weight"])
+    )  # the refiner learned
+
+
+@pytest.mark.parametrize(
+    ("extra", "match"),
+    [
+        (("init.freeze=[decoder]",), r"init.freeze: \['decoder'\] not in"),
+        (("init.from_policy=/nonexistent/policy",), "init.from_policy='/nonexistent/policy'"),
+        (("init.from_policy=SRC", "init.load=[critic]"), r"init.load: \['critic'\] not in"),
+    ],
+)
+def test_bad_init_is_a_clear_error(demos: Path, tmp_path: Path, extra, match) -> None:
+    from tests.test_evaluation import tiny_checkpoint
+
+    src = tiny_checkpoint(tmp_path / "src")
+    extra = tuple(e.replace("SRC", str(src)) for e in extra)
+    cfg = training.load_config(tiny_overrides(demos, tmp_path / "run", *extra))
+    with pytest.raises(ValueError, match=match):
+        training.build_components(cfg, torch.device("cpu"))
+
+
+def test_init_from_a_policy_of_another_width_names_the_tensor(demos: Path, tmp_path: Path) -> None:
+    from tests.test_evaluation import tiny_checkpoint
+
+    src = tiny_checkpoint(tmp_path / "src")  # dim 16, this run's is 32
+    cfg = training.load_config(tiny_overrides(demos, tmp_path / "run", f"init.from_policy={src}"))
+    with pytest.raises(ValueError, match=r"backbone\.\S+ has shape .* the backbone must be built"):
+        training.build_components(cfg, torch.device("cpu"))
