@@ -28,7 +28,7 @@ Examples:
     >>> node.backbone_hidden, node.cameras
     (256, ['image', 'wrist_image'])
     >>> sorted(REASONER_FIELDS)[:3]
-    ['bypass_prob', 'code_scale', 'code_scale_mode']
+    ['bypass_prob', 'code_entry', 'code_scale']
 """
 
 from __future__ import annotations
