@@ -670,11 +670,9 @@ FREEZE_PARTS = ("backbone", "head", "refiner", "scorer")
 
 
 def _part(policy: torch.nn.Module, name: str) -> torch.nn.Module:
-    return (
-        policy.reasoner.refiner
-        if name == "refiner"
-        else (policy.reasoner.scorer if name == "scorer" else getattr(policy, name))
-    )
+    if name in ("refiner", "scorer"):
+        return getattr(policy.reasoner, name)
+    return getattr(policy, name)
 
 
 def freeze_parts(policy: torch.nn.Module, parts: Sequence[str]) -> None:
@@ -682,6 +680,15 @@ def freeze_parts(policy: torch.nn.Module, parts: Sequence[str]) -> None:
 
     Frozen parts still run in training mode (their dropout and input noise stay on); only their
     parameters are left alone.
+
+    Examples:
+        >>> from mpcot_rl.policy import MPCoTPolicy, PolicyConfig
+        >>> policy = MPCoTPolicy(PolicyConfig(state_dim=6, dim=8, backbone_hidden=8))
+        >>> freeze_parts(policy, ["backbone", "head"])
+        >>> any(p.requires_grad for p in policy.head.parameters())
+        False
+        >>> all(p.requires_grad for p in policy.reasoner.parameters())
+        True
     """
     bad = [p for p in parts if p not in FREEZE_PARTS]
     if bad:
@@ -703,13 +710,34 @@ def apply_init(
     ``load`` names what is copied (:data:`INIT_PARTS`; ``head`` brings the action normaliser
     with it, so the copied head decodes in the units it was trained in). When the reasoner is
     not copied, the fresh refiner's output layer is zeroed: every refinement step then adds
-    nothing, so at step 0 every budget ``(K, M)`` decodes exactly the loaded policy's chunk and
-    training starts from the loaded policy rather than from a random perturbation of it
-    (the zero-initialised residual of ResNets and DiT's adaLN-Zero).
+    nothing (the zero-initialised residual of ResNets and DiT's adaLN-Zero). With
+    ``code_entry="refiner"`` the paths start at the context, so at step 0 every budget
+    ``(K, M)`` decodes exactly the loaded policy's chunk and training starts from the loaded
+    policy; with the paper's ``code_entry="state"`` each path still carries its code offset.
 
     Raises:
         ValueError: an unknown part, a folder that is not an exported policy, or a part whose
             shapes do not match this policy's (naming the first mismatched tensor).
+
+    Examples:
+        >>> import tempfile
+        >>> from tensordict import TensorDict
+        >>> from mpcot_rl.policy import MPCoTPolicy, PolicyConfig
+        >>> config = PolicyConfig(
+        ...     state_dim=6, dim=8, backbone_hidden=8, horizon=2, action_dim=3, code_entry="refiner"
+        ... )
+        >>> trained = MPCoTPolicy(config).eval()
+        >>> folder = tempfile.mkdtemp()
+        >>> _ = trained.save_pretrained(folder)
+        >>> addon = MPCoTPolicy(config)
+        >>> apply_init(addon, folder, freeze=["backbone", "head"])
+        >>> td = TensorDict({"observation": {"state": torch.randn(4, 6)}}, [4])
+        >>> _ = td.set_non_tensor("language_instruction", "pick up the cube")
+        >>> with torch.no_grad(), addon.eval().budget(5, 4), trained.budget(0, 1):
+        ...     a = addon(td.clone())["vla_action", "chunk"]  # refined, 4 paths, at step 0
+        ...     b = trained(td.clone())["vla_action", "chunk"]  # the loaded policy's bypass
+        >>> torch.allclose(a, b, atol=1e-6)
+        True
     """
     from mpcot_rl.policy import MPCoTPolicy
 
