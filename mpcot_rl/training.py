@@ -651,10 +651,11 @@ def build_components(cfg: DictConfig, device: torch.device) -> TrainingComponent
     if hasattr(policy.backbone, "fit_input_statistics"):
         # standardise the state backbone's (feature) input with the training episodes' statistics
         policy.backbone.fit_input_statistics(train_data.column(policy.backbone.state_key))
-    if cfg.get("init") is not None and cfg.init.from_policy:
-        apply_init(policy, cfg.init.from_policy, load=cfg.init.load, freeze=cfg.init.freeze)
-    elif cfg.get("init") is not None and cfg.init.freeze:
-        freeze_parts(policy, cfg.init.freeze)
+    init = cfg.get("init")
+    if init is not None and init.from_policy:
+        apply_init(policy, init.from_policy, load=init.load, freeze=init.freeze)
+    elif init is not None:
+        freeze_parts(policy, init.freeze)
     policy = policy.to(device)
     loss_module = build_loss(cfg, policy).to(device)
     policy.reasoner.set_budget(*(int(x) for x in cfg.model.train_budget))
