@@ -122,6 +122,9 @@ class DemoConfig:
         robot_uids: ManiSkill robot used for planning, conversion and recording.
         reward_mode: ManiSkill reward mode of the recorded rewards.
         seed_start: first demo seed.
+        grasp_modes: 1 for ManiSkill's planner; 2 for multimodal grasps
+            (:class:`~mpcot_rl.collectors.expert.ExpertEpisodeMaker`). Left out of
+            ``config.json`` when 1, so sets made before the option resume unchanged.
     """
 
     task: str
@@ -132,10 +135,14 @@ class DemoConfig:
     robot_uids: str
     reward_mode: str
     seed_start: int = DEMO_SEED_START
+    grasp_modes: int = 1
 
     def to_json(self) -> dict[str, Any]:
         """JSON-ready dict, with the format version."""
-        return {**dataclasses.asdict(self), "format_version": DEMO_FORMAT_VERSION}
+        record = dataclasses.asdict(self)
+        if self.grasp_modes == 1:
+            del record["grasp_modes"]
+        return {**record, "format_version": DEMO_FORMAT_VERSION}
 
 
 def resolve_demo_task(task: str) -> TaskSpec:
@@ -182,8 +189,18 @@ def _make_config(
     image_size: int,
     seed_start: int,
     robot_uids: str | None = None,
+    grasp_modes: int = 1,
 ) -> DemoConfig:
     spec = resolve_demo_task(task)
+    from mpcot_rl.collectors.expert import GRASP_MODE_TASKS
+
+    if grasp_modes not in (1, 2):
+        raise ValueError(f"grasp_modes must be 1 or 2, got {grasp_modes!r}")
+    if grasp_modes > 1 and spec.name not in GRASP_MODE_TASKS:
+        raise ValueError(
+            f"grasp_modes={grasp_modes} needs a task whose grasp can be chosen "
+            f"({', '.join(GRASP_MODE_TASKS)}), got {spec.name}"
+        )
     if obs_mode not in _OBS_MODES:
         raise ValueError(f"obs_mode must be one of {_OBS_MODES}, got {obs_mode!r}")
     mode = control_mode or spec.default_control_mode
@@ -213,6 +230,7 @@ def _make_config(
         robot_uids=robot,
         reward_mode=spec.default_reward_mode,
         seed_start=seed_start,
+        grasp_modes=grasp_modes,
     )
 
 
@@ -242,6 +260,7 @@ def _worker_init(config: dict[str, Any], episodes_dir: str, spawned: bool) -> No
         image_size=config["image_size"],
         robot_uids=config["robot_uids"],
         reward_mode=config["reward_mode"],
+        grasp_modes=config.get("grasp_modes", 1),
     )
     _WORKER["episodes_dir"] = Path(episodes_dir)
 
@@ -277,6 +296,7 @@ def generate_demos(
     overwrite: bool = False,
     progress: bool = True,
     robot_uids: str | None = None,
+    grasp_modes: int = 1,
 ) -> dict[str, Any]:
     """Generate (or complete) a demo set of ``num_episodes`` successful expert episodes.
 
@@ -297,6 +317,8 @@ def generate_demos(
         robot_uids: ManiSkill robot to plan and record with (default: the registry's robot for
             ``obs_mode``). Record a state set with the rgb robot (``"panda_wristcam"``) to
             render its cameras later (``mpcot demos --render-from``) without a robot mismatch.
+        grasp_modes: 2 makes PickCube's grasp a per-seed coin flip between two equally good
+            grasps (multimodal demonstrations; ``metadata.json`` counts each mode).
 
     Returns:
         The demo set's metadata (also in ``<out>/metadata.json``).
@@ -311,7 +333,9 @@ def generate_demos(
         raise ValueError(f"num_episodes must be >= 1, got {num_episodes}")
     if workers < 0:
         raise ValueError(f"workers must be >= 0, got {workers}")
-    config = _make_config(task, obs_mode, control_mode, image_size, seed_start, robot_uids)
+    config = _make_config(
+        task, obs_mode, control_mode, image_size, seed_start, robot_uids, grasp_modes
+    )
     max_attempts = max_attempts if max_attempts is not None else 4 * num_episodes + 10
     out = Path(out)
     episodes_dir = prepare_episode_folder(out, config.to_json(), overwrite)
@@ -520,6 +544,11 @@ def _consolidate(
                 "dropped_by_reason": dict(sorted(drops.items())),
             },
             "seeds": chosen,
+            **(
+                {"grasp_mode_counts": dict(Counter(str(ok[s]["grasp_mode"]) for s in chosen))}
+                if config.grasp_modes > 1
+                else {}
+            ),
             "seed_range": [config.seed_start, last],
             "seed_convention": (
                 f"demo seeds from {DEMO_SEED_START} upwards (first successful ones kept), "
@@ -591,6 +620,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument(
+        "--grasp-modes",
+        type=int,
+        choices=(1, 2),
+        default=1,
+        help="2: each PickCube seed's grasp is a coin flip between two equally good grasps "
+        "(multimodal demonstrations); default 1, ManiSkill's planner",
+    )
+    parser.add_argument(
         "--robot",
         default=None,
         help="ManiSkill robot to record with (default: the task's robot for --obs-mode); "
@@ -634,6 +671,7 @@ def _generate_from_args(args: argparse.Namespace) -> dict[str, Any]:
         overwrite=args.overwrite,
         progress=not args.no_progress,
         robot_uids=args.robot,
+        grasp_modes=args.grasp_modes,
     )
 
 

@@ -45,7 +45,14 @@ from mpcot_rl.envs.tasks import SUPPORTED_CONTROL_MODES
 logger = logging.getLogger(__name__)
 
 #: Large enough never to truncate a demo; demo episode ends are set from the demo itself.
-__all__ = ["EpisodeOutcome", "ExpertEpisodeMaker", "make_maniskill_env"]
+__all__ = [
+    "GRASP_MODE_TASKS",
+    "EpisodeOutcome",
+    "ExpertEpisodeMaker",
+    "grasp_mode_of_seed",
+    "make_maniskill_env",
+    "solve_pick_cube",
+]
 
 _NO_TIME_LIMIT = 100_000
 
@@ -62,7 +69,95 @@ class EpisodeOutcome:
     message: str = ""
     plan_steps: int = 0
     num_steps: int = 0
+    #: which grasp the planner was told to take (demo sets made with ``grasp_modes > 1``)
+    grasp_mode: int | None = None
     seconds: dict[str, float] = dataclasses.field(default_factory=dict)
+
+
+GRASP_MODE_TASKS = ("PickCube",)
+"""Tasks whose expert can be told which grasp to take (``grasp_modes > 1``)."""
+
+
+def grasp_mode_of_seed(seed: int, modes: int) -> int:
+    """The grasp mode (``0 .. modes - 1``) of a demo seed: a coin independent of the scene.
+
+    The draw depends on the seed alone, so a demo set is reproducible and resumable, and the
+    mode carries no information the observation has: given the initial state, the expert's
+    actions are a mixture of ``modes`` behaviours (the multimodality of human demonstrations,
+    which ManiSkill's motion planner, deterministic given the scene, lacks).
+
+    Examples:
+        >>> [grasp_mode_of_seed(s, 1) for s in range(4)]
+        [0, 0, 0, 0]
+        >>> sorted({grasp_mode_of_seed(s, 2) for s in range(20)})
+        [0, 1]
+    """
+    if modes < 1:
+        raise ValueError(f"grasp modes must be >= 1, got {modes}")
+    if modes == 1:
+        return 0
+    return int(np.random.default_rng([seed, 0x6D6F6465]).integers(modes))
+
+
+def solve_pick_cube(env: gym.Env, seed: int, *, quarter_turns: int = 0) -> Any:
+    """ManiSkill's PickCube plan with the grasp chosen ``quarter_turns`` x 90 degrees around z.
+
+    ManiSkill's solution grasps the cube across the pair of faces whose normal is closest to the
+    gripper's current closing axis (the smallest wrist turn). Turning that reference axis by
+    90 degrees makes the planner grasp across the other pair of side faces: an equally good
+    grasp reached with a wrist turn of 45-90 degrees (either way round) instead of 0-45.
+    Reach, grasp, close and carry to the goal are as in ManiSkill's solution.
+
+    Args:
+        env: a PickCube env in ``pd_joint_pos`` (ManiSkill's gymnasium API).
+        seed: the episode's seed (the env is reset with it).
+        quarter_turns: 0 is ManiSkill's own grasp; 1 the grasp across the other faces.
+
+    Returns:
+        What ManiSkill's planner returns for the last motion (``-1`` when it found no path).
+    """
+    import sapien
+    from mani_skill.examples.motionplanning.base_motionplanner.utils import (
+        compute_grasp_info_by_obb,
+        get_actor_obb,
+    )
+    from mani_skill.examples.motionplanning.panda.motionplanner import (
+        PandaArmMotionPlanningSolver,
+    )
+
+    env.reset(seed=seed)
+    base = env.unwrapped
+    planner = PandaArmMotionPlanningSolver(
+        env,
+        debug=False,
+        vis=False,
+        base_pose=base.agent.robot.pose,
+        visualize_target_grasp_pose=False,
+        print_env_info=False,
+    )
+    try:
+        approaching = np.array([0.0, 0.0, -1.0])
+        closing = base.agent.tcp.pose.to_transformation_matrix()[0, :3, 1].cpu().numpy()
+        angle = quarter_turns * np.pi / 2
+        turn = np.array(
+            [[np.cos(angle), -np.sin(angle), 0.0], [np.sin(angle), np.cos(angle), 0.0], [0, 0, 1]]
+        )
+        grasp = compute_grasp_info_by_obb(
+            get_actor_obb(base.cube),
+            approaching=approaching,
+            target_closing=turn @ closing,
+            depth=0.025,  # the Panda finger length ManiSkill's solution uses
+        )
+        # the two fingers are alike: of the two closing directions take the smaller wrist turn
+        closing_to = grasp["closing"] * (1.0 if grasp["closing"] @ closing >= 0 else -1.0)
+        grasp_pose = base.agent.build_grasp_pose(approaching, closing_to, base.cube.pose.sp.p)
+        for pose in (grasp_pose * sapien.Pose([0, 0, -0.05]), grasp_pose):  # reach, grasp
+            if planner.move_to_pose_with_screw(pose) == -1:
+                return -1
+        planner.close_gripper()
+        return planner.move_to_pose_with_screw(sapien.Pose(base.goal_site.pose.sp.p, grasp_pose.q))
+    finally:
+        planner.close()
 
 
 class _ActionLog(gym.Wrapper):
@@ -202,6 +297,10 @@ class ExpertEpisodeMaker:
         robot_uids: ManiSkill robot; ``None`` takes the registry's (``panda_wristcam`` in rgb
             mode, for the wrist camera). Planning, conversion and recording share it.
         reward_mode: ManiSkill reward mode of the recorded rewards (``None``: the task's).
+        grasp_modes: 1 plans with ManiSkill's solution; 2 (tasks in
+            :data:`GRASP_MODE_TASKS`) makes each seed's grasp a coin flip
+            (:func:`grasp_mode_of_seed`) between ManiSkill's grasp and the one across the other
+            faces (:func:`solve_pick_cube`): multimodal demonstrations.
     """
 
     def __init__(
@@ -213,10 +312,19 @@ class ExpertEpisodeMaker:
         image_size: int = 128,
         robot_uids: str | None = None,
         reward_mode: str | None = None,
+        grasp_modes: int = 1,
     ) -> None:
         from mpcot_rl.envs.tasks import get_task
 
         spec = get_task(task)
+        if grasp_modes not in (1, 2):
+            raise ValueError(f"grasp_modes must be 1 or 2, got {grasp_modes!r}")
+        if grasp_modes > 1 and spec.name not in GRASP_MODE_TASKS:
+            raise ValueError(
+                f"grasp_modes={grasp_modes} needs a task whose grasp can be chosen "
+                f"({', '.join(GRASP_MODE_TASKS)}), got {spec.name}"
+            )
+        self.grasp_modes = grasp_modes
         if spec.env_id not in MP_SOLUTIONS:
             raise ValueError(f"{spec.env_id} has no ManiSkill motion-planning solution")
         if control_mode not in SUPPORTED_CONTROL_MODES:
@@ -259,7 +367,11 @@ class ExpertEpisodeMaker:
     def plan(self, seed: int) -> tuple[np.ndarray | None, str | None, str]:
         """Joint-position actions of the motion plan, or ``(None, reason, message)``."""
         try:
-            res = self.solve(self.joint_env, seed=seed, debug=False, vis=False)
+            if self.grasp_modes > 1:
+                turns = grasp_mode_of_seed(seed, self.grasp_modes)
+                res = solve_pick_cube(self.joint_env, seed, quarter_turns=turns)
+            else:
+                res = self.solve(self.joint_env, seed=seed, debug=False, vis=False)
         except Exception as err:  # mplib and the solutions raise bare exceptions
             return None, "plan_error", f"{type(err).__name__}: {err}"
         if isinstance(res, int) and res == -1:
@@ -289,6 +401,8 @@ class ExpertEpisodeMaker:
             :mod:`mpcot_rl.collectors.storage`, without ``"episode"``).
         """
         out = EpisodeOutcome(seed=seed, ok=False)
+        if self.grasp_modes > 1:
+            out.grasp_mode = grasp_mode_of_seed(seed, self.grasp_modes)
         t0 = time.perf_counter()
         joint_actions, reason, message = self.plan(seed)
         out.seconds["plan"] = time.perf_counter() - t0

@@ -179,7 +179,10 @@ def refuse_other_settings(
     """
     previous = json.loads(config_path.read_text())
     if previous != dict(config):
-        diff = {k: (previous.get(k), v) for k, v in config.items() if previous.get(k) != v}
+        keys = dict.fromkeys([*previous, *config])  # a key either side lacks differs too
+        diff = {
+            k: (previous.get(k), config.get(k)) for k in keys if previous.get(k) != config.get(k)
+        }
         raise ValueError(
             f"{str(config_path.parent)!r} holds {made} with different settings {diff} "
             f"(existing, requested); {advice}"

@@ -466,6 +466,19 @@ _PICKCUBE_RELATIVE = FeatureSet(
 # where the arm is, so the joint sets add the 7 arm joint angles (qpos 0:7) to the relative ones.
 _ARM_JOINTS = tuple((f"q{i + 1}", {i: 1.0}) for i in range(7))
 _PICKCUBE_JOINT = FeatureSet("pickcube_joint", 42, (*_PICKCUBE_RELATIVE.rows, *_ARM_JOINTS))
+# Delta-pose control (pd_ee_delta_pose) turns the wrist, so the policy also needs the gripper's
+# and the cube's orientations (quaternions, wxyz: tcp 22:26, cube 32:36) and the arm joints
+# (the wrist's room to turn): for the two-grasp demonstrations (`mpcot demos --grasp-modes 2`).
+_PICKCUBE_POSE = FeatureSet(
+    "pickcube_pose",
+    42,
+    (
+        *_PICKCUBE_RELATIVE.rows,
+        *[(f"tcp_q{a}", {22 + i: 1.0}) for i, a in enumerate("wxyz")],
+        *[(f"obj_q{a}", {32 + i: 1.0}) for i, a in enumerate("wxyz")],
+        *_ARM_JOINTS,
+    ),
+)
 
 # StackCube-v1 state (48-D): qpos 0:9, qvel 9:18, tcp_pose 18:25 (pos 18:21), cubeA_pose 25:32
 # (pos 25:28), cubeB_pose 32:39 (pos 32:35), tcp_to_cubeA 39:42, tcp_to_cubeB 42:45,
@@ -508,7 +521,7 @@ for _spec in (
         ),
         has_motion_planner=True,
         grasp_info_key="is_grasped",
-        feature_sets=(_PICKCUBE_RELATIVE, _PICKCUBE_JOINT),
+        feature_sets=(_PICKCUBE_RELATIVE, _PICKCUBE_JOINT, _PICKCUBE_POSE),
         progress_family="pick_place",
     ),
     TaskSpec(

@@ -191,6 +191,9 @@ class TaskNode:
     input_noise: float = 0.0
     trim_after_success: Optional[int] = None  # noqa: UP045
     normalization: str = "min_max"
+    # evaluation episode length, recorded in the checkpoint's task.json (None: the registry's
+    # eval_horizon); for demonstrations longer than the usual horizon
+    max_episode_steps: Optional[int] = None  # noqa: UP045
 
 
 @dataclasses.dataclass

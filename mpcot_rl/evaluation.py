@@ -406,6 +406,7 @@ def _rollout_for_needs(
     workers: int,
     keep: Callable[[int], bool] | None,
     show_progress: bool,
+    max_episode_steps: int | None = None,
 ) -> tuple[list[EpisodeRecord], dict[int, TensorDictBase]]:
     """:func:`rollout_episodes` in the env a policy's ``observation_needs()`` asks for (its
     observation mode, image size, state history and cameras: only those are rendered), the one
@@ -418,6 +419,7 @@ def _rollout_for_needs(
         obs_mode=needs.obs_mode,
         image_size=needs.image_size,
         control_mode=control_mode,
+        max_episode_steps=max_episode_steps,
         state_history=needs.state_history,
         keep=keep,
         show_progress=show_progress,
@@ -699,6 +701,7 @@ def evaluate_checkpoint(
     replan_interval: int | None = None,
     code_seed: int | None = None,
     code_redraw: bool = False,
+    max_episode_steps: int | None = None,
 ) -> dict[str, Any]:
     """Evaluates a saved policy and returns (and optionally writes) the summary.
 
@@ -728,6 +731,8 @@ def evaluate_checkpoint(
         code_redraw: draw fresh path codes at every query (every chunk) instead of the bank's
             fixed ones (``LatentReasoner.set_code_redraw``; each worker's draws are seeded with
             the code seed, so outcomes depend on the worker count).
+        max_episode_steps: episode length; default: the one ``task.json`` records
+            (``task.max_episode_steps`` in training), else the task's evaluation horizon.
 
     Returns:
         The summary: success rates with 95 % Wilson intervals, mean steps, latency, budget.
@@ -753,6 +758,11 @@ def evaluate_checkpoint(
 
     spec = get_task(task)
     control_mode = control_mode or _checkpoint_control_mode(path) or spec.default_control_mode
+    max_episode_steps = max_episode_steps or _checkpoint_record(path, "max_episode_steps")
+    if max_episode_steps is not None and (
+        isinstance(max_episode_steps, bool) or int(max_episode_steps) < 1
+    ):
+        raise ValueError(f"max_episode_steps must be a positive integer, got {max_episode_steps!r}")
     convention = CONTROL_CONVENTIONS.get(control_mode)
     if (
         convention is not None
@@ -795,6 +805,7 @@ def evaluate_checkpoint(
         workers=workers,
         keep=(lambda s: s in video_seeds) if video_seeds else None,
         show_progress=show_progress,
+        max_episode_steps=max_episode_steps,
     )
     summary = summarize(records)
     summary.update(
@@ -811,6 +822,7 @@ def evaluate_checkpoint(
         replan_interval=replan_interval,
         code_seed=policy.reasoner.code_seed if code_seed is None else int(code_seed),
         code_redraw=bool(code_redraw),
+        max_episode_steps=int(max_episode_steps or spec.eval_horizon),
         wall_seconds=time.perf_counter() - t0,
     )
     if latency:
@@ -897,14 +909,19 @@ def _checkpoint_task(path: Path) -> str:
     return read_checkpoint_json(meta)["task"]
 
 
-def _checkpoint_control_mode(path: Path) -> str | None:
-    """The control mode ``task.json`` records (None: not recorded, the task's default)."""
+def _checkpoint_record(path: Path, key: str) -> Any:
+    """What ``task.json`` records under ``key`` (None: no ``task.json`` or no such key)."""
     meta = path / "task.json"
     if not meta.is_file():
         return None
     from mpcot_rl.policy import read_checkpoint_json
 
-    return read_checkpoint_json(meta).get("control_mode")
+    return read_checkpoint_json(meta).get(key)
+
+
+def _checkpoint_control_mode(path: Path) -> str | None:
+    """The control mode ``task.json`` records (None: not recorded, the task's default)."""
+    return _checkpoint_record(path, "control_mode")
 
 
 def _check_trained_task(
@@ -1032,6 +1049,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="fresh path codes at every chunk instead of one fixed set for the whole episode",
     )
+    parser.add_argument(
+        "--max-episode-steps",
+        type=int,
+        default=None,
+        help="episode length (default: the checkpoint's task.json, else the task's horizon)",
+    )
     parser.add_argument("--out", default=None, help="folder for episodes.csv and summary.json")
     parser.add_argument(
         "--videos", default="", help="comma-separated episode indices to save as videos (rgb)"
@@ -1135,6 +1158,7 @@ def run(args: argparse.Namespace) -> int:
             replan_interval=getattr(args, "replan_interval", None),
             code_seed=getattr(args, "code_seed", None),
             code_redraw=getattr(args, "code_redraw", False),
+            max_episode_steps=getattr(args, "max_episode_steps", None),
         )
     print(format_summary(summary))
     return 0

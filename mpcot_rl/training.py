@@ -884,6 +884,11 @@ def train(
     )
 
     eval_every = int(cfg.eval.every) if int(cfg.eval.episodes) > 0 else 0
+    max_steps = cfg.task.get("max_episode_steps")
+    if max_steps is not None and (isinstance(max_steps, bool) or int(max_steps) < 1):
+        raise ValueError(
+            f"task.max_episode_steps must be a positive integer or null, got {max_steps!r}"
+        )
     inference_budget = tuple(int(x) for x in (cfg.eval.budget or cfg.model.inference_budget))
 
     def export(path: Path) -> None:
@@ -900,6 +905,7 @@ def train(
                     "obs_mode": cfg.task.obs_mode,
                     "control_mode": cfg.task.control_mode,
                     **({"tasks": parts.tasks} if parts.tasks else {}),
+                    **({"max_episode_steps": max_steps} if max_steps else {}),
                 }
             )
             + "\n",

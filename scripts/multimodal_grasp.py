@@ -1,0 +1,311 @@
+"""Can latent paths pick between modes? PickCube with two-grasp demonstrations (issue 9).
+
+Every test-time-scaling result so far (``docs/results/``) was measured on motion-planned demos,
+which are unimodal: ManiSkill's planner always takes the grasp with the smallest wrist turn, so
+a regression head has one answer to learn and there is nothing for M paths to choose between.
+The issue's reasoning for paths ("paths can pick between modes instead of averaging them")
+needs demonstrations with more than one way to act from the same state. Here each demo seed's
+grasp is a coin flip (``mpcot demos --grasp-modes 2``): ManiSkill's grasp, or the equally good
+one across the cube's other pair of faces (a 45-90 degree wrist turn). Control is
+``pd_ee_delta_pose`` (the wrist turn is an action), features ``pickcube_pose`` (the relative
+features plus the gripper's and the cube's orientation and the arm joints), 100 demos; the
+evaluation episode is 1.2 x the longest demo (``task.max_episode_steps``), as the second grasp
+takes longer than PickCube's 100-step horizon.
+
+Arms (three training seeds each, checkpoints chosen on 50 validation seeds every 500 steps):
+
+- ``direct``: the direct policy (L1 regression: the per-dimension median of the two modes).
+- ``wta``: MPCoT with the project's design (``geometry_wta_deep``: winner-takes-all branch BC
+  plus BC on the soft aggregate), chosen at (5, 8) soft.
+- ``mcl``: multiple-choice learning proper: winner-takes-all branch BC only (no BC on the
+  aggregate, which pulls every path to the median), hard selection of the scorer's top path
+  (``ablation.aggregation=hard``), chosen at (5, 4).
+- ``direct_unimodal``: the control, the direct policy on 100 demos of the planner's own grasp
+  in the same control mode and features: what the direct policy loses to multimodality.
+
+Evaluation: 300 seeds (10000-10299), the same for every cell; MPCoT at (0, 1), (5, 1),
+(5, 4) soft and hard, (5, 8) soft and hard. Writes ``docs/results/multimodal_grasp.{csv,md,png}``
+(pooled and per-seed successes, Wilson intervals, McNemar tests on the same seeds). Resumable:
+demos, training and every cell check the disk first.
+
+Usage::
+
+    nice .venv/bin/python scripts/multimodal_grasp.py                # ~110 min on 2 cores
+    nice .venv/bin/python scripts/multimodal_grasp.py --arms direct,mcl
+    .venv/bin/python scripts/multimodal_grasp.py --report-only
+    .venv/bin/python scripts/multimodal_grasp.py --quick             # a few-minute smoke run
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import subprocess
+from pathlib import Path
+
+from mpcot_rl.evaluation import evaluate_checkpoint
+from mpcot_rl.metrics import (
+    atomic_write_text,
+    cell_dir,
+    cell_success_once,
+    mcnemar_text,
+    wilson_interval,
+)
+from mpcot_rl.study import DESIGN_CANDIDATES, Setting, Study, StudyPlan
+
+TASK, DEMOS, SEEDS = "PickCube", 100, (0, 1, 2)
+CONTROL = "pd_ee_delta_pose"
+COMMON = (
+    f"task.control_mode={CONTROL}",
+    "task.state_features=pickcube_pose",
+)
+ARMS: dict[str, dict] = {
+    "direct": dict(model="direct", data="two_grasp", extra=(), budget=(0, 1)),
+    "wta": dict(
+        model="mpcot",
+        data="two_grasp",
+        extra=DESIGN_CANDIDATES["geometry_wta_deep"],
+        budget=(5, 8),
+    ),
+    "mcl": dict(
+        model="mpcot",
+        data="two_grasp",
+        extra=(
+            *DESIGN_CANDIDATES["geometry_wta_deep"],
+            "loss.lambda_bc=0.0",
+            "ablation.aggregation=hard",
+        ),
+        budget=(5, 4),
+    ),
+    "direct_unimodal": dict(model="direct", data="one_grasp", extra=(), budget=(0, 1)),
+}
+"""Each arm: variant, demo set, overrides and the budget its checkpoints are chosen at."""
+MPCOT_CELLS = ((0, 1, None), (5, 1, None), (5, 4, "soft"), (5, 4, "hard"), (5, 8, "soft"))
+MPCOT_CELLS += ((5, 8, "hard"),)
+"""The MPCoT cells (K, M, aggregation; None: the checkpoint's own, a single path)."""
+
+
+class Layout:
+    def __init__(self, quick: bool) -> None:
+        self.quick = quick
+        self.root = Path("outputs/multimodal") / ("quick" if quick else "")
+        self.data = Path("data") / ("quick" if quick else "")
+        self.report = self.root / "report" if quick else Path("docs/results")
+        self.demos = 4 if quick else DEMOS
+        self.seeds = (0,) if quick else SEEDS
+        self.episodes = 2 if quick else 300
+        self.val_every, self.val_episodes = (5, 2) if quick else (500, 50)
+
+    def data_dir(self, data: str) -> Path:
+        return self.data / ("multimodal" if data == "two_grasp" else "multimodal_one_grasp")
+
+    def demo_dir(self, data: str) -> Path:
+        return self.data_dir(data) / TASK
+
+    def study(self, data: str) -> Study:
+        plan = StudyPlan.quick() if self.quick else StudyPlan.default()
+        plan.work_dir = self.root
+        plan.data_dir = self.data_dir(data)
+        plan.settings = [Setting(TASK, self.demos)]
+        return Study(plan, show_progress=not self.quick)
+
+    def cell(self, arm: str, seed: int, k: int, m: int, agg: str | None) -> Path:
+        return cell_dir(self.root / "cells", f"{arm}-s{seed}", (k, m), f"_{agg}" if agg else "")
+
+    def cells(self, arm: str) -> list[tuple[int, int, str | None]]:
+        return [(0, 1, None)] if ARMS[arm]["model"] == "direct" else list(MPCOT_CELLS)
+
+
+def ensure_demos(lay: Layout, data: str) -> Path:
+    from mpcot_rl.collectors import generate_demos
+
+    out = lay.demo_dir(data)
+    meta = out / "metadata.json"
+    if not (meta.exists() and json.loads(meta.read_text())["num_episodes"] >= lay.demos):
+        generate_demos(
+            TASK,
+            lay.demos,
+            out,
+            control_mode=CONTROL,
+            grasp_modes=2 if data == "two_grasp" else 1,
+            workers=2,
+            progress=not lay.quick,
+        )
+    return out
+
+
+def horizon(lay: Layout) -> int:
+    """1.2 x the longest two-grasp demo, in tens (PickCube's own horizon is 100)."""
+    meta = json.loads((lay.demo_dir("two_grasp") / "metadata.json").read_text())
+    return max(100, 10 * math.ceil(1.2 * meta["episode_length"]["max"] / 10))
+
+
+def train(lay: Layout, arm: str, seed: int) -> Path:
+    spec = ARMS[arm]
+    study = lay.study(spec["data"])
+    k, m = spec["budget"]
+    extra = [
+        *COMMON,
+        f"task.max_episode_steps={horizon(lay)}",
+        *spec["extra"],
+        f"eval.every={lay.val_every}",
+        f"eval.episodes={lay.val_episodes}",
+        f"eval.budget=[{k},{m}]",
+    ]
+    variant = "direct" if spec["model"] == "direct" else "mpcot"
+    run = study.train(study.plan.settings[0], variant, seed, extra, design=f"mm-{arm}")
+    # Study keeps design runs under runs/<setting>/design-<name>-s<seed>
+    return run.parent / "policy_best"
+
+
+def evaluate(lay: Layout, arm: str, seed: int, policy: Path) -> None:
+    for k, m, agg in lay.cells(arm):
+        out = lay.cell(arm, seed, k, m, agg)
+        if (out / "summary.json").exists():
+            continue
+        evaluate_checkpoint(
+            policy,
+            episodes=lay.episodes,
+            workers=2,
+            budget=(k, m),
+            aggregation=agg,
+            out_dir=out,
+            latency=False,
+            show_progress=not lay.quick,
+        )
+
+
+def _name(arm: str, k: int, m: int, agg: str | None) -> str:
+    if ARMS[arm]["model"] == "direct":
+        return f"{arm} (0, 1)"
+    return f"{arm} ({k}, {m})" + (f" {agg}" if agg else "")
+
+
+def report(lay: Layout, arms: list[str]) -> None:
+    commit = subprocess.run(
+        ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True
+    ).stdout.strip()
+    lay.report.mkdir(parents=True, exist_ok=True)
+    rows, pooled = [], {}
+    for arm in arms:
+        for k, m, agg in lay.cells(arm):
+            per_seed = {}
+            for seed in lay.seeds:
+                outcome = cell_success_once(lay.cell(arm, seed, k, m, agg))
+                if outcome is None:
+                    continue
+                per_seed[seed] = outcome
+                rows.append(
+                    dict(
+                        task=TASK,
+                        demos=lay.demos,
+                        arm=arm,
+                        train_seed=seed,
+                        K=k,
+                        M=m,
+                        aggregation=agg or "single",
+                        episodes=len(outcome),
+                        successes_once=sum(outcome.values()),
+                    )
+                )
+            if len(per_seed) == len(lay.seeds):
+                pooled[(arm, k, m, agg)] = per_seed
+    if not rows:
+        return
+    with open(lay.report / "multimodal_grasp.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+
+    def flat(key) -> list[int]:
+        return [v for seed in lay.seeds for _, v in sorted(pooled[key][seed].items())]
+
+    n = lay.episodes * len(lay.seeds)
+    md = [
+        "# Two-grasp PickCube: can latent paths pick between modes? (issue 9)",
+        "",
+        f"Regenerate: `nice .venv/bin/python scripts/multimodal_grasp.py` (commit `{commit}`). "
+        f"{lay.demos} delta-pose demos per set, each seed's grasp a coin flip between "
+        "ManiSkill's and the one across the other faces (`mpcot demos --grasp-modes 2`; the "
+        "`direct_unimodal` control: the planner's own grasp only), features `pickcube_pose`, "
+        f"episodes of {horizon(lay)} steps, checkpoints chosen on {lay.val_episodes} validation "
+        f"seeds every {lay.val_every} steps, {lay.episodes} evaluation seeds from 10000 per "
+        "training seed (the same for every cell). Arms are described in the script's docstring.",
+        "",
+        f"| cell | successes of {n} | 95 % interval | per training seed | vs direct (McNemar) |",
+        "|---|---|---|---|---|",
+    ]
+    direct_key = ("direct", 0, 1, None)
+    for key in pooled:
+        s = sum(flat(key))
+        lo, hi = wilson_interval(s, n)
+        seeds = " / ".join(str(sum(pooled[key][x].values())) for x in lay.seeds)
+        test = (
+            mcnemar_text(flat(key), flat(direct_key))
+            if direct_key in pooled and key != direct_key
+            else "-"
+        )
+        md.append(f"| {_name(*key)} | {s} | {lo:.2f}-{hi:.2f} | {seeds} | {test} |")
+    md += ["", "Paired tests within an MPCoT checkpoint (same seeds):", ""]
+    for arm in arms:
+        if ARMS[arm]["model"] == "direct":
+            continue
+        for a, b in (
+            ((5, 4, "hard"), (5, 4, "soft")),
+            ((5, 8, "hard"), (5, 8, "soft")),
+            ((5, 4, "hard"), (5, 1, None)),
+            ((5, 8, "hard"), (5, 4, "hard")),
+        ):
+            ka, kb = (arm, *a), (arm, *b)
+            if ka in pooled and kb in pooled:
+                md.append(f"- {_name(*ka)} vs {_name(*kb)}: {mcnemar_text(flat(ka), flat(kb))}")
+    atomic_write_text(lay.report / "multimodal_grasp.md", "\n".join(md) + "\n")
+    _plot(lay, pooled, n)
+
+
+def _plot(lay: Layout, pooled: dict, n: int) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    labels = [_name(*key) for key in pooled]
+    rates = [sum(sum(v.values()) for v in pooled[key].values()) / n for key in pooled]
+    fig, ax = plt.subplots(figsize=(7, 0.35 * len(labels) + 1.2))
+    ax.barh(labels[::-1], rates[::-1], color="tab:blue")
+    ax.set_xlim(0, 1)
+    ax.set_xlabel(f"success once ({n} episodes: 3 training seeds x {lay.episodes})")
+    ax.set_title("PickCube, two-grasp demonstrations")
+    fig.tight_layout()
+    fig.savefig(lay.report / "multimodal_grasp.png", dpi=110)
+    plt.close(fig)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--report-only", action="store_true")
+    parser.add_argument("--arms", default=",".join(ARMS), help=f"of {', '.join(ARMS)}")
+    args = parser.parse_args()
+    arms = [a for a in args.arms.split(",") if a]
+    bad = [a for a in arms if a not in ARMS]
+    if bad:
+        parser.error(f"unknown arms {bad}; choose from {', '.join(ARMS)}")
+    lay = Layout(args.quick)
+    if not args.report_only:
+        ensure_demos(lay, "two_grasp")
+        for arm in arms:
+            if ARMS[arm]["data"] == "one_grasp":
+                ensure_demos(lay, "one_grasp")
+            for seed in lay.seeds:
+                policy = train(lay, arm, seed)
+                evaluate(lay, arm, seed, policy)
+                report(lay, [a for a in ARMS if a in arms])
+    report(lay, [a for a in ARMS if a in arms])
+    print(f"wrote {lay.report / 'multimodal_grasp.md'}")
+
+
+if __name__ == "__main__":
+    main()

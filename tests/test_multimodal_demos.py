@@ -1,0 +1,124 @@
+"""Two-grasp (multimodal) PickCube demonstrations and a recorded evaluation episode length.
+
+ManiSkill's motion planner is deterministic given the scene; ``grasp_modes=2`` makes each demo
+seed's grasp a coin flip between the planner's own grasp and the one across the other pair of
+faces, so that a policy's demonstrations are a mixture of two behaviours (issue 9's test of
+whether paths can pick between modes). The second grasp turns the wrist by 45-90 degrees and
+takes longer, so a run can record a longer evaluation episode (``task.max_episode_steps``).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from mpcot_rl.collectors import generate_demos
+from mpcot_rl.collectors.demos import DemoConfig
+from mpcot_rl.collectors.expert import grasp_mode_of_seed
+
+
+def test_grasp_modes_are_checked(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="grasp_modes must be 1 or 2, got 3"):
+        generate_demos("PickCube", 1, tmp_path / "a", grasp_modes=3)
+    with pytest.raises(ValueError, match=r"grasp can be chosen \(PickCube\), got StackCube"):
+        generate_demos("StackCube", 1, tmp_path / "b", grasp_modes=2)
+    with pytest.raises(ValueError, match="grasp modes must be >= 1"):
+        grasp_mode_of_seed(0, 0)
+    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
+
+
+def test_the_mode_is_a_seeded_coin_and_old_sets_keep_their_config() -> None:
+    modes = [grasp_mode_of_seed(s, 2) for s in range(200)]
+    assert modes == [grasp_mode_of_seed(s, 2) for s in range(200)]  # reproducible, resumable
+    assert 70 <= sum(modes) <= 130  # both grasps, about evenly
+    base = dict(
+        task="PickCube",
+        env_id="PickCube-v1",
+        obs_mode="state",
+        control_mode="pd_ee_delta_pose",
+        image_size=128,
+        robot_uids="panda",
+        reward_mode="normalized_dense",
+    )
+    # a set made before the option records no grasp_modes: it still resumes unchanged
+    assert "grasp_modes" not in DemoConfig(**base).to_json()
+    assert DemoConfig(**base, grasp_modes=2).to_json()["grasp_modes"] == 2
+
+
+@pytest.fixture(scope="module")
+def two_grasp_demos(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Demo seeds 0-3 (grasp modes 0, 1, 0, 1) in delta-pose control, made in this process."""
+    out = tmp_path_factory.mktemp("demos") / "PickCube"
+    generate_demos(
+        "PickCube",
+        4,
+        out,
+        control_mode="pd_ee_delta_pose",
+        grasp_modes=2,
+        workers=0,
+        progress=False,
+    )
+    return out
+
+
+@pytest.mark.sim
+def test_the_second_grasp_turns_the_wrist(two_grasp_demos: Path, tmp_path: Path) -> None:
+    meta = json.loads((two_grasp_demos / "metadata.json").read_text())
+    assert meta["grasp_modes"] == 2 and meta["seeds"] == [0, 1, 2, 3]
+    assert meta["grasp_mode_counts"] == {"0": 2, "1": 2}
+    turns = {0: [], 1: []}
+    for seed in meta["seeds"]:
+        ep = two_grasp_demos / "episodes" / f"ep_{seed}"
+        outcome = json.loads((ep / "outcome.json").read_text())
+        assert outcome["grasp_mode"] == grasp_mode_of_seed(seed, 2)
+        actions = TensorDict.load_memmap(ep / "steps")["action"]
+        turns[outcome["grasp_mode"]].append(float(actions[:, 5].sum().abs()))  # yaw increments
+    # the planner's own grasp turns the wrist a little, the other one a lot
+    assert max(turns[0]) < min(turns[1])
+    with pytest.raises(ValueError, match="grasp_modes"):  # resuming with other settings
+        generate_demos("PickCube", 4, two_grasp_demos, control_mode="pd_ee_delta_pose")
+
+
+@pytest.mark.sim
+def test_a_recorded_episode_length_is_the_evaluation_default(
+    two_grasp_demos: Path, tmp_path: Path
+) -> None:
+    from mpcot_rl.evaluation import evaluate_checkpoint
+    from mpcot_rl.training import load_config, train
+
+    overrides = [
+        "experiment=tiny_cpu",
+        "model=direct",
+        f"data.path={two_grasp_demos}",
+        "task.control_mode=pd_ee_delta_pose",
+        "task.state_features=pickcube_pose",
+        "data.val_fraction=0",
+        "optim.steps=2",
+        "optim.batch_size=4",
+        "eval.episodes=0",
+        f"out_dir={tmp_path / 'run'}",
+    ]
+    with pytest.raises(ValueError, match=r"task\.max_episode_steps must be a positive integer"):
+        train(load_config([*overrides, "task.max_episode_steps=0"]), show_progress=False)
+    result = train(load_config([*overrides, "task.max_episode_steps=7"]), show_progress=False)
+    record = json.loads((result.policy_path / "task.json").read_text())
+    assert record["max_episode_steps"] == 7 and record["control_mode"] == "pd_ee_delta_pose"
+    torch.manual_seed(0)
+    summary = evaluate_checkpoint(
+        result.policy_path, episodes=1, workers=1, latency=False, show_progress=False
+    )
+    assert summary["max_episode_steps"] == 7
+    assert summary["mean_steps"] == 7  # success is not terminal in evaluation: cut at 7
+    longer = evaluate_checkpoint(
+        result.policy_path,
+        episodes=1,
+        workers=1,
+        latency=False,
+        show_progress=False,
+        max_episode_steps=9,
+    )
+    assert longer["max_episode_steps"] == 9 and longer["mean_steps"] == 9
