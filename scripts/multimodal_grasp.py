@@ -23,15 +23,15 @@ Arms (three training seeds each, checkpoints chosen on 50 validation seeds every
 - ``direct_unimodal``: the control, the direct policy on 100 demos of the planner's own grasp
   in the same control mode and features: what the direct policy loses to multimodality.
 
-Evaluation: 300 seeds (10000-10299), the same for every cell; MPCoT at (0, 1), (5, 1),
-(5, 4) soft and hard, (5, 8) soft and hard. Writes ``docs/results/multimodal_grasp.{csv,md,png}``
-(pooled and per-seed successes, Wilson intervals, McNemar tests on the same seeds). Resumable:
-demos, training and every cell check the disk first.
+Evaluation: 100 seeds (10000-10099) per training seed, the same for every cell; MPCoT at
+(0, 1), (5, 1), (5, 4) soft and hard, (5, 8) soft and hard. Writes
+``docs/results/multimodal_grasp.{csv,md,png}`` (pooled and per-seed successes, Wilson intervals,
+McNemar tests on the same seeds). Resumable: demos, training and every cell check the disk first.
 
 Usage::
 
-    nice .venv/bin/python scripts/multimodal_grasp.py                # ~110 min on 2 cores
-    nice .venv/bin/python scripts/multimodal_grasp.py --arms direct,mcl
+    nice .venv/bin/python scripts/multimodal_grasp.py                # ~2 h on 2 cores
+    nice .venv/bin/python scripts/multimodal_grasp.py --arms direct,mcl  # in this order
     .venv/bin/python scripts/multimodal_grasp.py --report-only
     .venv/bin/python scripts/multimodal_grasp.py --quick             # a few-minute smoke run
 """
@@ -95,7 +95,7 @@ class Layout:
         self.report = self.root / "report" if quick else Path("docs/results")
         self.demos = 4 if quick else DEMOS
         self.seeds = (0,) if quick else SEEDS
-        self.episodes = 2 if quick else 300
+        self.episodes = 2 if quick else 100
         self.val_every, self.val_episodes = (5, 2) if quick else (500, 50)
 
     def data_dir(self, data: str) -> Path:
@@ -302,8 +302,8 @@ def main() -> None:
             for seed in lay.seeds:
                 policy = train(lay, arm, seed)
                 evaluate(lay, arm, seed, policy)
-                report(lay, [a for a in ARMS if a in arms])
-    report(lay, [a for a in ARMS if a in arms])
+                report(lay, list(ARMS))
+    report(lay, list(ARMS))
     print(f"wrote {lay.report / 'multimodal_grasp.md'}")
 
 
