@@ -680,16 +680,22 @@ def freeze_parts(policy: torch.nn.Module, parts: Sequence[str]) -> None:
     """Takes the named parts (:data:`FREEZE_PARTS`) out of the optimiser (``requires_grad``).
 
     Frozen parts still run in training mode (their dropout and input noise stay on); only their
-    parameters are left alone.
+    parameters are left alone. With the backbone and the head both frozen, a compute-dropout
+    bypass step ``(0, 1)`` would train nothing (no trainable parameter is on its path), so the
+    reasoner's ``bypass_prob`` is set to 0: no step is wasted, and under DDP no rank meets a
+    loss without a graph (every rank must call ``backward`` at every step).
 
     Examples:
         >>> from mpcot_rl.policy import MPCoTPolicy, PolicyConfig
         >>> policy = MPCoTPolicy(PolicyConfig(state_dim=6, dim=8, backbone_hidden=8))
+        >>> policy.reasoner.bypass_prob = 0.1
         >>> freeze_parts(policy, ["backbone", "head"])
         >>> any(p.requires_grad for p in policy.head.parameters())
         False
         >>> all(p.requires_grad for p in policy.reasoner.parameters())
         True
+        >>> policy.reasoner.bypass_prob
+        0.0
     """
     bad = [p for p in parts if p not in FREEZE_PARTS]
     if bad:
@@ -697,6 +703,14 @@ def freeze_parts(policy: torch.nn.Module, parts: Sequence[str]) -> None:
     for name in parts:
         for param in _part(policy, name).parameters():
             param.requires_grad_(False)
+    reasoner = getattr(policy, "reasoner", None)
+    if {"backbone", "head"} <= set(parts) and getattr(reasoner, "bypass_prob", 0.0) > 0:
+        logger.info(
+            "init.freeze: backbone and head frozen, so the bypass step trains nothing: "
+            "bypass_prob %.2f -> 0",
+            reasoner.bypass_prob,
+        )
+        reasoner.bypass_prob = 0.0
 
 
 def apply_init(

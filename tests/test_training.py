@@ -480,6 +480,44 @@ def test_two_process_ddp_smoke(demos: Path, tmp_path: Path) -> None:
     assert payload["step"] == 6
 
 
+@pytest.mark.slow
+def test_an_add_on_reasoner_trains_under_two_process_ddp(demos: Path, tmp_path: Path) -> None:
+    """Backbone and head frozen under torchrun: no rank meets a graph-free bypass step (which
+    would leave the other rank waiting in its gradient all-reduce)."""
+    training.train(
+        training.load_config(tiny_overrides(demos, tmp_path / "direct", "model=direct")),
+        show_progress=False,
+    )
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    extra = (
+        f"init.from_policy={tmp_path / 'direct' / 'policy'}",
+        "init.freeze=[backbone,head]",
+        "reasoner.code_entry=refiner",
+        "reasoner.bypass_prob=0.5",  # drawn at most steps, were it not switched off
+        "loss.evaluator=none",
+        "optim.steps=8",
+    )
+    cmd = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--standalone",
+        "--nproc_per_node=2",
+        "-m",
+        "mpcot_rl.cli",
+        "train",
+        "--no-progress",
+        *tiny_overrides(demos, tmp_path / "ddp", *extra),
+    ]
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert training.load_checkpoint(tmp_path / "ddp" / training.CHECKPOINT_NAME)["step"] == 8
+    before, after = _weights(tmp_path / "direct"), _weights(tmp_path / "ddp")
+    for key, value in before.items():
+        if key.startswith(("backbone.", "head.")):
+            assert torch.equal(after[key], value), key
+
+
 @pytest.mark.sim
 @pytest.mark.slow
 def test_periodic_evaluation_on_validation_seeds_keeps_the_best(
@@ -928,6 +966,13 @@ def test_an_add_on_reasoner_starts_at_the_loaded_policy_and_trains_only_itself(
             torch.testing.assert_close(got, want, rtol=0, atol=1e-6)
     assert not any(p.requires_grad for p in policy.backbone.parameters())
     assert not any(p.requires_grad for p in policy.head.parameters())
+    # a bypass step would train nothing (and leave a DDP rank without a graph): never drawn
+    assert cfg.reasoner.bypass_prob > 0 and policy.reasoner.bypass_prob == 0.0
+    only_backbone = training.load_config(
+        tiny_overrides(demos, tmp_path / "b", *extra[:1], "init.freeze=[backbone]", *extra[2:])
+    )
+    kept = training.build_components(only_backbone, torch.device("cpu")).policy.reasoner
+    assert kept.bypass_prob == cfg.reasoner.bypass_prob  # the head still learns on the bypass
     training.train(cfg, show_progress=False)
     before = {k: v for k, v in _weights(tmp_path / "direct").items()}
     after = _weights(tmp_path / "addon")
