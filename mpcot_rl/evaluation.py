@@ -353,13 +353,14 @@ def checkpoint_trajectories(
     actor_factory: Callable[[], torch.nn.Module] | None = None,
     keep: Callable[[int], bool] | None = lambda seed: True,
     show_progress: bool = False,
+    aggregation: str | None = None,
 ) -> tuple[list[EpisodeRecord], dict[int, TensorDictBase]]:
     """Rolls a checkpoint out on ``seeds`` at ``budget`` in the env it was trained for.
 
     The one place diagnostics get a checkpoint's closed-loop episodes: the task, the control mode
     (e.g. ``pd_joint_pos``) and the observations (history, pixels, cameras) are the checkpoint's
     own, read as :func:`evaluate_checkpoint` reads them, so a diagnostic cannot roll a policy out
-    in an env it was not trained for.
+    in an env it was not trained for; so is the episode length ``task.json`` records.
 
     Args:
         path: a policy folder (``policy_best``, ``policy``).
@@ -372,6 +373,7 @@ def checkpoint_trajectories(
             (an expert that takes over, a hook on the reasoner) pass their own.
         keep: ``seed -> bool``: whose full trajectories to return; default all of them.
         show_progress: tqdm bar over episodes.
+        aggregation: "soft", "hard" or "uniform" for the default actor; None: the checkpoint's.
 
     Returns:
         The episode records (sorted by episode) and the kept trajectories by seed.
@@ -386,13 +388,14 @@ def checkpoint_trajectories(
     budget = (int(budget[0]), int(budget[1]))
     return _rollout_for_needs(
         task or _checkpoint_task(path),
-        actor_factory or functools.partial(_checkpoint_actor, str(path), budget, None),
+        actor_factory or functools.partial(_checkpoint_actor, str(path), budget, aggregation),
         seeds,
         load_policy(path, budget=budget).config.observation_needs(),
         _checkpoint_control_mode(path),
         workers=workers,
         keep=keep,
         show_progress=show_progress,
+        max_episode_steps=_checkpoint_record(path, "max_episode_steps"),
     )
 
 

@@ -28,6 +28,14 @@ Evaluation: 100 seeds (10000-10099) per training seed, the same for every cell; 
 ``docs/results/multimodal_grasp.{csv,md,png}`` (pooled and per-seed successes, Wilson intervals,
 McNemar tests on the same seeds). Resumable: demos, training and every cell check the disk first.
 
+Diagnostics (``--diagnose``, after the cells): which grasp each policy takes. On the first 30
+evaluation seeds per training seed the episodes are rolled out again and, at the first grasp,
+the wrist turn since the start (folded to +-90 degrees: under 45 is the planner's own grasp,
+over 45 the other) and the gripper-to-cube yaw offset (folded to 0-45 degrees: 0 is across two
+faces, 45 across the diagonal, what averaging the two grasps would give) are read from the
+state; the same measure recovers every demo's recorded mode. Writes
+``docs/results/multimodal_grasp_modes.csv`` (one row per episode) and a table in the report.
+
 Usage::
 
     nice .venv/bin/python scripts/multimodal_grasp.py                # ~2 h on 2 cores
@@ -44,6 +52,8 @@ import json
 import math
 import subprocess
 from pathlib import Path
+
+import numpy as np
 
 from mpcot_rl.evaluation import evaluate_checkpoint
 from mpcot_rl.metrics import (
@@ -85,6 +95,9 @@ ARMS: dict[str, dict] = {
 MPCOT_CELLS = ((0, 1, None), (5, 1, None), (5, 4, "soft"), (5, 4, "hard"), (5, 8, "soft"))
 MPCOT_CELLS += ((5, 8, "hard"),)
 """The MPCoT cells (K, M, aggregation; None: the checkpoint's own, a single path)."""
+DIAG_CELLS = ((5, 1, None), (5, 4, "soft"), (5, 4, "hard"))
+"""The MPCoT cells the grasp diagnostics roll out again (direct: its (0, 1))."""
+DIAG_EPISODES = 30
 
 
 class Layout:
@@ -177,13 +190,116 @@ def evaluate(lay: Layout, arm: str, seed: int, policy: Path) -> None:
         )
 
 
+def _closing_yaw(q: np.ndarray) -> np.ndarray:
+    """Yaw (degrees) of the gripper's closing axis (the TCP frame's y axis), wxyz quaternions."""
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    return np.degrees(np.arctan2(1 - 2 * (x * x + z * z), 2 * (x * y - w * z)))
+
+
+def _box_yaw(q: np.ndarray) -> np.ndarray:
+    """Yaw (degrees) of the cube's x axis, wxyz quaternions."""
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    return np.degrees(np.arctan2(2 * (x * y + w * z), 1 - 2 * (y * y + z * z)))
+
+
+def _fold(deg: np.ndarray | float, period: float) -> np.ndarray | float:
+    return (deg + period / 2) % period - period / 2
+
+
+def grasp_of(state: np.ndarray) -> dict:
+    """The first grasp of an episode's raw PickCube states ``[T, 42]``: mode, turn, offset.
+
+    ``is_grasped`` (index 18) reads true at the reset, so the grasp is its first rise after it.
+    """
+    grasped = state[:, 18] > 0.5
+    rises = np.nonzero(grasped[1:] & ~grasped[:-1])[0] + 1
+    if len(rises) == 0:
+        return dict(grasped=0, mode="none", turn_deg="", offset_deg="")
+    t = int(rises[0])
+    tcp, cube = _closing_yaw(state[:, 22:26]), _box_yaw(state[:, 32:36])
+    turn = float(_fold(tcp[t] - tcp[0], 180.0))  # the two fingers are alike
+    offset = abs(float(_fold(tcp[t] - cube[t], 90.0)))  # the cube's faces repeat every 90
+    return dict(
+        grasped=1,
+        mode="own" if abs(turn) < 45 else "other",
+        turn_deg=round(turn, 1),
+        offset_deg=round(offset, 1),
+    )
+
+
+def diagnose(lay: Layout, arms: list[str]) -> list[dict]:
+    from mpcot_rl.evaluation import checkpoint_trajectories, episode_seeds
+
+    seeds = episode_seeds(2 if lay.quick else DIAG_EPISODES)
+    rows = []
+    for arm in arms:
+        cells = [(0, 1, None)] if ARMS[arm]["model"] == "direct" else list(DIAG_CELLS)
+        for seed in lay.seeds:
+            policy = lay.study(ARMS[arm]["data"]).run_dir(
+                Setting(TASK, lay.demos), "x", seed, design=f"mm-{arm}"
+            )
+            if not (policy / "DONE").exists():
+                continue
+            for k, m, agg in cells:
+                cache = lay.cell(arm, seed, k, m, agg).with_name(
+                    lay.cell(arm, seed, k, m, agg).name + "_grasps.json"
+                )
+                if not cache.exists():
+                    records, kept = checkpoint_trajectories(
+                        policy / "policy_best", (k, m), seeds, aggregation=agg, workers=2
+                    )
+                    got = []
+                    for r in records:
+                        state = kept[r.seed]["observation", "state"].numpy()
+                        got.append(dict(episode_seed=r.seed, success_once=int(r.success_once)))
+                        got[-1].update(grasp_of(state))
+                    atomic_write_text(cache, json.dumps(got))
+                for g in json.loads(cache.read_text()):
+                    rows.append(
+                        dict(arm=arm, train_seed=seed, K=k, M=m, aggregation=agg or "single", **g)
+                    )
+    return rows
+
+
+def _grasp_table(rows: list[dict], per_seed: int) -> list[str]:
+    if not rows:
+        return []
+    out = [
+        "",
+        "## Which grasp each policy takes",
+        "",
+        f"First {per_seed} evaluation seeds per training seed, rolled out again; at the "
+        "first grasp, the wrist turn since the start (under 45 degrees: the planner's own "
+        "grasp, over: the other) and the gripper-to-cube yaw offset (0: across two faces, 45: "
+        "across the diagonal). Successes are of these episodes. On the 100 demos the same "
+        "measure gives every recorded mode and offsets of at most 1 degree.",
+        "",
+        "| cell | episodes | no grasp | own grasp | other grasp | offset > 15 deg | "
+        "successes | successes with offset > 15 deg |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    groups: dict[tuple, list[dict]] = {}
+    for r in rows:
+        agg = None if r["aggregation"] == "single" else r["aggregation"]
+        groups.setdefault((r["arm"], r["K"], r["M"], agg), []).append(r)
+    for key, rs in groups.items():
+        off = [r for r in rs if r["grasped"] and r["offset_deg"] > 15]
+        out.append(
+            f"| {_name(*key)} | {len(rs)} | {sum(r['mode'] == 'none' for r in rs)} | "
+            f"{sum(r['mode'] == 'own' for r in rs)} | {sum(r['mode'] == 'other' for r in rs)} | "
+            f"{len(off)} | {sum(r['success_once'] for r in rs)} | "
+            f"{sum(r['success_once'] for r in off)} |"
+        )
+    return out
+
+
 def _name(arm: str, k: int, m: int, agg: str | None) -> str:
     if ARMS[arm]["model"] == "direct":
         return f"{arm} (0, 1)"
     return f"{arm} ({k}, {m})" + (f" {agg}" if agg else "")
 
 
-def report(lay: Layout, arms: list[str]) -> None:
+def report(lay: Layout, arms: list[str], grasps: list[dict] | None = None) -> None:
     commit = subprocess.run(
         ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True
     ).stdout.strip()
@@ -261,6 +377,12 @@ def report(lay: Layout, arms: list[str]) -> None:
             ka, kb = (arm, *a), (arm, *b)
             if ka in pooled and kb in pooled:
                 md.append(f"- {_name(*ka)} vs {_name(*kb)}: {mcnemar_text(flat(ka), flat(kb))}")
+    if grasps:
+        with open(lay.report / "multimodal_grasp_modes.csv", "w", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=list(grasps[0]))
+            writer.writeheader()
+            writer.writerows(grasps)
+        md += _grasp_table(grasps, 2 if lay.quick else DIAG_EPISODES)
     atomic_write_text(lay.report / "multimodal_grasp.md", "\n".join(md) + "\n")
     _plot(lay, pooled, n)
 
@@ -288,6 +410,9 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--report-only", action="store_true")
     parser.add_argument("--arms", default=",".join(ARMS), help=f"of {', '.join(ARMS)}")
+    parser.add_argument(
+        "--diagnose", action="store_true", help="also the grasp diagnostics (cached per cell)"
+    )
     args = parser.parse_args()
     arms = [a for a in args.arms.split(",") if a]
     bad = [a for a in arms if a not in ARMS]
@@ -303,7 +428,8 @@ def main() -> None:
                 policy = train(lay, arm, seed)
                 evaluate(lay, arm, seed, policy)
                 report(lay, list(ARMS))
-    report(lay, list(ARMS))
+    grasps = diagnose(lay, list(ARMS)) if args.diagnose else None
+    report(lay, list(ARMS), grasps)
     print(f"wrote {lay.report / 'multimodal_grasp.md'}")
 
 

@@ -122,3 +122,24 @@ def test_a_recorded_episode_length_is_the_evaluation_default(
         max_episode_steps=9,
     )
     assert longer["max_episode_steps"] == 9 and longer["mean_steps"] == 9
+
+
+@pytest.mark.sim
+def test_the_grasp_diagnostic_recovers_each_demo_mode(two_grasp_demos: Path) -> None:
+    """``scripts/multimodal_grasp.py``'s reading of a grasp from raw states, on the demos."""
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[1] / "scripts" / "multimodal_grasp.py"
+    spec = importlib.util.spec_from_file_location("multimodal_grasp", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    for seed in range(4):
+        ep = two_grasp_demos / "episodes" / f"ep_{seed}"
+        state = TensorDict.load_memmap(ep / "steps")["observation", "state"].numpy()
+        got = module.grasp_of(state)
+        assert got["grasped"] == 1
+        assert got["mode"] == ("own", "other")[grasp_mode_of_seed(seed, 2)]
+        assert got["offset_deg"] < 5  # the planner grasps across two faces
+    never = state.copy()
+    never[1:, 18] = 0.0  # grasped at the reset only: no grasp
+    assert module.grasp_of(never)["mode"] == "none"
