@@ -92,9 +92,11 @@ ARMS: dict[str, dict] = {
     "direct_unimodal": dict(model="direct", data="one_grasp", extra=(), budget=(0, 1)),
 }
 """Each arm: variant, demo set, overrides and the budget its checkpoints are chosen at."""
-MPCOT_CELLS = ((0, 1, None), (5, 1, None), (5, 4, "soft"), (5, 4, "hard"), (5, 8, "soft"))
-MPCOT_CELLS += ((5, 8, "hard"),)
-"""The MPCoT cells (K, M, aggregation; None: the checkpoint's own, a single path)."""
+MPCOT_CELLS = ((5, 4, "hard"), (5, 4, "soft"), (5, 1, None), (5, 8, "hard"), (5, 8, "soft"))
+MPCOT_CELLS += ((0, 1, None),)
+"""The MPCoT cells (K, M, aggregation; None: the checkpoint's own, a single path), in the
+order they are run: each cell for every training seed before the next, so that a stopped
+run leaves whole cells."""
 DIAG_CELLS = ((5, 1, None), (5, 4, "soft"), (5, 4, "hard"))
 """The MPCoT cells the grasp diagnostics roll out again (direct: its (0, 1))."""
 DIAG_EPISODES = 30
@@ -173,21 +175,20 @@ def train(lay: Layout, arm: str, seed: int) -> Path:
     return run.parent / "policy_best"
 
 
-def evaluate(lay: Layout, arm: str, seed: int, policy: Path) -> None:
-    for k, m, agg in lay.cells(arm):
-        out = lay.cell(arm, seed, k, m, agg)
-        if (out / "summary.json").exists():
-            continue
-        evaluate_checkpoint(
-            policy,
-            episodes=lay.episodes,
-            workers=2,
-            budget=(k, m),
-            aggregation=agg,
-            out_dir=out,
-            latency=False,
-            show_progress=not lay.quick,
-        )
+def evaluate(lay: Layout, arm: str, k: int, m: int, agg: str | None, seed: int) -> None:
+    out = lay.cell(arm, seed, k, m, agg)
+    if (out / "summary.json").exists():
+        return
+    evaluate_checkpoint(
+        train(lay, arm, seed),  # done: returns the chosen checkpoint
+        episodes=lay.episodes,
+        workers=2,
+        budget=(k, m),
+        aggregation=agg,
+        out_dir=out,
+        latency=False,
+        show_progress=not lay.quick,
+    )
 
 
 def _closing_yaw(q: np.ndarray) -> np.ndarray:
@@ -425,8 +426,10 @@ def main() -> None:
             if ARMS[arm]["data"] == "one_grasp":
                 ensure_demos(lay, "one_grasp")
             for seed in lay.seeds:
-                policy = train(lay, arm, seed)
-                evaluate(lay, arm, seed, policy)
+                train(lay, arm, seed)
+            for k, m, agg in lay.cells(arm):
+                for seed in lay.seeds:
+                    evaluate(lay, arm, k, m, agg, seed)
                 report(lay, list(ARMS))
     grasps = diagnose(lay, list(ARMS)) if args.diagnose else None
     report(lay, list(ARMS), grasps)
