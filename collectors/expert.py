@@ -44,7 +44,6 @@ from mpcot_rl.envs.tasks import SUPPORTED_CONTROL_MODES
 
 logger = logging.getLogger(__name__)
 
-#: Large enough never to truncate a demo; demo episode ends are set from the demo itself.
 __all__ = [
     "GRASP_MODE_TASKS",
     "EpisodeOutcome",
@@ -54,6 +53,7 @@ __all__ = [
     "solve_pick_cube",
 ]
 
+#: Large enough never to truncate a demo; demo episode ends are set from the demo itself.
 _NO_TIME_LIMIT = 100_000
 
 

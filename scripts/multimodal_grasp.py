@@ -228,7 +228,9 @@ def grasp_of(state: np.ndarray) -> dict:
     )
 
 
-def diagnose(lay: Layout, arms: list[str]) -> list[dict]:
+def diagnose(lay: Layout, arms: list[str], rollout: bool = True) -> list[dict]:
+    """Per-episode grasps of every finished run's diagnostic cells (cached per cell); without
+    ``rollout`` only the cells already cached."""
     from mpcot_rl.evaluation import checkpoint_trajectories, episode_seeds
 
     seeds = episode_seeds(2 if lay.quick else DIAG_EPISODES)
@@ -245,6 +247,8 @@ def diagnose(lay: Layout, arms: list[str]) -> list[dict]:
                 cache = lay.cell(arm, seed, k, m, agg).with_name(
                     lay.cell(arm, seed, k, m, agg).name + "_grasps.json"
                 )
+                if not cache.exists() and not rollout:
+                    continue
                 if not cache.exists():
                     records, kept = checkpoint_trajectories(
                         policy / "policy_best", (k, m), seeds, aggregation=agg, workers=2
@@ -395,11 +399,19 @@ def _plot(lay: Layout, pooled: dict, n: int) -> None:
     import matplotlib.pyplot as plt
 
     labels = [_name(*key) for key in pooled]
-    rates = [sum(sum(v.values()) for v in pooled[key].values()) / n for key in pooled]
+    wins = [sum(sum(v.values()) for v in pooled[key].values()) for key in pooled]
+    rates = [w / n for w in wins]
+    bounds = [wilson_interval(w, n) for w in wins]
+    err = [
+        [r - lo for r, (lo, _) in zip(rates, bounds, strict=True)],
+        [hi - r for r, (_, hi) in zip(rates, bounds, strict=True)],
+    ]
     fig, ax = plt.subplots(figsize=(7, 0.35 * len(labels) + 1.2))
-    ax.barh(labels[::-1], rates[::-1], color="tab:blue")
+    ax.barh(labels[::-1], rates[::-1], xerr=[e[::-1] for e in err], color="tab:blue", capsize=3)
     ax.set_xlim(0, 1)
-    ax.set_xlabel(f"success once ({n} episodes: 3 training seeds x {lay.episodes})")
+    ax.set_xlabel(
+        f"success once ({n} episodes: 3 training seeds x {lay.episodes}; 95 % Wilson bars)"
+    )
     ax.set_title("PickCube, two-grasp demonstrations")
     fig.tight_layout()
     fig.savefig(lay.report / "multimodal_grasp.png", dpi=110)
@@ -431,7 +443,7 @@ def main() -> None:
                 for seed in lay.seeds:
                     evaluate(lay, arm, k, m, agg, seed)
                 report(lay, list(ARMS))
-    grasps = diagnose(lay, list(ARMS)) if args.diagnose else None
+    grasps = diagnose(lay, list(ARMS), rollout=args.diagnose)
     report(lay, list(ARMS), grasps)
     print(f"wrote {lay.report / 'multimodal_grasp.md'}")
 
