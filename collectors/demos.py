@@ -192,15 +192,9 @@ def _make_config(
     grasp_modes: int = 1,
 ) -> DemoConfig:
     spec = resolve_demo_task(task)
-    from mpcot_rl.collectors.expert import GRASP_MODE_TASKS
+    from mpcot_rl.collectors.expert import check_grasp_modes
 
-    if grasp_modes not in (1, 2):
-        raise ValueError(f"grasp_modes must be 1 or 2, got {grasp_modes!r}")
-    if grasp_modes > 1 and spec.name not in GRASP_MODE_TASKS:
-        raise ValueError(
-            f"grasp_modes={grasp_modes} needs a task whose grasp can be chosen "
-            f"({', '.join(GRASP_MODE_TASKS)}), got {spec.name}"
-        )
+    check_grasp_modes(spec.name, grasp_modes)
     if obs_mode not in _OBS_MODES:
         raise ValueError(f"obs_mode must be one of {_OBS_MODES}, got {obs_mode!r}")
     mode = control_mode or spec.default_control_mode

@@ -78,6 +78,17 @@ GRASP_MODE_TASKS = ("PickCube",)
 """Tasks whose expert can be told which grasp to take (``grasp_modes > 1``)."""
 
 
+def check_grasp_modes(task: str, modes: int) -> None:
+    """Raises ``ValueError`` unless ``modes`` is 1, or 2 on a task in :data:`GRASP_MODE_TASKS`."""
+    if modes not in (1, 2):
+        raise ValueError(f"grasp_modes must be 1 or 2, got {modes!r}")
+    if modes > 1 and task not in GRASP_MODE_TASKS:
+        raise ValueError(
+            f"grasp_modes={modes} needs a task whose grasp can be chosen "
+            f"({', '.join(GRASP_MODE_TASKS)}), got {task}"
+        )
+
+
 def grasp_mode_of_seed(seed: int, modes: int) -> int:
     """The grasp mode (``0 .. modes - 1``) of a demo seed: a coin independent of the scene.
 
@@ -317,13 +328,7 @@ class ExpertEpisodeMaker:
         from mpcot_rl.envs.tasks import get_task
 
         spec = get_task(task)
-        if grasp_modes not in (1, 2):
-            raise ValueError(f"grasp_modes must be 1 or 2, got {grasp_modes!r}")
-        if grasp_modes > 1 and spec.name not in GRASP_MODE_TASKS:
-            raise ValueError(
-                f"grasp_modes={grasp_modes} needs a task whose grasp can be chosen "
-                f"({', '.join(GRASP_MODE_TASKS)}), got {spec.name}"
-            )
+        check_grasp_modes(spec.name, grasp_modes)
         self.grasp_modes = grasp_modes
         if spec.env_id not in MP_SOLUTIONS:
             raise ValueError(f"{spec.env_id} has no ManiSkill motion-planning solution")

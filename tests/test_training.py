@@ -457,10 +457,8 @@ def test_killed_process_resumes_to_the_same_weights(demos: Path, tmp_path: Path)
         torch.testing.assert_close(a[name], b[name], rtol=0, atol=0, msg=name)
 
 
-@pytest.mark.slow
-def test_two_process_ddp_smoke(demos: Path, tmp_path: Path) -> None:
-    """The same command under torchrun with two CPU processes (gloo)."""
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+def _torchrun_train(overrides: list[str]) -> subprocess.CompletedProcess:
+    """``mpcot train OVERRIDES`` under torchrun with two CPU processes (gloo)."""
     cmd = [
         sys.executable,
         "-m",
@@ -471,9 +469,16 @@ def test_two_process_ddp_smoke(demos: Path, tmp_path: Path) -> None:
         "mpcot_rl.cli",
         "train",
         "--no-progress",
-        *tiny_overrides(demos, tmp_path / "ddp", "optim.steps=6"),
+        *overrides,
     ]
-    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    return subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
+
+
+@pytest.mark.slow
+def test_two_process_ddp_smoke(demos: Path, tmp_path: Path) -> None:
+    """The same command under torchrun with two CPU processes (gloo)."""
+    proc = _torchrun_train(tiny_overrides(demos, tmp_path / "ddp", "optim.steps=6"))
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert (tmp_path / "ddp" / "policy" / "model.safetensors").exists()
     payload = training.load_checkpoint(tmp_path / "ddp" / training.CHECKPOINT_NAME)
@@ -488,7 +493,6 @@ def test_an_add_on_reasoner_trains_under_two_process_ddp(demos: Path, tmp_path: 
         training.load_config(tiny_overrides(demos, tmp_path / "direct", "model=direct")),
         show_progress=False,
     )
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
     extra = (
         f"init.from_policy={tmp_path / 'direct' / 'policy'}",
         "init.freeze=[backbone,head]",
@@ -497,19 +501,7 @@ def test_an_add_on_reasoner_trains_under_two_process_ddp(demos: Path, tmp_path: 
         "loss.evaluator=none",
         "optim.steps=8",
     )
-    cmd = [
-        sys.executable,
-        "-m",
-        "torch.distributed.run",
-        "--standalone",
-        "--nproc_per_node=2",
-        "-m",
-        "mpcot_rl.cli",
-        "train",
-        "--no-progress",
-        *tiny_overrides(demos, tmp_path / "ddp", *extra),
-    ]
-    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
+    proc = _torchrun_train(tiny_overrides(demos, tmp_path / "ddp", *extra))
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert training.load_checkpoint(tmp_path / "ddp" / training.CHECKPOINT_NAME)["step"] == 8
     before, after = _weights(tmp_path / "direct"), _weights(tmp_path / "ddp")
