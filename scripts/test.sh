@@ -12,5 +12,10 @@ VENV="${VENV:-$here/.venv}"
 # Doctests of the installed package (envs/losses/collectors install inside mpcot_rl).
 "$VENV/bin/python" -m pytest --doctest-modules --pyargs mpcot_rl mpcot_rl.envs mpcot_rl.losses \
   mpcot_rl.collectors -q -p no:cacheprovider "$@"
-# --durations: the 25 slowest tests are listed (the CI run has a 30-minute budget)
-"$VENV/bin/python" -m pytest tests --durations=25 "$@"
+# Two worker processes (pytest-xdist), each test file on one worker so that a file's module-scoped
+# fixtures (demo sets, trained checkpoints) are built once; MPCOT_TEST_WORKERS=0 runs in-process.
+# --durations: the 25 slowest tests are listed (the CI run has a 30-minute budget on 2 cores).
+workers="${MPCOT_TEST_WORKERS:-2}"
+xdist=()
+if [ "$workers" != "0" ]; then xdist=(-n "$workers" --dist loadfile); fi
+"$VENV/bin/python" -m pytest tests "${xdist[@]}" --durations=25 "$@"
