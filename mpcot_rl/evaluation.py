@@ -49,7 +49,7 @@ from mpcot_rl.metrics import (
     write_json,
     write_records_csv,
 )
-from mpcot_rl.policy import load_policy  # public here too: evaluation's loader
+from mpcot_rl.policy import CHUNK_SELECTIONS, load_policy  # load_policy: public here too
 from mpcot_rl.seeds import (  # the seed protocol, re-exported: public names stay importable here
     EVAL_SEED_START,
     SPLITS,
@@ -200,6 +200,7 @@ def _checkpoint_actor(
     replan_interval: int | None = None,
     code_seed: int | None = None,
     code_redraw: bool = False,
+    selection: str = "aggregate",
 ) -> torch.nn.Module:
     """Built inside each collector worker: the checkpoint under chunked execution."""
     torch.set_num_threads(1)
@@ -208,7 +209,13 @@ def _checkpoint_actor(
         policy.reasoner.set_code_seed(code_seed)
     if code_redraw:
         policy.reasoner.set_code_redraw(True)
+    policy.set_chunk_selection(selection, executed_steps=replan_interval)
     return policy.as_chunked_actor(instruction=instruction, replan_interval=replan_interval)
+
+
+def _check_selection(selection: str) -> None:
+    if selection not in CHUNK_SELECTIONS:
+        raise ValueError(f"selection must be one of {CHUNK_SELECTIONS}, got {selection!r}")
 
 
 # --------------------------------------------------------------------------- rollouts
@@ -354,6 +361,7 @@ def checkpoint_trajectories(
     keep: Callable[[int], bool] | None = lambda seed: True,
     show_progress: bool = False,
     aggregation: str | None = None,
+    selection: str = "aggregate",
 ) -> tuple[list[EpisodeRecord], dict[int, TensorDictBase]]:
     """Rolls a checkpoint out on ``seeds`` at ``budget`` in the env it was trained for.
 
@@ -374,6 +382,8 @@ def checkpoint_trajectories(
         keep: ``seed -> bool``: whose full trajectories to return; default all of them.
         show_progress: tqdm bar over episodes.
         aggregation: "soft", "hard" or "uniform" for the default actor; None: the checkpoint's.
+        selection: the default actor's chunk selection, ``"aggregate"`` or ``"coherent"``
+            (:meth:`mpcot_rl.MPCoTPolicy.set_chunk_selection`).
 
     Returns:
         The episode records (sorted by episode) and the kept trajectories by seed.
@@ -386,9 +396,13 @@ def checkpoint_trajectories(
     """
     path = Path(path)
     budget = (int(budget[0]), int(budget[1]))
+    _check_selection(selection)
+    default_actor = functools.partial(
+        _checkpoint_actor, str(path), budget, aggregation, selection=selection
+    )
     return _rollout_for_needs(
         task or _checkpoint_task(path),
-        actor_factory or functools.partial(_checkpoint_actor, str(path), budget, aggregation),
+        actor_factory or default_actor,
         seeds,
         load_policy(path, budget=budget).config.observation_needs(),
         _checkpoint_control_mode(path),
@@ -705,6 +719,7 @@ def evaluate_checkpoint(
     code_seed: int | None = None,
     code_redraw: bool = False,
     max_episode_steps: int | None = None,
+    selection: str = "aggregate",
 ) -> dict[str, Any]:
     """Evaluates a saved policy and returns (and optionally writes) the summary.
 
@@ -736,12 +751,16 @@ def evaluate_checkpoint(
             the code seed, so outcomes depend on the worker count).
         max_episode_steps: episode length; default: the one ``task.json`` records
             (``task.max_episode_steps`` in training), else the task's evaluation horizon.
+        selection: ``"aggregate"`` (decode the aggregate latent) or ``"coherent"`` (emit the
+            path whose chunk continues the one just executed;
+            :meth:`mpcot_rl.MPCoTPolicy.set_chunk_selection`); recorded in the summary.
 
     Returns:
         The summary: success rates with 95 % Wilson intervals, mean steps, latency, budget.
     """
     if code_seed is not None and (isinstance(code_seed, bool) or not isinstance(code_seed, int)):
         raise ValueError(f"code_seed must be an integer or None, got {code_seed!r}")
+    _check_selection(selection)
     path = Path(path)
     device = str(resolve_device(device))
     policy = load_policy(path, budget=budget, aggregation=aggregation, device=device)
@@ -801,6 +820,7 @@ def evaluate_checkpoint(
             replan_interval,
             code_seed,
             bool(code_redraw),
+            selection,
         ),
         seeds,
         needs,
@@ -825,6 +845,7 @@ def evaluate_checkpoint(
         replan_interval=replan_interval,
         code_seed=policy.reasoner.code_seed if code_seed is None else int(code_seed),
         code_redraw=bool(code_redraw),
+        selection=selection,
         max_episode_steps=int(max_episode_steps or spec.eval_horizon),
         wall_seconds=time.perf_counter() - t0,
     )
@@ -1058,6 +1079,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="episode length (default: the checkpoint's task.json, else the task's horizon)",
     )
+    parser.add_argument(
+        "--selection",
+        choices=list(CHUNK_SELECTIONS),
+        default="aggregate",
+        help="aggregate: decode the aggregate latent; coherent: emit the path whose chunk "
+        "continues the one just executed (the scorer's top path at an episode's start)",
+    )
     parser.add_argument("--out", default=None, help="folder for episodes.csv and summary.json")
     parser.add_argument(
         "--videos", default="", help="comma-separated episode indices to save as videos (rgb)"
@@ -1162,6 +1190,7 @@ def run(args: argparse.Namespace) -> int:
             code_seed=getattr(args, "code_seed", None),
             code_redraw=getattr(args, "code_redraw", False),
             max_episode_steps=getattr(args, "max_episode_steps", None),
+            selection=getattr(args, "selection", "aggregate"),
         )
     print(format_summary(summary))
     return 0
@@ -1223,6 +1252,8 @@ def format_summary(s: dict[str, Any]) -> str:
     ]
     if "K" in s:
         lines.append(f"  budget (K, M) = ({s['K']}, {s['M']}), aggregation {s['aggregation']}")
+        if s.get("selection", "aggregate") != "aggregate":
+            lines.append(f"  chunk selection {s['selection']}")
     if "latency_ms" in s:
         lines.append(f"  policy-query latency {s['latency_ms']:.2f} ms (batch 1)")
     return "\n".join(lines)

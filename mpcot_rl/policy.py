@@ -44,6 +44,7 @@ from mpcot_rl.reasoning import (
 __all__ = [
     "BACKBONES",
     "CHECKPOINT_FORMAT",
+    "CHUNK_SELECTIONS",
     "NODE_FIELDS",
     "NORMALIZATIONS",
     "NOT_IN_NODES",
@@ -63,6 +64,10 @@ logger = logging.getLogger(__name__)
 BACKBONES = backbone_names()
 """The built-in backbones (:func:`mpcot_rl.backbones.register_backbone` adds more)."""
 NORMALIZATIONS = ("min_max", "mean_std")
+CHUNK_SELECTIONS = ("aggregate", "coherent")
+"""How an evaluation-mode policy picks the chunk it emits (:meth:`MPCoTPolicy.set_chunk_selection`):
+``"aggregate"`` decodes the reasoner's aggregate latent; ``"coherent"`` decodes every path and
+keeps to the path whose chunk continues the one just executed."""
 CHECKPOINT_FORMAT = "mpcot-rl/policy"
 CHECKPOINT_VERSION = 1
 CONFIG_FILE = "config.json"
@@ -520,6 +525,8 @@ class MPCoTPolicy(TensorDictModuleBase):
         self.normalizer = normalizer
         self.adaptive_budget = adaptive_budget
         self.decode_paths: bool | None = config.decode_paths
+        self.chunk_selection = "aggregate"
+        self.executed_steps: int | None = None
         self.in_keys = list(getattr(self.backbone, "in_keys", []))
         self.out_keys = [
             "context",
@@ -565,12 +572,98 @@ class MPCoTPolicy(TensorDictModuleBase):
         finally:
             self.decode_paths = previous
 
+    def set_chunk_selection(self, selection: str, *, executed_steps: int | None = None) -> None:
+        """Choose how an evaluation-mode call picks its chunk (training decodes the aggregate).
+
+        ``"aggregate"`` (the default) decodes the reasoner's aggregate latent (soft, hard or
+        uniform, :meth:`LatentReasoner.set_aggregation`). ``"coherent"`` decodes all M paths
+        and, at an episode's first query (``"is_init"`` true, or no previous chunk in the
+        input), emits the scorer's top path; at every later query it emits the path whose chunk
+        best continues the one just executed (the previous chunk, which TorchRL's
+        ``MultiStepActorWrapper`` keeps at ``("vla_action", "chunk")``): the mean absolute
+        difference, in normalised action units, between the new chunk's first ``H - e`` steps
+        and the previous chunk's unexecuted last ``H - e`` (``e = executed_steps``, receding
+        horizon), or, when the whole chunk was executed, between the new first step and the
+        last executed one. This is the backward-coherence criterion of bidirectional decoding
+        (Liu et al., 2024) over the M paths: a policy whose paths hold different modes keeps
+        to one mode instead of switching between chunks. The chosen index is written to
+        ``("vla_action", "path")``.
+
+        Args:
+            selection: one of :data:`CHUNK_SELECTIONS`.
+            executed_steps: steps of each chunk executed before the next query (the replan
+                interval); None: the whole chunk of H.
+
+        Examples:
+            >>> config = PolicyConfig(state_dim=3, dim=8, action_dim=2, horizon=4)
+            >>> policy = MPCoTPolicy(config).eval()
+            >>> policy.set_budget(2, 3)
+            >>> policy.set_chunk_selection("coherent")
+            >>> obs = {"observation": {"state": torch.randn(5, 3)}, "language_instruction": "go"}
+            >>> td = TensorDict(obs, [5])
+            >>> first = policy(td)
+            >>> top = first["paths", "logits"].argmax(-1)
+            >>> bool((first["vla_action", "path"] == top).all())  # no previous chunk: the scorer's
+            True
+            >>> td["is_init"] = torch.zeros(5, 1, dtype=torch.bool)
+            >>> nxt = policy(td)  # the previous chunk is in td: the path that continues it
+            >>> nxt["vla_action", "chunk"].shape
+            torch.Size([5, 4, 2])
+            >>> policy.set_chunk_selection("nearest")
+            Traceback (most recent call last):
+            ...
+            ValueError: chunk selection must be one of ('aggregate', 'coherent'), got 'nearest'
+        """
+        if selection not in CHUNK_SELECTIONS:
+            raise ValueError(
+                f"chunk selection must be one of {CHUNK_SELECTIONS}, got {selection!r}"
+            )
+        horizon = int(self.config.horizon)
+        if executed_steps is not None and (
+            isinstance(executed_steps, bool)
+            or not isinstance(executed_steps, int)
+            or not 1 <= executed_steps <= horizon
+        ):
+            raise ValueError(
+                f"executed_steps must be an integer from 1 to the chunk length {horizon} "
+                f"(or None: the whole chunk), got {executed_steps!r}"
+            )
+        self.chunk_selection = selection
+        self.executed_steps = executed_steps
+
+    def _coherent(self) -> bool:
+        return self.chunk_selection == "coherent" and not self.training
+
+    def _coherent_choice(
+        self, tensordict: TensorDictBase, previous: torch.Tensor | None
+    ) -> torch.Tensor:
+        """The path index [*B] :meth:`set_chunk_selection` describes for ``"coherent"``."""
+        choice = tensordict.get(("paths", "logits")).argmax(-1)  # (*B,)
+        if previous is None:
+            return choice
+        paths = self.normalizer.normalize(tensordict.get(("paths", "chunk")))  # (*B, M, H, A)
+        prev = self.normalizer.normalize(previous).unsqueeze(-3)  # (*B, 1, H, A)
+        horizon = paths.shape[-2]
+        executed = horizon if self.executed_steps is None else self.executed_steps
+        if executed < horizon:  # the unexecuted tail of the previous chunk vs the new head
+            gap = (paths[..., : horizon - executed, :] - prev[..., executed:, :]).abs()
+            distance = gap.mean(dim=(-1, -2))
+        else:  # the new first step vs the last one executed
+            distance = (paths[..., 0, :] - prev[..., -1, :]).abs().mean(-1)
+        near = distance.argmin(-1)  # (*B,)
+        is_init = tensordict.get("is_init", None)
+        if is_init is None:
+            return near
+        return torch.where(is_init.reshape(choice.shape), choice, near)
+
     def parameter_overhead(self) -> ParameterOverhead:
         """Parameters the reasoner adds, relative to the backbone (the paper reports 2.7%)."""
         return parameter_overhead(self.reasoner, self.backbone)
 
     # ---------------------------------------------------------------------------- forward
     def _decode_paths(self) -> bool:
+        if self._coherent():
+            return True
         return self.training if self.decode_paths is None else bool(self.decode_paths)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -581,6 +674,12 @@ class MPCoTPolicy(TensorDictModuleBase):
 
     def _forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """backbone -> reasoner -> head, at the current budget."""
+        previous = None
+        if self._coherent():
+            # the chunk just executed, where MultiStepActorWrapper caches it (None: none yet)
+            previous = tensordict.get(("vla_action", "chunk"), None)
+            if previous is not None and previous.shape[:-2] != tensordict.batch_size:
+                previous = None
         if self.config.state_pad:
             # the backbone reads a padded copy; the caller's observation is left as it came
             padded = pad_state_entries(tensordict.copy(), self.config.state_dim)
@@ -604,7 +703,14 @@ class MPCoTPolicy(TensorDictModuleBase):
             # MultiStepActorWrapper keeps, re-indexed with the env's is_init mask) is replaced
             vla_action = TensorDict({}, batch_size=tensordict.batch_size, device=latent.device)
             tensordict.set("vla_action", vla_action)
-        vla_action.set("chunk", self._to_env_units(chunk, reference))
+        if self._coherent():
+            index = self._coherent_choice(tensordict, previous)  # (*B,)
+            paths_chunk = tensordict.get(("paths", "chunk"))  # (*B, M, H, A)
+            gather = index[..., None, None, None].expand(*index.shape, 1, *paths_chunk.shape[-2:])
+            vla_action.set("chunk", paths_chunk.gather(-3, gather).squeeze(-3))
+            vla_action.set("path", index)
+        else:
+            vla_action.set("chunk", self._to_env_units(chunk, reference))
         if reference is not None:
             vla_action.set("reference", reference)
         return tensordict

@@ -22,6 +22,14 @@ Arms (three training seeds each, checkpoints chosen on 50 validation seeds every
   (``ablation.aggregation=hard``), chosen at (5, 4).
 - ``direct_unimodal``: the control, the direct policy on 100 demos of the planner's own grasp
   in the same control mode and features: what the direct policy loses to multimodality.
+- ``mcl_long`` (``--tag long``, session 21): ``mcl`` trained twice as long (6000 steps, whose
+  best validation checkpoint was the last in session 20), validated every 1000 steps, and
+  evaluated at (5, 4) hard, (5, 4) and (5, 8) with *coherent* chunk selection
+  (``mpcot eval --selection coherent``: the scorer's top path at an episode's start, then at
+  every chunk the path that continues the chunk just executed, so that a policy whose paths
+  hold the two grasps keeps to one instead of switching between chunks), and (5, 1).
+  ``direct`` is re-trained beside it (the same seeds and recipe) for its paired tests; the
+  report is ``docs/results/multimodal_grasp_long.{csv,md,png}``.
 
 Evaluation: 100 seeds (10000-10099) per training seed, the same for every cell; MPCoT at
 (0, 1), (5, 1), (5, 4) soft and hard, (5, 8) soft and hard. Writes
@@ -40,6 +48,7 @@ Usage::
 
     nice .venv/bin/python scripts/multimodal_grasp.py                # ~2 h on 2 cores
     nice .venv/bin/python scripts/multimodal_grasp.py --arms direct,mcl  # in this order
+    nice .venv/bin/python scripts/multimodal_grasp.py --tag long --diagnose  # session 21
     .venv/bin/python scripts/multimodal_grasp.py --report-only
     .venv/bin/python scripts/multimodal_grasp.py --quick             # a few-minute smoke run
 """
@@ -90,8 +99,34 @@ ARMS: dict[str, dict] = {
         budget=(5, 4),
     ),
     "direct_unimodal": dict(model="direct", data="one_grasp", extra=(), budget=(0, 1)),
+    "mcl_long": dict(
+        model="mpcot",
+        data="two_grasp",
+        extra=(
+            *DESIGN_CANDIDATES["geometry_wta_deep"],
+            "loss.lambda_bc=0.0",
+            "ablation.aggregation=hard",
+            "optim.steps=6000",
+            "optim.decay_steps=6000",
+            "checkpoint.every=1000",
+        ),
+        budget=(5, 4),
+        val_every=1000,
+        cells=((5, 4, "hard"), (5, 4, "coherent"), (5, 1, None), (5, 8, "coherent")),
+        diag_cells=((5, 4, "hard"), (5, 4, "coherent")),
+    ),
 }
-"""Each arm: variant, demo set, overrides and the budget its checkpoints are chosen at."""
+"""Each arm: variant, demo set, overrides, the budget its checkpoints are chosen at, and
+optionally its own validation interval, cells and diagnostic cells."""
+LENGTH_KEYS = ("optim.steps=", "optim.decay_steps=", "checkpoint.every=")
+"""An arm's training-length overrides, which ``--quick`` leaves to its tiny plan."""
+COHERENT = "coherent"
+"""A cell's aggregation ``"coherent"``: chunk selection by coherence with the chunk just executed
+(:meth:`mpcot_rl.MPCoTPolicy.set_chunk_selection`), the reasoner's own aggregation otherwise."""
+TAGS = {"": ("direct", "wta", "mcl", "direct_unimodal"), "long": ("direct", "mcl_long")}
+"""Report files (``multimodal_grasp{_tag}``) and the arms each reports: session 20's study
+(``""``) and session 21's long-trained MCL with coherent selection (``"long"``), which re-trains
+``direct`` on the same seeds for its paired tests."""
 MPCOT_CELLS = ((5, 4, "hard"), (5, 4, "soft"), (5, 1, None), (5, 8, "hard"), (5, 8, "soft"))
 MPCOT_CELLS += ((0, 1, None),)
 """The MPCoT cells (K, M, aggregation; None: the checkpoint's own, a single path), in the
@@ -130,7 +165,9 @@ class Layout:
         return cell_dir(self.root / "cells", f"{arm}-s{seed}", (k, m), f"_{agg}" if agg else "")
 
     def cells(self, arm: str) -> list[tuple[int, int, str | None]]:
-        return [(0, 1, None)] if ARMS[arm]["model"] == "direct" else list(MPCOT_CELLS)
+        if ARMS[arm]["model"] == "direct":
+            return [(0, 1, None)]
+        return list(ARMS[arm].get("cells", MPCOT_CELLS))
 
 
 def ensure_demos(lay: Layout, data: str) -> Path:
@@ -164,8 +201,8 @@ def train(lay: Layout, arm: str, seed: int) -> Path:
     extra = [
         *COMMON,
         f"task.max_episode_steps={horizon(lay)}",
-        *spec["extra"],
-        f"eval.every={lay.val_every}",
+        *(x for x in spec["extra"] if not (lay.quick and x.startswith(LENGTH_KEYS))),
+        f"eval.every={spec.get('val_every', lay.val_every) if not lay.quick else lay.val_every}",
         f"eval.episodes={lay.val_episodes}",
         f"eval.budget=[{k},{m}]",
     ]
@@ -184,7 +221,8 @@ def evaluate(lay: Layout, arm: str, k: int, m: int, agg: str | None, seed: int) 
         episodes=lay.episodes,
         workers=2,
         budget=(k, m),
-        aggregation=agg,
+        aggregation=None if agg == COHERENT else agg,
+        selection="coherent" if agg == COHERENT else "aggregate",
         out_dir=out,
         latency=False,
         show_progress=not lay.quick,
@@ -236,7 +274,10 @@ def diagnose(lay: Layout, arms: list[str], rollout: bool = True) -> list[dict]:
     seeds = episode_seeds(2 if lay.quick else DIAG_EPISODES)
     rows = []
     for arm in arms:
-        cells = [(0, 1, None)] if ARMS[arm]["model"] == "direct" else list(DIAG_CELLS)
+        if ARMS[arm]["model"] == "direct":
+            cells = [(0, 1, None)]
+        else:
+            cells = list(ARMS[arm].get("diag_cells", DIAG_CELLS))
         for seed in lay.seeds:
             policy = lay.study(ARMS[arm]["data"]).run_dir(
                 Setting(TASK, lay.demos), "x", seed, design=f"mm-{arm}"
@@ -251,7 +292,12 @@ def diagnose(lay: Layout, arms: list[str], rollout: bool = True) -> list[dict]:
                     continue
                 if not cache.exists():
                     records, kept = checkpoint_trajectories(
-                        policy / "policy_best", (k, m), seeds, aggregation=agg, workers=2
+                        policy / "policy_best",
+                        (k, m),
+                        seeds,
+                        aggregation=None if agg == COHERENT else agg,
+                        selection="coherent" if agg == COHERENT else "aggregate",
+                        workers=2,
                     )
                     got = []
                     for r in records:
@@ -304,7 +350,9 @@ def _name(arm: str, k: int, m: int, agg: str | None) -> str:
     return f"{arm} ({k}, {m})" + (f" {agg}" if agg else "")
 
 
-def report(lay: Layout, arms: list[str], grasps: list[dict] | None = None) -> None:
+def report(lay: Layout, tag: str, grasps: list[dict] | None = None) -> None:
+    arms = list(TAGS[tag])
+    stem = "multimodal_grasp" + (f"_{tag}" if tag else "")
     commit = subprocess.run(
         ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True
     ).stdout.strip()
@@ -335,7 +383,7 @@ def report(lay: Layout, arms: list[str], grasps: list[dict] | None = None) -> No
                 pooled[(arm, k, m, agg)] = per_seed
     if not rows:
         return
-    with open(lay.report / "multimodal_grasp.csv", "w", newline="") as f:
+    with open(lay.report / f"{stem}.csv", "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=list(rows[0]))
         writer.writeheader()
         writer.writerows(rows)
@@ -347,7 +395,9 @@ def report(lay: Layout, arms: list[str], grasps: list[dict] | None = None) -> No
     md = [
         "# Two-grasp PickCube: can latent paths pick between modes? (issue 9)",
         "",
-        f"Regenerate: `nice .venv/bin/python scripts/multimodal_grasp.py` (commit `{commit}`). "
+        "Regenerate: `nice .venv/bin/python scripts/multimodal_grasp.py"
+        + (f" --tag {tag}" if tag else "")
+        + f"` (commit `{commit}`). "
         f"{lay.demos} delta-pose demos per set, each seed's grasp a coin flip between "
         "ManiSkill's and the one across the other faces (`mpcot demos --grasp-modes 2`; the "
         "`direct_unimodal` control: the planner's own grasp only), features `pickcube_pose`, "
@@ -374,6 +424,9 @@ def report(lay: Layout, arms: list[str], grasps: list[dict] | None = None) -> No
         if ARMS[arm]["model"] == "direct":
             continue
         for a, b in (
+            ((5, 4, COHERENT), (5, 4, "hard")),
+            ((5, 4, COHERENT), (5, 1, None)),
+            ((5, 8, COHERENT), (5, 4, COHERENT)),
             ((5, 4, "hard"), (5, 4, "soft")),
             ((5, 8, "hard"), (5, 8, "soft")),
             ((5, 4, "hard"), (5, 1, None)),
@@ -383,16 +436,16 @@ def report(lay: Layout, arms: list[str], grasps: list[dict] | None = None) -> No
             if ka in pooled and kb in pooled:
                 md.append(f"- {_name(*ka)} vs {_name(*kb)}: {mcnemar_text(flat(ka), flat(kb))}")
     if grasps:
-        with open(lay.report / "multimodal_grasp_modes.csv", "w", newline="") as f:
+        with open(lay.report / f"{stem}_modes.csv", "w", newline="") as f:
             writer = csv.DictWriter(f, fieldnames=list(grasps[0]))
             writer.writeheader()
             writer.writerows(grasps)
         md += _grasp_table(grasps, 2 if lay.quick else DIAG_EPISODES)
-    atomic_write_text(lay.report / "multimodal_grasp.md", "\n".join(md) + "\n")
-    _plot(lay, pooled, n)
+    atomic_write_text(lay.report / f"{stem}.md", "\n".join(md) + "\n")
+    _plot(lay, pooled, n, stem)
 
 
-def _plot(lay: Layout, pooled: dict, n: int) -> None:
+def _plot(lay: Layout, pooled: dict, n: int, stem: str) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -414,7 +467,7 @@ def _plot(lay: Layout, pooled: dict, n: int) -> None:
     )
     ax.set_title("PickCube, two-grasp demonstrations")
     fig.tight_layout()
-    fig.savefig(lay.report / "multimodal_grasp.png", dpi=110)
+    fig.savefig(lay.report / f"{stem}.png", dpi=110)
     plt.close(fig)
 
 
@@ -422,12 +475,20 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--report-only", action="store_true")
-    parser.add_argument("--arms", default=",".join(ARMS), help=f"of {', '.join(ARMS)}")
+    parser.add_argument(
+        "--tag",
+        default="",
+        choices=list(TAGS),
+        help="which study: '' (session 20's arms) or 'long' (long-trained MCL, coherent cells)",
+    )
+    parser.add_argument(
+        "--arms", default=None, help=f"of {', '.join(ARMS)} (default: the tag's, in order)"
+    )
     parser.add_argument(
         "--diagnose", action="store_true", help="also the grasp diagnostics (cached per cell)"
     )
     args = parser.parse_args()
-    arms = [a for a in args.arms.split(",") if a]
+    arms = list(TAGS[args.tag]) if args.arms is None else [a for a in args.arms.split(",") if a]
     bad = [a for a in arms if a not in ARMS]
     if bad:
         parser.error(f"unknown arms {bad}; choose from {', '.join(ARMS)}")
@@ -442,10 +503,10 @@ def main() -> None:
             for k, m, agg in lay.cells(arm):
                 for seed in lay.seeds:
                     evaluate(lay, arm, k, m, agg, seed)
-                report(lay, list(ARMS))
-    grasps = diagnose(lay, list(ARMS), rollout=args.diagnose)
-    report(lay, list(ARMS), grasps)
-    print(f"wrote {lay.report / 'multimodal_grasp.md'}")
+                report(lay, args.tag)
+    grasps = diagnose(lay, list(TAGS[args.tag]), rollout=args.diagnose)
+    report(lay, args.tag, grasps)
+    print(f"wrote {lay.report / ('multimodal_grasp' + (f'_{args.tag}' if args.tag else ''))}.md")
 
 
 if __name__ == "__main__":

@@ -408,3 +408,33 @@ def test_code_redraw_gives_fresh_reproducible_codes_at_every_query(checkpoint: P
     assert all(torch.equal(c, fixed[0]) for c in fixed)  # the bank: one set for the episode
     assert not torch.allclose(fresh[0], fresh[1]) and not torch.allclose(fresh[1], fresh[2])
     assert all(torch.equal(a, b) for a, b in zip(fresh, again, strict=True))  # seeded draws
+
+
+def test_selection_reaches_the_worker_actor_and_bad_values_are_named(checkpoint: Path) -> None:
+    actor = evaluation._checkpoint_actor(
+        str(checkpoint), (3, 2), None, "cpu", None, 4, None, False, "coherent"
+    )
+    policy = next(m for m in actor.modules() if isinstance(m, MPCoTPolicy))
+    assert (policy.chunk_selection, policy.executed_steps) == ("coherent", 4)
+    with pytest.raises(ValueError, match=r"selection must be one of .*coherent.*got 'smooth'"):
+        evaluation.evaluate_checkpoint(checkpoint, episodes=1, selection="smooth", latency=False)
+    with pytest.raises(ValueError, match=r"got 'smooth'"):
+        evaluation.checkpoint_trajectories(checkpoint, (3, 2), [1], selection="smooth")
+    parser = argparse.ArgumentParser()
+    evaluation.add_arguments(parser)
+    assert parser.parse_args(["ckpt", "--selection", "coherent"]).selection == "coherent"
+    assert parser.parse_args(["ckpt"]).selection == "aggregate"
+
+
+@pytest.mark.sim
+def test_coherent_selection_evaluates_and_is_recorded(checkpoint: Path, tmp_path: Path) -> None:
+    summary = evaluation.evaluate_checkpoint(
+        checkpoint, episodes=2, workers=1, selection="coherent", latency=False, show_progress=False
+    )
+    assert summary["selection"] == "coherent" and summary["episodes"] == 2
+    assert "chunk selection coherent" in evaluation.format_summary(summary)
+    plain = evaluation.evaluate_checkpoint(
+        checkpoint, episodes=1, workers=1, latency=False, show_progress=False
+    )
+    assert plain["selection"] == "aggregate"
+    assert "chunk selection" not in evaluation.format_summary(plain)

@@ -378,3 +378,112 @@ def test_code_entry_is_checked_and_wired_from_the_config() -> None:
     cfg = load_config(["experiment=tiny_cpu", "reasoner.code_entry=refiner"])
     assert policy_config_kwargs(cfg.policy, cfg.reasoner)["code_entry"] == "refiner"
     assert load_config(["experiment=tiny_cpu"]).reasoner.code_entry == "state"
+
+
+def _coherent_policy(**overrides) -> MPCoTPolicy:
+    policy = _policy(code_scale=2.0, **overrides).eval()
+    policy.set_budget(2, 4)
+    return policy
+
+
+def _obs(batch: int = 3) -> TensorDict:
+    td = TensorDict(
+        {
+            "observation": {
+                "state": torch.randn(batch, S, generator=torch.Generator().manual_seed(1))
+            }
+        },
+        [batch],
+    )
+    td.set_non_tensor("language_instruction", "pick up the red cube")
+    return td
+
+
+def test_coherent_selection_keeps_to_the_path_that_continues_the_previous_chunk() -> None:
+    """At an episode's start the scorer's top path; later the path nearest the executed chunk."""
+    policy = _coherent_policy()
+    policy.set_chunk_selection("coherent")
+    first = policy(_obs())
+    paths = first["paths", "chunk"]  # (B, M, H, A), env units
+    top = first["paths", "logits"].argmax(-1)
+    assert torch.equal(first["vla_action", "path"], top)
+    torch.testing.assert_close(first["vla_action", "chunk"], paths[torch.arange(3), top])
+    assert paths.std(dim=1).mean() > 1e-3  # the paths differ, so the choice matters
+    # a previous chunk whose last step is the first step of a path other than the top one
+    want = (top + 1) % paths.shape[1]
+    previous = paths.clone()[torch.arange(3), want]  # (B, H, A)
+    previous[:, -1] = paths[torch.arange(3), want, 0]
+    td = _obs()
+    td["vla_action"] = TensorDict({"chunk": previous}, [3])
+    td["is_init"] = torch.tensor([[False], [False], [True]])
+    out = policy(td)
+    assert out["vla_action", "path"][:2].tolist() == want[:2].tolist()
+    assert out["vla_action", "path"][2] == top[2]  # a new episode: the scorer's choice again
+    torch.testing.assert_close(out["vla_action", "chunk"][0], paths[0, want[0]])
+    # the aggregate selection ignores the previous chunk
+    policy.set_chunk_selection("aggregate")
+    with_previous = _obs()
+    with_previous["vla_action"] = TensorDict({"chunk": previous}, [3])
+    with_previous["is_init"] = torch.zeros(3, 1, dtype=torch.bool)
+    plain = policy(with_previous)
+    assert plain.get(("vla_action", "path"), None) is None
+    torch.testing.assert_close(plain["vla_action", "chunk"], policy(_obs())["vla_action", "chunk"])
+
+
+def test_coherent_selection_compares_the_unexecuted_tail_when_replanning_early() -> None:
+    policy = _coherent_policy()
+    policy.set_chunk_selection("coherent", executed_steps=1)
+    paths = policy(_obs())["paths", "chunk"]
+    want = torch.tensor([1, 2, 3])
+    previous = torch.zeros(3, H, paths.shape[-1])
+    previous[:, 1:] = paths[torch.arange(3), want, : H - 1]  # its tail is the new path's head
+    previous[:, 0] = 50.0  # the executed step is far from every path: it must not count
+    td = _obs()
+    td["vla_action"] = TensorDict({"chunk": previous}, [3])
+    td["is_init"] = torch.zeros(3, 1, dtype=torch.bool)
+    assert policy(td)["vla_action", "path"].tolist() == want.tolist()
+    for bad in (0, H + 1, 1.5, True):
+        with pytest.raises(ValueError, match=rf"executed_steps must be an integer from 1 to .*{H}"):
+            policy.set_chunk_selection("coherent", executed_steps=bad)
+    with pytest.raises(ValueError, match=r"one of \('aggregate', 'coherent'\), got 'best'"):
+        policy.set_chunk_selection("best")
+
+
+def test_coherent_selection_under_torchrls_chunk_wrapper_sees_each_executed_chunk() -> None:
+    """Through ``as_chunked_actor``: each re-query reads the chunk the wrapper just executed and
+    emits the path whose first step is nearest that chunk's last."""
+    policy = _coherent_policy()
+    policy.set_chunk_selection("coherent")
+    actor = policy.as_chunked_actor()
+    queries: list[dict] = []
+
+    def before(module, args):
+        previous = args[0].get(("vla_action", "chunk"), None)
+        queries.append({"previous": None if previous is None else previous.clone()})
+
+    def after(module, args, output):
+        queries[-1].update(
+            paths=output["paths", "chunk"].clone(), path=output["vla_action", "path"]
+        )
+
+    hooks = [policy.register_forward_pre_hook(before), policy.register_forward_hook(after)]
+    td = _obs()
+    td["is_init"] = torch.ones(3, 1, dtype=torch.bool)
+    executed = []
+    g = torch.Generator().manual_seed(5)
+    for _ in range(3 * H):
+        td = actor(td)
+        executed.append(td["action"].clone())
+        td = td.exclude("action")
+        td["is_init"] = torch.zeros(3, 1, dtype=torch.bool)
+        td["observation", "state"] = torch.randn(3, S, generator=g)  # the world moves on
+    for hook in hooks:
+        hook.remove()
+    assert len(queries) == 3 and queries[0]["previous"] is None  # one query per chunk of H
+    norm = policy.normalizer.normalize
+    for q in (1, 2):
+        previous = queries[q]["previous"]
+        # the wrapper's cache is exactly the chunk it executed over the last H steps
+        torch.testing.assert_close(previous, torch.stack(executed[(q - 1) * H : q * H], dim=1))
+        gap = (norm(queries[q]["paths"][:, :, 0]) - norm(previous[:, None, -1])).abs().mean(-1)
+        assert queries[q]["path"].tolist() == gap.argmin(-1).tolist()
