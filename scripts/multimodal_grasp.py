@@ -266,6 +266,18 @@ def grasp_of(state: np.ndarray) -> dict:
     )
 
 
+def action_jumps(actions: np.ndarray, horizon: int) -> dict:
+    """Mean absolute change of the executed action ``[T, A]`` into the first step of each chunk
+    (``boundary_jump``, steps H, 2H, ...) and into every other step (``within_jump``): a policy
+    that switches grasp mode between chunks jumps at the boundaries."""
+    step = np.abs(np.diff(actions, axis=0)).mean(-1)  # step[t - 1]: the change into step t
+    at = np.arange(1, len(actions)) % horizon == 0
+    return dict(
+        boundary_jump=round(float(step[at].mean()), 4) if at.any() else "",
+        within_jump=round(float(step[~at].mean()), 4) if (~at).any() else "",
+    )
+
+
 def diagnose(lay: Layout, arms: list[str], rollout: bool = True) -> list[dict]:
     """Per-episode grasps of every finished run's diagnostic cells (cached per cell); without
     ``rollout`` only the cells already cached."""
@@ -300,10 +312,13 @@ def diagnose(lay: Layout, arms: list[str], rollout: bool = True) -> list[dict]:
                         workers=2,
                     )
                     got = []
+                    horizon = json.loads((policy / "policy_best" / "config.json").read_text())
+                    horizon = int(horizon.get("config", horizon)["horizon"])
                     for r in records:
                         state = kept[r.seed]["observation", "state"].numpy()
                         got.append(dict(episode_seed=r.seed, success_once=int(r.success_once)))
                         got[-1].update(grasp_of(state))
+                        got[-1].update(action_jumps(kept[r.seed]["action"].numpy(), horizon))
                     atomic_write_text(cache, json.dumps(got))
                 for g in json.loads(cache.read_text()):
                     rows.append(
@@ -323,11 +338,15 @@ def _grasp_table(rows: list[dict], per_seed: int) -> list[str]:
         "first grasp, the wrist turn since the start (under 45 degrees: the planner's own "
         "grasp, over: the other) and the gripper-to-cube yaw offset (0: across two faces, 45: "
         "across the diagonal). Successes are of these episodes. On the 100 demos the same "
-        "measure gives every recorded mode and offsets of at most 1 degree.",
+        "measure gives every recorded mode and offsets of at most 1 degree. The action jumps "
+        "are the mean absolute change of the executed action (env units, per dimension) into "
+        "the first step of each chunk and into the other steps: a policy that changes its mind "
+        "between chunks jumps at the chunk starts.",
         "",
         "| cell | episodes | no grasp | own grasp | other grasp | offset > 15 deg | "
-        "successes | successes with offset > 15 deg |",
-        "|---|---|---|---|---|---|---|---|",
+        "successes | successes with offset > 15 deg | action jump at chunk starts | "
+        "action jump within chunks |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     groups: dict[tuple, list[dict]] = {}
     for r in rows:
@@ -339,9 +358,15 @@ def _grasp_table(rows: list[dict], per_seed: int) -> list[str]:
             f"| {_name(*key)} | {len(rs)} | {sum(r['mode'] == 'none' for r in rs)} | "
             f"{sum(r['mode'] == 'own' for r in rs)} | {sum(r['mode'] == 'other' for r in rs)} | "
             f"{len(off)} | {sum(r['success_once'] for r in rs)} | "
-            f"{sum(r['success_once'] for r in off)} |"
+            f"{sum(r['success_once'] for r in off)} | {_mean(rs, 'boundary_jump')} | "
+            f"{_mean(rs, 'within_jump')} |"
         )
     return out
+
+
+def _mean(rows: list[dict], key: str) -> str:
+    values = [r[key] for r in rows if r.get(key, "") != ""]
+    return f"{np.mean(values):.3f}" if values else "-"
 
 
 def _name(arm: str, k: int, m: int, agg: str | None) -> str:
