@@ -190,13 +190,24 @@ class PolicyClient:
         observation: Mapping[str, Any],
         instruction: str | None = None,
         budget: Sequence[int] | None = None,
+        *,
+        selection: str | None = None,
+        previous_chunk: Any = None,
+        executed_steps: int | None = None,
     ) -> dict[str, Any]:
-        """``POST /act``: the whole reply (chunk, paths, budget, latency_ms, batch_size)."""
+        """``POST /act``: the whole reply (chunk, paths, budget, latency_ms, batch_size; with
+        coherent selection the ``path`` taken). Arguments as :meth:`act`."""
         body: dict[str, Any] = {"observation": self.encode_observation(observation)}
         if instruction is not None:
             body["instruction"] = instruction
         if budget is not None:
             body["budget"] = [int(b) for b in budget]
+        if selection is not None:
+            body["selection"] = selection
+        if previous_chunk is not None:
+            body["previous_chunk"] = _to_list(previous_chunk)
+        if executed_steps is not None:
+            body["executed_steps"] = int(executed_steps)
         return self._request("POST", "/act", body)
 
     def act(
@@ -204,6 +215,10 @@ class PolicyClient:
         observation: Mapping[str, Any],
         instruction: str | None = None,
         budget: Sequence[int] | None = None,
+        *,
+        selection: str | None = None,
+        previous_chunk: Any = None,
+        executed_steps: int | None = None,
     ) -> torch.Tensor:
         """The action chunk ``[H, A]`` (float32) for one observation.
 
@@ -213,30 +228,60 @@ class PolicyClient:
                 ``state_history``.
             instruction: the language instruction (default: the task's, if the server knows it).
             budget: ``(K, M)`` (default: the server's).
+            selection: ``"aggregate"`` or ``"coherent"`` (default: the server's;
+                :meth:`mpcot_rl.MPCoTPolicy.set_chunk_selection`).
+            previous_chunk: with coherent selection, the chunk ``[H, A]`` just executed (env
+                units); None at an episode's first query (the scorer's top path).
+            executed_steps: how many steps of ``previous_chunk`` ran (default: all H).
 
         Raises:
             ServerError: the server refused the request (its message says why).
         """
-        reply = self.query(observation, instruction, budget)
+        reply = self.query(
+            observation,
+            instruction,
+            budget,
+            selection=selection,
+            previous_chunk=previous_chunk,
+            executed_steps=executed_steps,
+        )
         return torch.tensor(reply["chunk"], dtype=torch.float32)
 
-    def as_module(self, budget: Sequence[int] | None = None) -> RemotePolicy:
+    def as_module(
+        self, budget: Sequence[int] | None = None, *, selection: str | None = None
+    ) -> RemotePolicy:
         """This client as a TensorDict module that stands in for the policy."""
-        return RemotePolicy(self, budget=budget)
+        return RemotePolicy(self, budget=budget, selection=selection)
 
 
 class RemotePolicy(TensorDictModuleBase):
     """A served policy as a TensorDict module: reads what the policy reads, writes
     ``("vla_action", "chunk")`` [*B, H, A] (one ``/act`` request per batch element).
 
+    With ``selection="coherent"`` each query past an episode's first also sends the chunk just
+    executed (``("vla_action", "chunk")``, where TorchRL's ``MultiStepActorWrapper`` caches it)
+    as ``previous_chunk``, so the server picks the path that continues it, as the in-process
+    policy does (:meth:`mpcot_rl.MPCoTPolicy.set_chunk_selection`).
+
     Args:
         client: the server's client.
         budget: ``(K, M)`` for every query (default: the server's).
+        selection: ``"aggregate"`` or ``"coherent"`` (default: the server's).
+        executed_steps: steps of each chunk executed before the next query (the replan
+            interval; default: all H).
     """
 
-    def __init__(self, client: PolicyClient, *, budget: Sequence[int] | None = None) -> None:
+    def __init__(
+        self,
+        client: PolicyClient,
+        *,
+        budget: Sequence[int] | None = None,
+        selection: str | None = None,
+        executed_steps: int | None = None,
+    ) -> None:
         super().__init__()
         self.client, self.budget = client, None if budget is None else tuple(budget)
+        self.selection, self.executed_steps = selection, executed_steps
         meta = client.metadata()
         self.horizon, self.action_dim = int(meta["horizon"]), int(meta["action_dim"])
         obs = meta["observation"]
@@ -246,6 +291,8 @@ class RemotePolicy(TensorDictModuleBase):
         self.obs_names = names
         self.in_keys = [("observation", k) for k in names] + [INSTRUCTION_KEY]
         self.out_keys = [("vla_action", "chunk")]
+        default = (meta.get("selection") or {}).get("default", "aggregate")
+        self.coherent = (selection or default) == "coherent"
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         shape = tensordict.batch_size
@@ -253,10 +300,24 @@ class RemotePolicy(TensorDictModuleBase):
         n = flat.batch_size[0]
         raw = flat.get(INSTRUCTION_KEY, None)
         instructions = instruction_strings(raw, (n,)) if raw is not None else [None] * n
+        previous = flat.get(("vla_action", "chunk"), None) if self.coherent else None
+        if previous is not None and previous.shape[:1] != (n,):
+            previous = None
+        is_init = flat.get("is_init", None)
         chunks = []
         for i in range(n):
             obs = {k: flat.get(("observation", k))[i] for k in self.obs_names}
-            chunks.append(self.client.act(obs, instructions[i], self.budget))
+            fresh = previous is None or (is_init is not None and bool(is_init[i].any()))
+            chunks.append(
+                self.client.act(
+                    obs,
+                    instructions[i],
+                    self.budget,
+                    selection=self.selection,
+                    previous_chunk=None if fresh else previous[i],
+                    executed_steps=None if fresh else self.executed_steps,
+                )
+            )
         chunk = torch.stack(chunks).reshape(*shape, self.horizon, self.action_dim)
         vla_action = tensordict.get("vla_action", None)
         if vla_action is None or vla_action.batch_size != shape:
@@ -276,11 +337,13 @@ class RemotePolicy(TensorDictModuleBase):
         return chunked_actor(self, n, replan_interval=replan_interval)
 
 
-def remote_chunked_actor(url: str, budget: Sequence[int] | None = None) -> TensorDictModuleBase:
+def remote_chunked_actor(
+    url: str, budget: Sequence[int] | None = None, selection: str | None = None
+) -> TensorDictModuleBase:
     """The served policy at ``url`` under chunked execution: a picklable actor factory for
     collector workers (``functools.partial(remote_chunked_actor, url)``), in the place of a
-    checkpoint's ``policy.as_chunked_actor()``."""
-    return PolicyClient(url).as_module(budget).as_chunked_actor()
+    checkpoint's ``policy.as_chunked_actor()``; ``selection`` as :class:`RemotePolicy`."""
+    return PolicyClient(url).as_module(budget, selection=selection).as_chunked_actor()
 
 
 # ------------------------------------------------------------------- asynchronous execution

@@ -868,6 +868,7 @@ def evaluate_server(
     split: str = "evaluation",
     keep: Callable[[int], bool] | None = None,
     show_progress: bool = True,
+    selection: str | None = None,
 ) -> tuple[dict[str, Any], dict[int, TensorDictBase]]:
     """The closed-loop evaluation of :func:`mpcot_rl.evaluation.evaluate_checkpoint`, through a
     running server: same envs, seeds and chunked execution, the policy queried over HTTP.
@@ -881,6 +882,8 @@ def evaluate_server(
         split: ``"evaluation"`` (10_000+) or ``"validation"`` (5_000+).
         keep: seeds whose trajectories are returned.
         show_progress: progress bar.
+        selection: ``"aggregate"`` or ``"coherent"`` for every request (default: the
+            server's); coherent requests send the chunk just executed.
 
     Returns:
         ``(summary, kept trajectories)``; the summary has the same fields as the in-process one.
@@ -890,6 +893,8 @@ def evaluate_server(
     """
     from mpcot_rl.client import PolicyClient, remote_chunked_actor
 
+    if selection is not None:
+        _check_selection(selection)
     with PolicyClient(url) as client:
         meta = client.metadata()
     task = task or meta.get("task")
@@ -899,7 +904,7 @@ def evaluate_server(
     t0 = time.perf_counter()
     records, kept = rollout_episodes(
         task,
-        functools.partial(remote_chunked_actor, url, budget),
+        functools.partial(remote_chunked_actor, url, budget, selection),
         seeds,
         workers=workers,
         obs_mode=meta.get("obs_mode") or "state",
@@ -919,6 +924,7 @@ def evaluate_server(
         K=int(budget[0]) if budget is not None else meta["budget"]["default"][0],
         M=int(budget[1]) if budget is not None else meta["budget"]["default"][1],
         aggregation=meta.get("aggregation"),
+        selection=selection or (meta.get("selection") or {}).get("default", "aggregate"),
         wall_seconds=time.perf_counter() - t0,
     )
     return summary, kept
@@ -1153,6 +1159,7 @@ def run(args: argparse.Namespace) -> int:
             budget=budget,
             split=args.split,
             show_progress=not args.no_progress,
+            selection=getattr(args, "selection", None),
         )
         if args.out:
             write_json(Path(args.out) / "summary.json", summary)

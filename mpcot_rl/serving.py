@@ -10,7 +10,9 @@ The server (``mpcot serve CKPT``) loads any folder written by
   folder does not record (no ``task.json`` next to it) is ``null``;
 - ``POST /act`` with ``{"observation": {...}, "instruction": "...", "budget": [K, M]}`` ->
   ``{"chunk": [[...] x H], "paths": {"probs": [...], "weight": [...]}, "budget": [K, M],
-  "latency_ms": ..., "batch_size": ...}``;
+  "latency_ms": ..., "batch_size": ...}``; optional ``"selection": "coherent"`` (or the server's
+  ``--selection coherent``) with ``"previous_chunk"`` ([H, A], the chunk just executed) and
+  ``"executed_steps"`` returns the path that continues that chunk and names it (``"path"``);
 - ``GET /stats`` -> requests, forward passes and the histogram of batch sizes.
 
 ``latency_ms`` is the server's time from parsing the request to the reply (queueing and the
@@ -23,14 +25,15 @@ Observations: ``state`` is a list of ``S`` numbers. A checkpoint trained with
 ``state_history=True`` reads ``[s_{t-1}; s_t]``: send either ``state_history`` (``2S`` numbers,
 what TorchRL's ``CatFrames(N=2)`` writes) or ``state`` plus an optional ``previous_state``; without
 ``previous_state`` the previous state is the current one, which is what ``CatFrames`` does at an
-episode start. The server keeps no per-client state. Images (``image``, ``wrist_image``) are base64
+episode start. The server keeps no per-client state (a coherent request carries its own previous
+chunk). Images (``image``, ``wrist_image``) are base64
 PNG strings or nested lists of uint8 in the env's layout ``[3, H, W]`` (``[H, W, 3]`` is also
 accepted). Bad requests get a 4xx with ``{"error": "..."}`` naming the bad value and what is
 allowed; the server keeps serving.
 
 Concurrent ``/act`` requests are batched: a queue feeds one worker that takes every request waiting
-(up to ``max_batch``, optionally waiting ``max_wait_ms`` for more), groups them by budget (and image
-size) and runs one forward pass per group in a worker thread, so requests keep being parsed while
+(up to ``max_batch``, optionally waiting ``max_wait_ms`` for more), groups them by budget (image size
+and selection) and runs one forward pass per group in a worker thread, so requests keep being parsed while
 the policy runs.
 
 :class:`PolicyClient` is the client (standard library only, one keep-alive connection), and
@@ -96,6 +99,7 @@ from mpcot_rl.client import (
     remote_chunked_actor,
 )
 from mpcot_rl.evaluation import evaluate_server
+from mpcot_rl.policy import CHUNK_SELECTIONS
 
 __all__ = [
     "DEFAULT_PORT",
@@ -118,7 +122,14 @@ logger = logging.getLogger(__name__)
 
 SERVE_FORMAT = "mpcot-rl/serve"
 MAX_DEPTH = 64
-_TOP_KEYS = ("observation", "instruction", "budget")
+_TOP_KEYS = (
+    "observation",
+    "instruction",
+    "budget",
+    "selection",
+    "previous_chunk",
+    "executed_steps",
+)
 
 
 # ------------------------------------------------------------------------------- the service
@@ -139,11 +150,15 @@ class _Act:
     budget: tuple[int, int]
     received: float
     future: asyncio.Future | None = None
+    selection: str = "aggregate"
+    previous_chunk: torch.Tensor | None = None
+    executed_steps: int | None = None
 
     @property
     def group(self) -> tuple:
         shapes = tuple(sorted((k, tuple(v.shape)) for k, v in self.observation.items()))
-        return (self.budget, shapes)
+        coherence = (self.selection, self.previous_chunk is not None, self.executed_steps)
+        return (self.budget, shapes, coherence)
 
 
 class PolicyService:
@@ -167,6 +182,12 @@ class PolicyService:
             what is already queued).
         delay_ms: injected delay per forward pass (to measure control-loop jitter).
         image_size: image side reported in the metadata where the config does not fix one.
+        selection: the default chunk selection of a request that names none, ``"aggregate"``
+            or ``"coherent"`` (:meth:`mpcot_rl.MPCoTPolicy.set_chunk_selection`). A coherent
+            request may carry ``previous_chunk`` ([H, A], env units: the chunk the robot just
+            executed) and ``executed_steps`` (how many of its steps ran before this query,
+            default all H); without ``previous_chunk`` it gets the scorer's top path (an
+            episode's first query). The reply then names the ``path`` it took.
     """
 
     def __init__(
@@ -183,7 +204,11 @@ class PolicyService:
         max_wait_ms: float = 0.0,
         delay_ms: float = 0.0,
         image_size: int | None = None,
+        selection: str = "aggregate",
     ) -> None:
+        if selection not in CHUNK_SELECTIONS:
+            raise ValueError(f"selection must be one of {CHUNK_SELECTIONS}, got {selection!r}")
+        self.default_selection = selection
         if max_batch < 1:
             raise ValueError(f"max_batch must be >= 1, got {max_batch!r}")
         if max_wait_ms < 0 or delay_ms < 0:
@@ -298,6 +323,7 @@ class PolicyService:
                 "width": [1, self.max_width],
             },
             "aggregation": self.policy.reasoner.aggregation,
+            "selection": {"default": self.default_selection, "allowed": list(CHUNK_SELECTIONS)},
             "normalization": {
                 "action": norm,
                 "state": None
@@ -332,30 +358,28 @@ class PolicyService:
         return k, m
 
     @staticmethod
-    def _vector(name: str, value: Any, size: int) -> torch.Tensor:
+    def _vector(name: str, value: Any, size: int, prefix: str = "observation.") -> torch.Tensor:
         if not isinstance(value, list):
             raise RequestError(
-                f"observation.{name} must be a flat list of {size} numbers (float32), got "
+                f"{prefix}{name} must be a flat list of {size} numbers (float32), got "
                 f"{type(value).__name__} {value!r:.60}"
             )
         bad = [v for v in value if isinstance(v, bool) or not isinstance(v, int | float)]
         if bad:
             raise RequestError(
-                f"observation.{name} must be a flat list of {size} numbers (float32); "
+                f"{prefix}{name} must be a flat list of {size} numbers (float32); "
                 f"got non-numeric value {bad[0]!r:.60}"
             )
         if len(value) != size:
             raise RequestError(
-                f"observation.{name} must have shape [{size}] (float32), got shape [{len(value)}]"
+                f"{prefix}{name} must have shape [{size}] (float32), got shape [{len(value)}]"
             )
         try:
             tensor = torch.tensor(value, dtype=torch.float32)
         except (OverflowError, RuntimeError) as err:  # integers beyond float range
-            raise RequestError(
-                f"observation.{name} must be finite float32 numbers ({err})"
-            ) from err
+            raise RequestError(f"{prefix}{name} must be finite float32 numbers ({err})") from err
         if not bool(torch.isfinite(tensor).all()):
-            raise RequestError(f"observation.{name} must be finite numbers, got {value!r}")
+            raise RequestError(f"{prefix}{name} must be finite numbers, got {value!r}")
         return tensor
 
     def _image(self, name: str, value: Any) -> torch.Tensor:
@@ -452,7 +476,48 @@ class PolicyService:
                 instruction = ""
         raw_budget = body.get("budget")
         budget = self.default_budget if raw_budget is None else self._check_budget(raw_budget)
-        return _Act(obs, instruction, budget, received)
+        selection, previous, executed = self._coherence(body)
+        return _Act(
+            obs,
+            instruction,
+            budget,
+            received,
+            selection=selection,
+            previous_chunk=previous,
+            executed_steps=executed,
+        )
+
+    def _coherence(self, body: dict) -> tuple[str, torch.Tensor | None, int | None]:
+        """``selection``, ``previous_chunk`` [H, A] and ``executed_steps`` of a request."""
+        selection = body.get("selection", self.default_selection)
+        if selection not in CHUNK_SELECTIONS:
+            raise RequestError(
+                f"selection must be one of {list(CHUNK_SELECTIONS)}, got {selection!r:.60}"
+            )
+        h, a = int(self.config.horizon), int(self.config.action_dim)
+        raw, executed = body.get("previous_chunk"), body.get("executed_steps")
+        if selection != "coherent" and (raw is not None or executed is not None):
+            raise RequestError(
+                "previous_chunk and executed_steps are read only with selection 'coherent', "
+                f"got selection {selection!r}"
+            )
+        if executed is not None and (
+            isinstance(executed, bool) or not isinstance(executed, int) or not 1 <= executed <= h
+        ):
+            raise RequestError(
+                f"executed_steps must be an integer from 1 to the chunk length {h}, "
+                f"got {executed!r:.60}"
+            )
+        if raw is None:
+            return selection, None, executed
+        if not isinstance(raw, list) or len(raw) != h:
+            got = f"{len(raw)} rows" if isinstance(raw, list) else type(raw).__name__
+            raise RequestError(
+                f"previous_chunk must be a list of {h} actions of {a} numbers ([H, A] = "
+                f"[{h}, {a}], env units), got {got}"
+            )
+        rows = [self._vector(f"previous_chunk[{i}]", row, a, "") for i, row in enumerate(raw)]
+        return selection, torch.stack(rows), executed
 
     # ---------------------------------------------------------------------------- forward
     @torch.no_grad()
@@ -471,8 +536,20 @@ class PolicyService:
             batch_size=[batch],
             device=self.device,
         )
-        with self.policy.budget(*budget):
-            out = self.policy(td)
+        first = requests[0]
+        if first.previous_chunk is not None:  # the chunks these clients just executed
+            previous = torch.stack([r.previous_chunk for r in requests]).to(self.device)
+            td.set("vla_action", TensorDict({"chunk": previous}, [batch], device=self.device))
+            td.set("is_init", torch.zeros(batch, 1, dtype=torch.bool, device=self.device))
+        before = (self.policy.chunk_selection, self.policy.executed_steps)
+        self.policy.set_chunk_selection(first.selection, executed_steps=first.executed_steps)
+        try:
+            with self.policy.budget(*budget):
+                out = self.policy(td)
+        finally:
+            self.policy.set_chunk_selection(before[0], executed_steps=before[1])
+        path = out.get(("vla_action", "path"), None)
+        path = None if path is None else path.reshape(batch).tolist()
         chunk = out.get(("vla_action", "chunk")).float().cpu().tolist()
         probs = out.get(("paths", "probs")).float().reshape(batch, -1).cpu().tolist()
         weight = out.get(("paths", "weight")).float().reshape(batch, -1).cpu().tolist()
@@ -486,6 +563,7 @@ class PolicyService:
                 "budget": list(budget),
                 "latency_ms": (done - r.received) * 1000.0,
                 "batch_size": batch,
+                **({"path": path[i]} if path is not None else {}),
             }
             for i, r in enumerate(requests)
         ]
@@ -754,6 +832,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--delay-ms", type=float, default=0.0, help="injected delay per forward pass"
     )
     parser.add_argument("--threads", type=int, default=1, help="torch threads (default: 1)")
+    parser.add_argument(
+        "--selection",
+        choices=list(CHUNK_SELECTIONS),
+        default="aggregate",
+        help="default chunk selection of a request that names none (coherent: the path that "
+        "continues the request's previous_chunk)",
+    )
     if bench:
         parser.add_argument(
             "--clients", default="1,4,16", help="concurrency levels (default: 1,4,16)"
@@ -812,6 +897,7 @@ def run(args: argparse.Namespace, stream: IO[str] | None = None) -> int:
         max_batch=args.max_batch,
         max_wait_ms=args.max_wait_ms,
         delay_ms=args.delay_ms,
+        selection=args.selection,
     )
     server = _uvicorn_server(service, args.host, args.port)
     logger.info("serving %s at http://%s:%d", args.checkpoint, args.host, args.port)

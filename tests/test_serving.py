@@ -169,7 +169,31 @@ BAD_REQUESTS = [
     ({"observation": {"state": GOOD}, "instruction": "x", "budget": [1]}, 422, "pair of integers"),
     ({"observation": {"state": GOOD}, "instruction": "x", "budget": ["1", 2]}, 422, "[K, M]"),
     ({"observation": {"state": GOOD}, "instruction": "x", "budget": [1.5, 2]}, 422, "[K, M]"),
-]
+    ({"observation": {"state": GOOD}, "instruction": "x", "selection": "best"}, 422, "one of"),
+    (
+        {"observation": {"state": GOOD}, "instruction": "x", "previous_chunk": [[0.0] * A] * H},
+        422,
+        "read only with selection 'coherent'",
+    ),
+    (
+        {"observation": {"state": GOOD}, "instruction": "x", "selection": "coherent",
+         "previous_chunk": [[0.0] * A] * (H - 1)},
+        422,
+        f"list of {H} actions of {A} numbers",
+    ),
+    (
+        {"observation": {"state": GOOD}, "instruction": "x", "selection": "coherent",
+         "previous_chunk": [[0.0] * A] * (H - 1) + [[0.0] * (A + 1)]},
+        422,
+        f"previous_chunk[{H - 1}] must have shape [{A}]",
+    ),
+    (
+        {"observation": {"state": GOOD}, "instruction": "x", "selection": "coherent",
+         "executed_steps": H + 1},
+        422,
+        f"executed_steps must be an integer from 1 to the chunk length {H}",
+    ),
+]  # fmt: skip
 
 
 @pytest.mark.parametrize(("body", "status", "message"), BAD_REQUESTS)
@@ -189,6 +213,80 @@ def test_bad_requests_get_a_4xx_naming_the_problem(server, ckpt, body, status, m
     assert code == 200
     want = _in_process(ckpt, {"state": torch.tensor(GOOD)}, tuple(good["budget"]), "x")
     torch.testing.assert_close(torch.tensor(good["chunk"]), want["chunk"], atol=1e-5, rtol=0)
+
+
+@torch.no_grad()
+def test_coherent_requests_take_the_path_the_in_process_policy_takes(client, ckpt) -> None:
+    """``selection: coherent`` with the chunk just executed: the same path and chunk as
+    :meth:`MPCoTPolicy.set_chunk_selection` in process; without one, the scorer's top path."""
+    assert client.metadata()["selection"] == {
+        "default": "aggregate",
+        "allowed": ["aggregate", "coherent"],
+    }
+    policy = MPCoTPolicy.from_pretrained(ckpt)
+    policy.set_budget(3, 4)
+    policy.set_chunk_selection("coherent", executed_steps=2)
+    g = torch.Generator().manual_seed(11)
+    state = torch.randn(S, generator=g)
+    td = TensorDict(
+        {"observation": {"state": state[None]}, "language_instruction": INSTRUCTION}, [1]
+    )
+    first = policy(td.clone())
+    reply = client.query({"state": state}, INSTRUCTION, (3, 4), selection="coherent")
+    assert reply["path"] == int(first["paths", "logits"].argmax())
+    for trial in range(4):
+        previous = torch.randn(H, A, generator=g) * 2
+        td_c = td.clone()
+        td_c["vla_action"] = TensorDict({"chunk": previous[None]}, [1])
+        td_c["is_init"] = torch.zeros(1, 1, dtype=torch.bool)
+        want = policy(td_c)
+        got = client.query(
+            {"state": state},
+            INSTRUCTION,
+            (3, 4),
+            selection="coherent",
+            previous_chunk=previous,
+            executed_steps=2,
+        )
+        assert got["path"] == int(want["vla_action", "path"]), trial
+        torch.testing.assert_close(
+            torch.tensor(got["chunk"]), want["vla_action", "chunk"][0], atol=1e-5, rtol=0
+        )
+    # `mpcot serve --selection coherent` makes it the default of a request that names none
+    import argparse
+
+    from mpcot_rl import serving
+
+    parser = argparse.ArgumentParser(prog="mpcot serve")
+    serving.add_arguments(parser)
+    assert parser.parse_args(["ckpt", "--selection", "coherent"]).selection == "coherent"
+    with pytest.raises(ValueError, match=r"selection must be one of .*got 'best'"):
+        PolicyService(policy, selection="best")
+    served = PolicyService(MPCoTPolicy.from_pretrained(ckpt), selection="coherent")
+    assert served.parse({"observation": {"state": GOOD}, "instruction": "x"}).selection == (
+        "coherent"
+    )
+    # the aggregate request after them is unchanged: the service restores its selection
+    plain = client.query({"state": state}, INSTRUCTION, (3, 4))
+    assert "path" not in plain
+    want = _in_process(ckpt, {"state": state}, (3, 4))["chunk"]
+    torch.testing.assert_close(torch.tensor(plain["chunk"]), want, atol=1e-5, rtol=0)
+
+
+def test_coherent_remote_policy_acts_as_the_coherent_policy_in_process(client, ckpt) -> None:
+    steps = 3 * H
+    local_env, remote_env = (TransformedEnv(_MockEnv(), InitTracker()) for _ in range(2))
+    policy = MPCoTPolicy.from_pretrained(ckpt)
+    policy.set_budget(3, 4)
+    policy.set_chunk_selection("coherent")
+    local = local_env.rollout(steps, policy.as_chunked_actor())
+    remote_actor = client.as_module((3, 4), selection="coherent").as_chunked_actor()
+    remote = remote_env.rollout(steps, remote_actor)
+    torch.testing.assert_close(remote["action"], local["action"], atol=1e-5, rtol=0)
+    aggregate = TransformedEnv(_MockEnv(), InitTracker()).rollout(
+        steps, client.as_module((3, 4)).as_chunked_actor()
+    )
+    assert not torch.allclose(aggregate["action"], local["action"], atol=1e-4)
 
 
 def test_unknown_routes_and_methods_answer_json(server: ServerThread) -> None:
@@ -519,6 +617,15 @@ def test_evaluation_through_the_server_matches_the_in_process_one(tmp_path: Path
             keep=lambda s: True,
             show_progress=False,
         )
+        coherent, coherent_kept = evaluate_server(
+            server.url,
+            episodes=1,
+            workers=1,
+            budget=(3, 2),
+            keep=lambda s: True,
+            show_progress=False,
+            selection="coherent",
+        )
         from mpcot_rl.cli import main
 
         assert (
@@ -560,6 +667,21 @@ def test_evaluation_through_the_server_matches_the_in_process_one(tmp_path: Path
     )
     for seed, traj in kept.items():
         torch.testing.assert_close(traj["action"], local_kept[seed]["action"], atol=1e-5, rtol=0)
+    # coherent selection through the server: each request carries the chunk just executed
+    assert coherent["selection"] == "coherent" and remote["selection"] == "aggregate"
+    _, local_coherent = rollout_episodes(
+        "PickCube",
+        functools.partial(_checkpoint_actor, str(path), (3, 2), None, selection="coherent"),
+        seeds_of(1),
+        workers=1,
+        keep=lambda s: True,
+        show_progress=False,
+    )
+    seed = seeds_of(1)[0]
+    torch.testing.assert_close(
+        coherent_kept[seed]["action"], local_coherent[seed]["action"], atol=1e-5, rtol=0
+    )
+    assert not torch.allclose(coherent_kept[seed]["action"], kept[seed]["action"], atol=1e-4)
 
 
 @pytest.mark.sim
