@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from tensordict import TensorDict
@@ -143,3 +144,30 @@ def test_the_grasp_diagnostic_recovers_each_demo_mode(two_grasp_demos: Path) -> 
     never = state.copy()
     never[1:, 18] = 0.0  # grasped at the reset only: no grasp
     assert module.grasp_of(never)["mode"] == "none"
+
+
+def _study_script():
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[1] / "scripts" / "multimodal_grasp.py"
+    spec = importlib.util.spec_from_file_location("multimodal_grasp_jumps", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_action_jumps_separate_chunk_starts_from_the_steps_within() -> None:
+    module = _study_script()
+    horizon = 4
+    # a policy that flips its whole action at every chunk start and holds it within the chunk
+    actions = np.repeat(np.array([[1.0, -1.0], [-1.0, 1.0]] * 3), horizon, axis=0)  # [24, 2]
+    got = module.action_jumps(actions, horizon)
+    assert got == {"boundary_jump": 2.0, "within_jump": 0.0}
+    smooth = np.linspace(0, 1, 24)[:, None].repeat(2, axis=1)
+    got = module.action_jumps(smooth, horizon)
+    assert got["boundary_jump"] == pytest.approx(got["within_jump"], abs=1e-4)
+    assert module.action_jumps(actions[:3], horizon)["boundary_jump"] == ""  # no chunk start
+    # every cell of the long tag names a known aggregation or the coherent selection
+    for arm in module.TAGS["long"]:
+        for _, _, agg in module.Layout(quick=True).cells(arm):
+            assert agg in (None, "soft", "hard", module.COHERENT)
