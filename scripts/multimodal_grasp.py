@@ -24,7 +24,7 @@ Arms (three training seeds each, checkpoints chosen on 50 validation seeds every
   in the same control mode and features: what the direct policy loses to multimodality.
 - ``mcl_long`` (``--tag long``, session 21): ``mcl`` trained twice as long (6000 steps, whose
   best validation checkpoint was the last in session 20), validated every 1000 steps, and
-  evaluated at (5, 4) hard, (5, 4) and (5, 8) with *coherent* chunk selection
+  evaluated, in this order, at (5, 4) hard, (5, 4) and (5, 8) with *coherent* chunk selection
   (``mpcot eval --selection coherent``: the scorer's top path at an episode's start, then at
   every chunk the path that continues the chunk just executed, so that a policy whose paths
   hold the two grasps keeps to one instead of switching between chunks), and (5, 1).
@@ -112,7 +112,7 @@ ARMS: dict[str, dict] = {
         ),
         budget=(5, 4),
         val_every=1000,
-        cells=((5, 4, "hard"), (5, 4, "coherent"), (5, 1, None), (5, 8, "coherent")),
+        cells=((5, 4, "hard"), (5, 4, "coherent"), (5, 8, "coherent"), (5, 1, None)),
         diag_cells=((5, 4, "hard"), (5, 4, "coherent")),
     ),
 }
