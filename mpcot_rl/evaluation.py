@@ -849,7 +849,8 @@ def evaluate_checkpoint(
         max_episode_steps=int(max_episode_steps or spec.eval_horizon),
         wall_seconds=time.perf_counter() - t0,
     )
-    if latency:
+    if latency:  # as it acts: coherent selection decodes every path
+        policy.set_chunk_selection(selection, executed_steps=replan_interval)
         summary["latency_ms"] = _policy_latency(policy, task, (k, m))
     if out_dir is not None:
         write_outputs(out_dir, records, summary)
