@@ -22,14 +22,13 @@ Arms (three training seeds each, checkpoints chosen on 50 validation seeds every
   (``ablation.aggregation=hard``), chosen at (5, 4).
 - ``direct_unimodal``: the control, the direct policy on 100 demos of the planner's own grasp
   in the same control mode and features: what the direct policy loses to multimodality.
-- ``mcl_long`` (``--tag long``, session 21): ``mcl`` trained twice as long (6000 steps, whose
-  best validation checkpoint was the last in session 20), validated every 1000 steps, and
-  evaluated, in this order, at (5, 4) hard, (5, 4) and (5, 8) with *coherent* chunk selection
-  (``mpcot eval --selection coherent``: the scorer's top path at an episode's start, then at
-  every chunk the path that continues the chunk just executed, so that a policy whose paths
-  hold the two grasps keeps to one instead of switching between chunks), and (5, 1).
-  ``direct`` is re-trained beside it (the same seeds and recipe) for its paired tests; the
-  report is ``docs/results/multimodal_grasp_long.{csv,md,png}``.
+
+``--tag coherent`` (session 21) re-trains ``direct`` and ``mcl`` (the same recipe and seeds) and
+evaluates ``mcl``, in this order, at (5, 4) hard, (5, 4) and (5, 8) with *coherent* chunk
+selection (``mpcot eval --selection coherent``: the scorer's top path at an episode's start,
+then at every chunk the path that continues the chunk just executed, so that a policy whose
+paths hold the two grasps keeps to one instead of switching between chunks), and (5, 1); the
+report is ``docs/results/multimodal_grasp_coherent.{csv,md,png}``.
 
 Evaluation: 100 seeds (10000-10099) per training seed, the same for every cell; MPCoT at
 (0, 1), (5, 1), (5, 4) soft and hard, (5, 8) soft and hard. Writes
@@ -48,7 +47,7 @@ Usage::
 
     nice .venv/bin/python scripts/multimodal_grasp.py                # ~2 h on 2 cores
     nice .venv/bin/python scripts/multimodal_grasp.py --arms direct,mcl  # in this order
-    nice .venv/bin/python scripts/multimodal_grasp.py --tag long --diagnose  # session 21
+    nice .venv/bin/python scripts/multimodal_grasp.py --tag coherent --diagnose  # session 21
     .venv/bin/python scripts/multimodal_grasp.py --report-only
     .venv/bin/python scripts/multimodal_grasp.py --quick             # a few-minute smoke run
 """
@@ -99,34 +98,23 @@ ARMS: dict[str, dict] = {
         budget=(5, 4),
     ),
     "direct_unimodal": dict(model="direct", data="one_grasp", extra=(), budget=(0, 1)),
-    "mcl_long": dict(
-        model="mpcot",
-        data="two_grasp",
-        extra=(
-            *DESIGN_CANDIDATES["geometry_wta_deep"],
-            "loss.lambda_bc=0.0",
-            "ablation.aggregation=hard",
-            "optim.steps=6000",
-            "optim.decay_steps=6000",
-            "checkpoint.every=1000",
-        ),
-        budget=(5, 4),
-        val_every=1000,
-        cells=((5, 4, "hard"), (5, 4, "coherent"), (5, 8, "coherent"), (5, 1, None)),
-        diag_cells=((5, 4, "hard"), (5, 4, "coherent")),
-    ),
 }
-"""Each arm: variant, demo set, overrides, the budget its checkpoints are chosen at, and
-optionally its own validation interval, cells and diagnostic cells."""
-LENGTH_KEYS = ("optim.steps=", "optim.decay_steps=", "checkpoint.every=")
-"""An arm's training-length overrides, which ``--quick`` leaves to its tiny plan."""
+"""Each arm: variant, demo set, overrides and the budget its checkpoints are chosen at."""
 COHERENT = "coherent"
 """A cell's aggregation ``"coherent"``: chunk selection by coherence with the chunk just executed
 (:meth:`mpcot_rl.MPCoTPolicy.set_chunk_selection`), the reasoner's own aggregation otherwise."""
-TAGS = {"": ("direct", "wta", "mcl", "direct_unimodal"), "long": ("direct", "mcl_long")}
-"""Report files (``multimodal_grasp{_tag}``) and the arms each reports: session 20's study
-(``""``) and session 21's long-trained MCL with coherent selection (``"long"``), which re-trains
-``direct`` on the same seeds for its paired tests."""
+TAGS: dict[str, dict] = {
+    "": dict(arms=("direct", "wta", "mcl", "direct_unimodal"), cells={}, diag={}),
+    "coherent": dict(
+        arms=("direct", "mcl"),
+        cells={"mcl": ((5, 4, "hard"), (5, 4, COHERENT), (5, 8, COHERENT), (5, 1, None))},
+        diag={"mcl": ((5, 4, "hard"), (5, 4, COHERENT))},
+    ),
+}
+"""Each study (``--tag``): its arms, and per arm the cells and diagnostic cells that replace
+:data:`MPCOT_CELLS` and :data:`DIAG_CELLS`; its report is ``multimodal_grasp{_tag}``. ``""`` is
+session 20's study; ``"coherent"`` (session 21) re-trains ``direct`` and ``mcl`` with the same
+recipe and seeds and evaluates ``mcl`` with coherent chunk selection."""
 MPCOT_CELLS = ((5, 4, "hard"), (5, 4, "soft"), (5, 1, None), (5, 8, "hard"), (5, 8, "soft"))
 MPCOT_CELLS += ((0, 1, None),)
 """The MPCoT cells (K, M, aggregation; None: the checkpoint's own, a single path), in the
@@ -138,8 +126,8 @@ DIAG_EPISODES = 30
 
 
 class Layout:
-    def __init__(self, quick: bool) -> None:
-        self.quick = quick
+    def __init__(self, quick: bool, tag: str = "") -> None:
+        self.quick, self.tag = quick, tag
         self.root = Path("outputs/multimodal") / ("quick" if quick else "")
         self.data = Path("data") / ("quick" if quick else "")
         self.report = self.root / "report" if quick else Path("docs/results")
@@ -167,7 +155,12 @@ class Layout:
     def cells(self, arm: str) -> list[tuple[int, int, str | None]]:
         if ARMS[arm]["model"] == "direct":
             return [(0, 1, None)]
-        return list(ARMS[arm].get("cells", MPCOT_CELLS))
+        return list(TAGS[self.tag]["cells"].get(arm, MPCOT_CELLS))
+
+    def diag_cells(self, arm: str) -> list[tuple[int, int, str | None]]:
+        if ARMS[arm]["model"] == "direct":
+            return [(0, 1, None)]
+        return list(TAGS[self.tag]["diag"].get(arm, DIAG_CELLS))
 
 
 def ensure_demos(lay: Layout, data: str) -> Path:
@@ -201,8 +194,8 @@ def train(lay: Layout, arm: str, seed: int) -> Path:
     extra = [
         *COMMON,
         f"task.max_episode_steps={horizon(lay)}",
-        *(x for x in spec["extra"] if not (lay.quick and x.startswith(LENGTH_KEYS))),
-        f"eval.every={spec.get('val_every', lay.val_every) if not lay.quick else lay.val_every}",
+        *spec["extra"],
+        f"eval.every={lay.val_every}",
         f"eval.episodes={lay.val_episodes}",
         f"eval.budget=[{k},{m}]",
     ]
@@ -286,10 +279,7 @@ def diagnose(lay: Layout, arms: list[str], rollout: bool = True) -> list[dict]:
     seeds = episode_seeds(2 if lay.quick else DIAG_EPISODES)
     rows = []
     for arm in arms:
-        if ARMS[arm]["model"] == "direct":
-            cells = [(0, 1, None)]
-        else:
-            cells = list(ARMS[arm].get("diag_cells", DIAG_CELLS))
+        cells = lay.diag_cells(arm)
         for seed in lay.seeds:
             policy = lay.study(ARMS[arm]["data"]).run_dir(
                 Setting(TASK, lay.demos), "x", seed, design=f"mm-{arm}"
@@ -375,8 +365,9 @@ def _name(arm: str, k: int, m: int, agg: str | None) -> str:
     return f"{arm} ({k}, {m})" + (f" {agg}" if agg else "")
 
 
-def report(lay: Layout, tag: str, grasps: list[dict] | None = None) -> None:
-    arms = list(TAGS[tag])
+def report(lay: Layout, grasps: list[dict] | None = None) -> None:
+    tag = lay.tag
+    arms = list(TAGS[tag]["arms"])
     stem = "multimodal_grasp" + (f"_{tag}" if tag else "")
     commit = subprocess.run(
         ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True
@@ -504,7 +495,7 @@ def main() -> None:
         "--tag",
         default="",
         choices=list(TAGS),
-        help="which study: '' (session 20's arms) or 'long' (long-trained MCL, coherent cells)",
+        help="which study: '' (session 20's arms) or 'coherent' (session 21: coherent cells)",
     )
     parser.add_argument(
         "--arms", default=None, help=f"of {', '.join(ARMS)} (default: the tag's, in order)"
@@ -513,11 +504,15 @@ def main() -> None:
         "--diagnose", action="store_true", help="also the grasp diagnostics (cached per cell)"
     )
     args = parser.parse_args()
-    arms = list(TAGS[args.tag]) if args.arms is None else [a for a in args.arms.split(",") if a]
+    arms = (
+        list(TAGS[args.tag]["arms"])
+        if args.arms is None
+        else [a for a in args.arms.split(",") if a]
+    )
     bad = [a for a in arms if a not in ARMS]
     if bad:
         parser.error(f"unknown arms {bad}; choose from {', '.join(ARMS)}")
-    lay = Layout(args.quick)
+    lay = Layout(args.quick, args.tag)
     if not args.report_only:
         ensure_demos(lay, "two_grasp")
         for arm in arms:
@@ -528,9 +523,9 @@ def main() -> None:
             for k, m, agg in lay.cells(arm):
                 for seed in lay.seeds:
                     evaluate(lay, arm, k, m, agg, seed)
-                report(lay, args.tag)
-    grasps = diagnose(lay, list(TAGS[args.tag]), rollout=args.diagnose)
-    report(lay, args.tag, grasps)
+                report(lay)
+    grasps = diagnose(lay, list(TAGS[args.tag]["arms"]), rollout=args.diagnose)
+    report(lay, grasps)
     print(f"wrote {lay.report / ('multimodal_grasp' + (f'_{args.tag}' if args.tag else ''))}.md")
 
 

@@ -168,6 +168,6 @@ def test_action_jumps_separate_chunk_starts_from_the_steps_within() -> None:
     assert got["boundary_jump"] == pytest.approx(got["within_jump"], abs=1e-4)
     assert module.action_jumps(actions[:3], horizon)["boundary_jump"] == ""  # no chunk start
     # every cell of the long tag names a known aggregation or the coherent selection
-    for arm in module.TAGS["long"]:
-        for _, _, agg in module.Layout(quick=True).cells(arm):
+    for arm in module.TAGS["coherent"]["arms"]:
+        for _, _, agg in module.Layout(quick=True, tag="coherent").cells(arm):
             assert agg in (None, "soft", "hard", module.COHERENT)
