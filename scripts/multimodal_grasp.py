@@ -27,8 +27,9 @@ Arms (three training seeds each, checkpoints chosen on 50 validation seeds every
 evaluates ``mcl``, in this order, at (5, 4) hard, (5, 4) and (5, 8) with *coherent* chunk
 selection (``mpcot eval --selection coherent``: the scorer's top path at an episode's start,
 then at every chunk the path that continues the chunk just executed, so that a policy whose
-paths hold the two grasps keeps to one instead of switching between chunks), and (5, 1); the
-report is ``docs/results/multimodal_grasp_coherent.{csv,md,png}``.
+paths hold the two grasps keeps to one instead of switching between chunks), and (5, 1), and
+runs the ``direct_unimodal`` control after them (session 20 did not reach it); the report is
+``docs/results/multimodal_grasp_coherent.{csv,md,png}``.
 
 Evaluation: 100 seeds (10000-10099) per training seed, the same for every cell; MPCoT at
 (0, 1), (5, 1), (5, 4) soft and hard, (5, 8) soft and hard. Writes
@@ -106,7 +107,7 @@ COHERENT = "coherent"
 TAGS: dict[str, dict] = {
     "": dict(arms=("direct", "wta", "mcl", "direct_unimodal"), cells={}, diag={}),
     "coherent": dict(
-        arms=("direct", "mcl"),
+        arms=("direct", "mcl", "direct_unimodal"),
         cells={"mcl": ((5, 4, "hard"), (5, 4, COHERENT), (5, 8, COHERENT), (5, 1, None))},
         diag={"mcl": ((5, 4, "hard"), (5, 4, COHERENT))},
     ),
