@@ -20,6 +20,7 @@ Arms (three training seeds each, checkpoints chosen on 50 validation seeds every
 - ``mcl``: multiple-choice learning proper: winner-takes-all branch BC only (no BC on the
   aggregate, which pulls every path to the median), hard selection of the scorer's top path
   (``ablation.aggregation=hard``), chosen at (5, 4).
+- ``mcl_long``: ``mcl`` trained for 6000 steps instead of 3000 (learning-rate decay over 6000).
 - ``direct_unimodal``: the control, the direct policy on 100 demos of the planner's own grasp
   in the same control mode and features: what the direct policy loses to multimodality.
 
@@ -28,7 +29,9 @@ evaluates ``mcl``, in this order, at (5, 4) hard, (5, 4) and (5, 8) with *cohere
 selection (``mpcot eval --selection coherent``: the scorer's top path at an episode's start,
 then at every chunk the path that continues the chunk just executed, so that a policy whose
 paths hold the two grasps keeps to one instead of switching between chunks), and (5, 1), and
-runs the ``direct_unimodal`` control after them (session 20 did not reach it); the report is
+runs the ``direct_unimodal`` control after them (session 20 did not reach it), then ``mcl`` at
+(5, 8) hard and ``mcl_long`` (``mcl`` trained 6000 steps: every ``mcl`` run's best validation
+step was its last) at (5, 4) and (5, 8) hard, (5, 8) coherent and (5, 1); the report is
 ``docs/results/multimodal_grasp_coherent.{csv,md,png}``.
 
 Evaluation: 100 seeds (10000-10099) per training seed, the same for every cell; MPCoT at
@@ -98,6 +101,18 @@ ARMS: dict[str, dict] = {
         ),
         budget=(5, 4),
     ),
+    "mcl_long": dict(
+        model="mpcot",
+        data="two_grasp",
+        extra=(
+            *DESIGN_CANDIDATES["geometry_wta_deep"],
+            "loss.lambda_bc=0.0",
+            "ablation.aggregation=hard",
+            "optim.steps=6000",
+            "optim.decay_steps=6000",
+        ),
+        budget=(5, 4),
+    ),
     "direct_unimodal": dict(model="direct", data="one_grasp", extra=(), budget=(0, 1)),
 }
 """Each arm: variant, demo set, overrides and the budget its checkpoints are chosen at."""
@@ -107,9 +122,18 @@ COHERENT = "coherent"
 TAGS: dict[str, dict] = {
     "": dict(arms=("direct", "wta", "mcl", "direct_unimodal"), cells={}, diag={}),
     "coherent": dict(
-        arms=("direct", "mcl", "direct_unimodal"),
-        cells={"mcl": ((5, 4, "hard"), (5, 4, COHERENT), (5, 8, COHERENT), (5, 1, None))},
-        diag={"mcl": ((5, 4, "hard"), (5, 4, COHERENT))},
+        arms=("direct", "mcl", "direct_unimodal", "mcl_long"),
+        cells={
+            "mcl": (
+                (5, 4, "hard"),
+                (5, 4, COHERENT),
+                (5, 8, COHERENT),
+                (5, 1, None),
+                (5, 8, "hard"),
+            ),
+            "mcl_long": ((5, 4, "hard"), (5, 8, "hard"), (5, 8, COHERENT), (5, 1, None)),
+        },
+        diag={"mcl": ((5, 4, "hard"), (5, 4, COHERENT)), "mcl_long": ((5, 4, "hard"),)},
     ),
 }
 """Each study (``--tag``): its arms, and per arm the cells and diagnostic cells that replace
@@ -502,6 +526,12 @@ def main() -> None:
         "--arms", default=None, help=f"of {', '.join(ARMS)} (default: the tag's, in order)"
     )
     parser.add_argument(
+        "--seeds",
+        default=None,
+        help="train and evaluate only these training seeds, e.g. '0,2' (default: all); "
+        "two processes with disjoint seeds can share the work",
+    )
+    parser.add_argument(
         "--diagnose", action="store_true", help="also the grasp diagnostics (cached per cell)"
     )
     args = parser.parse_args()
@@ -514,15 +544,24 @@ def main() -> None:
     if bad:
         parser.error(f"unknown arms {bad}; choose from {', '.join(ARMS)}")
     lay = Layout(args.quick, args.tag)
+    run_seeds = list(lay.seeds)
+    if args.seeds is not None:
+        try:
+            run_seeds = [int(x) for x in args.seeds.split(",") if x]
+        except ValueError:
+            parser.error(f"--seeds must be comma-separated integers, got {args.seeds!r}")
+        bad_seeds = [x for x in run_seeds if x not in lay.seeds]
+        if bad_seeds:
+            parser.error(f"training seeds {bad_seeds} are not in the study's {list(lay.seeds)}")
     if not args.report_only:
         ensure_demos(lay, "two_grasp")
         for arm in arms:
             if ARMS[arm]["data"] == "one_grasp":
                 ensure_demos(lay, "one_grasp")
-            for seed in lay.seeds:
+            for seed in run_seeds:
                 train(lay, arm, seed)
             for k, m, agg in lay.cells(arm):
-                for seed in lay.seeds:
+                for seed in run_seeds:
                     evaluate(lay, arm, k, m, agg, seed)
                 report(lay)
     grasps = diagnose(lay, list(TAGS[args.tag]["arms"]), rollout=args.diagnose)

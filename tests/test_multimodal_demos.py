@@ -10,6 +10,8 @@ takes longer, so a run can record a longer evaluation episode (``task.max_episod
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -171,3 +173,18 @@ def test_action_jumps_separate_chunk_starts_from_the_steps_within() -> None:
     for arm in module.TAGS["coherent"]["arms"]:
         for _, _, agg in module.Layout(quick=True, tag="coherent").cells(arm):
             assert agg in (None, "soft", "hard", module.COHERENT)
+
+
+@pytest.mark.parametrize(
+    ("seeds", "message"), [("7", "training seeds [7]"), ("0,x", "comma-separated integers")]
+)
+def test_study_refuses_seeds_it_does_not_have(seeds: str, message: str) -> None:
+    script = Path(__file__).resolve().parents[1] / "scripts" / "multimodal_grasp.py"
+    out = subprocess.run(
+        [sys.executable, str(script), "--quick", "--report-only", "--seeds", seeds],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert out.returncode == 2
+    assert message in out.stderr
