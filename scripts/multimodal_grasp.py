@@ -468,6 +468,7 @@ def report(lay: Layout, grasps: list[dict] | None = None) -> None:
             ((5, 4, COHERENT), (5, 4, "hard")),
             ((5, 4, COHERENT), (5, 1, None)),
             ((5, 8, COHERENT), (5, 4, COHERENT)),
+            ((5, 8, COHERENT), (5, 8, "hard")),
             ((5, 4, "hard"), (5, 4, "soft")),
             ((5, 8, "hard"), (5, 8, "soft")),
             ((5, 4, "hard"), (5, 1, None)),
@@ -476,6 +477,14 @@ def report(lay: Layout, grasps: list[dict] | None = None) -> None:
             ka, kb = (arm, *a), (arm, *b)
             if ka in pooled and kb in pooled:
                 md.append(f"- {_name(*ka)} vs {_name(*kb)}: {mcnemar_text(flat(ka), flat(kb))}")
+    longer = [
+        f"- {_name(*ka)} vs {_name(*kb)}: {mcnemar_text(flat(ka), flat(kb))}"
+        for ka, kb in ((("mcl_long", *c), ("mcl", *c)) for c in lay.cells("mcl_long"))
+        if ka in pooled and kb in pooled
+    ]
+    if longer:
+        md += ["", "Trained 6000 vs 3000 steps (the same training and evaluation seeds):", ""]
+        md += longer
     if grasps:
         with open(lay.report / f"{stem}_modes.csv", "w", newline="") as f:
             writer = csv.DictWriter(f, fieldnames=list(grasps[0]))
