@@ -200,7 +200,9 @@ def closed_loop_paths(
     the branch of best ground-truth progress (``execute="oracle"``: a perfect scorer that can
     look ahead in the simulator, the upper bound of what choosing among these paths can give).
     The episodes follow the evaluation protocol of :func:`~mpcot_rl.evaluation.make_eval_env`
-    (success not terminal, the task's evaluation horizon).
+    (success not terminal), in the control mode and for the episode length the checkpoint's
+    ``task.json`` records (the task's default and evaluation horizon otherwise), both in the
+    episode's env and in the ground-truth env that executes the branches.
 
     Args:
         policy_path: an exported checkpoint folder.
@@ -222,7 +224,13 @@ def closed_loop_paths(
         A :class:`ClosedLoopResult`.
     """
     from mpcot_rl.envs import ManiSkillEnv, get_task
-    from mpcot_rl.evaluation import load_policy, make_eval_env, step_with_action
+    from mpcot_rl.evaluation import (
+        _checkpoint_control_mode,
+        _checkpoint_record,
+        load_policy,
+        make_eval_env,
+        step_with_action,
+    )
     from mpcot_rl.progress import GroundTruthProgressEvaluator
 
     if execute not in EXECUTE_MODES:
@@ -230,12 +238,23 @@ def closed_loop_paths(
     if isinstance(lookahead, bool) or not isinstance(lookahead, int) or lookahead < 1:
         raise ValueError(f"lookahead must be a positive int (chunks), got {lookahead!r}")
     seeds = [int(s) for s in seeds]
-    horizon = get_task(task).eval_horizon
+    # the control mode and episode length the checkpoint was trained and validated with
+    control_mode = _checkpoint_control_mode(Path(policy_path))
+    max_episode_steps = _checkpoint_record(Path(policy_path), "max_episode_steps")
+    horizon = int(max_episode_steps or get_task(task).eval_horizon)
     policy = load_policy(policy_path, budget=tuple(budget), aggregation=aggregation)
     policy.decode_paths = True
-    env = make_eval_env(task, seeds, state_history=policy.config.observation_needs().state_history)
+    env = make_eval_env(
+        task,
+        seeds,
+        control_mode=control_mode,
+        max_episode_steps=max_episode_steps,
+        state_history=policy.config.observation_needs().state_history,
+    )
     gt_env = ManiSkillEnv(
         task,
+        control_mode=control_mode,
+        max_episode_steps=max_episode_steps,
         reward_mode="normalized_dense",
         terminate_on_success=False,
         reconfiguration_freq=1,
