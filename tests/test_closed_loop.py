@@ -258,27 +258,10 @@ def test_lookahead_value_is_the_policys_own_future(tmp_path, history) -> None:
 
 @pytest.mark.sim
 def test_oracle_runs_in_the_control_mode_and_episode_length_task_json_records(tmp_path) -> None:
-    import json
-
-    from mpcot_rl.policy import ActionNormalizer, PolicyConfig
-
-    torch.manual_seed(0)
-    config = PolicyConfig(
-        state_dim=42,
-        dim=16,
-        backbone_hidden=16,
-        instruction_dim=8,
-        horizon=8,
-        action_dim=7,  # pd_ee_delta_pose: 6-D pose delta + gripper (the default mode has 4)
-        head_hidden=16,
-        head_blocks=1,
-        inference_budget=(3, 2),
+    # pd_ee_delta_pose: 6-D pose delta + gripper (PickCube's default mode has 4-D actions)
+    ckpt = tiny_checkpoint(
+        tmp_path / "policy", action_dim=7, control_mode="pd_ee_delta_pose", max_episode_steps=16
     )
-    normalizer = ActionNormalizer(7, loc=torch.zeros(7), scale=torch.full((7,), 0.5))
-    ckpt = tmp_path / "policy"
-    MPCoTPolicy(config, normalizer=normalizer).eval().save_pretrained(ckpt)
-    record = {"task": "PickCube", "obs_mode": "state", "control_mode": "pd_ee_delta_pose"}
-    (ckpt / "task.json").write_text(json.dumps({**record, "max_episode_steps": 16}))
     res = closed_loop_paths(ckpt, "PickCube", (3, 2), [5000], execute="oracle", record=True)
     # two whole chunks of 7-D actions: the recorded mode and length, not PickCube's defaults
     assert res.episodes[0]["steps"] == 16

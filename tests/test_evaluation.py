@@ -20,7 +20,9 @@ from mpcot_rl.metrics import read_records_csv
 from mpcot_rl.policy import ActionNormalizer, MPCoTPolicy, PolicyConfig
 
 
-def tiny_checkpoint(root: Path) -> Path:
+def tiny_checkpoint(root: Path, *, action_dim: int = 4, **task_record) -> Path:
+    """A small untrained PickCube state checkpoint; ``task_record`` adds keys to its
+    ``task.json`` (e.g. ``control_mode``, ``max_episode_steps``)."""
     torch.manual_seed(0)
     config = PolicyConfig(
         state_dim=42,
@@ -28,15 +30,18 @@ def tiny_checkpoint(root: Path) -> Path:
         backbone_hidden=16,
         instruction_dim=8,
         horizon=8,
-        action_dim=4,
+        action_dim=action_dim,
         head_hidden=16,
         head_blocks=1,
         inference_budget=(3, 2),
     )
-    normalizer = ActionNormalizer(4, loc=torch.zeros(4), scale=torch.full((4,), 0.5))
+    normalizer = ActionNormalizer(
+        action_dim, loc=torch.zeros(action_dim), scale=torch.full((action_dim,), 0.5)
+    )
     policy = MPCoTPolicy(config, normalizer=normalizer).eval()
     policy.save_pretrained(root)
-    (root / "task.json").write_text(json.dumps({"task": "PickCube", "obs_mode": "state"}))
+    record = {"task": "PickCube", "obs_mode": "state", **task_record}
+    (root / "task.json").write_text(json.dumps(record))
     return root
 
 
