@@ -31,10 +31,10 @@ PNG strings or nested lists of uint8 in the env's layout ``[3, H, W]`` (``[H, W,
 accepted). Bad requests get a 4xx with ``{"error": "..."}`` naming the bad value and what is
 allowed; the server keeps serving.
 
-Concurrent ``/act`` requests are batched: a queue feeds one worker that takes every request waiting
-(up to ``max_batch``, optionally waiting ``max_wait_ms`` for more), groups them by budget (image size
-and selection) and runs one forward pass per group in a worker thread, so requests keep being parsed while
-the policy runs.
+Concurrent ``/act`` requests are batched: a queue feeds one worker that takes every request
+waiting (up to ``max_batch``, optionally waiting ``max_wait_ms`` for more), groups them by budget
+(image size and selection) and runs one forward pass per group in a worker thread, so requests
+keep being parsed while the policy runs.
 
 :class:`PolicyClient` is the client (standard library only, one keep-alive connection), and
 :meth:`PolicyClient.as_module` turns it into a TensorDict module that reads what the policy reads
