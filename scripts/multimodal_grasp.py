@@ -342,69 +342,77 @@ def diagnose(lay: Layout, arms: list[str], rollout: bool = True) -> list[dict]:
     return rows
 
 
-ORACLE_CSV = "path_oracle_multimodal_mcl.csv"
-"""``scripts/path_oracle.py``'s rows for the ``mcl`` checkpoints, in the report folder."""
+ORACLE_RUNS = {
+    "path_oracle_multimodal_mcl.csv": "--budget 5,4 --lookahead 1,3",
+    "path_oracle_multimodal_mcl_M8.csv": "--budget 5,8 --lookahead 1",
+}
+"""``scripts/path_oracle.py``'s rows for the ``mcl`` checkpoints (in the report folder), and the
+budget and lookahead options that wrote each."""
 
 
 def _oracle_section(lay: Layout) -> list[str]:
-    """Markdown: the ground-truth oracle over ``mcl``'s (5, 4) paths (``scripts/path_oracle.py``
-    rows, when that CSV exists), paired with the checkpoint's own (5, 4) hard cell and the
-    direct policy of the same training seed on the same evaluation seeds."""
+    """Markdown: the ground-truth oracle over ``mcl``'s paths (``scripts/path_oracle.py`` rows,
+    from the :data:`ORACLE_RUNS` files that exist), per (K, M, L), paired with the checkpoint's
+    own hard cell at that budget and the direct policy of the same training seed on the same
+    evaluation seeds."""
     from mpcot_rl.metrics import read_rows_csv
 
-    rows = read_rows_csv(lay.report / ORACLE_CSV)
+    runs = " ".join(f"$R/design-mm-mcl-s{s}/policy_best" for s in lay.seeds)
+    rows, commands = [], []
+    for name, options in ORACLE_RUNS.items():
+        got = read_rows_csv(lay.report / name)
+        if got:
+            rows += got
+            commands.append(
+                f"`nice .venv/bin/python scripts/path_oracle.py {runs} {options} --episodes 30 "
+                f"--out docs/results/{name}`"
+            )
     if not rows:
         return []
-    runs = " ".join(f"$R/design-mm-mcl-s{s}/policy_best" for s in lay.seeds)
     out = [
         "",
         "## A perfect scorer among the MCL paths (ground-truth oracle)",
         "",
-        "At every chunk boundary the simulator state is restored and each of the four (5, 4) "
-        "branch chunks is executed; the episode goes on with the branch of best ground truth "
+        "At every chunk boundary the simulator state is restored and each of the M branch "
+        "chunks is executed; the episode goes on with the branch of best ground truth "
         "(L = 1: ManiSkill's normalised dense reward after the branch's chunk, or success; "
         "L = 3: after the branch, two more chunks of the checkpoint itself). Not deployable: an "
         "upper bound for a scorer that judges these paths by that ground truth. "
-        "`R=outputs/multimodal/runs/PickCube-100; "
-        f"nice .venv/bin/python scripts/path_oracle.py {runs} --budget 5,4 --lookahead 1,3 "
-        f"--episodes 30 --out docs/results/{ORACLE_CSV}`; paired on the same seeds with the "
-        "checkpoint's own (5, 4) hard cell and the direct policy of the same training seed.",
+        "`R=outputs/multimodal/runs/PickCube-100`, then " + ", ".join(commands) + "; paired on "
+        "the same seeds with the checkpoint's own hard cell at that budget and the direct policy "
+        "of the same training seed.",
         "",
-        "| L | oracle | own (5, 4) hard | direct (0, 1) | oracle vs own | oracle vs direct "
+        "| (K, M) | L | oracle | own hard | direct (0, 1) | oracle vs own | oracle vs direct "
         "| scorer's top-1 agreement with the oracle (chance) | best - worst branch progress |",
-        "|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
-    for la in sorted({int(r["lookahead"]) for r in rows}):
+    units = sorted({(int(r["K"]), int(r["M"]), int(r["lookahead"])) for r in rows})
+    for k, m, la in units:
         orc, own, direct, agree, chance, spread = [], [], [], [], [], []
         for seed in lay.seeds:
-            mine = {
-                int(r["seed"]): int(r["success_once"])
-                for r in rows
-                if int(r["lookahead"]) == la and f"design-mm-mcl-s{seed}/" in r["checkpoint"]
-            }
-            own_cell = cell_success_once(lay.cell("mcl", seed, 5, 4, "hard"))
-            direct_cell = cell_success_once(lay.cell("direct", seed, 0, 1, None))
-            if not mine or own_cell is None or direct_cell is None:
-                continue
             unit = [
                 r
                 for r in rows
-                if int(r["lookahead"]) == la and f"design-mm-mcl-s{seed}/" in r["checkpoint"]
+                if (int(r["K"]), int(r["M"]), int(r["lookahead"])) == (k, m, la)
+                and f"design-mm-mcl-s{seed}/" in r["checkpoint"]
             ]
+            own_cell = cell_success_once(lay.cell("mcl", seed, k, m, "hard"))
+            direct_cell = cell_success_once(lay.cell("direct", seed, 0, 1, None))
+            if not unit or own_cell is None or direct_cell is None:
+                continue
             agree.append(float(unit[0]["top1_agreement"]))
             chance.append(float(unit[0]["chance"]))
             spread.append(float(unit[0]["progress_spread"]))
-            for ep in sorted(mine):
-                orc.append(mine[ep])
-                own.append(own_cell[ep])
-                direct.append(direct_cell[ep])
+            for r in sorted(unit, key=lambda r: int(r["seed"])):
+                orc.append(int(r["success_once"]))
+                own.append(own_cell[int(r["seed"])])
+                direct.append(direct_cell[int(r["seed"])])
         if not orc:
             continue
-        n = len(orc)
         agreement = " / ".join(f"{a:.2f} ({c:.2f})" for a, c in zip(agree, chance, strict=True))
         out.append(
-            f"| {la} | {sum(orc)} / {n} | {sum(own)} | {sum(direct)} | {mcnemar_text(orc, own)} "
-            f"| {mcnemar_text(orc, direct)} | {agreement} | "
+            f"| ({k}, {m}) | {la} | {sum(orc)} / {len(orc)} | {sum(own)} | {sum(direct)} "
+            f"| {mcnemar_text(orc, own)} | {mcnemar_text(orc, direct)} | {agreement} | "
             + " / ".join(f"{x:.3f}" for x in spread)
             + " |"
         )

@@ -188,3 +188,44 @@ def test_study_refuses_seeds_it_does_not_have(seeds: str, message: str) -> None:
     )
     assert out.returncode == 2
     assert message in out.stderr
+
+
+def test_oracle_section_pairs_each_unit_with_its_own_and_the_direct_cell(tmp_path) -> None:
+    from mpcot_rl.metrics import EpisodeRecord, write_records_csv, write_rows_csv
+
+    module = _study_script()
+    lay = module.Layout(quick=True, tag="coherent")
+    lay.root, lay.report = tmp_path, tmp_path / "report"
+    seeds = [10000, 10001, 10002]
+
+    def cell(arm: str, k: int, m: int, agg: str | None, wins: list[int]) -> None:
+        records = [
+            EpisodeRecord("PickCube", i, s, bool(w), False, 10)
+            for i, (s, w) in enumerate(zip(seeds, wins, strict=True))
+        ]
+        write_records_csv(lay.cell(arm, 0, k, m, agg) / "episodes.csv", records)
+
+    cell("mcl", 5, 4, "hard", [0, 0, 1])
+    cell("direct", 0, 1, None, [1, 0, 0])
+    path = "outputs/multimodal/runs/PickCube-100/design-mm-mcl-s0/policy_best"
+    rows = [
+        dict(
+            checkpoint=path,
+            K=5,
+            M=4,
+            lookahead=1,
+            seed=s,
+            success_once=w,
+            top1_agreement=0.5,
+            chance=0.25,
+            progress_spread=0.01,
+        )
+        for s, w in zip(seeds, [1, 1, 1], strict=True)
+    ]
+    name = next(iter(module.ORACLE_RUNS))
+    write_rows_csv(lay.report / name, rows, list(rows[0]))
+    text = "\n".join(module._oracle_section(lay))
+    # oracle 3 of 3; its own hard cell 1 (the oracle alone solves 2, p = 0.5); direct 1
+    assert "| (5, 4) | 1 | 3 / 3 | 1 | 1 | 2 / 0, p = 0.5 | 2 / 0, p = 0.5 | 0.50 (0.25) |" in text
+    lay.report = tmp_path / "no_oracle_here"  # no oracle rows: no section
+    assert module._oracle_section(lay) == []
