@@ -32,7 +32,9 @@ paths hold the two grasps keeps to one instead of switching between chunks), and
 runs the ``direct_unimodal`` control after them (session 20 did not reach it), then ``mcl`` at
 (5, 8) hard and ``mcl_long`` (``mcl`` trained 6000 steps: every ``mcl`` run's best validation
 step was its last) at (5, 4) and (5, 8) hard, (5, 8) coherent and (5, 1); the report is
-``docs/results/multimodal_grasp_coherent.{csv,md,png}``.
+``docs/results/multimodal_grasp_coherent.{csv,md,png}``. Last come ``mcl`` at (0, 1) and the
+project's ``wta`` design (aggregate BC kept, soft aggregation) at (5, 8) soft, (5, 1), (0, 1) and
+(5, 8) coherent.
 
 Evaluation: 100 seeds (10000-10099) per training seed, the same for every cell; MPCoT at
 (0, 1), (5, 1), (5, 4) soft and hard, (5, 8) soft and hard. Writes
@@ -122,7 +124,7 @@ COHERENT = "coherent"
 TAGS: dict[str, dict] = {
     "": dict(arms=("direct", "wta", "mcl", "direct_unimodal"), cells={}, diag={}),
     "coherent": dict(
-        arms=("direct", "mcl", "direct_unimodal", "mcl_long"),
+        arms=("direct", "mcl", "direct_unimodal", "mcl_long", "wta"),
         cells={
             "mcl": (
                 (5, 4, "hard"),
@@ -130,8 +132,10 @@ TAGS: dict[str, dict] = {
                 (5, 8, COHERENT),
                 (5, 1, None),
                 (5, 8, "hard"),
+                (0, 1, None),
             ),
             "mcl_long": ((5, 4, "hard"), (5, 8, "hard"), (5, 8, COHERENT), (5, 1, None)),
+            "wta": ((5, 8, "soft"), (5, 1, None), (0, 1, None), (5, 8, COHERENT)),
         },
         diag={"mcl": ((5, 4, "hard"), (5, 4, COHERENT)), "mcl_long": ((5, 4, "hard"),)},
     ),
@@ -550,6 +554,10 @@ def report(lay: Layout, grasps: list[dict] | None = None) -> None:
             ((5, 8, "hard"), (5, 8, "soft")),
             ((5, 4, "hard"), (5, 1, None)),
             ((5, 8, "hard"), (5, 4, "hard")),
+            ((5, 4, "hard"), (0, 1, None)),
+            ((5, 8, "soft"), (0, 1, None)),
+            ((5, 8, "soft"), (5, 1, None)),
+            ((5, 8, COHERENT), (5, 8, "soft")),
         ):
             ka, kb = (arm, *a), (arm, *b)
             if ka in pooled and kb in pooled:
