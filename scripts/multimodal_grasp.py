@@ -85,6 +85,8 @@ COMMON = (
     f"task.control_mode={CONTROL}",
     "task.state_features=pickcube_pose",
 )
+MCL = (*DESIGN_CANDIDATES["geometry_wta_deep"], "loss.lambda_bc=0.0", "ablation.aggregation=hard")
+"""Multiple-choice learning's overrides (the ``mcl`` arm; ``mcl_long`` trains it longer)."""
 ARMS: dict[str, dict] = {
     "direct": dict(model="direct", data="two_grasp", extra=(), budget=(0, 1)),
     "wta": dict(
@@ -93,26 +95,11 @@ ARMS: dict[str, dict] = {
         extra=DESIGN_CANDIDATES["geometry_wta_deep"],
         budget=(5, 8),
     ),
-    "mcl": dict(
-        model="mpcot",
-        data="two_grasp",
-        extra=(
-            *DESIGN_CANDIDATES["geometry_wta_deep"],
-            "loss.lambda_bc=0.0",
-            "ablation.aggregation=hard",
-        ),
-        budget=(5, 4),
-    ),
+    "mcl": dict(model="mpcot", data="two_grasp", extra=MCL, budget=(5, 4)),
     "mcl_long": dict(
         model="mpcot",
         data="two_grasp",
-        extra=(
-            *DESIGN_CANDIDATES["geometry_wta_deep"],
-            "loss.lambda_bc=0.0",
-            "ablation.aggregation=hard",
-            "optim.steps=6000",
-            "optim.decay_steps=6000",
-        ),
+        extra=(*MCL, "optim.steps=6000", "optim.decay_steps=6000"),
         budget=(5, 4),
     ),
     "direct_unimodal": dict(model="direct", data="one_grasp", extra=(), budget=(0, 1)),
@@ -541,6 +528,10 @@ def report(lay: Layout, grasps: list[dict] | None = None) -> None:
             else "-"
         )
         md.append(f"| {_name(*key)} | {s} | {lo:.2f}-{hi:.2f} | {seeds} | {test} |")
+
+    def pair_line(ka: tuple, kb: tuple) -> str:
+        return f"- {_name(*ka)} vs {_name(*kb)}: {mcnemar_text(flat(ka), flat(kb))}"
+
     md += ["", "Paired tests within an MPCoT checkpoint (same seeds):", ""]
     for arm in arms:
         if ARMS[arm]["model"] == "direct":
@@ -561,9 +552,9 @@ def report(lay: Layout, grasps: list[dict] | None = None) -> None:
         ):
             ka, kb = (arm, *a), (arm, *b)
             if ka in pooled and kb in pooled:
-                md.append(f"- {_name(*ka)} vs {_name(*kb)}: {mcnemar_text(flat(ka), flat(kb))}")
+                md.append(pair_line(ka, kb))
     longer = [
-        f"- {_name(*ka)} vs {_name(*kb)}: {mcnemar_text(flat(ka), flat(kb))}"
+        pair_line(ka, kb)
         for ka, kb in ((("mcl_long", *c), ("mcl", *c)) for c in lay.cells("mcl_long"))
         if ka in pooled and kb in pooled
     ]
