@@ -311,8 +311,9 @@ def generate_demos(
         robot_uids: ManiSkill robot to plan and record with (default: the registry's robot for
             ``obs_mode``). Record a state set with the rgb robot (``"panda_wristcam"``) to
             render its cameras later (``mpcot demos --render-from``) without a robot mismatch.
-        grasp_modes: 2 makes PickCube's grasp a per-seed coin flip between two equally good
-            grasps (multimodal demonstrations; ``metadata.json`` counts each mode).
+        grasp_modes: 2 makes PickCube's grasp (PickCubeObstacle's route round the box) a
+            per-seed coin flip between two equally good ones (multimodal demonstrations;
+            ``metadata.json`` counts each mode).
 
     Returns:
         The demo set's metadata (also in ``<out>/metadata.json``).
@@ -618,8 +619,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=int,
         choices=(1, 2),
         default=1,
-        help="2: each PickCube seed's grasp is a coin flip between two equally good grasps "
-        "(multimodal demonstrations); default 1, ManiSkill's planner",
+        help="2: each PickCube seed's grasp (PickCubeObstacle: its route, left or right of the "
+        "box) is a coin flip between two equally good ones (multimodal demonstrations); "
+        "default 1, ManiSkill's planner (PickCubeObstacle: the left route)",
     )
     parser.add_argument(
         "--robot",

@@ -40,17 +40,20 @@ from mani_skill.trajectory.utils.actions import conversion as action_conversion
 from mani_skill.utils import common
 from tensordict import NonTensorStack, TensorDict
 
+from mpcot_rl.envs import obstacle  # registers the project's task variants with ManiSkill
 from mpcot_rl.envs.tasks import SUPPORTED_CONTROL_MODES
 
 logger = logging.getLogger(__name__)
 
 __all__ = [
     "GRASP_MODE_TASKS",
+    "PROJECT_SOLUTIONS",
     "EpisodeOutcome",
     "ExpertEpisodeMaker",
     "grasp_mode_of_seed",
     "make_maniskill_env",
     "solve_pick_cube",
+    "solve_pick_cube_obstacle",
 ]
 
 #: Large enough never to truncate a demo; demo episode ends are set from the demo itself.
@@ -69,13 +72,15 @@ class EpisodeOutcome:
     message: str = ""
     plan_steps: int = 0
     num_steps: int = 0
-    #: which grasp the planner was told to take (demo sets made with ``grasp_modes > 1``)
+    #: which grasp (PickCube) or route (PickCubeObstacle) the planner was told to take (demo
+    #: sets made with ``grasp_modes > 1``)
     grasp_mode: int | None = None
     seconds: dict[str, float] = dataclasses.field(default_factory=dict)
 
 
-GRASP_MODE_TASKS = ("PickCube",)
-"""Tasks whose expert can be told which grasp to take (``grasp_modes > 1``)."""
+GRASP_MODE_TASKS = ("PickCube", "PickCubeObstacle")
+"""Tasks whose expert can be told which of two modes to take (``grasp_modes > 1``): PickCube's
+grasp (:func:`solve_pick_cube`), PickCubeObstacle's route (:func:`solve_pick_cube_obstacle`)."""
 
 
 def check_grasp_modes(task: str, modes: int) -> None:
@@ -84,7 +89,7 @@ def check_grasp_modes(task: str, modes: int) -> None:
         raise ValueError(f"grasp_modes must be 1 or 2, got {modes!r}")
     if modes > 1 and task not in GRASP_MODE_TASKS:
         raise ValueError(
-            f"grasp_modes={modes} needs a task whose grasp can be chosen "
+            f"grasp_modes={modes} needs a task whose mode (grasp or route) can be chosen "
             f"({', '.join(GRASP_MODE_TASKS)}), got {task}"
         )
 
@@ -169,6 +174,79 @@ def solve_pick_cube(env: gym.Env, seed: int, *, quarter_turns: int = 0) -> Any:
         return planner.move_to_pose_with_screw(sapien.Pose(base.goal_site.pose.sp.p, grasp_pose.q))
     finally:
         planner.close()
+
+
+ROUTE_CLEARANCE = 0.16
+"""How far to the side of the box's centre (m, along ``y``) PickCubeObstacle's expert passes."""
+
+
+def solve_pick_cube_obstacle(env: gym.Env, seed: int, *, mode: int = 0) -> Any:
+    """A plan for PickCubeObstacle that passes the box on the left (``mode=0``) or right (``1``).
+
+    The box is added to the planner's collision scene. The gripper moves sideways to
+    :data:`ROUTE_CLEARANCE` beside the box at 15 cm, past the box at 10 cm (3.5 cm in front of the
+    cube's centre), then reaches, grasps, closes and carries to the goal as ManiSkill's PickCube
+    solution does, all with screw motions. The mean of the two routes runs into the box
+    (``tests/test_obstacle.py``).
+
+    Args:
+        env: a PickCubeObstacle env in ``pd_joint_pos`` (ManiSkill's gymnasium API).
+        seed: the episode's seed (the env is reset with it).
+        mode: 0 passes the box on the ``+y`` side, 1 on the ``-y`` side.
+
+    Returns:
+        What ManiSkill's planner returns for the last motion (``-1`` when it found no path).
+    """
+    import sapien
+    from mani_skill.examples.motionplanning.base_motionplanner.utils import (
+        compute_grasp_info_by_obb,
+        get_actor_obb,
+    )
+    from mani_skill.examples.motionplanning.panda.motionplanner import (
+        PandaArmMotionPlanningSolver,
+    )
+
+    if mode not in (0, 1):
+        raise ValueError(f"PickCubeObstacle's route mode must be 0 (left) or 1 (right), got {mode}")
+    env.reset(seed=seed)
+    base = env.unwrapped
+    planner = PandaArmMotionPlanningSolver(
+        env,
+        debug=False,
+        vis=False,
+        base_pose=base.agent.robot.pose,
+        visualize_target_grasp_pose=False,
+        print_env_info=False,
+    )
+    try:
+        box = base.obstacle.pose.sp.p
+        planner.add_box_collision(2 * np.asarray(obstacle.OBSTACLE_HALF_SIZE), sapien.Pose(box))
+        approaching = np.array([0.0, 0.0, -1.0])
+        closing = base.agent.tcp.pose.to_transformation_matrix()[0, :3, 1].cpu().numpy()
+        grasp = compute_grasp_info_by_obb(
+            get_actor_obb(base.cube), approaching=approaching, target_closing=closing, depth=0.025
+        )
+        cube = base.cube.pose.sp.p
+        grasp_pose = base.agent.build_grasp_pose(approaching, grasp["closing"], cube)
+        side = box[1] + (ROUTE_CLEARANCE if mode == 0 else -ROUTE_CLEARANCE)
+        start = base.agent.tcp.pose.sp.p
+        for pose in (
+            sapien.Pose([start[0], side, 0.15], grasp_pose.q),  # beside the box
+            sapien.Pose([cube[0] + 0.035, side, 0.10], grasp_pose.q),  # past it
+            grasp_pose * sapien.Pose([0, 0, -0.05]),  # reach
+            grasp_pose,
+        ):
+            if planner.move_to_pose_with_screw(pose) == -1:
+                return -1
+        planner.close_gripper()
+        return planner.move_to_pose_with_screw(sapien.Pose(base.goal_site.pose.sp.p, grasp_pose.q))
+    finally:
+        planner.close()
+
+
+PROJECT_SOLUTIONS = {"PickCubeObstacle-v1": solve_pick_cube_obstacle}
+"""Motion-planning solutions of the project's own task variants (ManiSkill ships the others'):
+``env_id -> solve(env, seed, *, mode)``."""
 
 
 class _ActionLog(gym.Wrapper):
@@ -308,10 +386,12 @@ class ExpertEpisodeMaker:
         robot_uids: ManiSkill robot; ``None`` takes the registry's (``panda_wristcam`` in rgb
             mode, for the wrist camera). Planning, conversion and recording share it.
         reward_mode: ManiSkill reward mode of the recorded rewards (``None``: the task's).
-        grasp_modes: 1 plans with ManiSkill's solution; 2 (tasks in
-            :data:`GRASP_MODE_TASKS`) makes each seed's grasp a coin flip
-            (:func:`grasp_mode_of_seed`) between ManiSkill's grasp and the one across the other
-            faces (:func:`solve_pick_cube`): multimodal demonstrations.
+        grasp_modes: 1 plans with ManiSkill's solution (PickCubeObstacle: its left route); 2
+            (tasks in :data:`GRASP_MODE_TASKS`) makes each seed's mode a coin flip
+            (:func:`grasp_mode_of_seed`): PickCube's grasp between ManiSkill's and the one
+            across the other faces (:func:`solve_pick_cube`), PickCubeObstacle's route between
+            the left and the right of the box (:func:`solve_pick_cube_obstacle`): multimodal
+            demonstrations.
     """
 
     def __init__(
@@ -330,8 +410,8 @@ class ExpertEpisodeMaker:
         spec = get_task(task)
         check_grasp_modes(spec.name, grasp_modes)
         self.grasp_modes = grasp_modes
-        if spec.env_id not in MP_SOLUTIONS:
-            raise ValueError(f"{spec.env_id} has no ManiSkill motion-planning solution")
+        if spec.env_id not in MP_SOLUTIONS and spec.env_id not in PROJECT_SOLUTIONS:
+            raise ValueError(f"{spec.env_id} has no motion-planning solution")
         if control_mode not in SUPPORTED_CONTROL_MODES:
             raise ValueError(
                 f"control mode {control_mode!r} is not reachable by ManiSkill's conversion; "
@@ -342,7 +422,8 @@ class ExpertEpisodeMaker:
         reward_mode = reward_mode or spec.default_reward_mode
         self.env_id = spec.env_id
         self.control_mode = control_mode
-        self.solve = MP_SOLUTIONS[spec.env_id]
+        self.solve = MP_SOLUTIONS.get(spec.env_id)
+        self.solve_mode = PROJECT_SOLUTIONS.get(spec.env_id)
         make = dict(
             obs_mode="none",
             image_size=image_size,
@@ -369,12 +450,25 @@ class ExpertEpisodeMaker:
         )
         self.instruction = self.recorder.env.instruction
 
-    def plan(self, seed: int) -> tuple[np.ndarray | None, str | None, str]:
-        """Joint-position actions of the motion plan, or ``(None, reason, message)``."""
+    def plan(self, seed: int, mode: int | None = None) -> tuple[np.ndarray | None, str | None, str]:
+        """Joint-position actions of the motion plan, or ``(None, reason, message)``.
+
+        Args:
+            seed: the episode's seed.
+            mode: the grasp / route mode to plan (``None``: the seed's,
+                :func:`grasp_mode_of_seed`); for tasks in :data:`GRASP_MODE_TASKS` only.
+        """
+        if mode is None:
+            mode = grasp_mode_of_seed(seed, self.grasp_modes)
+        elif self.env_id != "PickCube-v1" and self.solve_mode is None:
+            raise ValueError(f"{self.env_id} has one mode; mode must be None, got {mode}")
+        elif mode not in (0, 1):
+            raise ValueError(f"mode must be 0 or 1 (the two grasps or routes), got {mode}")
         try:
-            if self.grasp_modes > 1:
-                turns = grasp_mode_of_seed(seed, self.grasp_modes)
-                res = solve_pick_cube(self.joint_env, seed, quarter_turns=turns)
+            if self.solve_mode is not None:
+                res = self.solve_mode(self.joint_env, seed, mode=mode)
+            elif self.grasp_modes > 1 or mode:
+                res = solve_pick_cube(self.joint_env, seed, quarter_turns=mode)
             else:
                 res = self.solve(self.joint_env, seed=seed, debug=False, vis=False)
         except Exception as err:  # mplib and the solutions raise bare exceptions
@@ -397,6 +491,17 @@ class ExpertEpisodeMaker:
         if not info or not _flag(info.get("success", False)):
             return None
         return np.stack(self.target_env.actions)
+
+    def replay_joint_actions(self, seed: int, actions: np.ndarray) -> bool:
+        """Whether ``pd_joint_pos`` ``actions`` from a reset with ``seed`` ever reach success.
+
+        For checks of plans the expert never made, e.g. the mean of two modes' plans.
+        """
+        self.joint_env.reset(seed=seed)
+        success = False
+        for action in np.asarray(actions, dtype=np.float32):
+            success = _flag(self.joint_env.step(action)[-1]["success"]) or success
+        return success
 
     def make(self, seed: int) -> tuple[EpisodeOutcome, TensorDict | None]:
         """Plan, convert and record the episode of ``seed``.

@@ -449,6 +449,8 @@ class ManiSkillEnv(EnvBase):
         import mani_skill.envs  # noqa: F401  (registers the tasks)
         from mani_skill.utils.registration import REGISTERED_ENVS
 
+        from .obstacle import PickCubeObstacleEnv  # noqa: F401  (registers the project's variants)
+
         if spec.env_id not in REGISTERED_ENVS:
             raise ValueError(
                 f"{spec.name}: {spec.env_id!r} is not registered in the installed ManiSkill"

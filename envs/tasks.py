@@ -240,7 +240,8 @@ class TaskSpec:
         obj_description: which object ``obj_pose`` is, in words.
         goal_description: what ``goal_pose`` is, in words.
         has_motion_planner: whether ManiSkill 3.0.1 ships a motion-planning solution
-            (``mani_skill.examples.motionplanning.panda``) for the task.
+            (``mani_skill.examples.motionplanning.panda``) for the task, or the project does
+            (:data:`mpcot_rl.collectors.expert.PROJECT_SOLUTIONS`, for its own task variants).
         num_arms: 1, or 2 for bimanual tasks (actions of both arms flattened to one vector,
             left arm first).
         robot_uids: ManiSkill robot for ``obs_mode="state"`` (the task's registered default).
@@ -773,6 +774,31 @@ for _spec in (
         goal_description="the bin's centre",
         has_motion_planner=True,
         grasp_info_key="is_obj_grasped",
+    ),
+    # the project's own variant (mpcot_rl.envs.obstacle registers it with ManiSkill)
+    TaskSpec(
+        name="PickCubeObstacle",
+        env_id="PickCubeObstacle-v1",
+        instruction="pick up the red cube behind the blue box and move it to the goal position",
+        success_condition=(
+            "the red cube's centre is within 0.025 m (Euclidean) of the goal position and "
+            f"{_STATIC_ROBOT}"
+        ),
+        default_control_mode="pd_ee_delta_pos",
+        eval_horizon=200,
+        horizon_source=(
+            "the project's variant (mpcot_rl.envs.obstacle; registered default 200): about "
+            "1.4 x the longest demo of the two-route expert"
+        ),
+        obj_actor="cube",
+        goal="goal_site",
+        goal_kind="position",
+        obj_description="the red cube (0.02 m half size), spawned behind a fixed box",
+        goal_description="the goal position, 0.10-0.25 m above the cube's start",
+        has_motion_planner=True,
+        grasp_info_key="is_grasped",
+        feature_sets=(_PICKCUBE_RELATIVE, _PICKCUBE_JOINT, _PICKCUBE_POSE),
+        progress_family="pick_place",
     ),
 ):
     register_task(_spec)

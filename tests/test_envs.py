@@ -57,6 +57,8 @@ def test_every_task_has_instruction_success_condition_and_conventions(name: str)
     import mani_skill.envs  # noqa: F401
     from mani_skill.utils.registration import REGISTERED_ENVS
 
+    import mpcot_rl.envs.obstacle  # noqa: F401  (the project's own task variants)
+
     spec = get_task(name)
     assert spec.env_id in REGISTERED_ENVS
     assert len(spec.instruction.split()) >= 4
@@ -102,9 +104,13 @@ def test_registry_values_from_the_issue() -> None:
 def test_motion_planner_flags_match_maniskill() -> None:
     from mani_skill.examples.motionplanning.panda.run import MP_SOLUTIONS
 
+    from mpcot_rl.collectors.expert import PROJECT_SOLUTIONS
+
+    assert not set(PROJECT_SOLUTIONS) & set(MP_SOLUTIONS)  # the project's own variants only
     for name in list_tasks():
         spec = get_task(name)
-        assert spec.has_motion_planner == (spec.env_id in MP_SOLUTIONS), name
+        planned = spec.env_id in MP_SOLUTIONS or spec.env_id in PROJECT_SOLUTIONS
+        assert spec.has_motion_planner == planned, name
 
 
 def test_unknown_task_error_lists_registered_tasks() -> None:

@@ -1,0 +1,502 @@
+"""Two routes round an obstacle, whose average fails: can latent paths pick one? (issue 9).
+
+The two-grasp PickCube study (``scripts/multimodal_grasp.py``) found that its modes cost the
+direct policy nothing (one-grasp control 145 vs two-grasp 143 of 300), so there was nothing for
+paths to win back. This study uses modes whose average fails by construction:
+``PickCubeObstacle`` (:mod:`mpcot_rl.envs.obstacle`) puts a fixed box between the gripper's start
+and the cube, and each demo seed's route passes it on the left or on the right (a coin flip,
+``mpcot demos --grasp-modes 2``); the mean of a seed's two routes runs into the box (checked
+below, ``--check-average``). Control ``pd_ee_delta_pos``, PickCube's recipe (features
+``pickcube_relative``), 100 demos; the evaluation episode is 1.2 x the longest demo.
+
+Arms (three training seeds each, checkpoints chosen on 50 validation seeds every 500 steps):
+
+- ``direct_one_route``: the control, the direct policy on 100 demos of the left route only:
+  what the direct policy can do without multimodality. It runs first: the question is whether
+  two routes cost the direct policy anything.
+- ``direct``: the direct policy on the two-route demos (L1 regression: the per-dimension median).
+- ``mcl``: multiple-choice learning (winner-takes-all branch BC only, hard choice of the
+  scorer's top path), chosen at (5, 4) hard; cells (5, 4) hard, (5, 4) coherent, (5, 8) hard,
+  (5, 8) coherent, (5, 1), (0, 1).
+
+Evaluation: 100 seeds (10000-10099) per training seed, the same for every cell. Writes
+``docs/results/obstacle_routes.{csv,md,png}`` (pooled and per-seed successes, Wilson intervals,
+McNemar tests on the same seeds). Resumable: demos, training and every cell check the disk.
+
+Diagnostics (``--diagnose``): which way each policy goes. On the first 30 evaluation seeds per
+training seed the episodes are rolled out again; from the state, the side of the box on which
+the gripper first passes its front face (``left`` / ``right``), or ``blocked`` when it never
+gets past; written to ``docs/results/obstacle_routes_routes.csv`` and tabled in the report.
+
+Usage::
+
+    nice .venv/bin/python scripts/obstacle_routes.py --check-average   # the premise, ~1 min
+    nice .venv/bin/python scripts/obstacle_routes.py                   # ~1.5 h on 2 cores
+    nice .venv/bin/python scripts/obstacle_routes.py --arms direct_one_route,direct
+    .venv/bin/python scripts/obstacle_routes.py --report-only --diagnose
+    .venv/bin/python scripts/obstacle_routes.py --quick               # a few-minute smoke run
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import subprocess
+from pathlib import Path
+
+import numpy as np
+
+from mpcot_rl.envs.obstacle import OBSTACLE_HALF_SIZE, OBSTACLE_OFFSET
+from mpcot_rl.evaluation import evaluate_checkpoint
+from mpcot_rl.metrics import (
+    atomic_write_text,
+    cell_dir,
+    cell_success_once,
+    mcnemar_text,
+    wilson_interval,
+)
+from mpcot_rl.study import DESIGN_CANDIDATES, Setting, Study, StudyPlan
+
+TASK, DEMOS, SEEDS = "PickCubeObstacle", 100, (0, 1, 2)
+CONTROL = "pd_ee_delta_pos"
+MCL = (*DESIGN_CANDIDATES["geometry_wta_deep"], "loss.lambda_bc=0.0", "ablation.aggregation=hard")
+"""Multiple-choice learning's overrides, as in ``scripts/multimodal_grasp.py``."""
+ARMS: dict[str, dict] = {
+    "direct_one_route": dict(model="direct", data="one_route", extra=(), budget=(0, 1)),
+    "direct": dict(model="direct", data="two_route", extra=(), budget=(0, 1)),
+    "mcl": dict(model="mpcot", data="two_route", extra=MCL, budget=(5, 4)),
+}
+"""Each arm: variant, demo set, overrides and the budget its checkpoints are chosen at."""
+COHERENT = "coherent"
+"""A cell's aggregation ``"coherent"``: coherent chunk selection
+(:meth:`mpcot_rl.MPCoTPolicy.set_chunk_selection`)."""
+MPCOT_CELLS = (
+    (5, 4, "hard"),
+    (5, 4, COHERENT),
+    (5, 8, "hard"),
+    (5, 8, COHERENT),
+    (5, 1, None),
+    (0, 1, None),
+)
+"""The MPCoT cells (K, M, aggregation; None: a single path), in the order they are run."""
+DIAG_CELLS = ((5, 4, "hard"), (5, 1, None))
+DIAG_EPISODES = 30
+#: raw PickCube state (42-D) indices: TCP position, cube position
+_TCP, _CUBE = slice(19, 22), slice(29, 32)
+
+
+class Layout:
+    def __init__(self, quick: bool) -> None:
+        self.quick = quick
+        self.root = Path("outputs/obstacle") / ("quick" if quick else "")
+        self.data = Path("data") / ("quick" if quick else "")
+        self.report = self.root / "report" if quick else Path("docs/results")
+        self.demos = 4 if quick else DEMOS
+        self.seeds = (0,) if quick else SEEDS
+        self.episodes = 2 if quick else 100
+        self.val_every, self.val_episodes = (5, 2) if quick else (500, 50)
+
+    def data_dir(self, data: str) -> Path:
+        return self.data / ("obstacle" if data == "two_route" else "obstacle_one_route")
+
+    def demo_dir(self, data: str) -> Path:
+        return self.data_dir(data) / TASK
+
+    def study(self, data: str) -> Study:
+        plan = StudyPlan.quick() if self.quick else StudyPlan.default()
+        plan.work_dir = self.root
+        plan.data_dir = self.data_dir(data)
+        plan.settings = [Setting(TASK, self.demos)]
+        return Study(plan, show_progress=not self.quick)
+
+    def run(self, arm: str, seed: int) -> Path:
+        study = self.study(ARMS[arm]["data"])
+        return study.run_dir(study.plan.settings[0], "x", seed, design=f"ob-{arm}")
+
+    def cell(self, arm: str, seed: int, k: int, m: int, agg: str | None) -> Path:
+        return cell_dir(self.root / "cells", f"{arm}-s{seed}", (k, m), f"_{agg}" if agg else "")
+
+    def cells(self, arm: str) -> list[tuple[int, int, str | None]]:
+        return [(0, 1, None)] if ARMS[arm]["model"] == "direct" else list(MPCOT_CELLS)
+
+    def diag_cells(self, arm: str) -> list[tuple[int, int, str | None]]:
+        return [(0, 1, None)] if ARMS[arm]["model"] == "direct" else list(DIAG_CELLS)
+
+
+def ensure_demos(lay: Layout, data: str) -> Path:
+    from mpcot_rl.collectors import generate_demos
+
+    out = lay.demo_dir(data)
+    meta = out / "metadata.json"
+    if not (meta.exists() and json.loads(meta.read_text())["num_episodes"] >= lay.demos):
+        generate_demos(
+            TASK,
+            lay.demos,
+            out,
+            control_mode=CONTROL,
+            grasp_modes=2 if data == "two_route" else 1,
+            workers=2,
+            progress=not lay.quick,
+        )
+    return out
+
+
+def horizon(lay: Layout) -> int:
+    """1.2 x the longest two-route demo, in tens."""
+    meta = json.loads((lay.demo_dir("two_route") / "metadata.json").read_text())
+    return max(100, 10 * math.ceil(1.2 * meta["episode_length"]["max"] / 10))
+
+
+def train(lay: Layout, arm: str, seed: int) -> Path:
+    spec = ARMS[arm]
+    study = lay.study(spec["data"])
+    k, m = spec["budget"]
+    extra = [
+        f"task.max_episode_steps={horizon(lay)}",
+        *spec["extra"],
+        f"eval.every={lay.val_every}",
+        f"eval.episodes={lay.val_episodes}",
+        f"eval.budget=[{k},{m}]",
+    ]
+    variant = "direct" if spec["model"] == "direct" else "mpcot"
+    study.train(study.plan.settings[0], variant, seed, extra, design=f"ob-{arm}")
+    return lay.run(arm, seed) / "policy_best"
+
+
+def evaluate(lay: Layout, arm: str, k: int, m: int, agg: str | None, seed: int) -> None:
+    out = lay.cell(arm, seed, k, m, agg)
+    if (out / "summary.json").exists():
+        return
+    evaluate_checkpoint(
+        train(lay, arm, seed),  # done: returns the chosen checkpoint
+        episodes=lay.episodes,
+        workers=2,
+        budget=(k, m),
+        aggregation=None if agg == COHERENT else agg,
+        selection="coherent" if agg == COHERENT else "aggregate",
+        out_dir=out,
+        latency=False,
+        show_progress=not lay.quick,
+    )
+
+
+def route_of(state: np.ndarray) -> dict:
+    """Which side of the box an episode's gripper passes, from its raw states ``[T, 42]``.
+
+    The box stands :data:`~mpcot_rl.envs.obstacle.OBSTACLE_OFFSET` in front of the cube's start
+    (``+x``). The gripper has passed it when the TCP is behind the box's back face (towards the
+    cube); the side is the sign of the TCP's ``y`` relative to the box then. ``closest_cm`` is
+    the TCP's closest approach to the box's centre line in ``y`` while it is level with the box.
+
+    Examples:
+        >>> s = np.zeros((3, 42)); s[:, 29] = -0.17          # cube at x = -0.17, box at -0.08
+        >>> s[:, 19] = [0.0, -0.08, -0.15]; s[:, 20] = [0.0, 0.16, 0.16]
+        >>> route_of(s)["route"]
+        'left'
+        >>> s[:, 19] = [0.0, 0.0, -0.02]; route_of(s)["route"]
+        'blocked'
+    """
+    tcp, cube0 = state[:, _TCP], state[0, _CUBE]
+    box_x, box_y = cube0[0] + OBSTACLE_OFFSET, cube0[1]
+    behind = np.nonzero(tcp[:, 0] < box_x - OBSTACLE_HALF_SIZE[0])[0]
+    level = np.abs(tcp[:, 0] - box_x) <= OBSTACLE_HALF_SIZE[0] + 0.03
+    closest = float(np.abs(tcp[level, 1] - box_y).min()) if level.any() else float("nan")
+    if len(behind) == 0:
+        return dict(route="blocked", closest_cm=round(100 * closest, 1))
+    t = int(behind[0])
+    return dict(
+        route="left" if tcp[t, 1] > box_y else "right",
+        passed_step=t,
+        closest_cm=round(100 * closest, 1),
+    )
+
+
+def diagnose(lay: Layout, arms: list[str], rollout: bool = True) -> list[dict]:
+    """Per-episode routes of every finished run's diagnostic cells (cached per cell)."""
+    from mpcot_rl.evaluation import checkpoint_trajectories, episode_seeds
+
+    seeds = episode_seeds(2 if lay.quick else DIAG_EPISODES)
+    rows = []
+    for arm in arms:
+        for seed in lay.seeds:
+            run = lay.run(arm, seed)
+            if not (run / "DONE").exists():
+                continue
+            for k, m, agg in lay.diag_cells(arm):
+                cell = lay.cell(arm, seed, k, m, agg)
+                cache = cell.with_name(cell.name + "_routes.json")
+                if not cache.exists() and not rollout:
+                    continue
+                if not cache.exists():
+                    records, kept = checkpoint_trajectories(
+                        run / "policy_best",
+                        (k, m),
+                        seeds,
+                        aggregation=None if agg == COHERENT else agg,
+                        selection="coherent" if agg == COHERENT else "aggregate",
+                        workers=2,
+                    )
+                    got = []
+                    for r in records:
+                        state = kept[r.seed]["observation", "state"].numpy()
+                        got.append(dict(episode_seed=r.seed, success_once=int(r.success_once)))
+                        got[-1].update(route_of(state))
+                    atomic_write_text(cache, json.dumps(got))
+                for g in json.loads(cache.read_text()):
+                    rows.append(
+                        dict(arm=arm, train_seed=seed, K=k, M=m, aggregation=agg or "single", **g)
+                    )
+    return rows
+
+
+def check_average(lay: Layout, seeds: range) -> dict:
+    """Plan both routes of each seed and replay their mean (joint targets, the shorter plan held
+    at its end): how often each route and the mean route succeed."""
+    from mpcot_rl.collectors.expert import ExpertEpisodeMaker
+
+    maker = ExpertEpisodeMaker(TASK, control_mode="pd_joint_pos", obs_mode="state", grasp_modes=2)
+    counts = dict(seeds=0, left=0, right=0, both=0, mean_route=0)
+    try:
+        for seed in seeds:
+            counts["seeds"] += 1
+            plans = [maker.plan(seed, mode=mode)[0] for mode in (0, 1)]
+            ok = [p is not None and maker.replay_joint_actions(seed, p) for p in plans]
+            counts["left"] += ok[0]
+            counts["right"] += ok[1]
+            if all(ok):
+                counts["both"] += 1
+                n = max(len(p) for p in plans)
+                held = [np.concatenate([p, np.repeat(p[-1:], n - len(p), 0)]) for p in plans]
+                counts["mean_route"] += maker.replay_joint_actions(seed, (held[0] + held[1]) / 2)
+    finally:
+        maker.close()
+    lay.report.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(lay.report / "obstacle_routes_average.json", json.dumps(counts) + "\n")
+    return counts
+
+
+def _name(arm: str, k: int, m: int, agg: str | None) -> str:
+    if ARMS[arm]["model"] == "direct":
+        return f"{arm} (0, 1)"
+    return f"{arm} ({k}, {m})" + (f" {agg}" if agg else "")
+
+
+def _route_table(rows: list[dict], per_seed: int) -> list[str]:
+    if not rows:
+        return []
+    out = [
+        "",
+        "## Which way each policy goes",
+        "",
+        f"First {per_seed} evaluation seeds per training seed, rolled out again: the side of the "
+        "box on which the gripper first gets behind it, or `blocked` when it never does; the "
+        "closest approach (cm) of the TCP to the box's centre line while level with it "
+        "(median; the demos pass at 16 cm, the box is 4 cm to each side). Successes are of "
+        "these episodes.",
+        "",
+        "| cell | episodes | left | right | blocked | successes | successes left / right "
+        "| median closest approach (cm) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    groups: dict[tuple, list[dict]] = {}
+    for r in rows:
+        agg = None if r["aggregation"] == "single" else r["aggregation"]
+        groups.setdefault((r["arm"], r["K"], r["M"], agg), []).append(r)
+    for key, rs in groups.items():
+        by = {side: [r for r in rs if r["route"] == side] for side in ("left", "right", "blocked")}
+        closest = [r["closest_cm"] for r in rs if not math.isnan(r["closest_cm"])]
+        out.append(
+            f"| {_name(*key)} | {len(rs)} | {len(by['left'])} | {len(by['right'])} | "
+            f"{len(by['blocked'])} | {sum(r['success_once'] for r in rs)} | "
+            f"{sum(r['success_once'] for r in by['left'])} / "
+            f"{sum(r['success_once'] for r in by['right'])} | "
+            f"{np.median(closest):.1f} |"
+            if closest
+            else f"| {_name(*key)} | {len(rs)} | - | - | - | - | - | - |"
+        )
+    return out
+
+
+def report(lay: Layout, arms: list[str], routes: list[dict] | None = None) -> None:
+    commit = subprocess.run(
+        ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True
+    ).stdout.strip()
+    lay.report.mkdir(parents=True, exist_ok=True)
+    rows, pooled = [], {}
+    for arm in arms:
+        for k, m, agg in lay.cells(arm):
+            per_seed = {}
+            for seed in lay.seeds:
+                outcome = cell_success_once(lay.cell(arm, seed, k, m, agg))
+                if outcome is None:
+                    continue
+                per_seed[seed] = outcome
+                rows.append(
+                    dict(
+                        task=TASK,
+                        demos=lay.demos,
+                        arm=arm,
+                        train_seed=seed,
+                        K=k,
+                        M=m,
+                        aggregation=agg or "single",
+                        episodes=len(outcome),
+                        successes_once=sum(outcome.values()),
+                    )
+                )
+            if len(per_seed) == len(lay.seeds):
+                pooled[(arm, k, m, agg)] = per_seed
+    if not rows:
+        return
+    with open(lay.report / "obstacle_routes.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+
+    def flat(key) -> list[int]:
+        return [v for seed in lay.seeds for _, v in sorted(pooled[key][seed].items())]
+
+    n = lay.episodes * len(lay.seeds)
+    md = [
+        "# PickCubeObstacle: two routes whose average fails (issue 9)",
+        "",
+        f"Regenerate: `nice .venv/bin/python scripts/obstacle_routes.py` (commit `{commit}`). "
+        f"{lay.demos} `pd_ee_delta_pos` demos per set, each seed's route round the box a coin "
+        "flip between left and right (`mpcot demos --grasp-modes 2`; the `direct_one_route` "
+        f"control: the left route only), features `pickcube_relative`, episodes of "
+        f"{horizon(lay)} steps, checkpoints chosen on {lay.val_episodes} validation seeds every "
+        f"{lay.val_every} steps, {lay.episodes} evaluation seeds from 10000 per training seed "
+        "(the same for every cell). Arms are described in the script's docstring.",
+    ]
+    average = lay.report / "obstacle_routes_average.json"
+    if average.exists():
+        c = json.loads(average.read_text())
+        md += [
+            "",
+            f"The premise (`--check-average`, seeds 0-{c['seeds'] - 1}): the left route succeeds "
+            f"on {c['left']} and the right on {c['right']} of {c['seeds']} seeds; replaying the "
+            f"mean of a seed's two plans (joint targets) succeeds on {c['mean_route']} of the "
+            f"{c['both']} seeds where both do.",
+        ]
+    md += [
+        "",
+        f"| cell | successes of {n} | 95 % interval | per training seed | vs direct (McNemar) |",
+        "|---|---|---|---|---|",
+    ]
+    direct_key = ("direct", 0, 1, None)
+    for key in pooled:
+        s = sum(flat(key))
+        lo, hi = wilson_interval(s, n)
+        seeds = " / ".join(str(sum(pooled[key][x].values())) for x in lay.seeds)
+        test = (
+            mcnemar_text(flat(key), flat(direct_key))
+            if direct_key in pooled and key != direct_key
+            else "-"
+        )
+        md.append(f"| {_name(*key)} | {s} | {lo:.2f}-{hi:.2f} | {seeds} | {test} |")
+    pairs = [
+        (("direct_one_route", 0, 1, None), direct_key),
+        *(
+            (("mcl", *a), ("mcl", *b))
+            for a, b in (
+                ((5, 4, COHERENT), (5, 4, "hard")),
+                ((5, 8, COHERENT), (5, 8, "hard")),
+                ((5, 8, "hard"), (5, 4, "hard")),
+                ((5, 4, "hard"), (5, 1, None)),
+                ((5, 4, "hard"), (0, 1, None)),
+            )
+        ),
+    ]
+    lines = [
+        f"- {_name(*ka)} vs {_name(*kb)}: {mcnemar_text(flat(ka), flat(kb))}"
+        for ka, kb in pairs
+        if ka in pooled and kb in pooled
+    ]
+    if lines:
+        md += ["", "Paired tests (same evaluation seeds):", "", *lines]
+    if routes:
+        with open(lay.report / "obstacle_routes_routes.csv", "w", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=sorted({k for r in routes for k in r}))
+            writer.writeheader()
+            writer.writerows(routes)
+        md += _route_table(routes, 2 if lay.quick else DIAG_EPISODES)
+    atomic_write_text(lay.report / "obstacle_routes.md", "\n".join(md) + "\n")
+    _plot(lay, pooled, n)
+
+
+def _plot(lay: Layout, pooled: dict, n: int) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    labels = [_name(*key) for key in pooled]
+    wins = [sum(sum(v.values()) for v in pooled[key].values()) for key in pooled]
+    rates = [w / n for w in wins]
+    bounds = [wilson_interval(w, n) for w in wins]
+    err = [
+        [r - lo for r, (lo, _) in zip(rates, bounds, strict=True)],
+        [hi - r for r, (_, hi) in zip(rates, bounds, strict=True)],
+    ]
+    fig, ax = plt.subplots(figsize=(7, 0.35 * len(labels) + 1.2))
+    ax.barh(labels[::-1], rates[::-1], xerr=[e[::-1] for e in err], color="tab:blue", capsize=3)
+    ax.set_xlim(0, 1)
+    ax.set_xlabel(
+        f"success once ({n} episodes: {len(lay.seeds)} training seeds x {lay.episodes}; "
+        "95 % Wilson bars)"
+    )
+    ax.set_title("PickCubeObstacle, two-route demonstrations")
+    fig.tight_layout()
+    fig.savefig(lay.report / "obstacle_routes.png", dpi=110)
+    plt.close(fig)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--report-only", action="store_true")
+    parser.add_argument(
+        "--arms", default=",".join(ARMS), help=f"of {', '.join(ARMS)}, in this order"
+    )
+    parser.add_argument(
+        "--diagnose", action="store_true", help="also the route diagnostics (cached per cell)"
+    )
+    parser.add_argument(
+        "--check-average",
+        type=int,
+        nargs="?",
+        const=20,
+        default=None,
+        metavar="SEEDS",
+        help="plan both routes on seeds 0..SEEDS-1 (default 20) and replay their mean, then stop",
+    )
+    args = parser.parse_args()
+    arms = [a for a in args.arms.split(",") if a]
+    bad = [a for a in arms if a not in ARMS]
+    if bad:
+        parser.error(f"unknown arms {bad}; choose from {', '.join(ARMS)}")
+    lay = Layout(args.quick)
+    if args.check_average is not None:
+        if args.check_average < 1:
+            parser.error(f"--check-average needs at least 1 seed, got {args.check_average}")
+        print(check_average(lay, range(args.check_average)))
+        return
+    if not args.report_only:
+        ensure_demos(lay, "two_route")
+        for arm in arms:
+            ensure_demos(lay, ARMS[arm]["data"])
+            for seed in lay.seeds:
+                train(lay, arm, seed)
+            for k, m, agg in lay.cells(arm):
+                for seed in lay.seeds:
+                    evaluate(lay, arm, k, m, agg, seed)
+                report(lay, list(ARMS))
+    routes = diagnose(lay, list(ARMS), rollout=args.diagnose)
+    report(lay, list(ARMS), routes)
+    print(f"wrote {lay.report / 'obstacle_routes.md'}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,119 @@
+"""PickCubeObstacle: a fixed box between the gripper and the cube, two routes round it.
+
+The task exists so that two demonstrated modes have a failing average (issue 9): these tests
+check the scene (the box stands where the cube's pose says), that the expert passes the box on
+the side it is told, that both routes succeed and that the mean of the two plans does not, and
+``scripts/obstacle_routes.py``'s reading of a route from raw states.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mpcot_rl.envs.obstacle import OBSTACLE_HALF_SIZE, OBSTACLE_OFFSET
+from mpcot_rl.envs.tasks import get_task, task_config_names
+
+SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "obstacle_routes.py"
+
+
+def _script():
+    spec = importlib.util.spec_from_file_location("obstacle_routes", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_the_task_is_one_registry_entry_and_one_yaml() -> None:
+    spec = get_task("PickCubeObstacle")
+    assert get_task("PickCubeObstacle-v1") is spec
+    assert task_config_names()["PickCubeObstacle"] == "pickcubeobstacle"
+    assert {f.name for f in spec.feature_sets} >= {"pickcube_relative", "pickcube_pose"}
+    assert spec.progress_family == "pick_place"
+
+
+@pytest.mark.sim
+def test_the_box_stands_in_front_of_the_cube_and_the_state_is_pickcubes() -> None:
+    from mpcot_rl.envs import ManiSkillEnv
+
+    env = ManiSkillEnv("PickCubeObstacle", privileged=True)
+    try:
+        for seed in (0, 1):
+            env.set_seed(seed)
+            td = env.reset()
+            assert td["observation", "state"].shape[-1] == 42
+            base = env.maniskill_env.unwrapped
+            cube = base.cube.pose.p.numpy()[0]
+            box = base.obstacle.pose.p.numpy()[0]
+            np.testing.assert_allclose(
+                box, [cube[0] + OBSTACLE_OFFSET, cube[1], OBSTACLE_HALF_SIZE[2]], atol=1e-6
+            )
+            tcp = base.agent.tcp.pose.p.numpy()[0]
+            assert tcp[0] > box[0] + OBSTACLE_HALF_SIZE[0]  # the box is between them
+            assert cube[0] < box[0] - OBSTACLE_HALF_SIZE[0]
+    finally:
+        env.close()
+
+
+@pytest.fixture(scope="module")
+def maker():
+    from mpcot_rl.collectors.expert import ExpertEpisodeMaker
+
+    m = ExpertEpisodeMaker(
+        "PickCubeObstacle", control_mode="pd_joint_pos", obs_mode="state", grasp_modes=2
+    )
+    yield m
+    m.close()
+
+
+@pytest.mark.sim
+def test_each_route_succeeds_and_their_mean_runs_into_the_box(maker) -> None:
+    seed = 0
+    plans = []
+    for mode in (0, 1):
+        actions, reason, message = maker.plan(seed, mode=mode)
+        assert actions is not None, (reason, message)
+        assert maker.replay_joint_actions(seed, actions)
+        plans.append(actions)
+    n = max(len(p) for p in plans)
+    held = [np.concatenate([p, np.repeat(p[-1:], n - len(p), 0)]) for p in plans]
+    assert not maker.replay_joint_actions(seed, (held[0] + held[1]) / 2)
+    with pytest.raises(ValueError, match=r"mode must be 0 or 1 \(the two grasps or routes\)"):
+        maker.plan(seed, mode=2)
+
+
+@pytest.mark.sim
+def test_recorded_demos_go_the_seeds_way_and_the_diagnostic_reads_it(maker) -> None:
+    from mpcot_rl.collectors.expert import grasp_mode_of_seed
+
+    script = _script()
+    seen = set()
+    for seed in range(4):
+        out, td = maker.make(seed)
+        assert out.ok, (out.reason, out.message)
+        mode = grasp_mode_of_seed(seed, 2)
+        assert out.grasp_mode == mode
+        route = script.route_of(td["observation", "state"].numpy())
+        assert route["route"] == ("left", "right")[mode]
+        assert route["closest_cm"] > 100 * (OBSTACLE_HALF_SIZE[1] + 0.05)  # clear of the box
+        seen.add(mode)
+    assert seen == {0, 1}  # seeds 0-3 hold both routes
+
+
+def test_the_route_reading_and_the_study_arms() -> None:
+    script = _script()
+    state = np.zeros((4, 42))
+    state[:, 29] = -0.17  # the cube, so the box's centre is at x = -0.08, y = 0
+    state[:, 19] = [0.0, -0.06, -0.10, -0.15]
+    state[:, 20] = [0.0, -0.16, -0.16, -0.16]
+    got = script.route_of(state)
+    assert got["route"] == "right" and got["passed_step"] == 2 and got["closest_cm"] == 16.0
+    state[:, 19] = [0.0, -0.03, -0.05, -0.06]  # pressed against the box's front face
+    assert script.route_of(state)["route"] == "blocked"
+    lay = script.Layout(quick=True)
+    assert lay.cells("direct") == [(0, 1, None)]
+    assert all(agg in (None, "hard", script.COHERENT) for _, _, agg in lay.cells("mcl"))
+    assert next(iter(script.ARMS)) == "direct_one_route"  # the control runs first
