@@ -125,6 +125,8 @@ class DemoConfig:
         grasp_modes: 1 for ManiSkill's planner; 2 for multimodal grasps
             (:class:`~mpcot_rl.collectors.expert.ExpertEpisodeMaker`). Left out of
             ``config.json`` when 1, so sets made before the option resume unchanged.
+        mode_assignment: how a seed's mode is drawn (``"coin"`` or ``"alternate"``,
+            :func:`~mpcot_rl.collectors.expert.grasp_mode_of_seed`); left out when ``"coin"``.
     """
 
     task: str
@@ -136,12 +138,15 @@ class DemoConfig:
     reward_mode: str
     seed_start: int = DEMO_SEED_START
     grasp_modes: int = 1
+    mode_assignment: str = "coin"
 
     def to_json(self) -> dict[str, Any]:
         """JSON-ready dict, with the format version."""
         record = dataclasses.asdict(self)
         if self.grasp_modes == 1:
             del record["grasp_modes"]
+        if self.mode_assignment == "coin":
+            del record["mode_assignment"]
         return {**record, "format_version": DEMO_FORMAT_VERSION}
 
 
@@ -190,11 +195,13 @@ def _make_config(
     seed_start: int,
     robot_uids: str | None = None,
     grasp_modes: int = 1,
+    mode_assignment: str = "coin",
 ) -> DemoConfig:
     spec = resolve_demo_task(task)
-    from mpcot_rl.collectors.expert import check_grasp_modes
+    from mpcot_rl.collectors.expert import check_grasp_modes, grasp_mode_of_seed
 
     check_grasp_modes(spec.name, grasp_modes)
+    grasp_mode_of_seed(0, grasp_modes, mode_assignment)  # checks the assignment
     if obs_mode not in _OBS_MODES:
         raise ValueError(f"obs_mode must be one of {_OBS_MODES}, got {obs_mode!r}")
     mode = control_mode or spec.default_control_mode
@@ -225,6 +232,7 @@ def _make_config(
         reward_mode=spec.default_reward_mode,
         seed_start=seed_start,
         grasp_modes=grasp_modes,
+        mode_assignment=mode_assignment,
     )
 
 
@@ -255,6 +263,7 @@ def _worker_init(config: dict[str, Any], episodes_dir: str, spawned: bool) -> No
         robot_uids=config["robot_uids"],
         reward_mode=config["reward_mode"],
         grasp_modes=config.get("grasp_modes", 1),
+        mode_assignment=config.get("mode_assignment", "coin"),
     )
     _WORKER["episodes_dir"] = Path(episodes_dir)
 
@@ -291,6 +300,7 @@ def generate_demos(
     progress: bool = True,
     robot_uids: str | None = None,
     grasp_modes: int = 1,
+    mode_assignment: str = "coin",
 ) -> dict[str, Any]:
     """Generate (or complete) a demo set of ``num_episodes`` successful expert episodes.
 
@@ -314,6 +324,8 @@ def generate_demos(
         grasp_modes: 2 makes PickCube's grasp (PickCubeObstacle's route round the box) a
             per-seed coin flip between two equally good ones (multimodal demonstrations;
             ``metadata.json`` counts each mode).
+        mode_assignment: ``"coin"`` (a seeded coin per seed) or ``"alternate"`` (``seed %
+            2``: as even a split as the dropped seeds allow), with ``grasp_modes=2``.
 
     Returns:
         The demo set's metadata (also in ``<out>/metadata.json``).
@@ -329,7 +341,14 @@ def generate_demos(
     if workers < 0:
         raise ValueError(f"workers must be >= 0, got {workers}")
     config = _make_config(
-        task, obs_mode, control_mode, image_size, seed_start, robot_uids, grasp_modes
+        task,
+        obs_mode,
+        control_mode,
+        image_size,
+        seed_start,
+        robot_uids,
+        grasp_modes,
+        mode_assignment,
     )
     max_attempts = max_attempts if max_attempts is not None else 4 * num_episodes + 10
     out = Path(out)
@@ -624,6 +643,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "default 1, ManiSkill's planner (PickCubeObstacle: the left route)",
     )
     parser.add_argument(
+        "--mode-assignment",
+        choices=("coin", "alternate"),
+        default="coin",
+        help="with --grasp-modes 2: each seed's mode from a seeded coin (default) or seed %% 2 "
+        "(alternate: as even a split as the dropped seeds allow)",
+    )
+    parser.add_argument(
         "--robot",
         default=None,
         help="ManiSkill robot to record with (default: the task's robot for --obs-mode); "
@@ -668,6 +694,7 @@ def _generate_from_args(args: argparse.Namespace) -> dict[str, Any]:
         progress=not args.no_progress,
         robot_uids=args.robot,
         grasp_modes=args.grasp_modes,
+        mode_assignment=args.mode_assignment,
     )
 
 

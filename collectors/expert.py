@@ -47,6 +47,7 @@ logger = logging.getLogger(__name__)
 
 __all__ = [
     "GRASP_MODE_TASKS",
+    "MODE_ASSIGNMENTS",
     "PROJECT_SOLUTIONS",
     "EpisodeOutcome",
     "ExpertEpisodeMaker",
@@ -94,24 +95,43 @@ def check_grasp_modes(task: str, modes: int) -> None:
         )
 
 
-def grasp_mode_of_seed(seed: int, modes: int) -> int:
-    """The grasp mode (``0 .. modes - 1``) of a demo seed: a coin independent of the scene.
+MODE_ASSIGNMENTS = ("coin", "alternate")
+"""How a demo seed's mode is drawn (:func:`grasp_mode_of_seed`)."""
 
-    The draw depends on the seed alone, so a demo set is reproducible and resumable, and the
+
+def grasp_mode_of_seed(seed: int, modes: int, assignment: str = "coin") -> int:
+    """The grasp / route mode (``0 .. modes - 1``) of a demo seed, independent of the scene.
+
+    The mode depends on the seed alone, so a demo set is reproducible and resumable, and the
     mode carries no information the observation has: given the initial state, the expert's
     actions are a mixture of ``modes`` behaviours (the multimodality of human demonstrations,
     which ManiSkill's motion planner, deterministic given the scene, lacks).
+
+    Args:
+        seed: the demo seed.
+        modes: how many modes (1: always 0).
+        assignment: ``"coin"``, a seeded coin per seed (a set's split is binomial: 56 / 44 of
+            100 for PickCube's seeds); ``"alternate"``, ``seed % modes`` (even: a set of
+            consecutive seeds is split as evenly as its dropped seeds allow). An L1-regression
+            policy learns the per-state median of the modes, which lies in the larger mode when
+            the split is uneven, so the split matters.
 
     Examples:
         >>> [grasp_mode_of_seed(s, 1) for s in range(4)]
         [0, 0, 0, 0]
         >>> sorted({grasp_mode_of_seed(s, 2) for s in range(20)})
         [0, 1]
+        >>> [grasp_mode_of_seed(s, 2, "alternate") for s in range(4)]
+        [0, 1, 0, 1]
     """
     if modes < 1:
         raise ValueError(f"grasp modes must be >= 1, got {modes}")
+    if assignment not in MODE_ASSIGNMENTS:
+        raise ValueError(f"mode assignment must be one of {MODE_ASSIGNMENTS}, got {assignment!r}")
     if modes == 1:
         return 0
+    if assignment == "alternate":
+        return seed % modes
     return int(np.random.default_rng([seed, 0x6D6F6465]).integers(modes))
 
 
@@ -392,6 +412,8 @@ class ExpertEpisodeMaker:
             across the other faces (:func:`solve_pick_cube`), PickCubeObstacle's route between
             the left and the right of the box (:func:`solve_pick_cube_obstacle`): multimodal
             demonstrations.
+        mode_assignment: how a seed's mode is drawn with ``grasp_modes > 1``
+            (:data:`MODE_ASSIGNMENTS`, :func:`grasp_mode_of_seed`).
     """
 
     def __init__(
@@ -404,12 +426,15 @@ class ExpertEpisodeMaker:
         robot_uids: str | None = None,
         reward_mode: str | None = None,
         grasp_modes: int = 1,
+        mode_assignment: str = "coin",
     ) -> None:
         from mpcot_rl.envs.tasks import get_task
 
         spec = get_task(task)
         check_grasp_modes(spec.name, grasp_modes)
+        grasp_mode_of_seed(0, grasp_modes, mode_assignment)  # checks the assignment
         self.grasp_modes = grasp_modes
+        self.mode_assignment = mode_assignment
         if spec.env_id not in MP_SOLUTIONS and spec.env_id not in PROJECT_SOLUTIONS:
             raise ValueError(f"{spec.env_id} has no motion-planning solution")
         if control_mode not in SUPPORTED_CONTROL_MODES:
@@ -459,7 +484,7 @@ class ExpertEpisodeMaker:
                 :func:`grasp_mode_of_seed`); for tasks in :data:`GRASP_MODE_TASKS` only.
         """
         if mode is None:
-            mode = grasp_mode_of_seed(seed, self.grasp_modes)
+            mode = grasp_mode_of_seed(seed, self.grasp_modes, self.mode_assignment)
         elif self.env_id != "PickCube-v1" and self.solve_mode is None:
             raise ValueError(f"{self.env_id} has one mode; mode must be None, got {mode}")
         elif mode not in (0, 1):
@@ -512,7 +537,7 @@ class ExpertEpisodeMaker:
         """
         out = EpisodeOutcome(seed=seed, ok=False)
         if self.grasp_modes > 1:
-            out.grasp_mode = grasp_mode_of_seed(seed, self.grasp_modes)
+            out.grasp_mode = grasp_mode_of_seed(seed, self.grasp_modes, self.mode_assignment)
         t0 = time.perf_counter()
         joint_actions, reason, message = self.plan(seed)
         out.seconds["plan"] = time.perf_counter() - t0

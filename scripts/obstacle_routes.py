@@ -14,7 +14,10 @@ Arms (three training seeds each, checkpoints chosen on 50 validation seeds every
 - ``direct_one_route``: the control, the direct policy on 100 demos of the left route only:
   what the direct policy can do without multimodality. It runs first: the question is whether
   two routes cost the direct policy anything.
-- ``direct``: the direct policy on the two-route demos (L1 regression: the per-dimension median).
+- ``direct``: the direct policy on the two-route demos (L1 regression: the per-dimension median,
+  which for a 56 / 44 split of the modes lies in the larger one).
+- ``direct_balanced``, ``mcl_balanced``: the same on demos whose routes alternate by seed
+  (``--mode-assignment alternate``), so that neither route is the median's.
 - ``mcl``: multiple-choice learning (winner-takes-all branch BC only, hard choice of the
   scorer's top path), chosen at (5, 4) hard; cells (5, 4) hard, (5, 4) coherent, (5, 8) hard,
   (5, 8) coherent, (5, 1), (0, 1).
@@ -33,6 +36,7 @@ Usage::
     nice .venv/bin/python scripts/obstacle_routes.py --check-average   # the premise, ~1 min
     nice .venv/bin/python scripts/obstacle_routes.py                   # ~1.5 h on 2 cores
     nice .venv/bin/python scripts/obstacle_routes.py --arms direct_one_route,direct
+    nice .venv/bin/python scripts/obstacle_routes.py --arms direct_balanced,mcl_balanced,mcl
     .venv/bin/python scripts/obstacle_routes.py --report-only --diagnose
     .venv/bin/python scripts/obstacle_routes.py --quick               # a few-minute smoke run
 """
@@ -66,9 +70,19 @@ MCL = (*DESIGN_CANDIDATES["geometry_wta_deep"], "loss.lambda_bc=0.0", "ablation.
 ARMS: dict[str, dict] = {
     "direct_one_route": dict(model="direct", data="one_route", extra=(), budget=(0, 1)),
     "direct": dict(model="direct", data="two_route", extra=(), budget=(0, 1)),
+    "direct_balanced": dict(model="direct", data="balanced", extra=(), budget=(0, 1)),
+    "mcl_balanced": dict(model="mpcot", data="balanced", extra=MCL, budget=(5, 4)),
     "mcl": dict(model="mpcot", data="two_route", extra=MCL, budget=(5, 4)),
 }
 """Each arm: variant, demo set, overrides and the budget its checkpoints are chosen at."""
+DATA: dict[str, dict] = {
+    "two_route": dict(folder="obstacle", grasp_modes=2, mode_assignment="coin"),
+    "one_route": dict(folder="obstacle_one_route", grasp_modes=1, mode_assignment="coin"),
+    "balanced": dict(folder="obstacle_balanced", grasp_modes=2, mode_assignment="alternate"),
+}
+"""The demo sets: the seeded coin (56 left / 44 right of 100), the left route only, and the
+routes alternating by seed (``--mode-assignment alternate``: as even as the dropped seeds
+allow)."""
 COHERENT = "coherent"
 """A cell's aggregation ``"coherent"``: coherent chunk selection
 (:meth:`mpcot_rl.MPCoTPolicy.set_chunk_selection`)."""
@@ -99,7 +113,7 @@ class Layout:
         self.val_every, self.val_episodes = (5, 2) if quick else (500, 50)
 
     def data_dir(self, data: str) -> Path:
-        return self.data / ("obstacle" if data == "two_route" else "obstacle_one_route")
+        return self.data / DATA[data]["folder"]
 
     def demo_dir(self, data: str) -> Path:
         return self.data_dir(data) / TASK
@@ -136,7 +150,8 @@ def ensure_demos(lay: Layout, data: str) -> Path:
             lay.demos,
             out,
             control_mode=CONTROL,
-            grasp_modes=2 if data == "two_route" else 1,
+            grasp_modes=DATA[data]["grasp_modes"],
+            mode_assignment=DATA[data]["mode_assignment"],
             workers=2,
             progress=not lay.quick,
         )
@@ -365,7 +380,8 @@ def report(lay: Layout, arms: list[str], routes: list[dict] | None = None) -> No
         f"Regenerate: `nice .venv/bin/python scripts/obstacle_routes.py` (commit `{commit}`). "
         f"{lay.demos} `pd_ee_delta_pos` demos per set, each seed's route round the box a coin "
         "flip between left and right (`mpcot demos --grasp-modes 2`; the `direct_one_route` "
-        f"control: the left route only), features `pickcube_relative`, episodes of "
+        "control: the left route only; the `_balanced` arms: routes alternating by seed, "
+        "`--mode-assignment alternate`), features `pickcube_relative`, episodes of "
         f"{horizon(lay)} steps, checkpoints chosen on {lay.val_episodes} validation seeds every "
         f"{lay.val_every} steps, {lay.episodes} evaluation seeds from 10000 per training seed "
         "(the same for every cell). Arms are described in the script's docstring.",
@@ -398,8 +414,13 @@ def report(lay: Layout, arms: list[str], routes: list[dict] | None = None) -> No
         md.append(f"| {_name(*key)} | {s} | {lo:.2f}-{hi:.2f} | {seeds} | {test} |")
     pairs = [
         (("direct_one_route", 0, 1, None), direct_key),
+        (("direct_balanced", 0, 1, None), direct_key),
+        (("mcl_balanced", 5, 4, "hard"), ("direct_balanced", 0, 1, None)),
+        (("mcl_balanced", 5, 8, "hard"), ("direct_balanced", 0, 1, None)),
+        (("mcl_balanced", 5, 8, COHERENT), ("direct_balanced", 0, 1, None)),
         *(
-            (("mcl", *a), ("mcl", *b))
+            ((arm, *a), (arm, *b))
+            for arm in ("mcl", "mcl_balanced")
             for a, b in (
                 ((5, 4, COHERENT), (5, 4, "hard")),
                 ((5, 8, COHERENT), (5, 8, "hard")),

@@ -230,3 +230,27 @@ def test_oracle_section_pairs_each_unit_with_its_own_and_the_direct_cell(tmp_pat
     assert "| (5, 4) | 1 | 3 / 3 | 1 | 1 | 2 / 0, p = 0.5 | 2 / 0, p = 0.5 | 0.50 (0.25) |" in text
     lay.report = tmp_path / "no_oracle_here"  # no oracle rows: no section
     assert module._oracle_section(lay) == []
+
+
+def test_the_alternate_assignment_splits_evenly_and_is_recorded(tmp_path: Path) -> None:
+    alternate = [grasp_mode_of_seed(s, 2, "alternate") for s in range(100)]
+    assert alternate[:4] == [0, 1, 0, 1] and sum(alternate) == 50
+    with pytest.raises(ValueError, match=r"one of \('coin', 'alternate'\), got 'even'"):
+        grasp_mode_of_seed(0, 2, "even")
+    with pytest.raises(ValueError, match="got 'even'"):
+        generate_demos("PickCube", 1, tmp_path / "c", grasp_modes=2, mode_assignment="even")
+    assert not (tmp_path / "c").exists()
+    base = dict(
+        task="PickCubeObstacle",
+        env_id="PickCubeObstacle-v1",
+        obs_mode="state",
+        control_mode="pd_ee_delta_pos",
+        image_size=128,
+        robot_uids="panda",
+        reward_mode="normalized_dense",
+        grasp_modes=2,
+    )
+    assert "mode_assignment" not in DemoConfig(**base).to_json()  # coin sets resume unchanged
+    assert DemoConfig(**base, mode_assignment="alternate").to_json()["mode_assignment"] == (
+        "alternate"
+    )
