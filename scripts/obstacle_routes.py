@@ -292,6 +292,13 @@ def check_average(lay: Layout, seeds: range) -> dict:
     return counts
 
 
+def _direct_of(arm: str) -> tuple:
+    """The cell of the direct arm trained on ``arm``'s demos."""
+    data = ARMS[arm]["data"]
+    arms = [a for a, spec in ARMS.items() if spec["model"] == "direct" and spec["data"] == data]
+    return (arms[0], 0, 1, None)
+
+
 def _name(arm: str, k: int, m: int, agg: str | None) -> str:
     if ARMS[arm]["model"] == "direct":
         return f"{arm} (0, 1)"
@@ -398,7 +405,11 @@ def report(lay: Layout, arms: list[str], routes: list[dict] | None = None) -> No
         ]
     md += [
         "",
-        f"| cell | successes of {n} | 95 % interval | per training seed | vs direct (McNemar) |",
+        "The last column pairs each MPCoT cell with the direct policy trained on the same demos, "
+        "and each direct policy with the one on the coin-flip demos (`direct`).",
+        "",
+        f"| cell | successes of {n} | 95 % interval | per training seed | vs direct "
+        "(McNemar, same seeds) |",
         "|---|---|---|---|---|",
     ]
     direct_key = ("direct", 0, 1, None)
@@ -406,9 +417,10 @@ def report(lay: Layout, arms: list[str], routes: list[dict] | None = None) -> No
         s = sum(flat(key))
         lo, hi = wilson_interval(s, n)
         seeds = " / ".join(str(sum(pooled[key][x].values())) for x in lay.seeds)
+        ref = direct_key if ARMS[key[0]]["model"] == "direct" else _direct_of(key[0])
         test = (
-            mcnemar_text(flat(key), flat(direct_key))
-            if direct_key in pooled and key != direct_key
+            f"{_name(*ref)}: {mcnemar_text(flat(key), flat(ref))}"
+            if ref in pooled and key != ref
             else "-"
         )
         md.append(f"| {_name(*key)} | {s} | {lo:.2f}-{hi:.2f} | {seeds} | {test} |")
