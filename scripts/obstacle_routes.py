@@ -18,6 +18,8 @@ Arms (three training seeds each, checkpoints chosen on 50 validation seeds every
   which for a 56 / 44 split of the modes lies in the larger one).
 - ``direct_balanced``, ``mcl_balanced``: the same on demos whose routes alternate by seed
   (``--mode-assignment alternate``), so that neither route is the median's.
+- ``direct_balanced_50``, ``mcl_balanced_50``: the same from the set's first 50 demos (a second,
+  lower-data setting).
 - ``mcl``: multiple-choice learning (winner-takes-all branch BC only, hard choice of the
   scorer's top path), chosen at (5, 4) hard; cells (5, 4) hard, (5, 4) coherent, (5, 8) hard,
   (5, 8) coherent, (5, 1), (0, 1).
@@ -72,9 +74,17 @@ ARMS: dict[str, dict] = {
     "direct": dict(model="direct", data="two_route", extra=(), budget=(0, 1)),
     "direct_balanced": dict(model="direct", data="balanced", extra=(), budget=(0, 1)),
     "mcl_balanced": dict(model="mpcot", data="balanced", extra=MCL, budget=(5, 4)),
+    "direct_balanced_50": dict(
+        model="direct", data="balanced", extra=(), budget=(0, 1), demos=DEMOS // 2
+    ),
+    "mcl_balanced_50": dict(
+        model="mpcot", data="balanced", extra=MCL, budget=(5, 4), demos=DEMOS // 2
+    ),
     "mcl": dict(model="mpcot", data="two_route", extra=MCL, budget=(5, 4)),
 }
-"""Each arm: variant, demo set, overrides and the budget its checkpoints are chosen at."""
+"""Each arm: variant, demo set, overrides, the budget its checkpoints are chosen at, and how many
+of the set's demos it trains on (``demos``, default :data:`DEMOS`; the ``_50`` arms: the first
+50, a second, lower-data setting)."""
 DATA: dict[str, dict] = {
     "two_route": dict(folder="obstacle", grasp_modes=2, mode_assignment="coin"),
     "one_route": dict(folder="obstacle_one_route", grasp_modes=1, mode_assignment="coin"),
@@ -95,7 +105,7 @@ MPCOT_CELLS = (
     (0, 1, None),
 )
 """The MPCoT cells (K, M, aggregation; None: a single path), in the order they are run."""
-DIAG_CELLS = ((5, 4, "hard"), (5, 1, None))
+DIAG_CELLS = ((5, 4, "hard"), (5, 1, None), (0, 1, None))
 DIAG_EPISODES = 30
 #: raw PickCube state (42-D) indices: TCP position, cube position
 _TCP, _CUBE = slice(19, 22), slice(29, 32)
@@ -118,15 +128,19 @@ class Layout:
     def demo_dir(self, data: str) -> Path:
         return self.data_dir(data) / TASK
 
-    def study(self, data: str) -> Study:
+    def demos_of(self, arm: str) -> int:
+        """How many demos ``arm`` trains on (the quick run: all of its few)."""
+        return self.demos if self.quick else ARMS[arm].get("demos", DEMOS)
+
+    def study(self, data: str, demos: int | None = None) -> Study:
         plan = StudyPlan.quick() if self.quick else StudyPlan.default()
         plan.work_dir = self.root
         plan.data_dir = self.data_dir(data)
-        plan.settings = [Setting(TASK, self.demos)]
+        plan.settings = [Setting(TASK, demos or self.demos)]
         return Study(plan, show_progress=not self.quick)
 
     def run(self, arm: str, seed: int) -> Path:
-        study = self.study(ARMS[arm]["data"])
+        study = self.study(ARMS[arm]["data"], self.demos_of(arm))
         return study.run_dir(study.plan.settings[0], "x", seed, design=f"ob-{arm}")
 
     def cell(self, arm: str, seed: int, k: int, m: int, agg: str | None) -> Path:
@@ -166,7 +180,7 @@ def horizon(lay: Layout) -> int:
 
 def train(lay: Layout, arm: str, seed: int) -> Path:
     spec = ARMS[arm]
-    study = lay.study(spec["data"])
+    study = lay.study(spec["data"], lay.demos_of(arm))
     k, m = spec["budget"]
     extra = [
         f"task.max_episode_steps={horizon(lay)}",
@@ -294,8 +308,12 @@ def check_average(lay: Layout, seeds: range) -> dict:
 
 def _direct_of(arm: str) -> tuple:
     """The cell of the direct arm trained on ``arm``'s demos."""
-    data = ARMS[arm]["data"]
-    arms = [a for a, spec in ARMS.items() if spec["model"] == "direct" and spec["data"] == data]
+    data, demos = ARMS[arm]["data"], ARMS[arm].get("demos", DEMOS)
+    arms = [
+        a
+        for a, spec in ARMS.items()
+        if spec["model"] == "direct" and (spec["data"], spec.get("demos", DEMOS)) == (data, demos)
+    ]
     return (arms[0], 0, 1, None)
 
 
@@ -358,7 +376,7 @@ def report(lay: Layout, arms: list[str], routes: list[dict] | None = None) -> No
                 rows.append(
                     dict(
                         task=TASK,
-                        demos=lay.demos,
+                        demos=lay.demos_of(arm),
                         arm=arm,
                         train_seed=seed,
                         K=k,
@@ -430,9 +448,12 @@ def report(lay: Layout, arms: list[str], routes: list[dict] | None = None) -> No
         (("mcl_balanced", 5, 4, "hard"), ("direct_balanced", 0, 1, None)),
         (("mcl_balanced", 5, 8, "hard"), ("direct_balanced", 0, 1, None)),
         (("mcl_balanced", 5, 8, COHERENT), ("direct_balanced", 0, 1, None)),
+        (("direct_balanced_50", 0, 1, None), ("direct_balanced", 0, 1, None)),
+        (("mcl_balanced_50", 5, 4, "hard"), ("direct_balanced_50", 0, 1, None)),
+        (("mcl_balanced_50", 5, 8, "hard"), ("direct_balanced_50", 0, 1, None)),
         *(
             ((arm, *a), (arm, *b))
-            for arm in ("mcl", "mcl_balanced")
+            for arm in ("mcl", "mcl_balanced", "mcl_balanced_50")
             for a, b in (
                 ((5, 4, COHERENT), (5, 4, "hard")),
                 ((5, 8, COHERENT), (5, 8, "hard")),

@@ -117,3 +117,10 @@ def test_the_route_reading_and_the_study_arms() -> None:
     assert lay.cells("direct") == [(0, 1, None)]
     assert all(agg in (None, "hard", script.COHERENT) for _, _, agg in lay.cells("mcl"))
     assert next(iter(script.ARMS)) == "direct_one_route"  # the control runs first
+    # each MPCoT arm is paired with the direct policy trained on the same demos
+    assert script._direct_of("mcl") == ("direct", 0, 1, None)
+    assert script._direct_of("mcl_balanced") == ("direct_balanced", 0, 1, None)
+    assert script._direct_of("mcl_balanced_50") == ("direct_balanced_50", 0, 1, None)
+    full = script.Layout(quick=False)
+    assert full.demos_of("mcl_balanced_50") == 50 and full.demos_of("mcl_balanced") == 100
+    assert full.run("mcl_balanced_50", 1).parent.name == "PickCubeObstacle-50"
