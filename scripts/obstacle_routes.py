@@ -336,9 +336,9 @@ def _route_table(rows: list[dict], per_seed: int) -> list[str]:
         "(median; the demos pass at 16 cm, the box is 4 cm to each side). Successes are of "
         "these episodes.",
         "",
-        "| cell | episodes | left | right | blocked | successes | successes left / right "
-        "| median closest approach (cm) |",
-        "|---|---|---|---|---|---|---|---|",
+        "| cell | episodes | left | right | blocked | left / right / blocked per training seed "
+        "| successes | successes left / right | median closest approach (cm) |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     groups: dict[tuple, list[dict]] = {}
     for r in rows:
@@ -347,14 +347,21 @@ def _route_table(rows: list[dict], per_seed: int) -> list[str]:
     for key, rs in groups.items():
         by = {side: [r for r in rs if r["route"] == side] for side in ("left", "right", "blocked")}
         closest = [r["closest_cm"] for r in rs if not math.isnan(r["closest_cm"])]
+        per_seed = " · ".join(
+            "/".join(
+                str(sum(r["route"] == side and r["train_seed"] == seed for r in rs))
+                for side in ("left", "right", "blocked")
+            )
+            for seed in sorted({r["train_seed"] for r in rs})
+        )
         out.append(
             f"| {_name(*key)} | {len(rs)} | {len(by['left'])} | {len(by['right'])} | "
-            f"{len(by['blocked'])} | {sum(r['success_once'] for r in rs)} | "
+            f"{len(by['blocked'])} | {per_seed} | {sum(r['success_once'] for r in rs)} | "
             f"{sum(r['success_once'] for r in by['left'])} / "
             f"{sum(r['success_once'] for r in by['right'])} | "
             f"{np.median(closest):.1f} |"
             if closest
-            else f"| {_name(*key)} | {len(rs)} | - | - | - | - | - | - |"
+            else f"| {_name(*key)} | {len(rs)} | - | - | - | - | - | - | - |"
         )
     return out
 
