@@ -306,6 +306,64 @@ def check_average(lay: Layout, seeds: range) -> dict:
     return counts
 
 
+ORACLE_RUNS = {
+    "path_oracle_obstacle_balanced_50.csv": ("mcl_balanced_50", "--budget 5,4 --lookahead 1"),
+    "path_oracle_obstacle_balanced_50_L3.csv": ("mcl_balanced_50", "--budget 5,4 --lookahead 3"),
+}
+"""``scripts/path_oracle.py``'s rows (in the report folder): the arm whose checkpoints it ran on
+and its options."""
+
+
+def _oracle_section(lay: Layout) -> list[str]:
+    """Markdown: the ground-truth oracle over an arm's paths, paired per evaluation seed with the
+    checkpoint's own hard cell and the direct policy on the same demos."""
+    from mpcot_rl.metrics import read_rows_csv
+
+    out = []
+    for name, (arm, options) in ORACLE_RUNS.items():
+        rows = read_rows_csv(lay.report / name)
+        if not rows:
+            continue
+        orc, own, direct, agree = [], [], [], []
+        for seed in lay.seeds:
+            unit = [r for r in rows if f"design-ob-{arm}-s{seed}/" in r["checkpoint"]]
+            if not unit:
+                continue
+            k, m = int(unit[0]["K"]), int(unit[0]["M"])
+            own_cell = cell_success_once(lay.cell(arm, seed, k, m, "hard"))
+            direct_cell = cell_success_once(lay.cell(_direct_of(arm)[0], seed, 0, 1, None))
+            if own_cell is None or direct_cell is None:
+                continue
+            agree.append(f"{float(unit[0]['top1_agreement']):.2f} ({float(unit[0]['chance']):.2f})")
+            for r in unit:
+                orc.append(int(r["success_once"]))
+                own.append(own_cell[int(r["seed"])])
+                direct.append(direct_cell[int(r["seed"])])
+        if not orc:
+            continue
+        runs = " ".join(f"{lay.run(arm, x)}/policy_best" for x in lay.seeds)
+        out += [
+            "",
+            f"Ground-truth oracle over `{arm}`'s paths (`nice .venv/bin/python "
+            f"scripts/path_oracle.py {runs} --task {TASK} {options} --episodes "
+            f"{len(orc) // len(lay.seeds)} --out docs/results/{name}`): at every chunk boundary "
+            "the state is restored, each branch's chunk executed and judged (L = 1: dense reward "
+            "after it; L = 3: after two more chunks of the policy), the best one kept. "
+            f"Oracle {sum(orc)} / {len(orc)}, own hard {sum(own)}, direct {sum(direct)} on the "
+            f"same seeds; oracle vs own {mcnemar_text(orc, own)}, vs direct "
+            f"{mcnemar_text(orc, direct)}; the scorer's top-1 agreement with the oracle "
+            f"(chance) per seed {' / '.join(agree)}.",
+        ]
+    head = [
+        "",
+        "## The ground-truth (dense-reward) oracle among the paths",
+        "",
+        "Not deployable: the best branch by ManiSkill's normalised dense reward, which rewards "
+        "closing the straight-line distance to the cube and so knows nothing of the box.",
+    ]
+    return [*head, *out] if out else []
+
+
 def _direct_of(arm: str) -> tuple:
     """The cell of the direct arm trained on ``arm``'s demos."""
     data, demos = ARMS[arm]["data"], ARMS[arm].get("demos", DEMOS)
@@ -483,6 +541,7 @@ def report(lay: Layout, arms: list[str], routes: list[dict] | None = None) -> No
             writer.writeheader()
             writer.writerows(routes)
         md += _route_table(routes, 2 if lay.quick else DIAG_EPISODES)
+    md += _oracle_section(lay)
     atomic_write_text(lay.report / "obstacle_routes.md", "\n".join(md) + "\n")
     _plot(lay, pooled, n)
 
