@@ -321,3 +321,52 @@ def mcnemar_text(a: Sequence[int | bool], b: Sequence[int | bool]) -> str:
     """
     t = mcnemar_exact(a, b)
     return f"{t['n10']} / {t['n01']}, p = {t['p_value']:.3g}"
+
+
+def plot_success_bars(
+    path: str | os.PathLike[str],
+    labels: Sequence[str],
+    successes: Sequence[int],
+    trials: int,
+    *,
+    title: str,
+    xlabel: str,
+) -> None:
+    """A horizontal bar chart of success rates with 95 % Wilson bars, first label on top (PNG).
+
+    Args:
+        path: the PNG to write.
+        labels: one per bar, e.g. ``"mcl (5, 4) hard"``.
+        successes: the successes of each bar, out of ``trials``.
+        trials: episodes per bar.
+        title: the figure's title.
+        xlabel: the x axis's label (say what was pooled).
+
+    Example:
+        >>> import tempfile, pathlib
+        >>> out = pathlib.Path(tempfile.mkdtemp()) / "bars.png"
+        >>> plot_success_bars(out, ["direct", "mpcot"], [143, 125], 300, title="t", xlabel="x")
+        >>> out.stat().st_size > 0
+        True
+    """
+    if len(labels) != len(successes):
+        raise ValueError(f"{len(labels)} labels for {len(successes)} success counts")
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rates = [w / trials for w in successes]
+    bounds = [wilson_interval(w, trials) for w in successes]
+    err = [
+        [r - lo for r, (lo, _) in zip(rates, bounds, strict=True)][::-1],
+        [hi - r for r, (_, hi) in zip(rates, bounds, strict=True)][::-1],
+    ]
+    fig, ax = plt.subplots(figsize=(7, 0.35 * len(labels) + 1.2))
+    ax.barh(list(labels)[::-1], rates[::-1], xerr=err, color="tab:blue", capsize=3)
+    ax.set_xlim(0, 1)
+    ax.set_xlabel(xlabel)
+    ax.set_title(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

@@ -75,6 +75,7 @@ from mpcot_rl.metrics import (
     cell_dir,
     cell_success_once,
     mcnemar_text,
+    plot_success_bars,
     wilson_interval,
 )
 from mpcot_rl.study import DESIGN_CANDIDATES, Setting, Study, StudyPlan
@@ -574,29 +575,15 @@ def report(lay: Layout, grasps: list[dict] | None = None) -> None:
 
 
 def _plot(lay: Layout, pooled: dict, n: int, stem: str) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    labels = [_name(*key) for key in pooled]
     wins = [sum(sum(v.values()) for v in pooled[key].values()) for key in pooled]
-    rates = [w / n for w in wins]
-    bounds = [wilson_interval(w, n) for w in wins]
-    err = [
-        [r - lo for r, (lo, _) in zip(rates, bounds, strict=True)],
-        [hi - r for r, (_, hi) in zip(rates, bounds, strict=True)],
-    ]
-    fig, ax = plt.subplots(figsize=(7, 0.35 * len(labels) + 1.2))
-    ax.barh(labels[::-1], rates[::-1], xerr=[e[::-1] for e in err], color="tab:blue", capsize=3)
-    ax.set_xlim(0, 1)
-    ax.set_xlabel(
-        f"success once ({n} episodes: 3 training seeds x {lay.episodes}; 95 % Wilson bars)"
+    plot_success_bars(
+        lay.report / f"{stem}.png",
+        [_name(*key) for key in pooled],
+        wins,
+        n,
+        title="PickCube, two-grasp demonstrations",
+        xlabel=f"success once ({n} episodes: 3 training seeds x {lay.episodes}; 95 % Wilson bars)",
     )
-    ax.set_title("PickCube, two-grasp demonstrations")
-    fig.tight_layout()
-    fig.savefig(lay.report / f"{stem}.png", dpi=110)
-    plt.close(fig)
 
 
 def main() -> None:

@@ -61,6 +61,7 @@ from mpcot_rl.metrics import (
     cell_dir,
     cell_success_once,
     mcnemar_text,
+    plot_success_bars,
     wilson_interval,
 )
 from mpcot_rl.study import DESIGN_CANDIDATES, Setting, Study, StudyPlan
@@ -547,30 +548,15 @@ def report(lay: Layout, arms: list[str], routes: list[dict] | None = None) -> No
 
 
 def _plot(lay: Layout, pooled: dict, n: int) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    labels = [_name(*key) for key in pooled]
     wins = [sum(sum(v.values()) for v in pooled[key].values()) for key in pooled]
-    rates = [w / n for w in wins]
-    bounds = [wilson_interval(w, n) for w in wins]
-    err = [
-        [r - lo for r, (lo, _) in zip(rates, bounds, strict=True)],
-        [hi - r for r, (_, hi) in zip(rates, bounds, strict=True)],
-    ]
-    fig, ax = plt.subplots(figsize=(7, 0.35 * len(labels) + 1.2))
-    ax.barh(labels[::-1], rates[::-1], xerr=[e[::-1] for e in err], color="tab:blue", capsize=3)
-    ax.set_xlim(0, 1)
-    ax.set_xlabel(
-        f"success once ({n} episodes: {len(lay.seeds)} training seeds x {lay.episodes}; "
-        "95 % Wilson bars)"
+    plot_success_bars(
+        lay.report / "obstacle_routes.png",
+        [_name(*key) for key in pooled],
+        wins,
+        n,
+        title="PickCubeObstacle, two-route demonstrations",
+        xlabel=f"success once ({n} episodes: {len(lay.seeds)} seeds x {lay.episodes}; 95 % Wilson)",
     )
-    ax.set_title("PickCubeObstacle, two-route demonstrations")
-    fig.tight_layout()
-    fig.savefig(lay.report / "obstacle_routes.png", dpi=110)
-    plt.close(fig)
 
 
 def main() -> None:

@@ -124,3 +124,12 @@ def test_the_route_reading_and_the_study_arms() -> None:
     full = script.Layout(quick=False)
     assert full.demos_of("mcl_balanced_50") == 50 and full.demos_of("mcl_balanced") == 100
     assert full.run("mcl_balanced_50", 1).parent.name == "PickCubeObstacle-50"
+
+
+def test_the_shared_success_plot_checks_its_inputs(tmp_path: Path) -> None:
+    from mpcot_rl.metrics import plot_success_bars
+
+    with pytest.raises(ValueError, match="2 labels for 1 success counts"):
+        plot_success_bars(tmp_path / "a.png", ["a", "b"], [1], 10, title="t", xlabel="x")
+    plot_success_bars(tmp_path / "b.png", ["a", "b"], [1, 9], 10, title="t", xlabel="x")
+    assert (tmp_path / "b.png").read_bytes()[:4] == b"\x89PNG"
