@@ -135,6 +135,69 @@ def grasp_mode_of_seed(seed: int, modes: int, assignment: str = "coin") -> int:
     return int(np.random.default_rng([seed, 0x6D6F6465]).integers(modes))
 
 
+def _plan_pick_cube(
+    env: gym.Env, seed: int, *, quarter_turns: int = 0, route: int | None = None
+) -> Any:
+    """The plan both PickCube experts share: reach, grasp, close and carry as ManiSkill's
+    PickCube solution does, with the grasp's reference axis turned ``quarter_turns`` x 90
+    degrees and, with ``route`` (0: ``+y``, 1: ``-y``), PickCubeObstacle's box in the collision
+    scene and two waypoints round it first."""
+    import sapien
+    from mani_skill.examples.motionplanning.base_motionplanner.utils import (
+        compute_grasp_info_by_obb,
+        get_actor_obb,
+    )
+    from mani_skill.examples.motionplanning.panda.motionplanner import (
+        PandaArmMotionPlanningSolver,
+    )
+
+    env.reset(seed=seed)
+    base = env.unwrapped
+    planner = PandaArmMotionPlanningSolver(
+        env,
+        debug=False,
+        vis=False,
+        base_pose=base.agent.robot.pose,
+        visualize_target_grasp_pose=False,
+        print_env_info=False,
+    )
+    try:
+        if route is not None:
+            box = base.obstacle.pose.sp.p
+            planner.add_box_collision(2 * np.asarray(obstacle.OBSTACLE_HALF_SIZE), sapien.Pose(box))
+        approaching = np.array([0.0, 0.0, -1.0])
+        closing = base.agent.tcp.pose.to_transformation_matrix()[0, :3, 1].cpu().numpy()
+        angle = quarter_turns * np.pi / 2
+        turn = np.array(
+            [[np.cos(angle), -np.sin(angle), 0.0], [np.sin(angle), np.cos(angle), 0.0], [0, 0, 1]]
+        )
+        grasp = compute_grasp_info_by_obb(
+            get_actor_obb(base.cube),
+            approaching=approaching,
+            target_closing=turn @ closing,
+            depth=0.025,  # the Panda finger length ManiSkill's solution uses
+        )
+        # the two fingers are alike: of the two closing directions take the smaller wrist turn
+        closing_to = grasp["closing"] * (1.0 if grasp["closing"] @ closing >= 0 else -1.0)
+        cube = base.cube.pose.sp.p
+        grasp_pose = base.agent.build_grasp_pose(approaching, closing_to, cube)
+        waypoints = []
+        if route is not None:
+            side = box[1] + (ROUTE_CLEARANCE if route == 0 else -ROUTE_CLEARANCE)
+            start = base.agent.tcp.pose.sp.p
+            waypoints = [
+                sapien.Pose([start[0], side, 0.15], grasp_pose.q),  # beside the box
+                sapien.Pose([cube[0] + 0.035, side, 0.10], grasp_pose.q),  # past it
+            ]
+        for pose in (*waypoints, grasp_pose * sapien.Pose([0, 0, -0.05]), grasp_pose):
+            if planner.move_to_pose_with_screw(pose) == -1:  # ... reach, grasp
+                return -1
+        planner.close_gripper()
+        return planner.move_to_pose_with_screw(sapien.Pose(base.goal_site.pose.sp.p, grasp_pose.q))
+    finally:
+        planner.close()
+
+
 def solve_pick_cube(env: gym.Env, seed: int, *, quarter_turns: int = 0) -> Any:
     """ManiSkill's PickCube plan with the grasp chosen ``quarter_turns`` x 90 degrees around z.
 
@@ -152,48 +215,7 @@ def solve_pick_cube(env: gym.Env, seed: int, *, quarter_turns: int = 0) -> Any:
     Returns:
         What ManiSkill's planner returns for the last motion (``-1`` when it found no path).
     """
-    import sapien
-    from mani_skill.examples.motionplanning.base_motionplanner.utils import (
-        compute_grasp_info_by_obb,
-        get_actor_obb,
-    )
-    from mani_skill.examples.motionplanning.panda.motionplanner import (
-        PandaArmMotionPlanningSolver,
-    )
-
-    env.reset(seed=seed)
-    base = env.unwrapped
-    planner = PandaArmMotionPlanningSolver(
-        env,
-        debug=False,
-        vis=False,
-        base_pose=base.agent.robot.pose,
-        visualize_target_grasp_pose=False,
-        print_env_info=False,
-    )
-    try:
-        approaching = np.array([0.0, 0.0, -1.0])
-        closing = base.agent.tcp.pose.to_transformation_matrix()[0, :3, 1].cpu().numpy()
-        angle = quarter_turns * np.pi / 2
-        turn = np.array(
-            [[np.cos(angle), -np.sin(angle), 0.0], [np.sin(angle), np.cos(angle), 0.0], [0, 0, 1]]
-        )
-        grasp = compute_grasp_info_by_obb(
-            get_actor_obb(base.cube),
-            approaching=approaching,
-            target_closing=turn @ closing,
-            depth=0.025,  # the Panda finger length ManiSkill's solution uses
-        )
-        # the two fingers are alike: of the two closing directions take the smaller wrist turn
-        closing_to = grasp["closing"] * (1.0 if grasp["closing"] @ closing >= 0 else -1.0)
-        grasp_pose = base.agent.build_grasp_pose(approaching, closing_to, base.cube.pose.sp.p)
-        for pose in (grasp_pose * sapien.Pose([0, 0, -0.05]), grasp_pose):  # reach, grasp
-            if planner.move_to_pose_with_screw(pose) == -1:
-                return -1
-        planner.close_gripper()
-        return planner.move_to_pose_with_screw(sapien.Pose(base.goal_site.pose.sp.p, grasp_pose.q))
-    finally:
-        planner.close()
+    return _plan_pick_cube(env, seed, quarter_turns=quarter_turns)
 
 
 ROUTE_CLEARANCE = 0.16
@@ -206,8 +228,8 @@ def solve_pick_cube_obstacle(env: gym.Env, seed: int, *, mode: int = 0) -> Any:
     The box is added to the planner's collision scene. The gripper moves sideways to
     :data:`ROUTE_CLEARANCE` beside the box at 15 cm, past the box at 10 cm (3.5 cm in front of the
     cube's centre), then reaches, grasps, closes and carries to the goal as ManiSkill's PickCube
-    solution does, all with screw motions. The mean of the two routes runs into the box
-    (``tests/test_obstacle.py``).
+    solution does (:func:`solve_pick_cube`'s plan, the planner's own grasp), all with screw
+    motions. The mean of the two routes runs into the box (``tests/test_obstacle.py``).
 
     Args:
         env: a PickCubeObstacle env in ``pd_joint_pos`` (ManiSkill's gymnasium API).
@@ -217,51 +239,9 @@ def solve_pick_cube_obstacle(env: gym.Env, seed: int, *, mode: int = 0) -> Any:
     Returns:
         What ManiSkill's planner returns for the last motion (``-1`` when it found no path).
     """
-    import sapien
-    from mani_skill.examples.motionplanning.base_motionplanner.utils import (
-        compute_grasp_info_by_obb,
-        get_actor_obb,
-    )
-    from mani_skill.examples.motionplanning.panda.motionplanner import (
-        PandaArmMotionPlanningSolver,
-    )
-
     if mode not in (0, 1):
         raise ValueError(f"PickCubeObstacle's route mode must be 0 (left) or 1 (right), got {mode}")
-    env.reset(seed=seed)
-    base = env.unwrapped
-    planner = PandaArmMotionPlanningSolver(
-        env,
-        debug=False,
-        vis=False,
-        base_pose=base.agent.robot.pose,
-        visualize_target_grasp_pose=False,
-        print_env_info=False,
-    )
-    try:
-        box = base.obstacle.pose.sp.p
-        planner.add_box_collision(2 * np.asarray(obstacle.OBSTACLE_HALF_SIZE), sapien.Pose(box))
-        approaching = np.array([0.0, 0.0, -1.0])
-        closing = base.agent.tcp.pose.to_transformation_matrix()[0, :3, 1].cpu().numpy()
-        grasp = compute_grasp_info_by_obb(
-            get_actor_obb(base.cube), approaching=approaching, target_closing=closing, depth=0.025
-        )
-        cube = base.cube.pose.sp.p
-        grasp_pose = base.agent.build_grasp_pose(approaching, grasp["closing"], cube)
-        side = box[1] + (ROUTE_CLEARANCE if mode == 0 else -ROUTE_CLEARANCE)
-        start = base.agent.tcp.pose.sp.p
-        for pose in (
-            sapien.Pose([start[0], side, 0.15], grasp_pose.q),  # beside the box
-            sapien.Pose([cube[0] + 0.035, side, 0.10], grasp_pose.q),  # past it
-            grasp_pose * sapien.Pose([0, 0, -0.05]),  # reach
-            grasp_pose,
-        ):
-            if planner.move_to_pose_with_screw(pose) == -1:
-                return -1
-        planner.close_gripper()
-        return planner.move_to_pose_with_screw(sapien.Pose(base.goal_site.pose.sp.p, grasp_pose.q))
-    finally:
-        planner.close()
+    return _plan_pick_cube(env, seed, route=mode)
 
 
 PROJECT_SOLUTIONS = {"PickCubeObstacle-v1": solve_pick_cube_obstacle}
