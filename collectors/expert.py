@@ -425,7 +425,7 @@ class ExpertEpisodeMaker:
         if robot_uids is None:
             robot_uids = spec.rgb_robot_uids if obs_mode == "rgb" else spec.robot_uids
         reward_mode = reward_mode or spec.default_reward_mode
-        self.env_id = spec.env_id
+        self.task, self.env_id = spec.name, spec.env_id
         self.control_mode = control_mode
         self.solve = MP_SOLUTIONS.get(spec.env_id)
         self.solve_mode = PROJECT_SOLUTIONS.get(spec.env_id)
@@ -465,7 +465,7 @@ class ExpertEpisodeMaker:
         """
         if mode is None:
             mode = grasp_mode_of_seed(seed, self.grasp_modes, self.mode_assignment)
-        elif self.env_id != "PickCube-v1" and self.solve_mode is None:
+        elif self.task not in GRASP_MODE_TASKS:
             raise ValueError(f"{self.env_id} has one mode; mode must be None, got {mode}")
         elif mode not in (0, 1):
             raise ValueError(f"mode must be 0 or 1 (the two grasps or routes), got {mode}")
