@@ -61,24 +61,13 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import csv
 import json
-import math
-import subprocess
-from pathlib import Path
 
 import numpy as np
 
-from mpcot_rl.evaluation import evaluate_checkpoint
-from mpcot_rl.metrics import (
-    atomic_write_text,
-    cell_dir,
-    cell_success_once,
-    mcnemar_text,
-    plot_success_bars,
-    wilson_interval,
-)
-from mpcot_rl.study import DESIGN_CANDIDATES, Setting, Study, StudyPlan
+from mpcot_rl.arm_study import COHERENT, Arm, ArmStudy, DemoSet, parse_seeds
+from mpcot_rl.metrics import atomic_write_text, cell_success_once, mcnemar_text, write_rows_csv
+from mpcot_rl.study import DESIGN_CANDIDATES
 
 TASK, DEMOS, SEEDS = "PickCube", 100, (0, 1, 2)
 CONTROL = "pd_ee_delta_pose"
@@ -88,27 +77,22 @@ COMMON = (
 )
 MCL = (*DESIGN_CANDIDATES["geometry_wta_deep"], "loss.lambda_bc=0.0", "ablation.aggregation=hard")
 """Multiple-choice learning's overrides (the ``mcl`` arm; ``mcl_long`` trains it longer)."""
-ARMS: dict[str, dict] = {
-    "direct": dict(model="direct", data="two_grasp", extra=(), budget=(0, 1)),
-    "wta": dict(
-        model="mpcot",
-        data="two_grasp",
-        extra=DESIGN_CANDIDATES["geometry_wta_deep"],
-        budget=(5, 8),
+ARMS: dict[str, Arm] = {
+    "direct": Arm("direct", "two_grasp"),
+    "wta": Arm("mpcot", "two_grasp", DESIGN_CANDIDATES["geometry_wta_deep"], (5, 8)),
+    "mcl": Arm("mpcot", "two_grasp", MCL, (5, 4)),
+    "mcl_long": Arm(
+        "mpcot", "two_grasp", (*MCL, "optim.steps=6000", "optim.decay_steps=6000"), (5, 4)
     ),
-    "mcl": dict(model="mpcot", data="two_grasp", extra=MCL, budget=(5, 4)),
-    "mcl_long": dict(
-        model="mpcot",
-        data="two_grasp",
-        extra=(*MCL, "optim.steps=6000", "optim.decay_steps=6000"),
-        budget=(5, 4),
-    ),
-    "direct_unimodal": dict(model="direct", data="one_grasp", extra=(), budget=(0, 1)),
+    "direct_unimodal": Arm("direct", "one_grasp"),
 }
-"""Each arm: variant, demo set, overrides and the budget its checkpoints are chosen at."""
-COHERENT = "coherent"
-"""A cell's aggregation ``"coherent"``: chunk selection by coherence with the chunk just executed
-(:meth:`mpcot_rl.MPCoTPolicy.set_chunk_selection`), the reasoner's own aggregation otherwise."""
+"""Each arm (:class:`~mpcot_rl.arm_study.Arm`): variant, demo set, overrides and the budget its
+checkpoints are chosen at."""
+DATA = {
+    "two_grasp": DemoSet("multimodal", grasp_modes=2),
+    "one_grasp": DemoSet("multimodal_one_grasp"),
+}
+"""The demo sets: each seed's grasp a coin flip between two, and the planner's own grasp only."""
 TAGS: dict[str, dict] = {
     "": dict(arms=("direct", "wta", "mcl", "direct_unimodal"), cells={}, diag={}),
     "coherent": dict(
@@ -142,101 +126,34 @@ DIAG_CELLS = ((5, 1, None), (5, 4, "soft"), (5, 4, "hard"))
 DIAG_EPISODES = 30
 
 
-class Layout:
+class Layout(ArmStudy):
+    """The study's :class:`~mpcot_rl.arm_study.ArmStudy`; ``tag`` picks the cells (:data:`TAGS`)."""
+
     def __init__(self, quick: bool, tag: str = "") -> None:
-        self.quick, self.tag = quick, tag
-        self.root = Path("outputs/multimodal") / ("quick" if quick else "")
-        self.data = Path("data") / ("quick" if quick else "")
-        self.report = self.root / "report" if quick else Path("docs/results")
-        self.demos = 4 if quick else DEMOS
-        self.seeds = (0,) if quick else SEEDS
-        self.episodes = 2 if quick else 100
-        self.val_every, self.val_episodes = (5, 2) if quick else (500, 50)
-
-    def data_dir(self, data: str) -> Path:
-        return self.data / ("multimodal" if data == "two_grasp" else "multimodal_one_grasp")
-
-    def demo_dir(self, data: str) -> Path:
-        return self.data_dir(data) / TASK
-
-    def study(self, data: str) -> Study:
-        plan = StudyPlan.quick() if self.quick else StudyPlan.default()
-        plan.work_dir = self.root
-        plan.data_dir = self.data_dir(data)
-        plan.settings = [Setting(TASK, self.demos)]
-        return Study(plan, show_progress=not self.quick)
-
-    def cell(self, arm: str, seed: int, k: int, m: int, agg: str | None) -> Path:
-        return cell_dir(self.root / "cells", f"{arm}-s{seed}", (k, m), f"_{agg}" if agg else "")
+        super().__init__(
+            "multimodal",
+            TASK,
+            CONTROL,
+            ARMS,
+            DATA,
+            design_prefix="mm",
+            horizon_data="two_grasp",
+            common=COMMON,
+            demos=DEMOS,
+            seeds=SEEDS,
+            quick=quick,
+        )
+        self.tag = tag
 
     def cells(self, arm: str) -> list[tuple[int, int, str | None]]:
-        if ARMS[arm]["model"] == "direct":
+        if self.is_direct(arm):
             return [(0, 1, None)]
         return list(TAGS[self.tag]["cells"].get(arm, MPCOT_CELLS))
 
     def diag_cells(self, arm: str) -> list[tuple[int, int, str | None]]:
-        if ARMS[arm]["model"] == "direct":
+        if self.is_direct(arm):
             return [(0, 1, None)]
         return list(TAGS[self.tag]["diag"].get(arm, DIAG_CELLS))
-
-
-def ensure_demos(lay: Layout, data: str) -> Path:
-    from mpcot_rl.collectors import generate_demos
-
-    out = lay.demo_dir(data)
-    meta = out / "metadata.json"
-    if not (meta.exists() and json.loads(meta.read_text())["num_episodes"] >= lay.demos):
-        generate_demos(
-            TASK,
-            lay.demos,
-            out,
-            control_mode=CONTROL,
-            grasp_modes=2 if data == "two_grasp" else 1,
-            workers=2,
-            progress=not lay.quick,
-        )
-    return out
-
-
-def horizon(lay: Layout) -> int:
-    """1.2 x the longest two-grasp demo, in tens (PickCube's own horizon is 100)."""
-    meta = json.loads((lay.demo_dir("two_grasp") / "metadata.json").read_text())
-    return max(100, 10 * math.ceil(1.2 * meta["episode_length"]["max"] / 10))
-
-
-def train(lay: Layout, arm: str, seed: int) -> Path:
-    spec = ARMS[arm]
-    study = lay.study(spec["data"])
-    k, m = spec["budget"]
-    extra = [
-        *COMMON,
-        f"task.max_episode_steps={horizon(lay)}",
-        *spec["extra"],
-        f"eval.every={lay.val_every}",
-        f"eval.episodes={lay.val_episodes}",
-        f"eval.budget=[{k},{m}]",
-    ]
-    variant = "direct" if spec["model"] == "direct" else "mpcot"
-    run = study.train(study.plan.settings[0], variant, seed, extra, design=f"mm-{arm}")
-    # Study keeps design runs under runs/<setting>/design-<name>-s<seed>
-    return run.parent / "policy_best"
-
-
-def evaluate(lay: Layout, arm: str, k: int, m: int, agg: str | None, seed: int) -> None:
-    out = lay.cell(arm, seed, k, m, agg)
-    if (out / "summary.json").exists():
-        return
-    evaluate_checkpoint(
-        train(lay, arm, seed),  # done: returns the chosen checkpoint
-        episodes=lay.episodes,
-        workers=2,
-        budget=(k, m),
-        aggregation=None if agg == COHERENT else agg,
-        selection="coherent" if agg == COHERENT else "aggregate",
-        out_dir=out,
-        latency=False,
-        show_progress=not lay.quick,
-    )
 
 
 def _closing_yaw(q: np.ndarray) -> np.ndarray:
@@ -288,50 +205,20 @@ def action_jumps(actions: np.ndarray, horizon: int) -> dict:
     )
 
 
+def _episode_grasp(episode, policy) -> dict:
+    """:func:`grasp_of` and :func:`action_jumps` of one rolled-out episode."""
+    config = json.loads((policy / "config.json").read_text())
+    horizon = int(config.get("config", config)["horizon"])
+    got = grasp_of(episode["observation", "state"].numpy())
+    got.update(action_jumps(episode["action"].numpy(), horizon))
+    return got
+
+
 def diagnose(lay: Layout, arms: list[str], rollout: bool = True) -> list[dict]:
     """Per-episode grasps of every finished run's diagnostic cells (cached per cell); without
     ``rollout`` only the cells already cached."""
-    from mpcot_rl.evaluation import checkpoint_trajectories, episode_seeds
-
-    seeds = episode_seeds(2 if lay.quick else DIAG_EPISODES)
-    rows = []
-    for arm in arms:
-        cells = lay.diag_cells(arm)
-        for seed in lay.seeds:
-            policy = lay.study(ARMS[arm]["data"]).run_dir(
-                Setting(TASK, lay.demos), "x", seed, design=f"mm-{arm}"
-            )
-            if not (policy / "DONE").exists():
-                continue
-            for k, m, agg in cells:
-                cache = lay.cell(arm, seed, k, m, agg).with_name(
-                    lay.cell(arm, seed, k, m, agg).name + "_grasps.json"
-                )
-                if not cache.exists() and not rollout:
-                    continue
-                if not cache.exists():
-                    records, kept = checkpoint_trajectories(
-                        policy / "policy_best",
-                        (k, m),
-                        seeds,
-                        aggregation=None if agg == COHERENT else agg,
-                        selection="coherent" if agg == COHERENT else "aggregate",
-                        workers=2,
-                    )
-                    got = []
-                    horizon = json.loads((policy / "policy_best" / "config.json").read_text())
-                    horizon = int(horizon.get("config", horizon)["horizon"])
-                    for r in records:
-                        state = kept[r.seed]["observation", "state"].numpy()
-                        got.append(dict(episode_seed=r.seed, success_once=int(r.success_once)))
-                        got[-1].update(grasp_of(state))
-                        got[-1].update(action_jumps(kept[r.seed]["action"].numpy(), horizon))
-                    atomic_write_text(cache, json.dumps(got))
-                for g in json.loads(cache.read_text()):
-                    rows.append(
-                        dict(arm=arm, train_seed=seed, K=k, M=m, aggregation=agg or "single", **g)
-                    )
-    return rows
+    episodes = 2 if lay.quick else DIAG_EPISODES
+    return lay.rollouts(arms, lay.diag_cells, episodes, _episode_grasp, "_grasps.json", rollout)
 
 
 ORACLE_RUNS = {
@@ -388,8 +275,8 @@ def _oracle_section(lay: Layout) -> list[str]:
                 if (int(r["K"]), int(r["M"]), int(r["lookahead"])) == (k, m, la)
                 and f"design-mm-mcl-s{seed}/" in r["checkpoint"]
             ]
-            own_cell = cell_success_once(lay.cell("mcl", seed, k, m, "hard"))
-            direct_cell = cell_success_once(lay.cell("direct", seed, 0, 1, None))
+            own_cell = cell_success_once(lay.cell("mcl", seed, (k, m, "hard")))
+            direct_cell = cell_success_once(lay.cell("direct", seed, (0, 1, None)))
             if not unit or own_cell is None or direct_cell is None:
                 continue
             agree.append(float(unit[0]["top1_agreement"]))
@@ -411,7 +298,7 @@ def _oracle_section(lay: Layout) -> list[str]:
     return out
 
 
-def _grasp_table(rows: list[dict], per_seed: int) -> list[str]:
+def _grasp_table(lay: Layout, rows: list[dict], per_seed: int) -> list[str]:
     if not rows:
         return []
     out = [
@@ -439,7 +326,7 @@ def _grasp_table(rows: list[dict], per_seed: int) -> list[str]:
     for key, rs in groups.items():
         off = [r for r in rs if r["grasped"] and r["offset_deg"] > 15]
         out.append(
-            f"| {_name(*key)} | {len(rs)} | {sum(r['mode'] == 'none' for r in rs)} | "
+            f"| {lay.name(key)} | {len(rs)} | {sum(r['mode'] == 'none' for r in rs)} | "
             f"{sum(r['mode'] == 'own' for r in rs)} | {sum(r['mode'] == 'other' for r in rs)} | "
             f"{len(off)} | {sum(r['success_once'] for r in rs)} | "
             f"{sum(r['success_once'] for r in off)} | {_mean(rs, 'boundary_jump')} | "
@@ -453,53 +340,16 @@ def _mean(rows: list[dict], key: str) -> str:
     return f"{np.mean(values):.3f}" if values else "-"
 
 
-def _name(arm: str, k: int, m: int, agg: str | None) -> str:
-    if ARMS[arm]["model"] == "direct":
-        return f"{arm} (0, 1)"
-    return f"{arm} ({k}, {m})" + (f" {agg}" if agg else "")
-
-
 def report(lay: Layout, grasps: list[dict] | None = None) -> None:
     tag = lay.tag
     arms = list(TAGS[tag]["arms"])
     stem = "multimodal_grasp" + (f"_{tag}" if tag else "")
-    commit = subprocess.run(
-        ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True
-    ).stdout.strip()
+    commit = lay.commit()
     lay.report.mkdir(parents=True, exist_ok=True)
-    rows, pooled = [], {}
-    for arm in arms:
-        for k, m, agg in lay.cells(arm):
-            per_seed = {}
-            for seed in lay.seeds:
-                outcome = cell_success_once(lay.cell(arm, seed, k, m, agg))
-                if outcome is None:
-                    continue
-                per_seed[seed] = outcome
-                rows.append(
-                    dict(
-                        task=TASK,
-                        demos=lay.demos,
-                        arm=arm,
-                        train_seed=seed,
-                        K=k,
-                        M=m,
-                        aggregation=agg or "single",
-                        episodes=len(outcome),
-                        successes_once=sum(outcome.values()),
-                    )
-                )
-            if len(per_seed) == len(lay.seeds):
-                pooled[(arm, k, m, agg)] = per_seed
+    rows, pooled = lay.outcomes(arms, lay.cells)
     if not rows:
         return
-    with open(lay.report / f"{stem}.csv", "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
-
-    def flat(key) -> list[int]:
-        return [v for seed in lay.seeds for _, v in sorted(pooled[key][seed].items())]
+    lay.write_csv(rows, lay.report / f"{stem}.csv")
 
     n = lay.episodes * len(lay.seeds)
     md = [
@@ -511,31 +361,17 @@ def report(lay: Layout, grasps: list[dict] | None = None) -> None:
         f"{lay.demos} delta-pose demos per set, each seed's grasp a coin flip between "
         "ManiSkill's and the one across the other faces (`mpcot demos --grasp-modes 2`; the "
         "`direct_unimodal` control: the planner's own grasp only), features `pickcube_pose`, "
-        f"episodes of {horizon(lay)} steps, checkpoints chosen on {lay.val_episodes} validation "
+        f"episodes of {lay.horizon()} steps, checkpoints chosen on {lay.val_episodes} validation "
         f"seeds every {lay.val_every} steps, {lay.episodes} evaluation seeds from 10000 per "
         "training seed (the same for every cell). Arms are described in the script's docstring.",
         "",
-        f"| cell | successes of {n} | 95 % interval | per training seed | vs direct (McNemar) |",
-        "|---|---|---|---|---|",
     ]
     direct_key = ("direct", 0, 1, None)
-    for key in pooled:
-        s = sum(flat(key))
-        lo, hi = wilson_interval(s, n)
-        seeds = " / ".join(str(sum(pooled[key][x].values())) for x in lay.seeds)
-        test = (
-            mcnemar_text(flat(key), flat(direct_key))
-            if direct_key in pooled and key != direct_key
-            else "-"
-        )
-        md.append(f"| {_name(*key)} | {s} | {lo:.2f}-{hi:.2f} | {seeds} | {test} |")
-
-    def pair_line(ka: tuple, kb: tuple) -> str:
-        return f"- {_name(*ka)} vs {_name(*kb)}: {mcnemar_text(flat(ka), flat(kb))}"
-
+    md += lay.success_table(pooled, lambda key: direct_key, "vs direct (McNemar)")
+    pairs = []
     md += ["", "Paired tests within an MPCoT checkpoint (same seeds):", ""]
     for arm in arms:
-        if ARMS[arm]["model"] == "direct":
+        if lay.is_direct(arm):
             continue
         for a, b in (
             ((5, 4, COHERENT), (5, 4, "hard")),
@@ -551,23 +387,17 @@ def report(lay: Layout, grasps: list[dict] | None = None) -> None:
             ((5, 8, "soft"), (5, 1, None)),
             ((5, 8, COHERENT), (5, 8, "soft")),
         ):
-            ka, kb = (arm, *a), (arm, *b)
-            if ka in pooled and kb in pooled:
-                md.append(pair_line(ka, kb))
-    longer = [
-        pair_line(ka, kb)
-        for ka, kb in ((("mcl_long", *c), ("mcl", *c)) for c in lay.cells("mcl_long"))
-        if ka in pooled and kb in pooled
-    ]
+            pairs.append(((arm, *a), (arm, *b)))
+    md += lay.pair_lines(pooled, pairs)
+    longer = lay.pair_lines(
+        pooled, ((("mcl_long", *c), ("mcl", *c)) for c in lay.cells("mcl_long"))
+    )
     if longer:
         md += ["", "Trained 6000 vs 3000 steps (the same training and evaluation seeds):", ""]
         md += longer
     if grasps:
-        with open(lay.report / f"{stem}_modes.csv", "w", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=list(grasps[0]))
-            writer.writeheader()
-            writer.writerows(grasps)
-        md += _grasp_table(grasps, 2 if lay.quick else DIAG_EPISODES)
+        write_rows_csv(lay.report / f"{stem}_modes.csv", grasps, list(grasps[0]))
+        md += _grasp_table(lay, grasps, 2 if lay.quick else DIAG_EPISODES)
     if tag == COHERENT:
         md += _oracle_section(lay)
     atomic_write_text(lay.report / f"{stem}.md", "\n".join(md) + "\n")
@@ -575,14 +405,11 @@ def report(lay: Layout, grasps: list[dict] | None = None) -> None:
 
 
 def _plot(lay: Layout, pooled: dict, n: int, stem: str) -> None:
-    wins = [sum(sum(v.values()) for v in pooled[key].values()) for key in pooled]
-    plot_success_bars(
+    lay.plot(
+        pooled,
         lay.report / f"{stem}.png",
-        [_name(*key) for key in pooled],
-        wins,
-        n,
-        title="PickCube, two-grasp demonstrations",
-        xlabel=f"success once ({n} episodes: 3 training seeds x {lay.episodes}; 95 % Wilson bars)",
+        "PickCube, two-grasp demonstrations",
+        f"success once ({n} episodes: 3 training seeds x {lay.episodes}; 95 % Wilson bars)",
     )
 
 
@@ -618,26 +445,13 @@ def main() -> None:
     if bad:
         parser.error(f"unknown arms {bad}; choose from {', '.join(ARMS)}")
     lay = Layout(args.quick, args.tag)
-    run_seeds = list(lay.seeds)
-    if args.seeds is not None:
-        try:
-            run_seeds = [int(x) for x in args.seeds.split(",") if x]
-        except ValueError:
-            parser.error(f"--seeds must be comma-separated integers, got {args.seeds!r}")
-        bad_seeds = [x for x in run_seeds if x not in lay.seeds]
-        if bad_seeds:
-            parser.error(f"training seeds {bad_seeds} are not in the study's {list(lay.seeds)}")
+    try:
+        run_seeds = parse_seeds(args.seeds, lay.seeds)
+    except ValueError as err:
+        parser.error(str(err))
     if not args.report_only:
-        ensure_demos(lay, "two_grasp")
-        for arm in arms:
-            if ARMS[arm]["data"] == "one_grasp":
-                ensure_demos(lay, "one_grasp")
-            for seed in run_seeds:
-                train(lay, arm, seed)
-            for k, m, agg in lay.cells(arm):
-                for seed in run_seeds:
-                    evaluate(lay, arm, k, m, agg, seed)
-                report(lay)
+        lay.ensure_demos("two_grasp")  # its longest demo sets the episode
+        lay.run_arms(arms, run_seeds, lay.cells, after_cell=lambda: report(lay))
     grasps = diagnose(lay, list(TAGS[args.tag]["arms"]), rollout=args.diagnose)
     report(lay, grasps)
     print(f"wrote {lay.report / ('multimodal_grasp' + (f'_{args.tag}' if args.tag else ''))}.md")

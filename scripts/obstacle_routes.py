@@ -20,6 +20,11 @@ Arms (three training seeds each, checkpoints chosen on 50 validation seeds every
   (``--mode-assignment alternate``), so that neither route is the median's.
 - ``direct_balanced_50``, ``mcl_balanced_50``: the same from the set's first 50 demos (a second,
   lower-data setting).
+- ``direct_balanced_long``, ``mcl_balanced_long``, ``direct_balanced_50_long``,
+  ``mcl_balanced_50_long``: the balanced arms again on twice the schedule (6000 steps, the
+  learning rate decayed over all of them, validated every 1000 steps), because every run of the
+  3000-step round chose its last checkpoint on the validation seeds: are both still short of
+  what their data allows, and does the comparison change when they are not?
 - ``mcl``: multiple-choice learning (winner-takes-all branch BC only, hard choice of the
   scorer's top path), chosen at (5, 4) hard; cells (5, 4) hard, (5, 4) coherent, (5, 8) hard,
   (5, 8) coherent, (5, 1), (0, 1).
@@ -46,57 +51,50 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import math
-import subprocess
-from pathlib import Path
 
 import numpy as np
 
+from mpcot_rl.arm_study import COHERENT, Arm, ArmStudy, DemoSet, parse_seeds
 from mpcot_rl.envs.obstacle import OBSTACLE_HALF_SIZE, OBSTACLE_OFFSET
-from mpcot_rl.evaluation import evaluate_checkpoint
-from mpcot_rl.metrics import (
-    atomic_write_text,
-    cell_dir,
-    cell_success_once,
-    mcnemar_text,
-    plot_success_bars,
-    wilson_interval,
-)
-from mpcot_rl.study import DESIGN_CANDIDATES, Setting, Study, StudyPlan
+from mpcot_rl.metrics import atomic_write_text, cell_success_once, mcnemar_text, write_rows_csv
+from mpcot_rl.study import DESIGN_CANDIDATES
 
 TASK, DEMOS, SEEDS = "PickCubeObstacle", 100, (0, 1, 2)
 CONTROL = "pd_ee_delta_pos"
 MCL = (*DESIGN_CANDIDATES["geometry_wta_deep"], "loss.lambda_bc=0.0", "ablation.aggregation=hard")
 """Multiple-choice learning's overrides, as in ``scripts/multimodal_grasp.py``."""
-ARMS: dict[str, dict] = {
-    "direct_one_route": dict(model="direct", data="one_route", extra=(), budget=(0, 1)),
-    "direct": dict(model="direct", data="two_route", extra=(), budget=(0, 1)),
-    "direct_balanced": dict(model="direct", data="balanced", extra=(), budget=(0, 1)),
-    "mcl_balanced": dict(model="mpcot", data="balanced", extra=MCL, budget=(5, 4)),
-    "direct_balanced_50": dict(
-        model="direct", data="balanced", extra=(), budget=(0, 1), demos=DEMOS // 2
+LONG = ("optim.steps=6000", "optim.decay_steps=6000", "checkpoint.every=1000")
+"""The ``_long`` arms' schedule: twice the steps, the learning rate decayed over all of them
+(every 3000-step run of the first round chose its last checkpoint on the validation seeds)."""
+ARMS: dict[str, Arm] = {
+    "direct_one_route": Arm("direct", "one_route"),
+    "direct": Arm("direct", "two_route"),
+    "direct_balanced": Arm("direct", "balanced"),
+    "mcl_balanced": Arm("mpcot", "balanced", MCL, (5, 4)),
+    "direct_balanced_50": Arm("direct", "balanced", demos=DEMOS // 2),
+    "mcl_balanced_50": Arm("mpcot", "balanced", MCL, (5, 4), demos=DEMOS // 2),
+    "mcl": Arm("mpcot", "two_route", MCL, (5, 4)),
+    "direct_balanced_50_long": Arm("direct", "balanced", LONG, demos=DEMOS // 2, val_every=1000),
+    "mcl_balanced_50_long": Arm(
+        "mpcot", "balanced", (*MCL, *LONG), (5, 4), demos=DEMOS // 2, val_every=1000
     ),
-    "mcl_balanced_50": dict(
-        model="mpcot", data="balanced", extra=MCL, budget=(5, 4), demos=DEMOS // 2
-    ),
-    "mcl": dict(model="mpcot", data="two_route", extra=MCL, budget=(5, 4)),
+    "direct_balanced_long": Arm("direct", "balanced", LONG, val_every=1000),
+    "mcl_balanced_long": Arm("mpcot", "balanced", (*MCL, *LONG), (5, 4), val_every=1000),
 }
-"""Each arm: variant, demo set, overrides, the budget its checkpoints are chosen at, and how many
-of the set's demos it trains on (``demos``, default :data:`DEMOS`; the ``_50`` arms: the first
-50, a second, lower-data setting)."""
-DATA: dict[str, dict] = {
-    "two_route": dict(folder="obstacle", grasp_modes=2, mode_assignment="coin"),
-    "one_route": dict(folder="obstacle_one_route", grasp_modes=1, mode_assignment="coin"),
-    "balanced": dict(folder="obstacle_balanced", grasp_modes=2, mode_assignment="alternate"),
+"""Each arm (:class:`~mpcot_rl.arm_study.Arm`): variant, demo set, overrides, the budget its
+checkpoints are chosen at, and how many of the set's demos it trains on (default
+:data:`DEMOS`; the ``_50`` arms: the first 50, a second, lower-data setting). The ``_long`` arms
+train on :data:`LONG`'s schedule and are validated every 1000 steps (the others every 500)."""
+DATA: dict[str, DemoSet] = {
+    "two_route": DemoSet("obstacle", grasp_modes=2),
+    "one_route": DemoSet("obstacle_one_route"),
+    "balanced": DemoSet("obstacle_balanced", grasp_modes=2, mode_assignment="alternate"),
 }
 """The demo sets: the seeded coin (56 left / 44 right of 100), the left route only, and the
 routes alternating by seed (``--mode-assignment alternate``: as even as the dropped seeds
 allow)."""
-COHERENT = "coherent"
-"""A cell's aggregation ``"coherent"``: coherent chunk selection
-(:meth:`mpcot_rl.MPCoTPolicy.set_chunk_selection`)."""
 MPCOT_CELLS = (
     (5, 4, "hard"),
     (5, 4, COHERENT),
@@ -112,104 +110,28 @@ DIAG_EPISODES = 30
 _TCP, _CUBE = slice(19, 22), slice(29, 32)
 
 
-class Layout:
+class Layout(ArmStudy):
+    """The study's :class:`~mpcot_rl.arm_study.ArmStudy`: its arms, demo sets and cells."""
+
     def __init__(self, quick: bool) -> None:
-        self.quick = quick
-        self.root = Path("outputs/obstacle") / ("quick" if quick else "")
-        self.data = Path("data") / ("quick" if quick else "")
-        self.report = self.root / "report" if quick else Path("docs/results")
-        self.demos = 4 if quick else DEMOS
-        self.seeds = (0,) if quick else SEEDS
-        self.episodes = 2 if quick else 100
-        self.val_every, self.val_episodes = (5, 2) if quick else (500, 50)
-
-    def data_dir(self, data: str) -> Path:
-        return self.data / DATA[data]["folder"]
-
-    def demo_dir(self, data: str) -> Path:
-        return self.data_dir(data) / TASK
-
-    def demos_of(self, arm: str) -> int:
-        """How many demos ``arm`` trains on (the quick run: all of its few)."""
-        return self.demos if self.quick else ARMS[arm].get("demos", DEMOS)
-
-    def study(self, data: str, demos: int | None = None) -> Study:
-        plan = StudyPlan.quick() if self.quick else StudyPlan.default()
-        plan.work_dir = self.root
-        plan.data_dir = self.data_dir(data)
-        plan.settings = [Setting(TASK, demos or self.demos)]
-        return Study(plan, show_progress=not self.quick)
-
-    def run(self, arm: str, seed: int) -> Path:
-        study = self.study(ARMS[arm]["data"], self.demos_of(arm))
-        return study.run_dir(study.plan.settings[0], "x", seed, design=f"ob-{arm}")
-
-    def cell(self, arm: str, seed: int, k: int, m: int, agg: str | None) -> Path:
-        return cell_dir(self.root / "cells", f"{arm}-s{seed}", (k, m), f"_{agg}" if agg else "")
+        super().__init__(
+            "obstacle",
+            TASK,
+            CONTROL,
+            ARMS,
+            DATA,
+            design_prefix="ob",
+            horizon_data="two_route",
+            demos=DEMOS,
+            seeds=SEEDS,
+            quick=quick,
+        )
 
     def cells(self, arm: str) -> list[tuple[int, int, str | None]]:
-        return [(0, 1, None)] if ARMS[arm]["model"] == "direct" else list(MPCOT_CELLS)
+        return [(0, 1, None)] if self.is_direct(arm) else list(MPCOT_CELLS)
 
     def diag_cells(self, arm: str) -> list[tuple[int, int, str | None]]:
-        return [(0, 1, None)] if ARMS[arm]["model"] == "direct" else list(DIAG_CELLS)
-
-
-def ensure_demos(lay: Layout, data: str) -> Path:
-    from mpcot_rl.collectors import generate_demos
-
-    out = lay.demo_dir(data)
-    meta = out / "metadata.json"
-    if not (meta.exists() and json.loads(meta.read_text())["num_episodes"] >= lay.demos):
-        generate_demos(
-            TASK,
-            lay.demos,
-            out,
-            control_mode=CONTROL,
-            grasp_modes=DATA[data]["grasp_modes"],
-            mode_assignment=DATA[data]["mode_assignment"],
-            workers=2,
-            progress=not lay.quick,
-        )
-    return out
-
-
-def horizon(lay: Layout) -> int:
-    """1.2 x the longest two-route demo, in tens."""
-    meta = json.loads((lay.demo_dir("two_route") / "metadata.json").read_text())
-    return max(100, 10 * math.ceil(1.2 * meta["episode_length"]["max"] / 10))
-
-
-def train(lay: Layout, arm: str, seed: int) -> Path:
-    spec = ARMS[arm]
-    study = lay.study(spec["data"], lay.demos_of(arm))
-    k, m = spec["budget"]
-    extra = [
-        f"task.max_episode_steps={horizon(lay)}",
-        *spec["extra"],
-        f"eval.every={lay.val_every}",
-        f"eval.episodes={lay.val_episodes}",
-        f"eval.budget=[{k},{m}]",
-    ]
-    variant = "direct" if spec["model"] == "direct" else "mpcot"
-    study.train(study.plan.settings[0], variant, seed, extra, design=f"ob-{arm}")
-    return lay.run(arm, seed) / "policy_best"
-
-
-def evaluate(lay: Layout, arm: str, k: int, m: int, agg: str | None, seed: int) -> None:
-    out = lay.cell(arm, seed, k, m, agg)
-    if (out / "summary.json").exists():
-        return
-    evaluate_checkpoint(
-        train(lay, arm, seed),  # done: returns the chosen checkpoint
-        episodes=lay.episodes,
-        workers=2,
-        budget=(k, m),
-        aggregation=None if agg == COHERENT else agg,
-        selection="coherent" if agg == COHERENT else "aggregate",
-        out_dir=out,
-        latency=False,
-        show_progress=not lay.quick,
-    )
+        return [(0, 1, None)] if self.is_direct(arm) else list(DIAG_CELLS)
 
 
 def route_of(state: np.ndarray) -> dict:
@@ -245,40 +167,14 @@ def route_of(state: np.ndarray) -> dict:
 
 def diagnose(lay: Layout, arms: list[str], rollout: bool = True) -> list[dict]:
     """Per-episode routes of every finished run's diagnostic cells (cached per cell)."""
-    from mpcot_rl.evaluation import checkpoint_trajectories, episode_seeds
-
-    seeds = episode_seeds(2 if lay.quick else DIAG_EPISODES)
-    rows = []
-    for arm in arms:
-        for seed in lay.seeds:
-            run = lay.run(arm, seed)
-            if not (run / "DONE").exists():
-                continue
-            for k, m, agg in lay.diag_cells(arm):
-                cell = lay.cell(arm, seed, k, m, agg)
-                cache = cell.with_name(cell.name + "_routes.json")
-                if not cache.exists() and not rollout:
-                    continue
-                if not cache.exists():
-                    records, kept = checkpoint_trajectories(
-                        run / "policy_best",
-                        (k, m),
-                        seeds,
-                        aggregation=None if agg == COHERENT else agg,
-                        selection="coherent" if agg == COHERENT else "aggregate",
-                        workers=2,
-                    )
-                    got = []
-                    for r in records:
-                        state = kept[r.seed]["observation", "state"].numpy()
-                        got.append(dict(episode_seed=r.seed, success_once=int(r.success_once)))
-                        got[-1].update(route_of(state))
-                    atomic_write_text(cache, json.dumps(got))
-                for g in json.loads(cache.read_text()):
-                    rows.append(
-                        dict(arm=arm, train_seed=seed, K=k, M=m, aggregation=agg or "single", **g)
-                    )
-    return rows
+    return lay.rollouts(
+        arms,
+        lay.diag_cells,
+        2 if lay.quick else DIAG_EPISODES,
+        lambda episode, _: route_of(episode["observation", "state"].numpy()),
+        "_routes.json",
+        rollout=rollout,
+    )
 
 
 def check_average(lay: Layout, seeds: range) -> dict:
@@ -331,8 +227,8 @@ def _oracle_section(lay: Layout) -> list[str]:
             if not unit:
                 continue
             k, m = int(unit[0]["K"]), int(unit[0]["M"])
-            own_cell = cell_success_once(lay.cell(arm, seed, k, m, "hard"))
-            direct_cell = cell_success_once(lay.cell(_direct_of(arm)[0], seed, 0, 1, None))
+            own_cell = cell_success_once(lay.cell(arm, seed, (k, m, "hard")))
+            direct_cell = cell_success_once(lay.cell(_direct_of(arm)[0], seed, (0, 1, None)))
             if own_cell is None or direct_cell is None:
                 continue
             agree.append(f"{float(unit[0]['top1_agreement']):.2f} ({float(unit[0]['chance']):.2f})")
@@ -366,23 +262,16 @@ def _oracle_section(lay: Layout) -> list[str]:
 
 
 def _direct_of(arm: str) -> tuple:
-    """The cell of the direct arm trained on ``arm``'s demos."""
-    data, demos = ARMS[arm]["data"], ARMS[arm].get("demos", DEMOS)
-    arms = [
-        a
-        for a, spec in ARMS.items()
-        if spec["model"] == "direct" and (spec["data"], spec.get("demos", DEMOS)) == (data, demos)
-    ]
+    """The cell of the direct arm trained on ``arm``'s demos, on ``arm``'s schedule."""
+
+    def key(spec: Arm) -> tuple:
+        return spec.data, spec.demos, LONG[0] in spec.extra
+
+    arms = [a for a, spec in ARMS.items() if spec.model == "direct" and key(spec) == key(ARMS[arm])]
     return (arms[0], 0, 1, None)
 
 
-def _name(arm: str, k: int, m: int, agg: str | None) -> str:
-    if ARMS[arm]["model"] == "direct":
-        return f"{arm} (0, 1)"
-    return f"{arm} ({k}, {m})" + (f" {agg}" if agg else "")
-
-
-def _route_table(rows: list[dict], per_seed: int) -> list[str]:
+def _route_table(lay: Layout, rows: list[dict], per_seed: int) -> list[str]:
     if not rows:
         return []
     out = [
@@ -414,56 +303,24 @@ def _route_table(rows: list[dict], per_seed: int) -> list[str]:
             for seed in sorted({r["train_seed"] for r in rs})
         )
         out.append(
-            f"| {_name(*key)} | {len(rs)} | {len(by['left'])} | {len(by['right'])} | "
+            f"| {lay.name(key)} | {len(rs)} | {len(by['left'])} | {len(by['right'])} | "
             f"{len(by['blocked'])} | {per_seed} | {sum(r['success_once'] for r in rs)} | "
             f"{sum(r['success_once'] for r in by['left'])} / "
             f"{sum(r['success_once'] for r in by['right'])} | "
             f"{np.median(closest):.1f} |"
             if closest
-            else f"| {_name(*key)} | {len(rs)} | - | - | - | - | - | - | - |"
+            else f"| {lay.name(key)} | {len(rs)} | - | - | - | - | - | - | - |"
         )
     return out
 
 
 def report(lay: Layout, arms: list[str], routes: list[dict] | None = None) -> None:
-    commit = subprocess.run(
-        ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True
-    ).stdout.strip()
+    commit = lay.commit()
     lay.report.mkdir(parents=True, exist_ok=True)
-    rows, pooled = [], {}
-    for arm in arms:
-        for k, m, agg in lay.cells(arm):
-            per_seed = {}
-            for seed in lay.seeds:
-                outcome = cell_success_once(lay.cell(arm, seed, k, m, agg))
-                if outcome is None:
-                    continue
-                per_seed[seed] = outcome
-                rows.append(
-                    dict(
-                        task=TASK,
-                        demos=lay.demos_of(arm),
-                        arm=arm,
-                        train_seed=seed,
-                        K=k,
-                        M=m,
-                        aggregation=agg or "single",
-                        episodes=len(outcome),
-                        successes_once=sum(outcome.values()),
-                    )
-                )
-            if len(per_seed) == len(lay.seeds):
-                pooled[(arm, k, m, agg)] = per_seed
+    rows, pooled = lay.outcomes(arms, lay.cells)
     if not rows:
         return
-    with open(lay.report / "obstacle_routes.csv", "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
-
-    def flat(key) -> list[int]:
-        return [v for seed in lay.seeds for _, v in sorted(pooled[key][seed].items())]
-
+    lay.write_csv(rows, lay.report / "obstacle_routes.csv")
     n = lay.episodes * len(lay.seeds)
     md = [
         "# PickCubeObstacle: two routes whose average fails (issue 9)",
@@ -473,8 +330,9 @@ def report(lay: Layout, arms: list[str], routes: list[dict] | None = None) -> No
         "flip between left and right (`mpcot demos --grasp-modes 2`; the `direct_one_route` "
         "control: the left route only; the `_balanced` arms: routes alternating by seed, "
         "`--mode-assignment alternate`), features `pickcube_relative`, episodes of "
-        f"{horizon(lay)} steps, checkpoints chosen on {lay.val_episodes} validation seeds every "
-        f"{lay.val_every} steps, {lay.episodes} evaluation seeds from 10000 per training seed "
+        f"{lay.horizon()} steps, checkpoints chosen on {lay.val_episodes} validation seeds every "
+        f"{lay.val_every} steps (the `_long` arms every 1000), {lay.episodes} evaluation seeds "
+        "from 10000 per training seed "
         "(the same for every cell). Arms are described in the script's docstring.",
     ]
     average = lay.report / "obstacle_routes_average.json"
@@ -492,22 +350,14 @@ def report(lay: Layout, arms: list[str], routes: list[dict] | None = None) -> No
         "The last column pairs each MPCoT cell with the direct policy trained on the same demos, "
         "and each direct policy with the one on the coin-flip demos (`direct`).",
         "",
-        f"| cell | successes of {n} | 95 % interval | per training seed | vs direct "
-        "(McNemar, same seeds) |",
-        "|---|---|---|---|---|",
     ]
     direct_key = ("direct", 0, 1, None)
-    for key in pooled:
-        s = sum(flat(key))
-        lo, hi = wilson_interval(s, n)
-        seeds = " / ".join(str(sum(pooled[key][x].values())) for x in lay.seeds)
-        ref = direct_key if ARMS[key[0]]["model"] == "direct" else _direct_of(key[0])
-        test = (
-            f"{_name(*ref)}: {mcnemar_text(flat(key), flat(ref))}"
-            if ref in pooled and key != ref
-            else "-"
-        )
-        md.append(f"| {_name(*key)} | {s} | {lo:.2f}-{hi:.2f} | {seeds} | {test} |")
+    md += lay.success_table(
+        pooled,
+        lambda key: direct_key if lay.is_direct(key[0]) else _direct_of(key[0]),
+        "vs direct (McNemar, same seeds)",
+        name_reference=True,
+    )
     pairs = [
         (("direct_one_route", 0, 1, None), direct_key),
         (("direct_balanced", 0, 1, None), direct_key),
@@ -518,8 +368,24 @@ def report(lay: Layout, arms: list[str], routes: list[dict] | None = None) -> No
         (("mcl_balanced_50", 5, 4, "hard"), ("direct_balanced_50", 0, 1, None)),
         (("mcl_balanced_50", 5, 8, "hard"), ("direct_balanced_50", 0, 1, None)),
         *(
+            ((f"{v}_balanced{d}_long", *cell), (f"{v}_balanced{d}", *cell))
+            for d in ("_50", "")
+            for v, cell in (("direct", (0, 1, None)), ("mcl", (5, 4, "hard")))
+        ),
+        *(
+            ((f"mcl_balanced{d}_long", *cell), (f"direct_balanced{d}_long", 0, 1, None))
+            for d in ("_50", "")
+            for cell in ((5, 4, "hard"), (5, 8, "hard"), (5, 1, None))
+        ),
+        *(
             ((arm, *a), (arm, *b))
-            for arm in ("mcl", "mcl_balanced", "mcl_balanced_50")
+            for arm in (
+                "mcl",
+                "mcl_balanced",
+                "mcl_balanced_50",
+                "mcl_balanced_long",
+                "mcl_balanced_50_long",
+            )
             for a, b in (
                 ((5, 4, COHERENT), (5, 4, "hard")),
                 ((5, 8, COHERENT), (5, 8, "hard")),
@@ -529,33 +395,24 @@ def report(lay: Layout, arms: list[str], routes: list[dict] | None = None) -> No
             )
         ),
     ]
-    lines = [
-        f"- {_name(*ka)} vs {_name(*kb)}: {mcnemar_text(flat(ka), flat(kb))}"
-        for ka, kb in pairs
-        if ka in pooled and kb in pooled
-    ]
+    lines = lay.pair_lines(pooled, pairs)
     if lines:
         md += ["", "Paired tests (same evaluation seeds):", "", *lines]
     if routes:
-        with open(lay.report / "obstacle_routes_routes.csv", "w", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=sorted({k for r in routes for k in r}))
-            writer.writeheader()
-            writer.writerows(routes)
-        md += _route_table(routes, 2 if lay.quick else DIAG_EPISODES)
+        columns = sorted({k for r in routes for k in r})
+        write_rows_csv(lay.report / "obstacle_routes_routes.csv", routes, columns)
+        md += _route_table(lay, routes, 2 if lay.quick else DIAG_EPISODES)
     md += _oracle_section(lay)
     atomic_write_text(lay.report / "obstacle_routes.md", "\n".join(md) + "\n")
     _plot(lay, pooled, n)
 
 
 def _plot(lay: Layout, pooled: dict, n: int) -> None:
-    wins = [sum(sum(v.values()) for v in pooled[key].values()) for key in pooled]
-    plot_success_bars(
+    lay.plot(
+        pooled,
         lay.report / "obstacle_routes.png",
-        [_name(*key) for key in pooled],
-        wins,
-        n,
-        title="PickCubeObstacle, two-route demonstrations",
-        xlabel=f"success once ({n} episodes: {len(lay.seeds)} seeds x {lay.episodes}; 95 % Wilson)",
+        "PickCubeObstacle, two-route demonstrations",
+        f"success once ({n} episodes: {len(lay.seeds)} seeds x {lay.episodes}; 95 % Wilson)",
     )
 
 
@@ -565,6 +422,12 @@ def main() -> None:
     parser.add_argument("--report-only", action="store_true")
     parser.add_argument(
         "--arms", default=",".join(ARMS), help=f"of {', '.join(ARMS)}, in this order"
+    )
+    parser.add_argument(
+        "--seeds",
+        default=None,
+        help="train and evaluate only these training seeds, e.g. '0,2' (default: all); "
+        "two processes with disjoint seeds can share the work",
     )
     parser.add_argument(
         "--diagnose", action="store_true", help="also the route diagnostics (cached per cell)"
@@ -584,21 +447,18 @@ def main() -> None:
     if bad:
         parser.error(f"unknown arms {bad}; choose from {', '.join(ARMS)}")
     lay = Layout(args.quick)
+    try:
+        run_seeds = parse_seeds(args.seeds, lay.seeds)
+    except ValueError as err:
+        parser.error(str(err))
     if args.check_average is not None:
         if args.check_average < 1:
             parser.error(f"--check-average needs at least 1 seed, got {args.check_average}")
         print(check_average(lay, range(args.check_average)))
         return
     if not args.report_only:
-        ensure_demos(lay, "two_route")
-        for arm in arms:
-            ensure_demos(lay, ARMS[arm]["data"])
-            for seed in lay.seeds:
-                train(lay, arm, seed)
-            for k, m, agg in lay.cells(arm):
-                for seed in lay.seeds:
-                    evaluate(lay, arm, k, m, agg, seed)
-                report(lay, list(ARMS))
+        lay.ensure_demos("two_route")  # its longest demo sets the episode
+        lay.run_arms(arms, run_seeds, lay.cells, after_cell=lambda: report(lay, list(ARMS)))
     routes = diagnose(lay, list(ARMS), rollout=args.diagnose)
     report(lay, list(ARMS), routes)
     print(f"wrote {lay.report / 'obstacle_routes.md'}")
