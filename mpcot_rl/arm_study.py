@@ -293,13 +293,15 @@ class ArmStudy:
         measure: Callable[[Any, Path], dict],
         suffix: str,
         rollout: bool = True,
+        fields: Sequence[str] = (),
     ) -> list[dict]:
         """Per-episode diagnostics of every finished run's cells ``cells_of(arm)``.
 
         The first ``episodes`` evaluation seeds are rolled out again and ``measure(trajectory,
         checkpoint)`` reads each episode (its TensorDict of ``[T]`` steps); the rows of a cell
         are cached beside it in ``<cell><suffix>`` (JSON). Without ``rollout``, only what is
-        cached is read.
+        cached is read; with it, a cache whose rows lack one of ``fields`` (written before
+        ``measure`` read them) is rolled out again.
         """
         from mpcot_rl.evaluation import checkpoint_trajectories, episode_seeds
 
@@ -316,6 +318,10 @@ class ArmStudy:
                     cache = path.with_name(path.name + suffix)
                     if not cache.exists() and not rollout:
                         continue
+                    if rollout and cache.exists() and fields:
+                        cached = json.loads(cache.read_text())
+                        if not all(f in g for g in cached for f in fields):
+                            cache.unlink()  # stale: measured before these fields
                     if not cache.exists():
                         records, kept = checkpoint_trajectories(
                             run / "policy_best",

@@ -141,6 +141,10 @@ def route_of(state: np.ndarray) -> dict:
     (``+x``). The gripper has passed it when the TCP is behind the box's back face (towards the
     cube); the side is the sign of the TCP's ``y`` relative to the box then. ``closest_cm`` is
     the TCP's closest approach to the box's centre line in ``y`` while it is level with the box.
+    ``switches`` counts how often, before it has passed, the gripper crosses from one side of
+    the box's centre line to the other (sides read only more than 2 cm out): a policy mixing
+    the routes wavers. ``grasped`` is whether ``is_grasped`` (index 18) rises after the reset
+    (it reads true there), ``lift_cm`` the cube's highest rise above its start.
 
     Examples:
         >>> s = np.zeros((3, 42)); s[:, 29] = -0.17          # cube at x = -0.17, box at -0.08
@@ -155,13 +159,22 @@ def route_of(state: np.ndarray) -> dict:
     behind = np.nonzero(tcp[:, 0] < box_x - OBSTACLE_HALF_SIZE[0])[0]
     level = np.abs(tcp[:, 0] - box_x) <= OBSTACLE_HALF_SIZE[0] + 0.03
     closest = float(np.abs(tcp[level, 1] - box_y).min()) if level.any() else float("nan")
+    grasp = state[:, 18] > 0.5
+    outcome = dict(
+        grasped=int(bool((grasp[1:] & ~grasp[:-1]).any())),
+        lift_cm=round(100 * float(state[:, _CUBE][:, 2].max() - cube0[2]), 1),
+    )
+    t = int(behind[0]) if len(behind) else len(state)
+    offset = tcp[:t, 1] - box_y
+    sides = np.sign(offset[np.abs(offset) > 0.02])
+    outcome["switches"] = int((sides[1:] != sides[:-1]).sum())
     if len(behind) == 0:
-        return dict(route="blocked", closest_cm=round(100 * closest, 1))
-    t = int(behind[0])
+        return dict(route="blocked", closest_cm=round(100 * closest, 1), **outcome)
     return dict(
         route="left" if tcp[t, 1] > box_y else "right",
         passed_step=t,
         closest_cm=round(100 * closest, 1),
+        **outcome,
     )
 
 
@@ -174,6 +187,7 @@ def diagnose(lay: Layout, arms: list[str], rollout: bool = True) -> list[dict]:
         lambda episode, _: route_of(episode["observation", "state"].numpy()),
         "_routes.json",
         rollout=rollout,
+        fields=("switches", "grasped", "lift_cm"),
     )
 
 
@@ -271,6 +285,20 @@ def _direct_of(arm: str) -> tuple:
     return (arms[0], 0, 1, None)
 
 
+def _failures(rs: list[dict]) -> str:
+    """The route table's last two columns (``-`` for caches from before these fields)."""
+    if not all("grasped" in r for r in rs):
+        return "- | -"
+    failed = [r for r in rs if not r["success_once"]]
+    blocked = sum(r["route"] == "blocked" for r in failed)
+    held = sum(r["route"] != "blocked" and r["grasped"] for r in failed)
+    waver = [r for r in rs if r["switches"] > 0]
+    return (
+        f"{blocked} / {len(failed) - blocked - held} / {held} | "
+        f"{len(waver)} ({sum(r['success_once'] for r in waver)})"
+    )
+
+
 def _route_table(lay: Layout, rows: list[dict], per_seed: int) -> list[str]:
     if not rows:
         return []
@@ -282,11 +310,14 @@ def _route_table(lay: Layout, rows: list[dict], per_seed: int) -> list[str]:
         "box on which the gripper first gets behind it, or `blocked` when it never does; the "
         "closest approach (cm) of the TCP to the box's centre line while level with it "
         "(median; the demos pass at 16 cm, the box is 4 cm to each side). Successes are of "
-        "these episodes.",
+        "these episodes. The failures by where they stopped: blocked by the box, past it but "
+        "never grasping the cube, or grasped (and lifted or not) but not held at the goal; "
+        "wavering: episodes whose gripper crossed the box's centre line before passing it.",
         "",
         "| cell | episodes | left | right | blocked | left / right / blocked per training seed "
-        "| successes | successes left / right | median closest approach (cm) |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| successes | successes left / right | median closest approach (cm) "
+        "| failures blocked / no grasp / grasped | wavering (successes) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     groups: dict[tuple, list[dict]] = {}
     for r in rows:
@@ -307,9 +338,9 @@ def _route_table(lay: Layout, rows: list[dict], per_seed: int) -> list[str]:
             f"{len(by['blocked'])} | {per_seed} | {sum(r['success_once'] for r in rs)} | "
             f"{sum(r['success_once'] for r in by['left'])} / "
             f"{sum(r['success_once'] for r in by['right'])} | "
-            f"{np.median(closest):.1f} |"
+            f"{np.median(closest):.1f} | {_failures(rs)} |"
             if closest
-            else f"| {lay.name(key)} | {len(rs)} | - | - | - | - | - | - | - |"
+            else f"| {lay.name(key)} | {len(rs)} | - | - | - | - | - | - | - | - | - |"
         )
     return out
 

@@ -23,7 +23,8 @@ def _study(tmp_path: Path, **kw) -> ArmStudy:
     lay = ArmStudy(
         "t", "PickCube", "pd_ee_delta_pos", ARMS, DATA, design_prefix="tt", seeds=(0, 1), **kw
     )
-    lay.root, lay.report, lay.episodes = tmp_path / "out", tmp_path / "report", len(EPISODES)
+    lay.root, lay.report, lay.data = tmp_path / "out", tmp_path / "report", tmp_path / "data"
+    lay.episodes = len(EPISODES)
     return lay
 
 
@@ -142,6 +143,41 @@ def test_rollouts_read_the_cache_of_finished_runs_only(tmp_path: Path) -> None:
             route="l",
         )
     ]
+
+
+def test_rollouts_roll_a_stale_cache_out_again(tmp_path: Path, monkeypatch) -> None:
+    import torch
+    from tensordict import TensorDict
+
+    import mpcot_rl.evaluation as evaluation
+
+    lay = _study(tmp_path)
+    lay.seeds = (0,)
+    lay.run("mcl", 0).mkdir(parents=True)
+    (lay.run("mcl", 0) / "DONE").write_text("{}")
+    path = lay.cell("mcl", 0, (5, 4, "hard"))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cache = path.with_name(path.name + "_x.json")
+    cache.write_text(json.dumps([{"episode_seed": 10000, "success_once": 1, "route": "l"}]))
+    calls = []
+
+    def fake_trajectories(policy, budget, seeds, **kw):
+        calls.append((policy, budget, list(seeds), kw["aggregation"]))
+        record = EpisodeRecord("PickCube", 0, seeds[0], False, False, 3)
+        return [record], {seeds[0]: TensorDict({"x": torch.ones(3)}, [3])}
+
+    monkeypatch.setattr(evaluation, "checkpoint_trajectories", fake_trajectories)
+
+    def measure(episode, policy):
+        return {"route": "r", "steps": int(episode["x"].sum())}
+
+    cells = lambda arm: [(5, 4, "hard")]  # noqa: E731
+    rows = lay.rollouts(["mcl"], cells, 1, measure, "_x.json", fields=("steps",))
+    assert calls == [(lay.run("mcl", 0) / "policy_best", (5, 4), [10000], "hard")]
+    assert rows[0]["steps"] == 3 and rows[0]["success_once"] == 0 and rows[0]["route"] == "r"
+    assert json.loads(cache.read_text())[0]["steps"] == 3  # the cache rewritten
+    assert lay.rollouts(["mcl"], cells, 1, measure, "_x.json", fields=("steps",)) == rows
+    assert len(calls) == 1  # a fresh cache is read, not rolled out again
 
 
 def test_parse_seeds_names_what_is_wrong() -> None:

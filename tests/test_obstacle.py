@@ -111,6 +111,14 @@ def test_the_route_reading_and_the_study_arms() -> None:
     state[:, 20] = [0.0, -0.16, -0.16, -0.16]
     got = script.route_of(state)
     assert got["route"] == "right" and got["passed_step"] == 2 and got["closest_cm"] == 16.0
+    assert got["switches"] == 0 and got["grasped"] == 0 and got["lift_cm"] == 0.0
+    state[:, 20] = [0.05, -0.05, 0.05, -0.16]  # wavers across the box's centre line, then right
+    state[:, 19] = [0.0, -0.02, -0.04, -0.15]
+    state[:, 18] = [1.0, 0.0, 1.0, 1.0]  # is_grasped reads true at the reset, rises at step 2
+    state[3, 31] = 0.05  # the cube lifted 5 cm
+    got = script.route_of(state)
+    assert got["route"] == "right" and got["switches"] == 2
+    assert got["grasped"] == 1 and got["lift_cm"] == 5.0
     state[:, 19] = [0.0, -0.03, -0.05, -0.06]  # pressed against the box's front face
     assert script.route_of(state)["route"] == "blocked"
     lay = script.Layout(quick=True)
