@@ -20,6 +20,9 @@ Arms (three training seeds each, checkpoints chosen on 50 validation seeds every
   (``--mode-assignment alternate``), so that neither route is the median's.
 - ``direct_balanced_50``, ``mcl_balanced_50``: the same from the set's first 50 demos (a second,
   lower-data setting).
+- ``direct_balanced_75``, ``mcl_balanced_75``: the same from the first 75 (session 24: between
+  the 100-demo setting, where MCL more than halves the direct failures but the direct policy
+  fails only 8 %, and the 50-demo one, where it fails 11 % and MCL does not halve them).
 - ``direct_balanced_long``, ``mcl_balanced_long``, ``direct_balanced_50_long``,
   ``mcl_balanced_50_long``: the balanced arms again on twice the schedule (6000 steps, the
   learning rate decayed over all of them, validated every 1000 steps), because every run of the
@@ -36,12 +39,15 @@ McNemar tests on the same seeds). Resumable: demos, training and every cell chec
 Diagnostics (``--diagnose``): which way each policy goes. On the first 30 evaluation seeds per
 training seed the episodes are rolled out again; from the state, the side of the box on which
 the gripper first passes its front face (``left`` / ``right``), or ``blocked`` when it never
-gets past; written to ``docs/results/obstacle_routes_routes.csv`` and tabled in the report.
+gets past; where each failure stopped (blocked, never grasped, grasped but not at the goal);
+whether the gripper wavered across the box's centre line before passing it (a policy mixing
+the routes); written to ``docs/results/obstacle_routes_routes.csv`` and tabled in the report.
+Only the ``--arms`` given are rolled out; the other arms' caches are read as they are.
 
 Usage::
 
     nice .venv/bin/python scripts/obstacle_routes.py --check-average   # the premise, ~1 min
-    nice .venv/bin/python scripts/obstacle_routes.py                   # ~1.5 h on 2 cores
+    nice .venv/bin/python scripts/obstacle_routes.py                   # ~3 h on 2 cores
     nice .venv/bin/python scripts/obstacle_routes.py --arms direct_one_route,direct
     nice .venv/bin/python scripts/obstacle_routes.py --arms direct_balanced,mcl_balanced,mcl
     .venv/bin/python scripts/obstacle_routes.py --report-only --diagnose
@@ -76,6 +82,8 @@ ARMS: dict[str, Arm] = {
     "direct_balanced_50": Arm("direct", "balanced", demos=DEMOS // 2),
     "mcl_balanced_50": Arm("mpcot", "balanced", MCL, (5, 4), demos=DEMOS // 2),
     "mcl": Arm("mpcot", "two_route", MCL, (5, 4)),
+    "direct_balanced_75": Arm("direct", "balanced", demos=75),
+    "mcl_balanced_75": Arm("mpcot", "balanced", MCL, (5, 4), demos=75),
     "direct_balanced_50_long": Arm("direct", "balanced", LONG, demos=DEMOS // 2, val_every=1000),
     "mcl_balanced_50_long": Arm(
         "mpcot", "balanced", (*MCL, *LONG), (5, 4), demos=DEMOS // 2, val_every=1000
@@ -85,7 +93,7 @@ ARMS: dict[str, Arm] = {
 }
 """Each arm (:class:`~mpcot_rl.arm_study.Arm`): variant, demo set, overrides, the budget its
 checkpoints are chosen at, and how many of the set's demos it trains on (default
-:data:`DEMOS`; the ``_50`` arms: the first 50, a second, lower-data setting). The ``_long`` arms
+:data:`DEMOS`; the ``_50`` and ``_75`` arms: the first 50 or 75). The ``_long`` arms
 train on :data:`LONG`'s schedule and are validated every 1000 steps (the others every 500)."""
 DATA: dict[str, DemoSet] = {
     "two_route": DemoSet("obstacle", grasp_modes=2),
@@ -398,6 +406,10 @@ def report(lay: Layout, arms: list[str], routes: list[dict] | None = None) -> No
         (("direct_balanced_50", 0, 1, None), ("direct_balanced", 0, 1, None)),
         (("mcl_balanced_50", 5, 4, "hard"), ("direct_balanced_50", 0, 1, None)),
         (("mcl_balanced_50", 5, 8, "hard"), ("direct_balanced_50", 0, 1, None)),
+        (("direct_balanced_75", 0, 1, None), ("direct_balanced", 0, 1, None)),
+        (("mcl_balanced_75", 5, 4, "hard"), ("direct_balanced_75", 0, 1, None)),
+        (("mcl_balanced_75", 5, 8, "hard"), ("direct_balanced_75", 0, 1, None)),
+        (("mcl_balanced_75", 5, 1, None), ("direct_balanced_75", 0, 1, None)),
         *(
             ((f"{v}_balanced{d}_long", *cell), (f"{v}_balanced{d}", *cell))
             for d in ("_50", "")
@@ -414,6 +426,7 @@ def report(lay: Layout, arms: list[str], routes: list[dict] | None = None) -> No
                 "mcl",
                 "mcl_balanced",
                 "mcl_balanced_50",
+                "mcl_balanced_75",
                 "mcl_balanced_long",
                 "mcl_balanced_50_long",
             )
@@ -461,7 +474,9 @@ def main() -> None:
         "two processes with disjoint seeds can share the work",
     )
     parser.add_argument(
-        "--diagnose", action="store_true", help="also the route diagnostics (cached per cell)"
+        "--diagnose",
+        action="store_true",
+        help="also the route diagnostics of --arms (cached per cell; other arms' caches are read)",
     )
     parser.add_argument(
         "--check-average",
@@ -490,7 +505,10 @@ def main() -> None:
     if not args.report_only:
         lay.ensure_demos("two_route")  # its longest demo sets the episode
         lay.run_arms(arms, run_seeds, lay.cells, after_cell=lambda: report(lay, list(ARMS)))
-    routes = diagnose(lay, list(ARMS), rollout=args.diagnose)
+    # roll out the diagnostics of the arms asked for; the others' caches are read as they are
+    routes = [
+        row for arm in ARMS for row in diagnose(lay, [arm], rollout=args.diagnose and arm in arms)
+    ]
     report(lay, list(ARMS), routes)
     print(f"wrote {lay.report / 'obstacle_routes.md'}")
 
