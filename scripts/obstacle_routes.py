@@ -40,8 +40,7 @@ Diagnostics (``--diagnose``): which way each policy goes. On the first 30 evalua
 training seed the episodes are rolled out again; from the state, the side of the box on which
 the gripper first passes its front face (``left`` / ``right``), or ``blocked`` when it never
 gets past; where each failure stopped (blocked, never grasped, grasped but not at the goal);
-whether the gripper wavered across the box's centre line before passing it (a policy mixing
-the routes); written to ``docs/results/obstacle_routes_routes.csv`` and tabled in the report.
+written to ``docs/results/obstacle_routes_routes.csv`` and tabled in the report.
 Only the ``--arms`` given are rolled out; the other arms' caches are read as they are.
 
 Usage::
@@ -150,9 +149,11 @@ def route_of(state: np.ndarray) -> dict:
     cube); the side is the sign of the TCP's ``y`` relative to the box then. ``closest_cm`` is
     the TCP's closest approach to the box's centre line in ``y`` while it is level with the box.
     ``switches`` counts how often, before it has passed, the gripper crosses from one side of
-    the box's centre line to the other (sides read only more than 2 cm out): a policy mixing
-    the routes wavers. ``grasped`` is whether ``is_grasped`` (index 18) rises after the reset
-    (it reads true there), ``lift_cm`` the cube's highest rise above its start.
+    the box's centre line to the other (sides read only more than 2 cm out); the gripper starts
+    up to 3 cm to either side of that line, so one crossing is often just the way out to the
+    route taken, not a change of route (the report does not table it). ``grasped`` is whether
+    ``is_grasped`` (index 18) rises after the reset (it reads true there), ``lift_cm`` the
+    cube's highest rise above its start.
 
     Examples:
         >>> s = np.zeros((3, 42)); s[:, 29] = -0.17          # cube at x = -0.17, box at -0.08
@@ -294,17 +295,13 @@ def _direct_of(arm: str) -> tuple:
 
 
 def _failures(rs: list[dict]) -> str:
-    """The route table's last two columns (``-`` for caches from before these fields)."""
+    """The route table's last column (``-`` for caches from before these fields)."""
     if not all("grasped" in r for r in rs):
-        return "- | -"
+        return "-"
     failed = [r for r in rs if not r["success_once"]]
     blocked = sum(r["route"] == "blocked" for r in failed)
     held = sum(r["route"] != "blocked" and r["grasped"] for r in failed)
-    waver = [r for r in rs if r["switches"] > 0]
-    return (
-        f"{blocked} / {len(failed) - blocked - held} / {held} | "
-        f"{len(waver)} ({sum(r['success_once'] for r in waver)})"
-    )
+    return f"{blocked} / {len(failed) - blocked - held} / {held}"
 
 
 def _route_table(lay: Layout, rows: list[dict], per_seed: int) -> list[str]:
@@ -319,13 +316,12 @@ def _route_table(lay: Layout, rows: list[dict], per_seed: int) -> list[str]:
         "closest approach (cm) of the TCP to the box's centre line while level with it "
         "(median; the demos pass at 16 cm, the box is 4 cm to each side). Successes are of "
         "these episodes. The failures by where they stopped: blocked by the box, past it but "
-        "never grasping the cube, or grasped (and lifted or not) but not held at the goal; "
-        "wavering: episodes whose gripper crossed the box's centre line before passing it.",
+        "never grasping the cube, or grasped (and lifted or not) but not at the goal.",
         "",
         "| cell | episodes | left | right | blocked | left / right / blocked per training seed "
         "| successes | successes left / right | median closest approach (cm) "
-        "| failures blocked / no grasp / grasped | wavering (successes) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| failures blocked / no grasp / grasped |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     groups: dict[tuple, list[dict]] = {}
     for r in rows:
@@ -348,7 +344,7 @@ def _route_table(lay: Layout, rows: list[dict], per_seed: int) -> list[str]:
             f"{sum(r['success_once'] for r in by['right'])} | "
             f"{np.median(closest):.1f} | {_failures(rs)} |"
             if closest
-            else f"| {lay.name(key)} | {len(rs)} | - | - | - | - | - | - | - | - | - |"
+            else f"| {lay.name(key)} | {len(rs)} | - | - | - | - | - | - | - | - |"
         )
     return out
 
