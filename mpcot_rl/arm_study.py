@@ -32,7 +32,7 @@ import json
 import math
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from mpcot_rl.metrics import (
     atomic_write_text,
@@ -43,6 +43,12 @@ from mpcot_rl.metrics import (
     wilson_interval,
     write_rows_csv,
 )
+
+if TYPE_CHECKING:
+    from mpcot_rl.study import Study
+
+Pooled = Mapping[tuple, Mapping[int, Mapping[int, int]]]
+"""Pooled cells: ``(arm, K, M, aggregation) -> {training seed: {episode seed: 0 / 1}}``."""
 
 __all__ = ["COHERENT", "Arm", "ArmStudy", "Cell", "DemoSet", "parse_seeds"]
 
@@ -181,7 +187,7 @@ class ArmStudy:
         """How often ``arm``'s run is validated (steps)."""
         return self.val_every if self.quick else (self.arms[arm].val_every or self.val_every)
 
-    def study(self, data: str, demos: int | None = None):
+    def study(self, data: str, demos: int | None = None) -> Study:
         """The :class:`mpcot_rl.study.Study` that trains on demo set ``data``."""
         from mpcot_rl.study import Setting, Study, StudyPlan
 
@@ -271,7 +277,13 @@ class ArmStudy:
             show_progress=not self.quick,
         )
 
-    def run_arms(self, arms: Iterable[str], seeds: Sequence[int], cells_of, after_cell=None):
+    def run_arms(
+        self,
+        arms: Iterable[str],
+        seeds: Sequence[int],
+        cells_of: Callable[[str], Sequence[Cell]],
+        after_cell: Callable[[], None] | None = None,
+    ) -> None:
         """Trains each arm at ``seeds``, then evaluates its cells (``cells_of(arm)``), each cell
         for every seed before the next so that a stopped run leaves whole cells;
         ``after_cell()`` (e.g. the report) runs after each."""
@@ -389,13 +401,13 @@ class ArmStudy:
                     pooled[(arm, k, m, agg)] = per_seed
         return rows, pooled
 
-    def flat(self, pooled: Mapping[tuple, Mapping[int, Mapping[int, int]]], key: tuple) -> list:
+    def flat(self, pooled: Pooled, key: tuple) -> list[int]:
         """A pooled cell's outcomes, seed by seed and episode seed by episode seed."""
         return [v for seed in self.seeds for _, v in sorted(pooled[key][seed].items())]
 
     def success_table(
         self,
-        pooled: Mapping[tuple, Mapping[int, Mapping[int, int]]],
+        pooled: Pooled,
         reference: Callable[[tuple], tuple | None],
         last_column: str,
         *,
@@ -421,10 +433,11 @@ class ArmStudy:
             md.append(f"| {self.name(key)} | {s} | {lo:.2f}-{hi:.2f} | {seeds} | {test} |")
         return md
 
-    def pair_text(self, pooled, ka: tuple, kb: tuple) -> str:
+    def pair_text(self, pooled: Pooled, ka: tuple, kb: tuple) -> str:
+        """The McNemar test of two pooled cells on the same episodes (``"n10 / n01, p = P"``)."""
         return mcnemar_text(self.flat(pooled, ka), self.flat(pooled, kb))
 
-    def pair_lines(self, pooled, pairs: Iterable[tuple[tuple, tuple]]) -> list[str]:
+    def pair_lines(self, pooled: Pooled, pairs: Iterable[tuple[tuple, tuple]]) -> list[str]:
         """``- a vs b: n10 / n01, p = ...`` for each pair whose two cells are pooled."""
         return [
             f"- {self.name(ka)} vs {self.name(kb)}: {self.pair_text(pooled, ka, kb)}"
@@ -433,9 +446,11 @@ class ArmStudy:
         ]
 
     def write_csv(self, rows: Sequence[dict], path: Path) -> None:
+        """The per-seed rows of :meth:`outcomes` as CSV, the columns in the first row's order."""
         write_rows_csv(path, rows, list(rows[0]))
 
-    def plot(self, pooled, path: Path, title: str, xlabel: str) -> None:
+    def plot(self, pooled: Pooled, path: Path, title: str, xlabel: str) -> None:
+        """The pooled cells as a success bar chart with Wilson bars (PNG)."""
         wins = [sum(sum(v.values()) for v in pooled[key].values()) for key in pooled]
         plot_success_bars(
             path,
