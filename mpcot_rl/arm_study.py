@@ -328,13 +328,12 @@ class ArmStudy:
                     k, m, agg = cell
                     path = self.cell(arm, seed, cell)
                     cache = path.with_name(path.name + suffix)
-                    if not cache.exists() and not rollout:
+                    got = json.loads(cache.read_text()) if cache.exists() else None
+                    if got is None and not rollout:
                         continue
-                    if rollout and cache.exists() and fields:
-                        cached = json.loads(cache.read_text())
-                        if not all(f in g for g in cached for f in fields):
-                            cache.unlink()  # stale: measured before these fields
-                    if not cache.exists():
+                    if rollout and got is not None and not all(f in g for g in got for f in fields):
+                        got = None  # stale: measured before these fields
+                    if got is None:
                         records, kept = checkpoint_trajectories(
                             run / "policy_best",
                             (k, m),
@@ -348,7 +347,7 @@ class ArmStudy:
                             got.append(dict(episode_seed=r.seed, success_once=int(r.success_once)))
                             got[-1].update(measure(kept[r.seed], run / "policy_best"))
                         atomic_write_text(cache, json.dumps(got))
-                    for g in json.loads(cache.read_text()):
+                    for g in got:
                         rows.append(
                             dict(
                                 arm=arm,

@@ -61,7 +61,9 @@ Usage::
 from __future__ import annotations
 
 import argparse
+import functools
 import json
+from pathlib import Path
 
 import numpy as np
 
@@ -205,12 +207,17 @@ def action_jumps(actions: np.ndarray, horizon: int) -> dict:
     )
 
 
-def _episode_grasp(episode, policy) -> dict:
-    """:func:`grasp_of` and :func:`action_jumps` of one rolled-out episode."""
+@functools.cache
+def _chunk_horizon(policy: Path) -> int:
+    """A checkpoint's chunk horizon, from its ``config.json`` (read once per checkpoint)."""
     config = json.loads((policy / "config.json").read_text())
-    horizon = int(config.get("config", config)["horizon"])
+    return int(config.get("config", config)["horizon"])
+
+
+def _episode_grasp(episode, policy: Path) -> dict:
+    """:func:`grasp_of` and :func:`action_jumps` of one rolled-out episode."""
     got = grasp_of(episode["observation", "state"].numpy())
-    got.update(action_jumps(episode["action"].numpy(), horizon))
+    got.update(action_jumps(episode["action"].numpy(), _chunk_horizon(policy)))
     return got
 
 
