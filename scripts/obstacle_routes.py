@@ -23,6 +23,8 @@ Arms (three training seeds each, checkpoints chosen on 50 validation seeds every
 - ``direct_balanced_75``, ``mcl_balanced_75``: the same from the first 75 (session 24: between
   the 100-demo setting, where MCL more than halves the direct failures but the direct policy
   fails only 8 %, and the 50-demo one, where it fails 11 % and MCL does not halve them).
+- ``direct_balanced_60``, ``mcl_balanced_60``: the same from the first 60 (session 25, added
+  after the 50- and 75-demo results were known, to map where the win appears between them).
 - ``direct_balanced_long``, ``mcl_balanced_long``, ``direct_balanced_50_long``,
   ``mcl_balanced_50_long``: the balanced arms again on twice the schedule (6000 steps, the
   learning rate decayed over all of them, validated every 1000 steps), because every run of the
@@ -83,6 +85,8 @@ ARMS: dict[str, Arm] = {
     "mcl": Arm("mpcot", "two_route", MCL, (5, 4)),
     "direct_balanced_75": Arm("direct", "balanced", demos=75),
     "mcl_balanced_75": Arm("mpcot", "balanced", MCL, (5, 4), demos=75),
+    "direct_balanced_60": Arm("direct", "balanced", demos=60),
+    "mcl_balanced_60": Arm("mpcot", "balanced", MCL, (5, 4), demos=60),
     "direct_balanced_50_long": Arm("direct", "balanced", LONG, demos=DEMOS // 2, val_every=1000),
     "mcl_balanced_50_long": Arm(
         "mpcot", "balanced", (*MCL, *LONG), (5, 4), demos=DEMOS // 2, val_every=1000
@@ -92,7 +96,7 @@ ARMS: dict[str, Arm] = {
 }
 """Each arm (:class:`~mpcot_rl.arm_study.Arm`): variant, demo set, overrides, the budget its
 checkpoints are chosen at, and how many of the set's demos it trains on (default
-:data:`DEMOS`; the ``_50`` and ``_75`` arms: the first 50 or 75). The ``_long`` arms
+:data:`DEMOS`; the ``_50``, ``_60`` and ``_75`` arms: the first 50, 60 or 75). The ``_long`` arms
 train on :data:`LONG`'s schedule and are validated every 1000 steps (the others every 500)."""
 DATA: dict[str, DemoSet] = {
     "two_route": DemoSet("obstacle", grasp_modes=2),
@@ -406,6 +410,9 @@ def report(lay: Layout, arms: list[str], routes: list[dict] | None = None) -> No
         (("mcl_balanced_75", 5, 4, "hard"), ("direct_balanced_75", 0, 1, None)),
         (("mcl_balanced_75", 5, 8, "hard"), ("direct_balanced_75", 0, 1, None)),
         (("mcl_balanced_75", 5, 1, None), ("direct_balanced_75", 0, 1, None)),
+        (("mcl_balanced_60", 5, 4, "hard"), ("direct_balanced_60", 0, 1, None)),
+        (("mcl_balanced_60", 5, 8, "hard"), ("direct_balanced_60", 0, 1, None)),
+        (("mcl_balanced_60", 5, 1, None), ("direct_balanced_60", 0, 1, None)),
         *(
             ((f"{v}_balanced{d}_long", *cell), (f"{v}_balanced{d}", *cell))
             for d in ("_50", "")
@@ -423,6 +430,7 @@ def report(lay: Layout, arms: list[str], routes: list[dict] | None = None) -> No
                 "mcl_balanced",
                 "mcl_balanced_50",
                 "mcl_balanced_75",
+                "mcl_balanced_60",
                 "mcl_balanced_long",
                 "mcl_balanced_50_long",
             )
