@@ -55,6 +55,7 @@ __all__ = [
     "make_maniskill_env",
     "solve_pick_cube",
     "solve_pick_cube_obstacle",
+    "solve_stack_cube_obstacle",
 ]
 
 #: Large enough never to truncate a demo; demo episode ends are set from the demo itself.
@@ -79,9 +80,10 @@ class EpisodeOutcome:
     seconds: dict[str, float] = dataclasses.field(default_factory=dict)
 
 
-GRASP_MODE_TASKS = ("PickCube", "PickCubeObstacle")
+GRASP_MODE_TASKS = ("PickCube", "PickCubeObstacle", "StackCubeObstacle")
 """Tasks whose expert can be told which of two modes to take (``grasp_modes > 1``): PickCube's
-grasp (:func:`solve_pick_cube`), PickCubeObstacle's route (:func:`solve_pick_cube_obstacle`)."""
+grasp (:func:`solve_pick_cube`), the obstacle tasks' route (:func:`solve_pick_cube_obstacle`,
+:func:`solve_stack_cube_obstacle`)."""
 
 
 def check_grasp_modes(task: str, modes: int) -> None:
@@ -136,12 +138,19 @@ def grasp_mode_of_seed(seed: int, modes: int, assignment: str = "coin") -> int:
 
 
 def _plan_pick_cube(
-    env: gym.Env, seed: int, *, quarter_turns: int = 0, route: int | None = None
+    env: gym.Env,
+    seed: int,
+    *,
+    quarter_turns: int = 0,
+    route: int | None = None,
+    stack: bool = False,
 ) -> Any:
-    """The plan both PickCube experts share: reach, grasp, close and carry as ManiSkill's
+    """The plan the PickCube experts share: reach, grasp, close and carry as ManiSkill's
     PickCube solution does, with the grasp's reference axis turned ``quarter_turns`` x 90
-    degrees and, with ``route`` (0: ``+y``, 1: ``-y``), PickCubeObstacle's box in the collision
-    scene and two waypoints round it first."""
+    degrees and, with ``route`` (0: ``+y``, 1: ``-y``), the obstacle tasks' box in the collision
+    scene and two waypoints round it first. ``stack`` (StackCubeObstacle) grasps cube A and,
+    instead of the carry to a goal, lifts it 10 cm, moves it over cube B and lets go, as
+    ManiSkill's StackCube solution does."""
     import sapien
     from mani_skill.examples.motionplanning.base_motionplanner.utils import (
         compute_grasp_info_by_obb,
@@ -171,15 +180,16 @@ def _plan_pick_cube(
         turn = np.array(
             [[np.cos(angle), -np.sin(angle), 0.0], [np.sin(angle), np.cos(angle), 0.0], [0, 0, 1]]
         )
+        cube_actor = base.cubeA if stack else base.cube
         grasp = compute_grasp_info_by_obb(
-            get_actor_obb(base.cube),
+            get_actor_obb(cube_actor),
             approaching=approaching,
             target_closing=turn @ closing,
             depth=0.025,  # the Panda finger length ManiSkill's solution uses
         )
         # the two fingers are alike: of the two closing directions take the smaller wrist turn
         closing_to = grasp["closing"] * (1.0 if grasp["closing"] @ closing >= 0 else -1.0)
-        cube = base.cube.pose.sp.p
+        cube = cube_actor.pose.sp.p
         grasp_pose = base.agent.build_grasp_pose(approaching, closing_to, cube)
         waypoints = []
         if route is not None:
@@ -193,7 +203,18 @@ def _plan_pick_cube(
             if planner.move_to_pose_with_screw(pose) == -1:  # ... reach, grasp
                 return -1
         planner.close_gripper()
-        return planner.move_to_pose_with_screw(sapien.Pose(base.goal_site.pose.sp.p, grasp_pose.q))
+        if not stack:
+            return planner.move_to_pose_with_screw(
+                sapien.Pose(base.goal_site.pose.sp.p, grasp_pose.q)
+            )
+        lift = sapien.Pose([0, 0, 0.1]) * grasp_pose
+        if planner.move_to_pose_with_screw(lift) == -1:
+            return -1
+        on_b = base.cubeB.pose.sp.p + np.array([0.0, 0.0, 2 * float(base.cube_half_size[2])])
+        above = sapien.Pose(lift.p + (on_b - base.cubeA.pose.sp.p), lift.q)
+        if planner.move_to_pose_with_screw(above) == -1:
+            return -1
+        return planner.open_gripper()
     finally:
         planner.close()
 
@@ -244,7 +265,33 @@ def solve_pick_cube_obstacle(env: gym.Env, seed: int, *, mode: int = 0) -> Any:
     return _plan_pick_cube(env, seed, route=mode)
 
 
-PROJECT_SOLUTIONS = {"PickCubeObstacle-v1": solve_pick_cube_obstacle}
+def solve_stack_cube_obstacle(env: gym.Env, seed: int, *, mode: int = 0) -> Any:
+    """A plan for StackCubeObstacle: round the box on the left (``mode=0``) or right (``1``).
+
+    The approach is :func:`solve_pick_cube_obstacle`'s (the box in the collision scene, the same
+    two waypoints beside and past it), the grasp of cube A ManiSkill's; then, as ManiSkill's
+    StackCube solution does, a 10 cm lift, a move that puts cube A over cube B (behind it,
+    away from the box) and the release.
+
+    Args:
+        env: a StackCubeObstacle env in ``pd_joint_pos`` (ManiSkill's gymnasium API).
+        seed: the episode's seed (the env is reset with it).
+        mode: 0 passes the box on the ``+y`` side, 1 on the ``-y`` side.
+
+    Returns:
+        What ManiSkill's planner returns for the release (``-1`` when it found no path).
+    """
+    if mode not in (0, 1):
+        raise ValueError(
+            f"StackCubeObstacle's route mode must be 0 (left) or 1 (right), got {mode}"
+        )
+    return _plan_pick_cube(env, seed, route=mode, stack=True)
+
+
+PROJECT_SOLUTIONS = {
+    "PickCubeObstacle-v1": solve_pick_cube_obstacle,
+    "StackCubeObstacle-v1": solve_stack_cube_obstacle,
+}
 """Motion-planning solutions of the project's own task variants (ManiSkill ships the others'):
 ``env_id -> solve(env, seed, *, mode)``."""
 

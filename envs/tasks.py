@@ -800,6 +800,33 @@ for _spec in (
         feature_sets=(_PICKCUBE_RELATIVE, _PICKCUBE_JOINT, _PICKCUBE_POSE),
         progress_family="pick_place",
     ),
+    TaskSpec(
+        name="StackCubeObstacle",
+        env_id="StackCubeObstacle-v1",
+        instruction=(
+            "pick up the red cube behind the blue box and stack it on top of the green cube"
+        ),
+        success_condition=(
+            "StackCube's: the red cube rests on the green cube (centres within 0.033 m in the "
+            "table plane, the red cube's 0.04 m (+/- 0.005 m) above the green one's), the red "
+            f"cube {_CUBE_STATIC}, and the gripper is not grasping it"
+        ),
+        default_control_mode="pd_ee_delta_pos",
+        eval_horizon=300,
+        horizon_source=(
+            "the project's variant (mpcot_rl.envs.obstacle; registered default 300): about "
+            "1.4 x the longest demo of the two-route expert"
+        ),
+        obj_actor="cubeA",
+        goal="cubeB",
+        goal_kind="pose",
+        obj_description="the red cube (cubeA), spawned behind a fixed box",
+        goal_description="the green cube (cubeB), 7-9 cm behind the red cube's start",
+        has_motion_planner=True,
+        grasp_info_key="is_cubeA_grasped",
+        feature_sets=(_STACKCUBE_RELATIVE, _STACKCUBE_JOINT),
+        progress_family="stack",
+    ),
 ):
     register_task(_spec)
 del _spec

@@ -64,7 +64,7 @@ import math
 import numpy as np
 
 from mpcot_rl.arm_study import COHERENT, Arm, ArmStudy, DemoSet, parse_seeds
-from mpcot_rl.envs.obstacle import OBSTACLE_HALF_SIZE, OBSTACLE_OFFSET
+from mpcot_rl.envs.obstacle import route_of as obstacle_route_of
 from mpcot_rl.metrics import atomic_write_text, cell_success_once, mcnemar_text, write_rows_csv
 from mpcot_rl.study import DESIGN_CANDIDATES
 
@@ -146,18 +146,9 @@ class Layout(ArmStudy):
 
 
 def route_of(state: np.ndarray) -> dict:
-    """Which side of the box an episode's gripper passes, from its raw states ``[T, 42]``.
-
-    The box stands :data:`~mpcot_rl.envs.obstacle.OBSTACLE_OFFSET` in front of the cube's start
-    (``+x``). The gripper has passed it when the TCP is behind the box's back face (towards the
-    cube); the side is the sign of the TCP's ``y`` relative to the box then. ``closest_cm`` is
-    the TCP's closest approach to the box's centre line in ``y`` while it is level with the box.
-    ``switches`` counts how often, before it has passed, the gripper crosses from one side of
-    the box's centre line to the other (sides read only more than 2 cm out); the gripper starts
-    up to 3 cm to either side of that line, so one crossing is often just the way out to the
-    route taken, not a change of route (the report does not table it). ``grasped`` is whether
-    ``is_grasped`` (index 18) rises after the reset (it reads true there), ``lift_cm`` the
-    cube's highest rise above its start.
+    """Which side of the box an episode's gripper passes, from its raw states ``[T, 42]``
+    (:func:`mpcot_rl.envs.obstacle.route_of` on the TCP and cube positions and PickCube's
+    ``is_grasped``, index 18).
 
     Examples:
         >>> s = np.zeros((3, 42)); s[:, 29] = -0.17          # cube at x = -0.17, box at -0.08
@@ -167,28 +158,7 @@ def route_of(state: np.ndarray) -> dict:
         >>> s[:, 19] = [0.0, 0.0, -0.02]; route_of(s)["route"]
         'blocked'
     """
-    tcp, cube0 = state[:, _TCP], state[0, _CUBE]
-    box_x, box_y = cube0[0] + OBSTACLE_OFFSET, cube0[1]
-    behind = np.nonzero(tcp[:, 0] < box_x - OBSTACLE_HALF_SIZE[0])[0]
-    level = np.abs(tcp[:, 0] - box_x) <= OBSTACLE_HALF_SIZE[0] + 0.03
-    closest = float(np.abs(tcp[level, 1] - box_y).min()) if level.any() else float("nan")
-    grasp = state[:, 18] > 0.5
-    outcome = dict(
-        grasped=int(bool((grasp[1:] & ~grasp[:-1]).any())),
-        lift_cm=round(100 * float(state[:, _CUBE][:, 2].max() - cube0[2]), 1),
-    )
-    t = int(behind[0]) if len(behind) else len(state)
-    offset = tcp[:t, 1] - box_y
-    sides = np.sign(offset[np.abs(offset) > 0.02])
-    outcome["switches"] = int((sides[1:] != sides[:-1]).sum())
-    if len(behind) == 0:
-        return dict(route="blocked", closest_cm=round(100 * closest, 1), **outcome)
-    return dict(
-        route="left" if tcp[t, 1] > box_y else "right",
-        passed_step=t,
-        closest_cm=round(100 * closest, 1),
-        **outcome,
-    )
+    return obstacle_route_of(state[:, _TCP], state[:, _CUBE], state[:, 18] > 0.5)
 
 
 def diagnose(lay: Layout, arms: list[str], rollout: bool = True) -> list[dict]:
@@ -298,7 +268,7 @@ def _direct_of(arm: str) -> tuple:
     return (arms[0], 0, 1, None)
 
 
-def _failures(rs: list[dict]) -> str:
+def failures_text(rs: list[dict]) -> str:
     """The route table's last column (``-`` for caches from before these fields)."""
     if not all("grasped" in r for r in rs):
         return "-"
@@ -308,7 +278,9 @@ def _failures(rs: list[dict]) -> str:
     return f"{blocked} / {len(failed) - blocked - held} / {held}"
 
 
-def _route_table(lay: Layout, rows: list[dict], per_seed: int) -> list[str]:
+def route_table(lay: ArmStudy, rows: list[dict], per_seed: int, note: str = "") -> list[str]:
+    """Markdown: the route, success and failure counts of :func:`diagnose`'s rows per cell
+    (``note`` is appended to the table's explanation)."""
     if not rows:
         return []
     out = [
@@ -320,7 +292,7 @@ def _route_table(lay: Layout, rows: list[dict], per_seed: int) -> list[str]:
         "closest approach (cm) of the TCP to the box's centre line while level with it "
         "(median; the demos pass at 16 cm, the box is 4 cm to each side). Successes are of "
         "these episodes. The failures by where they stopped: blocked by the box, past it but "
-        "never grasping the cube, or grasped (and lifted or not) but not at the goal.",
+        "never grasping the cube, or grasped (and lifted or not) but not at the goal." + note,
         "",
         "| cell | episodes | left | right | blocked | left / right / blocked per training seed "
         "| successes | successes left / right | median closest approach (cm) "
@@ -346,7 +318,7 @@ def _route_table(lay: Layout, rows: list[dict], per_seed: int) -> list[str]:
             f"{len(by['blocked'])} | {per_seed} | {sum(r['success_once'] for r in rs)} | "
             f"{sum(r['success_once'] for r in by['left'])} / "
             f"{sum(r['success_once'] for r in by['right'])} | "
-            f"{np.median(closest):.1f} | {_failures(rs)} |"
+            f"{np.median(closest):.1f} | {failures_text(rs)} |"
             if closest
             else f"| {lay.name(key)} | {len(rs)} | - | - | - | - | - | - | - | - |"
         )
@@ -449,7 +421,7 @@ def report(lay: Layout, arms: list[str], routes: list[dict] | None = None) -> No
     if routes:
         columns = sorted({k for r in routes for k in r})
         write_rows_csv(lay.report / "obstacle_routes_routes.csv", routes, columns)
-        md += _route_table(lay, routes, 2 if lay.quick else DIAG_EPISODES)
+        md += route_table(lay, routes, 2 if lay.quick else DIAG_EPISODES)
     md += _oracle_section(lay)
     atomic_write_text(lay.report / "obstacle_routes.md", "\n".join(md) + "\n")
     _plot(lay, pooled, n)

@@ -27,7 +27,7 @@ from mpcot_rl.collectors.expert import grasp_mode_of_seed
 def test_grasp_modes_are_checked(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="grasp_modes must be 1 or 2, got 3"):
         generate_demos("PickCube", 1, tmp_path / "a", grasp_modes=3)
-    chosen = r"can be chosen \(PickCube, PickCubeObstacle\), got StackCube"
+    chosen = r"can be chosen \(PickCube, PickCubeObstacle, StackCubeObstacle\), got StackCube"
     with pytest.raises(ValueError, match=chosen):
         generate_demos("StackCube", 1, tmp_path / "b", grasp_modes=2)
     with pytest.raises(ValueError, match="grasp modes must be >= 1"):

@@ -1,4 +1,6 @@
-"""PickCubeObstacle: a fixed box between the gripper and the cube, two routes round it.
+"""The obstacle tasks: a fixed box between the gripper and the cube, two routes round it.
+
+PickCubeObstacle, and StackCubeObstacle (the same box, then a stack on a cube behind).
 
 The task exists so that two demonstrated modes have a failing average (issue 9): these tests
 check the scene (the box stands where the cube's pose says), that the expert passes the box on
@@ -14,14 +16,19 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mpcot_rl.envs.obstacle import OBSTACLE_HALF_SIZE, OBSTACLE_OFFSET
+from mpcot_rl.envs.obstacle import (
+    OBSTACLE_HALF_SIZE,
+    OBSTACLE_OFFSET,
+    STACK_B_OFFSET_X,
+    STACK_B_OFFSET_Y,
+)
 from mpcot_rl.envs.tasks import get_task, task_config_names
 
-SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "obstacle_routes.py"
+SCRIPTS = Path(__file__).resolve().parents[1] / "scripts"
 
 
-def _script():
-    spec = importlib.util.spec_from_file_location("obstacle_routes", SCRIPT)
+def _script(name: str = "obstacle_routes"):
+    spec = importlib.util.spec_from_file_location(name, SCRIPTS / f"{name}.py")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
@@ -141,3 +148,96 @@ def test_the_shared_success_plot_checks_its_inputs(tmp_path: Path) -> None:
         plot_success_bars(tmp_path / "a.png", ["a", "b"], [1], 10, title="t", xlabel="x")
     plot_success_bars(tmp_path / "b.png", ["a", "b"], [1, 9], 10, title="t", xlabel="x")
     assert (tmp_path / "b.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_the_stack_variant_is_one_registry_entry_and_one_yaml() -> None:
+    spec = get_task("StackCubeObstacle")
+    assert get_task("StackCubeObstacle-v1") is spec
+    assert task_config_names()["StackCubeObstacle"] == "stackcubeobstacle"
+    assert {f.name for f in spec.feature_sets} >= {"stackcube_relative"}
+    assert spec.progress_family == "stack" and spec.grasp_info_key == "is_cubeA_grasped"
+
+
+@pytest.mark.sim
+def test_the_stack_variants_box_and_cubes_stand_in_line() -> None:
+    from mpcot_rl.envs import ManiSkillEnv
+
+    env = ManiSkillEnv("StackCubeObstacle", privileged=True)
+    try:
+        for seed in (0, 1, 2):
+            env.set_seed(seed)
+            td = env.reset()
+            assert td["observation", "state"].shape[-1] == 48  # StackCube's state
+            base = env.maniskill_env.unwrapped
+            a = base.cubeA.pose.p.numpy()[0]
+            b = base.cubeB.pose.p.numpy()[0]
+            box = base.obstacle.pose.p.numpy()[0]
+            np.testing.assert_allclose(
+                box, [a[0] + OBSTACLE_OFFSET, a[1], OBSTACLE_HALF_SIZE[2]], atol=1e-6
+            )
+            assert STACK_B_OFFSET_X[0] <= b[0] - a[0] <= STACK_B_OFFSET_X[1]
+            assert STACK_B_OFFSET_Y[0] <= b[1] - a[1] <= STACK_B_OFFSET_Y[1]
+            assert b[2] == pytest.approx(0.02, abs=1e-3) and a[2] == pytest.approx(0.02, abs=1e-3)
+            tcp = base.agent.tcp.pose.p.numpy()[0]
+            assert tcp[0] > box[0] + OBSTACLE_HALF_SIZE[0] > box[0] - OBSTACLE_HALF_SIZE[0] > a[0]
+            assert not bool(base.evaluate()["success"][0])
+    finally:
+        env.close()
+
+
+@pytest.mark.sim
+def test_each_stack_route_succeeds_its_side_and_their_mean_runs_into_the_box() -> None:
+    from mpcot_rl.collectors.expert import ExpertEpisodeMaker
+
+    script = _script("stack_obstacle_routes")
+    maker = ExpertEpisodeMaker(
+        "StackCubeObstacle", control_mode="pd_joint_pos", obs_mode="state", grasp_modes=2
+    )
+    try:
+        seed, plans = 1, []
+        for mode in (0, 1):
+            actions, reason, message = maker.plan(seed, mode=mode)
+            assert actions is not None, (reason, message)
+            assert maker.replay_joint_actions(seed, actions)
+            plans.append(actions)
+        n = max(len(p) for p in plans)
+        held = [np.concatenate([p, np.repeat(p[-1:], n - len(p), 0)]) for p in plans]
+        assert not maker.replay_joint_actions(seed, (held[0] + held[1]) / 2)
+        with pytest.raises(ValueError, match=r"mode must be 0 or 1"):
+            maker.plan(seed, mode=2)
+    finally:
+        maker.close()
+    # the recorded state of a planned route reads as that route, lifted and clear of the box
+    recorder = ExpertEpisodeMaker(
+        "StackCubeObstacle",
+        control_mode="pd_ee_delta_pos",
+        obs_mode="state",
+        grasp_modes=2,
+        mode_assignment="alternate",
+    )
+    try:
+        for seed in (0, 1):
+            out, td = recorder.make(seed)
+            assert out.ok and out.grasp_mode == seed, (out.reason, out.message)
+            got = script.route_of(td["observation", "state"].numpy())
+            assert got["route"] == ("left", "right")[seed]
+            assert got["grasped"] == 1 and got["lift_cm"] > 5.0
+            assert got["closest_cm"] > 100 * (OBSTACLE_HALF_SIZE[1] + 0.05)
+    finally:
+        recorder.close()
+
+
+def test_the_stack_study_reads_routes_and_pairs_its_arms() -> None:
+    script = _script("stack_obstacle_routes")
+    state = np.zeros((3, 48))
+    state[:, 25] = -0.17  # cube A, so the box's centre is at x = -0.08, y = 0
+    state[:, 27] = [0.02, 0.02, 0.09]  # lifted 7 cm
+    state[:, 18] = [0.0, -0.08, -0.15]
+    state[:, 19] = [0.0, 0.16, 0.16]
+    got = script.route_of(state)
+    assert got["route"] == "left" and got["grasped"] == 1 and got["lift_cm"] == 7.0
+    assert script._direct_of("mcl") == ("direct", 0, 1, None)
+    assert script._direct_of("mcl_50") == ("direct_50", 0, 1, None)
+    lay = script.Layout(quick=False)
+    assert lay.demos_of("mcl_50") == 50 and lay.run("mcl", 2).parent.name == "StackCubeObstacle-100"
+    assert lay.cells("direct") == [(0, 1, None)] and (5, 4, "hard") in lay.cells("mcl")

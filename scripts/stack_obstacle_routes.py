@@ -1,0 +1,280 @@
+"""A second obstacle task: two routes round a box, then a stack (issue 9).
+
+``scripts/obstacle_routes.py`` found one headroom setting (PickCubeObstacle from 75 balanced
+demos) where multiple-choice-trained paths more than halve the direct policy's failures; the
+issue asks for two. This study runs the same protocol on a second task with the same
+multimodality and a longer, harder tail: ``StackCubeObstacle`` (:mod:`mpcot_rl.envs.obstacle`),
+StackCube with the box in front of the red cube and the green cube behind it. Each demo seed's
+route passes the box on the left or the right, alternating by seed (``mpcot demos
+--grasp-modes 2 --mode-assignment alternate``); the mean of a seed's two plans runs into the box
+(``--check-average``). Control ``pd_ee_delta_pos``, StackCube's recipe (features
+``stackcube_relative``); the evaluation episode is 1.2 x the longest demo.
+
+Arms (three training seeds each, checkpoints chosen on 50 validation seeds every 500 steps;
+decided before any was trained, session 25):
+
+- ``direct``: the direct policy from 100 demos (L1 regression), PickCubeObstacle's recipe.
+- ``mcl``: multiple-choice learning (winner-takes-all branch BC only, hard choice of the
+  scorer's top path), chosen at (5, 4) hard, as ``obstacle_routes.py``'s ``mcl_balanced``;
+  cells (5, 4) hard, (5, 8) hard, (5, 1), (0, 1).
+- ``direct_50``, ``mcl_50``: the same from the set's first 50 demos.
+
+Evaluation: 100 seeds (10000-10099) per training seed, the same for every cell. Writes
+``docs/results/stack_obstacle_routes.{csv,md,png}`` and, with ``--diagnose`` (the first 30
+evaluation seeds per training seed rolled out again), ``stack_obstacle_routes_routes.csv``: the
+side each episode's gripper passes the box, and where each failure stopped (blocked by the box,
+past it but never lifting cube A, lifted but not stacked; StackCube's state has no grasp flag,
+so "grasped" reads "lifted at least 1 cm"). Resumable: demos, training and every cell check
+the disk.
+
+Usage::
+
+    nice .venv/bin/python scripts/stack_obstacle_routes.py --check-average   # ~1 min
+    nice .venv/bin/python scripts/stack_obstacle_routes.py                   # ~2 h on 2 cores
+    nice .venv/bin/python scripts/stack_obstacle_routes.py --arms direct,mcl
+    .venv/bin/python scripts/stack_obstacle_routes.py --report-only --diagnose
+    .venv/bin/python scripts/stack_obstacle_routes.py --quick                # a smoke run
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from mpcot_rl.arm_study import Arm, ArmStudy, DemoSet, parse_seeds
+from mpcot_rl.envs.obstacle import route_of as obstacle_route_of
+from mpcot_rl.metrics import atomic_write_text, write_rows_csv
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import obstacle_routes as pick  # the PickCubeObstacle study: its shared pieces
+
+TASK, DEMOS, SEEDS = "StackCubeObstacle", 100, (0, 1, 2)
+CONTROL = "pd_ee_delta_pos"
+ARMS: dict[str, Arm] = {
+    "direct": Arm("direct", "balanced"),
+    "mcl": Arm("mpcot", "balanced", pick.MCL, (5, 4)),
+    "direct_50": Arm("direct", "balanced", demos=DEMOS // 2),
+    "mcl_50": Arm("mpcot", "balanced", pick.MCL, (5, 4), demos=DEMOS // 2),
+}
+"""Each arm (:class:`~mpcot_rl.arm_study.Arm`): variant, demo set, overrides, the budget its
+checkpoints are chosen at, and how many demos it trains on (the ``_50`` arms: the first 50)."""
+DATA = {"balanced": DemoSet("stack_obstacle", grasp_modes=2, mode_assignment="alternate")}
+"""The demo set: routes alternating by seed (``--mode-assignment alternate``)."""
+MPCOT_CELLS = ((5, 4, "hard"), (5, 8, "hard"), (5, 1, None), (0, 1, None))
+"""The MPCoT cells (K, M, aggregation; None: a single path), in the order they are run."""
+DIAG_CELLS = ((5, 4, "hard"), (5, 1, None), (0, 1, None))
+DIAG_EPISODES = 30
+#: raw StackCube state (48-D) indices: TCP position, cube A position
+_TCP, _CUBE_A = slice(18, 21), slice(25, 28)
+REPORT = "stack_obstacle_routes"
+
+
+class Layout(ArmStudy):
+    """The study's :class:`~mpcot_rl.arm_study.ArmStudy`: its arms, demo set and cells."""
+
+    def __init__(self, quick: bool) -> None:
+        super().__init__(
+            "stack_obstacle",
+            TASK,
+            CONTROL,
+            ARMS,
+            DATA,
+            design_prefix="so",
+            demos=DEMOS,
+            seeds=SEEDS,
+            quick=quick,
+        )
+
+    def cells(self, arm: str) -> list[tuple[int, int, str | None]]:
+        return [(0, 1, None)] if self.is_direct(arm) else list(MPCOT_CELLS)
+
+    def diag_cells(self, arm: str) -> list[tuple[int, int, str | None]]:
+        return [(0, 1, None)] if self.is_direct(arm) else list(DIAG_CELLS)
+
+
+def route_of(state: np.ndarray) -> dict:
+    """The route and outcome of one episode from its raw StackCube states ``[T, 48]``
+    (:func:`mpcot_rl.envs.obstacle.route_of` on the TCP and cube A positions; no grasp flag,
+    so ``grasped`` is "cube A lifted at least 1 cm").
+
+    Examples:
+        >>> s = np.zeros((3, 48)); s[:, 25] = -0.17          # cube A at x = -0.17, box at -0.08
+        >>> s[:, 18] = [0.0, -0.08, -0.15]; s[:, 19] = [0.0, -0.16, -0.16]
+        >>> route_of(s)["route"], route_of(s)["grasped"]
+        ('right', 0)
+    """
+    return obstacle_route_of(state[:, _TCP], state[:, _CUBE_A])
+
+
+def diagnose(lay: Layout, arms: list[str], rollout: bool = True) -> list[dict]:
+    """Per-episode routes of every finished run's diagnostic cells (cached per cell)."""
+    return lay.rollouts(
+        arms,
+        lay.diag_cells,
+        2 if lay.quick else DIAG_EPISODES,
+        lambda episode, _: route_of(episode["observation", "state"].numpy()),
+        "_routes.json",
+        rollout=rollout,
+        fields=("switches", "grasped", "lift_cm"),
+    )
+
+
+def check_average(lay: Layout, seeds: range) -> dict:
+    """Plan both routes of each seed and replay their mean: how often each and the mean succeed."""
+    from mpcot_rl.collectors.expert import ExpertEpisodeMaker
+
+    maker = ExpertEpisodeMaker(TASK, control_mode="pd_joint_pos", obs_mode="state", grasp_modes=2)
+    counts = dict(seeds=0, left=0, right=0, both=0, mean_route=0)
+    try:
+        for seed in seeds:
+            counts["seeds"] += 1
+            plans = [maker.plan(seed, mode=mode)[0] for mode in (0, 1)]
+            ok = [p is not None and maker.replay_joint_actions(seed, p) for p in plans]
+            counts["left"] += ok[0]
+            counts["right"] += ok[1]
+            if all(ok):
+                counts["both"] += 1
+                n = max(len(p) for p in plans)
+                held = [np.concatenate([p, np.repeat(p[-1:], n - len(p), 0)]) for p in plans]
+                counts["mean_route"] += maker.replay_joint_actions(seed, (held[0] + held[1]) / 2)
+    finally:
+        maker.close()
+    lay.report.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(lay.report / f"{REPORT}_average.json", json.dumps(counts) + "\n")
+    return counts
+
+
+def _direct_of(arm: str) -> tuple:
+    """The direct cell trained on ``arm``'s demos."""
+    return ("direct_50" if ARMS[arm].demos else "direct", 0, 1, None)
+
+
+def report(lay: Layout, arms: list[str], routes: list[dict] | None = None) -> None:
+    commit = lay.commit()
+    lay.report.mkdir(parents=True, exist_ok=True)
+    rows, pooled = lay.outcomes(arms, lay.cells)
+    if not rows:
+        return
+    lay.write_csv(rows, lay.report / f"{REPORT}.csv")
+    n = lay.episodes * len(lay.seeds)
+    md = [
+        "# StackCubeObstacle: two routes round a box, then a stack (issue 9)",
+        "",
+        f"Regenerate: `nice .venv/bin/python scripts/stack_obstacle_routes.py` (commit "
+        f"`{commit}`). {lay.demos} `pd_ee_delta_pos` demos (the `_50` arms: the first 50), each "
+        "seed's route round the box alternating between left and right (`mpcot demos "
+        "--grasp-modes 2 --mode-assignment alternate`), features `stackcube_relative`, episodes "
+        f"of {lay.horizon()} steps, checkpoints chosen on {lay.val_episodes} validation seeds "
+        f"every {lay.val_every} steps, {lay.episodes} evaluation seeds from 10000 per training "
+        "seed (the same for every cell). Arms are described in the script's docstring.",
+    ]
+    average = lay.report / f"{REPORT}_average.json"
+    if average.exists():
+        c = json.loads(average.read_text())
+        md += [
+            "",
+            f"The premise (`--check-average`, seeds 0-{c['seeds'] - 1}): the left route succeeds "
+            f"on {c['left']} and the right on {c['right']} of {c['seeds']} seeds; replaying the "
+            f"mean of a seed's two plans (joint targets) succeeds on {c['mean_route']} of the "
+            f"{c['both']} seeds where both do.",
+        ]
+    md += ["", "The last column pairs each MPCoT cell with the direct policy on the same demos."]
+    md += [""]
+    md += lay.success_table(
+        pooled,
+        lambda key: None if lay.is_direct(key[0]) else _direct_of(key[0]),
+        "vs direct (McNemar, same seeds)",
+    )
+    pairs = [
+        *(
+            ((arm, *cell), _direct_of(arm))
+            for arm in ("mcl", "mcl_50")
+            for cell in ((5, 4, "hard"), (5, 8, "hard"), (5, 1, None), (0, 1, None))
+        ),
+        *(
+            ((arm, *a), (arm, *b))
+            for arm in ("mcl", "mcl_50")
+            for a, b in (
+                ((5, 8, "hard"), (5, 4, "hard")),
+                ((5, 4, "hard"), (5, 1, None)),
+                ((5, 4, "hard"), (0, 1, None)),
+            )
+        ),
+    ]
+    lines = lay.pair_lines(pooled, pairs)
+    if lines:
+        md += ["", "Paired tests (same evaluation seeds):", "", *lines]
+    if routes:
+        columns = sorted({k for r in routes for k in r})
+        write_rows_csv(lay.report / f"{REPORT}_routes.csv", routes, columns)
+        md += pick.route_table(
+            lay,
+            routes,
+            2 if lay.quick else DIAG_EPISODES,
+            ' Here the goal is the stack, and "grasped" reads "cube A lifted at least 1 cm" '
+            "(StackCube's state has no grasp flag).",
+        )
+    atomic_write_text(lay.report / f"{REPORT}.md", "\n".join(md) + "\n")
+    lay.plot(
+        pooled,
+        lay.report / f"{REPORT}.png",
+        "StackCubeObstacle, two-route demonstrations",
+        f"success once ({n} episodes: {len(lay.seeds)} seeds x {lay.episodes}; 95 % Wilson)",
+    )
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--report-only", action="store_true")
+    parser.add_argument(
+        "--arms", default=",".join(ARMS), help=f"of {', '.join(ARMS)}, in this order"
+    )
+    parser.add_argument(
+        "--seeds", default=None, help="train and evaluate only these training seeds, e.g. '0,2'"
+    )
+    parser.add_argument(
+        "--diagnose",
+        action="store_true",
+        help="also the route diagnostics of --arms (cached per cell; other arms' caches are read)",
+    )
+    parser.add_argument(
+        "--check-average",
+        type=int,
+        nargs="?",
+        const=20,
+        default=None,
+        metavar="SEEDS",
+        help="plan both routes on seeds 0..SEEDS-1 (default 20) and replay their mean, then stop",
+    )
+    args = parser.parse_args()
+    arms = [a for a in args.arms.split(",") if a]
+    bad = [a for a in arms if a not in ARMS]
+    if bad:
+        parser.error(f"unknown arms {bad}; choose from {', '.join(ARMS)}")
+    lay = Layout(args.quick)
+    try:
+        run_seeds = parse_seeds(args.seeds, lay.seeds)
+    except ValueError as err:
+        parser.error(str(err))
+    if args.check_average is not None:
+        if args.check_average < 1:
+            parser.error(f"--check-average needs at least 1 seed, got {args.check_average}")
+        print(check_average(lay, range(args.check_average)))
+        return
+    if not args.report_only:
+        lay.ensure_demos("balanced")
+        lay.run_arms(arms, run_seeds, lay.cells, after_cell=lambda: report(lay, list(ARMS)))
+    routes = [
+        row for arm in ARMS for row in diagnose(lay, [arm], rollout=args.diagnose and arm in arms)
+    ]
+    report(lay, list(ARMS), routes)
+    print(f"wrote {lay.report / f'{REPORT}.md'}")
+
+
+if __name__ == "__main__":
+    main()
