@@ -444,6 +444,36 @@ class ArmStudy:
             if ka in pooled and kb in pooled
         ]
 
+    def oracle_pairs(
+        self,
+        rows: Sequence[Mapping[str, str]],
+        arm: str,
+        direct: str,
+        budget: tuple[int, int],
+    ) -> tuple[dict[str, list[int]], list[Mapping[str, str]]]:
+        """``scripts/path_oracle.py``'s rows of ``arm``'s checkpoints, paired per episode seed
+        with ``arm``'s own hard cell at ``budget`` and ``direct``'s (0, 1) cell.
+
+        A training seed counts when it has rows and both cells are on disk. Returns the
+        paired outcomes (``"oracle"``, ``"own"``, ``"direct"``: 0 / 1 in seed then episode-seed
+        order) and each counted seed's first row (its per-checkpoint figures: agreement,
+        chance, spread).
+        """
+        paired: dict[str, list[int]] = {"oracle": [], "own": [], "direct": []}
+        firsts = []
+        for seed in self.seeds:
+            unit = [r for r in rows if f"design-{self.prefix}-{arm}-s{seed}/" in r["checkpoint"]]
+            own = cell_success_once(self.cell(arm, seed, (*budget, "hard")))
+            ref = cell_success_once(self.cell(direct, seed, (0, 1, None)))
+            if not unit or own is None or ref is None:
+                continue
+            firsts.append(unit[0])
+            for r in sorted(unit, key=lambda r: int(r["seed"])):
+                paired["oracle"].append(int(r["success_once"]))
+                paired["own"].append(own[int(r["seed"])])
+                paired["direct"].append(ref[int(r["seed"])])
+        return paired, firsts
+
     def write_csv(self, rows: Sequence[dict], path: Path) -> None:
         """The per-seed rows of :meth:`outcomes` as CSV, the columns in the first row's order."""
         write_rows_csv(path, rows, list(rows[0]))

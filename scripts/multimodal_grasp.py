@@ -68,7 +68,7 @@ from pathlib import Path
 import numpy as np
 
 from mpcot_rl.arm_study import COHERENT, Arm, ArmStudy, DemoSet, parse_seeds
-from mpcot_rl.metrics import atomic_write_text, cell_success_once, mcnemar_text, write_rows_csv
+from mpcot_rl.metrics import atomic_write_text, mcnemar_text, write_rows_csv
 from mpcot_rl.study import DESIGN_CANDIDATES
 
 TASK, DEMOS, SEEDS = "PickCube", 100, (0, 1, 2)
@@ -274,25 +274,12 @@ def _oracle_section(lay: Layout) -> list[str]:
     ]
     units = sorted({(int(r["K"]), int(r["M"]), int(r["lookahead"])) for r in rows})
     for k, m, la in units:
-        orc, own, direct, agree, chance, spread = [], [], [], [], [], []
-        for seed in lay.seeds:
-            unit = [
-                r
-                for r in rows
-                if (int(r["K"]), int(r["M"]), int(r["lookahead"])) == (k, m, la)
-                and f"design-mm-mcl-s{seed}/" in r["checkpoint"]
-            ]
-            own_cell = cell_success_once(lay.cell("mcl", seed, (k, m, "hard")))
-            direct_cell = cell_success_once(lay.cell("direct", seed, (0, 1, None)))
-            if not unit or own_cell is None or direct_cell is None:
-                continue
-            agree.append(float(unit[0]["top1_agreement"]))
-            chance.append(float(unit[0]["chance"]))
-            spread.append(float(unit[0]["progress_spread"]))
-            for r in sorted(unit, key=lambda r: int(r["seed"])):
-                orc.append(int(r["success_once"]))
-                own.append(own_cell[int(r["seed"])])
-                direct.append(direct_cell[int(r["seed"])])
+        unit = [r for r in rows if (int(r["K"]), int(r["M"]), int(r["lookahead"])) == (k, m, la)]
+        paired, firsts = lay.oracle_pairs(unit, "mcl", "direct", (k, m))
+        orc, own, direct = paired["oracle"], paired["own"], paired["direct"]
+        agree = [float(r["top1_agreement"]) for r in firsts]
+        chance = [float(r["chance"]) for r in firsts]
+        spread = [float(r["progress_spread"]) for r in firsts]
         if not orc:
             continue
         agreement = " / ".join(f"{a:.2f} ({c:.2f})" for a, c in zip(agree, chance, strict=True))

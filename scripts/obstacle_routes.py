@@ -65,7 +65,7 @@ import numpy as np
 
 from mpcot_rl.arm_study import COHERENT, Arm, ArmStudy, DemoSet, parse_seeds
 from mpcot_rl.envs.obstacle import route_of as obstacle_route_of
-from mpcot_rl.metrics import atomic_write_text, cell_success_once, mcnemar_text, write_rows_csv
+from mpcot_rl.metrics import atomic_write_text, mcnemar_text, write_rows_csv
 from mpcot_rl.study import DESIGN_CANDIDATES
 
 TASK, DEMOS, SEEDS = "PickCubeObstacle", 100, (0, 1, 2)
@@ -218,21 +218,13 @@ def _oracle_section(lay: Layout) -> list[str]:
         rows = read_rows_csv(lay.report / name)
         if not rows:
             continue
-        orc, own, direct, agree = [], [], [], []
-        for seed in lay.seeds:
-            unit = [r for r in rows if f"design-ob-{arm}-s{seed}/" in r["checkpoint"]]
-            if not unit:
-                continue
-            k, m = int(unit[0]["K"]), int(unit[0]["M"])
-            own_cell = cell_success_once(lay.cell(arm, seed, (k, m, "hard")))
-            direct_cell = cell_success_once(lay.cell(_direct_of(arm)[0], seed, (0, 1, None)))
-            if own_cell is None or direct_cell is None:
-                continue
-            agree.append(f"{float(unit[0]['top1_agreement']):.2f} ({float(unit[0]['chance']):.2f})")
-            for r in unit:
-                orc.append(int(r["success_once"]))
-                own.append(own_cell[int(r["seed"])])
-                direct.append(direct_cell[int(r["seed"])])
+        first = [r for r in rows if f"design-ob-{arm}-s" in r["checkpoint"]]
+        if not first:
+            continue
+        budget = int(first[0]["K"]), int(first[0]["M"])
+        paired, firsts = lay.oracle_pairs(rows, arm, _direct_of(arm)[0], budget)
+        orc, own, direct = paired["oracle"], paired["own"], paired["direct"]
+        agree = [f"{float(r['top1_agreement']):.2f} ({float(r['chance']):.2f})" for r in firsts]
         if not orc:
             continue
         runs = " ".join(f"{lay.run(arm, x)}/policy_best" for x in lay.seeds)

@@ -115,6 +115,27 @@ def test_pooled_table_and_paired_tests(tmp_path: Path) -> None:
     assert (lay.report / "t.png").stat().st_size > 0
 
 
+def test_oracle_rows_pair_with_the_own_and_direct_cells_per_episode(tmp_path: Path) -> None:
+    lay = _study(tmp_path)
+    _cell(lay, "direct", 0, (0, 1, None), [1, 0, 0, 0])
+    _cell(lay, "mcl", 0, (5, 4, "hard"), [0, 1, 0, 0])
+    _cell(lay, "direct", 1, (0, 1, None), [1, 1, 1, 1])  # seed 1: no own cell, left out
+    run = "outputs/t/runs/PickCube-100/design-tt-mcl-s{}/policy_best"
+    rows = [  # path_oracle.py's rows, out of episode order
+        dict(checkpoint=run.format(0), seed="10001", success_once="1", top1_agreement="0.5"),
+        dict(checkpoint=run.format(0), seed="10000", success_once="0", top1_agreement="0.5"),
+        dict(checkpoint=run.format(1), seed="10000", success_once="1", top1_agreement="0.9"),
+        dict(checkpoint=run.replace("mcl", "mcl_long").format(0), seed="10002", success_once="1"),
+    ]
+    paired, firsts = lay.oracle_pairs(rows, "mcl", "direct", (5, 4))
+    assert paired == {"oracle": [0, 1], "own": [0, 1], "direct": [1, 0]}
+    assert [r["top1_agreement"] for r in firsts] == ["0.5"]
+    assert lay.oracle_pairs(rows, "mcl", "direct", (5, 8)) == (
+        {"oracle": [], "own": [], "direct": []},
+        [],
+    )
+
+
 def test_rollouts_read_the_cache_of_finished_runs_only(tmp_path: Path) -> None:
     lay = _study(tmp_path)
     (lay.run("mcl", 0)).mkdir(parents=True)
