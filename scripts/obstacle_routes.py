@@ -25,6 +25,11 @@ Arms (three training seeds each, checkpoints chosen on 50 validation seeds every
   fails only 8 %, and the 50-demo one, where it fails 11 % and MCL does not halve them).
 - ``direct_balanced_60``, ``mcl_balanced_60``: the same from the first 60 (session 25, added
   after the 50- and 75-demo results were known, to map where the win appears between them).
+- ``wta_balanced_75``: the paper's objective on the 75-demo setting instead of MCL's (session
+  25): ``geometry_wta_deep`` as it is (BC on the soft aggregate, the path-preference terms,
+  winner-takes-all branch BC), chosen at (5, 4); cells (5, 4) soft (its own aggregation),
+  (5, 4) hard, (5, 8) soft, (5, 1), (0, 1). Does the win need MCL's hard choice and no
+  aggregate BC?
 - ``direct_balanced_long``, ``mcl_balanced_long``, ``direct_balanced_50_long``,
   ``mcl_balanced_50_long``: the balanced arms again on twice the schedule (6000 steps, the
   learning rate decayed over all of them, validated every 1000 steps), because every run of the
@@ -87,6 +92,9 @@ ARMS: dict[str, Arm] = {
     "mcl_balanced_75": Arm("mpcot", "balanced", MCL, (5, 4), demos=75),
     "direct_balanced_60": Arm("direct", "balanced", demos=60),
     "mcl_balanced_60": Arm("mpcot", "balanced", MCL, (5, 4), demos=60),
+    "wta_balanced_75": Arm(
+        "mpcot", "balanced", DESIGN_CANDIDATES["geometry_wta_deep"], (5, 4), demos=75
+    ),
     "direct_balanced_50_long": Arm("direct", "balanced", LONG, demos=DEMOS // 2, val_every=1000),
     "mcl_balanced_50_long": Arm(
         "mpcot", "balanced", (*MCL, *LONG), (5, 4), demos=DEMOS // 2, val_every=1000
@@ -115,7 +123,10 @@ MPCOT_CELLS = (
     (0, 1, None),
 )
 """The MPCoT cells (K, M, aggregation; None: a single path), in the order they are run."""
+WTA_CELLS = ((5, 4, None), (5, 4, "hard"), (5, 8, None), (5, 1, None), (0, 1, None))
+"""The ``wta_`` arms' cells (None at M > 1: the checkpoint's own soft aggregation)."""
 DIAG_CELLS = ((5, 4, "hard"), (5, 1, None), (0, 1, None))
+WTA_DIAG_CELLS = ((5, 4, None), (5, 1, None), (0, 1, None))
 DIAG_EPISODES = 30
 #: raw PickCube state (42-D) indices: TCP position, cube position
 _TCP, _CUBE = slice(19, 22), slice(29, 32)
@@ -139,10 +150,14 @@ class Layout(ArmStudy):
         )
 
     def cells(self, arm: str) -> list[tuple[int, int, str | None]]:
-        return [(0, 1, None)] if self.is_direct(arm) else list(MPCOT_CELLS)
+        if self.is_direct(arm):
+            return [(0, 1, None)]
+        return list(WTA_CELLS if arm.startswith("wta") else MPCOT_CELLS)
 
     def diag_cells(self, arm: str) -> list[tuple[int, int, str | None]]:
-        return [(0, 1, None)] if self.is_direct(arm) else list(DIAG_CELLS)
+        if self.is_direct(arm):
+            return [(0, 1, None)]
+        return list(WTA_DIAG_CELLS if arm.startswith("wta") else DIAG_CELLS)
 
 
 def route_of(state: np.ndarray) -> dict:
@@ -374,6 +389,12 @@ def report(lay: Layout, arms: list[str], routes: list[dict] | None = None) -> No
         (("mcl_balanced_75", 5, 4, "hard"), ("direct_balanced_75", 0, 1, None)),
         (("mcl_balanced_75", 5, 8, "hard"), ("direct_balanced_75", 0, 1, None)),
         (("mcl_balanced_75", 5, 1, None), ("direct_balanced_75", 0, 1, None)),
+        (("wta_balanced_75", 5, 4, None), ("direct_balanced_75", 0, 1, None)),
+        (("wta_balanced_75", 5, 4, "hard"), ("direct_balanced_75", 0, 1, None)),
+        (("wta_balanced_75", 5, 4, None), ("mcl_balanced_75", 5, 4, "hard")),
+        (("wta_balanced_75", 5, 4, None), ("wta_balanced_75", 5, 1, None)),
+        (("wta_balanced_75", 5, 4, None), ("wta_balanced_75", 0, 1, None)),
+        (("wta_balanced_75", 5, 8, None), ("wta_balanced_75", 5, 4, None)),
         (("mcl_balanced_60", 5, 4, "hard"), ("direct_balanced_60", 0, 1, None)),
         (("mcl_balanced_60", 5, 8, "hard"), ("direct_balanced_60", 0, 1, None)),
         (("mcl_balanced_60", 5, 1, None), ("direct_balanced_60", 0, 1, None)),

@@ -136,6 +136,9 @@ def test_the_route_reading_and_the_study_arms() -> None:
     assert script._direct_of("mcl") == ("direct", 0, 1, None)
     assert script._direct_of("mcl_balanced") == ("direct_balanced", 0, 1, None)
     assert script._direct_of("mcl_balanced_50") == ("direct_balanced_50", 0, 1, None)
+    assert script._direct_of("wta_balanced_75") == ("direct_balanced_75", 0, 1, None)
+    assert lay.cells("wta_balanced_75")[0] == (5, 4, None)  # its own (soft) aggregation
+    assert (5, 4, "hard") in lay.diag_cells("mcl_balanced_60")
     full = script.Layout(quick=False)
     assert full.demos_of("mcl_balanced_50") == 50 and full.demos_of("mcl_balanced") == 100
     assert full.run("mcl_balanced_50", 1).parent.name == "PickCubeObstacle-50"
