@@ -370,3 +370,62 @@ def plot_success_bars(
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def plot_success_lines(
+    path: str | os.PathLike[str],
+    x: Sequence[float],
+    series: Mapping[str, Sequence[int | None]],
+    trials: int,
+    *,
+    title: str,
+    xlabel: str,
+) -> None:
+    """Success rate against ``x`` for each series, with 95 % Wilson bars (PNG).
+
+    Args:
+        path: the PNG to write.
+        x: the x values (e.g. demo counts), one per point.
+        series: ``label -> successes at each x`` out of ``trials`` (None: not measured, left
+            out of the line).
+        trials: episodes per point.
+        title: the figure's title.
+        xlabel: the x axis's label.
+
+    Example:
+        >>> import tempfile, pathlib
+        >>> out = pathlib.Path(tempfile.mkdtemp()) / "lines.png"
+        >>> plot_success_lines(out, [50, 100], {"direct": [260, 277], "mcl": [None, 297]}, 300,
+        ...                    title="t", xlabel="demos")
+        >>> out.stat().st_size > 0
+        True
+    """
+    bad = {k: len(v) for k, v in series.items() if len(v) != len(x)}
+    if bad:
+        raise ValueError(f"series {bad} must have one value per x ({len(x)})")
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for label, wins in series.items():
+        pts = [(xi, w) for xi, w in zip(x, wins, strict=True) if w is not None]
+        if not pts:
+            continue
+        xs = [p[0] for p in pts]
+        rates = [w / trials for _, w in pts]
+        bounds = [wilson_interval(w, trials) for _, w in pts]
+        err = [
+            [r - lo for r, (lo, _) in zip(rates, bounds, strict=True)],
+            [hi - r for r, (_, hi) in zip(rates, bounds, strict=True)],
+        ]
+        ax.errorbar(xs, rates, yerr=err, marker="o", capsize=3, label=label)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(f"success once (of {trials})")
+    ax.set_title(title)
+    ax.legend(loc="lower right")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

@@ -70,7 +70,7 @@ import numpy as np
 
 from mpcot_rl.arm_study import COHERENT, Arm, ArmStudy, DemoSet, parse_seeds
 from mpcot_rl.envs.obstacle import route_of as obstacle_route_of
-from mpcot_rl.metrics import atomic_write_text, mcnemar_text, write_rows_csv
+from mpcot_rl.metrics import atomic_write_text, mcnemar_text, plot_success_lines, write_rows_csv
 from mpcot_rl.study import DESIGN_CANDIDATES
 
 TASK, DEMOS, SEEDS = "PickCubeObstacle", 100, (0, 1, 2)
@@ -435,9 +435,72 @@ def report(lay: Layout, arms: list[str], routes: list[dict] | None = None) -> No
         columns = sorted({k for r in routes for k in r})
         write_rows_csv(lay.report / "obstacle_routes_routes.csv", routes, columns)
         md += route_table(lay, routes, 2 if lay.quick else DIAG_EPISODES)
+    md += _demos_section(lay, pooled)
     md += _oracle_section(lay)
     atomic_write_text(lay.report / "obstacle_routes.md", "\n".join(md) + "\n")
     _plot(lay, pooled, n)
+
+
+DEMO_COUNTS = ((50, "_50"), (60, "_60"), (75, "_75"), (100, ""))
+"""The balanced arms of session 23's 3000-step recipe by demo count (arm name suffixes)."""
+DEMO_CELLS = (
+    ("direct (0, 1)", "direct_balanced", (0, 1, None)),
+    ("MCL (5, 4) hard", "mcl_balanced", (5, 4, "hard")),
+    ("MCL (5, 1)", "mcl_balanced", (5, 1, None)),
+    ("MCL bypass (0, 1)", "mcl_balanced", (0, 1, None)),
+)
+"""The lines of the success-vs-demos figure: label, arm prefix, cell."""
+
+
+def _by_demos(lay: Layout, pooled: dict) -> dict[str, list[int | None]]:
+    """Pooled successes of :data:`DEMO_CELLS` at each of :data:`DEMO_COUNTS` (None: not run)."""
+    out = {}
+    for label, prefix, cell in DEMO_CELLS:
+        wins = []
+        for _, suffix in DEMO_COUNTS:
+            key = (prefix + suffix, *cell)
+            wins.append(
+                sum(sum(v.values()) for v in pooled[key].values()) if key in pooled else None
+            )
+        out[label] = wins
+    return out
+
+
+def _demos_section(lay: Layout, pooled: dict) -> list[str]:
+    """Markdown: the 3000-step balanced arms' successes by demo count (and the figure)."""
+    series = _by_demos(lay, pooled)
+    if not any(w is not None for wins in series.values() for w in wins):
+        return []
+    counts = [d for d, _ in DEMO_COUNTS]
+    md = [
+        "",
+        "## Success by demo count (balanced demos, 3000 steps)",
+        "",
+        "The first 50, 60, 75 or all 100 demos of the balanced set, each arm's pooled successes "
+        f"of {lay.episodes * len(lay.seeds)}; the direct failure rate decides whether a demo "
+        "count is a headroom setting (at least 10 %). Figure: `obstacle_routes_demos.png`.",
+        "",
+        "| cell | " + " | ".join(f"{d} demos" for d in counts) + " |",
+        "|---|" + "---|" * len(counts),
+    ]
+    for label, wins in series.items():
+        md.append(f"| {label} | " + " | ".join("-" if w is None else str(w) for w in wins) + " |")
+    direct = series["direct (0, 1)"]
+    n = lay.episodes * len(lay.seeds)
+    md.append(
+        "| direct failure rate | "
+        + " | ".join("-" if w is None else f"{100 * (n - w) / n:.1f} %" for w in direct)
+        + " |"
+    )
+    plot_success_lines(
+        lay.report / "obstacle_routes_demos.png",
+        counts,
+        series,
+        n,
+        title="PickCubeObstacle, balanced two-route demos (3000 steps)",
+        xlabel="demonstrations",
+    )
+    return md
 
 
 def _plot(lay: Layout, pooled: dict, n: int) -> None:

@@ -151,6 +151,12 @@ def test_the_shared_success_plot_checks_its_inputs(tmp_path: Path) -> None:
         plot_success_bars(tmp_path / "a.png", ["a", "b"], [1], 10, title="t", xlabel="x")
     plot_success_bars(tmp_path / "b.png", ["a", "b"], [1, 9], 10, title="t", xlabel="x")
     assert (tmp_path / "b.png").read_bytes()[:4] == b"\x89PNG"
+    from mpcot_rl.metrics import plot_success_lines
+
+    with pytest.raises(ValueError, match=r"series \{'a': 1\} must have one value per x \(2\)"):
+        plot_success_lines(tmp_path / "c.png", [50, 100], {"a": [1]}, 10, title="t", xlabel="x")
+    plot_success_lines(tmp_path / "d.png", [50, 100], {"a": [None, 3]}, 10, title="t", xlabel="x")
+    assert (tmp_path / "d.png").read_bytes()[:4] == b"\x89PNG"
 
 
 def test_the_stack_variant_is_one_registry_entry_and_one_yaml() -> None:
