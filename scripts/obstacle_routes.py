@@ -28,7 +28,7 @@ Arms (three training seeds each, checkpoints chosen on 50 validation seeds every
 - ``wta_balanced_75``: the paper's objective on the 75-demo setting instead of MCL's (session
   25): ``geometry_wta_deep`` as it is (BC on the soft aggregate, the path-preference terms,
   winner-takes-all branch BC), chosen at (5, 4); cells (5, 4) soft (its own aggregation),
-  (5, 4) hard, (5, 8) soft, (5, 1), (0, 1). Does the win need MCL's hard choice and no
+  (5, 1), (0, 1), (5, 4) hard, (5, 8) soft. Does the win need MCL's hard choice and no
   aggregate BC?
 - ``direct_balanced_long``, ``mcl_balanced_long``, ``direct_balanced_50_long``,
   ``mcl_balanced_50_long``: the balanced arms again on twice the schedule (6000 steps, the
@@ -123,7 +123,7 @@ MPCOT_CELLS = (
     (0, 1, None),
 )
 """The MPCoT cells (K, M, aggregation; None: a single path), in the order they are run."""
-WTA_CELLS = ((5, 4, None), (5, 4, "hard"), (5, 8, None), (5, 1, None), (0, 1, None))
+WTA_CELLS = ((5, 4, None), (5, 1, None), (0, 1, None), (5, 4, "hard"), (5, 8, None))
 """The ``wta_`` arms' cells (None at M > 1: the checkpoint's own soft aggregation)."""
 DIAG_CELLS = ((5, 4, "hard"), (5, 1, None), (0, 1, None))
 WTA_DIAG_CELLS = ((5, 4, None), (5, 1, None), (0, 1, None))
