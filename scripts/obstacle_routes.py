@@ -269,7 +269,8 @@ def _direct_of(arm: str) -> tuple:
     """The cell of the direct arm trained on ``arm``'s demos, on ``arm``'s schedule."""
 
     def key(spec: Arm) -> tuple:
-        return spec.data, spec.demos, LONG[0] in spec.extra
+        steps = [o for o in spec.extra if o.startswith("optim.steps=")]
+        return spec.data, spec.demos, steps
 
     arms = [a for a, spec in ARMS.items() if spec.model == "direct" and key(spec) == key(ARMS[arm])]
     return (arms[0], 0, 1, None)
