@@ -65,6 +65,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+from collections.abc import Callable, Mapping
 
 import numpy as np
 
@@ -176,25 +177,34 @@ def route_of(state: np.ndarray) -> dict:
     return obstacle_route_of(state[:, _TCP], state[:, _CUBE], state[:, 18] > 0.5)
 
 
-def diagnose(lay: Layout, arms: list[str], rollout: bool = True) -> list[dict]:
-    """Per-episode routes of every finished run's diagnostic cells (cached per cell)."""
+def diagnose(
+    lay: ArmStudy,
+    arms: list[str],
+    rollout: bool = True,
+    read: Callable[[np.ndarray], dict] = route_of,
+) -> list[dict]:
+    """Per-episode routes of every finished run's diagnostic cells (cached per cell); ``read``
+    turns an episode's raw states into its route (the task's :func:`route_of`)."""
     return lay.rollouts(
         arms,
         lay.diag_cells,
         2 if lay.quick else DIAG_EPISODES,
-        lambda episode, _: route_of(episode["observation", "state"].numpy()),
+        lambda episode, _: read(episode["observation", "state"].numpy()),
         "_routes.json",
         rollout=rollout,
         fields=("switches", "grasped", "lift_cm"),
     )
 
 
-def check_average(lay: Layout, seeds: range) -> dict:
-    """Plan both routes of each seed and replay their mean (joint targets, the shorter plan held
-    at its end): how often each route and the mean route succeed."""
+def check_average(lay: ArmStudy, seeds: range, report_name: str = "obstacle_routes") -> dict:
+    """Plan both routes of each seed of ``lay.task`` and replay their mean (joint targets, the
+    shorter plan held at its end): how often each route and the mean route succeed; written to
+    ``<report_name>_average.json``."""
     from mpcot_rl.collectors.expert import ExpertEpisodeMaker
 
-    maker = ExpertEpisodeMaker(TASK, control_mode="pd_joint_pos", obs_mode="state", grasp_modes=2)
+    maker = ExpertEpisodeMaker(
+        lay.task, control_mode="pd_joint_pos", obs_mode="state", grasp_modes=2
+    )
     counts = dict(seeds=0, left=0, right=0, both=0, mean_route=0)
     try:
         for seed in seeds:
@@ -211,7 +221,7 @@ def check_average(lay: Layout, seeds: range) -> dict:
     finally:
         maker.close()
     lay.report.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(lay.report / "obstacle_routes_average.json", json.dumps(counts) + "\n")
+    atomic_write_text(lay.report / f"{report_name}_average.json", json.dumps(counts) + "\n")
     return counts
 
 
@@ -513,12 +523,23 @@ def _plot(lay: Layout, pooled: dict, n: int) -> None:
     )
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+def study_main(
+    doc: str,
+    arms: Mapping[str, Arm],
+    layout: Callable[[bool], ArmStudy],
+    demo_set: str,
+    report: Callable[..., None],
+    read: Callable[[np.ndarray], dict],
+    report_name: str,
+) -> None:
+    """The command line both obstacle studies share: ``--arms``, ``--seeds``, ``--quick``,
+    ``--report-only``, ``--diagnose`` and ``--check-average``; trains and evaluates the arms
+    (``demo_set``'s longest demo sets the episode), then writes the report."""
+    parser = argparse.ArgumentParser(description=doc.split("\n")[0])
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--report-only", action="store_true")
     parser.add_argument(
-        "--arms", default=",".join(ARMS), help=f"of {', '.join(ARMS)}, in this order"
+        "--arms", default=",".join(arms), help=f"of {', '.join(arms)}, in this order"
     )
     parser.add_argument(
         "--seeds",
@@ -541,11 +562,11 @@ def main() -> None:
         help="plan both routes on seeds 0..SEEDS-1 (default 20) and replay their mean, then stop",
     )
     args = parser.parse_args()
-    arms = [a for a in args.arms.split(",") if a]
-    bad = [a for a in arms if a not in ARMS]
+    chosen = [a for a in args.arms.split(",") if a]
+    bad = [a for a in chosen if a not in arms]
     if bad:
-        parser.error(f"unknown arms {bad}; choose from {', '.join(ARMS)}")
-    lay = Layout(args.quick)
+        parser.error(f"unknown arms {bad}; choose from {', '.join(arms)}")
+    lay = layout(args.quick)
     try:
         run_seeds = parse_seeds(args.seeds, lay.seeds)
     except ValueError as err:
@@ -553,17 +574,23 @@ def main() -> None:
     if args.check_average is not None:
         if args.check_average < 1:
             parser.error(f"--check-average needs at least 1 seed, got {args.check_average}")
-        print(check_average(lay, range(args.check_average)))
+        print(check_average(lay, range(args.check_average), report_name))
         return
     if not args.report_only:
-        lay.ensure_demos("two_route")  # its longest demo sets the episode
-        lay.run_arms(arms, run_seeds, lay.cells, after_cell=lambda: report(lay, list(ARMS)))
+        lay.ensure_demos(demo_set)  # its longest demo sets the episode
+        lay.run_arms(chosen, run_seeds, lay.cells, after_cell=lambda: report(lay, list(arms)))
     # roll out the diagnostics of the arms asked for; the others' caches are read as they are
     routes = [
-        row for arm in ARMS for row in diagnose(lay, [arm], rollout=args.diagnose and arm in arms)
+        row
+        for arm in arms
+        for row in diagnose(lay, [arm], rollout=args.diagnose and arm in chosen, read=read)
     ]
-    report(lay, list(ARMS), routes)
-    print(f"wrote {lay.report / 'obstacle_routes.md'}")
+    report(lay, list(arms), routes)
+    print(f"wrote {lay.report / f'{report_name}.md'}")
+
+
+def main() -> None:
+    study_main(__doc__, ARMS, Layout, "two_route", report, route_of, "obstacle_routes")
 
 
 if __name__ == "__main__":

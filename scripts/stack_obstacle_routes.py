@@ -38,14 +38,13 @@ Usage::
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 from pathlib import Path
 
 import numpy as np
 
-from mpcot_rl.arm_study import Arm, ArmStudy, DemoSet, parse_seeds
+from mpcot_rl.arm_study import Arm, ArmStudy, DemoSet
 from mpcot_rl.envs.obstacle import route_of as obstacle_route_of
 from mpcot_rl.metrics import atomic_write_text, write_rows_csv
 
@@ -108,44 +107,6 @@ def route_of(state: np.ndarray) -> dict:
         ('right', 0)
     """
     return obstacle_route_of(state[:, _TCP], state[:, _CUBE_A])
-
-
-def diagnose(lay: Layout, arms: list[str], rollout: bool = True) -> list[dict]:
-    """Per-episode routes of every finished run's diagnostic cells (cached per cell)."""
-    return lay.rollouts(
-        arms,
-        lay.diag_cells,
-        2 if lay.quick else DIAG_EPISODES,
-        lambda episode, _: route_of(episode["observation", "state"].numpy()),
-        "_routes.json",
-        rollout=rollout,
-        fields=("switches", "grasped", "lift_cm"),
-    )
-
-
-def check_average(lay: Layout, seeds: range) -> dict:
-    """Plan both routes of each seed and replay their mean: how often each and the mean succeed."""
-    from mpcot_rl.collectors.expert import ExpertEpisodeMaker
-
-    maker = ExpertEpisodeMaker(TASK, control_mode="pd_joint_pos", obs_mode="state", grasp_modes=2)
-    counts = dict(seeds=0, left=0, right=0, both=0, mean_route=0)
-    try:
-        for seed in seeds:
-            counts["seeds"] += 1
-            plans = [maker.plan(seed, mode=mode)[0] for mode in (0, 1)]
-            ok = [p is not None and maker.replay_joint_actions(seed, p) for p in plans]
-            counts["left"] += ok[0]
-            counts["right"] += ok[1]
-            if all(ok):
-                counts["both"] += 1
-                n = max(len(p) for p in plans)
-                held = [np.concatenate([p, np.repeat(p[-1:], n - len(p), 0)]) for p in plans]
-                counts["mean_route"] += maker.replay_joint_actions(seed, (held[0] + held[1]) / 2)
-    finally:
-        maker.close()
-    lay.report.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(lay.report / f"{REPORT}_average.json", json.dumps(counts) + "\n")
-    return counts
 
 
 def _direct_of(arm: str) -> tuple:
@@ -228,52 +189,7 @@ def report(lay: Layout, arms: list[str], routes: list[dict] | None = None) -> No
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--quick", action="store_true")
-    parser.add_argument("--report-only", action="store_true")
-    parser.add_argument(
-        "--arms", default=",".join(ARMS), help=f"of {', '.join(ARMS)}, in this order"
-    )
-    parser.add_argument(
-        "--seeds", default=None, help="train and evaluate only these training seeds, e.g. '0,2'"
-    )
-    parser.add_argument(
-        "--diagnose",
-        action="store_true",
-        help="also the route diagnostics of --arms (cached per cell; other arms' caches are read)",
-    )
-    parser.add_argument(
-        "--check-average",
-        type=int,
-        nargs="?",
-        const=20,
-        default=None,
-        metavar="SEEDS",
-        help="plan both routes on seeds 0..SEEDS-1 (default 20) and replay their mean, then stop",
-    )
-    args = parser.parse_args()
-    arms = [a for a in args.arms.split(",") if a]
-    bad = [a for a in arms if a not in ARMS]
-    if bad:
-        parser.error(f"unknown arms {bad}; choose from {', '.join(ARMS)}")
-    lay = Layout(args.quick)
-    try:
-        run_seeds = parse_seeds(args.seeds, lay.seeds)
-    except ValueError as err:
-        parser.error(str(err))
-    if args.check_average is not None:
-        if args.check_average < 1:
-            parser.error(f"--check-average needs at least 1 seed, got {args.check_average}")
-        print(check_average(lay, range(args.check_average)))
-        return
-    if not args.report_only:
-        lay.ensure_demos("balanced")
-        lay.run_arms(arms, run_seeds, lay.cells, after_cell=lambda: report(lay, list(ARMS)))
-    routes = [
-        row for arm in ARMS for row in diagnose(lay, [arm], rollout=args.diagnose and arm in arms)
-    ]
-    report(lay, list(ARMS), routes)
-    print(f"wrote {lay.report / f'{REPORT}.md'}")
+    pick.study_main(__doc__, ARMS, Layout, "balanced", report, route_of, REPORT)
 
 
 if __name__ == "__main__":

@@ -250,3 +250,21 @@ def test_the_stack_study_reads_routes_and_pairs_its_arms() -> None:
     lay = script.Layout(quick=False)
     assert lay.demos_of("mcl_50") == 50 and lay.run("mcl", 2).parent.name == "StackCubeObstacle-100"
     assert lay.cells("direct") == [(0, 1, None)] and (5, 4, "hard") in lay.cells("mcl")
+
+
+@pytest.mark.parametrize("name", ["obstacle_routes", "stack_obstacle_routes"])
+def test_both_studies_share_one_command_line_that_names_bad_input(name: str) -> None:
+    import subprocess
+    import sys
+
+    script = SCRIPTS / f"{name}.py"
+    bad = [
+        (["--arms", "nope"], "unknown arms ['nope']; choose from "),
+        (["--seeds", "7"], "training seeds [7] are not in the study's [0, 1, 2]"),
+        (["--check-average", "0"], "--check-average needs at least 1 seed, got 0"),
+    ]
+    for argv, message in bad:
+        got = subprocess.run(
+            [sys.executable, str(script), *argv], capture_output=True, text=True, timeout=120
+        )
+        assert got.returncode == 2 and message in got.stderr, (argv, got.stderr[-500:])
