@@ -66,7 +66,6 @@ DATA = {"balanced": DemoSet("stack_obstacle", grasp_modes=2, mode_assignment="al
 MPCOT_CELLS = ((5, 4, "hard"), (5, 8, "hard"), (5, 1, None), (0, 1, None))
 """The MPCoT cells (K, M, aggregation; None: a single path), in the order they are run."""
 DIAG_CELLS = ((5, 4, "hard"), (5, 1, None), (0, 1, None))
-DIAG_EPISODES = 30
 #: raw StackCube state (48-D) indices: TCP position, cube A position
 _TCP, _CUBE_A = slice(18, 21), slice(25, 28)
 REPORT = "stack_obstacle_routes"
@@ -175,7 +174,7 @@ def report(lay: Layout, arms: list[str], routes: list[dict] | None = None) -> No
         md += pick.route_table(
             lay,
             routes,
-            2 if lay.quick else DIAG_EPISODES,
+            2 if lay.quick else pick.DIAG_EPISODES,
             ' Here the goal is the stack, and "grasped" reads "cube A lifted at least 1 cm" '
             "(StackCube's state has no grasp flag).",
         )
