@@ -404,6 +404,10 @@ class ArmStudy:
         """A pooled cell's outcomes, seed by seed and episode seed by episode seed."""
         return [v for seed in self.seeds for _, v in sorted(pooled[key][seed].items())]
 
+    def successes(self, pooled: Pooled, key: tuple) -> int:
+        """A pooled cell's successes over every training seed and episode."""
+        return sum(self.flat(pooled, key))
+
     def success_table(
         self,
         pooled: Pooled,
@@ -421,7 +425,7 @@ class ArmStudy:
             "|---|---|---|---|---|",
         ]
         for key in pooled:
-            s = sum(self.flat(pooled, key))
+            s = self.successes(pooled, key)
             lo, hi = wilson_interval(s, n)
             seeds = " / ".join(str(sum(pooled[key][x].values())) for x in self.seeds)
             ref = reference(key)
@@ -480,7 +484,7 @@ class ArmStudy:
 
     def plot(self, pooled: Pooled, path: Path, title: str, xlabel: str) -> None:
         """The pooled cells as a success bar chart with Wilson bars (PNG)."""
-        wins = [sum(sum(v.values()) for v in pooled[key].values()) for key in pooled]
+        wins = [self.successes(pooled, key) for key in pooled]
         plot_success_bars(
             path,
             [self.name(key) for key in pooled],

@@ -323,6 +323,15 @@ def mcnemar_text(a: Sequence[int | bool], b: Sequence[int | bool]) -> str:
     return f"{t['n10']} / {t['n01']}, p = {t['p_value']:.3g}"
 
 
+def _wilson_errors(successes: Sequence[int], trials: int) -> tuple[list[float], list[list[float]]]:
+    """Rates and their 95 % Wilson error bars as matplotlib takes them (``[below, above]``)."""
+    rates = [w / trials for w in successes]
+    bounds = [wilson_interval(w, trials) for w in successes]
+    below = [r - lo for r, (lo, _) in zip(rates, bounds, strict=True)]
+    above = [hi - r for r, (_, hi) in zip(rates, bounds, strict=True)]
+    return rates, [below, above]
+
+
 def plot_success_bars(
     path: str | os.PathLike[str],
     labels: Sequence[str],
@@ -356,12 +365,8 @@ def plot_success_bars(
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    rates = [w / trials for w in successes]
-    bounds = [wilson_interval(w, trials) for w in successes]
-    err = [
-        [r - lo for r, (lo, _) in zip(rates, bounds, strict=True)][::-1],
-        [hi - r for r, (_, hi) in zip(rates, bounds, strict=True)][::-1],
-    ]
+    rates, (below, above) = _wilson_errors(successes, trials)
+    err = [below[::-1], above[::-1]]
     fig, ax = plt.subplots(figsize=(7, 0.35 * len(labels) + 1.2))
     ax.barh(list(labels)[::-1], rates[::-1], xerr=err, color="tab:blue", capsize=3)
     ax.set_xlim(0, 1)
@@ -414,12 +419,7 @@ def plot_success_lines(
         if not pts:
             continue
         xs = [p[0] for p in pts]
-        rates = [w / trials for _, w in pts]
-        bounds = [wilson_interval(w, trials) for _, w in pts]
-        err = [
-            [r - lo for r, (lo, _) in zip(rates, bounds, strict=True)],
-            [hi - r for r, (_, hi) in zip(rates, bounds, strict=True)],
-        ]
+        rates, err = _wilson_errors([w for _, w in pts], trials)
         ax.errorbar(xs, rates, yerr=err, marker="o", capsize=3, label=label)
     ax.set_xlabel(xlabel)
     ax.set_ylabel(f"success once (of {trials})")

@@ -343,6 +343,32 @@ def route_table(lay: ArmStudy, rows: list[dict], per_seed: int, note: str = "") 
     return out
 
 
+def premise_lines(lay: ArmStudy, report_name: str) -> list[str]:
+    """Markdown: :func:`check_average`'s counts (``<report_name>_average.json``), if written."""
+    average = lay.report / f"{report_name}_average.json"
+    if not average.exists():
+        return []
+    c = json.loads(average.read_text())
+    return [
+        "",
+        f"The premise (`--check-average`, seeds 0-{c['seeds'] - 1}): the left route succeeds "
+        f"on {c['left']} and the right on {c['right']} of {c['seeds']} seeds; replaying the "
+        f"mean of a seed's two plans (joint targets) succeeds on {c['mean_route']} of the "
+        f"{c['both']} seeds where both do.",
+    ]
+
+
+def route_section(
+    lay: ArmStudy, routes: list[dict] | None, report_name: str, note: str = ""
+) -> list[str]:
+    """Writes :func:`diagnose`'s rows to ``<report_name>_routes.csv``; their :func:`route_table`."""
+    if not routes:
+        return []
+    columns = sorted({k for r in routes for k in r})
+    write_rows_csv(lay.report / f"{report_name}_routes.csv", routes, columns)
+    return route_table(lay, routes, 2 if lay.quick else DIAG_EPISODES, note)
+
+
 def report(lay: Layout, arms: list[str], routes: list[dict] | None = None) -> None:
     commit = lay.commit()
     lay.report.mkdir(parents=True, exist_ok=True)
@@ -364,16 +390,7 @@ def report(lay: Layout, arms: list[str], routes: list[dict] | None = None) -> No
         "from 10000 per training seed "
         "(the same for every cell). Arms are described in the script's docstring.",
     ]
-    average = lay.report / "obstacle_routes_average.json"
-    if average.exists():
-        c = json.loads(average.read_text())
-        md += [
-            "",
-            f"The premise (`--check-average`, seeds 0-{c['seeds'] - 1}): the left route succeeds "
-            f"on {c['left']} and the right on {c['right']} of {c['seeds']} seeds; replaying the "
-            f"mean of a seed's two plans (joint targets) succeeds on {c['mean_route']} of the "
-            f"{c['both']} seeds where both do.",
-        ]
+    md += premise_lines(lay, "obstacle_routes")
     md += [
         "",
         "The last column pairs each MPCoT cell with the direct policy trained on the same demos, "
@@ -442,10 +459,7 @@ def report(lay: Layout, arms: list[str], routes: list[dict] | None = None) -> No
     lines = lay.pair_lines(pooled, pairs)
     if lines:
         md += ["", "Paired tests (same evaluation seeds):", "", *lines]
-    if routes:
-        columns = sorted({k for r in routes for k in r})
-        write_rows_csv(lay.report / "obstacle_routes_routes.csv", routes, columns)
-        md += route_table(lay, routes, 2 if lay.quick else DIAG_EPISODES)
+    md += route_section(lay, routes, "obstacle_routes")
     md += _demos_section(lay, pooled)
     md += _oracle_section(lay)
     atomic_write_text(lay.report / "obstacle_routes.md", "\n".join(md) + "\n")
@@ -467,13 +481,8 @@ def _by_demos(lay: Layout, pooled: dict) -> dict[str, list[int | None]]:
     """Pooled successes of :data:`DEMO_CELLS` at each of :data:`DEMO_COUNTS` (None: not run)."""
     out = {}
     for label, prefix, cell in DEMO_CELLS:
-        wins = []
-        for _, suffix in DEMO_COUNTS:
-            key = (prefix + suffix, *cell)
-            wins.append(
-                sum(sum(v.values()) for v in pooled[key].values()) if key in pooled else None
-            )
-        out[label] = wins
+        keys = [(prefix + suffix, *cell) for _, suffix in DEMO_COUNTS]
+        out[label] = [lay.successes(pooled, key) if key in pooled else None for key in keys]
     return out
 
 
@@ -483,12 +492,13 @@ def _demos_section(lay: Layout, pooled: dict) -> list[str]:
     if not any(w is not None for wins in series.values() for w in wins):
         return []
     counts = [d for d, _ in DEMO_COUNTS]
+    n = lay.episodes * len(lay.seeds)
     md = [
         "",
         "## Success by demo count (balanced demos, 3000 steps)",
         "",
         "The first 50, 60, 75 or all 100 demos of the balanced set, each arm's pooled successes "
-        f"of {lay.episodes * len(lay.seeds)}; the direct failure rate decides whether a demo "
+        f"of {n}; the direct failure rate decides whether a demo "
         "count is a headroom setting (at least 10 %). Figure: `obstacle_routes_demos.png`.",
         "",
         "| cell | " + " | ".join(f"{d} demos" for d in counts) + " |",
@@ -497,7 +507,6 @@ def _demos_section(lay: Layout, pooled: dict) -> list[str]:
     for label, wins in series.items():
         md.append(f"| {label} | " + " | ".join("-" if w is None else str(w) for w in wins) + " |")
     direct = series["direct (0, 1)"]
-    n = lay.episodes * len(lay.seeds)
     md.append(
         "| direct failure rate | "
         + " | ".join("-" if w is None else f"{100 * (n - w) / n:.1f} %" for w in direct)

@@ -38,7 +38,6 @@ Usage::
 
 from __future__ import annotations
 
-import json
 import sys
 from pathlib import Path
 
@@ -46,7 +45,7 @@ import numpy as np
 
 from mpcot_rl.arm_study import Arm, ArmStudy, DemoSet
 from mpcot_rl.envs.obstacle import route_of as obstacle_route_of
-from mpcot_rl.metrics import atomic_write_text, write_rows_csv
+from mpcot_rl.metrics import atomic_write_text
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import obstacle_routes as pick  # the PickCubeObstacle study: its shared pieces
@@ -132,16 +131,7 @@ def report(lay: Layout, arms: list[str], routes: list[dict] | None = None) -> No
         f"every {lay.val_every} steps, {lay.episodes} evaluation seeds from 10000 per training "
         "seed (the same for every cell). Arms are described in the script's docstring.",
     ]
-    average = lay.report / f"{REPORT}_average.json"
-    if average.exists():
-        c = json.loads(average.read_text())
-        md += [
-            "",
-            f"The premise (`--check-average`, seeds 0-{c['seeds'] - 1}): the left route succeeds "
-            f"on {c['left']} and the right on {c['right']} of {c['seeds']} seeds; replaying the "
-            f"mean of a seed's two plans (joint targets) succeeds on {c['mean_route']} of the "
-            f"{c['both']} seeds where both do.",
-        ]
+    md += pick.premise_lines(lay, REPORT)
     md += ["", "The last column pairs each MPCoT cell with the direct policy on the same demos."]
     md += [""]
     md += lay.success_table(
@@ -168,16 +158,13 @@ def report(lay: Layout, arms: list[str], routes: list[dict] | None = None) -> No
     lines = lay.pair_lines(pooled, pairs)
     if lines:
         md += ["", "Paired tests (same evaluation seeds):", "", *lines]
-    if routes:
-        columns = sorted({k for r in routes for k in r})
-        write_rows_csv(lay.report / f"{REPORT}_routes.csv", routes, columns)
-        md += pick.route_table(
-            lay,
-            routes,
-            2 if lay.quick else pick.DIAG_EPISODES,
-            ' Here the goal is the stack, and "grasped" reads "cube A lifted at least 1 cm" '
-            "(StackCube's state has no grasp flag).",
-        )
+    md += pick.route_section(
+        lay,
+        routes,
+        REPORT,
+        ' Here the goal is the stack, and "grasped" reads "cube A lifted at least 1 cm" '
+        "(StackCube's state has no grasp flag).",
+    )
     atomic_write_text(lay.report / f"{REPORT}.md", "\n".join(md) + "\n")
     lay.plot(
         pooled,

@@ -76,9 +76,7 @@ def maker():
     m.close()
 
 
-@pytest.mark.sim
-def test_each_route_succeeds_and_their_mean_runs_into_the_box(maker) -> None:
-    seed = 0
+def _assert_both_routes_succeed_and_their_mean_fails(maker, seed: int) -> None:
     plans = []
     for mode in (0, 1):
         actions, reason, message = maker.plan(seed, mode=mode)
@@ -88,6 +86,12 @@ def test_each_route_succeeds_and_their_mean_runs_into_the_box(maker) -> None:
     n = max(len(p) for p in plans)
     held = [np.concatenate([p, np.repeat(p[-1:], n - len(p), 0)]) for p in plans]
     assert not maker.replay_joint_actions(seed, (held[0] + held[1]) / 2)
+
+
+@pytest.mark.sim
+def test_each_route_succeeds_and_their_mean_runs_into_the_box(maker) -> None:
+    seed = 0
+    _assert_both_routes_succeed_and_their_mean_fails(maker, seed)
     with pytest.raises(ValueError, match=r"mode must be 0 or 1 \(the two grasps or routes\)"):
         maker.plan(seed, mode=2)
 
@@ -203,15 +207,8 @@ def test_each_stack_route_succeeds_its_side_and_their_mean_runs_into_the_box() -
         "StackCubeObstacle", control_mode="pd_joint_pos", obs_mode="state", grasp_modes=2
     )
     try:
-        seed, plans = 1, []
-        for mode in (0, 1):
-            actions, reason, message = maker.plan(seed, mode=mode)
-            assert actions is not None, (reason, message)
-            assert maker.replay_joint_actions(seed, actions)
-            plans.append(actions)
-        n = max(len(p) for p in plans)
-        held = [np.concatenate([p, np.repeat(p[-1:], n - len(p), 0)]) for p in plans]
-        assert not maker.replay_joint_actions(seed, (held[0] + held[1]) / 2)
+        seed = 1
+        _assert_both_routes_succeed_and_their_mean_fails(maker, seed)
         with pytest.raises(ValueError, match=r"mode must be 0 or 1"):
             maker.plan(seed, mode=2)
     finally:
