@@ -500,6 +500,32 @@ _STACKCUBE_RELATIVE = FeatureSet(
 )
 _STACKCUBE_JOINT = FeatureSet("stackcube_joint", 48, (*_STACKCUBE_RELATIVE.rows, *_ARM_JOINTS))
 
+# PegInsertionSide-v1 state (43-D): qpos 0:9, qvel 9:18, tcp_pose 18:25 (pos 18:21, quat
+# 21:25), peg_pose 25:32 (pos 25:28, quat 28:32), peg_half_size 32:35 (half length, radius,
+# radius), box_hole_pose 35:42 (pos 35:38, quat 38:42), box_hole_radius 42. The same
+# differences as PickCube's (TCP -> peg -> hole), plus what insertion needs beside positions:
+# the three orientations (quaternions, wxyz: the peg and the box are yawed at random), the
+# peg's size and the hole's radius. No joint angles (they encode where the arm is).
+_PEG_RELATIVE = FeatureSet(
+    "peginsertion_relative",
+    43,
+    (
+        ("finger_1", {7: 1.0}),
+        ("finger_2", {8: 1.0}),
+        ("tcp_z", {20: 1.0}),
+        ("peg_z", {27: 1.0}),
+        *[(f"tcp_to_peg_{a}", {25 + i: 1.0, 18 + i: -1.0}) for i, a in enumerate("xyz")],
+        *[(f"peg_to_hole_{a}", {35 + i: 1.0, 25 + i: -1.0}) for i, a in enumerate("xyz")],
+        *[(f"tcp_to_hole_{a}", {35 + i: 1.0, 18 + i: -1.0}) for i, a in enumerate("xyz")],
+        *[(f"tcp_q{a}", {21 + i: 1.0}) for i, a in enumerate("wxyz")],
+        *[(f"peg_q{a}", {28 + i: 1.0}) for i, a in enumerate("wxyz")],
+        *[(f"hole_q{a}", {38 + i: 1.0}) for i, a in enumerate("wxyz")],
+        ("peg_half_length", {32: 1.0}),
+        ("peg_radius", {33: 1.0}),
+        ("hole_radius", {42: 1.0}),
+    ),
+)
+
 for _spec in (
     TaskSpec(
         name="PickCube",
@@ -635,6 +661,7 @@ for _spec in (
         goal_description="the peg centre pose at which the peg is fully inserted in the hole",
         has_motion_planner=True,
         robot_uids=_PANDA_WRIST,
+        feature_sets=(_PEG_RELATIVE,),
     ),
     TaskSpec(
         name="PlugCharger",

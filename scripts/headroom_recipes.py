@@ -8,13 +8,17 @@ each task with each candidate recipe, evaluates it every ``--every`` steps on va
 here touches the evaluation seeds (10000+): the chosen recipe is what the comparison of direct
 and MPCoT then uses.
 
-Every candidate uses the raw ManiSkill state (these tasks have no task-relative feature set;
-``policy.state_features`` stays null), the change since the previous step, input noise 0.1 and
-z-scored actions (StackCube's recipe); they differ in the action head and width:
+Every candidate uses the change since the previous step, input noise 0.1 and z-scored actions
+(StackCube's recipe); they differ in the state they read, the action head and the width:
 
-- ``l1``: the regression head (``policy.head=l1``);
-- ``flow``: the rectified-flow head (``policy.head=flow``, DESIGN.md point 5);
-- ``flow_wide``: the flow head at twice the width (``policy.dim=256``, 512-wide MLPs).
+- ``l1``: the raw ManiSkill state, the regression head (``policy.head=l1``);
+- ``flow``: the raw state, the rectified-flow head (``policy.head=flow``, DESIGN.md point 5);
+- ``flow_wide``: the raw state, the flow head at twice the width (``policy.dim=256``, 512-wide
+  MLPs);
+- ``l1_relative``, ``flow_relative``: ``l1`` and ``flow`` on the task's task-relative feature
+  set (its first ``feature_sets`` entry, e.g. ``peginsertion_relative``: TCP -> peg -> hole
+  differences, orientations and sizes; session 26, after the raw state's 0 / 30 on
+  PegInsertionSide).
 
 The progress reward plays no part (direct policies have no paths to score). Demonstrations come
 from ``mpcot demos`` (``data/headroom/<task>``, generated here when missing). Resumable: a run
@@ -27,6 +31,8 @@ Usage::
 
     nice .venv/bin/python scripts/headroom_recipes.py                 # ~15 min per task
     nice .venv/bin/python scripts/headroom_recipes.py --tasks LiftPegUpright --candidates flow
+    nice .venv/bin/python scripts/headroom_recipes.py --tasks PegInsertionSide \
+        --candidates l1_relative,flow_relative
     .venv/bin/python scripts/headroom_recipes.py --report-only
     .venv/bin/python scripts/headroom_recipes.py --quick              # a 2-minute smoke run
 """
@@ -41,6 +47,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+from mpcot_rl.envs.tasks import get_task
 from mpcot_rl.metrics import atomic_write_text, wilson_interval
 from mpcot_rl.study import Setting, Study, StudyPlan
 from mpcot_rl.training import read_scalar_log
@@ -60,8 +67,11 @@ CANDIDATES: dict[str, tuple[str, ...]] = {
         "policy.backbone_hidden=512",
         "policy.head_hidden=512",
     ),
+    "l1_relative": ("policy.head=l1",),
+    "flow_relative": ("policy.head=flow",),
 }
-"""Recipe candidates (beside ``COMMON``); the first two run by default."""
+"""Recipe candidates (beside ``COMMON``); the first two run by default. A ``_relative``
+candidate also reads the task's task-relative feature set (:func:`relative_features`)."""
 DEFAULT_CANDIDATES = ("l1", "flow")
 STEPS, EVERY, VAL_EPISODES, DEMOS = 6000, 1000, 30, 100
 COLUMNS = ("task", "candidate", "step", "val_episodes", "val_successes")
@@ -97,10 +107,28 @@ class Plan:
         return self.study.run_dir(self.setting(task), "direct", 0, design=candidate)
 
 
-def overrides(p: Plan, candidate: str) -> list[str]:
+def relative_features(task: str) -> str:
+    """The name of ``task``'s task-relative feature set (its first ``feature_sets`` entry).
+
+    Raises:
+        SystemExit: for a task that declares none.
+    """
+    sets = get_task(task).feature_sets
+    if not sets:
+        raise SystemExit(f"{task} has no task-relative feature set; use a raw-state candidate")
+    return sets[0].name
+
+
+def overrides(p: Plan, candidate: str, task: str) -> list[str]:
+    features = (
+        [f"policy.state_features={relative_features(task)}"]
+        if candidate.endswith("_relative")
+        else []
+    )
     return [
         *COMMON,
         *CANDIDATES[candidate],
+        *features,
         "loss.evaluator=none",
         f"optim.steps={p.steps}",
         f"optim.decay_steps={p.steps}",
@@ -116,7 +144,7 @@ def train_all(p: Plan) -> None:
     for task in p.tasks:
         for cand in p.candidates:
             print(f"== {task} / {cand}", flush=True)
-            p.study.train(p.setting(task), "direct", 0, overrides(p, cand), design=cand)
+            p.study.train(p.setting(task), "direct", 0, overrides(p, cand, task), design=cand)
 
 
 def report(p: Plan) -> Path:
@@ -164,8 +192,9 @@ def report(p: Plan) -> Path:
         f"(`model=direct`, `experiment=tiny_cpu`, training seed 0) from {p.demos} "
         f"motion-planned demonstrations, {p.steps} steps, evaluated every {p.every} steps on "
         f"{p.val_episodes} validation seeds (5000+); the best checkpoint is kept. Every "
-        "candidate: raw ManiSkill state (no task-relative features exist for these tasks), "
-        "state history, input noise 0.1, z-scored actions. Candidates: "
+        "candidate: state history, input noise 0.1, z-scored actions, the raw ManiSkill state "
+        "unless its name ends in `_relative` (then `policy.state_features=` the task's "
+        "task-relative set, e.g. `peginsertion_relative`). Candidates: "
         + "; ".join(f"`{c}`: `{' '.join(CANDIDATES[c])}`" for c in CANDIDATES)
         + ". success_once.",
         "",

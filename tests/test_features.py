@@ -162,3 +162,34 @@ def test_training_and_evaluation_build_the_same_state_history() -> None:
     torch.testing.assert_close(
         view["observation", "state_history"], rollout["observation", "state_history"]
     )
+
+
+def test_peginsertion_relative_features_read_the_real_state_layout() -> None:
+    """The 43-D flat state's slices are the ones the set's comments name (one real reset)."""
+    import gymnasium as gym
+    import mani_skill.envs  # noqa: F401  (registers the tasks)
+
+    env = gym.make("PegInsertionSide-v1", obs_mode="state_dict", control_mode="pd_ee_delta_pose")
+    flat_env = gym.make("PegInsertionSide-v1", obs_mode="state", control_mode="pd_ee_delta_pose")
+    try:
+        d, _ = env.reset(seed=3)
+        s, _ = flat_env.reset(seed=3)
+    finally:
+        env.close()
+        flat_env.close()
+    w = feature_matrix("peginsertion_relative", 43)
+    f = dict(zip(feature_names("peginsertion_relative"), (s.float() @ w.T)[0], strict=True))
+    ex = d["extra"]
+    got = torch.stack([f[f"peg_to_hole_{a}"] for a in "xyz"])
+    torch.testing.assert_close(got, (ex["box_hole_pose"][0, :3] - ex["peg_pose"][0, :3]).float())
+    got = torch.stack([f[f"tcp_to_peg_{a}"] for a in "xyz"])
+    torch.testing.assert_close(got, (ex["peg_pose"][0, :3] - ex["tcp_pose"][0, :3]).float())
+    torch.testing.assert_close(f["hole_qw"], ex["box_hole_pose"][0, 3].float())
+    torch.testing.assert_close(f["peg_half_length"], ex["peg_half_size"][0, 0].float())
+    torch.testing.assert_close(f["hole_radius"], ex["box_hole_radius"][0].float())
+    assert not bool(w[:, :7].any())  # no arm joint angles
+    # moving the whole scene in xy (TCP, peg and hole alike) leaves the features unchanged
+    shifted = s.float().clone()
+    for start in (18, 25, 35):
+        shifted[:, start : start + 2] += 0.3
+    torch.testing.assert_close(shifted @ w.T, s.float() @ w.T)
