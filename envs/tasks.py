@@ -187,10 +187,14 @@ CONTROL_CONVENTIONS: dict[str, ActionConvention] = {
 
 @dataclass(frozen=True)
 class FeatureSet:
-    """A task-relative state feature set, linear in the task's flat ManiSkill state.
+    """A task-relative state feature set of the task's flat ManiSkill state.
 
-    Each row is ``(feature name, {state index: coefficient})``, so the set is a fixed matrix
-    ``W`` [F, S] with ``f = W s`` (:func:`mpcot_rl.features.feature_matrix`).
+    Each row is ``(feature name, {state index: coefficient})``, so the linear part is a fixed
+    matrix ``W`` [F, S] with ``f = W s`` (:func:`mpcot_rl.features.feature_matrix`). Where a
+    task needs what no linear map gives (a point in a rotated frame: PegInsertionSide's peg head
+    in the hole's frame), ``derived`` computes more features from the state ([*B, S] ->
+    [*B, len(derived_names)], a module-level function so that checkpoints and worker processes
+    rebuild it by the set's name); they follow the linear ones.
 
     Example:
         >>> fs = FeatureSet("toy_relative", 4, (("a_minus_b", {0: 1.0, 2: -1.0}),))
@@ -201,8 +205,15 @@ class FeatureSet:
     name: str
     state_dim: int
     rows: tuple[tuple[str, dict[int, float]], ...]
+    derived_names: tuple[str, ...] = ()
+    derived: Callable[[Any], Any] | None = None
 
     def __post_init__(self) -> None:
+        if bool(self.derived_names) != (self.derived is not None):
+            raise ValueError(
+                f"feature set {self.name!r}: derived_names and derived come together (got "
+                f"{len(self.derived_names)} names and derived={self.derived!r})"
+            )
         for row, coefs in self.rows:
             bad = [i for i in coefs if not 0 <= i < self.state_dim]
             if bad:
@@ -213,8 +224,8 @@ class FeatureSet:
 
     @property
     def names(self) -> tuple[str, ...]:
-        """The features' names, in row order."""
-        return tuple(row for row, _ in self.rows)
+        """The features' names: the linear rows, then the derived ones."""
+        return (*(row for row, _ in self.rows), *self.derived_names)
 
 
 @dataclass(frozen=True)
@@ -506,6 +517,57 @@ _STACKCUBE_JOINT = FeatureSet("stackcube_joint", 48, (*_STACKCUBE_RELATIVE.rows,
 # differences as PickCube's (TCP -> peg -> hole), plus what insertion needs beside positions:
 # the three orientations (quaternions, wxyz: the peg and the box are yawed at random), the
 # peg's size and the hole's radius. No joint angles (they encode where the arm is).
+_PEG, _PEG_Q, _HOLE, _HOLE_Q, _TCP_P = (
+    slice(25, 28),
+    slice(28, 32),
+    slice(35, 38),
+    slice(38, 42),
+    slice(18, 21),
+)
+
+
+def peg_in_hole_frame(state: Any) -> Any:
+    """PegInsertionSide's derived features: where the peg is, seen from the hole.
+
+    In the box hole's frame (x along the hole's axis, pointing in): the peg head's position
+    (ManiSkill's success test reads exactly this point: x >= -0.015 m, ``|y|, |z|`` within the
+    hole radius), the peg's axis, and the TCP's position. The clearance is 3 mm, so alignment is
+    a millimetre error in this frame, which a policy given world-frame differences and
+    quaternions would have to learn to rotate from 100 demonstrations.
+
+    Args:
+        state: the raw 43-D state [*B, 43] (a torch tensor).
+
+    Returns:
+        [*B, 9]: ``head_in_hole_{x,y,z}``, ``peg_axis_in_hole_{x,y,z}``, ``tcp_in_hole_{x,y,z}``.
+
+    Example:
+        >>> import torch
+        >>> s = torch.zeros(1, 43); s[0, 28] = s[0, 38] = 1.0     # identity orientations
+        >>> s[0, 32] = 0.1; s[0, 35] = 0.3                          # half length; hole at x=0.3
+        >>> [round(v, 3) for v in peg_in_hole_frame(s)[0, :4].tolist()]  # head 0.2 short
+        [-0.2, 0.0, 0.0, 1.0]
+    """
+    import torch
+    from mani_skill.utils.geometry.rotation_conversions import (
+        quaternion_apply,
+        quaternion_invert,
+    )
+
+    s = state.float()
+    axis = quaternion_apply(s[..., _PEG_Q], s.new_tensor([1.0, 0.0, 0.0]).expand_as(s[..., _PEG]))
+    head = s[..., _PEG] + s[..., 32:33] * axis
+    to_hole = quaternion_invert(s[..., _HOLE_Q])
+    return torch.cat(
+        [
+            quaternion_apply(to_hole, head - s[..., _HOLE]),
+            quaternion_apply(to_hole, axis),
+            quaternion_apply(to_hole, s[..., _TCP_P] - s[..., _HOLE]),
+        ],
+        dim=-1,
+    )
+
+
 _PEG_RELATIVE = FeatureSet(
     "peginsertion_relative",
     43,
@@ -524,6 +586,17 @@ _PEG_RELATIVE = FeatureSet(
         ("peg_radius", {33: 1.0}),
         ("hole_radius", {42: 1.0}),
     ),
+)
+# ... and the same with the peg seen from the hole (session 26: from the linear set the policy
+# reaches the hole's mouth 1-3 cm off its axis and never inserts; the demos align to ~1 mm).
+_PEG_HOLE = FeatureSet(
+    "peginsertion_hole",
+    43,
+    _PEG_RELATIVE.rows,
+    derived_names=tuple(
+        f"{what}_in_hole_{a}" for what in ("head", "peg_axis", "tcp") for a in "xyz"
+    ),
+    derived=peg_in_hole_frame,
 )
 
 for _spec in (
@@ -661,7 +734,7 @@ for _spec in (
         goal_description="the peg centre pose at which the peg is fully inserted in the hole",
         has_motion_planner=True,
         robot_uids=_PANDA_WRIST,
-        feature_sets=(_PEG_RELATIVE,),
+        feature_sets=(_PEG_RELATIVE, _PEG_HOLE),
     ),
     TaskSpec(
         name="PlugCharger",

@@ -237,7 +237,8 @@ class StateBackbone(TensorDictModuleBase):
 
     Reads ``("observation", "state")`` [*B, S] and (if ``use_instruction``)
     ``"language_instruction"``; writes ``"context"`` [*B, d]. The input ``x`` is the state, or a
-    task-relative feature set ``f = W s`` of it (``features``, see :mod:`mpcot_rl.features`);
+    task-relative feature set ``f = W s`` of it (``features``, see :mod:`mpcot_rl.features`;
+    with the set's derived features after the linear ones where it has them);
     with ``history`` it also holds the change since the previous env step,
     ``x = [f_t; f_t - f_{t-1}]``, read from ``("observation", "state_history")`` [*B, 2S]
     (``[s_{t-1}; s_t]``, as TorchRL's ``CatFrames(N=2)`` writes it). ``x`` is standardised with
@@ -294,13 +295,18 @@ class StateBackbone(TensorDictModuleBase):
             raise ValueError(f"input_noise must be >= 0, got {input_noise}")
         self.state_dim, self.dim, self.use_instruction = state_dim, dim, use_instruction
         self.history, self.input_noise = bool(history), float(input_noise)
+        self._derived = None  # the set's derived features (mpcot_rl.features), if any
         if features is not None:
-            from mpcot_rl.features import feature_matrix
+            from mpcot_rl.features import DERIVED_FEATURES, feature_matrix
 
             self.register_buffer("feature_matrix", feature_matrix(features, state_dim))
+            if features in DERIVED_FEATURES:
+                names, self._derived = DERIVED_FEATURES[features]
         else:
             self.feature_matrix = None
         width = state_dim if features is None else self.feature_matrix.shape[0]
+        if self._derived is not None:
+            width += len(names)
         self.input_dim = width * (2 if self.history else 1)
         self.state_norm = _Standardize(self.input_dim)
         self.instruction = (
@@ -334,12 +340,18 @@ class StateBackbone(TensorDictModuleBase):
         else:
             _check_state(state, self.state_dim)
             prev, cur = None, state
-        w = self.feature_matrix
-        f = cur if w is None else cur @ w.T  # (*B, F)
+        f = self._features(cur)  # (*B, F)
         if prev is None:
             return f
-        f_prev = prev if w is None else prev @ w.T
-        return torch.cat([f, f - f_prev], dim=-1)  # (*B, 2F)
+        return torch.cat([f, f - self._features(prev)], dim=-1)  # (*B, 2F)
+
+    def _features(self, state: torch.Tensor) -> torch.Tensor:
+        """``f = [W s; derived(s)]`` (the raw state without a feature set)."""
+        w = self.feature_matrix
+        if w is None:
+            return state
+        f = state @ w.T
+        return f if self._derived is None else torch.cat([f, self._derived(state)], dim=-1)
 
     def encode(self, state: torch.Tensor, instructions: Any = None) -> torch.Tensor:
         """Context [*B, d] from a state [*B, S] and instructions (str, list, NonTensor*)."""

@@ -7,8 +7,11 @@ relative to the task, as differences between TCP, object and goal, is what lets 
 generalise: on PickCube the 14-D set below took a plain MLP from 0.26-0.76 to 0.99 success_once on
 100 held-out seeds (``notes/baseline_calibration.md``).
 
-A feature set is linear in the raw state, so it is a fixed matrix ``W`` [F, S]: ``f = W s``.
-The backbone applies it (a buffer saved in the checkpoint, so training and deployment agree).
+A feature set is linear in the raw state, a fixed matrix ``W`` [F, S]: ``f = W s``, plus, for a
+task that needs them, derived features (a function of the state the set names, e.g. the peg head
+in PegInsertionSide's hole frame) after the linear ones (:data:`DERIVED_FEATURES`). The backbone
+applies it (``W`` a buffer saved in the checkpoint, the function rebuilt from the set's name, so
+training and deployment agree).
 Each set is declared with its task (``feature_sets`` of the task's
 :class:`~mpcot_rl.envs.TaskSpec`); this module turns a set's name into its matrix.
 
@@ -21,7 +24,7 @@ Example:
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 
 import torch
 
@@ -34,9 +37,18 @@ FEATURE_SETS: Mapping[str, tuple[int, list[tuple[str, dict[int, float]]]]] = Reg
 )
 
 
+#: name -> (derived feature names, function); sets without derived features are absent
+DERIVED_FEATURES: Mapping[str, tuple[tuple[str, ...], Callable]] = RegistryView(
+    lambda spec: [
+        (fs.name, (fs.derived_names, fs.derived)) for fs in spec.feature_sets if fs.derived
+    ]
+)
+
+
 def feature_names(name: str) -> list[str]:
-    """The names of a feature set's rows."""
-    return [row for row, _ in _lookup(name)[1]]
+    """The names of a feature set's features: its linear rows, then its derived ones."""
+    derived = DERIVED_FEATURES[name][0] if name in DERIVED_FEATURES else ()
+    return [row for row, _ in _lookup(name)[1]] + list(derived)
 
 
 def _lookup(name: str) -> tuple[int, list[tuple[str, dict[int, float]]]]:

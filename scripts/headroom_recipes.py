@@ -18,7 +18,10 @@ Every candidate uses the change since the previous step, input noise 0.1 and z-s
 - ``l1_relative``, ``flow_relative``: ``l1`` and ``flow`` on the task's task-relative feature
   set (its first ``feature_sets`` entry, e.g. ``peginsertion_relative``: TCP -> peg -> hole
   differences, orientations and sizes; session 26, after the raw state's 0 / 30 on
-  PegInsertionSide).
+  PegInsertionSide);
+- ``l1_hole``, ``flow_hole`` (PegInsertionSide only): ``peginsertion_hole``, the relative set
+  plus the peg head, the peg's axis and the TCP in the hole's frame (derived features): from
+  ``l1_relative`` the policy reached the hole's mouth 1-3 cm off its axis and stopped there.
 
 The progress reward plays no part (direct policies have no paths to score). Demonstrations come
 from ``mpcot demos`` (``data/headroom/<task>``, generated here when missing). Resumable: a run
@@ -32,7 +35,7 @@ Usage::
     nice .venv/bin/python scripts/headroom_recipes.py                 # ~15 min per task
     nice .venv/bin/python scripts/headroom_recipes.py --tasks LiftPegUpright --candidates flow
     nice .venv/bin/python scripts/headroom_recipes.py --tasks PegInsertionSide \
-        --candidates l1_relative,flow_relative
+        --candidates l1_relative,flow_relative,l1_hole,flow_hole
     .venv/bin/python scripts/headroom_recipes.py --report-only
     .venv/bin/python scripts/headroom_recipes.py --quick              # a 2-minute smoke run
 """
@@ -69,6 +72,8 @@ CANDIDATES: dict[str, tuple[str, ...]] = {
     ),
     "l1_relative": ("policy.head=l1",),
     "flow_relative": ("policy.head=flow",),
+    "l1_hole": ("policy.head=l1", "policy.state_features=peginsertion_hole"),
+    "flow_hole": ("policy.head=flow", "policy.state_features=peginsertion_hole"),
 }
 """Recipe candidates (beside ``COMMON``); the first two run by default. A ``_relative``
 candidate also reads the task's task-relative feature set (:func:`relative_features`)."""
@@ -194,7 +199,7 @@ def report(p: Plan) -> Path:
         f"{p.val_episodes} validation seeds (5000+); the best checkpoint is kept. Every "
         "candidate: state history, input noise 0.1, z-scored actions, the raw ManiSkill state "
         "unless its name ends in `_relative` (then `policy.state_features=` the task's "
-        "task-relative set, e.g. `peginsertion_relative`). Candidates: "
+        "task-relative set, e.g. `peginsertion_relative`) or it names a set. Candidates: "
         + "; ".join(f"`{c}`: `{' '.join(CANDIDATES[c])}`" for c in CANDIDATES)
         + ". success_once.",
         "",

@@ -174,12 +174,22 @@ def test_peginsertion_relative_features_read_the_real_state_layout() -> None:
     try:
         d, _ = env.reset(seed=3)
         s, _ = flat_env.reset(seed=3)
+        u = env.unwrapped
+        head = (u.box_hole_pose.inv() * u.peg_head_pose).p[0].float()  # ManiSkill's own
     finally:
         env.close()
         flat_env.close()
     w = feature_matrix("peginsertion_relative", 43)
-    f = dict(zip(feature_names("peginsertion_relative"), (s.float() @ w.T)[0], strict=True))
+    backbone = StateBackbone(43, 8, hidden=8, features="peginsertion_hole")
+    names = feature_names("peginsertion_hole")
+    assert names[: w.shape[0]] == feature_names("peginsertion_relative")
+    f = dict(zip(names, backbone.inputs(s)[0], strict=True))
     ex = d["extra"]
+    # the derived features: the peg head in the hole's frame, as ManiSkill's success test reads it
+    torch.testing.assert_close(torch.stack([f[f"head_in_hole_{a}"] for a in "xyz"]), head)
+    torch.testing.assert_close(
+        float(torch.stack([f[f"peg_axis_in_hole_{a}"] for a in "xyz"]).norm()), 1.0
+    )
     got = torch.stack([f[f"peg_to_hole_{a}"] for a in "xyz"])
     torch.testing.assert_close(got, (ex["box_hole_pose"][0, :3] - ex["peg_pose"][0, :3]).float())
     got = torch.stack([f[f"tcp_to_peg_{a}"] for a in "xyz"])
@@ -192,4 +202,4 @@ def test_peginsertion_relative_features_read_the_real_state_layout() -> None:
     shifted = s.float().clone()
     for start in (18, 25, 35):
         shifted[:, start : start + 2] += 0.3
-    torch.testing.assert_close(shifted @ w.T, s.float() @ w.T)
+    torch.testing.assert_close(backbone.inputs(shifted), backbone.inputs(s))
