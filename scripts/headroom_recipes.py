@@ -8,8 +8,9 @@ each task with each candidate recipe, evaluates it every ``--every`` steps on va
 here touches the evaluation seeds (10000+): the chosen recipe is what the comparison of direct
 and MPCoT then uses.
 
-Every candidate uses the change since the previous step, input noise 0.1 and z-scored actions
-(StackCube's recipe); they differ in the state they read, the action head and the width:
+Every candidate uses the change since the previous step, input noise 0.1 (unless it says
+otherwise) and z-scored actions (StackCube's recipe); they differ in the state they read, the
+action head and the width:
 
 - ``l1``: the raw ManiSkill state, the regression head (``policy.head=l1``);
 - ``flow``: the raw state, the rectified-flow head (``policy.head=flow``, DESIGN.md point 5);
@@ -21,7 +22,11 @@ Every candidate uses the change since the previous step, input noise 0.1 and z-s
   PegInsertionSide);
 - ``l1_hole``, ``flow_hole`` (PegInsertionSide only): ``peginsertion_hole``, the relative set
   plus the peg head, the peg's axis and the TCP in the hole's frame (derived features): from
-  ``l1_relative`` the policy reached the hole's mouth 1-3 cm off its axis and stopped there.
+  ``l1_relative`` the policy reached the hole's mouth 1-3 cm off its axis and stopped there;
+- ``l1_hole_noise0``, ``l1_hole_noise002``: ``l1_hole`` with input noise 0 and 0.02 instead of
+  0.1. The noise is in standard deviations of each feature over the demos; a position in the
+  hole's frame spans ~10 cm there, so 0.1 is ~1 cm of noise against the hole's 3 mm clearance
+  (PickCube's goal tolerance is 2.5 cm).
 
 The progress reward plays no part (direct policies have no paths to score). Demonstrations come
 from ``mpcot demos`` (``data/headroom/<task>``, generated here when missing). Resumable: a run
@@ -35,7 +40,7 @@ Usage::
     nice .venv/bin/python scripts/headroom_recipes.py                 # ~15 min per task
     nice .venv/bin/python scripts/headroom_recipes.py --tasks LiftPegUpright --candidates flow
     nice .venv/bin/python scripts/headroom_recipes.py --tasks PegInsertionSide \
-        --candidates l1_relative,flow_relative,l1_hole,flow_hole
+        --candidates l1_relative,flow_relative,l1_hole,flow_hole,l1_hole_noise0,l1_hole_noise002
     .venv/bin/python scripts/headroom_recipes.py --report-only
     .venv/bin/python scripts/headroom_recipes.py --quick              # a 2-minute smoke run
 """
@@ -58,9 +63,12 @@ from mpcot_rl.training import read_scalar_log
 TASKS = ("LiftPegUpright", "PullCubeTool", "PegInsertionSide")
 COMMON = (
     "policy.state_history=true",
-    "policy.input_noise=0.1",
     "policy.normalization=mean_std",
 )
+INPUT_NOISE = 0.1
+"""The training-time input noise (std on the standardised input) unless a candidate sets its
+own ``policy.input_noise``."""
+INPUT_NOISE_OVERRIDE = f"policy.input_noise={INPUT_NOISE}"
 CANDIDATES: dict[str, tuple[str, ...]] = {
     "l1": ("policy.head=l1",),
     "flow": ("policy.head=flow",),
@@ -74,6 +82,16 @@ CANDIDATES: dict[str, tuple[str, ...]] = {
     "flow_relative": ("policy.head=flow",),
     "l1_hole": ("policy.head=l1", "policy.state_features=peginsertion_hole"),
     "flow_hole": ("policy.head=flow", "policy.state_features=peginsertion_hole"),
+    "l1_hole_noise0": (
+        "policy.head=l1",
+        "policy.state_features=peginsertion_hole",
+        "policy.input_noise=0.0",
+    ),
+    "l1_hole_noise002": (
+        "policy.head=l1",
+        "policy.state_features=peginsertion_hole",
+        "policy.input_noise=0.02",
+    ),
 }
 """Recipe candidates (beside ``COMMON``); the first two run by default. A ``_relative``
 candidate also reads the task's task-relative feature set (:func:`relative_features`)."""
@@ -130,9 +148,12 @@ def overrides(p: Plan, candidate: str, task: str) -> list[str]:
         if candidate.endswith("_relative")
         else []
     )
+    own = CANDIDATES[candidate]
+    noise = [] if any(o.startswith("policy.input_noise=") for o in own) else [INPUT_NOISE_OVERRIDE]
     return [
         *COMMON,
-        *CANDIDATES[candidate],
+        *noise,
+        *own,
         *features,
         "loss.evaluator=none",
         f"optim.steps={p.steps}",
@@ -152,18 +173,50 @@ def train_all(p: Plan) -> None:
             p.study.train(p.setting(task), "direct", 0, overrides(p, cand, task), design=cand)
 
 
+def _committed(report_dir: Path, on_disk: set[tuple[str, str]]) -> tuple[list[dict], list[str]]:
+    """The CSV rows and Markdown table rows of the report in ``report_dir`` whose (task,
+    candidate) has no run on this disk."""
+    rows: list[dict] = []
+    csv_path, md_path = report_dir / "headroom_recipes.csv", report_dir / "headroom_recipes.md"
+    if csv_path.exists():
+        with open(csv_path, newline="") as f:
+            rows = [r for r in csv.DictReader(f) if (r["task"], r["candidate"]) not in on_disk]
+    lines = []
+    if md_path.exists():
+        for line in md_path.read_text().splitlines():
+            cells = [c.strip() for c in line.strip("|").split("|")]
+            if (
+                line.startswith("| ")
+                and len(cells) >= 2
+                and cells[1] in CANDIDATES
+                and (cells[0], cells[1]) not in on_disk
+            ):
+                lines.append(line)
+    return rows, lines
+
+
 def report(p: Plan) -> Path:
     commit = subprocess.run(
         ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True
     ).stdout.strip()
     rows, lines = [], []
-    # every task and candidate on disk, not only this call's
+    # every task and candidate on disk, not only this call's; the report's rows of runs that
+    # are not on this disk (an earlier session's machine) are carried over as they stand
+    on_disk = {
+        (task, cand)
+        for task in dict.fromkeys([*TASKS, *p.tasks])
+        for cand in CANDIDATES
+        if read_scalar_log(p.run_dir(task, cand), "eval/success_once")
+    }
+    old_rows, old_lines = _committed(p.report_dir, on_disk)
+    rows += old_rows
+    lines += old_lines
     for task in dict.fromkeys([*TASKS, *p.tasks]):
         for cand in CANDIDATES:
+            if (task, cand) not in on_disk:
+                continue
             run = p.run_dir(task, cand)
             points = read_scalar_log(run, "eval/success_once")
-            if not points:
-                continue
             n = p.val_episodes
             for step, v in points:
                 rows.append(dict(zip(COLUMNS, (task, cand, step, n, round(v * n)), strict=True)))
@@ -197,7 +250,8 @@ def report(p: Plan) -> Path:
         f"(`model=direct`, `experiment=tiny_cpu`, training seed 0) from {p.demos} "
         f"motion-planned demonstrations, {p.steps} steps, evaluated every {p.every} steps on "
         f"{p.val_episodes} validation seeds (5000+); the best checkpoint is kept. Every "
-        "candidate: state history, input noise 0.1, z-scored actions, the raw ManiSkill state "
+        f"candidate: state history, input noise {INPUT_NOISE} unless it sets its own, z-scored "
+        "actions, the raw ManiSkill state "
         "unless its name ends in `_relative` (then `policy.state_features=` the task's "
         "task-relative set, e.g. `peginsertion_relative`) or it names a set. Candidates: "
         + "; ".join(f"`{c}`: `{' '.join(CANDIDATES[c])}`" for c in CANDIDATES)

@@ -1,0 +1,266 @@
+"""PegInsertionSide from 100 demos: direct against multiple-choice paths (issue 9's last part).
+
+The issue's goal names PegInsertionSide from 100 motion-planned demos, above ManiSkill's
+published diffusion-policy figure (0.38 success_once). Session 7's raw-state recipe reached
+0 / 30 validation successes; ``scripts/headroom_recipes.py`` then chose a recipe on validation
+seeds only (session 26: ``peginsertion_relative``, TCP -> peg -> hole differences, reached the
+hole's mouth 1-3 cm off its axis and stopped; ``peginsertion_hole`` adds the peg head, its axis
+and the TCP in the hole's frame). This study trains that recipe's direct policy and the
+multiple-choice-learning arm of the obstacle studies on it, three training seeds each, and
+evaluates both on the same evaluation seeds.
+
+Arms (checkpoints chosen on 50 validation seeds every 1000 steps):
+
+- ``direct``: the direct policy (L1 regression), the recipe :data:`RECIPE`.
+- ``mcl``: multiple-choice learning (winner-takes-all branch BC only, hard choice of the
+  scorer's top path; ``obstacle_routes.py``'s ``MCL``), chosen at (5, 4) hard; cells (5, 4)
+  hard, (5, 8) hard, (5, 1), (0, 1).
+
+Evaluation: 100 seeds (10000-10099) per training seed, episodes of the task's 300 steps
+(ManiSkill's baseline horizon, as for the 0.38 figure). Writes
+``docs/results/peg_insertion.{csv,md,png}`` and, with ``--diagnose`` (the first 30 evaluation
+seeds per training seed rolled out again), ``peg_insertion_phases.csv``: where each episode
+stopped (peg never lifted; lifted but never within the clearance of the hole's axis at its
+mouth; aligned but not inserted; inserted), read from the raw state by :func:`phase_of`.
+Resumable: training and every cell check the disk.
+
+Usage::
+
+    nice .venv/bin/python scripts/peg_insertion.py                 # ~2 h on 2 cores
+    nice .venv/bin/python scripts/peg_insertion.py --arms direct --seeds 0
+    .venv/bin/python scripts/peg_insertion.py --report-only --diagnose
+    .venv/bin/python scripts/peg_insertion.py --quick              # a smoke run
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from mpcot_rl.arm_study import Arm, ArmStudy, DemoSet, parse_seeds
+from mpcot_rl.envs import get_task
+from mpcot_rl.envs.tasks import peg_in_hole_frame
+from mpcot_rl.metrics import atomic_write_text, write_rows_csv
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import obstacle_routes as pick  # the obstacle studies: the MCL overrides
+
+TASK, DEMOS, SEEDS = "PegInsertionSide", 100, (0, 1, 2)
+CONTROL = "pd_ee_delta_pose"
+RECIPE = (
+    "policy.state_features=peginsertion_hole",
+    "policy.state_history=true",
+    "policy.input_noise=0.1",
+    "policy.normalization=mean_std",
+    "policy.head=l1",
+    "loss.evaluator=none",
+    "optim.steps=6000",
+    "optim.decay_steps=6000",
+    "checkpoint.every=1000",
+)
+"""Both arms' recipe: ``headroom_recipes.py``'s ``l1_hole`` candidate (chosen on validation
+seeds). The task has no privileged progress family, so MPCoT trains without the progress
+reward (``loss.evaluator=none``), as on LiftPegUpright."""
+ARMS: dict[str, Arm] = {
+    "direct": Arm("direct", "planned", val_every=1000),
+    "mcl": Arm("mpcot", "planned", pick.MCL, (5, 4), val_every=1000),
+}
+"""Each arm (:class:`~mpcot_rl.arm_study.Arm`); both on ``headroom_recipes.py``'s demo set."""
+DATA = {"planned": DemoSet("headroom")}
+MPCOT_CELLS = ((5, 4, "hard"), (5, 8, "hard"), (5, 1, None), (0, 1, None))
+"""The MPCoT cells (K, M, aggregation; None: a single path), in the order they are run."""
+PUBLISHED = 0.38
+"""ManiSkill's diffusion policy on PegInsertionSide from 100 demos (issue 9's goal)."""
+CLEARANCE = 0.003
+"""The hole radius minus the peg's (ManiSkill's PegInsertionSide), metres."""
+REPORT = "peg_insertion"
+PHASES = ("never lifted", "lifted, not aligned", "aligned, not inserted", "inserted")
+
+
+class Layout(ArmStudy):
+    """The study's :class:`~mpcot_rl.arm_study.ArmStudy`."""
+
+    def __init__(self, quick: bool) -> None:
+        super().__init__(
+            "peg_insertion",
+            TASK,
+            CONTROL,
+            ARMS,
+            DATA,
+            design_prefix="pi",
+            common=RECIPE,
+            demos=DEMOS,
+            seeds=SEEDS,
+            quick=quick,
+        )
+
+    def horizon(self) -> int:
+        """The task's evaluation episode (300 steps; the demos' longest is 423)."""
+        return 20 if self.quick else get_task(TASK).eval_horizon
+
+    def cells(self, arm: str) -> list[tuple[int, int, str | None]]:
+        return [(0, 1, None)] if self.is_direct(arm) else list(MPCOT_CELLS)
+
+
+def phase_of(state: np.ndarray) -> dict:
+    """Where one PegInsertionSide episode stopped, from its raw states ``[T, 43]``.
+
+    In the hole's frame (:func:`mpcot_rl.envs.tasks.peg_in_hole_frame`): ``lift_cm``, the
+    highest the peg's centre rose above its resting height (its radius); ``offset_mm``, the
+    smallest distance of the peg head from the hole's axis while the head is within 10 cm in
+    front of the hole; ``depth_cm``, the farthest the head got along the axis (ManiSkill's
+    success needs >= -1.5 cm). ``phase``: "never lifted" (under 1 cm), "lifted, not aligned"
+    (never within the 3 mm clearance of the axis at the mouth), "aligned, not inserted",
+    "inserted" (ManiSkill's test on the head position).
+
+    Examples:
+        >>> s = np.zeros((2, 43)); s[:, 28] = s[:, 38] = 1.0      # identity orientations
+        >>> s[:, 32], s[:, 33] = 0.1, 0.02; s[:, 42] = 0.023       # half length, radii
+        >>> s[:, 35] = 0.3; s[1, 25], s[1, 27] = 0.19, 0.02         # the hole; head 1 cm short
+        >>> phase_of(s)["phase"], round(phase_of(s)["depth_cm"], 1)
+        ('inserted', -1.0)
+        >>> s[1, 26] = 0.01                                          # 1 cm off the axis
+        >>> phase_of(s)["phase"]
+        'lifted, not aligned'
+    """
+    s = np.asarray(state, dtype=np.float64)
+    local = peg_in_hole_frame(torch.as_tensor(s))[:, :3].numpy()  # the head, hole frame
+    lift = float((s[:, 27] - s[:, 33]).max())
+    offset = np.linalg.norm(local[:, 1:], axis=-1)
+    near = (local[:, 0] >= -0.10) & (local[:, 0] <= 0.0)
+    r = s[:, 42]
+    inserted = (local[:, 0] >= -0.015) & (np.abs(local[:, 1:]) <= r[:, None]).all(-1)
+    aligned = bool((offset[near] <= CLEARANCE).any()) if near.any() else False
+    if inserted.any():
+        phase = PHASES[3]
+    elif aligned:
+        phase = PHASES[2]
+    elif lift >= 0.01:
+        phase = PHASES[1]
+    else:
+        phase = PHASES[0]
+    return dict(
+        phase=phase,
+        lift_cm=round(100 * lift, 2),
+        offset_mm=round(1000 * float(offset[near].min()), 1) if near.any() else None,
+        depth_cm=round(100 * float(local[:, 0].max()), 2),
+    )
+
+
+def _direct_of(key: tuple) -> tuple | None:
+    return None if key[0] == "direct" else ("direct", 0, 1, None)
+
+
+def report(lay: Layout, phases: list[dict] | None = None) -> None:
+    rows, pooled = lay.outcomes(list(ARMS), lay.cells)
+    if not rows:
+        return
+    lay.report.mkdir(parents=True, exist_ok=True)
+    lay.write_csv(rows, lay.report / f"{REPORT}.csv")
+    n = lay.episodes * len(lay.seeds)
+    md = [
+        "# PegInsertionSide from 100 demos: direct against multiple-choice paths (issue 9)",
+        "",
+        f"Regenerate: `nice .venv/bin/python scripts/peg_insertion.py` (commit "
+        f"`{lay.commit()}`). {lay.demos} motion-planned `{CONTROL}` demos "
+        f"(`data/headroom/{TASK}`), both arms on the recipe `{' '.join(RECIPE)}` (chosen on "
+        "validation seeds, `docs/results/headroom_recipes.md`), episodes of "
+        f"{lay.horizon()} steps, checkpoints chosen on {lay.val_episodes} validation seeds "
+        f"every 1000 steps, {lay.episodes} evaluation seeds from 10000 per training seed (the "
+        f"same for every cell). The goal: above {PUBLISHED:.2f} (ManiSkill's diffusion policy "
+        "from 100 demos). Arms are described in the script's docstring.",
+        "",
+        "Only the cells evaluated at every training seed are in the table "
+        f"(the per-seed rows of all of them: `{REPORT}.csv`).",
+        "",
+    ]
+    md += lay.success_table(pooled, _direct_of, "vs direct (McNemar, same seeds)")
+    pairs = [
+        (("mcl", *a), ("mcl", *b))
+        for a, b in (
+            ((5, 8, "hard"), (5, 4, "hard")),
+            ((5, 4, "hard"), (5, 1, None)),
+            ((5, 4, "hard"), (0, 1, None)),
+        )
+    ]
+    lines = lay.pair_lines(pooled, pairs)
+    if lines:
+        md += ["", "Paired tests (same evaluation seeds):", "", *lines]
+    if phases:
+        write_rows_csv(lay.report / f"{REPORT}_phases.csv", phases, list(phases[0]))
+        md += [
+            "",
+            "## Where the episodes stop",
+            "",
+            "The first evaluation seeds of each cell rolled out again (`--diagnose`, "
+            f"`{REPORT}_phases.csv`), read from the raw state in the hole's frame "
+            "(`phase_of`): never lifted (the peg's centre rose under 1 cm), lifted but never "
+            f"within the {1000 * CLEARANCE:.0f} mm clearance of the hole's axis while the head "
+            "was within 10 cm of the mouth, aligned but not inserted, inserted.",
+            "",
+            "| cell | episodes | " + " | ".join(PHASES) + " | median closest offset (mm) |",
+            "|---|---|" + "---|" * len(PHASES) + "---|",
+        ]
+        by_cell: dict[tuple, list[dict]] = collections.defaultdict(list)
+        for r in phases:
+            agg = None if r["aggregation"] == "single" else r["aggregation"]
+            by_cell[(r["arm"], int(r["K"]), int(r["M"]), agg)].append(r)
+        for key, group in by_cell.items():
+            counts = collections.Counter(r["phase"] for r in group)
+            offsets = [r["offset_mm"] for r in group if r["offset_mm"] is not None]
+            med = f"{np.median(offsets):.1f}" if offsets else "-"
+            md.append(
+                f"| {lay.name(key)} | {len(group)} | "
+                + " | ".join(str(counts.get(p, 0)) for p in PHASES)
+                + f" | {med} |"
+            )
+    atomic_write_text(lay.report / f"{REPORT}.md", "\n".join(md) + "\n")
+    lay.plot(
+        pooled,
+        lay.report / f"{REPORT}.png",
+        f"PegInsertionSide, 100 demos (ManiSkill's diffusion policy: {PUBLISHED:.2f})",
+        f"success once ({n} episodes: {len(lay.seeds)} seeds x {lay.episodes}; 95 % Wilson)",
+    )
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--report-only", action="store_true")
+    parser.add_argument("--arms", default=",".join(ARMS), help=f"of {', '.join(ARMS)}")
+    parser.add_argument("--seeds", default=None, help="training seeds, e.g. '0,2' (default all)")
+    parser.add_argument(
+        "--diagnose", action="store_true", help="also the phase diagnostics (cached per cell)"
+    )
+    args = parser.parse_args(argv)
+    chosen = [a for a in args.arms.split(",") if a]
+    bad = [a for a in chosen if a not in ARMS]
+    if bad:
+        parser.error(f"unknown arms {bad}; choose from {', '.join(ARMS)}")
+    lay = Layout(args.quick)
+    try:
+        run_seeds = parse_seeds(args.seeds, lay.seeds)
+    except ValueError as err:
+        parser.error(str(err))
+    if not args.report_only:
+        lay.ensure_demos("planned")
+        lay.run_arms(chosen, run_seeds, lay.cells, after_cell=lambda: report(lay))
+    phases = lay.rollouts(
+        list(ARMS),
+        lay.cells,
+        2 if lay.quick else 30,
+        lambda episode, _: phase_of(episode["observation", "state"].numpy()),
+        "_phases.json",
+        rollout=args.diagnose,
+    )
+    report(lay, phases or None)
+    print(f"report: {lay.report / f'{REPORT}.md'}")
+
+
+if __name__ == "__main__":
+    main()
