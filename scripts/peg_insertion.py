@@ -120,13 +120,14 @@ def phase_of(state: np.ndarray) -> dict:
 
     Examples:
         >>> s = np.zeros((2, 43)); s[:, 28] = s[:, 38] = 1.0      # identity orientations
-        >>> s[:, 32], s[:, 33] = 0.1, 0.02; s[:, 42] = 0.023       # half length, radii
-        >>> s[:, 35] = 0.3; s[1, 25], s[1, 27] = 0.19, 0.02         # the hole; head 1 cm short
-        >>> phase_of(s)["phase"], round(phase_of(s)["depth_cm"], 1)
+        >>> s[:, 32], s[:, 33], s[:, 42] = 0.1, 0.02, 0.023        # half length, radii
+        >>> s[:, 35], s[:, 37] = 0.3, 0.08                          # the hole's mouth
+        >>> s[0, 27] = 0.02; s[1, 25], s[1, 27] = 0.19, 0.08        # lifted, head 1 cm short
+        >>> phase_of(s)["phase"], phase_of(s)["depth_cm"]
         ('inserted', -1.0)
-        >>> s[1, 26] = 0.01                                          # 1 cm off the axis
-        >>> phase_of(s)["phase"]
-        'lifted, not aligned'
+        >>> s[1, 25], s[1, 26] = 0.15, 0.01                         # 5 cm short, 1 cm off axis
+        >>> phase_of(s)["phase"], phase_of(s)["offset_mm"]
+        ('lifted, not aligned', 10.0)
     """
     s = np.asarray(state, dtype=np.float64)
     local = peg_in_hole_frame(torch.as_tensor(s))[:, :3].numpy()  # the head, hole frame

@@ -1,0 +1,95 @@
+"""PegInsertionSide's study pieces: the phase reader, the recipe candidates and their report.
+
+``scripts/peg_insertion.py`` reads where an episode stopped from raw states in the hole's frame;
+``scripts/headroom_recipes.py`` builds each candidate's overrides (the task's relative set, an
+input noise of the candidate's own) and keeps the report's rows of runs that are not on disk.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+SCRIPTS = Path(__file__).resolve().parents[1] / "scripts"
+
+
+def _script(name: str):
+    spec = importlib.util.spec_from_file_location(name, SCRIPTS / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _peg_state(t: int) -> np.ndarray:
+    s = np.zeros((t, 43))
+    s[:, 28] = s[:, 38] = 1.0  # identity orientations: the peg's axis is the hole's
+    s[:, 32], s[:, 33], s[:, 42] = 0.1, 0.02, 0.023  # half length, radius, hole radius
+    s[:, 35], s[:, 37] = 0.3, 0.08  # the hole's mouth at x = 0.3, 8 cm up
+    s[:, 27] = 0.02  # resting on the table
+    return s
+
+
+def test_the_phase_reader_tells_each_way_an_episode_stops() -> None:
+    peg = _script("peg_insertion")
+    s = _peg_state(3)
+    assert peg.phase_of(s)["phase"] == "never lifted"
+    s[1:, 27] = 0.08  # lifted 6 cm, the head far from the hole
+    got = peg.phase_of(s)
+    assert got["phase"] == "lifted, not aligned" and got["lift_cm"] == 6.0
+    assert got["offset_mm"] is None  # never within 10 cm of the mouth
+    s[2, 25], s[2, 26] = 0.15, 0.002  # head 5 cm short, 2 mm off the axis
+    got = peg.phase_of(s)
+    assert got["phase"] == "aligned, not inserted" and got["offset_mm"] == 2.0
+    s[2, 26] = 0.005  # 5 mm off: outside the 3 mm clearance
+    assert peg.phase_of(s)["phase"] == "lifted, not aligned"
+    s[2, 25], s[2, 26] = 0.19, 0.0  # head 1 cm short of the mouth (success needs -1.5 cm)
+    got = peg.phase_of(s)
+    assert got["phase"] == "inserted" and got["depth_cm"] == -1.0
+
+
+def test_the_study_layout_uses_the_tasks_horizon_and_both_arms_cells() -> None:
+    peg = _script("peg_insertion")
+    lay = peg.Layout(quick=False)
+    assert lay.horizon() == 300 and lay.demo_dir("planned") == Path(
+        "data/headroom/PegInsertionSide"
+    )
+    assert lay.cells("direct") == [(0, 1, None)] and (5, 4, "hard") in lay.cells("mcl")
+    assert "policy.state_features=peginsertion_hole" in peg.RECIPE
+
+
+def test_recipe_candidates_read_the_tasks_features_and_their_own_noise(tmp_path: Path) -> None:
+    rec = _script("headroom_recipes")
+    plan = rec.Plan(
+        rec.argparse.Namespace(
+            quick=False,
+            tasks="PegInsertionSide",
+            candidates="l1",
+            steps=6000,
+            every=1000,
+            val_episodes=30,
+        )
+    )
+    assert "policy.state_features=peginsertion_relative" in rec.overrides(
+        plan, "l1_relative", "PegInsertionSide"
+    )
+    assert "policy.input_noise=0.1" in rec.overrides(plan, "l1", "PegInsertionSide")
+    own = rec.overrides(plan, "l1_hole_noise0", "PegInsertionSide")
+    assert [o for o in own if o.startswith("policy.input_noise=")] == ["policy.input_noise=0.0"]
+    with pytest.raises(SystemExit, match="PullCubeTool has no task-relative feature set"):
+        rec.overrides(plan, "l1_relative", "PullCubeTool")
+    # the report keeps the rows of runs that are not on this disk
+    (tmp_path / "headroom_recipes.csv").write_text(
+        "task,candidate,step,val_episodes,val_successes\n"
+        "LiftPegUpright,l1,1000,30,3\nPegInsertionSide,l1_hole,1000,30,1\n"
+    )
+    (tmp_path / "headroom_recipes.md").write_text(
+        "| task | candidate | x | y | z |\n|---|---|---|---|---|\n"
+        "| LiftPegUpright | l1 | 1000: 3 | 1000: 3/30 | 869 |\n"
+        "| PegInsertionSide | l1_hole | 1000: 1 | 1000: 1/30 | 10 |\n"
+    )
+    rows, lines = rec._committed(tmp_path, {("PegInsertionSide", "l1_hole")})
+    assert [(r["task"], r["candidate"]) for r in rows] == [("LiftPegUpright", "l1")]
+    assert lines == ["| LiftPegUpright | l1 | 1000: 3 | 1000: 3/30 | 869 |"]
