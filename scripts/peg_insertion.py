@@ -5,7 +5,9 @@ published diffusion-policy figure (0.38 success_once). Session 7's raw-state rec
 0 / 30 validation successes; ``scripts/headroom_recipes.py`` then chose a recipe on validation
 seeds only (session 26: ``peginsertion_relative``, TCP -> peg -> hole differences, reached the
 hole's mouth 1-3 cm off its axis and stopped; ``peginsertion_hole`` adds the peg head, its axis
-and the TCP in the hole's frame). This study trains that recipe's direct policy and the
+and the TCP in the hole's frame; without input noise its best checkpoint solved 5 / 30, whose
+95 % interval, 0.07-0.34, is below the 0.38 to beat). This study trains that recipe's direct
+policy and the
 multiple-choice-learning arm of the obstacle studies on it, three training seeds each, and
 evaluates both on the same evaluation seeds.
 
@@ -30,6 +32,9 @@ Usage::
     nice .venv/bin/python scripts/peg_insertion.py --arms direct --seeds 0
     .venv/bin/python scripts/peg_insertion.py --report-only --diagnose
     .venv/bin/python scripts/peg_insertion.py --quick              # a smoke run
+    # where a recipe candidate's checkpoint stops, on its 30 validation seeds (5000-5029)
+    nice .venv/bin/python scripts/peg_insertion.py --validation-phases \
+        outputs/headroom/runs/PegInsertionSide-100/design-l1_hole-s0/policy_best
 """
 
 from __future__ import annotations
@@ -55,7 +60,7 @@ CONTROL = "pd_ee_delta_pose"
 RECIPE = (
     "policy.state_features=peginsertion_hole",
     "policy.state_history=true",
-    "policy.input_noise=0.1",
+    "policy.input_noise=0.0",
     "policy.normalization=mean_std",
     "policy.head=l1",
     "loss.evaluator=none",
@@ -63,8 +68,8 @@ RECIPE = (
     "optim.decay_steps=6000",
     "checkpoint.every=1000",
 )
-"""Both arms' recipe: ``headroom_recipes.py``'s ``l1_hole`` candidate (chosen on validation
-seeds). The task has no privileged progress family, so MPCoT trains without the progress
+"""Both arms' recipe: ``headroom_recipes.py``'s ``l1_hole_noise0`` candidate, the best of its
+PegInsertionSide candidates on the validation seeds (5 / 30; session 26). The task has no privileged progress family, so MPCoT trains without the progress
 reward (``loss.evaluator=none``), as on LiftPegUpright."""
 ARMS: dict[str, Arm] = {
     "direct": Arm("direct", "planned", val_every=1000),
@@ -229,6 +234,25 @@ def report(lay: Layout, phases: list[dict] | None = None) -> None:
     )
 
 
+def validation_phases(checkpoint: str, episodes: int = 30) -> str:
+    """One line: ``checkpoint``'s successes and phase counts on the first ``episodes``
+    validation seeds (5000+, the seeds its recipe was chosen on), with the median closest
+    offset of the peg head from the hole's axis at the mouth."""
+    from mpcot_rl.evaluation import checkpoint_trajectories
+    from mpcot_rl.seeds import VALIDATION_SEED_START
+
+    seeds = list(range(VALIDATION_SEED_START, VALIDATION_SEED_START + episodes))
+    records, kept = checkpoint_trajectories(checkpoint, (0, 1), seeds, workers=1)
+    got = [phase_of(kept[r.seed]["observation", "state"].numpy()) for r in records]
+    counts = collections.Counter(g["phase"] for g in got)
+    offsets = [g["offset_mm"] for g in got if g["offset_mm"] is not None]
+    return (
+        f"{checkpoint}: {sum(r.success_once for r in records)}/{len(records)} successes; "
+        + ", ".join(f"{p} {counts.get(p, 0)}" for p in PHASES)
+        + (f"; median closest offset {np.median(offsets):.2f} mm" if offsets else "")
+    )
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--quick", action="store_true")
@@ -238,7 +262,17 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument(
         "--diagnose", action="store_true", help="also the phase diagnostics (cached per cell)"
     )
+    parser.add_argument(
+        "--validation-phases",
+        nargs="+",
+        metavar="CKPT",
+        help="print where these direct checkpoints stop on 30 validation seeds, then stop",
+    )
     args = parser.parse_args(argv)
+    if args.validation_phases:
+        for ckpt in args.validation_phases:
+            print(validation_phases(ckpt), flush=True)
+        return
     chosen = [a for a in args.arms.split(",") if a]
     bad = [a for a in chosen if a not in ARMS]
     if bad:
