@@ -50,7 +50,16 @@ if TYPE_CHECKING:
 Pooled = Mapping[tuple, Mapping[int, Mapping[int, int]]]
 """Pooled cells: ``(arm, K, M, aggregation) -> {training seed: {episode seed: 0 / 1}}``."""
 
-__all__ = ["COHERENT", "Arm", "ArmStudy", "Cell", "DemoSet", "parse_seeds"]
+__all__ = [
+    "COHERENT",
+    "WIDTH_PAIRS",
+    "Arm",
+    "ArmStudy",
+    "Cell",
+    "DemoSet",
+    "parse_arms",
+    "parse_seeds",
+]
 
 COHERENT = "coherent"
 """A cell's aggregation ``"coherent"``: coherent chunk selection
@@ -94,6 +103,34 @@ class DemoSet:
     folder: str
     grasp_modes: int = 1
     mode_assignment: str = "coin"
+
+
+WIDTH_PAIRS: tuple[tuple[Cell, Cell], ...] = (
+    ((5, 8, "hard"), (5, 4, "hard")),
+    ((5, 4, "hard"), (5, 1, None)),
+    ((5, 4, "hard"), (0, 1, None)),
+)
+"""The within-checkpoint pairs the multiple-choice studies test: wider than trained, width
+against a single path, refinement against the bypass."""
+
+
+def parse_arms(text: str, allowed: Iterable[str]) -> list[str]:
+    """``--arms`` as the study scripts take it: comma-separated names of ``allowed``.
+
+    Examples:
+        >>> parse_arms("mcl,direct", ("direct", "mcl"))
+        ['mcl', 'direct']
+        >>> parse_arms("nope", ("direct", "mcl"))
+        Traceback (most recent call last):
+        ...
+        ValueError: unknown arms ['nope']; choose from direct, mcl
+    """
+    allowed = list(allowed)
+    chosen = [a for a in text.split(",") if a]
+    bad = [a for a in chosen if a not in allowed]
+    if bad:
+        raise ValueError(f"unknown arms {bad}; choose from {', '.join(allowed)}")
+    return chosen
 
 
 def parse_seeds(text: str | None, allowed: Sequence[int]) -> list[int]:

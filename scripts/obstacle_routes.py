@@ -69,7 +69,15 @@ from collections.abc import Callable, Mapping
 
 import numpy as np
 
-from mpcot_rl.arm_study import COHERENT, Arm, ArmStudy, DemoSet, parse_seeds
+from mpcot_rl.arm_study import (
+    COHERENT,
+    WIDTH_PAIRS,
+    Arm,
+    ArmStudy,
+    DemoSet,
+    parse_arms,
+    parse_seeds,
+)
 from mpcot_rl.envs.obstacle import route_of as obstacle_route_of
 from mpcot_rl.metrics import atomic_write_text, mcnemar_text, plot_success_lines, write_rows_csv
 from mpcot_rl.study import DESIGN_CANDIDATES
@@ -450,9 +458,7 @@ def report(lay: Layout, arms: list[str], routes: list[dict] | None = None) -> No
             for a, b in (
                 ((5, 4, COHERENT), (5, 4, "hard")),
                 ((5, 8, COHERENT), (5, 8, "hard")),
-                ((5, 8, "hard"), (5, 4, "hard")),
-                ((5, 4, "hard"), (5, 1, None)),
-                ((5, 4, "hard"), (0, 1, None)),
+                *WIDTH_PAIRS,
             )
         ),
     ]
@@ -571,12 +577,9 @@ def study_main(
         help="plan both routes on seeds 0..SEEDS-1 (default 20) and replay their mean, then stop",
     )
     args = parser.parse_args()
-    chosen = [a for a in args.arms.split(",") if a]
-    bad = [a for a in chosen if a not in arms]
-    if bad:
-        parser.error(f"unknown arms {bad}; choose from {', '.join(arms)}")
     lay = layout(args.quick)
     try:
+        chosen = parse_arms(args.arms, arms)
         run_seeds = parse_seeds(args.seeds, lay.seeds)
     except ValueError as err:
         parser.error(str(err))

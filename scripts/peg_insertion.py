@@ -47,7 +47,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from mpcot_rl.arm_study import Arm, ArmStudy, DemoSet, parse_seeds
+from mpcot_rl.arm_study import WIDTH_PAIRS, Arm, ArmStudy, DemoSet, parse_arms, parse_seeds
 from mpcot_rl.envs import get_task
 from mpcot_rl.envs.tasks import peg_in_hole_frame
 from mpcot_rl.metrics import atomic_write_text, write_rows_csv
@@ -69,8 +69,9 @@ RECIPE = (
     "checkpoint.every=1000",
 )
 """Both arms' recipe: ``headroom_recipes.py``'s ``l1_hole_noise0`` candidate, the best of its
-PegInsertionSide candidates on the validation seeds (5 / 30; session 26). The task has no privileged progress family, so MPCoT trains without the progress
-reward (``loss.evaluator=none``), as on LiftPegUpright."""
+PegInsertionSide candidates on the validation seeds (5 / 30; session 26). The task has no
+privileged progress family, so MPCoT trains without the progress reward
+(``loss.evaluator=none``), as on LiftPegUpright."""
 ARMS: dict[str, Arm] = {
     "direct": Arm("direct", "planned", val_every=1000),
     "mcl": Arm("mpcot", "planned", pick.MCL, (5, 4), val_every=1000),
@@ -186,14 +187,7 @@ def report(lay: Layout, phases: list[dict] | None = None) -> None:
         "",
     ]
     md += lay.success_table(pooled, _direct_of, "vs direct (McNemar, same seeds)")
-    pairs = [
-        (("mcl", *a), ("mcl", *b))
-        for a, b in (
-            ((5, 8, "hard"), (5, 4, "hard")),
-            ((5, 4, "hard"), (5, 1, None)),
-            ((5, 4, "hard"), (0, 1, None)),
-        )
-    ]
+    pairs = [(("mcl", *a), ("mcl", *b)) for a, b in WIDTH_PAIRS]
     lines = lay.pair_lines(pooled, pairs)
     if lines:
         md += ["", "Paired tests (same evaluation seeds):", "", *lines]
@@ -273,12 +267,9 @@ def main(argv: list[str] | None = None) -> None:
         for ckpt in args.validation_phases:
             print(validation_phases(ckpt), flush=True)
         return
-    chosen = [a for a in args.arms.split(",") if a]
-    bad = [a for a in chosen if a not in ARMS]
-    if bad:
-        parser.error(f"unknown arms {bad}; choose from {', '.join(ARMS)}")
     lay = Layout(args.quick)
     try:
+        chosen = parse_arms(args.arms, ARMS)
         run_seeds = parse_seeds(args.seeds, lay.seeds)
     except ValueError as err:
         parser.error(str(err))

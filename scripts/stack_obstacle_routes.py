@@ -43,7 +43,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mpcot_rl.arm_study import Arm, ArmStudy, DemoSet
+from mpcot_rl.arm_study import WIDTH_PAIRS, Arm, ArmStudy, DemoSet
 from mpcot_rl.envs.obstacle import route_of as obstacle_route_of
 from mpcot_rl.metrics import atomic_write_text
 
@@ -145,15 +145,7 @@ def report(lay: Layout, arms: list[str], routes: list[dict] | None = None) -> No
             for arm in ("mcl", "mcl_50")
             for cell in ((5, 4, "hard"), (5, 8, "hard"), (5, 1, None), (0, 1, None))
         ),
-        *(
-            ((arm, *a), (arm, *b))
-            for arm in ("mcl", "mcl_50")
-            for a, b in (
-                ((5, 8, "hard"), (5, 4, "hard")),
-                ((5, 4, "hard"), (5, 1, None)),
-                ((5, 4, "hard"), (0, 1, None)),
-            )
-        ),
+        *(((arm, *a), (arm, *b)) for arm in ("mcl", "mcl_50") for a, b in WIDTH_PAIRS),
     ]
     lines = lay.pair_lines(pooled, pairs)
     if lines:

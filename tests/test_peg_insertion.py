@@ -93,3 +93,20 @@ def test_recipe_candidates_read_the_tasks_features_and_their_own_noise(tmp_path:
     rows, lines = rec._committed(tmp_path, {("PegInsertionSide", "l1_hole")})
     assert [(r["task"], r["candidate"]) for r in rows] == [("LiftPegUpright", "l1")]
     assert lines == ["| LiftPegUpright | l1 | 1000: 3 | 1000: 3/30 | 869 |"]
+
+
+def test_the_study_names_bad_arms_and_seeds() -> None:
+    import subprocess
+    import sys
+
+    for argv, message in (
+        (["--arms", "nope"], "unknown arms ['nope']; choose from direct, mcl"),
+        (["--seeds", "7"], "training seeds [7] are not in the study's [0, 1, 2]"),
+    ):
+        got = subprocess.run(
+            [sys.executable, str(SCRIPTS / "peg_insertion.py"), *argv],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+        assert got.returncode == 2 and message in got.stderr, (argv, got.stderr[-500:])
