@@ -24,9 +24,10 @@ action head and the width:
   plus the peg head, the peg's axis and the TCP in the hole's frame (derived features): from
   ``l1_relative`` the policy reached the hole's mouth 1-3 cm off its axis and stopped there;
 - ``l1_hole_noise0``, ``l1_hole_noise002``: ``l1_hole`` with input noise 0 and 0.02 instead of
-  0.1. The noise is in standard deviations of each feature over the demos; a position in the
-  hole's frame spans ~10 cm there, so 0.1 is ~1 cm of noise against the hole's 3 mm clearance
-  (PickCube's goal tolerance is 2.5 cm).
+  0.1. The noise is in standard deviations of each feature over the demos; the peg head's
+  position in the hole's frame has a standard deviation of 4-15 cm per axis over the 100
+  demos, so 0.1 is 0.4-1.5 cm of noise against the hole's 3 mm clearance (PickCube's goal
+  tolerance is 2.5 cm).
 
 The progress reward plays no part (direct policies have no paths to score). Demonstrations come
 from ``mpcot demos`` (``data/headroom/<task>``, generated here when missing). Resumable: a run
