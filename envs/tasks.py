@@ -588,7 +588,8 @@ _PEG_RELATIVE = FeatureSet(
     ),
 )
 # ... and the same with the peg seen from the hole (session 26: from the linear set the policy
-# reaches the hole's mouth 1-3 cm off its axis and never inserts; the demos align to ~1 mm).
+# carries the peg to the hole's mouth and stays outside the 3 mm clearance of its axis in most
+# episodes; the demos align to about a millimetre before they push).
 _PEG_HOLE = FeatureSet(
     "peginsertion_hole",
     43,

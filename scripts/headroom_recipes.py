@@ -22,7 +22,7 @@ action head and the width:
   PegInsertionSide);
 - ``l1_hole``, ``flow_hole`` (PegInsertionSide only): ``peginsertion_hole``, the relative set
   plus the peg head, the peg's axis and the TCP in the hole's frame (derived features): from
-  ``l1_relative`` the policy reached the hole's mouth 1-3 cm off its axis and stopped there;
+  ``l1_relative`` the policy reached the hole's mouth and stopped there, off its axis;
 - ``l1_hole_noise0``, ``l1_hole_noise002``: ``l1_hole`` with input noise 0 and 0.02 instead of
   0.1. The noise is in standard deviations of each feature over the demos; the peg head's
   position in the hole's frame has a standard deviation of 4-15 cm per axis over the 100

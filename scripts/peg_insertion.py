@@ -4,12 +4,12 @@ The issue's goal names PegInsertionSide from 100 motion-planned demos, above Man
 published diffusion-policy figure (0.38 success_once). Session 7's raw-state recipe reached
 0 / 30 validation successes; ``scripts/headroom_recipes.py`` then chose a recipe on validation
 seeds only (session 26: ``peginsertion_relative``, TCP -> peg -> hole differences, reached the
-hole's mouth 1-3 cm off its axis and stopped; ``peginsertion_hole`` adds the peg head, its axis
+hole's mouth and stopped off its axis (median closest approach 2.9 mm, against a 3 mm
+clearance; ``--validation-phases``); ``peginsertion_hole`` adds the peg head, its axis
 and the TCP in the hole's frame; without input noise its best checkpoint solved 5 / 30, whose
 95 % interval, 0.07-0.34, is below the 0.38 to beat). This study trains that recipe's direct
-policy and the
-multiple-choice-learning arm of the obstacle studies on it, three training seeds each, and
-evaluates both on the same evaluation seeds.
+policy and the multiple-choice-learning arm of the obstacle studies on it, three training seeds
+each, and evaluates both on the same evaluation seeds.
 
 Arms (checkpoints chosen on 50 validation seeds every 1000 steps):
 
