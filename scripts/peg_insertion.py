@@ -140,12 +140,12 @@ def phase_of(state: np.ndarray) -> dict:
     lift = float((s[:, 27] - s[:, 33]).max())
     offset = np.linalg.norm(local[:, 1:], axis=-1)
     near = (local[:, 0] >= -0.10) & (local[:, 0] <= 0.0)
+    closest = float(offset[near].min()) if near.any() else None  # at the mouth
     r = s[:, 42]
     inserted = (local[:, 0] >= -0.015) & (np.abs(local[:, 1:]) <= r[:, None]).all(-1)
-    aligned = bool((offset[near] <= CLEARANCE).any()) if near.any() else False
     if inserted.any():
         phase = PHASES[3]
-    elif aligned:
+    elif closest is not None and closest <= CLEARANCE:
         phase = PHASES[2]
     elif lift >= 0.01:
         phase = PHASES[1]
@@ -154,7 +154,7 @@ def phase_of(state: np.ndarray) -> dict:
     return dict(
         phase=phase,
         lift_cm=round(100 * lift, 2),
-        offset_mm=round(1000 * float(offset[near].min()), 1) if near.any() else None,
+        offset_mm=None if closest is None else round(1000 * closest, 1),
         depth_cm=round(100 * float(local[:, 0].max()), 2),
     )
 
