@@ -203,41 +203,35 @@ def report(p: Plan) -> Path:
     rows, lines = [], []
     # every task and candidate on disk, not only this call's; the report's rows of runs that
     # are not on this disk (an earlier session's machine) are carried over as they stand
-    on_disk = {
-        (task, cand)
+    curves = {
+        (task, cand): points
         for task in dict.fromkeys([*TASKS, *p.tasks])
         for cand in CANDIDATES
-        if read_scalar_log(p.run_dir(task, cand), "eval/success_once")
+        if (points := read_scalar_log(p.run_dir(task, cand), "eval/success_once"))
     }
-    old_rows, old_lines = _committed(p.report_dir, on_disk)
+    old_rows, old_lines = _committed(p.report_dir, set(curves))
     rows += old_rows
     lines += old_lines
-    for task in dict.fromkeys([*TASKS, *p.tasks]):
-        for cand in CANDIDATES:
-            if (task, cand) not in on_disk:
-                continue
-            run = p.run_dir(task, cand)
-            points = read_scalar_log(run, "eval/success_once")
-            n = p.val_episodes
-            for step, v in points:
-                rows.append(dict(zip(COLUMNS, (task, cand, step, n, round(v * n)), strict=True)))
-            best_file = run / "policy_best" / "eval.json"
-            best = json.loads(best_file.read_text()) if best_file.exists() else None
-            done = (run / "DONE").exists()
-            seconds = (
-                f"{json.loads((run / 'DONE').read_text())['seconds']:.0f}" if done else "running"
-            )
-            if best is not None:
-                k = round(best["success_once"] * best["episodes"])
-                lo, hi = wilson_interval(k, best["episodes"])
-                chosen = f"{best['step']}: {k}/{best['episodes']} [{lo:.2f}, {hi:.2f}]"
-            else:
-                chosen = "-"
-            lines.append(
-                f"| {task} | {cand} | "
-                + ", ".join(f"{s}: {round(v * n)}" for s, v in points)
-                + f" | {chosen} | {seconds} |"
-            )
+    for (task, cand), points in curves.items():
+        run = p.run_dir(task, cand)
+        n = p.val_episodes
+        for step, v in points:
+            rows.append(dict(zip(COLUMNS, (task, cand, step, n, round(v * n)), strict=True)))
+        best_file = run / "policy_best" / "eval.json"
+        best = json.loads(best_file.read_text()) if best_file.exists() else None
+        done = (run / "DONE").exists()
+        seconds = f"{json.loads((run / 'DONE').read_text())['seconds']:.0f}" if done else "running"
+        if best is not None:
+            k = round(best["success_once"] * best["episodes"])
+            lo, hi = wilson_interval(k, best["episodes"])
+            chosen = f"{best['step']}: {k}/{best['episodes']} [{lo:.2f}, {hi:.2f}]"
+        else:
+            chosen = "-"
+        lines.append(
+            f"| {task} | {cand} | "
+            + ", ".join(f"{s}: {round(v * n)}" for s, v in points)
+            + f" | {chosen} | {seconds} |"
+        )
     p.report_dir.mkdir(parents=True, exist_ok=True)
     with open(p.report_dir / "headroom_recipes.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=COLUMNS)
