@@ -32,6 +32,7 @@ Examples:
 from __future__ import annotations
 
 import dataclasses
+import functools
 import typing
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
@@ -478,6 +479,65 @@ _PICKCUBE_RELATIVE = FeatureSet(
 # where the arm is, so the joint sets add the 7 arm joint angles (qpos 0:7) to the relative ones.
 _ARM_JOINTS = tuple((f"q{i + 1}", {i: 1.0}) for i in range(7))
 _PICKCUBE_JOINT = FeatureSet("pickcube_joint", 42, (*_PICKCUBE_RELATIVE.rows, *_ARM_JOINTS))
+
+
+@functools.lru_cache(maxsize=1)
+def _panda_arm() -> Any:
+    """ManiSkill's Panda chain (:class:`mpcot_rl.kinematics.ArmKinematics`), built once."""
+    from mpcot_rl.kinematics import ArmKinematics
+
+    return ArmKinematics()
+
+
+def pickcube_joint_offsets(state: Any) -> Any:
+    """PickCube's derived features for absolute joint targets: its offsets in joint space.
+
+    An absolute-joint policy must turn "the cube is 3 cm short of the goal" into seven joint
+    offsets, through a Jacobian that changes with the arm's pose; from 100 demonstrations that
+    map is learnt to a few centimetres (session 14: the residual joint policy carries the cube
+    to 3-6 cm of the goal and stops). These features give it to first order: the joint motion
+    (damped least squares through the Panda's position Jacobian at the current joints,
+    :meth:`mpcot_rl.kinematics.ArmKinematics.joint_displacement`) that moves the TCP onto the
+    cube, and the one that moves it onto the goal. The robot's base is not rotated in PickCube,
+    so world-frame offsets are base-frame offsets.
+
+    Args:
+        state: the raw 42-D state ``[*B, 42]`` (a torch tensor).
+
+    Returns:
+        ``[*B, 14]``: ``dq_to_obj_{1..7}``, ``dq_to_goal_{1..7}`` (radians).
+
+    Example:
+        >>> import torch
+        >>> s = torch.zeros(1, 42); s[0, :7] = torch.tensor([0, 0.3, 0, -2.0, 0, 2.3, 0.8])
+        >>> pickcube_joint_offsets(s).shape                  # TCP on the cube and the goal
+        torch.Size([1, 14])
+        >>> float(pickcube_joint_offsets(s).abs().max())
+        0.0
+    """
+    import torch
+
+    s = state.float()
+    q, tcp_to_obj = s[..., 0:7], s[..., 36:39]
+    arm = _panda_arm()
+    return torch.cat(
+        [
+            arm.joint_displacement(q, tcp_to_obj),
+            arm.joint_displacement(q, tcp_to_obj + s[..., 39:42]),  # tcp_to_goal
+        ],
+        dim=-1,
+    )
+
+
+# ... and the same with those offsets mapped into joint space (the residual joint policy's
+# remaining error is the last centimetres at the goal).
+_PICKCUBE_JOINT_IK = FeatureSet(
+    "pickcube_joint_ik",
+    42,
+    _PICKCUBE_JOINT.rows,
+    derived_names=tuple(f"dq_to_{what}_{i + 1}" for what in ("obj", "goal") for i in range(7)),
+    derived=pickcube_joint_offsets,
+)
 # Delta-pose control (pd_ee_delta_pose) turns the wrist, so the policy also needs the gripper's
 # and the cube's orientations (quaternions, wxyz: tcp 22:26, cube 32:36) and the arm joints
 # (the wrist's room to turn): for the two-grasp demonstrations (`mpcot demos --grasp-modes 2`).
@@ -622,7 +682,7 @@ for _spec in (
         ),
         has_motion_planner=True,
         grasp_info_key="is_grasped",
-        feature_sets=(_PICKCUBE_RELATIVE, _PICKCUBE_JOINT, _PICKCUBE_POSE),
+        feature_sets=(_PICKCUBE_RELATIVE, _PICKCUBE_JOINT, _PICKCUBE_JOINT_IK, _PICKCUBE_POSE),
         progress_family="pick_place",
     ),
     TaskSpec(

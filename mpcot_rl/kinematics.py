@@ -165,6 +165,63 @@ class ArmKinematics:
             quat.reshape(*lead, 4).to(joints.dtype),
         )
 
+    def position_jacobian(self, joints: Tensor) -> Tensor:
+        """How the end effector's position moves with each joint: ``[..., 3, n_joints]``.
+
+        Args:
+            joints: ``[..., n_joints]`` joint angles (radians), in chain order.
+
+        Returns:
+            The positional rows of the geometric Jacobian (metres per radian), in the world
+            frame if a base pose was given, else the base frame; same dtype as ``joints``.
+
+        Example:
+            >>> arm = ArmKinematics()
+            >>> arm.position_jacobian(torch.zeros(2, 7)).shape
+            torch.Size([2, 3, 7])
+        """
+        lead = joints.shape[:-1]
+        flat = joints.reshape(-1, self.n_joints).to(torch.float64)
+        chain = self.chain.to(dtype=torch.float64, device=flat.device)
+        jac = chain.jacobian(flat)[:, :3]  # (N, 3, n): pytorch-kinematics gives the base frame
+        if self.base_rot is not None:
+            jac = self.base_rot.to(flat.device) @ jac
+        return jac.reshape(*lead, 3, self.n_joints).to(joints.dtype)
+
+    def joint_displacement(
+        self, joints: Tensor, displacement: Tensor, damping: float = 0.05
+    ) -> Tensor:
+        """The joint motion that moves the end effector by ``displacement`` (to first order).
+
+        Damped least squares, ``J^T (J J^T + damping^2 I)^-1 dx``: the smallest joint change whose
+        linearised end-effector motion is ``dx``, kept finite near singular poses.
+
+        Args:
+            joints: ``[..., n_joints]`` joint angles (radians).
+            displacement: ``[..., 3]`` end-effector displacement (metres, same frame as
+                :meth:`position_jacobian`).
+            damping: the damping, metres (0 is the pseudo-inverse).
+
+        Returns:
+            ``[..., n_joints]`` radians, same dtype as ``joints``.
+
+        Example:
+            >>> arm = ArmKinematics()
+            >>> q = torch.tensor([0.0, 0.3, 0.0, -2.0, 0.0, 2.3, 0.8])
+            >>> dx = torch.tensor([0.0, 0.0, -0.01])                       # 1 cm down
+            >>> dq = arm.joint_displacement(q, dx, damping=0.0)
+            >>> moved = arm.forward_kinematics(q + dq)[0] - arm.forward_kinematics(q)[0]
+            >>> bool((moved - dx).norm() < 2e-4)                          # within 0.2 mm
+            True
+        """
+        if damping < 0:
+            raise ValueError(f"damping must be >= 0 metres, got {damping!r}")
+        jac = self.position_jacobian(joints).to(torch.float64)  # (..., 3, n)
+        dx = displacement.to(torch.float64).unsqueeze(-1)  # (..., 3, 1)
+        gram = jac @ jac.transpose(-1, -2) + damping**2 * torch.eye(3, dtype=torch.float64)
+        dq = jac.transpose(-1, -2) @ torch.linalg.solve(gram, dx)
+        return dq.squeeze(-1).to(joints.dtype)
+
     def ee_trajectory(self, chunk: Tensor) -> EETrajectory:
         """Per-step end-effector poses of an absolute-joint chunk ``[..., H, A]``."""
         joints = chunk[..., self.joint_indices]  # (..., H, n_joints)

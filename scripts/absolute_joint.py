@@ -14,7 +14,12 @@ delta-EE recipe: task-relative features, their change, input noise, z-scored act
   the head predicts each chunk's arm targets as offsets from the joints at the chunk's first
   step and the policy adds them back (absolute targets at the interface, residuals inside);
 - ``joint_res_rel_h8``: residual H = 8 with the delta-EE recipe's task-relative features only
-  (no joint angles in the input: the reference alone says where the arm is).
+  (no joint angles in the input: the reference alone says where the arm is);
+- ``joint_res_ik_h8``: residual H = 8 with ``<task>_joint_ik``: the joint features plus the
+  TCP -> cube and TCP -> goal offsets mapped into joint space through the arm's Jacobian
+  (:func:`mpcot_rl.envs.tasks.pickcube_joint_offsets`; PickCube only). Session 14 found the
+  residual policy's failures in the last centimetres at the goal, where a Cartesian offset
+  must become seven joint offsets through a pose-dependent map.
 
 Stages, each resumable: demos (motion planning, 100 successful episodes per control mode, the
 same seeds), training (checkpoints chosen on validation seeds 5000+: ``eval.every``), evaluation
@@ -53,6 +58,7 @@ INTERFACES = (
     "joint_res_h25",
     "joint_res_h8",
     "joint_res_rel_h8",
+    "joint_res_ik_h8",
 )
 DEFAULT_STEPS = 3000  # experiment=tiny_cpu's optim.steps
 COLUMNS = (
@@ -123,7 +129,9 @@ class Plan:
             f"eval.episodes={self.val_episodes}",
         ]
         if interface != "delta_ee":
-            features = f"{self.config}_{'relative' if '_rel_' in interface else 'joint'}"
+            kind = {"_rel_": "relative", "_ik_": "joint_ik"}
+            suffix = next((v for k, v in kind.items() if k in interface), "joint")
+            features = f"{self.config}_{suffix}"
             out += [
                 "task.control_mode=pd_joint_pos",
                 "task.action_interface=absolute_joint",
@@ -139,10 +147,11 @@ class Plan:
         return out
 
 
-def stage_demos(p: Plan) -> None:
+def stage_demos(p: Plan, interfaces: list[str]) -> None:
+    """The demonstrations of the control modes ``interfaces`` need (each mode once)."""
     from mpcot_rl.collectors import generate_demos
 
-    for mode in dict.fromkeys(p.control_mode(i) for i in INTERFACES):
+    for mode in dict.fromkeys(p.control_mode(i) for i in interfaces):
         generate_demos(
             p.task,
             p.demos,
@@ -177,6 +186,38 @@ def stage_eval(p: Plan, interface: str, seed: int) -> None:
         latency=False,
         show_progress=not p.quick,
     )
+
+
+def _line_key(line: str) -> tuple[str, int]:
+    """(interface, train seed) of one per-seed Markdown row."""
+    cells = [c.strip() for c in line.strip().strip("|").split("|")]
+    return cells[0], int(cells[3])
+
+
+def _committed(
+    p: Plan, seeds: list[int], on_disk: set[tuple[str, int]]
+) -> tuple[list[dict], list[str]]:
+    """The CSV rows and per-seed Markdown rows of ``p``'s report whose (interface, seed) is
+    one of ``seeds`` and has no evaluation on this disk."""
+    csv_path, md_path = (p.report_dir / f"{p.report_name}.{ext}" for ext in ("csv", "md"))
+    keep = {(i, s) for i in INTERFACES for s in seeds} - on_disk
+    rows = []
+    if csv_path.exists():
+        with open(csv_path, newline="") as f:
+            rows = [r for r in csv.DictReader(f) if (r["interface"], int(r["train_seed"])) in keep]
+    lines = []
+    if md_path.exists():
+        for line in md_path.read_text().splitlines():
+            cells = [c.strip() for c in line.strip("|").split("|")]
+            if (
+                line.startswith("| ")
+                and len(cells) == 8
+                and cells[0] in INTERFACES
+                and cells[3].isdigit()
+                and _line_key(line) in keep
+            ):
+                lines.append(line)
+    return rows, lines
 
 
 def report(p: Plan, seeds: list[int]) -> str:
@@ -227,14 +268,27 @@ def report(p: Plan, seeds: list[int]) -> str:
                 f"{row['chosen_step']} ({row['validation_successes']}/{p.val_episodes}) | "
                 f"{once}/{n} ({100 * lo:.0f}-{100 * hi:.0f} %) | {end}/{n} | {test} |"
             )
+    # the report's rows of runs that are not on this disk (an earlier session's machine) are
+    # carried over as they stand, so that adding an interface does not drop the others
+    old_rows, old_lines = _committed(p, seeds, set(outcomes))
+    rows += old_rows
+    lines += old_lines
+    counts = {key: (sum(o), len(o)) for key, o in outcomes.items()}
+    counts |= {
+        (r["interface"], int(r["train_seed"])): (int(r["successes_once"]), int(r["episodes"]))
+        for r in old_rows
+    }
+    order = {(i, s): n for n, (i, s) in enumerate((i, s) for i in INTERFACES for s in seeds)}
+    rows.sort(key=lambda r: order[r["interface"], int(r["train_seed"])])
+    lines.sort(key=lambda line: order[_line_key(line)])
     pooled = []
     for interface in INTERFACES:
-        got = [outcomes[interface, s] for s in seeds if (interface, s) in outcomes]
+        got = [counts[interface, s] for s in seeds if (interface, s) in counts]
         if not got:
             continue
-        x, n = sum(map(sum, got)), sum(map(len, got))
+        x, n = sum(k for k, _ in got), sum(m for _, m in got)
         lo, hi = wilson_interval(x, n)
-        rates = [100 * sum(o) / len(o) for o in got]
+        rates = [100 * k / m for k, m in got]
         spread = f"{min(rates):.0f}-{max(rates):.0f}"
         pooled.append(
             f"| {interface} | {len(got)} | {x}/{n} ({100 * x / n:.1f} % [{100 * lo:.1f}, "
@@ -251,7 +305,7 @@ def report(p: Plan, seeds: list[int]) -> str:
         regen += f" --seeds {','.join(map(str, seeds))}"
     if p.task != "PickCube":
         regen += f" --task {p.task}"
-    present = [i for i in INTERFACES if any((i, s) in outcomes for s in seeds)]
+    present = [i for i in INTERFACES if any((i, s) in counts for s in seeds)]
     if present and present != list(INTERFACES):
         regen += f" --interfaces {','.join(present)}"
     if p.steps != DEFAULT_STEPS:
@@ -312,7 +366,7 @@ def main(argv: list[str] | None = None) -> int:
         if i not in INTERFACES:
             raise SystemExit(f"--interfaces: {i!r} is not one of {INTERFACES}")
     if not args.report_only:
-        stage_demos(p)
+        stage_demos(p, interfaces)
         for seed in seeds:
             for interface in interfaces:
                 stage_train(p, interface, seed)

@@ -203,3 +203,30 @@ def test_peginsertion_relative_features_read_the_real_state_layout() -> None:
     for start in (18, 25, 35):
         shifted[:, start : start + 2] += 0.3
     torch.testing.assert_close(backbone.inputs(shifted), backbone.inputs(s))
+
+
+def test_pickcube_joint_offsets_move_the_real_arm_towards_cube_and_goal() -> None:
+    """``pickcube_joint_ik``'s derived features, added to the real arm's joints, bring SAPIEN's
+    TCP most of the way to the cube and to the goal (first order, from 15-19 cm away)."""
+    import gymnasium as gym
+    import mani_skill.envs  # noqa: F401  (registers the tasks)
+
+    env = gym.make("PickCube-v1", obs_mode="state", control_mode="pd_joint_pos")
+    try:
+        s, _ = env.reset(seed=4)
+        u = env.unwrapped
+        backbone = StateBackbone(42, 8, hidden=8, features="pickcube_joint_ik")
+        names = feature_names("pickcube_joint_ik")
+        assert names[:-14] == feature_names("pickcube_joint")
+        f = dict(zip(names, backbone.inputs(s)[0], strict=True))
+        q0 = u.agent.robot.get_qpos().clone()
+        tcp0 = u.agent.tcp.pose.p[0].clone()
+        for what, target in (("obj", u.cube.pose.p[0]), ("goal", u.goal_site.pose.p[0])):
+            qpos = q0.clone()
+            qpos[0, :7] += torch.stack([f[f"dq_to_{what}_{i + 1}"] for i in range(7)])
+            u.agent.robot.set_qpos(qpos)
+            before, after = (target - tcp0).norm(), (target - u.agent.tcp.pose.p[0]).norm()
+            assert before > 0.1 and after < 0.25 * before, (what, float(before), float(after))
+            u.agent.robot.set_qpos(q0)
+    finally:
+        env.close()
