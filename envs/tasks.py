@@ -518,15 +518,9 @@ def pickcube_joint_offsets(state: Any) -> Any:
     import torch
 
     s = state.float()
-    q, tcp_to_obj = s[..., 0:7], s[..., 36:39]
-    arm = _panda_arm()
-    return torch.cat(
-        [
-            arm.joint_displacement(q, tcp_to_obj),
-            arm.joint_displacement(q, tcp_to_obj + s[..., 39:42]),  # tcp_to_goal
-        ],
-        dim=-1,
-    )
+    tcp_to_obj = s[..., 36:39]
+    offsets = torch.stack([tcp_to_obj, tcp_to_obj + s[..., 39:42]], dim=-2)  # obj, goal
+    return _panda_arm().joint_displacement(s[..., 0:7], offsets).flatten(-2)
 
 
 # ... and the same with those offsets mapped into joint space (the residual joint policy's

@@ -199,11 +199,12 @@ class ArmKinematics:
         Args:
             joints: ``[..., n_joints]`` joint angles (radians).
             displacement: ``[..., 3]`` end-effector displacement (metres, same frame as
-                :meth:`position_jacobian`).
+                :meth:`position_jacobian`), or ``[..., k, 3]``: ``k`` displacements from the
+                same joints (one Jacobian for all of them).
             damping: the damping, metres (0 is the pseudo-inverse).
 
         Returns:
-            ``[..., n_joints]`` radians, same dtype as ``joints``.
+            ``[..., n_joints]`` (or ``[..., k, n_joints]``) radians, same dtype as ``joints``.
 
         Example:
             >>> arm = ArmKinematics()
@@ -216,11 +217,13 @@ class ArmKinematics:
         """
         if damping < 0:
             raise ValueError(f"damping must be >= 0 metres, got {damping!r}")
+        several = displacement.dim() == joints.dim() + 1
         jac = self.position_jacobian(joints).to(torch.float64)  # (..., 3, n)
-        dx = displacement.to(torch.float64).unsqueeze(-1)  # (..., 3, 1)
+        dx = displacement.to(torch.float64)
+        dx = dx.transpose(-1, -2) if several else dx.unsqueeze(-1)  # (..., 3, k)
         gram = jac @ jac.transpose(-1, -2) + damping**2 * torch.eye(3, dtype=torch.float64)
-        dq = jac.transpose(-1, -2) @ torch.linalg.solve(gram, dx)
-        return dq.squeeze(-1).to(joints.dtype)
+        dq = jac.transpose(-1, -2) @ torch.linalg.solve(gram, dx)  # (..., n, k)
+        return (dq.transpose(-1, -2) if several else dq.squeeze(-1)).to(joints.dtype)
 
     def ee_trajectory(self, chunk: Tensor) -> EETrajectory:
         """Per-step end-effector poses of an absolute-joint chunk ``[..., H, A]``."""

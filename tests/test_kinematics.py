@@ -62,3 +62,22 @@ def test_fk_matches_sapien_tcp_pose() -> None:
             assert _quat_angle(quat, tcp[3:]) < 1e-3
     finally:
         env.close()
+
+
+def test_joint_displacement_is_the_jacobian_inverse_and_batches_offsets() -> None:
+    """dq moves the TCP by dx to first order (checked by forward kinematics); several offsets
+    from the same joints give what each gives alone; a negative damping is refused."""
+    arm = ArmKinematics()
+    q = torch.tensor([[0.1, 0.4, -0.1, -2.1, 0.05, 2.4, 0.7], [0.0, 0.2, 0.0, -1.8, 0.0, 2.0, 0.9]])
+    dx = torch.tensor([[[0.004, -0.002, 0.003], [0.0, 0.005, -0.001]]] * 2)  # (2, 2 offsets, 3)
+    both = arm.joint_displacement(q, dx, damping=0.0)
+    assert both.shape == (2, 2, 7)
+    for k in range(2):
+        alone = arm.joint_displacement(q, dx[:, k], damping=0.0)
+        torch.testing.assert_close(both[:, k], alone)
+        moved = arm.forward_kinematics(q + alone)[0] - arm.forward_kinematics(q)[0]
+        torch.testing.assert_close(moved, dx[:, k], atol=1e-4, rtol=0)  # 0.1 mm of 5
+    damped = arm.joint_displacement(q, dx, damping=0.05)
+    assert bool((damped.norm(dim=-1) < both.norm(dim=-1)).all())  # damping shortens the step
+    with pytest.raises(ValueError, match="damping must be >= 0"):
+        arm.joint_displacement(q, dx, damping=-0.1)
