@@ -28,6 +28,9 @@ action head and the width:
   position in the hole's frame has a standard deviation of 4-15 cm per axis over the 100
   demos, so 0.1 is 0.4-1.5 cm of noise against the hole's 3 mm clearance (PickCube's goal
   tolerance is 2.5 cm).
+- ``l1_hole_long``: ``l1_hole_noise0`` trained for 30000 steps (learning-rate decay over the
+  same length), validated every 5000 (session 27: the 6000-step runs are cheap to train, 60
+  steps/s, and ManiSkill's diffusion-policy baseline trains far longer than 6000 steps).
 
 The progress reward plays no part (direct policies have no paths to score). Demonstrations come
 from ``mpcot demos`` (``data/headroom/<task>``, generated here when missing). Resumable: a run
@@ -54,6 +57,7 @@ import json
 import os
 import subprocess
 import sys
+from collections.abc import Iterable
 from pathlib import Path
 
 from mpcot_rl.envs.tasks import get_task
@@ -92,6 +96,15 @@ CANDIDATES: dict[str, tuple[str, ...]] = {
         "policy.head=l1",
         "policy.state_features=peginsertion_hole",
         "policy.input_noise=0.02",
+    ),
+    "l1_hole_long": (
+        "policy.head=l1",
+        "policy.state_features=peginsertion_hole",
+        "policy.input_noise=0.0",
+        "optim.steps=30000",
+        "optim.decay_steps=30000",
+        "checkpoint.every=5000",
+        "eval.every=5000",
     ),
 }
 """Recipe candidates (beside ``COMMON``); the first two run by default. A ``_relative``
@@ -151,16 +164,29 @@ def overrides(p: Plan, candidate: str, task: str) -> list[str]:
     )
     own = CANDIDATES[candidate]
     noise = [] if any(o.startswith("policy.input_noise=") for o in own) else [INPUT_NOISE_OVERRIDE]
+    schedule = [
+        f"optim.steps={p.steps}",
+        f"optim.decay_steps={p.steps}",
+        f"checkpoint.every={p.every}",
+        f"eval.every={p.every}",
+    ]
+
+    # a candidate's own schedule (``l1_hole_long``) replaces the default one, but not a smoke
+    # run's
+    def keys(opts: Iterable[str]) -> set[str]:
+        return {o.split("=", 1)[0] for o in opts}
+
+    if p.quick:
+        own = tuple(o for o in own if o.split("=", 1)[0] not in keys(schedule))
+    else:
+        schedule = [o for o in schedule if o.split("=", 1)[0] not in keys(own)]
     return [
         *COMMON,
         *noise,
         *own,
         *features,
         "loss.evaluator=none",
-        f"optim.steps={p.steps}",
-        f"optim.decay_steps={p.steps}",
-        f"checkpoint.every={p.every}",
-        f"eval.every={p.every}",
+        *schedule,
         f"eval.episodes={p.val_episodes}",
         "eval.budget=[0,1]",
     ]

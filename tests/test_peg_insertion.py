@@ -78,6 +78,14 @@ def test_recipe_candidates_read_the_tasks_features_and_their_own_noise(tmp_path:
     assert "policy.input_noise=0.1" in rec.overrides(plan, "l1", "PegInsertionSide")
     own = rec.overrides(plan, "l1_hole_noise0", "PegInsertionSide")
     assert [o for o in own if o.startswith("policy.input_noise=")] == ["policy.input_noise=0.0"]
+    # a candidate's own schedule replaces the default one (each key once), not a smoke run's
+    long = rec.overrides(plan, "l1_hole_long", "PegInsertionSide")
+    steps = [o for o in long if o.split("=")[0] in ("optim.steps", "eval.every")]
+    assert steps == ["optim.steps=30000", "eval.every=5000"]
+    plan.quick = True
+    quick = rec.overrides(plan, "l1_hole_long", "PegInsertionSide")
+    assert [o for o in quick if o.startswith("optim.steps=")] == ["optim.steps=6000"]
+    plan.quick = False
     with pytest.raises(SystemExit, match="PullCubeTool has no task-relative feature set"):
         rec.overrides(plan, "l1_relative", "PullCubeTool")
     # the report keeps the rows of runs that are not on this disk
