@@ -14,7 +14,7 @@ import json
 import math
 import os
 import tempfile
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any
@@ -197,6 +197,34 @@ def read_rows_csv(path: str | os.PathLike[str]) -> list[dict[str, str]]:
         return []
     with path.open(encoding="utf-8", newline="") as f:
         return list(csv.DictReader(f))
+
+
+def read_table_rows(path: str | os.PathLike[str], keep: Callable[[list[str]], bool]) -> list[str]:
+    r"""The Markdown table rows of a report whose cells ``keep`` accepts, as they stand.
+
+    What a study script reads to carry over the rows of runs that are not on this disk when it
+    rewrites its report (the CSV side: :func:`read_rows_csv`).
+
+    Args:
+        path: a Markdown file; missing: ``[]``.
+        keep: called with a row's stripped cells (``| a | b |`` -> ``["a", "b"]``); header and
+            separator rows are passed too, so it should check what it reads.
+
+    Example:
+        >>> import tempfile
+        >>> f = Path(tempfile.mkdtemp()) / "r.md"
+        >>> _ = f.write_text("| run | n |\n|---|---|\n| a | 3 |\n| b | 4 |\n")
+        >>> read_table_rows(f, lambda cells: cells[0] == "b")
+        ['| b | 4 |']
+    """
+    path = Path(path)
+    if not path.exists():
+        return []
+    return [
+        line
+        for line in path.read_text(encoding="utf-8").splitlines()
+        if line.startswith("| ") and keep([c.strip() for c in line.strip().strip("|").split("|")])
+    ]
 
 
 def write_records_csv(path: str | os.PathLike[str], records: Iterable[EpisodeRecord]) -> None:

@@ -48,6 +48,8 @@ from mpcot_rl.metrics import (
     episode_outcomes,
     mcnemar_text,
     read_records_csv,
+    read_rows_csv,
+    read_table_rows,
     wilson_interval,
 )
 
@@ -199,24 +201,16 @@ def _committed(
 ) -> tuple[list[dict], list[str]]:
     """The CSV rows and per-seed Markdown rows of ``p``'s report whose (interface, seed) is
     one of ``seeds`` and has no evaluation on this disk."""
-    csv_path, md_path = (p.report_dir / f"{p.report_name}.{ext}" for ext in ("csv", "md"))
     keep = {(i, s) for i in INTERFACES for s in seeds} - on_disk
-    rows = []
-    if csv_path.exists():
-        with open(csv_path, newline="") as f:
-            rows = [r for r in csv.DictReader(f) if (r["interface"], int(r["train_seed"])) in keep]
-    lines = []
-    if md_path.exists():
-        for line in md_path.read_text().splitlines():
-            cells = [c.strip() for c in line.strip("|").split("|")]
-            if (
-                line.startswith("| ")
-                and len(cells) == 8
-                and cells[0] in INTERFACES
-                and cells[3].isdigit()
-                and _line_key(line) in keep
-            ):
-                lines.append(line)
+    rows = [
+        r
+        for r in read_rows_csv(p.report_dir / f"{p.report_name}.csv")
+        if (r["interface"], int(r["train_seed"])) in keep
+    ]
+    lines = read_table_rows(
+        p.report_dir / f"{p.report_name}.md",
+        lambda c: len(c) == 8 and c[3].isdigit() and (c[0], int(c[3])) in keep,
+    )
     return rows, lines
 
 

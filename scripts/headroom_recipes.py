@@ -61,7 +61,7 @@ from collections.abc import Iterable
 from pathlib import Path
 
 from mpcot_rl.envs.tasks import get_task
-from mpcot_rl.metrics import atomic_write_text, wilson_interval
+from mpcot_rl.metrics import atomic_write_text, read_rows_csv, read_table_rows, wilson_interval
 from mpcot_rl.study import Setting, Study, StudyPlan
 from mpcot_rl.training import read_scalar_log
 
@@ -203,22 +203,15 @@ def train_all(p: Plan) -> None:
 def _committed(report_dir: Path, on_disk: set[tuple[str, str]]) -> tuple[list[dict], list[str]]:
     """The CSV rows and Markdown table rows of the report in ``report_dir`` whose (task,
     candidate) has no run on this disk."""
-    rows: list[dict] = []
-    csv_path, md_path = report_dir / "headroom_recipes.csv", report_dir / "headroom_recipes.md"
-    if csv_path.exists():
-        with open(csv_path, newline="") as f:
-            rows = [r for r in csv.DictReader(f) if (r["task"], r["candidate"]) not in on_disk]
-    lines = []
-    if md_path.exists():
-        for line in md_path.read_text().splitlines():
-            cells = [c.strip() for c in line.strip("|").split("|")]
-            if (
-                line.startswith("| ")
-                and len(cells) >= 2
-                and cells[1] in CANDIDATES
-                and (cells[0], cells[1]) not in on_disk
-            ):
-                lines.append(line)
+    rows = [
+        r
+        for r in read_rows_csv(report_dir / "headroom_recipes.csv")
+        if (r["task"], r["candidate"]) not in on_disk
+    ]
+    lines = read_table_rows(
+        report_dir / "headroom_recipes.md",
+        lambda c: len(c) >= 2 and c[1] in CANDIDATES and (c[0], c[1]) not in on_disk,
+    )
     return rows, lines
 
 
