@@ -246,7 +246,7 @@ def test_a_bimanual_joint_policy_holds_both_arms_with_a_zero_residual() -> None:
         env.close()
 
 
-def test_the_study_script_gives_each_task_and_length_its_own_report() -> None:
+def test_the_study_script_gives_each_task_and_length_its_own_report(tmp_path: Path) -> None:
     # scripts/absolute_joint.py --task StackCube must not overwrite PickCube's report
     import importlib.util
 
@@ -267,3 +267,26 @@ def test_the_study_script_gives_each_task_and_length_its_own_report() -> None:
     }
     stack = module.Plan("StackCube", 100, quick=False)
     assert stack.run_dir("delta_ee", 0).name == "StackCube-100-delta_ee-s0"
+    # the joint-space feature interface reads its own set; the report keeps the rows of runs
+    # that are not on this disk
+    pick = module.Plan("PickCube", 100, quick=False, steps=8000)
+    ik = pick.overrides("joint_res_ik_h8", 0)
+    assert "task.state_features=pickcube_joint_ik" in ik
+    assert "policy.action_reference=[0,1,2,3,4,5,6]" in ik
+    assert "task.state_features=pickcube_joint" in pick.overrides("joint_res_h8", 0)
+    pick.report_dir = tmp_path
+    (tmp_path / "absolute_joint_steps8000.csv").write_text(
+        ",".join(module.COLUMNS) + "\n"
+        "PickCube,100,delta_ee,pd_ee_delta_pos,8,0,1000,49,100,98,96\n"
+        "PickCube,100,joint_res_h8,pd_joint_pos,8,0,4500,43,100,81,57\n"
+    )
+    (tmp_path / "absolute_joint_steps8000.md").write_text(
+        "| interface | control mode | H | train seed | a | b | c | d |\n"
+        "|---|---|---|---|---|---|---|---|\n"
+        "| delta_ee | pd_ee_delta_pos | 8 | 0 | 1000 (49/50) | 98/100 | 96/100 | - |\n"
+        "| joint_res_h8 | pd_joint_pos | 8 | 0 | 4500 (43/50) | 81/100 | 57/100 | 19 / 2 |\n"
+        "| delta_ee | 2 | 196/200 | 98-98 |\n"
+    )
+    rows, lines = module._committed(pick, [0, 1], {("delta_ee", 0)})
+    assert [(r["interface"], r["train_seed"]) for r in rows] == [("joint_res_h8", "0")]
+    assert [module._line_key(line) for line in lines] == [("joint_res_h8", 0)]
