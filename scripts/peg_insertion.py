@@ -116,36 +116,44 @@ class Layout(ArmStudy):
 def phase_of(state: np.ndarray) -> dict:
     """Where one PegInsertionSide episode stopped, from its raw states ``[T, 43]``.
 
-    In the hole's frame (:func:`mpcot_rl.envs.tasks.peg_in_hole_frame`): ``lift_cm``, the
-    highest the peg's centre rose above its resting height (its radius); ``offset_mm``, the
-    smallest distance of the peg head from the hole's axis while the head is within 10 cm in
-    front of the hole; ``depth_cm``, the farthest the head got along the axis (ManiSkill's
-    success needs >= -1.5 cm). ``phase``: "never lifted" (under 1 cm), "lifted, not aligned"
-    (never within the 3 mm clearance of the axis at the mouth), "aligned, not inserted",
-    "inserted" (ManiSkill's test on the head position).
+    ManiSkill's geometry: the hole runs through the box along the hole frame's x axis, from
+    its mouth at ``x = -L`` (``L`` the peg's half length, which is also the box's half depth)
+    to ``x = +L``; its cross-section is square, the peg's half width plus the 3 mm clearance
+    (``box_hole_radius``); success is the peg head at ``x >= -1.5 cm``, i.e. ``L - 1.5`` cm
+    past the mouth, with ``|y|, |z|`` within the hole's half width. In the hole's frame
+    (:func:`mpcot_rl.envs.tasks.peg_in_hole_frame`): ``lift_cm``, the highest the peg's
+    centre rose above its resting height (its half width); ``offset_mm``, the smallest
+    lateral offset of the head from the axis (``max(|y|, |z|)``, the square hole's measure)
+    while it was within 3 cm in front of the mouth or inside the hole; ``depth_cm``, the
+    farthest the head got past the mouth (negative: it never reached it). ``phase``: "never
+    lifted" (under 1 cm), "lifted, not aligned" (never within the clearance of the axis in
+    front of the mouth, never in the hole), "aligned, not inserted", "inserted".
 
     Examples:
         >>> s = np.zeros((2, 43)); s[:, 28] = s[:, 38] = 1.0      # identity orientations
-        >>> s[:, 32], s[:, 33], s[:, 42] = 0.1, 0.02, 0.023        # half length, radii
-        >>> s[:, 35], s[:, 37] = 0.3, 0.08                          # the hole's mouth
-        >>> s[0, 27] = 0.02; s[1, 25], s[1, 27] = 0.19, 0.08        # lifted, head 1 cm short
+        >>> s[:, 32], s[:, 33], s[:, 42] = 0.1, 0.02, 0.023        # half length, widths
+        >>> s[:, 35], s[:, 37] = 0.3, 0.08                          # hole at x = 0.3: mouth 0.2
+        >>> s[0, 27] = 0.02; s[1, 25], s[1, 27] = 0.19, 0.08        # lifted, head 9 cm in
         >>> phase_of(s)["phase"], phase_of(s)["depth_cm"]
-        ('inserted', -1.0)
-        >>> s[1, 25], s[1, 26] = 0.15, 0.01                         # 5 cm short, 1 cm off axis
+        ('inserted', 9.0)
+        >>> s[1, 25], s[1, 26] = 0.09, 0.01                         # 1 cm short, 1 cm off axis
         >>> phase_of(s)["phase"], phase_of(s)["offset_mm"]
         ('lifted, not aligned', 10.0)
     """
     s = np.asarray(state, dtype=np.float64)
     local = peg_in_hole_frame(torch.as_tensor(s))[:, :3].numpy()  # the head, hole frame
-    lift = float((s[:, 27] - s[:, 33]).max())
-    offset = np.linalg.norm(local[:, 1:], axis=-1)
-    near = (local[:, 0] >= -0.10) & (local[:, 0] <= 0.0)
-    closest = float(offset[near].min()) if near.any() else None  # at the mouth
-    r = s[:, 42]
-    inserted = (local[:, 0] >= -0.015) & (np.abs(local[:, 1:]) <= r[:, None]).all(-1)
+    half_length, width, hole = s[:, 32], s[:, 33], s[:, 42]
+    lift = float((s[:, 27] - width).max())
+    x, lateral = local[:, 0], np.abs(local[:, 1:]).max(axis=-1)
+    past = x + half_length  # past the mouth
+    inside = (past >= 0) & (lateral <= hole)
+    near = inside | ((past >= -0.03) & (past < 0))
+    closest = float(lateral[near].min()) if near.any() else None
+    aligned = inside | (near & (lateral <= hole - width))
+    inserted = (x >= -0.015) & (lateral <= hole)
     if inserted.any():
         phase = PHASES[3]
-    elif closest is not None and closest <= CLEARANCE:
+    elif aligned.any():
         phase = PHASES[2]
     elif lift >= 0.01:
         phase = PHASES[1]
@@ -155,7 +163,7 @@ def phase_of(state: np.ndarray) -> dict:
         phase=phase,
         lift_cm=round(100 * lift, 2),
         offset_mm=None if closest is None else round(1000 * closest, 1),
-        depth_cm=round(100 * float(local[:, 0].max()), 2),
+        depth_cm=round(100 * float(past.max()), 2),
     )
 
 
@@ -200,8 +208,10 @@ def report(lay: Layout, phases: list[dict] | None = None) -> None:
             "The first evaluation seeds of each cell rolled out again (`--diagnose`, "
             f"`{REPORT}_phases.csv`), read from the raw state in the hole's frame "
             "(`phase_of`): never lifted (the peg's centre rose under 1 cm), lifted but never "
-            f"within the {1000 * CLEARANCE:.0f} mm clearance of the hole's axis while the head "
-            "was within 10 cm of the mouth, aligned but not inserted, inserted.",
+            f"within the {1000 * CLEARANCE:.0f} mm clearance of the hole's axis in the 3 cm in "
+            "front of its mouth and never in the hole, aligned (or in the hole) but not "
+            "inserted to the success depth, inserted; the offset is the head's closest "
+            "lateral distance from the axis there (max(|y|, |z|): the hole is square).",
             "",
             "| cell | episodes | " + " | ".join(PHASES) + " | median closest offset (mm) |",
             "|---|---|" + "---|" * len(PHASES) + "---|",
@@ -247,6 +257,66 @@ def validation_phases(checkpoint: str, episodes: int = 30) -> str:
     )
 
 
+OPEN_LOOP_PHASES = ("away from the mouth", "at the mouth", "in the hole")
+ACTION_SCALE = 0.1
+"""``pd_ee_delta_pose``'s bound: an action of 1 is 0.1 m (position) or 0.1 rad (rotation)."""
+
+
+def open_loop_phase(state: torch.Tensor) -> torch.Tensor:
+    """Each demo step's phase index into :data:`OPEN_LOOP_PHASES`, from the raw states [N, 43].
+
+    "at the mouth": the peg head within 3 cm in front of the hole's mouth (``x = -L``, see
+    :func:`phase_of`), where it is aligned before it enters; "in the hole": past the mouth;
+    the rest: "away from the mouth".
+
+    Example:
+        >>> s = torch.zeros(3, 43); s[:, 28] = s[:, 38] = 1.0; s[:, 32] = 0.1
+        >>> s[:, 35] = torch.tensor([0.5, 0.22, 0.1])          # head 40 cm, 2 cm short, 10 in
+        >>> open_loop_phase(s).tolist()
+        [0, 1, 2]
+    """
+    past = peg_in_hole_frame(state)[:, 0] + state[:, 32]  # past the mouth
+    return torch.where(past >= 0, 2, torch.where(past >= -0.03, 1, 0))
+
+
+def open_loop(checkpoint: str, data: str = f"data/headroom/{TASK}") -> list[str]:
+    """How well ``checkpoint`` fits its demonstrations, by phase: Markdown table rows.
+
+    The policy's first action of its chunk at every demo step (the recorded state and its
+    history, no rollout) against the demo's action there, as the L1 error per step in mm of
+    the TCP's position target and mrad of its rotation (:data:`ACTION_SCALE`), beside the
+    demos' own mean action magnitude: whether the policy has learnt the alignment at the
+    mouth at all, apart from where its own errors take it in closed loop.
+    """
+    from mpcot_rl.collectors.storage import load_demos
+    from mpcot_rl.data import _training_view
+    from mpcot_rl.policy import MPCoTPolicy
+
+    storage, meta = load_demos(data)
+    view = _training_view(storage, None)[:]
+    phase = open_loop_phase(view["observation", "state"])
+    policy = MPCoTPolicy.from_pretrained(checkpoint).eval()
+    obs = view.select(("observation", "state"), ("observation", "state_history")).clone()
+    obs.set_non_tensor(
+        "language_instruction", meta.get("instruction") or get_task(TASK).instruction
+    )
+    with torch.no_grad():
+        first = policy(obs)["vla_action", "chunk"][:, 0]
+    demo = view["action"]
+    err = (first - demo).abs() * 1000 * ACTION_SCALE  # mm / mrad per step
+    lines = []
+    for i, name in enumerate(OPEN_LOOP_PHASES):
+        m = phase == i
+        if not bool(m.any()):
+            continue
+        size = demo[m].abs() * 1000 * ACTION_SCALE
+        lines.append(
+            f"| {checkpoint} | {name} | {int(m.sum())} | {err[m, :3].mean():.2f} | "
+            f"{err[m, 3:6].mean():.2f} | {size[:, :3].mean():.2f} | {size[:, 3:6].mean():.2f} |"
+        )
+    return lines
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--quick", action="store_true")
@@ -262,7 +332,21 @@ def main(argv: list[str] | None = None) -> None:
         metavar="CKPT",
         help="print where these direct checkpoints stop on 30 validation seeds, then stop",
     )
+    parser.add_argument(
+        "--open-loop",
+        nargs="+",
+        metavar="CKPT",
+        help="print how these checkpoints fit the demos' actions by phase, then stop",
+    )
     args = parser.parse_args(argv)
+    if args.open_loop:
+        print(
+            "| checkpoint | phase | demo steps | position error (mm) | rotation error (mrad) "
+            "| demo position step (mm) | demo rotation step (mrad) |\n" + "|---" * 7 + "|"
+        )
+        for ckpt in args.open_loop:
+            print("\n".join(open_loop(ckpt)), flush=True)
+        return
     if args.validation_phases:
         for ckpt in args.validation_phases:
             print(validation_phases(ckpt), flush=True)

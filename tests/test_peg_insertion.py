@@ -34,20 +34,23 @@ def _peg_state(t: int) -> np.ndarray:
 
 def test_the_phase_reader_tells_each_way_an_episode_stops() -> None:
     peg = _script("peg_insertion")
-    s = _peg_state(3)
+    s = _peg_state(3)  # the mouth at x = 0.2 (hole centre 0.3, half length 0.1)
     assert peg.phase_of(s)["phase"] == "never lifted"
     s[1:, 27] = 0.08  # lifted 6 cm, the head far from the hole
     got = peg.phase_of(s)
     assert got["phase"] == "lifted, not aligned" and got["lift_cm"] == 6.0
-    assert got["offset_mm"] is None  # never within 10 cm of the mouth
-    s[2, 25], s[2, 26] = 0.15, 0.002  # head 5 cm short, 2 mm off the axis
+    assert got["offset_mm"] is None  # never within 3 cm of the mouth
+    s[2, 25], s[2, 26] = 0.08, 0.002  # head 2 cm short of the mouth, 2 mm off the axis
     got = peg.phase_of(s)
     assert got["phase"] == "aligned, not inserted" and got["offset_mm"] == 2.0
-    s[2, 26] = 0.005  # 5 mm off: outside the 3 mm clearance
+    assert got["depth_cm"] == -2.0
+    s[2, 26], s[2, 37] = 0.0, 0.085  # 5 mm off in z: outside the 3 mm clearance
     assert peg.phase_of(s)["phase"] == "lifted, not aligned"
-    s[2, 25], s[2, 26] = 0.19, 0.0  # head 1 cm short of the mouth (success needs -1.5 cm)
+    s[2, 25] = 0.15  # in the hole 5 cm (a state the walls allow only within the clearance)
     got = peg.phase_of(s)
-    assert got["phase"] == "inserted" and got["depth_cm"] == -1.0
+    assert got["phase"] == "aligned, not inserted" and got["depth_cm"] == 5.0
+    s[2, 25] = 0.19  # 9 cm in: the head 1 cm from the hole's centre (success needs -1.5 cm)
+    assert peg.phase_of(s)["phase"] == "inserted"
 
 
 def test_the_study_layout_uses_the_tasks_horizon_and_both_arms_cells() -> None:
