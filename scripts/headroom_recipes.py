@@ -239,7 +239,9 @@ def report(p: Plan) -> Path:
         best_file = run / "policy_best" / "eval.json"
         best = json.loads(best_file.read_text()) if best_file.exists() else None
         done = (run / "DONE").exists()
-        seconds = f"{json.loads((run / 'DONE').read_text())['seconds']:.0f}" if done else "running"
+        seconds = (
+            f"{json.loads((run / 'DONE').read_text())['seconds']:.0f}" if done else "not finished"
+        )
         if best is not None:
             k = round(best["success_once"] * best["episodes"])
             lo, hi = wilson_interval(k, best["episodes"])
