@@ -238,21 +238,44 @@ def report(lay: Layout, phases: list[dict] | None = None) -> None:
     )
 
 
-def validation_phases(checkpoint: str, episodes: int = 30) -> str:
+VALIDATION_PHASES = Path("outputs/peg_insertion/validation_phases.csv")
+"""Per-episode phases of ``--validation-phases`` (a cache: a checkpoint in it is not rolled out
+again)."""
+
+
+def validation_phases(checkpoint: str, episodes: int = 30, cache: Path = VALIDATION_PHASES) -> str:
     """One line: ``checkpoint``'s successes and phase counts on the first ``episodes``
-    validation seeds (5000+, the seeds its recipe was chosen on), with the median closest
-    offset of the peg head from the hole's axis at the mouth."""
+    validation seeds (5000+, the seeds its recipe was chosen on), how many of the episodes that
+    were not inserted had the head in the hole, and the median closest offset of the peg head
+    from the hole's axis at the mouth. Each episode's :func:`phase_of` goes to ``cache``."""
     from mpcot_rl.evaluation import checkpoint_trajectories
+    from mpcot_rl.metrics import read_rows_csv
     from mpcot_rl.seeds import VALIDATION_SEED_START
 
     seeds = list(range(VALIDATION_SEED_START, VALIDATION_SEED_START + episodes))
-    records, kept = checkpoint_trajectories(checkpoint, (0, 1), seeds, workers=1)
-    got = [phase_of(kept[r.seed]["observation", "state"].numpy()) for r in records]
+    rows = read_rows_csv(cache)
+    got = [r for r in rows if r["checkpoint"] == checkpoint and int(r["seed"]) in seeds]
+    if len(got) < len(seeds):
+        records, kept = checkpoint_trajectories(checkpoint, (0, 1), seeds, workers=1)
+        got = [
+            dict(
+                checkpoint=checkpoint,
+                seed=r.seed,
+                success_once=int(r.success_once),
+                **phase_of(kept[r.seed]["observation", "state"].numpy()),
+            )
+            for r in records
+        ]
+        rows = [r for r in rows if r["checkpoint"] != checkpoint] + got
+        cache.parent.mkdir(parents=True, exist_ok=True)
+        write_rows_csv(cache, rows, list(got[0]))
     counts = collections.Counter(g["phase"] for g in got)
-    offsets = [g["offset_mm"] for g in got if g["offset_mm"] is not None]
+    offsets = [float(g["offset_mm"]) for g in got if g["offset_mm"] not in (None, "")]
+    entered = sum(g["phase"] != PHASES[3] and float(g["depth_cm"]) > 0 for g in got)
     return (
-        f"{checkpoint}: {sum(r.success_once for r in records)}/{len(records)} successes; "
+        f"{checkpoint}: {sum(int(g['success_once']) for g in got)}/{len(got)} successes; "
         + ", ".join(f"{p} {counts.get(p, 0)}" for p in PHASES)
+        + f" (of those not inserted, {entered} had the head in the hole)"
         + (f"; median closest offset {np.median(offsets):.2f} mm" if offsets else "")
     )
 

@@ -121,3 +121,21 @@ def test_the_study_names_bad_arms_and_seeds() -> None:
             timeout=120,
         )
         assert got.returncode == 2 and message in got.stderr, (argv, got.stderr[-500:])
+
+
+def test_validation_phases_summarise_the_cached_episodes(tmp_path: Path) -> None:
+    """A checkpoint whose episodes are cached is summarised without a rollout; an episode that
+    was not inserted but had the head past the mouth is counted as in the hole."""
+    peg = _script("peg_insertion")
+    cache = tmp_path / "phases.csv"
+    cache.write_text(
+        "checkpoint,seed,success_once,phase,lift_cm,offset_mm,depth_cm\n"
+        'ck,5000,0,"lifted, not aligned",5.0,,-3.0\n'
+        'ck,5001,0,"aligned, not inserted",5.0,2.0,4.5\n'
+        "ck,5002,1,inserted,5.0,1.0,9.0\n"
+        'other,5000,0,"never lifted",0.0,,-20.0\n'
+    )
+    line = peg.validation_phases("ck", episodes=3, cache=cache)
+    assert line.startswith("ck: 1/3 successes; never lifted 0, lifted, not aligned 1, aligned")
+    assert "(of those not inserted, 1 had the head in the hole)" in line
+    assert line.endswith("median closest offset 1.50 mm")
