@@ -125,7 +125,9 @@ def phase_of(state: np.ndarray) -> dict:
     centre rose above its resting height (its half width); ``offset_mm``, the smallest
     lateral offset of the head from the axis (``max(|y|, |z|)``, the square hole's measure)
     while it was within 3 cm in front of the mouth or inside the hole; ``depth_cm``, the
-    farthest the head got past the mouth (negative: it never reached it). ``phase``: "never
+    farthest the head got past the mouth (negative: it never reached it); ``inside_cm``, the
+    farthest it got past the mouth inside the hole's cross-section (``None``: never in the
+    hole; the head may pass the mouth's plane beside the box). ``phase``: "never
     lifted" (under 1 cm), "lifted, not aligned" (never within the clearance of the axis in
     front of the mouth, never in the hole), "aligned, not inserted", "inserted".
 
@@ -164,6 +166,7 @@ def phase_of(state: np.ndarray) -> dict:
         lift_cm=round(100 * lift, 2),
         offset_mm=None if closest is None else round(1000 * closest, 1),
         depth_cm=round(100 * float(past.max()), 2),
+        inside_cm=round(100 * float(past[inside].max()), 2) if inside.any() else None,
     )
 
 
@@ -255,7 +258,7 @@ def validation_phases(checkpoint: str, episodes: int = 30, cache: Path = VALIDAT
     seeds = list(range(VALIDATION_SEED_START, VALIDATION_SEED_START + episodes))
     rows = read_rows_csv(cache)
     got = [r for r in rows if r["checkpoint"] == checkpoint and int(r["seed"]) in seeds]
-    if len(got) < len(seeds):
+    if len(got) < len(seeds) or any("inside_cm" not in r for r in got):
         records, kept = checkpoint_trajectories(checkpoint, (0, 1), seeds, workers=1)
         got = [
             dict(
@@ -271,7 +274,7 @@ def validation_phases(checkpoint: str, episodes: int = 30, cache: Path = VALIDAT
         write_rows_csv(cache, rows, list(got[0]))
     counts = collections.Counter(g["phase"] for g in got)
     offsets = [float(g["offset_mm"]) for g in got if g["offset_mm"] not in (None, "")]
-    entered = sum(g["phase"] != PHASES[3] and float(g["depth_cm"]) > 0 for g in got)
+    entered = sum(g["phase"] != PHASES[3] and g["inside_cm"] not in (None, "") for g in got)
     return (
         f"{checkpoint}: {sum(int(g['success_once']) for g in got)}/{len(got)} successes; "
         + ", ".join(f"{p} {counts.get(p, 0)}" for p in PHASES)

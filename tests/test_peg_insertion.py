@@ -43,12 +43,13 @@ def test_the_phase_reader_tells_each_way_an_episode_stops() -> None:
     s[2, 25], s[2, 26] = 0.08, 0.002  # head 2 cm short of the mouth, 2 mm off the axis
     got = peg.phase_of(s)
     assert got["phase"] == "aligned, not inserted" and got["offset_mm"] == 2.0
-    assert got["depth_cm"] == -2.0
+    assert got["depth_cm"] == -2.0 and got["inside_cm"] is None
     s[2, 26], s[2, 37] = 0.0, 0.085  # 5 mm off in z: outside the 3 mm clearance
     assert peg.phase_of(s)["phase"] == "lifted, not aligned"
     s[2, 25] = 0.15  # in the hole 5 cm (a state the walls allow only within the clearance)
     got = peg.phase_of(s)
     assert got["phase"] == "aligned, not inserted" and got["depth_cm"] == 5.0
+    assert got["inside_cm"] == 5.0
     s[2, 25] = 0.19  # 9 cm in: the head 1 cm from the hole's centre (success needs -1.5 cm)
     assert peg.phase_of(s)["phase"] == "inserted"
 
@@ -129,11 +130,11 @@ def test_validation_phases_summarise_the_cached_episodes(tmp_path: Path) -> None
     peg = _script("peg_insertion")
     cache = tmp_path / "phases.csv"
     cache.write_text(
-        "checkpoint,seed,success_once,phase,lift_cm,offset_mm,depth_cm\n"
-        'ck,5000,0,"lifted, not aligned",5.0,,-3.0\n'
-        'ck,5001,0,"aligned, not inserted",5.0,2.0,4.5\n'
-        "ck,5002,1,inserted,5.0,1.0,9.0\n"
-        'other,5000,0,"never lifted",0.0,,-20.0\n'
+        "checkpoint,seed,success_once,phase,lift_cm,offset_mm,depth_cm,inside_cm\n"
+        'ck,5000,0,"lifted, not aligned",5.0,,3.0,\n'  # past the mouth's plane, beside the box
+        'ck,5001,0,"aligned, not inserted",5.0,2.0,4.5,4.5\n'
+        "ck,5002,1,inserted,5.0,1.0,9.0,9.0\n"
+        'other,5000,0,"never lifted",0.0,,-20.0,\n'
     )
     line = peg.validation_phases("ck", episodes=3, cache=cache)
     assert line.startswith("ck: 1/3 successes; never lifted 0, lifted, not aligned 1, aligned")
