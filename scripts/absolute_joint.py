@@ -62,6 +62,9 @@ INTERFACES = (
     "joint_res_rel_h8",
     "joint_res_ik_h8",
 )
+PAIRS = (("joint_res_ik_h8", "joint_res_h8"),)
+"""Joint interfaces compared with each other on the same seeds (beside each against delta-EE):
+the joint-space offsets against the same residual policy without them."""
 DEFAULT_STEPS = 3000  # experiment=tiny_cpu's optim.steps
 COLUMNS = (
     "task",
@@ -304,6 +307,19 @@ def report(p: Plan, seeds: list[int]) -> str:
         regen += f" --interfaces {','.join(present)}"
     if p.steps != DEFAULT_STEPS:
         regen += f" --steps {p.steps}"
+    paired = []
+    for a, b in PAIRS:
+        both = [s for s in seeds if (a, s) in outcomes and (b, s) in outcomes]
+        if both:
+            per_seed = "; ".join(
+                f"seed {s}: {mcnemar_text(outcomes[a, s], outcomes[b, s])}" for s in both
+            )
+            pooled_ab = mcnemar_text(
+                [x for s in both for x in outcomes[a, s]], [x for s in both for x in outcomes[b, s]]
+            )
+            paired.append(
+                f"- {a} / {b} (only {a} / only {b} solved): {per_seed}; pooled {pooled_ab}"
+            )
     md = [
         f"# Absolute joint targets vs the delta-EE recipe: {p.task} from {p.demos} demos"
         + (f", {p.steps} training steps" if p.steps != DEFAULT_STEPS else ""),
@@ -328,6 +344,9 @@ def report(p: Plan, seeds: list[int]) -> str:
         *pooled,
         "",
     ]
+    if paired:
+        md += ["Paired tests between joint interfaces (same evaluation seeds, exact McNemar):", ""]
+        md += [*paired, ""]
     text = "\n".join(md)
     atomic_write_text(p.report_dir / f"{p.report_name}.md", text)
     return text
