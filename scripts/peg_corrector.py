@@ -1,0 +1,194 @@
+"""A memoryless insertion expert for PegInsertionSide, and the ceiling it gives a policy (issue 9).
+
+Session 27 found that the direct PegInsertionSide policies fit the motion-planned demos to a
+fraction of a millimetre per step on the demos' own states, and fail in closed loop at the
+hole's mouth: they never line the peg up with the hole in front of it, or line it up and do not
+push it in (``scripts/peg_insertion.py --validation-phases``). Demos with corrections in them
+(DAgger's labels on the policy's own states) need an expert that can act from any state with
+the peg in the hand; ManiSkill's motion planner plans from a fresh grasp. This is that expert,
+in the demos' ``pd_ee_delta_pose`` actions, read from the raw 43-D state alone:
+
+- the grasp is whatever the hand holds now: the TCP -> peg transform of the current state;
+- the target pose of the peg: its axis on the hole's axis and its head ``STANDOFF`` in front
+  of the mouth, until the head is within ``LATERAL_TOL`` of the axis there, the axis within
+  ``ANGLE_TOL`` of the hole's, or the head is already in the hole; then the head at the hole's
+  centre (1.5 cm past ManiSkill's success depth), still on the axis;
+- the TCP's target is the peg's target through the grasp; the action moves it there, at most
+  ``MAX_STEP`` m and ``MAX_TURN`` rad per control step, gripper closed.
+
+``ceiling`` rolls a checkpoint out on validation seeds alone and with the expert taking over
+once the peg is lifted and its head within ``TAKEOVER`` of the mouth (latched until the
+episode ends): how much of the policy's failure at the hole the expert recovers, and a check of
+the expert itself before any of its labels are trained on.
+
+Usage::
+
+    nice .venv/bin/python scripts/peg_corrector.py ceiling \\
+        outputs/headroom/runs/PegInsertionSide-100/design-l1_hole_noise0-s0/policy_best \\
+        --episodes 30
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import sys
+from pathlib import Path
+
+import torch
+
+from mpcot_rl.envs.tasks import peg_in_hole_frame
+
+_TCP_P, _TCP_Q = slice(18, 21), slice(21, 25)
+_PEG_P, _PEG_Q = slice(25, 28), slice(28, 32)
+_HOLE_P, _HOLE_Q = slice(35, 38), slice(38, 42)
+STANDOFF = 0.01
+"""How far in front of the mouth the head is lined up before the push, metres."""
+LATERAL_TOL, ANGLE_TOL = 0.002, 0.01
+"""Lined up: the head within 2 mm of the axis (the clearance is 3 mm) and the axis within
+0.01 rad of the hole's (3 mm clearance over a 10 cm half length is 0.03 rad)."""
+GAIN = 3.0
+"""The TCP is commanded ``GAIN`` times its pose error (then clipped to :data:`MAX_STEP`,
+:data:`MAX_TURN`): the controller's target is the current pose plus the action, and with a
+gain of 1 the arm settled 1-2.4 mm short of its target in front of the mouth (two validation
+episodes, first version)."""
+MAX_STEP, MAX_TURN = 0.01, 0.05
+"""The largest TCP move per control step: 1 cm and 0.05 rad (half the controller's bound)."""
+TAKEOVER = 0.10
+"""``ceiling``: the expert takes over once the lifted peg's head is this close to the mouth."""
+SCALE = 0.1
+"""``pd_ee_delta_pose``: an action of 1 is 0.1 m or 0.1 rad."""
+ROT_SIGN = -1.0
+"""The controller turns the TCP about the world axis by minus the rotation action (measured on
+ManiSkill 3's Panda: +0.5 on an axis for three steps turned the TCP by -0.059 rad about that
+world axis); ``test_peg_corrector`` checks it on the real controller."""
+
+
+def insertion_action(state: torch.Tensor) -> torch.Tensor:
+    """The expert's ``pd_ee_delta_pose`` action ``[..., 7]`` for raw states ``[..., 43]``.
+
+    Example:
+        >>> s = torch.zeros(43); s[21] = s[28] = s[38] = 1.0    # identity orientations
+        >>> s[32], s[33], s[42] = 0.1, 0.02, 0.023              # half length, widths
+        >>> s[35] = 0.5; s[25] = s[18] = 0.25                  # head 5 cm short of the mouth
+        >>> [round(v, 3) + 0.0 for v in insertion_action(s).tolist()]  # 1 cm on, closed
+        [0.1, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0]
+    """
+    from mani_skill.utils.geometry.rotation_conversions import (
+        matrix_to_axis_angle,
+        quaternion_apply,
+        quaternion_invert,
+        quaternion_multiply,
+        quaternion_to_matrix,
+    )
+
+    s = state.float()
+    half = s[..., 32:33]
+    local = peg_in_hole_frame(s)
+    head, axis = local[..., :3], local[..., 3:6]
+    lateral = head[..., 1:].abs().amax(-1, keepdim=True)
+    angle = torch.arccos(axis[..., :1].clamp(-1.0, 1.0))
+    inside = (head[..., :1] >= -half) & (lateral <= s[..., 42:43])
+    lined_up = (lateral <= LATERAL_TOL) & (angle <= ANGLE_TOL) & (head[..., :1] >= -half - 0.02)
+    push = inside | lined_up
+    # the head's target in the hole's frame: in front of the mouth, or at the hole's centre
+    x = torch.where(push, torch.zeros_like(half), -half - STANDOFF)
+    q_hole = s[..., _HOLE_Q]
+    centre = torch.cat([x - half, torch.zeros_like(x), torch.zeros_like(x)], dim=-1)
+    peg_p = s[..., _HOLE_P] + quaternion_apply(q_hole, centre)  # the peg's target, world
+    peg_q = q_hole
+    # the grasp: the TCP in the peg's frame now, carried to the peg's target
+    q_peg_inv = quaternion_invert(s[..., _PEG_Q])
+    grasp_p = quaternion_apply(q_peg_inv, s[..., _TCP_P] - s[..., _PEG_P])
+    grasp_q = quaternion_multiply(q_peg_inv, s[..., _TCP_Q])
+    tcp_p = peg_p + quaternion_apply(peg_q, grasp_p)
+    tcp_q = quaternion_multiply(peg_q, grasp_q)
+    move = GAIN * (tcp_p - s[..., _TCP_P])
+    move = move * (MAX_STEP / move.norm(dim=-1, keepdim=True).clamp_min(1e-9)).clamp(max=1.0)
+    turn_m = quaternion_to_matrix(tcp_q) @ quaternion_to_matrix(s[..., _TCP_Q]).transpose(-1, -2)
+    turn = GAIN * matrix_to_axis_angle(turn_m)  # world frame
+    turn = turn * (MAX_TURN / turn.norm(dim=-1, keepdim=True).clamp_min(1e-9)).clamp(max=1.0)
+    grip = torch.full_like(half, -1.0)
+    return torch.cat([move / SCALE, ROT_SIGN * turn / SCALE, grip], dim=-1)
+
+
+def takes_over(state: torch.Tensor) -> torch.Tensor:
+    """``[..., 1]``: the peg lifted (over 2 cm above its resting height) and its head within
+    :data:`TAKEOVER` in front of the mouth, or past it."""
+    local = peg_in_hole_frame(state.float())
+    past = local[..., :1] + state[..., 32:33]
+    lifted = (state[..., 27:28] - state[..., 33:34]) > 0.02
+    return lifted & (past >= -TAKEOVER)
+
+
+class InsertionExpertActor(torch.nn.Module):
+    """The checkpoint's chunked actor until :func:`takes_over`, :func:`insertion_action` from
+    then on (latched until the episode ends)."""
+
+    def __init__(self, actor: torch.nn.Module) -> None:
+        super().__init__()
+        self.actor = actor
+        self.latched: torch.Tensor | None = None
+
+    def forward(self, tensordict):
+        tensordict = self.actor(tensordict)  # the policy's chunk queue runs on regardless
+        state = tensordict["observation", "state"]
+        now = takes_over(state)
+        start = tensordict.get("is_init", torch.zeros_like(now)).reshape(now.shape)
+        if self.latched is None or self.latched.shape != now.shape:
+            self.latched = torch.zeros_like(now)
+        self.latched = (self.latched & ~start) | now
+        action = tensordict["action"]
+        expert = insertion_action(state).to(action)
+        tensordict["action"] = torch.where(self.latched, expert, action)
+        return tensordict
+
+
+def _expert_actor(path: str) -> torch.nn.Module:
+    from mpcot_rl.evaluation import _checkpoint_actor
+
+    return InsertionExpertActor(_checkpoint_actor(path, (0, 1), None))
+
+
+def ceiling(checkpoint: str, episodes: int) -> str:
+    """One line per arm: ``checkpoint`` alone and with the expert, on the first ``episodes``
+    validation seeds, with the exact McNemar test on the pairs."""
+    from mpcot_rl.evaluation import checkpoint_trajectories
+    from mpcot_rl.metrics import mcnemar_text
+    from mpcot_rl.seeds import VALIDATION_SEED_START
+
+    seeds = list(range(VALIDATION_SEED_START, VALIDATION_SEED_START + episodes))
+    got = {}
+    for arm, factory in (
+        ("policy", None),
+        ("policy + expert", functools.partial(_expert_actor, checkpoint)),
+    ):
+        records, _ = checkpoint_trajectories(
+            checkpoint, (0, 1), seeds, actor_factory=factory, keep=lambda seed: False
+        )
+        got[arm] = [int(r.success_once) for r in sorted(records, key=lambda r: r.seed)]
+    a, b = got["policy"], got["policy + expert"]
+    return (
+        f"{checkpoint}: policy {sum(a)}/{len(a)}, policy + expert {sum(b)}/{len(b)} "
+        f"(only policy / only with the expert: {mcnemar_text(a, b)})"
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    c = sub.add_parser("ceiling", help="a checkpoint alone and with the expert (validation)")
+    c.add_argument("checkpoints", nargs="+")
+    c.add_argument("--episodes", type=int, default=30)
+    args = parser.parse_args(argv)
+    if args.episodes < 1:
+        parser.error(f"--episodes must be >= 1, got {args.episodes}")
+    for ckpt in args.checkpoints:
+        if not Path(ckpt).is_dir():
+            parser.error(f"no checkpoint folder at {ckpt}")
+        print(ceiling(ckpt, args.episodes), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,98 @@
+"""The PegInsertionSide insertion expert (``scripts/peg_corrector.py``): its rotation sign on the
+real controller, its two targets, and the latch of the actor that hands over to it."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+
+SCRIPTS = Path(__file__).resolve().parents[1] / "scripts"
+
+
+def _corrector():
+    spec = importlib.util.spec_from_file_location("peg_corrector", SCRIPTS / "peg_corrector.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _lined_up_state() -> torch.Tensor:
+    """The peg held level on the hole's axis, its head ``STANDOFF`` in front of the mouth."""
+    s = torch.zeros(43)
+    s[21] = s[28] = s[38] = 1.0  # identity orientations
+    s[32], s[33], s[42] = 0.1, 0.02, 0.023  # half length, half width, hole half width
+    s[35:38] = torch.tensor([0.5, 0.0, 0.1])  # the hole's centre: mouth at x = 0.4
+    s[25:28] = torch.tensor([0.29, 0.0, 0.1])  # peg centre: head at 0.39, 1 cm short
+    s[18:21] = s[25:28]  # the TCP on the peg's centre
+    return s
+
+
+def test_the_rotation_sign_matches_the_real_controller() -> None:
+    import gymnasium as gym
+    import mani_skill.envs  # noqa: F401  (registers the tasks)
+    from mani_skill.utils.geometry.rotation_conversions import (
+        matrix_to_axis_angle,
+        quaternion_to_matrix,
+    )
+
+    pc = _corrector()
+    env = gym.make("PegInsertionSide-v1", obs_mode="state", control_mode="pd_ee_delta_pose")
+    try:
+        env.reset(seed=2)
+        tcp = env.unwrapped.agent.tcp
+        before = quaternion_to_matrix(tcp.pose.q[0])
+        action = np.zeros(7, dtype=np.float32)
+        action[5], action[6] = pc.ROT_SIGN * 0.5, 1.0  # meant: +z in the world
+        for _ in range(3):
+            env.step(action)
+        turned = matrix_to_axis_angle(quaternion_to_matrix(tcp.pose.q[0]) @ before.T)
+    finally:
+        env.close()
+    assert float(turned[2]) > 0.03 and float(turned[:2].abs().max()) < 0.01, turned
+
+
+def test_the_expert_lines_up_first_and_pushes_once_lined_up() -> None:
+    pc = _corrector()
+    s = _lined_up_state()
+    push = pc.insertion_action(s)
+    assert push[0] > 0.09 and push[1:6].abs().max() < 1e-6 and push[6] == -1.0  # straight in
+    off = s.clone()
+    off[26] = off[19] = 0.005  # 5 mm off the axis in y: outside the tolerance
+    line_up = pc.insertion_action(off)
+    assert line_up[1] < -0.05 and abs(float(line_up[0])) < 0.01  # back onto the axis first
+    tilted = s.clone()
+    tilted[28:32] = torch.tensor([np.cos(0.05), 0.0, 0.0, np.sin(0.05)])  # 0.1 rad yaw
+    tilted[21:25] = tilted[28:32]
+    assert abs(float(pc.insertion_action(tilted)[5])) > 0.1  # turns before it pushes
+
+
+def test_the_actor_hands_over_once_and_stays_handed_over() -> None:
+    pc = _corrector()
+
+    class Zero(torch.nn.Module):
+        def forward(self, td):
+            td["action"] = torch.zeros(td.batch_size[0], 7)
+            return td
+
+    actor = pc.InsertionExpertActor(Zero())
+    far = _lined_up_state()
+    far[25] = far[18] = 0.1  # the head 20 cm short of the mouth: the policy acts
+    near = _lined_up_state()
+    near[27] = near[20] = 0.1  # lifted (its half width is 0.02, so 8 cm up)
+    far[27] = far[20] = 0.1
+
+    def step(state: torch.Tensor, init: bool = False) -> torch.Tensor:
+        td = TensorDict(
+            {"observation": {"state": state[None]}, "is_init": torch.tensor([[init]])},
+            batch_size=[1],
+        )
+        return actor(td)["action"][0]
+
+    assert step(far, init=True).abs().max() == 0
+    assert step(near)[0] > 0.05  # handed over: the expert's push
+    assert step(far)[0] > 0.05  # latched: still the expert
+    assert step(far, init=True).abs().max() == 0  # a new episode: the policy again
