@@ -28,6 +28,9 @@ action head and the width:
   position in the hole's frame has a standard deviation of 4-15 cm per axis over the 100
   demos, so 0.1 is 0.4-1.5 cm of noise against the hole's 3 mm clearance (PickCube's goal
   tolerance is 2.5 cm).
+- ``l1_hole_dagger``: ``l1_hole_noise0`` with the insertion expert's corrections added
+  (``data.extra_paths``: ``scripts/peg_corrector.py collect`` on ``l1_hole_noise0``'s best
+  checkpoint, 100 training-range seeds; every batch holds a share of each set by step count);
 - ``l1_hole_long``: ``l1_hole_noise0`` trained for 30000 steps (learning-rate decay over the
   same length), validated every 5000 (session 27: the 6000-step runs are cheap to train, 60
   steps/s, and ManiSkill's diffusion-policy baseline trains far longer than 6000 steps).
@@ -74,6 +77,8 @@ INPUT_NOISE = 0.1
 """The training-time input noise (std on the standardised input) unless a candidate sets its
 own ``policy.input_noise``."""
 INPUT_NOISE_OVERRIDE = f"policy.input_noise={INPUT_NOISE}"
+PEG_DAGGER = "data/peg_dagger/PegInsertionSide"
+"""``scripts/peg_corrector.py collect``'s intervention data (``l1_hole_dagger``)."""
 CANDIDATES: dict[str, tuple[str, ...]] = {
     "l1": ("policy.head=l1",),
     "flow": ("policy.head=flow",),
@@ -96,6 +101,12 @@ CANDIDATES: dict[str, tuple[str, ...]] = {
         "policy.head=l1",
         "policy.state_features=peginsertion_hole",
         "policy.input_noise=0.02",
+    ),
+    "l1_hole_dagger": (
+        "policy.head=l1",
+        "policy.state_features=peginsertion_hole",
+        "policy.input_noise=0.0",
+        f"data.extra_paths=[{PEG_DAGGER}]",
     ),
     "l1_hole_long": (
         "policy.head=l1",

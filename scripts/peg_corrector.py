@@ -19,13 +19,19 @@ in the demos' ``pd_ee_delta_pose`` actions, read from the raw 43-D state alone:
 ``ceiling`` rolls a checkpoint out on validation seeds alone and with the expert taking over
 once the peg is lifted and its head within ``TAKEOVER`` of the mouth (latched until the
 episode ends): how much of the policy's failure at the hole the expert recovers, and a check of
-the expert itself before any of its labels are trained on.
+the expert itself before any of its labels are trained on. ``collect`` rolls the same hybrid out
+on training-range seeds (1000+) and writes the expert's successful segments as a demo set
+(HG-DAgger's intervention data), for ``data.extra_paths`` (``headroom_recipes.py``'s
+``l1_hole_dagger`` candidate).
 
 Usage::
 
     nice .venv/bin/python scripts/peg_corrector.py ceiling \\
         outputs/headroom/runs/PegInsertionSide-100/design-l1_hole_noise0-s0/policy_best \\
         --episodes 30
+    nice .venv/bin/python scripts/peg_corrector.py collect \\
+        outputs/headroom/runs/PegInsertionSide-100/design-l1_hole_noise0-s0/policy_best \\
+        --episodes 100 --out data/peg_dagger/PegInsertionSide
 """
 
 from __future__ import annotations
@@ -174,15 +180,148 @@ def ceiling(checkpoint: str, episodes: int) -> str:
     )
 
 
+TAIL = 5
+"""``collect``: steps kept after an expert segment's first success."""
+SEED_START = 1000
+"""``collect``: rollout seeds start here, in the training range (never validation 5000+ or
+evaluation 10000+)."""
+
+
+def expert_segment(takeover: torch.Tensor, success: torch.Tensor) -> tuple[int, int] | None:
+    """``[start, end)`` of the expert's part of one hybrid episode: from the first step it
+    acts to its first success plus :data:`TAIL`; ``None`` if it never acted or never succeeded
+    (a failed correction is no demonstration).
+
+    Examples:
+        >>> t = torch.arange(50) >= 10
+        >>> expert_segment(t, torch.arange(50) >= 30)
+        (10, 36)
+        >>> expert_segment(t, torch.zeros(50, dtype=torch.bool)) is None
+        True
+    """
+    acted = takeover.nonzero().reshape(-1)
+    won = success.nonzero().reshape(-1)
+    if acted.numel() == 0 or won.numel() == 0 or int(won[0]) < int(acted[0]):
+        return None
+    return int(acted[0]), min(int(success.numel()), int(won[0]) + 1 + TAIL)
+
+
+def collect(checkpoint: str, episodes: int, out: Path, seed_start: int = SEED_START) -> dict:
+    """Roll ``checkpoint`` out with the expert taking over (training-range seeds) and write the
+    expert's successful segments as a demo set at ``out`` (HG-DAgger's intervention data: the
+    states where the expert takes over are the policy's own, the actions from there on the
+    expert's, executed, so every chunk is one the expert carried out)."""
+    from tensordict import NonTensorStack, TensorDict
+
+    from mpcot_rl.collectors.storage import environment_versions, write_demo_set
+    from mpcot_rl.envs import get_task
+    from mpcot_rl.evaluation import checkpoint_trajectories
+    from mpcot_rl.seeds import VALIDATION_SEED_START
+
+    if seed_start < 0 or seed_start + episodes > VALIDATION_SEED_START:
+        raise ValueError(
+            f"rollout seeds {seed_start}..{seed_start + episodes - 1} must stay in the training "
+            f"range [0, {VALIDATION_SEED_START}): validation and evaluation seeds only choose "
+            "and report"
+        )
+    spec = get_task("PegInsertionSide")
+    seeds = list(range(seed_start, seed_start + episodes))
+    records, kept = checkpoint_trajectories(
+        checkpoint, (0, 1), seeds, actor_factory=functools.partial(_expert_actor, checkpoint)
+    )
+    parts, lengths = [], []
+    for seed in seeds:
+        traj = kept[seed]
+        state = traj["observation", "state"].reshape(traj.shape[0], -1)
+        success = traj["next", "success"].reshape(-1).bool()
+        # the actor latches, so the expert acts from the first step it takes over
+        seg = expert_segment(takes_over(state)[:, 0], success)
+        if seg is None:
+            continue
+        a, b = seg
+        n = b - a
+        last = torch.zeros(n, 1, dtype=torch.bool)
+        last[-1] = True
+        part = TensorDict(
+            {
+                "frame": torch.arange(n, dtype=torch.int64),
+                "seed": torch.full((n,), seed, dtype=torch.int64),
+                "episode": torch.full((n,), len(parts), dtype=torch.int64),
+                "action": traj["action"].reshape(traj.shape[0], -1)[a:b].float().clone(),
+                "is_init": torch.arange(n)[:, None] == 0,
+                "observation": {"state": state[a:b].clone()},
+                "next": {
+                    "reward": traj["next", "reward"].reshape(-1, 1)[a:b].float(),
+                    "success": traj["next", "success"].reshape(-1, 1)[a:b].bool(),
+                    "terminated": last.clone(),
+                    "truncated": torch.zeros(n, 1, dtype=torch.bool),
+                    "done": last.clone(),
+                },
+            },
+            batch_size=[n],
+        )
+        part.set("language_instruction", NonTensorStack.from_list([spec.instruction] * n))
+        parts.append(part)
+        lengths.append(n)
+    if not parts:
+        raise RuntimeError(f"the expert completed no episode of {len(seeds)} from {checkpoint}")
+    meta = {
+        "source": "peg_corrector",
+        "task": spec.name,
+        "env_id": spec.env_id,
+        "control_mode": "pd_ee_delta_pose",
+        "obs_mode": "state",
+        "instruction": spec.instruction,
+        "num_episodes": len(parts),
+        "rollout_seeds": seeds,
+        "checkpoint": checkpoint,
+        "policy_successes": sum(int(r.success_once) for r in records),
+        "expert": {
+            "standoff": STANDOFF,
+            "lateral_tol": LATERAL_TOL,
+            "angle_tol": ANGLE_TOL,
+            "gain": GAIN,
+            "max_step": MAX_STEP,
+            "max_turn": MAX_TURN,
+            "takeover": TAKEOVER,
+            "tail": TAIL,
+        },
+        "episode_length": {
+            "mean": sum(lengths) / len(lengths),
+            "min": min(lengths),
+            "max": max(lengths),
+        },
+        "note": "states up to the takeover are the policy's; actions from there on the "
+        "insertion expert's, executed; only the segments that ended in success",
+        "versions": environment_versions(),
+    }
+    write_demo_set(out, torch.cat(parts), meta)
+    print(f"{out}: {len(parts)} expert segments of {len(seeds)} rollouts", flush=True)
+    return meta
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
     c = sub.add_parser("ceiling", help="a checkpoint alone and with the expert (validation)")
     c.add_argument("checkpoints", nargs="+")
     c.add_argument("--episodes", type=int, default=30)
+    k = sub.add_parser("collect", help="the expert's segments from a checkpoint's rollouts")
+    k.add_argument("checkpoint")
+    k.add_argument("--episodes", type=int, default=100)
+    k.add_argument("--seed-start", type=int, default=SEED_START)
+    k.add_argument("--out", type=Path, required=True)
     args = parser.parse_args(argv)
     if args.episodes < 1:
         parser.error(f"--episodes must be >= 1, got {args.episodes}")
+    if args.command == "collect":
+        if not Path(args.checkpoint).is_dir():
+            parser.error(f"no checkpoint folder at {args.checkpoint}")
+        try:
+            collect(args.checkpoint, args.episodes, args.out, args.seed_start)
+        except ValueError as err:
+            parser.error(str(err))
+        return 0
     for ckpt in args.checkpoints:
         if not Path(ckpt).is_dir():
             parser.error(f"no checkpoint folder at {ckpt}")
