@@ -96,3 +96,13 @@ def test_the_actor_hands_over_once_and_stays_handed_over() -> None:
     assert step(near)[0] > 0.05  # handed over: the expert's push
     assert step(far)[0] > 0.05  # latched: still the expert
     assert step(far, init=True).abs().max() == 0  # a new episode: the policy again
+
+
+def test_collect_refuses_seeds_outside_the_training_range(tmp_path: Path) -> None:
+    import pytest
+
+    pc = _corrector()
+    with pytest.raises(ValueError, match=r"must stay in the training range \[0, 5000\)"):
+        pc.collect("unused", 10, tmp_path / "set", seed_start=4995)
+    segment = pc.expert_segment(torch.arange(20) >= 4, torch.arange(20) >= 2)
+    assert segment is None  # a success before the expert acted is none of its doing
