@@ -275,7 +275,7 @@ def collect(checkpoint: str, episodes: int, out: Path, seed_start: int = SEED_ST
         "num_episodes": len(parts),
         "rollout_seeds": seeds,
         "checkpoint": checkpoint,
-        "policy_successes": sum(int(r.success_once) for r in records),
+        "hybrid_successes": sum(int(r.success_once) for r in records),  # policy + expert
         "expert": {
             "standoff": STANDOFF,
             "lateral_tol": LATERAL_TOL,
