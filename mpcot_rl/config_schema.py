@@ -118,6 +118,8 @@ class DataNode:
     drop_noops: bool = False  # drop steps with no motion and an unchanged gripper (OpenVLA's)
     # more demo sets (other tasks) for one multi-task policy; each keeps its own instruction
     extra_paths: list[str] = dataclasses.field(default_factory=list)
+    # first N episodes of each extra_paths set; None: data.max_episodes, the same N as data.path
+    extra_max_episodes: Optional[int] = None  # noqa: UP045
 
 
 @dataclasses.dataclass

@@ -506,8 +506,15 @@ class TrainingComponents:
     tasks: list[dict[str, Any]] | None = None  # a multi-task run's sets (task, instruction)
 
 
-def _open_demo_set(cfg: DictConfig, path: str) -> tuple[Any, dict[str, Any], list, list]:
-    """One demo set: its storage, metadata and train / validation episodes (checked)."""
+def _open_demo_set(
+    cfg: DictConfig, path: str, extra: bool = False
+) -> tuple[Any, dict[str, Any], list, list]:
+    """One demo set: its storage, metadata and train / validation episodes (checked).
+
+    The first ``data.max_episodes`` episodes of ``data.path``; of an ``extra`` set (one of
+    ``data.extra_paths``) the first ``data.extra_max_episodes``, or ``data.max_episodes`` when
+    that is null.
+    """
     from mpcot_rl.collectors.storage import load_demos
 
     storage, meta = load_demos(path)
@@ -517,12 +524,14 @@ def _open_demo_set(cfg: DictConfig, path: str) -> tuple[Any, dict[str, Any], lis
             f"but task {cfg.task.name} trains with {cfg.task.control_mode!r}"
         )
     num_episodes = int(meta.get("num_episodes") or int(storage[:]["episode"].max()) + 1)
-    limit = cfg.data.max_episodes
+    own = cfg.data.get("extra_max_episodes") if extra else None
+    name = "data.extra_max_episodes" if own is not None else "data.max_episodes"
+    limit = own if own is not None else cfg.data.max_episodes
     if limit is not None:
         if int(limit) < 2:
-            raise ValueError(f"data.max_episodes must be >= 2 or null, got {limit}")
+            raise ValueError(f"{name} must be >= 2 or null, got {limit}")
         if int(limit) > num_episodes:
-            raise ValueError(f"data.max_episodes={limit} but {path} holds {num_episodes} episodes")
+            raise ValueError(f"{name}={limit} but {path} holds {num_episodes} episodes")
         num_episodes = int(limit)  # the first N demonstrations (nested low-data subsets)
     train_eps, val_eps = split_episodes(num_episodes, float(cfg.data.val_fraction), int(cfg.seed))
     return storage, meta, train_eps, val_eps
@@ -615,7 +624,7 @@ def build_components(cfg: DictConfig, device: torch.device) -> TrainingComponent
         trim_after_success=cfg.data.trim_after_success,
         drop_noops=bool(cfg.data.drop_noops),
     )
-    sets = [_open_demo_set(cfg, path) for path in paths]
+    sets = [_open_demo_set(cfg, path, extra=i > 0) for i, path in enumerate(paths)]
     if len(sets) == 1:
         storage, meta, train_eps, val_eps = sets[0]
         batch = int(cfg.optim.batch_size)

@@ -30,7 +30,9 @@ action head and the width:
   tolerance is 2.5 cm).
 - ``l1_hole_dagger``: ``l1_hole_noise0`` with the insertion expert's corrections added
   (``data.extra_paths``: ``scripts/peg_corrector.py collect`` on ``l1_hole_noise0``'s best
-  checkpoint, 100 training-range seeds; every batch holds a share of each set by step count);
+  checkpoint, 100 training-range seeds, which gave 53 successful expert segments: the first
+  50 are used, ``data.extra_max_episodes=50``; every batch holds a share of each set by step
+  count);
 - ``l1_hole_long``: ``l1_hole_noise0`` trained for 30000 steps (learning-rate decay over the
   same length), validated every 5000 (session 27: the 6000-step runs are cheap to train, 60
   steps/s, and ManiSkill's diffusion-policy baseline trains far longer than 6000 steps).
@@ -107,6 +109,7 @@ CANDIDATES: dict[str, tuple[str, ...]] = {
         "policy.state_features=peginsertion_hole",
         "policy.input_noise=0.0",
         f"data.extra_paths=[{PEG_DAGGER}]",
+        "data.extra_max_episodes=50",
     ),
     "l1_hole_long": (
         "policy.head=l1",

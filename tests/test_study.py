@@ -229,6 +229,27 @@ def test_training_with_wta_logs_its_terms_and_uses_only_the_first_demos(tiny_run
     )
     with pytest.raises(ValueError, match=r"data\.max_episodes=99 but .* holds 8 episodes"):
         training.build_components(cfg, torch.device("cpu"))
+    # an extra set takes data.max_episodes unless data.extra_max_episodes says otherwise
+    demos = tiny_run.parent / "demos"
+    base = [
+        "experiment=tiny_cpu",
+        f"data.path={demos}",
+        f"data.extra_paths=[{demos}]",
+        f"out_dir={tiny_run}_x",
+        "data.max_episodes=6",
+    ]
+    _, _, train_eps, val_eps = training._open_demo_set(
+        training.load_config(base), str(demos), extra=True
+    )
+    assert len(train_eps) + len(val_eps) == 6
+    cfg = training.load_config([*base, "data.extra_max_episodes=4"])
+    _, _, train_eps, val_eps = training._open_demo_set(cfg, str(demos), extra=True)
+    assert len(train_eps) + len(val_eps) == 4
+    _, _, train_eps, val_eps = training._open_demo_set(cfg, str(demos))  # data.path: 6
+    assert len(train_eps) + len(val_eps) == 6
+    cfg = training.load_config([*base, "data.extra_max_episodes=9"])
+    with pytest.raises(ValueError, match=r"data\.extra_max_episodes=9 but .* holds 8 episodes"):
+        training.build_components(cfg, torch.device("cpu"))
 
 
 def test_demo_path_statistics_on_a_trained_run(tiny_run) -> None:
