@@ -300,6 +300,90 @@ def collect(checkpoint: str, episodes: int, out: Path, seed_start: int = SEED_ST
     return meta
 
 
+RUNS = Path("outputs/headroom/runs/PegInsertionSide-100")
+CELLS = Path("outputs/peg_dagger_eval")
+ARMS = (("l1_hole_noise0", "the demos only"), ("l1_hole_dagger", "demos + expert segments"))
+"""``report``: ``headroom_recipes.py`` candidates (training seed 0), each evaluated with
+``mpcot eval <run>/policy_best --episodes 100 --max-episode-steps 300 --no-latency --out
+<CELLS>/<candidate>-s0`` on the evaluation seeds 10000-10099."""
+
+
+def report(out: Path = Path("docs/results"), runs: Path = RUNS, cells: Path = CELLS) -> str:
+    """``peg_dagger.{md,csv}``: both arms on the evaluation seeds, with their validation curves
+    and the exact McNemar test on the pairs."""
+    import json
+
+    from mpcot_rl.metrics import atomic_write_text, mcnemar_text, wilson_interval, write_rows_csv
+    from mpcot_rl.study import _git_commit
+    from mpcot_rl.training import read_scalar_log
+
+    rows, outcomes = [], {}
+    for name, what in ARMS:
+        summary = cells / f"{name}-s0" / "summary.json"
+        if not summary.exists():
+            continue
+        got = json.loads(summary.read_text())
+        outcomes[name] = got["episode_success_once"]
+        curve = read_scalar_log(runs / f"design-{name}-s0", "eval/success_once")
+        best = json.loads((runs / f"design-{name}-s0" / "policy_best" / "eval.json").read_text())
+        n, k = got["episodes"], sum(got["episode_success_once"])
+        rows.append(
+            {
+                "candidate": name,
+                "data": what,
+                "train_seed": 0,
+                "validation_curve": " ".join(f"{int(t)}:{round(v * 30)}" for t, v in curve),
+                "chosen_step": best["step"],
+                "episodes": n,
+                "successes_once": k,
+                "successes_at_end": sum(got["episode_success_at_end"]),
+                "max_episode_steps": got["max_episode_steps"],
+            }
+        )
+    if not rows:
+        raise SystemExit(f"no evaluated cell under {cells}")
+    out.mkdir(parents=True, exist_ok=True)
+    write_rows_csv(out / "peg_dagger.csv", rows, list(rows[0]))
+    md = [
+        "# PegInsertionSide: the demos and the insertion expert's corrections (issue 9)",
+        "",
+        f"Commit `{_git_commit()}`. Regenerate: `nice .venv/bin/python scripts/peg_corrector.py "
+        "collect outputs/headroom/runs/PegInsertionSide-100/design-l1_hole_noise0-s0/policy_best "
+        "--episodes 100 --out data/peg_dagger/PegInsertionSide`, `nice .venv/bin/python "
+        "scripts/headroom_recipes.py --tasks PegInsertionSide --candidates "
+        "l1_hole_noise0,l1_hole_dagger`, then for each candidate `nice .venv/bin/mpcot eval "
+        "outputs/headroom/runs/PegInsertionSide-100/design-<candidate>-s0/policy_best --episodes "
+        "100 --max-episode-steps 300 --no-latency --out outputs/peg_dagger_eval/<candidate>-s0`, "
+        "then `.venv/bin/python scripts/peg_corrector.py report`. One training seed (0); the "
+        "checkpoint chosen on 30 validation seeds (5000+) every 1000 steps; 100 evaluation seeds "
+        "(10000-10099), 300-step episodes. `l1_hole_dagger` trains on the 100 demos plus 50 "
+        "expert segments (HG-DAgger intervention data from 100 rollouts on training-range seeds "
+        "1000-1099): more data than the 100 demos ManiSkill's diffusion-policy figure (0.38) "
+        "uses, so the comparison with that figure is not like for like.",
+        "",
+        "| candidate | data | validation successes of 30 by step | chosen step | "
+        "success_once (95 % CI) | success_at_end |",
+        "|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        lo, hi = wilson_interval(r["successes_once"], r["episodes"])
+        md.append(
+            f"| `{r['candidate']}` | {r['data']} | {r['validation_curve']} | {r['chosen_step']} | "
+            f"{r['successes_once']}/{r['episodes']} ({100 * lo:.0f}-{100 * hi:.0f} %) | "
+            f"{r['successes_at_end']}/{r['episodes']} |"
+        )
+    if len(outcomes) == 2:
+        a, b = (outcomes[name] for name, _ in ARMS)
+        md += [
+            "",
+            f"Paired (only `{ARMS[0][0]}` / only `{ARMS[1][0]}` solved, exact McNemar): "
+            f"{mcnemar_text(a, b)}.",
+        ]
+    text = "\n".join(md) + "\n"
+    atomic_write_text(out / "peg_dagger.md", text)
+    return text
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -311,7 +395,11 @@ def main(argv: list[str] | None = None) -> int:
     k.add_argument("--episodes", type=int, default=100)
     k.add_argument("--seed-start", type=int, default=SEED_START)
     k.add_argument("--out", type=Path, required=True)
+    sub.add_parser("report", help="docs/results/peg_dagger.{md,csv} from the evaluated cells")
     args = parser.parse_args(argv)
+    if args.command == "report":
+        print(report())
+        return 0
     if args.episodes < 1:
         parser.error(f"--episodes must be >= 1, got {args.episodes}")
     if args.command == "collect":

@@ -106,3 +106,29 @@ def test_collect_refuses_seeds_outside_the_training_range(tmp_path: Path) -> Non
         pc.collect("unused", 10, tmp_path / "set", seed_start=4995)
     segment = pc.expert_segment(torch.arange(20) >= 4, torch.arange(20) >= 2)
     assert segment is None  # a success before the expert acted is none of its doing
+
+
+def test_the_report_pairs_both_arms_on_the_same_seeds(tmp_path: Path) -> None:
+    import json
+
+    pc = _corrector()
+    outcomes = {"l1_hole_noise0": [1, 0, 0, 0], "l1_hole_dagger": [1, 1, 1, 0]}
+    for name, once in outcomes.items():
+        cell = tmp_path / "cells" / f"{name}-s0"
+        cell.mkdir(parents=True)
+        summary = {
+            "episodes": 4,
+            "episode_success_once": once,
+            "episode_success_at_end": once,
+            "max_episode_steps": 300,
+        }
+        (cell / "summary.json").write_text(json.dumps(summary))
+        run = tmp_path / "runs" / f"design-{name}-s0"
+        (run / "policy_best").mkdir(parents=True)
+        (run / "policy_best" / "eval.json").write_text(json.dumps({"step": 2000}))
+        (run / "logs" / "scalars" / "eval").mkdir(parents=True)
+        (run / "logs" / "scalars" / "eval" / "success_once.csv").write_text("1000,0.1\n2000,0.2\n")
+    text = pc.report(tmp_path / "out", tmp_path / "runs", tmp_path / "cells")
+    assert "| `l1_hole_dagger` | demos + expert segments | 1000:3 2000:6 | 2000 | 3/4" in text
+    assert "exact McNemar): 0 / 2, p = 0.5." in text
+    assert (tmp_path / "out" / "peg_dagger.csv").read_text().count("\n") == 3
