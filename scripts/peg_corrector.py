@@ -22,7 +22,9 @@ episode ends): how much of the policy's failure at the hole the expert recovers,
 the expert itself before any of its labels are trained on. ``collect`` rolls the same hybrid out
 on training-range seeds (1000+) and writes the expert's successful segments as a demo set
 (HG-DAgger's intervention data), for ``data.extra_paths`` (``headroom_recipes.py``'s
-``l1_hole_dagger`` candidate).
+``l1_hole_dagger`` candidate). ``report`` writes ``docs/results/peg_dagger.{md,csv}``: the
+demos-only and the demos + corrections candidates on the evaluation seeds, paired (session 27:
+11 and 36 of 100).
 
 Usage::
 
@@ -32,6 +34,7 @@ Usage::
     nice .venv/bin/python scripts/peg_corrector.py collect \\
         outputs/headroom/runs/PegInsertionSide-100/design-l1_hole_noise0-s0/policy_best \\
         --episodes 100 --out data/peg_dagger/PegInsertionSide
+    .venv/bin/python scripts/peg_corrector.py report   # after the two evaluations (see ARMS)
 """
 
 from __future__ import annotations
