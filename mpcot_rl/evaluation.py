@@ -213,6 +213,59 @@ def _checkpoint_actor(
     return policy.as_chunked_actor(instruction=instruction, replan_interval=replan_interval)
 
 
+class ExpertHandover(torch.nn.Module):
+    """An acting module that hands an episode over to a scripted expert, once and for good.
+
+    ``actor`` acts until ``takes_over(state)`` first holds in an episode; from that step on
+    ``expert(state)`` acts until the episode ends (latched; an ``is_init`` step starts the next
+    episode with ``actor`` again). ``actor`` keeps running underneath, so its chunk queue stays
+    in step. What the diagnostic scripts pass as ``checkpoint_trajectories(actor_factory=...)``
+    to ask how much an expert recovers of a checkpoint's episodes (``dagger_carry.py``'s carry
+    expert, ``peg_corrector.py``'s insertion expert).
+
+    Args:
+        actor: the checkpoint's chunked actor (:func:`_checkpoint_actor`).
+        takes_over: ``state [B, S] -> bool [B, 1]``, when the expert takes the episode.
+        expert: ``state [B, S] -> action [B, A]``, the expert's action.
+
+    Example:
+        >>> from tensordict import TensorDict
+        >>> class Zero(torch.nn.Module):
+        ...     def forward(self, td):
+        ...         td["action"] = torch.zeros(1, 2)
+        ...         return td
+        >>> actor = ExpertHandover(Zero(), lambda s: s[:, :1] > 0, lambda s: torch.ones(1, 2))
+        >>> def act(x, init=False):
+        ...     td = TensorDict({"observation": {"state": torch.tensor([[x]])},
+        ...                      "is_init": torch.tensor([[init]])}, batch_size=[1])
+        ...     return actor(td)["action"].tolist()
+        >>> act(0.0, init=True), act(1.0), act(0.0), act(0.0, init=True)
+        ([[0.0, 0.0]], [[1.0, 1.0]], [[1.0, 1.0]], [[0.0, 0.0]])
+    """
+
+    def __init__(
+        self,
+        actor: torch.nn.Module,
+        takes_over: Callable[[torch.Tensor], torch.Tensor],
+        expert: Callable[[torch.Tensor], torch.Tensor],
+    ) -> None:
+        super().__init__()
+        self.actor, self.takes_over, self.expert = actor, takes_over, expert
+        self.latched: torch.Tensor | None = None
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        tensordict = self.actor(tensordict)  # the policy's chunk queue runs on regardless
+        state = tensordict["observation", "state"]
+        now = self.takes_over(state)
+        start = tensordict.get("is_init", torch.zeros_like(now)).reshape(now.shape)
+        if self.latched is None or self.latched.shape != now.shape:
+            self.latched = torch.zeros_like(now)
+        self.latched = (self.latched & ~start) | now
+        action = tensordict["action"]
+        tensordict["action"] = torch.where(self.latched, self.expert(state).to(action), action)
+        return tensordict
+
+
 def _check_selection(selection: str) -> None:
     if selection not in CHUNK_SELECTIONS:
         raise ValueError(f"selection must be one of {CHUNK_SELECTIONS}, got {selection!r}")

@@ -68,6 +68,8 @@ from pathlib import Path
 
 import torch
 
+from mpcot_rl.evaluation import ExpertHandover
+
 GAIN = 6.0
 """Carry command per metre of cube-to-goal distance, in normalised action units."""
 MAX_NORM = 0.4
@@ -269,26 +271,17 @@ def _interleave(groups: list[list]) -> list:
     return out
 
 
-class CarryExpertActor(torch.nn.Module):
+def _held(state: torch.Tensor) -> torch.Tensor:
+    """``[..., 1]``: the cube is grasped."""
+    return state[..., GRASPED : GRASPED + 1] > 0.5
+
+
+class CarryExpertActor(ExpertHandover):
     """The checkpoint's chunked actor until the cube is first grasped, :func:`expert_action`
     from then on (until the episode ends: a drop is re-grasped by the expert)."""
 
     def __init__(self, actor: torch.nn.Module) -> None:
-        super().__init__()
-        self.actor = actor
-        self.held_once: torch.Tensor | None = None
-
-    def forward(self, tensordict):
-        tensordict = self.actor(tensordict)  # the policy's chunk queue runs on regardless
-        state = tensordict["observation", "state"]
-        held = state[..., GRASPED : GRASPED + 1] > 0.5
-        start = tensordict.get("is_init", torch.zeros_like(held)).reshape(held.shape)
-        if self.held_once is None or self.held_once.shape != held.shape:
-            self.held_once = torch.zeros_like(held)
-        self.held_once = (self.held_once & ~start) | held
-        action = tensordict["action"]
-        tensordict["action"] = torch.where(self.held_once, expert_action(state).to(action), action)
-        return tensordict
+        super().__init__(actor, _held, expert_action)
 
 
 def _expert_actor(path: str, budget: tuple[int, int]) -> torch.nn.Module:

@@ -47,6 +47,7 @@ from pathlib import Path
 import torch
 
 from mpcot_rl.envs.tasks import peg_in_hole_frame
+from mpcot_rl.evaluation import ExpertHandover
 
 _TCP_P, _TCP_Q = slice(18, 21), slice(21, 25)
 _PEG_P, _PEG_Q = slice(25, 28), slice(28, 32)
@@ -130,27 +131,12 @@ def takes_over(state: torch.Tensor) -> torch.Tensor:
     return lifted & (past >= -TAKEOVER)
 
 
-class InsertionExpertActor(torch.nn.Module):
+class InsertionExpertActor(ExpertHandover):
     """The checkpoint's chunked actor until :func:`takes_over`, :func:`insertion_action` from
     then on (latched until the episode ends)."""
 
     def __init__(self, actor: torch.nn.Module) -> None:
-        super().__init__()
-        self.actor = actor
-        self.latched: torch.Tensor | None = None
-
-    def forward(self, tensordict):
-        tensordict = self.actor(tensordict)  # the policy's chunk queue runs on regardless
-        state = tensordict["observation", "state"]
-        now = takes_over(state)
-        start = tensordict.get("is_init", torch.zeros_like(now)).reshape(now.shape)
-        if self.latched is None or self.latched.shape != now.shape:
-            self.latched = torch.zeros_like(now)
-        self.latched = (self.latched & ~start) | now
-        action = tensordict["action"]
-        expert = insertion_action(state).to(action)
-        tensordict["action"] = torch.where(self.latched, expert, action)
-        return tensordict
+        super().__init__(actor, takes_over, insertion_action)
 
 
 def _expert_actor(path: str) -> torch.nn.Module:
@@ -335,7 +321,9 @@ def report(out: Path = Path("docs/results"), runs: Path = RUNS, cells: Path = CE
                 "candidate": name,
                 "data": what,
                 "train_seed": 0,
-                "validation_curve": " ".join(f"{int(t)}:{round(v * 30)}" for t, v in curve),
+                "validation_curve": " ".join(
+                    f"{int(t)}:{round(v * best['episodes'])}" for t, v in curve
+                ),
                 "chosen_step": best["step"],
                 "episodes": n,
                 "successes_once": k,
