@@ -199,6 +199,16 @@ def read_rows_csv(path: str | os.PathLike[str]) -> list[dict[str, str]]:
         return list(csv.DictReader(f))
 
 
+def table_cells(line: str) -> list[str]:
+    """The stripped cells of one Markdown table row.
+
+    Example:
+        >>> table_cells("| a | 3 |")
+        ['a', '3']
+    """
+    return [c.strip() for c in line.strip().strip("|").split("|")]
+
+
 def read_table_rows(path: str | os.PathLike[str], keep: Callable[[list[str]], bool]) -> list[str]:
     r"""The Markdown table rows of a report whose cells ``keep`` accepts, as they stand.
 
@@ -207,7 +217,7 @@ def read_table_rows(path: str | os.PathLike[str], keep: Callable[[list[str]], bo
 
     Args:
         path: a Markdown file; missing: ``[]``.
-        keep: called with a row's stripped cells (``| a | b |`` -> ``["a", "b"]``); header and
+        keep: called with a row's :func:`table_cells` (``| a | b |`` -> ``["a", "b"]``); header and
             separator rows are passed too, so it should check what it reads.
 
     Example:
@@ -223,7 +233,7 @@ def read_table_rows(path: str | os.PathLike[str], keep: Callable[[list[str]], bo
     return [
         line
         for line in path.read_text(encoding="utf-8").splitlines()
-        if line.startswith("| ") and keep([c.strip() for c in line.strip().strip("|").split("|")])
+        if line.startswith("| ") and keep(table_cells(line))
     ]
 
 

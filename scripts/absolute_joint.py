@@ -50,6 +50,7 @@ from mpcot_rl.metrics import (
     read_records_csv,
     read_rows_csv,
     read_table_rows,
+    table_cells,
     wilson_interval,
 )
 
@@ -195,7 +196,7 @@ def stage_eval(p: Plan, interface: str, seed: int) -> None:
 
 def _line_key(line: str) -> tuple[str, int]:
     """(interface, train seed) of one per-seed Markdown row."""
-    cells = [c.strip() for c in line.strip().strip("|").split("|")]
+    cells = table_cells(line)
     return cells[0], int(cells[3])
 
 

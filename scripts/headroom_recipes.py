@@ -62,7 +62,6 @@ import json
 import os
 import subprocess
 import sys
-from collections.abc import Iterable
 from pathlib import Path
 
 from mpcot_rl.envs.tasks import get_task
@@ -187,13 +186,13 @@ def overrides(p: Plan, candidate: str, task: str) -> list[str]:
 
     # a candidate's own schedule (``l1_hole_long``) replaces the default one, but not a smoke
     # run's
-    def keys(opts: Iterable[str]) -> set[str]:
-        return {o.split("=", 1)[0] for o in opts}
+    def key(option: str) -> str:
+        return option.split("=", 1)[0]
 
     if p.quick:
-        own = tuple(o for o in own if o.split("=", 1)[0] not in keys(schedule))
+        own = tuple(o for o in own if key(o) not in set(map(key, schedule)))
     else:
-        schedule = [o for o in schedule if o.split("=", 1)[0] not in keys(own)]
+        schedule = [o for o in schedule if key(o) not in set(map(key, own))]
     return [
         *COMMON,
         *noise,

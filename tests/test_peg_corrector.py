@@ -125,7 +125,7 @@ def test_the_report_pairs_both_arms_on_the_same_seeds(tmp_path: Path) -> None:
         (cell / "summary.json").write_text(json.dumps(summary))
         run = tmp_path / "runs" / f"design-{name}-s0"
         (run / "policy_best").mkdir(parents=True)
-        (run / "policy_best" / "eval.json").write_text(json.dumps({"step": 2000}))
+        (run / "policy_best" / "eval.json").write_text(json.dumps({"step": 2000, "episodes": 30}))
         (run / "logs" / "scalars" / "eval").mkdir(parents=True)
         (run / "logs" / "scalars" / "eval" / "success_once.csv").write_text("1000,0.1\n2000,0.2\n")
     text = pc.report(tmp_path / "out", tmp_path / "runs", tmp_path / "cells")
