@@ -33,6 +33,9 @@ action head and the width:
   checkpoint, 100 training-range seeds, which gave 53 successful expert segments: the first
   50 are used, ``data.extra_max_episodes=50``; every batch holds a share of each set by step
   count);
+- ``l1_hole_dagger2``: ``l1_hole_dagger`` with a second round of corrections added (DAgger's
+  aggregation: ``collect`` on ``l1_hole_dagger``'s best checkpoint, rollout seeds 1100-1199;
+  the first 50 segments of each round);
 - ``l1_hole_long``: ``l1_hole_noise0`` trained for 30000 steps (learning-rate decay over the
   same length), validated every 5000 (session 27: the 6000-step runs are cheap to train, 60
   steps/s, and ManiSkill's diffusion-policy baseline trains far longer than 6000 steps).
@@ -80,6 +83,9 @@ own ``policy.input_noise``."""
 INPUT_NOISE_OVERRIDE = f"policy.input_noise={INPUT_NOISE}"
 PEG_DAGGER = "data/peg_dagger/PegInsertionSide"
 """``scripts/peg_corrector.py collect``'s intervention data (``l1_hole_dagger``)."""
+PEG_DAGGER2 = "data/peg_dagger2/PegInsertionSide"
+"""The second round's intervention data (``l1_hole_dagger2``): ``collect`` on
+``l1_hole_dagger``'s best checkpoint (training seed 0), rollout seeds 1100-1199."""
 CANDIDATES: dict[str, tuple[str, ...]] = {
     "l1": ("policy.head=l1",),
     "flow": ("policy.head=flow",),
@@ -108,6 +114,13 @@ CANDIDATES: dict[str, tuple[str, ...]] = {
         "policy.state_features=peginsertion_hole",
         "policy.input_noise=0.0",
         f"data.extra_paths=[{PEG_DAGGER}]",
+        "data.extra_max_episodes=50",
+    ),
+    "l1_hole_dagger2": (
+        "policy.head=l1",
+        "policy.state_features=peginsertion_hole",
+        "policy.input_noise=0.0",
+        f"data.extra_paths=[{PEG_DAGGER},{PEG_DAGGER2}]",
         "data.extra_max_episodes=50",
     ),
     "l1_hole_long": (
@@ -140,6 +153,7 @@ class Plan:
         for c in self.candidates:
             if c not in CANDIDATES:
                 raise SystemExit(f"unknown candidate {c!r}; choose from {sorted(CANDIDATES)}")
+        self.train_seeds = parse_seeds(args.train_seeds)
         self.demos = 4 if self.quick else DEMOS
         self.steps, self.every = (20, 10) if self.quick else (args.steps, args.every)
         self.val_episodes = 2 if self.quick else args.val_episodes
@@ -153,8 +167,28 @@ class Plan:
     def setting(self, task: str) -> Setting:
         return Setting(task, self.demos)
 
-    def run_dir(self, task: str, candidate: str) -> Path:
-        return self.study.run_dir(self.setting(task), "direct", 0, design=candidate)
+    def run_dir(self, task: str, candidate: str, seed: int = 0) -> Path:
+        return self.study.run_dir(self.setting(task), "direct", seed, design=candidate)
+
+
+def parse_seeds(text: str) -> list[int]:
+    """``--train-seeds``: comma-separated non-negative integers.
+
+    Examples:
+        >>> parse_seeds("0,1, 2")
+        [0, 1, 2]
+        >>> parse_seeds("0,-1")
+        Traceback (most recent call last):
+        ...
+        SystemExit: --train-seeds takes non-negative integers such as 0,1,2, got '0,-1'
+    """
+    try:
+        seeds = [int(t) for t in text.split(",") if t.strip()]
+    except ValueError:
+        seeds = []
+    if not seeds or min(seeds) < 0:
+        raise SystemExit(f"--train-seeds takes non-negative integers such as 0,1,2, got {text!r}")
+    return list(dict.fromkeys(seeds))
 
 
 def relative_features(task: str) -> str:
@@ -209,8 +243,11 @@ def train_all(p: Plan) -> None:
     p.study.ensure_demos()
     for task in p.tasks:
         for cand in p.candidates:
-            print(f"== {task} / {cand}", flush=True)
-            p.study.train(p.setting(task), "direct", 0, overrides(p, cand, task), design=cand)
+            for seed in p.train_seeds:
+                print(f"== {task} / {cand} / training seed {seed}", flush=True)
+                p.study.train(
+                    p.setting(task), "direct", seed, overrides(p, cand, task), design=cand
+                )
 
 
 def _committed(report_dir: Path, on_disk: set[tuple[str, str]]) -> tuple[list[dict], list[str]]:
@@ -301,6 +338,11 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--tasks", default=",".join(TASKS))
     ap.add_argument("--candidates", default=",".join(DEFAULT_CANDIDATES))
+    ap.add_argument(
+        "--train-seeds",
+        default="0",
+        help="training seeds to train (the report reads seed 0; peg_corrector.py reports all)",
+    )
     ap.add_argument("--steps", type=int, default=STEPS)
     ap.add_argument("--every", type=int, default=EVERY)
     ap.add_argument("--val-episodes", type=int, default=VAL_EPISODES)
@@ -310,9 +352,11 @@ def main(argv: list[str] | None = None) -> int:
     p = Plan(args)
     if not args.report_only:
         per = p.steps / 3000 * 150 + p.steps / p.every * p.val_episodes * 2.0
+        runs = len(p.tasks) * len(p.candidates) * len(p.train_seeds)
         print(
-            f"headroom recipes: {len(p.tasks)} task(s) x {len(p.candidates)} candidate(s); "
-            f"expected about {len(p.tasks) * len(p.candidates) * per / 60:.0f} min on 2 cores "
+            f"headroom recipes: {len(p.tasks)} task(s) x {len(p.candidates)} candidate(s) x "
+            f"{len(p.train_seeds)} training seed(s); expected about "
+            f"{runs * per / 60:.0f} min on 2 cores "
             "(finished runs skipped; demos ~5 min per task when missing)",
             flush=True,
         )

@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import argparse
 import functools
+import itertools
 import sys
 from pathlib import Path
 
@@ -291,15 +292,30 @@ def collect(checkpoint: str, episodes: int, out: Path, seed_start: int = SEED_ST
 
 RUNS = Path("outputs/headroom/runs/PegInsertionSide-100")
 CELLS = Path("outputs/peg_dagger_eval")
-ARMS = (("l1_hole_noise0", "the demos only"), ("l1_hole_dagger", "demos + expert segments"))
-"""``report``: ``headroom_recipes.py`` candidates (training seed 0), each evaluated with
-``mpcot eval <run>/policy_best --episodes 100 --max-episode-steps 300 --no-latency --out
-<CELLS>/<candidate>-s0`` on the evaluation seeds 10000-10099."""
+ARMS = (
+    ("l1_hole_noise0", "the demos only"),
+    ("l1_hole_dagger", "demos + expert segments"),
+    ("l1_hole_dagger2", "demos + two rounds of expert segments"),
+)
+"""``report``: ``headroom_recipes.py`` candidates, each training seed evaluated with ``mpcot eval
+<run>/policy_best --episodes 100 --max-episode-steps 300 --no-latency --out
+<CELLS>/<candidate>-s<seed>`` on the evaluation seeds 10000-10099."""
+
+
+def _cells(cells: Path, name: str) -> list[int]:
+    """The training seeds of ``name`` with an evaluated cell under ``cells``, sorted."""
+    seeds = []
+    for summary in cells.glob(f"{name}-s*/summary.json"):
+        tail = summary.parent.name[len(name) + 2 :]
+        if tail.isdigit():
+            seeds.append(int(tail))
+    return sorted(seeds)
 
 
 def report(out: Path = Path("docs/results"), runs: Path = RUNS, cells: Path = CELLS) -> str:
-    """``peg_dagger.{md,csv}``: both arms on the evaluation seeds, with their validation curves
-    and the exact McNemar test on the pairs."""
+    """``peg_dagger.{md,csv}``: every arm and training seed on the evaluation seeds, with the
+    validation curves, the exact McNemar test of each round against the one before on the same
+    training seed, and each arm's total over its training seeds."""
     import json
 
     from mpcot_rl.metrics import atomic_write_text, mcnemar_text, wilson_interval, write_rows_csv
@@ -308,29 +324,27 @@ def report(out: Path = Path("docs/results"), runs: Path = RUNS, cells: Path = CE
 
     rows, outcomes = [], {}
     for name, what in ARMS:
-        summary = cells / f"{name}-s0" / "summary.json"
-        if not summary.exists():
-            continue
-        got = json.loads(summary.read_text())
-        outcomes[name] = got["episode_success_once"]
-        curve = read_scalar_log(runs / f"design-{name}-s0", "eval/success_once")
-        best = json.loads((runs / f"design-{name}-s0" / "policy_best" / "eval.json").read_text())
-        n, k = got["episodes"], sum(got["episode_success_once"])
-        rows.append(
-            {
-                "candidate": name,
-                "data": what,
-                "train_seed": 0,
-                "validation_curve": " ".join(
-                    f"{int(t)}:{round(v * best['episodes'])}" for t, v in curve
-                ),
-                "chosen_step": best["step"],
-                "episodes": n,
-                "successes_once": k,
-                "successes_at_end": sum(got["episode_success_at_end"]),
-                "max_episode_steps": got["max_episode_steps"],
-            }
-        )
+        for seed in _cells(cells, name):
+            got = json.loads((cells / f"{name}-s{seed}" / "summary.json").read_text())
+            outcomes[name, seed] = got["episode_success_once"]
+            run = runs / f"design-{name}-s{seed}"
+            curve = read_scalar_log(run, "eval/success_once")
+            best = json.loads((run / "policy_best" / "eval.json").read_text())
+            rows.append(
+                {
+                    "candidate": name,
+                    "data": what,
+                    "train_seed": seed,
+                    "validation_curve": " ".join(
+                        f"{int(t)}:{round(v * best['episodes'])}" for t, v in curve
+                    ),
+                    "chosen_step": best["step"],
+                    "episodes": got["episodes"],
+                    "successes_once": sum(got["episode_success_once"]),
+                    "successes_at_end": sum(got["episode_success_at_end"]),
+                    "max_episode_steps": got["max_episode_steps"],
+                }
+            )
     if not rows:
         raise SystemExit(f"no evaluated cell under {cells}")
     out.mkdir(parents=True, exist_ok=True)
@@ -342,33 +356,63 @@ def report(out: Path = Path("docs/results"), runs: Path = RUNS, cells: Path = CE
         "collect outputs/headroom/runs/PegInsertionSide-100/design-l1_hole_noise0-s0/policy_best "
         "--episodes 100 --out data/peg_dagger/PegInsertionSide`, `nice .venv/bin/python "
         "scripts/headroom_recipes.py --tasks PegInsertionSide --candidates "
-        "l1_hole_noise0,l1_hole_dagger`, then for each candidate `nice .venv/bin/mpcot eval "
-        "outputs/headroom/runs/PegInsertionSide-100/design-<candidate>-s0/policy_best --episodes "
-        "100 --max-episode-steps 300 --no-latency --out outputs/peg_dagger_eval/<candidate>-s0`, "
-        "then `.venv/bin/python scripts/peg_corrector.py report`. One training seed (0); the "
-        "checkpoint chosen on 30 validation seeds (5000+) every 1000 steps; 100 evaluation seeds "
-        "(10000-10099), 300-step episodes. `l1_hole_dagger` trains on the 100 demos plus 50 "
-        "expert segments (HG-DAgger intervention data from 100 rollouts on training-range seeds "
-        "1000-1099): more data than the 100 demos ManiSkill's diffusion-policy figure (0.38) "
-        "uses, so the comparison with that figure is not like for like.",
+        "l1_hole_noise0,l1_hole_dagger`, the second round `nice .venv/bin/python "
+        "scripts/peg_corrector.py collect "
+        "outputs/headroom/runs/PegInsertionSide-100/design-l1_hole_dagger-s0/policy_best "
+        "--episodes 100 --seed-start 1100 --out data/peg_dagger2/PegInsertionSide` and "
+        "`nice .venv/bin/python scripts/headroom_recipes.py --tasks PegInsertionSide "
+        "--candidates l1_hole_dagger,l1_hole_dagger2 --train-seeds 0,1,2`, then for each "
+        "candidate and training seed `nice .venv/bin/mpcot eval "
+        "outputs/headroom/runs/PegInsertionSide-100/design-<candidate>-s<seed>/policy_best "
+        "--episodes 100 --max-episode-steps 300 --no-latency --out "
+        "outputs/peg_dagger_eval/<candidate>-s<seed>`, then `.venv/bin/python "
+        "scripts/peg_corrector.py report`. Each checkpoint chosen on 30 validation seeds (5000+) "
+        "every 1000 steps; 100 evaluation seeds (10000-10099), 300-step episodes. "
+        "`l1_hole_dagger` trains on the 100 demos plus 50 expert segments (HG-DAgger "
+        "intervention data from 100 rollouts of `l1_hole_noise0` on training-range seeds "
+        "1000-1099); `l1_hole_dagger2` adds 50 more from 100 rollouts of `l1_hole_dagger` "
+        "(training seed 0) on seeds 1100-1199. Both use more data than the 100 demos "
+        "ManiSkill's diffusion-policy figure (0.38) uses, so the comparison with that figure is "
+        "not like for like. The second round's rollouts come from training seed 0's "
+        "checkpoint only; its seeds 1 and 2 train on the same data.",
         "",
-        "| candidate | data | validation successes of 30 by step | chosen step | "
+        "| candidate | data | training seed | validation successes of 30 by step | chosen step | "
         "success_once (95 % CI) | success_at_end |",
-        "|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         lo, hi = wilson_interval(r["successes_once"], r["episodes"])
         md.append(
-            f"| `{r['candidate']}` | {r['data']} | {r['validation_curve']} | {r['chosen_step']} | "
-            f"{r['successes_once']}/{r['episodes']} ({100 * lo:.0f}-{100 * hi:.0f} %) | "
-            f"{r['successes_at_end']}/{r['episodes']} |"
+            f"| `{r['candidate']}` | {r['data']} | {r['train_seed']} | {r['validation_curve']} | "
+            f"{r['chosen_step']} | {r['successes_once']}/{r['episodes']} "
+            f"({100 * lo:.0f}-{100 * hi:.0f} %) | {r['successes_at_end']}/{r['episodes']} |"
         )
-    if len(outcomes) == 2:
-        a, b = (outcomes[name] for name, _ in ARMS)
+    totals = []
+    for name, _ in ARMS:
+        mine = [r for r in rows if r["candidate"] == name]
+        if len(mine) > 1:
+            k, n = sum(r["successes_once"] for r in mine), sum(r["episodes"] for r in mine)
+            lo, hi = wilson_interval(k, n)
+            seeds = ", ".join(str(r["successes_once"]) for r in mine)
+            totals.append(
+                f"- `{name}` over {len(mine)} training seeds: {k}/{n} "
+                f"({100 * lo:.0f}-{100 * hi:.0f} %; per seed {seeds})"
+            )
+    if totals:
+        md += ["", "Totals over training seeds (success_once):", "", *totals]
+    pairs = [
+        f"- `{a}` / `{b}`, training seed {seed}: "
+        + mcnemar_text(outcomes[a, seed], outcomes[b, seed])
+        for (a, _), (b, _) in itertools.pairwise(ARMS)
+        for seed in sorted(s for n, s in outcomes if n == a and (b, s) in outcomes)
+    ]
+    if pairs:
         md += [
             "",
-            f"Paired (only `{ARMS[0][0]}` / only `{ARMS[1][0]}` solved, exact McNemar): "
-            f"{mcnemar_text(a, b)}.",
+            "Paired, each round against the one before (only the first / only the second "
+            "solved, exact McNemar):",
+            "",
+            *pairs,
         ]
     text = "\n".join(md) + "\n"
     atomic_write_text(out / "peg_dagger.md", text)

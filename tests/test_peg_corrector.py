@@ -108,13 +108,18 @@ def test_collect_refuses_seeds_outside_the_training_range(tmp_path: Path) -> Non
     assert segment is None  # a success before the expert acted is none of its doing
 
 
-def test_the_report_pairs_both_arms_on_the_same_seeds(tmp_path: Path) -> None:
+def test_the_report_pairs_each_round_with_the_one_before_per_training_seed(tmp_path: Path) -> None:
     import json
 
     pc = _corrector()
-    outcomes = {"l1_hole_noise0": [1, 0, 0, 0], "l1_hole_dagger": [1, 1, 1, 0]}
-    for name, once in outcomes.items():
-        cell = tmp_path / "cells" / f"{name}-s0"
+    outcomes = {
+        ("l1_hole_noise0", 0): [1, 0, 0, 0],
+        ("l1_hole_dagger", 0): [1, 1, 1, 0],
+        ("l1_hole_dagger", 1): [0, 1, 0, 0],
+        ("l1_hole_dagger2", 1): [1, 1, 1, 1],
+    }
+    for (name, seed), once in outcomes.items():
+        cell = tmp_path / "cells" / f"{name}-s{seed}"
         cell.mkdir(parents=True)
         summary = {
             "episodes": 4,
@@ -123,12 +128,18 @@ def test_the_report_pairs_both_arms_on_the_same_seeds(tmp_path: Path) -> None:
             "max_episode_steps": 300,
         }
         (cell / "summary.json").write_text(json.dumps(summary))
-        run = tmp_path / "runs" / f"design-{name}-s0"
+        run = tmp_path / "runs" / f"design-{name}-s{seed}"
         (run / "policy_best").mkdir(parents=True)
         (run / "policy_best" / "eval.json").write_text(json.dumps({"step": 2000, "episodes": 30}))
         (run / "logs" / "scalars" / "eval").mkdir(parents=True)
         (run / "logs" / "scalars" / "eval" / "success_once.csv").write_text("1000,0.1\n2000,0.2\n")
+    # a folder that only looks like a cell is not read
+    (tmp_path / "cells" / "l1_hole_dagger-sx").mkdir()
+    (tmp_path / "cells" / "l1_hole_dagger-sx" / "summary.json").write_text("{}")
     text = pc.report(tmp_path / "out", tmp_path / "runs", tmp_path / "cells")
-    assert "| `l1_hole_dagger` | demos + expert segments | 1000:3 2000:6 | 2000 | 3/4" in text
-    assert "exact McNemar): 0 / 2, p = 0.5." in text
-    assert (tmp_path / "out" / "peg_dagger.csv").read_text().count("\n") == 3
+    assert "| `l1_hole_dagger` | demos + expert segments | 0 | 1000:3 2000:6 | 2000 | 3/4" in text
+    assert "`l1_hole_noise0` / `l1_hole_dagger`, training seed 0: 0 / 2, p = 0.5" in text
+    assert "`l1_hole_dagger` / `l1_hole_dagger2`, training seed 1: 0 / 3, p = 0.25" in text
+    assert "training seed 1: 0 / 2" not in text  # no noise0 cell on seed 1: no pair
+    assert "`l1_hole_dagger` over 2 training seeds: 4/8" in text
+    assert (tmp_path / "out" / "peg_dagger.csv").read_text().count("\n") == 5

@@ -74,8 +74,17 @@ def test_recipe_candidates_read_the_tasks_features_and_their_own_noise(tmp_path:
             steps=6000,
             every=1000,
             val_episodes=30,
+            train_seeds="0,2",
         )
     )
+    assert plan.train_seeds == [0, 2]
+    assert plan.run_dir("PegInsertionSide", "l1_hole_dagger", 2).name == "design-l1_hole_dagger-s2"
+    with pytest.raises(SystemExit, match="--train-seeds takes non-negative integers"):
+        rec.parse_seeds("0,one")
+    # the second round aggregates both rounds' segments (DAgger), 50 of each
+    two = rec.overrides(plan, "l1_hole_dagger2", "PegInsertionSide")
+    assert f"data.extra_paths=[{rec.PEG_DAGGER},{rec.PEG_DAGGER2}]" in two
+    assert "data.extra_max_episodes=50" in two
     assert "policy.state_features=peginsertion_relative" in rec.overrides(
         plan, "l1_relative", "PegInsertionSide"
     )
