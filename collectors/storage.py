@@ -294,6 +294,96 @@ def pool_statistics(parts: Sequence[tuple[Mapping[str, Sequence[float]], int]]) 
     }
 
 
+def segment_steps(
+    traj: TensorDictBase,
+    start: int,
+    end: int,
+    *,
+    episode: int,
+    instruction: str,
+    action: torch.Tensor | None = None,
+    extra: Mapping[str, Any] | None = None,
+) -> TensorDict:
+    """The demo-set rows (this module's keys) of steps ``[start, end)`` of one rollout.
+
+    For intervention data (HG-DAgger) cut from a closed-loop rollout such as those of
+    :func:`mpcot_rl.evaluation.checkpoint_trajectories`: the segment is a demonstration of its
+    own, so its frames count from 0 and its last step is terminal.
+
+    Args:
+        traj: one episode's ``[T]`` rollout with ``("observation", "state")``, ``"action"``,
+            ``("next", "reward")``, ``("next", "success")`` and ``"episode_seed"`` (or
+            ``"seed"``).
+        start: the segment's first step.
+        end: one past its last step (``start < end <= T``).
+        episode: the segment's episode id in the set being written.
+        instruction: the task's instruction.
+        action: ``[end - start, A]`` actions to record instead of the executed ones (an expert's
+            relabelling).
+        extra: more entries of ``[end - start, ...]`` (e.g. ``{"privileged": {...}}``).
+
+    Returns:
+        A flat ``[end - start]`` TensorDict.
+
+    Raises:
+        ValueError: for an empty or out-of-range segment.
+
+    Examples:
+        >>> T = 6
+        >>> traj = TensorDict({
+        ...     "observation": {"state": torch.arange(T * 2.0).reshape(T, 2)},
+        ...     "action": torch.ones(T, 3), "episode_seed": torch.full((T,), 7),
+        ...     "next": {"reward": torch.zeros(T, 1), "success": torch.arange(T)[:, None] > 3},
+        ... }, batch_size=[T])
+        >>> rows = segment_steps(traj, 2, 5, episode=4, instruction="go")
+        >>> rows["frame"].tolist(), rows["episode"].tolist(), rows["seed"].tolist()
+        ([0, 1, 2], [4, 4, 4], [7, 7, 7])
+        >>> rows["next", "done"].reshape(-1).tolist(), rows["observation", "state"][0].tolist()
+        ([False, False, True], [4.0, 5.0])
+        >>> segment_steps(traj, 5, 5, episode=0, instruction="go")
+        Traceback (most recent call last):
+        ...
+        ValueError: segment [5, 5) of a 6-step rollout: need 0 <= start < end <= 6
+    """
+    from tensordict import NonTensorStack
+
+    length = int(traj.shape[0])
+    if not 0 <= start < end <= length:
+        raise ValueError(
+            f"segment [{start}, {end}) of a {length}-step rollout: need 0 <= start < end <= "
+            f"{length}"
+        )
+    n = end - start
+    state = traj["observation", "state"].reshape(length, -1)[start:end]
+    executed = traj["action"].reshape(length, -1)[start:end].float()
+    seeds = traj.get("episode_seed", None)
+    seed = int((seeds if seeds is not None else traj["seed"]).reshape(-1)[0])
+    last = torch.zeros(n, 1, dtype=torch.bool)
+    last[-1] = True
+    rows = TensorDict(
+        {
+            "frame": torch.arange(n, dtype=torch.int64),
+            "seed": torch.full((n,), seed, dtype=torch.int64),
+            "episode": torch.full((n,), episode, dtype=torch.int64),
+            "action": (executed if action is None else action).clone(),
+            "is_init": torch.arange(n)[:, None] == 0,
+            "observation": {"state": state.clone()},
+            "next": {
+                "reward": traj["next", "reward"].reshape(length, 1)[start:end].float(),
+                "success": traj["next", "success"].reshape(length, 1)[start:end].bool(),
+                "terminated": last.clone(),
+                "truncated": torch.zeros(n, 1, dtype=torch.bool),
+                "done": last.clone(),
+            },
+        },
+        batch_size=[n],
+    )
+    if extra:
+        rows.update(TensorDict(dict(extra), batch_size=[n]))
+    rows.set("language_instruction", NonTensorStack.from_list([instruction] * n))
+    return rows
+
+
 def write_demo_set(
     root: str | os.PathLike[str], steps: TensorDictBase, metadata: Mapping[str, Any]
 ) -> Path:

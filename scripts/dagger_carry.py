@@ -159,41 +159,27 @@ def carry_segment(grasped: torch.Tensor, success: torch.Tensor) -> tuple[int, in
 
 def relabelled_steps(traj, start: int, end: int, episode: int, instruction: str):
     """The demo-set rows of one carry segment, the expert's action on every step."""
-    from tensordict import NonTensorStack, TensorDict
+    from mpcot_rl.collectors.storage import segment_steps
 
     state = traj["observation", "state"].reshape(traj.shape[0], -1)[start:end]
     n = state.shape[0]
     goal = torch.cat([state[:, GOAL], torch.tensor([[1.0, 0, 0, 0]]).expand(n, 4)], -1)
-    last = torch.zeros(n, 1, dtype=torch.bool)
-    last[-1] = True
-    seed = int(traj["episode_seed"].reshape(-1)[0])
-    td = TensorDict(
-        {
-            "frame": torch.arange(n, dtype=torch.int64),
-            "seed": torch.full((n,), seed, dtype=torch.int64),
-            "episode": torch.full((n,), episode, dtype=torch.int64),
-            "action": expert_action(state),
-            "is_init": torch.arange(n)[:, None] == 0,
-            "observation": {"state": state.clone()},
-            "privileged": {
-                "tcp_pose": state[:, TCP].clone(),
-                "tcp_poses": state[:, None, TCP].clone(),
-                "obj_pose": state[:, OBJ].clone(),
-                "goal_pose": goal,
-                "is_grasped": state[:, GRASPED : GRASPED + 1] > 0.5,
-            },
-            "next": {
-                "reward": traj["next", "reward"].reshape(-1, 1)[start:end].float(),
-                "success": traj["next", "success"].reshape(-1, 1)[start:end].bool(),
-                "terminated": last.clone(),
-                "truncated": torch.zeros(n, 1, dtype=torch.bool),
-                "done": last.clone(),
-            },
-        },
-        batch_size=[n],
+    privileged = {
+        "tcp_pose": state[:, TCP].clone(),
+        "tcp_poses": state[:, None, TCP].clone(),
+        "obj_pose": state[:, OBJ].clone(),
+        "goal_pose": goal,
+        "is_grasped": state[:, GRASPED : GRASPED + 1] > 0.5,
+    }
+    return segment_steps(
+        traj,
+        start,
+        end,
+        episode=episode,
+        instruction=instruction,
+        action=expert_action(state),
+        extra={"privileged": privileged},
     )
-    td.set("language_instruction", NonTensorStack.from_list([instruction] * n))
-    return td
 
 
 def _rollouts(policy_dir: str, budget: tuple[int, int], seeds: list[int], factory=None) -> dict:

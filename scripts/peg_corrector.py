@@ -201,9 +201,7 @@ def collect(checkpoint: str, episodes: int, out: Path, seed_start: int = SEED_ST
     expert's successful segments as a demo set at ``out`` (HG-DAgger's intervention data: the
     states where the expert takes over are the policy's own, the actions from there on the
     expert's, executed, so every chunk is one the expert carried out)."""
-    from tensordict import NonTensorStack, TensorDict
-
-    from mpcot_rl.collectors.storage import environment_versions, write_demo_set
+    from mpcot_rl.collectors.storage import environment_versions, segment_steps, write_demo_set
     from mpcot_rl.envs import get_task
     from mpcot_rl.evaluation import checkpoint_trajectories
     from mpcot_rl.seeds import VALIDATION_SEED_START
@@ -229,30 +227,8 @@ def collect(checkpoint: str, episodes: int, out: Path, seed_start: int = SEED_ST
         if seg is None:
             continue
         a, b = seg
-        n = b - a
-        last = torch.zeros(n, 1, dtype=torch.bool)
-        last[-1] = True
-        part = TensorDict(
-            {
-                "frame": torch.arange(n, dtype=torch.int64),
-                "seed": torch.full((n,), seed, dtype=torch.int64),
-                "episode": torch.full((n,), len(parts), dtype=torch.int64),
-                "action": traj["action"].reshape(traj.shape[0], -1)[a:b].float().clone(),
-                "is_init": torch.arange(n)[:, None] == 0,
-                "observation": {"state": state[a:b].clone()},
-                "next": {
-                    "reward": traj["next", "reward"].reshape(-1, 1)[a:b].float(),
-                    "success": traj["next", "success"].reshape(-1, 1)[a:b].bool(),
-                    "terminated": last.clone(),
-                    "truncated": torch.zeros(n, 1, dtype=torch.bool),
-                    "done": last.clone(),
-                },
-            },
-            batch_size=[n],
-        )
-        part.set("language_instruction", NonTensorStack.from_list([spec.instruction] * n))
-        parts.append(part)
-        lengths.append(n)
+        parts.append(segment_steps(traj, a, b, episode=len(parts), instruction=spec.instruction))
+        lengths.append(b - a)
     if not parts:
         raise RuntimeError(f"the expert completed no episode of {len(seeds)} from {checkpoint}")
     meta = {
