@@ -294,7 +294,13 @@ def report(out: Path = Path("docs/results"), runs: Path = RUNS, cells: Path = CE
     training seed, and each arm's total over its training seeds."""
     import json
 
-    from mpcot_rl.metrics import atomic_write_text, mcnemar_text, wilson_interval, write_rows_csv
+    from mpcot_rl.metrics import (
+        atomic_write_text,
+        mcnemar_text,
+        plot_success_lines,
+        wilson_interval,
+        write_rows_csv,
+    )
     from mpcot_rl.study import _git_commit
     from mpcot_rl.training import read_scalar_log
 
@@ -390,6 +396,29 @@ def report(out: Path = Path("docs/results"), runs: Path = RUNS, cells: Path = CE
             "",
             *pairs,
         ]
+    seeds = sorted({r["train_seed"] for r in rows})
+    plot_success_lines(
+        out / "peg_dagger.png",
+        list(range(len(ARMS))),
+        {
+            f"training seed {seed}": [
+                next(
+                    (
+                        r["successes_once"]
+                        for r in rows
+                        if r["candidate"] == name and r["train_seed"] == seed
+                    ),
+                    None,
+                )
+                for name, _ in ARMS
+            ]
+            for seed in seeds
+        },
+        rows[0]["episodes"],
+        title="PegInsertionSide, evaluation seeds (ManiSkill DP from 100 demos: 0.38)",
+        xlabel="rounds of expert corrections (0: the demos only)",
+    )
+    md += ["", "![success by correction round](peg_dagger.png)"]
     text = "\n".join(md) + "\n"
     atomic_write_text(out / "peg_dagger.md", text)
     return text

@@ -143,3 +143,4 @@ def test_the_report_pairs_each_round_with_the_one_before_per_training_seed(tmp_p
     assert "training seed 1: 0 / 2" not in text  # no noise0 cell on seed 1: no pair
     assert "`l1_hole_dagger` over 2 training seeds: 4/8" in text
     assert (tmp_path / "out" / "peg_dagger.csv").read_text().count("\n") == 5
+    assert (tmp_path / "out" / "peg_dagger.png").stat().st_size > 0
