@@ -151,6 +151,9 @@ class OptimNode:
     batch_size: int = 64  # sequences per step
     weight_decay: float = 0.0
     grad_clip: float = 1.0
+    # exponential moving average of the weights (torch.optim.swa_utils.AveragedModel): the
+    # exported and evaluated policy is the average; 0 turns it off (the optimised weights)
+    ema_decay: float = 0.0
 
 
 @dataclasses.dataclass

@@ -459,6 +459,7 @@ def plot_success_lines(
         xs = [p[0] for p in pts]
         rates, err = _wilson_errors([w for _, w in pts], trials)
         ax.errorbar(xs, rates, yerr=err, marker="o", capsize=3, label=label)
+    ax.set_xticks(list(x))
     ax.set_xlabel(xlabel)
     ax.set_ylabel(f"success once (of {trials})")
     ax.set_title(title)

@@ -368,6 +368,50 @@ def _schedule_settings(cfg: DictConfig) -> tuple[float, float, int]:
     return lr, final, steps
 
 
+def make_ema(policy: torch.nn.Module, decay: float) -> torch.optim.swa_utils.AveragedModel | None:
+    """PyTorch's exponential moving average of ``policy``'s weights and buffers, or ``None``
+    for ``decay == 0``.
+
+    After each optimiser step ``update_parameters(policy)`` sets every average to
+    ``decay * average + (1 - decay) * weight`` (the first update copies the weights); ``.module``
+    is the averaged policy, a full copy that :func:`train` exports and evaluates (Diffusion
+    Policy and LeRobot evaluate such an average).
+
+    Args:
+        policy: the policy being optimised.
+        decay: the average's decay per step, in ``[0, 1)``; 0 turns the average off.
+
+    Returns:
+        The averaged model, or ``None``.
+
+    Raises:
+        ValueError: for a decay outside ``[0, 1)``.
+
+    Examples:
+        >>> net = torch.nn.Linear(1, 1, bias=False)
+        >>> _ = torch.nn.init.zeros_(net.weight)
+        >>> ema = make_ema(net, 0.9)
+        >>> ema.update_parameters(net)  # the first update copies: 0
+        >>> _ = torch.nn.init.ones_(net.weight)
+        >>> ema.update_parameters(net)  # 0.9 * 0 + 0.1 * 1
+        >>> round(float(ema.module.weight.detach()), 4)
+        0.1
+        >>> make_ema(net, 0.0) is None
+        True
+        >>> make_ema(net, 1.0)
+        Traceback (most recent call last):
+        ...
+        ValueError: optim.ema_decay must be in [0, 1) (0: no weight average), got 1.0
+    """
+    if not 0.0 <= decay < 1.0:
+        raise ValueError(f"optim.ema_decay must be in [0, 1) (0: no weight average), got {decay}")
+    if decay == 0.0:
+        return None
+    from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
+
+    return AveragedModel(policy, multi_avg_fn=get_ema_multi_avg_fn(decay), use_buffers=True)
+
+
 def lr_lambda(cfg: DictConfig) -> Callable[[int], float]:
     """The learning-rate factor of step ``t`` as a closed formula (kept for compatibility).
 
@@ -862,6 +906,8 @@ def train(
         trainable, lr=float(cfg.optim.lr), weight_decay=float(cfg.optim.weight_decay)
     )
     sched = make_scheduler(cfg, optim)
+    ema = make_ema(policy, float(cfg.optim.get("ema_decay") or 0.0))
+    deployed = ema.module if ema is not None else policy  # what is exported and evaluated
     step = 0
     signature = architecture_signature(cfg)
     if ckpt_path.exists() and cfg.checkpoint.resume:
@@ -876,6 +922,14 @@ def train(
         policy.load_state_dict(payload["model"])
         optim.load_state_dict(payload["optim"])
         sched.load_state_dict(payload["sched"])
+        if ema is not None:
+            if "ema" not in payload:
+                raise ValueError(
+                    f"checkpoint {ckpt_path} holds no weight average but optim.ema_decay="
+                    f"{cfg.optim.ema_decay} asks for one (use another out_dir, or "
+                    "checkpoint.resume=false to start over)"
+                )
+            ema.load_state_dict(payload["ema"])
         set_rng_state(payload["rng"])
         step = int(payload["step"])
         logger.info("resumed from %s at step %d", ckpt_path, step)
@@ -891,6 +945,7 @@ def train(
                     "model": policy.state_dict(),
                     "optim": optim.state_dict(),
                     "sched": sched.state_dict(),
+                    **({"ema": ema.state_dict()} if ema is not None else {}),
                     "rng": rng_state(),
                 },
             )
@@ -915,11 +970,12 @@ def train(
     inference_budget = tuple(int(x) for x in (cfg.eval.budget or cfg.model.inference_budget))
 
     def export(path: Path) -> None:
-        """Saves the deployable policy (inference budget, eval mode) without disturbing training."""
-        budget, was_training = (policy.reasoner.depth, policy.reasoner.width), policy.training
-        policy.reasoner.set_budget(*(int(x) for x in cfg.model.inference_budget))
-        policy.eval()
-        policy.save_pretrained(path)
+        """Saves the deployable policy (inference budget, eval mode) without disturbing training:
+        the weight average when ``optim.ema_decay > 0``."""
+        budget, was_training = (deployed.reasoner.depth, deployed.reasoner.width), deployed.training
+        deployed.reasoner.set_budget(*(int(x) for x in cfg.model.inference_budget))
+        deployed.eval()
+        deployed.save_pretrained(path)
         atomic_write_text(
             path / "task.json",
             json.dumps(
@@ -933,8 +989,8 @@ def train(
             )
             + "\n",
         )
-        policy.reasoner.set_budget(*budget)
-        policy.train(was_training)
+        deployed.reasoner.set_budget(*budget)
+        deployed.train(was_training)
 
     def periodic_eval(path: Path | None = None) -> dict[str, Any]:
         """Success on *validation* seeds (never the evaluation seeds); keeps the best policy."""
@@ -992,6 +1048,8 @@ def train(
             torch.nn.utils.clip_grad_norm_(trainable, float(cfg.optim.grad_clip))
         optim.step()
         sched.step()
+        if ema is not None:
+            ema.update_parameters(policy)
         step += 1
         steps_this_call += 1
         last_loss = float(total.detach())

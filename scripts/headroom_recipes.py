@@ -36,6 +36,11 @@ action head and the width:
 - ``l1_hole_dagger2``: ``l1_hole_dagger`` with a second round of corrections added (DAgger's
   aggregation: ``collect`` on ``l1_hole_dagger``'s best checkpoint, rollout seeds 1100-1199;
   the first 50 segments of each round);
+- ``l1_hole_noise0_ema``, ``l1_hole_dagger_ema``: ``l1_hole_noise0`` and ``l1_hole_dagger``
+  evaluated and exported as an exponential moving average of their weights
+  (``optim.ema_decay=0.999``, PyTorch's ``AveragedModel``; Diffusion Policy, ManiSkill's 0.38
+  baseline, and LeRobot evaluate such an average; session 28, after the validation curves of
+  the others were seen to swing by 3-6 of 30 between neighbouring checkpoints);
 - ``l1_hole_long``: ``l1_hole_noise0`` trained for 30000 steps (learning-rate decay over the
   same length), validated every 5000 (session 27: the 6000-step runs are cheap to train, 60
   steps/s, and ManiSkill's diffusion-policy baseline trains far longer than 6000 steps).
@@ -86,6 +91,9 @@ PEG_DAGGER = "data/peg_dagger/PegInsertionSide"
 PEG_DAGGER2 = "data/peg_dagger2/PegInsertionSide"
 """The second round's intervention data (``l1_hole_dagger2``): ``collect`` on
 ``l1_hole_dagger``'s best checkpoint (training seed 0), rollout seeds 1100-1199."""
+EMA_DECAY = 0.999
+"""``_ema`` candidates: the decay of the weight average that is evaluated and exported
+(``optim.ema_decay``; a window of about 1000 of the 6000 steps)."""
 CANDIDATES: dict[str, tuple[str, ...]] = {
     "l1": ("policy.head=l1",),
     "flow": ("policy.head=flow",),
@@ -122,6 +130,20 @@ CANDIDATES: dict[str, tuple[str, ...]] = {
         "policy.input_noise=0.0",
         f"data.extra_paths=[{PEG_DAGGER},{PEG_DAGGER2}]",
         "data.extra_max_episodes=50",
+    ),
+    "l1_hole_noise0_ema": (
+        "policy.head=l1",
+        "policy.state_features=peginsertion_hole",
+        "policy.input_noise=0.0",
+        f"optim.ema_decay={EMA_DECAY}",
+    ),
+    "l1_hole_dagger_ema": (
+        "policy.head=l1",
+        "policy.state_features=peginsertion_hole",
+        "policy.input_noise=0.0",
+        f"data.extra_paths=[{PEG_DAGGER}]",
+        "data.extra_max_episodes=50",
+        f"optim.ema_decay={EMA_DECAY}",
     ),
     "l1_hole_long": (
         "policy.head=l1",

@@ -41,7 +41,6 @@ from __future__ import annotations
 
 import argparse
 import functools
-import itertools
 import sys
 from pathlib import Path
 
@@ -269,13 +268,22 @@ def collect(checkpoint: str, episodes: int, out: Path, seed_start: int = SEED_ST
 RUNS = Path("outputs/headroom/runs/PegInsertionSide-100")
 CELLS = Path("outputs/peg_dagger_eval")
 ARMS = (
-    ("l1_hole_noise0", "the demos only"),
-    ("l1_hole_dagger", "demos + expert segments"),
-    ("l1_hole_dagger2", "demos + two rounds of expert segments"),
+    ("l1_hole_noise0", "the demos only", 0),
+    ("l1_hole_dagger", "demos + expert segments", 1),
+    ("l1_hole_dagger2", "demos + two rounds of expert segments", 2),
+    ("l1_hole_noise0_ema", "the demos only; weight average", 0),
+    ("l1_hole_dagger_ema", "demos + expert segments; weight average", 1),
 )
-"""``report``: ``headroom_recipes.py`` candidates, each training seed evaluated with ``mpcot eval
-<run>/policy_best --episodes 100 --max-episode-steps 300 --no-latency --out
-<CELLS>/<candidate>-s<seed>`` on the evaluation seeds 10000-10099."""
+"""``report``: ``headroom_recipes.py`` candidates (name, data, rounds of corrections), each
+training seed evaluated with ``mpcot eval <run>/policy_best --episodes 100 --max-episode-steps
+300 --no-latency --out <CELLS>/<candidate>-s<seed>`` on the evaluation seeds 10000-10099."""
+PAIRS = (
+    ("l1_hole_noise0", "l1_hole_dagger"),
+    ("l1_hole_dagger", "l1_hole_dagger2"),
+    ("l1_hole_noise0", "l1_hole_noise0_ema"),
+    ("l1_hole_dagger", "l1_hole_dagger_ema"),
+)
+"""``report``: the paired comparisons (each on every training seed both arms have)."""
 
 
 def _cells(cells: Path, name: str) -> list[int]:
@@ -305,7 +313,7 @@ def report(out: Path = Path("docs/results"), runs: Path = RUNS, cells: Path = CE
     from mpcot_rl.training import read_scalar_log
 
     rows, outcomes = [], {}
-    for name, what in ARMS:
+    for name, what, _ in ARMS:
         for seed in _cells(cells, name):
             got = json.loads((cells / f"{name}-s{seed}" / "summary.json").read_text())
             outcomes[name, seed] = got["episode_success_once"]
@@ -370,7 +378,7 @@ def report(out: Path = Path("docs/results"), runs: Path = RUNS, cells: Path = CE
             f"({100 * lo:.0f}-{100 * hi:.0f} %) | {r['successes_at_end']}/{r['episodes']} |"
         )
     totals = []
-    for name, _ in ARMS:
+    for name, _, _ in ARMS:
         mine = [r for r in rows if r["candidate"] == name]
         if len(mine) > 1:
             k, n = sum(r["successes_once"] for r in mine), sum(r["episodes"] for r in mine)
@@ -385,37 +393,30 @@ def report(out: Path = Path("docs/results"), runs: Path = RUNS, cells: Path = CE
     pairs = [
         f"- `{a}` / `{b}`, training seed {seed}: "
         + mcnemar_text(outcomes[a, seed], outcomes[b, seed])
-        for (a, _), (b, _) in itertools.pairwise(ARMS)
+        for a, b in PAIRS
         for seed in sorted(s for n, s in outcomes if n == a and (b, s) in outcomes)
     ]
     if pairs:
         md += [
             "",
-            "Paired, each round against the one before (only the first / only the second "
-            "solved, exact McNemar):",
+            "Paired on the same evaluation seeds (only the first / only the second solved, "
+            "exact McNemar):",
             "",
             *pairs,
         ]
-    seeds = sorted({r["train_seed"] for r in rows})
+    series: dict[str, list[int | None]] = {}
+    rounds = 1 + max(r for _, _, r in ARMS)
+    for r in rows:
+        average = r["candidate"].endswith("_ema")
+        label = f"training seed {r['train_seed']}" + (", weight average" if average else "")
+        line = series.setdefault(label, [None] * rounds)
+        line[next(k for n, _, k in ARMS if n == r["candidate"])] = r["successes_once"]
     plot_success_lines(
         out / "peg_dagger.png",
-        list(range(len(ARMS))),
-        {
-            f"training seed {seed}": [
-                next(
-                    (
-                        r["successes_once"]
-                        for r in rows
-                        if r["candidate"] == name and r["train_seed"] == seed
-                    ),
-                    None,
-                )
-                for name, _ in ARMS
-            ]
-            for seed in seeds
-        },
+        list(range(rounds)),
+        dict(sorted(series.items())),
         rows[0]["episodes"],
-        title="PegInsertionSide, evaluation seeds (ManiSkill DP from 100 demos: 0.38)",
+        title="PegInsertionSide, evaluation seeds (DP from 100 demos: 0.38)",
         xlabel="rounds of expert corrections (0: the demos only)",
     )
     md += ["", "![success by correction round](peg_dagger.png)"]

@@ -85,6 +85,7 @@ def test_recipe_candidates_read_the_tasks_features_and_their_own_noise(tmp_path:
     two = rec.overrides(plan, "l1_hole_dagger2", "PegInsertionSide")
     assert f"data.extra_paths=[{rec.PEG_DAGGER},{rec.PEG_DAGGER2}]" in two
     assert "data.extra_max_episodes=50" in two
+    assert "optim.ema_decay=0.999" in rec.overrides(plan, "l1_hole_dagger_ema", "PegInsertionSide")
     assert "policy.state_features=peginsertion_relative" in rec.overrides(
         plan, "l1_relative", "PegInsertionSide"
     )

@@ -212,6 +212,41 @@ def test_resume_gives_the_same_weights(demos: Path, tmp_path: Path) -> None:
         torch.testing.assert_close(a[name], b[name], rtol=0, atol=0, msg=name)
 
 
+def test_the_weight_average_is_what_is_exported_and_it_resumes_exactly(
+    demos: Path, tmp_path: Path
+) -> None:
+    ema = "optim.ema_decay=0.9"
+    straight = training.load_config(tiny_overrides(demos, tmp_path / "straight", ema))
+    training.train(straight, show_progress=False)
+    broken = training.load_config(tiny_overrides(demos, tmp_path / "broken", ema))
+    training.train(broken, stop_after=10, show_progress=False)
+    training.train(broken, show_progress=False)
+    a, b = _weights(tmp_path / "straight"), _weights(tmp_path / "broken")
+    for name in a:
+        torch.testing.assert_close(a[name], b[name], rtol=0, atol=0, msg=name)
+
+    # the export is the average, not the optimised weights (both kept in the checkpoint)
+    payload = training.load_checkpoint(tmp_path / "straight" / training.CHECKPOINT_NAME)
+    averaged = {k.removeprefix("module."): v for k, v in payload["ema"].items()}
+    differs = 0
+    for name, exported in a.items():
+        torch.testing.assert_close(exported, averaged[name], rtol=0, atol=0, msg=name)
+        differs += not torch.equal(exported, payload["model"][name])
+    assert differs > 0
+
+    # a checkpoint written without the average cannot resume a run that asks for one
+    plain = training.load_config(tiny_overrides(demos, tmp_path / "plain"))
+    training.train(plain, stop_after=5, show_progress=False)
+    again = training.load_config(tiny_overrides(demos, tmp_path / "plain", ema))
+    with pytest.raises(ValueError, match=r"holds no weight average but optim\.ema_decay=0\.9"):
+        training.train(again, show_progress=False)
+    with pytest.raises(ValueError, match=r"optim.ema_decay must be in \[0, 1\)"):
+        training.train(
+            training.load_config(tiny_overrides(demos, tmp_path / "bad", "optim.ema_decay=1.5")),
+            show_progress=False,
+        )
+
+
 def test_checkpoint_of_another_architecture_is_refused(demos: Path, tmp_path: Path) -> None:
     cfg = training.load_config(tiny_overrides(demos, tmp_path / "run", "optim.steps=4"))
     training.train(cfg, show_progress=False)
