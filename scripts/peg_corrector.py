@@ -284,6 +284,10 @@ PAIRS = (
     ("l1_hole_dagger", "l1_hole_dagger_ema"),
 )
 """``report``: the paired comparisons (each on every training seed both arms have)."""
+STUDY_CELLS = Path("outputs/peg_insertion/cells")
+"""``scripts/peg_insertion.py``'s direct cells (``direct-s<seed>_K0_M1``): ``l1_hole_noise0``'s
+recipe on training seeds 0-2, each chosen on 50 validation seeds (not 30), evaluated on the
+same evaluation seeds; ``report`` pairs the corrected arms with them seed by seed."""
 
 
 def _cells(cells: Path, name: str) -> list[int]:
@@ -296,7 +300,12 @@ def _cells(cells: Path, name: str) -> list[int]:
     return sorted(seeds)
 
 
-def report(out: Path = Path("docs/results"), runs: Path = RUNS, cells: Path = CELLS) -> str:
+def report(
+    out: Path = Path("docs/results"),
+    runs: Path = RUNS,
+    cells: Path = CELLS,
+    study_cells: Path = STUDY_CELLS,
+) -> str:
     """``peg_dagger.{md,csv}``: every arm and training seed on the evaluation seeds, with the
     validation curves, the exact McNemar test of each round against the one before on the same
     training seed, and each arm's total over its training seeds."""
@@ -403,6 +412,29 @@ def report(out: Path = Path("docs/results"), runs: Path = RUNS, cells: Path = CE
             "exact McNemar):",
             "",
             *pairs,
+        ]
+    study = {
+        seed: json.loads(f.read_text())
+        for seed in range(3)
+        if (f := study_cells / f"direct-s{seed}_K0_M1" / "summary.json").exists()
+    }
+    if study:
+        per_seed = ", ".join(f"{sum(v['episode_success_once'])}" for v in study.values())
+        md += [
+            "",
+            "The demos-only recipe on three training seeds: the peg study's direct arm "
+            "(`scripts/peg_insertion.py`, the `l1_hole_noise0` recipe, each checkpoint chosen "
+            "on 50 validation seeds; on training seed 0 it chose the same checkpoint, with the "
+            f"same outcomes episode by episode) solved {per_seed} of 100 (training seeds "
+            f"{', '.join(map(str, study))}). Paired with it:",
+            "",
+            *(
+                f"- peg-study direct / `{name}`, training seed {seed}: "
+                + mcnemar_text(study[seed]["episode_success_once"], outcomes[name, seed])
+                for name in ("l1_hole_dagger", "l1_hole_dagger2")
+                for seed in study
+                if (name, seed) in outcomes
+            ),
         ]
     series: dict[str, list[int | None]] = {}
     rounds = 1 + max(r for _, _, r in ARMS)

@@ -136,7 +136,12 @@ def test_the_report_pairs_each_round_with_the_one_before_per_training_seed(tmp_p
     # a folder that only looks like a cell is not read
     (tmp_path / "cells" / "l1_hole_dagger-sx").mkdir()
     (tmp_path / "cells" / "l1_hole_dagger-sx" / "summary.json").write_text("{}")
-    text = pc.report(tmp_path / "out", tmp_path / "runs", tmp_path / "cells")
+    study = tmp_path / "study" / "direct-s1_K0_M1"
+    study.mkdir(parents=True)
+    (study / "summary.json").write_text(json.dumps({"episode_success_once": [0, 0, 0, 1]}))
+    text = pc.report(tmp_path / "out", tmp_path / "runs", tmp_path / "cells", tmp_path / "study")
+    assert "peg-study direct / `l1_hole_dagger`, training seed 1: 1 / 1, p = 1" in text
+    assert "peg-study direct / `l1_hole_dagger2`, training seed 1: 0 / 3, p = 0.25" in text
     assert "| `l1_hole_dagger` | demos + expert segments | 0 | 1000:3 2000:6 | 2000 | 3/4" in text
     assert "`l1_hole_noise0` / `l1_hole_dagger`, training seed 0: 0 / 2, p = 0.5" in text
     assert "`l1_hole_dagger` / `l1_hole_dagger2`, training seed 1: 0 / 3, p = 0.25" in text
