@@ -374,8 +374,8 @@ def make_ema(policy: torch.nn.Module, decay: float) -> torch.optim.swa_utils.Ave
 
     After each optimiser step ``update_parameters(policy)`` sets every average to
     ``decay * average + (1 - decay) * weight`` (the first update copies the weights); ``.module``
-    is the averaged policy, a full copy that :func:`train` exports and evaluates (Diffusion
-    Policy and LeRobot evaluate such an average).
+    is the averaged policy, a full copy that :func:`train` exports and evaluates (ManiSkill's
+    diffusion-policy baseline evaluates such an average).
 
     Args:
         policy: the policy being optimised.

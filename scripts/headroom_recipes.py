@@ -38,8 +38,8 @@ action head and the width:
   the first 50 segments of each round);
 - ``l1_hole_noise0_ema``, ``l1_hole_dagger_ema``: ``l1_hole_noise0`` and ``l1_hole_dagger``
   evaluated and exported as an exponential moving average of their weights
-  (``optim.ema_decay=0.999``, PyTorch's ``AveragedModel``; Diffusion Policy, ManiSkill's 0.38
-  baseline, and LeRobot evaluate such an average; session 28, after the validation curves of
+  (``optim.ema_decay=0.999``, PyTorch's ``AveragedModel``; ManiSkill's diffusion-policy
+  baseline, the 0.38, evaluates such an average; session 28, after the validation curves of
   the others were seen to swing by 3-6 of 30 between neighbouring checkpoints);
 - ``l1_hole_long``: ``l1_hole_noise0`` trained for 30000 steps (learning-rate decay over the
   same length), validated every 5000 (session 27: the 6000-step runs are cheap to train, 60
