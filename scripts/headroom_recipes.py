@@ -246,9 +246,11 @@ def overrides(p: Plan, candidate: str, task: str) -> list[str]:
         return option.split("=", 1)[0]
 
     if p.quick:
-        own = tuple(o for o in own if key(o) not in set(map(key, schedule)))
+        taken = set(map(key, schedule))
+        own = tuple(o for o in own if key(o) not in taken)
     else:
-        schedule = [o for o in schedule if key(o) not in set(map(key, own))]
+        taken = set(map(key, own))
+        schedule = [o for o in schedule if key(o) not in taken]
     return [
         *COMMON,
         *noise,

@@ -22,9 +22,10 @@ episode ends): how much of the policy's failure at the hole the expert recovers,
 the expert itself before any of its labels are trained on. ``collect`` rolls the same hybrid out
 on training-range seeds (1000+) and writes the expert's successful segments as a demo set
 (HG-DAgger's intervention data), for ``data.extra_paths`` (``headroom_recipes.py``'s
-``l1_hole_dagger`` candidate). ``report`` writes ``docs/results/peg_dagger.{md,csv}``: the
-demos-only and the demos + corrections candidates on the evaluation seeds, paired (session 27:
-11 and 36 of 100).
+``l1_hole_dagger`` candidate). ``report`` writes ``docs/results/peg_dagger.{md,csv,png}``:
+every candidate of :data:`ARMS` and training seed evaluated on the evaluation seeds, paired as
+:data:`PAIRS` says and with the peg study's demos-only direct arm (session 28: 36, 30, 24 of 100
+with one round of corrections, 11, 12, 22 without).
 
 Usage::
 
@@ -34,7 +35,7 @@ Usage::
     nice .venv/bin/python scripts/peg_corrector.py collect \\
         outputs/headroom/runs/PegInsertionSide-100/design-l1_hole_noise0-s0/policy_best \\
         --episodes 100 --out data/peg_dagger/PegInsertionSide
-    .venv/bin/python scripts/peg_corrector.py report   # after the two evaluations (see ARMS)
+    .venv/bin/python scripts/peg_corrector.py report   # after the evaluations (see ARMS)
 """
 
 from __future__ import annotations
@@ -306,9 +307,10 @@ def report(
     cells: Path = CELLS,
     study_cells: Path = STUDY_CELLS,
 ) -> str:
-    """``peg_dagger.{md,csv}``: every arm and training seed on the evaluation seeds, with the
-    validation curves, the exact McNemar test of each round against the one before on the same
-    training seed, and each arm's total over its training seeds."""
+    """``peg_dagger.{md,csv,png}``: every arm and training seed on the evaluation seeds, with
+    the validation curves, the exact McNemar test of each of :data:`PAIRS` (and of the corrected
+    arms against the peg study's direct cells) on the same training seed, and each arm's total
+    over its training seeds."""
     import json
 
     from mpcot_rl.metrics import (
