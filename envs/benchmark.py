@@ -54,6 +54,9 @@ class BenchResult:
             ``"none"``, or the entries' names.
         image_size: camera side in rgb mode (0 in state mode).
         cameras: the cameras rendered in rgb mode (``"-"`` in state mode).
+        env: ``"bare"`` (``ManiSkillEnv`` alone), ``"make_env"`` (inside the
+            ``TransformedEnv`` with ``InitTracker`` that :func:`~mpcot_rl.envs.make_env` returns
+            and evaluation uses) or ``"parallel"`` (``ParallelEnv`` of two).
         steps: env steps timed per loop kind (all processes together).
         raw_steps_per_s: raw ManiSkill stepping (total steps / total time).
         env_steps_per_s: ManiSkillEnv (TorchRL) stepping (total steps / total time).
@@ -72,6 +75,7 @@ class BenchResult:
     privileged_entries: str = "all"
     image_size: int = 0
     cameras: str = "-"
+    env: str = "bare"
 
     @property
     def overhead_total(self) -> float:
@@ -153,6 +157,7 @@ def bench_one_process(
     image_size: int = 128,
     seed: int = 0,
     cameras: Sequence[str] | None = None,
+    wrapped: bool = False,
 ) -> BenchResult:
     """Raw ManiSkill vs ManiSkillEnv stepping in this process, in alternating blocks.
 
@@ -169,19 +174,24 @@ def bench_one_process(
         image_size: camera resolution in rgb mode.
         seed: seed for the scene and the random actions.
         cameras: cameras rendered in rgb mode (``ManiSkillEnv``'s argument; None: all).
+        wrapped: time the env as :func:`~mpcot_rl.envs.make_env` returns it (with TorchRL's
+            ``InitTracker``, which chunked actors need) instead of ``ManiSkillEnv`` alone.
 
     Returns:
         The measured throughputs.
     """
+    from torchrl.envs import InitTracker, TransformedEnv
+
     from .maniskill import ManiSkillEnv
 
-    env = ManiSkillEnv(
+    base = ManiSkillEnv(
         task, obs_mode=obs_mode, image_size=image_size, privileged=privileged, cameras=cameras
     )
+    env = TransformedEnv(base, InitTracker()) if wrapped else base
     try:
-        raw = env.maniskill_env
+        raw = base.maniskill_env
         blocks = max(1, steps // block)
-        actions = _actions(block * blocks, env.action_dim, seed)
+        actions = _actions(block * blocks, base.action_dim, seed)
         env.set_seed(seed)
         td = env.reset()
         # warm-up (first calls allocate buffers)
@@ -194,6 +204,7 @@ def bench_one_process(
             dt, td = _env_loop(env, td, chunk)
             env_t.append(dt)
         res = _result(task, obs_mode, 1, privileged, block * blocks, raw_t, env_t)
+        res.env = "make_env" if wrapped else "bare"
         return _with_cameras(res, image_size, cameras)
     finally:
         env.close()
@@ -315,6 +326,7 @@ def bench_two_processes(
         for p in procs:
             p.join(timeout=30)
     res = _result(task, obs_mode, 2, privileged, 2 * per_round * rounds, raw_t, env_t)
+    res.env = "parallel"
     return _with_cameras(res, image_size, cameras)
 
 
@@ -367,20 +379,27 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
         help="also time ManiSkillEnv with the privileged poses only (no sim_state: what the "
         "privileged progress evaluator reads)",
     )
+    parser.add_argument(
+        "--also-wrapped",
+        action="store_true",
+        help="also time each one-process configuration inside make_env's TransformedEnv "
+        "(InitTracker), as evaluation and the collectors step it",
+    )
     parser.add_argument("--seed", type=int, default=0)
     return parser
 
 
 def _table(results: list[BenchResult]) -> str:
     head = (
-        f"{'task':<14}{'obs':<7}{'px':>5}{'cameras':>18}{'procs':>6}{'privileged':>11}{'steps':>7}"
+        f"{'task':<14}{'obs':<7}{'px':>5}{'cameras':>18}{'procs':>6}{'env':>9}{'privileged':>11}"
+        f"{'steps':>7}"
         f"{'raw steps/s':>13}{'torchrl steps/s':>17}{'overhead':>10}{'(totals)':>10}"
     )
     lines = [head, "-" * len(head)]
     for r in results:
         lines.append(
             f"{r.task:<14}{r.obs_mode:<7}{r.image_size or '-':>5}{r.cameras:>18}{r.processes:>6}"
-            f"{r.privileged_entries:>11}{r.steps:>7}"
+            f"{r.env:>9}{r.privileged_entries:>11}{r.steps:>7}"
             f"{r.raw_steps_per_s:>13.1f}{r.env_steps_per_s:>17.1f}{100 * r.overhead:>9.1f}%"
             f"{100 * r.overhead_total:>9.1f}%"
         )
@@ -417,16 +436,21 @@ def run(args: argparse.Namespace) -> int:
                         cameras=cams,
                     )
                     if procs == 1:
-                        res = bench_one_process(task, mode, **kw)
+                        runs = [bench_one_process(task, mode, **kw)]
+                        if args.also_wrapped:
+                            runs.append(bench_one_process(task, mode, wrapped=True, **kw))
                     else:
-                        res = bench_two_processes(task, mode, **kw)
-                    logger.debug("%s", asdict(res))
-                    results.append(res)
+                        runs = [bench_two_processes(task, mode, **kw)]
+                    for res in runs:
+                        logger.debug("%s", asdict(res))
+                        results.append(res)
     print(_table(results))
     print(
         "overhead: median over alternating rounds of torchrl time / raw time - 1 (goal < 10%); "
         "(totals): the same from total times. 1 process: the same env instance in alternating "
-        "blocks of 10 steps; 2 processes: 2 raw workers vs torchrl ParallelEnv(2), alternating."
+        "blocks of 10 steps; 2 processes: 2 raw workers vs torchrl ParallelEnv(2), alternating; "
+        "env: ManiSkillEnv alone (bare), in make_env's TransformedEnv with InitTracker, or "
+        "ParallelEnv(2) (parallel)."
     )
     return 0
 

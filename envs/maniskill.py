@@ -51,6 +51,7 @@ PRIVILEGED_KEYS = ("tcp_pose", "tcp_poses", "obj_pose", "goal_pose", "is_grasped
 """Every entry of the ``privileged`` sub-TensorDict, in the order it is written."""
 POSE_KEYS = PRIVILEGED_KEYS[:-1]
 """What the privileged progress evaluator reads: all but ``sim_state``, the costly one."""
+_DONE_KEYS = ("done", "terminated", "truncated")
 
 
 class AssetsNotInstalledError(RuntimeError):
@@ -370,6 +371,8 @@ class ManiSkillEnv(EnvBase):
             self._copy_to_device = torch.device(self.device) != torch.device(sim_device)
             self._pending_seed: int | None = None
             self._td_device = torch.device(self.device)
+            self._instruction_src: str | None = None  # see _instruction_data
+            self._instruction_nt: NonTensorData | None = None
             self._init_handles()
             self._make_specs()
             self.is_closed = False  # EnvBase starts "closed"; close() now closes ManiSkill
@@ -808,9 +811,35 @@ class ManiSkillEnv(EnvBase):
     def _reset_td(self, obs: Any, info: dict) -> TensorDictBase:
         fields = self._obs_fields(obs, info)
         fields["success"] = self._col(info["success"])
-        for key in ("done", "terminated", "truncated"):
+        for key in _DONE_KEYS:
             fields[key] = self._false.clone()
         return self._td(fields)
+
+    # ------------------------------------------------------------------ TorchRL's per-step checks
+    # TorchRL's step() reshapes the reward to its spec and fills in missing done flags (and
+    # TransformedEnv calls the latter on its base env). This env's _step and _reset write the
+    # reward as [*batch, 1] float32 and all three done flags as [*batch, 1] bool themselves, so
+    # both only cost time here (about 35 us per step on a 2-core CPU, a tenth of what TorchRL
+    # adds to a ManiSkill step); `run_type_checks=True` keeps TorchRL's full checks.
+    @classmethod
+    def _complete_done(cls, done_spec: Composite, data: TensorDictBase) -> TensorDictBase:
+        if all(data._get_str(key, None) is not None for key in _DONE_KEYS):
+            return data
+        return super()._complete_done(done_spec, data)
+
+    def _step_proc_data(self, next_tensordict_out: TensorDictBase) -> TensorDictBase:
+        if self.run_type_checks:
+            return super()._step_proc_data(next_tensordict_out)
+        return next_tensordict_out
+
+    @property
+    def _step_mdp(self) -> Callable[[TensorDictBase], TensorDictBase]:
+        # TorchRL's own step_mdp, cached (and invalidated) its way, behind this env's fast path
+        generic = super()._step_mdp
+        fast = self.__dict__.get("_fast_step_mdp")
+        if fast is None or fast.generic is not generic:
+            fast = self.__dict__["_fast_step_mdp"] = _StepMDPFastPath(self, generic)
+        return fast
 
     def _td(self, fields: dict[str, Any]) -> TensorDictBase:
         # fields are built by this class with the right shapes and device: skip validation
@@ -833,13 +862,24 @@ class ManiSkillEnv(EnvBase):
             observation = self._td(fields)
         out: dict[str, Any] = {
             "observation": observation,
-            "language_instruction": NonTensorData(
-                self.instruction, batch_size=self.batch_size, device=self._td_device
-            ),
+            "language_instruction": self._instruction_data(),
         }
         if self.privileged:
             out["privileged"] = self._privileged_td(info)
         return out
+
+    def _instruction_data(self) -> NonTensorData:
+        """The instruction entry, built once per instruction text instead of once per step.
+
+        Every TensorDict this env returns holds the same object; TorchRL's ``step_mdp`` and
+        ``set_non_tensor`` replace it rather than change it, so sharing it is safe.
+        """
+        if self._instruction_src is not self.instruction:
+            self._instruction_nt = NonTensorData(
+                self.instruction, batch_size=self.batch_size, device=self._td_device
+            )
+            self._instruction_src = self.instruction
+        return self._instruction_nt
 
     def _privileged_td(self, info: dict) -> TensorDictBase:
         keys = self.privileged_keys
@@ -921,6 +961,72 @@ class ManiSkillEnv(EnvBase):
                 return pose
             pos = pose[:, :3]
         return torch.cat([pos, self._identity_quat.expand(pos.shape[0], 4)], dim=-1)
+
+
+class _StepMDPFastPath:
+    """TorchRL's ``step_mdp`` for :class:`ManiSkillEnv`'s fixed layout, in one pass.
+
+    ``step_mdp`` (what ``step_and_maybe_reset`` and ``rollout`` call after each step) builds the
+    next root TensorDict: the root's entries minus ``"next"``, the reward and the done flags,
+    then the observation and done entries from ``"next"``, nested TensorDicts shallow-copied,
+    non-tensor entries cloned. TorchRL walks a key tree to do it, copying the root's
+    ``observation`` and ``privileged`` only to overwrite their every entry; it was about 60 % of
+    what TorchRL adds to a ManiSkill step. This does the same in one pass where the result is
+    the same by construction: plain TensorDicts, every observation entry present in ``"next"``,
+    and the root's nested observation entries holding no key that ``"next"``'s lacks (with one,
+    TorchRL merges the two). Anything else goes to TorchRL's ``_StepMDP`` (``generic``); a test
+    holds the two equal on real steps. One difference, on purpose: the instruction entry, which
+    the env shares between all its TensorDicts (see ``ManiSkillEnv._instruction_data``), is
+    passed on instead of cloned.
+    """
+
+    def __init__(self, env: ManiSkillEnv, generic: Callable[[TensorDictBase], TensorDictBase]):
+        import weakref
+
+        self.generic = generic
+        self._env = weakref.ref(env)  # the env holds this object: no reference cycle
+        spec = env.observation_spec
+        self._from_next = (*spec.keys(), *_DONE_KEYS)
+        self._nested = {k: frozenset(v.keys()) for k, v in spec.items() if isinstance(v, Composite)}
+        self._drop = frozenset(("next", "reward", "_reset", *self._from_next))
+
+    def __call__(self, tensordict: TensorDictBase) -> TensorDictBase:
+        from tensordict import is_tensor_collection
+        from tensordict.utils import is_non_tensor
+
+        nxt = tensordict._get_str("next", None)
+        if type(tensordict) is not TensorDict or type(nxt) is not TensorDict:
+            return self.generic(tensordict)
+        root, src = tensordict._tensordict, nxt._tensordict
+        env = self._env()
+        shared = None if env is None else env._instruction_nt  # shared already: not cloned
+        out: dict[str, Any] = {}
+        for key in self._from_next:
+            value = src.get(key)
+            if value is None:
+                return self.generic(tensordict)
+            keys = self._nested.get(key)
+            if keys is not None:
+                old = root.get(key)
+                if (
+                    type(value) is not TensorDict
+                    or value._tensordict.keys() != keys
+                    or (
+                        old is not None
+                        and (type(old) is not TensorDict or old._tensordict.keys() - keys)
+                    )
+                ):
+                    return self.generic(tensordict)
+                value = value.copy()
+            elif is_non_tensor(value) and value is not shared:
+                value = value.clone()
+            out[key] = value
+        for key, value in root.items():
+            if key not in self._drop:
+                out[key] = value.copy() if is_tensor_collection(value) else value
+        return TensorDict._new_unsafe(
+            out, batch_size=tensordict.batch_size, device=tensordict.device
+        )
 
 
 _UPRIGHT: dict[torch.device, torch.Tensor] = {}

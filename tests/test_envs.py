@@ -401,6 +401,81 @@ def test_rgb_specs_and_images_are_not_blank(rgb_env: ManiSkillEnv) -> None:
     assert frame.ndim == 3 and frame.shape[-1] == 3 and frame.float().std() > 10
 
 
+def _leaves(td: TensorDict) -> dict:
+    from tensordict.utils import is_non_tensor
+
+    return {
+        k: (v.data if is_non_tensor(v) else v)
+        for k, v in td.items(
+            True, True, is_leaf=lambda c: is_non_tensor(c) or not hasattr(c, "keys")
+        )
+    }
+
+
+@pytest.mark.sim
+def test_fast_step_mdp_equals_torchrl_step_mdp_on_real_steps(monkeypatch) -> None:
+    from torchrl.envs.utils import _StepMDP
+
+    env = ManiSkillEnv(TASK, max_episode_steps=6, privileged=["tcp_pose", "is_grasped"])
+    try:
+        generic_calls = []
+        call = _StepMDP.__call__
+        monkeypatch.setattr(
+            _StepMDP, "__call__", lambda s, td: generic_calls.append(1) or call(s, td)
+        )
+        reference = _StepMDP(env, exclude_action=False)
+        env.set_seed(0)
+        td = env.reset()
+        for t in range(8):  # crosses the truncation at step 6 and the reset after it
+            td.set("action", torch.full((4,), 0.2 * (-1) ** t))
+            td.set("policy_out", TensorDict(logits=torch.ones(3), batch_size=[]))
+            td = env.step(td)
+            fast, calls = env._step_mdp(td), len(generic_calls)
+            assert calls == 0  # this env's layout takes the fast path ...
+            slow = reference(td)  # ... which gives what TorchRL's own gives
+            a, b = _leaves(fast), _leaves(slow)
+            assert a.keys() == b.keys() and "policy_out" in fast and "reward" not in fast
+            for key, value in a.items():
+                assert value == b[key] if isinstance(value, str) else torch.equal(value, b[key])
+            # nested TensorDicts are new containers, not the ones of "next" or of the root
+            assert fast["observation"] is not td["next", "observation"]
+            assert fast["privileged"] is not td["next", "privileged"]
+            assert fast["policy_out"] is not td["policy_out"]
+            generic_calls.clear()
+            td = env.maybe_reset(fast)
+        assert td["privileged", "tcp_pose"].shape == (7,)
+        # a root observation entry that "next" lacks: TorchRL merges the two, so it decides
+        td.set("action", torch.zeros(4))
+        td.set(("observation", "extra"), torch.ones(2))
+        td = env.step(td)
+        merged = env._step_mdp(td)
+        assert len(generic_calls) == 1 and torch.equal(
+            merged["observation", "extra"], torch.ones(2)
+        )
+        assert _leaves(merged).keys() == _leaves(reference(td)).keys()
+    finally:
+        env.close()
+
+
+@pytest.mark.sim
+def test_done_flags_are_completed_only_where_missing(state_env: ManiSkillEnv) -> None:
+    # _step writes all three flags, so TorchRL's completion is skipped; a TensorDict from
+    # elsewhere missing some still gets TorchRL's rule (terminated from done, truncated False)
+    spec = state_env.full_done_spec
+    done = torch.ones(1, dtype=torch.bool)
+    full = TensorDict(done=done, terminated=done, truncated=~done, batch_size=[])
+    assert ManiSkillEnv._complete_done(spec, full) is full and len(full.keys()) == 3
+    partial = ManiSkillEnv._complete_done(spec, TensorDict(done=done, batch_size=[]))
+    assert partial["terminated"].item() is True and partial["truncated"].item() is False
+    state_env.run_type_checks = True  # TorchRL's full per-step checks still run on request
+    try:
+        state_env.set_seed(0)
+        td = state_env.reset().set("action", torch.zeros(4))
+        assert state_env.step(td)["next", "reward"].dtype == torch.float32
+    finally:
+        state_env.run_type_checks = False
+
+
 @pytest.mark.sim
 def test_seeding_gives_same_scene_and_same_rollout(state_env: ManiSkillEnv) -> None:
     actions = torch.rand(15, 4, generator=torch.Generator().manual_seed(0)) * 2 - 1
@@ -602,7 +677,11 @@ def test_benchmark_command_runs(capsys: pytest.CaptureFixture[str]) -> None:
 
     parser = argparse.ArgumentParser()
     benchmark.add_arguments(parser)
-    args = parser.parse_args(["--modes", "state", "--processes", "1", "--steps", "20"])
+    args = parser.parse_args(
+        ["--modes", "state", "--processes", "1", "--steps", "20", "--also-wrapped"]
+    )
     assert benchmark.run(args) == 0
     out = capsys.readouterr().out
     assert "PickCube" in out and "overhead" in out and "%" in out
+    rows = [line.split() for line in out.splitlines() if line.startswith("PickCube")]
+    assert [row[5] for row in rows] == ["bare", "make_env"]  # one row each, in that order
