@@ -218,6 +218,75 @@ def _sapien_poses(objs: Sequence[Any]) -> np.ndarray:
     return rows
 
 
+class _CpuStateReader:
+    """ManiSkill's flat ``get_state()`` of one CPU-simulated env, read from SAPIEN in one pass.
+
+    ``get_state()`` flattens a state dict of per-actor and per-articulation tensors, each built
+    through ManiSkill's ``Pose`` and tensor conversions: about 0.19 ms per step for PickCube,
+    the largest single cost of the privileged sub-TensorDict. This reads the same numbers
+    (non-static actors in registry order: position, wxyz quaternion, linear and angular
+    velocity; then each articulation: root pose and velocities, joint positions and velocities)
+    into one float32 array. :meth:`build` compares the result with ``get_state()`` bit for bit
+    and returns None where they differ (e.g. a controller that adds its own state), so the
+    caller falls back to ManiSkill's.
+    """
+
+    def __init__(self, actors: list[tuple[Any, Any]], articulations: list[tuple[Any, Any]]):
+        self._actors = actors  # (SAPIEN entity, dynamic rigid body or None)
+        self._articulations = articulations  # (PhysX articulation, its root link component)
+        dofs = [int(art.dof) for art, _ in articulations]
+        self._size = 13 * len(actors) + sum(13 + 2 * d for d in dofs)
+
+    @classmethod
+    def build(cls, raw: Any) -> _CpuStateReader | None:
+        """A reader for ``raw``'s current scene if it reproduces ``raw.get_state()`` exactly."""
+        scene = raw.unwrapped.scene
+        if scene.gpu_sim_enabled:
+            return None
+        registry = scene.state_dict_registry
+        try:
+            actors = [
+                (a._objs[0], a._bodies[0] if a.px_body_type == "dynamic" else None)
+                for a in registry.actors.values()
+                if a.px_body_type != "static"
+            ]
+            articulations = [(a._objs[0], a.root._objs[0]) for a in registry.articulations.values()]
+            reader = cls(actors, articulations)
+            same = torch.equal(reader(), raw.get_state())
+        except (AttributeError, IndexError, RuntimeError, ValueError) as err:
+            logger.debug("sim_state: ManiSkill's get_state() kept (%s)", err)
+            return None
+        if not same:
+            logger.debug("sim_state: the direct read differs from get_state(); keeping ManiSkill's")
+            return None
+        return reader
+
+    def __call__(self) -> torch.Tensor:
+        """[1, D] float32, equal to ``get_state()``."""
+        rows = np.zeros(self._size, dtype=np.float32)
+        i = 0
+        for entity, body in self._actors:
+            pose = entity.pose
+            rows[i : i + 3] = pose.p
+            rows[i + 3 : i + 7] = pose.q
+            if body is not None:
+                rows[i + 7 : i + 10] = body.linear_velocity
+                rows[i + 10 : i + 13] = body.angular_velocity
+            i += 13
+        for art, root in self._articulations:
+            pose = root.entity_pose
+            rows[i : i + 3] = pose.p
+            rows[i + 3 : i + 7] = pose.q
+            rows[i + 7 : i + 10] = root.linear_velocity
+            rows[i + 10 : i + 13] = root.angular_velocity
+            qpos, qvel = art.qpos, art.qvel
+            n = len(qpos)
+            rows[i + 13 : i + 13 + n] = qpos
+            rows[i + 13 + n : i + 13 + 2 * n] = qvel
+            i += 13 + 2 * n
+        return torch.from_numpy(rows)[None]
+
+
 def _actor_pose(entity: Any) -> torch.Tensor:
     """Raw pose [N, 7] (xyz + wxyz) of an actor/link or of a ManiSkill ``Pose``.
 
@@ -541,6 +610,7 @@ class ManiSkillEnv(EnvBase):
         )
         self._identity_quat = torch.tensor(_IDENTITY_QUAT, device=self._sim_dev)
         self._obj_off, self._goal_off = self._pose_offsets()
+        self._bind_state_reader()
 
     def _bind_actors(self) -> None:
         """(Re)bind the robot, object and goal handles to ManiSkill's current scene.
@@ -663,7 +733,17 @@ class ManiSkillEnv(EnvBase):
 
     def get_sim_state(self) -> torch.Tensor:
         """ManiSkill's flattened simulator state ([D], or [N, D] for N envs)."""
-        return self._out(self._env.get_state())
+        return self._out(self._sim_state())
+
+    def _sim_state(self) -> torch.Tensor:
+        """[N, D] ``get_state()``, read directly from SAPIEN where that gives the same numbers."""
+        reader = self._state_reader
+        return reader() if reader is not None else self._env.get_state()
+
+    def _bind_state_reader(self) -> None:
+        # after construction and every reset (a reconfiguring reset builds new SAPIEN objects)
+        wanted = "sim_state" in self.privileged_keys and self._single_cpu_env
+        self._state_reader = _CpuStateReader.build(self._env) if wanted else None
 
     def set_sim_state(
         self, sim_state: torch.Tensor, *, elapsed_steps: int | torch.Tensor | None = None
@@ -763,6 +843,7 @@ class ManiSkillEnv(EnvBase):
         seed, self._pending_seed = self._pending_seed, None
         obs, info = self._env.reset(seed=seed, options=options)
         self._bind_actors()  # a reconfiguring reset builds new actors
+        self._bind_state_reader()
         return self._reset_td(obs, info)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -883,10 +964,9 @@ class ManiSkillEnv(EnvBase):
 
     def _privileged_td(self, info: dict) -> TensorDictBase:
         keys = self.privileged_keys
-        env = self._env
         # The flat state holds the object's and goal's poses: read them from it when it is
         # fetched anyway, query the two actors when it is not.
-        state = env.get_state() if "sim_state" in keys else None  # (N, D)
+        state = self._sim_state() if "sim_state" in keys else None  # (N, D)
         if state is None and self._single_cpu_env and self._pose_objs is not None:
             return self._cpu_poses_td(info)
         fields: dict[str, torch.Tensor] = {}

@@ -458,6 +458,30 @@ def test_fast_step_mdp_equals_torchrl_step_mdp_on_real_steps(monkeypatch) -> Non
 
 
 @pytest.mark.sim
+@pytest.mark.parametrize("task", ["PickCube", "PegInsertionSide", "TwoRobotStackCube"])
+def test_direct_sim_state_read_equals_maniskill_get_state(task: str, monkeypatch) -> None:
+    # one arm / two arms, delta-EE / absolute joints, across reconfiguring resets
+    env = ManiSkillEnv(task, max_episode_steps=4, reconfiguration_freq=1)
+    try:
+        raw = env.maniskill_env
+        assert env._state_reader is not None
+        env.set_seed(0)
+        td = env.reset()
+        for t in range(10):  # two resets, each a new scene
+            assert torch.equal(td["privileged", "sim_state"], raw.get_state()[0])
+            td.set("action", torch.full((env.action_dim,), 0.3 * (-1) ** t))
+            _, td = env.step_and_maybe_reset(td)
+        # a state the direct read does not reproduce (e.g. a controller's own entries): the
+        # reader is not used, and ManiSkill's get_state() is what the env writes
+        longer = torch.cat([raw.get_state(), torch.ones(1, 2)], dim=-1)
+        monkeypatch.setattr(raw, "get_state", lambda: longer)
+        td = env.reset()
+        assert env._state_reader is None and torch.equal(td["privileged", "sim_state"], longer[0])
+    finally:
+        env.close()
+
+
+@pytest.mark.sim
 def test_done_flags_are_completed_only_where_missing(state_env: ManiSkillEnv) -> None:
     # _step writes all three flags, so TorchRL's completion is skipped; a TensorDict from
     # elsewhere missing some still gets TorchRL's rule (terminated from done, truncated False)
