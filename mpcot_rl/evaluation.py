@@ -201,10 +201,13 @@ def _checkpoint_actor(
     code_seed: int | None = None,
     code_redraw: bool = False,
     selection: str = "aggregate",
+    precision: str = "default",
 ) -> torch.nn.Module:
     """Built inside each collector worker: the checkpoint under chunked execution."""
     torch.set_num_threads(1)
-    policy = load_policy(path, budget=budget, aggregation=aggregation, device=device)
+    policy = _with_precision(
+        load_policy(path, budget=budget, aggregation=aggregation, device=device), precision
+    )
     if code_seed is not None:
         policy.reasoner.set_code_seed(code_seed)
     if code_redraw:
@@ -264,6 +267,23 @@ class ExpertHandover(torch.nn.Module):
         action = tensordict["action"]
         tensordict["action"] = torch.where(self.latched, self.expert(state).to(action), action)
         return tensordict
+
+
+PRECISIONS = ("default", "int8")
+"""What ``mpcot eval --precision`` runs the policy in: ``default`` as loaded (fp32 on the CPU),
+``int8`` PyTorch's dynamic int8 quantisation of every ``nn.Linear`` (CPU only; the
+``mpcot latency`` variant of the same name, :func:`mpcot_rl.latency.apply_variant`)."""
+
+
+def _with_precision(policy: Any, precision: str) -> Any:
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision must be one of {list(PRECISIONS)}, got {precision!r}")
+    if precision == "default":
+        return policy
+    from mpcot_rl.latency import apply_variant
+
+    device = next(policy.parameters()).device
+    return apply_variant(policy, precision, device)
 
 
 def _check_selection(selection: str) -> None:
@@ -773,6 +793,7 @@ def evaluate_checkpoint(
     code_redraw: bool = False,
     max_episode_steps: int | None = None,
     selection: str = "aggregate",
+    precision: str = "default",
 ) -> dict[str, Any]:
     """Evaluates a saved policy and returns (and optionally writes) the summary.
 
@@ -807,6 +828,9 @@ def evaluate_checkpoint(
         selection: ``"aggregate"`` (decode the aggregate latent) or ``"coherent"`` (emit the
             path whose chunk continues the one just executed;
             :meth:`mpcot_rl.MPCoTPolicy.set_chunk_selection`); recorded in the summary.
+        precision: ``"default"`` (as loaded) or ``"int8"`` (dynamic int8 quantisation of every
+            ``nn.Linear``, CPU only; :data:`PRECISIONS`), for the closed loop and the latency;
+            recorded in the summary.
 
     Returns:
         The summary: success rates with 95 % Wilson intervals, mean steps, latency, budget.
@@ -816,7 +840,9 @@ def evaluate_checkpoint(
     _check_selection(selection)
     path = Path(path)
     device = str(resolve_device(device))
-    policy = load_policy(path, budget=budget, aggregation=aggregation, device=device)
+    policy = _with_precision(
+        load_policy(path, budget=budget, aggregation=aggregation, device=device), precision
+    )
     task = task or _checkpoint_task(path)
     needs = policy.config.observation_needs()
     obs_mode, image_size = needs.obs_mode, needs.image_size
@@ -874,6 +900,7 @@ def evaluate_checkpoint(
             code_seed,
             bool(code_redraw),
             selection,
+            precision,
         ),
         seeds,
         needs,
@@ -899,6 +926,7 @@ def evaluate_checkpoint(
         code_seed=policy.reasoner.code_seed if code_seed is None else int(code_seed),
         code_redraw=bool(code_redraw),
         selection=selection,
+        precision=precision,
         max_episode_steps=int(max_episode_steps or spec.eval_horizon),
         wall_seconds=time.perf_counter() - t0,
     )
@@ -1146,6 +1174,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="aggregate: decode the aggregate latent; coherent: emit the path whose chunk "
         "continues the one just executed (the scorer's top path at an episode's start)",
     )
+    parser.add_argument(
+        "--precision",
+        choices=list(PRECISIONS),
+        default="default",
+        help="default: the policy as loaded; int8: dynamic int8 quantisation of every "
+        "nn.Linear (CPU only), in the closed loop and the latency",
+    )
     parser.add_argument("--out", default=None, help="folder for episodes.csv and summary.json")
     parser.add_argument(
         "--videos", default="", help="comma-separated episode indices to save as videos (rgb)"
@@ -1252,6 +1287,7 @@ def run(args: argparse.Namespace) -> int:
             code_redraw=getattr(args, "code_redraw", False),
             max_episode_steps=getattr(args, "max_episode_steps", None),
             selection=getattr(args, "selection", "aggregate"),
+            precision=getattr(args, "precision", "default"),
         )
     print(format_summary(summary))
     return 0
@@ -1315,6 +1351,8 @@ def format_summary(s: dict[str, Any]) -> str:
         lines.append(f"  budget (K, M) = ({s['K']}, {s['M']}), aggregation {s['aggregation']}")
         if s.get("selection", "aggregate") != "aggregate":
             lines.append(f"  chunk selection {s['selection']}")
+        if s.get("precision", "default") != "default":
+            lines.append(f"  precision {s['precision']}")
     if "latency_ms" in s:
         lines.append(f"  policy-query latency {s['latency_ms']:.2f} ms (batch 1)")
     return "\n".join(lines)

@@ -443,3 +443,22 @@ def test_coherent_selection_evaluates_and_is_recorded(checkpoint: Path, tmp_path
     )
     assert plain["selection"] == "aggregate"
     assert "chunk selection" not in evaluation.format_summary(plain)
+
+
+@pytest.mark.sim
+def test_int8_precision_runs_in_the_closed_loop_and_is_recorded(checkpoint: Path) -> None:
+    actor = evaluation._checkpoint_actor(
+        str(checkpoint), (3, 2), None, "cpu", None, None, None, False, "aggregate", "int8"
+    )
+    policy = next(m for m in actor.modules() if isinstance(m, MPCoTPolicy))
+    linears = [m for m in policy.modules() if type(m).__name__ == "Linear"]
+    assert linears and all(type(m).__module__.startswith("torch.ao.nn.quantized") for m in linears)
+    summary = evaluation.evaluate_checkpoint(
+        checkpoint, episodes=1, workers=1, precision="int8", show_progress=False
+    )
+    assert summary["precision"] == "int8" and summary["latency_ms"] > 0
+    assert "precision int8" in evaluation.format_summary(summary)
+    with pytest.raises(
+        ValueError, match=r"precision must be one of \['default', 'int8'\], got 'fp8'"
+    ):
+        evaluation.evaluate_checkpoint(checkpoint, episodes=1, precision="fp8", latency=False)
