@@ -282,6 +282,8 @@ def synthetic_observation(config: PolicyConfig, *, batch: int = 1, image_size: i
     obs: dict[str, torch.Tensor] = {}
     if config.state_dim:
         obs["state"] = torch.randn(batch, config.state_dim, generator=g)
+        if config.state_history:  # [s_{t-1}; s_t], what a history backbone reads instead
+            obs["state_history"] = torch.randn(batch, 2 * config.state_dim, generator=g)
     if config.backbone == "vision_language":
         size = config.image_size or image_size
         for name in config.cameras:

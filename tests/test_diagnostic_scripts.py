@@ -422,3 +422,30 @@ def test_validated_selection_width_plot_draws_the_direct_level(tmp_path):
     )  # fmt: skip
     assert module._plot_width(plan, "abc1234")
     assert (tmp_path / "validated_selection_x_width.png").stat().st_size > 0
+
+
+def test_int8_closed_loop_report_pairs_the_two_precisions_per_seed(
+    tmp_path: Path, monkeypatch
+) -> None:
+    from mpcot_rl.metrics import EpisodeRecord, read_rows_csv, write_records_csv
+
+    mod = _script("int8_closed_loop")
+    monkeypatch.setattr(mod, "CELLS", tmp_path / "cells")
+    monkeypatch.setattr(mod, "OUT", tmp_path / "docs")
+    monkeypatch.setattr(mod, "RUNS", {"mcl_balanced_60-s0": None, "mcl_balanced_60-s1": None})
+    outcomes = {"default": [1, 1, 1, 0], "int8": [1, 0, 0, 0]}  # int8 loses two, gains none
+    for run in mod.RUNS:
+        for precision, wins in outcomes.items():
+            records = [
+                EpisodeRecord("PickCubeObstacle", i, 10000 + i, bool(w), False, 50, 0.0)
+                for i, w in enumerate(wins)
+            ]
+            write_records_csv(mod.cell(run, precision) / "episodes.csv", records)
+    md = mod.report()
+    assert "| mcl_balanced_60-s0 | 3 / 4 | 1 / 4 | 2 / 0, p = 0.5 |" in md
+    assert "| pooled | 6 / 8" in md and "2 / 8" in md and "4 / 0, p = 0.125 |" in md
+    rows = read_rows_csv(tmp_path / "docs" / "int8_closed_loop.csv")
+    assert [(r["train_seed"], r["precision"], r["successes_once"]) for r in rows] == [
+        ("0", "fp32", "3"), ("0", "int8", "1"), ("1", "fp32", "3"), ("1", "int8", "1")
+    ]  # fmt: skip
+    assert (tmp_path / "docs" / "int8_closed_loop.md").read_text() == md

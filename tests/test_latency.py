@@ -49,6 +49,23 @@ def test_benchmark_runs_a_checkpoint(tmp_path) -> None:
     assert "backbone=state d=16" in out.getvalue() and "width scaling" not in out.getvalue()
 
 
+def test_benchmark_runs_a_state_history_checkpoint_at_both_precisions(tmp_path) -> None:
+    # a checkpoint whose backbone reads ("observation", "state_history") (the obstacle and peg
+    # recipes): the synthetic observation must carry it (it did not before session 29)
+    from mpcot_rl.policy import MPCoTPolicy, PolicyConfig
+
+    MPCoTPolicy(
+        PolicyConfig(state_dim=5, dim=16, action_dim=2, state_history=True)
+    ).save_pretrained(tmp_path / "ckpt")
+    out = io.StringIO()
+    args = _args(
+        "--checkpoint", str(tmp_path / "ckpt"), "--grid", "0x1,1x2", "--scaling-depths", "",
+        "--variants", "default,int8",
+    )  # fmt: skip
+    assert latency.run(args, stream=out) == 0
+    assert "variant=default" in out.getvalue() and "variant=int8" in out.getvalue()
+
+
 def test_measure_and_grid_parsing() -> None:
     calls = []
     stats = latency.measure(lambda: calls.append(1), device=torch.device("cpu"), warmup=3, iters=5)
