@@ -35,6 +35,10 @@ Usage::
     nice .venv/bin/python scripts/peg_corrector.py collect \\
         outputs/headroom/runs/PegInsertionSide-100/design-l1_hole_noise0-s0/policy_best \\
         --episodes 100 --out data/peg_dagger/PegInsertionSide
+    # the expert only at the mouth (the policy aligns the peg itself): --takeover 0.01
+    nice .venv/bin/python scripts/peg_corrector.py ceiling \\
+        outputs/headroom/runs/PegInsertionSide-100/design-l1_hole_dagger-s0/policy_best \\
+        --episodes 30 --takeover 0.01
     .venv/bin/python scripts/peg_corrector.py report   # after the evaluations (see ARMS)
 """
 
@@ -123,41 +127,64 @@ def insertion_action(state: torch.Tensor) -> torch.Tensor:
     return torch.cat([move / SCALE, ROT_SIGN * turn / SCALE, grip], dim=-1)
 
 
-def takes_over(state: torch.Tensor) -> torch.Tensor:
+def takes_over(state: torch.Tensor, distance: float = TAKEOVER) -> torch.Tensor:
     """``[..., 1]``: the peg lifted (over 2 cm above its resting height) and its head within
-    :data:`TAKEOVER` in front of the mouth, or past it."""
+    ``distance`` (default :data:`TAKEOVER`) in front of the mouth, or past it.
+
+    A short ``distance`` leaves the approach and the alignment to the policy and hands over
+    only at the mouth, so the expert's corrections start from the states where the policy's own
+    alignment ends (the ones session 28 found it stalls in), not from the expert's.
+
+    Example:
+        >>> s = torch.zeros(43); s[21] = s[28] = s[38] = 1.0
+        >>> s[32], s[33] = 0.1, 0.02; s[35], s[37] = 0.5, 0.1   # mouth at x = 0.4, z = 0.1
+        >>> s[25], s[27] = 0.25, 0.1                             # lifted, head 5 cm short
+        >>> bool(takes_over(s)), bool(takes_over(s, distance=0.01))
+        (True, False)
+    """
     local = peg_in_hole_frame(state.float())
     past = local[..., :1] + state[..., 32:33]
     lifted = (state[..., 27:28] - state[..., 33:34]) > 0.02
-    return lifted & (past >= -TAKEOVER)
+    return lifted & (past >= -distance)
 
 
 class InsertionExpertActor(ExpertHandover):
-    """The checkpoint's chunked actor until :func:`takes_over`, :func:`insertion_action` from
-    then on (latched until the episode ends)."""
+    """The checkpoint's chunked actor until :func:`takes_over` (at ``distance`` from the
+    mouth), :func:`insertion_action` from then on (latched until the episode ends)."""
 
-    def __init__(self, actor: torch.nn.Module) -> None:
-        super().__init__(actor, takes_over, insertion_action)
+    def __init__(self, actor: torch.nn.Module, distance: float = TAKEOVER) -> None:
+        super().__init__(actor, functools.partial(takes_over, distance=distance), insertion_action)
 
 
-def _expert_actor(path: str) -> torch.nn.Module:
+def _expert_actor(path: str, distance: float = TAKEOVER) -> torch.nn.Module:
     from mpcot_rl.evaluation import _checkpoint_actor
 
-    return InsertionExpertActor(_checkpoint_actor(path, (0, 1), None))
+    return InsertionExpertActor(_checkpoint_actor(path, (0, 1), None), distance)
 
 
-def ceiling(checkpoint: str, episodes: int) -> str:
-    """One line per arm: ``checkpoint`` alone and with the expert, on the first ``episodes``
-    validation seeds, with the exact McNemar test on the pairs."""
+def _check_distance(distance: float) -> float:
+    if not 0.0 <= distance <= 0.5:
+        raise ValueError(
+            f"takeover distance must be in [0, 0.5] m (the mouth to well before it), "
+            f"got {distance!r}"
+        )
+    return float(distance)
+
+
+def ceiling(checkpoint: str, episodes: int, distance: float = TAKEOVER) -> str:
+    """One line per arm: ``checkpoint`` alone and with the expert taking over at ``distance``
+    from the mouth, on the first ``episodes`` validation seeds, with the exact McNemar test on
+    the pairs."""
     from mpcot_rl.evaluation import checkpoint_trajectories
     from mpcot_rl.metrics import mcnemar_text
     from mpcot_rl.seeds import VALIDATION_SEED_START
 
+    distance = _check_distance(distance)
     seeds = list(range(VALIDATION_SEED_START, VALIDATION_SEED_START + episodes))
     got = {}
     for arm, factory in (
         ("policy", None),
-        ("policy + expert", functools.partial(_expert_actor, checkpoint)),
+        ("policy + expert", functools.partial(_expert_actor, checkpoint, distance)),
     ):
         records, _ = checkpoint_trajectories(
             checkpoint, (0, 1), seeds, actor_factory=factory, keep=lambda seed: False
@@ -165,8 +192,8 @@ def ceiling(checkpoint: str, episodes: int) -> str:
         got[arm] = [int(r.success_once) for r in sorted(records, key=lambda r: r.seed)]
     a, b = got["policy"], got["policy + expert"]
     return (
-        f"{checkpoint}: policy {sum(a)}/{len(a)}, policy + expert {sum(b)}/{len(b)} "
-        f"(only policy / only with the expert: {mcnemar_text(a, b)})"
+        f"{checkpoint}: policy {sum(a)}/{len(a)}, policy + expert at {100 * distance:g} cm "
+        f"{sum(b)}/{len(b)} (only policy / only with the expert: {mcnemar_text(a, b)})"
     )
 
 
@@ -196,16 +223,24 @@ def expert_segment(takeover: torch.Tensor, success: torch.Tensor) -> tuple[int, 
     return int(acted[0]), min(int(success.numel()), int(won[0]) + 1 + TAIL)
 
 
-def collect(checkpoint: str, episodes: int, out: Path, seed_start: int = SEED_START) -> dict:
-    """Roll ``checkpoint`` out with the expert taking over (training-range seeds) and write the
-    expert's successful segments as a demo set at ``out`` (HG-DAgger's intervention data: the
-    states where the expert takes over are the policy's own, the actions from there on the
-    expert's, executed, so every chunk is one the expert carried out)."""
+def collect(
+    checkpoint: str,
+    episodes: int,
+    out: Path,
+    seed_start: int = SEED_START,
+    distance: float = TAKEOVER,
+) -> dict:
+    """Roll ``checkpoint`` out with the expert taking over at ``distance`` from the mouth
+    (training-range seeds) and write the expert's successful segments as a demo set at ``out``
+    (HG-DAgger's intervention data: the states where the expert takes over are the policy's
+    own, the actions from there on the expert's, executed, so every chunk is one the expert
+    carried out)."""
     from mpcot_rl.collectors.storage import environment_versions, segment_steps, write_demo_set
     from mpcot_rl.envs import get_task
     from mpcot_rl.evaluation import checkpoint_trajectories
     from mpcot_rl.seeds import VALIDATION_SEED_START
 
+    distance = _check_distance(distance)
     if seed_start < 0 or seed_start + episodes > VALIDATION_SEED_START:
         raise ValueError(
             f"rollout seeds {seed_start}..{seed_start + episodes - 1} must stay in the training "
@@ -215,7 +250,10 @@ def collect(checkpoint: str, episodes: int, out: Path, seed_start: int = SEED_ST
     spec = get_task("PegInsertionSide")
     seeds = list(range(seed_start, seed_start + episodes))
     records, kept = checkpoint_trajectories(
-        checkpoint, (0, 1), seeds, actor_factory=functools.partial(_expert_actor, checkpoint)
+        checkpoint,
+        (0, 1),
+        seeds,
+        actor_factory=functools.partial(_expert_actor, checkpoint, distance),
     )
     parts, lengths = [], []
     for seed in seeds:
@@ -223,7 +261,7 @@ def collect(checkpoint: str, episodes: int, out: Path, seed_start: int = SEED_ST
         state = traj["observation", "state"].reshape(traj.shape[0], -1)
         success = traj["next", "success"].reshape(-1).bool()
         # the actor latches, so the expert acts from the first step it takes over
-        seg = expert_segment(takes_over(state)[:, 0], success)
+        seg = expert_segment(takes_over(state, distance)[:, 0], success)
         if seg is None:
             continue
         a, b = seg
@@ -249,7 +287,7 @@ def collect(checkpoint: str, episodes: int, out: Path, seed_start: int = SEED_ST
             "gain": GAIN,
             "max_step": MAX_STEP,
             "max_turn": MAX_TURN,
-            "takeover": TAKEOVER,
+            "takeover": distance,
             "tail": TAIL,
         },
         "episode_length": {
@@ -465,11 +503,17 @@ def main(argv: list[str] | None = None) -> int:
     c = sub.add_parser("ceiling", help="a checkpoint alone and with the expert (validation)")
     c.add_argument("checkpoints", nargs="+")
     c.add_argument("--episodes", type=int, default=30)
+    takeover_help = (
+        f"the expert takes over once the lifted peg's head is this close to the mouth, metres "
+        f"(default {TAKEOVER}; e.g. 0.01: only the push at the mouth is the expert's)"
+    )
+    c.add_argument("--takeover", type=float, default=TAKEOVER, help=takeover_help)
     k = sub.add_parser("collect", help="the expert's segments from a checkpoint's rollouts")
     k.add_argument("checkpoint")
     k.add_argument("--episodes", type=int, default=100)
     k.add_argument("--seed-start", type=int, default=SEED_START)
     k.add_argument("--out", type=Path, required=True)
+    k.add_argument("--takeover", type=float, default=TAKEOVER, help=takeover_help)
     sub.add_parser("report", help="docs/results/peg_dagger.{md,csv} from the evaluated cells")
     args = parser.parse_args(argv)
     if args.command == "report":
@@ -481,14 +525,18 @@ def main(argv: list[str] | None = None) -> int:
         if not Path(args.checkpoint).is_dir():
             parser.error(f"no checkpoint folder at {args.checkpoint}")
         try:
-            collect(args.checkpoint, args.episodes, args.out, args.seed_start)
+            collect(args.checkpoint, args.episodes, args.out, args.seed_start, args.takeover)
         except ValueError as err:
             parser.error(str(err))
         return 0
+    try:
+        _check_distance(args.takeover)
+    except ValueError as err:
+        parser.error(str(err))
     for ckpt in args.checkpoints:
         if not Path(ckpt).is_dir():
             parser.error(f"no checkpoint folder at {ckpt}")
-        print(ceiling(ckpt, args.episodes), flush=True)
+        print(ceiling(ckpt, args.episodes, args.takeover), flush=True)
     return 0
 
 

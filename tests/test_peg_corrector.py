@@ -98,6 +98,39 @@ def test_the_actor_hands_over_once_and_stays_handed_over() -> None:
     assert step(far, init=True).abs().max() == 0  # a new episode: the policy again
 
 
+def test_a_short_takeover_distance_leaves_the_alignment_to_the_policy() -> None:
+    import pytest
+
+    pc = _corrector()
+
+    class Zero(torch.nn.Module):
+        def forward(self, td):
+            td["action"] = torch.zeros(td.batch_size[0], 7)
+            return td
+
+    near = _lined_up_state()  # lifted, head 1 cm short of the mouth
+    near[27] = near[20] = 0.1
+    inside = near.clone()
+    inside[25] = inside[18] = 0.31  # head 1 cm past the mouth
+    assert pc.takes_over(near).item() and not pc.takes_over(near, distance=0.005).item()
+    assert pc.takes_over(inside, distance=0.0).item()
+    actor = pc.InsertionExpertActor(Zero(), distance=0.005)
+
+    def step(state: torch.Tensor, init: bool = False) -> torch.Tensor:
+        td = TensorDict(
+            {"observation": {"state": state[None]}, "is_init": torch.tensor([[init]])},
+            batch_size=[1],
+        )
+        return actor(td)["action"][0]
+
+    assert step(near, init=True).abs().max() == 0  # 1 cm short: still the policy
+    assert step(inside)[0] > 0.05  # in the mouth: the expert pushes
+    with pytest.raises(SystemExit):
+        pc.main(["ceiling", "some/ckpt", "--takeover", "-0.01"])
+    with pytest.raises(ValueError, match=r"takeover distance must be in \[0, 0.5\] m.*got 2.0"):
+        pc.ceiling("some/ckpt", 3, distance=2.0)
+
+
 def test_collect_refuses_seeds_outside_the_training_range(tmp_path: Path) -> None:
     import pytest
 
