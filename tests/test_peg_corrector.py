@@ -70,20 +70,16 @@ def test_the_expert_lines_up_first_and_pushes_once_lined_up() -> None:
     assert abs(float(pc.insertion_action(tilted)[5])) > 0.1  # turns before it pushes
 
 
-def test_the_actor_hands_over_once_and_stays_handed_over() -> None:
-    pc = _corrector()
+class _Zero(torch.nn.Module):
+    """The policy side of the hand-over: always the zero action."""
 
-    class Zero(torch.nn.Module):
-        def forward(self, td):
-            td["action"] = torch.zeros(td.batch_size[0], 7)
-            return td
+    def forward(self, td):
+        td["action"] = torch.zeros(td.batch_size[0], 7)
+        return td
 
-    actor = pc.InsertionExpertActor(Zero())
-    far = _lined_up_state()
-    far[25] = far[18] = 0.1  # the head 20 cm short of the mouth: the policy acts
-    near = _lined_up_state()
-    near[27] = near[20] = 0.1  # lifted (its half width is 0.02, so 8 cm up)
-    far[27] = far[20] = 0.1
+
+def _stepper(actor: torch.nn.Module):
+    """``step(state, init=False) -> action [7]``: one control step of ``actor`` at batch 1."""
 
     def step(state: torch.Tensor, init: bool = False) -> torch.Tensor:
         td = TensorDict(
@@ -91,6 +87,19 @@ def test_the_actor_hands_over_once_and_stays_handed_over() -> None:
             batch_size=[1],
         )
         return actor(td)["action"][0]
+
+    return step
+
+
+def test_the_actor_hands_over_once_and_stays_handed_over() -> None:
+    pc = _corrector()
+
+    step = _stepper(pc.InsertionExpertActor(_Zero()))
+    far = _lined_up_state()
+    far[25] = far[18] = 0.1  # the head 20 cm short of the mouth: the policy acts
+    near = _lined_up_state()
+    near[27] = near[20] = 0.1  # lifted (its half width is 0.02, so 8 cm up)
+    far[27] = far[20] = 0.1
 
     assert step(far, init=True).abs().max() == 0
     assert step(near)[0] > 0.05  # handed over: the expert's push
@@ -103,25 +112,13 @@ def test_a_short_takeover_distance_leaves_the_alignment_to_the_policy() -> None:
 
     pc = _corrector()
 
-    class Zero(torch.nn.Module):
-        def forward(self, td):
-            td["action"] = torch.zeros(td.batch_size[0], 7)
-            return td
-
     near = _lined_up_state()  # lifted, head 1 cm short of the mouth
     near[27] = near[20] = 0.1
     inside = near.clone()
     inside[25] = inside[18] = 0.31  # head 1 cm past the mouth
     assert pc.takes_over(near).item() and not pc.takes_over(near, distance=0.005).item()
     assert pc.takes_over(inside, distance=0.0).item()
-    actor = pc.InsertionExpertActor(Zero(), distance=0.005)
-
-    def step(state: torch.Tensor, init: bool = False) -> torch.Tensor:
-        td = TensorDict(
-            {"observation": {"state": state[None]}, "is_init": torch.tensor([[init]])},
-            batch_size=[1],
-        )
-        return actor(td)["action"][0]
+    step = _stepper(pc.InsertionExpertActor(_Zero(), distance=0.005))
 
     assert step(near, init=True).abs().max() == 0  # 1 cm short: still the policy
     assert step(inside)[0] > 0.05  # in the mouth: the expert pushes
