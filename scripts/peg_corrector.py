@@ -79,8 +79,13 @@ ManiSkill 3's Panda: +0.5 on an axis for three steps turned the TCP by -0.059 ra
 world axis); ``test_peg_corrector`` checks it on the real controller."""
 
 
-def insertion_action(state: torch.Tensor) -> torch.Tensor:
+def insertion_action(state: torch.Tensor, retract: float = 0.0) -> torch.Tensor:
     """The expert's ``pd_ee_delta_pose`` action ``[..., 7]`` for raw states ``[..., 43]``.
+
+    ``retract`` (metres, default 0: off): with the head less than this far into the hole and
+    not lined up, back out to the stand-off and line up again instead of pushing (a jammed
+    entry, which a push only presses harder); deeper in, the hole guides the peg and the push
+    goes on.
 
     Example:
         >>> s = torch.zeros(43); s[21] = s[28] = s[38] = 1.0    # identity orientations
@@ -105,7 +110,9 @@ def insertion_action(state: torch.Tensor) -> torch.Tensor:
     angle = torch.arccos(axis[..., :1].clamp(-1.0, 1.0))
     inside = (head[..., :1] >= -half) & (lateral <= s[..., 42:43])
     lined_up = (lateral <= LATERAL_TOL) & (angle <= ANGLE_TOL) & (head[..., :1] >= -half - 0.02)
-    push = inside | lined_up
+    depth = head[..., :1] + half  # past the mouth (> 0: the head is in the hole)
+    jammed = inside & (depth < retract) & ~((lateral <= LATERAL_TOL) & (angle <= ANGLE_TOL))
+    push = (inside & ~jammed) | lined_up
     # the head's target in the hole's frame: in front of the mouth, or at the hole's centre
     x = torch.where(push, torch.zeros_like(half), -half - STANDOFF)
     q_hole = s[..., _HOLE_Q]
@@ -150,31 +157,37 @@ def takes_over(state: torch.Tensor, distance: float = TAKEOVER) -> torch.Tensor:
 
 class InsertionExpertActor(ExpertHandover):
     """The checkpoint's chunked actor until :func:`takes_over` (at ``distance`` from the
-    mouth), :func:`insertion_action` from then on (latched until the episode ends)."""
+    mouth), :func:`insertion_action` (with ``retract``) from then on (latched until the episode
+    ends)."""
 
-    def __init__(self, actor: torch.nn.Module, distance: float = TAKEOVER) -> None:
-        super().__init__(actor, functools.partial(takes_over, distance=distance), insertion_action)
+    def __init__(
+        self, actor: torch.nn.Module, distance: float = TAKEOVER, retract: float = 0.0
+    ) -> None:
+        super().__init__(
+            actor,
+            functools.partial(takes_over, distance=distance),
+            functools.partial(insertion_action, retract=retract),
+        )
 
 
-def _expert_actor(path: str, distance: float = TAKEOVER) -> torch.nn.Module:
+def _expert_actor(path: str, distance: float = TAKEOVER, retract: float = 0.0) -> torch.nn.Module:
     from mpcot_rl.evaluation import _checkpoint_actor
 
-    return InsertionExpertActor(_checkpoint_actor(path, (0, 1), None), distance)
+    return InsertionExpertActor(_checkpoint_actor(path, (0, 1), None), distance, retract)
 
 
-def _check_distance(distance: float) -> float:
+def _check_distance(distance: float, name: str = "takeover distance") -> float:
     if not 0.0 <= distance <= 0.5:
-        raise ValueError(
-            f"takeover distance must be in [0, 0.5] m (the mouth to well before it), "
-            f"got {distance!r}"
-        )
+        raise ValueError(f"{name} must be in [0, 0.5] m, got {distance!r}")
     return float(distance)
 
 
-def ceiling(checkpoint: str, episodes: int, distance: float = TAKEOVER) -> str:
+def ceiling(
+    checkpoint: str, episodes: int, distance: float = TAKEOVER, retract: float = 0.0
+) -> str:
     """One line per arm: ``checkpoint`` alone and with the expert taking over at ``distance``
-    from the mouth, on the first ``episodes`` validation seeds, with the exact McNemar test on
-    the pairs."""
+    from the mouth (backing out of a jammed entry shallower than ``retract``), on the first
+    ``episodes`` validation seeds, with the exact McNemar test on the pairs."""
     from mpcot_rl.evaluation import checkpoint_trajectories
     from mpcot_rl.metrics import mcnemar_text
     from mpcot_rl.seeds import VALIDATION_SEED_START
@@ -184,7 +197,7 @@ def ceiling(checkpoint: str, episodes: int, distance: float = TAKEOVER) -> str:
     got = {}
     for arm, factory in (
         ("policy", None),
-        ("policy + expert", functools.partial(_expert_actor, checkpoint, distance)),
+        ("policy + expert", functools.partial(_expert_actor, checkpoint, distance, retract)),
     ):
         records, _ = checkpoint_trajectories(
             checkpoint, (0, 1), seeds, actor_factory=factory, keep=lambda seed: False
@@ -192,7 +205,8 @@ def ceiling(checkpoint: str, episodes: int, distance: float = TAKEOVER) -> str:
         got[arm] = [int(r.success_once) for r in sorted(records, key=lambda r: r.seed)]
     a, b = got["policy"], got["policy + expert"]
     return (
-        f"{checkpoint}: policy {sum(a)}/{len(a)}, policy + expert at {100 * distance:g} cm "
+        f"{checkpoint}: policy {sum(a)}/{len(a)}, policy + expert at {100 * distance:g} cm"
+        f"{f' (retract {100 * retract:g} cm)' if retract else ''} "
         f"{sum(b)}/{len(b)} (only policy / only with the expert: {mcnemar_text(a, b)})"
     )
 
@@ -229,6 +243,7 @@ def collect(
     out: Path,
     seed_start: int = SEED_START,
     distance: float = TAKEOVER,
+    retract: float = 0.0,
 ) -> dict:
     """Roll ``checkpoint`` out with the expert taking over at ``distance`` from the mouth
     (training-range seeds) and write the expert's successful segments as a demo set at ``out``
@@ -253,7 +268,7 @@ def collect(
         checkpoint,
         (0, 1),
         seeds,
-        actor_factory=functools.partial(_expert_actor, checkpoint, distance),
+        actor_factory=functools.partial(_expert_actor, checkpoint, distance, retract),
     )
     parts, lengths = [], []
     for seed in seeds:
@@ -288,6 +303,7 @@ def collect(
             "max_step": MAX_STEP,
             "max_turn": MAX_TURN,
             "takeover": distance,
+            "retract": retract,
             "tail": TAIL,
         },
         "episode_length": {
@@ -508,12 +524,18 @@ def main(argv: list[str] | None = None) -> int:
         f"(default {TAKEOVER}; e.g. 0.01: only the push at the mouth is the expert's)"
     )
     c.add_argument("--takeover", type=float, default=TAKEOVER, help=takeover_help)
+    retract_help = (
+        "the expert backs out of an entry shallower than this (metres) that is not lined up, "
+        "instead of pushing (default 0: off)"
+    )
+    c.add_argument("--retract", type=float, default=0.0, help=retract_help)
     k = sub.add_parser("collect", help="the expert's segments from a checkpoint's rollouts")
     k.add_argument("checkpoint")
     k.add_argument("--episodes", type=int, default=100)
     k.add_argument("--seed-start", type=int, default=SEED_START)
     k.add_argument("--out", type=Path, required=True)
     k.add_argument("--takeover", type=float, default=TAKEOVER, help=takeover_help)
+    k.add_argument("--retract", type=float, default=0.0, help=retract_help)
     sub.add_parser("report", help="docs/results/peg_dagger.{md,csv} from the evaluated cells")
     args = parser.parse_args(argv)
     if args.command == "report":
@@ -525,18 +547,26 @@ def main(argv: list[str] | None = None) -> int:
         if not Path(args.checkpoint).is_dir():
             parser.error(f"no checkpoint folder at {args.checkpoint}")
         try:
-            collect(args.checkpoint, args.episodes, args.out, args.seed_start, args.takeover)
+            collect(
+                args.checkpoint,
+                args.episodes,
+                args.out,
+                args.seed_start,
+                args.takeover,
+                _check_distance(args.retract, "retract depth"),
+            )
         except ValueError as err:
             parser.error(str(err))
         return 0
     try:
         _check_distance(args.takeover)
+        _check_distance(args.retract, "retract depth")
     except ValueError as err:
         parser.error(str(err))
     for ckpt in args.checkpoints:
         if not Path(ckpt).is_dir():
             parser.error(f"no checkpoint folder at {ckpt}")
-        print(ceiling(ckpt, args.episodes, args.takeover), flush=True)
+        print(ceiling(ckpt, args.episodes, args.takeover, args.retract), flush=True)
     return 0
 
 

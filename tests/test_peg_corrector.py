@@ -91,6 +91,21 @@ def _stepper(actor: torch.nn.Module):
     return step
 
 
+def test_the_retracting_expert_backs_out_of_a_jammed_entry_only() -> None:
+    pc = _corrector()
+    jammed = _lined_up_state()
+    jammed[25] = jammed[18] = 0.302  # head 2 mm into the hole ...
+    jammed[26] = jammed[19] = 0.0035  # ... 3.5 mm off the axis (lined up: within 2 mm)
+    assert pc.insertion_action(jammed)[0] > 0.05  # the plain expert pushes on
+    assert pc.insertion_action(jammed, retract=0.01)[0] < -0.05  # this one backs out
+    deeper = jammed.clone()
+    deeper[25] = deeper[18] = 0.33  # 3 cm in: the hole guides the peg, the push goes on
+    assert pc.insertion_action(deeper, retract=0.01)[0] > 0.05
+    aligned = _lined_up_state()
+    aligned[25] = aligned[18] = 0.302  # 2 mm in and on the axis: pushed in either way
+    assert pc.insertion_action(aligned, retract=0.01)[0] > 0.05
+
+
 def test_the_actor_hands_over_once_and_stays_handed_over() -> None:
     pc = _corrector()
 
@@ -124,7 +139,7 @@ def test_a_short_takeover_distance_leaves_the_alignment_to_the_policy() -> None:
     assert step(inside)[0] > 0.05  # in the mouth: the expert pushes
     with pytest.raises(SystemExit):
         pc.main(["ceiling", "some/ckpt", "--takeover", "-0.01"])
-    with pytest.raises(ValueError, match=r"takeover distance must be in \[0, 0.5\] m.*got 2.0"):
+    with pytest.raises(ValueError, match=r"takeover distance must be in \[0, 0.5\] m, got 2.0"):
         pc.ceiling("some/ckpt", 3, distance=2.0)
 
 
