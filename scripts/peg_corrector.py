@@ -85,7 +85,10 @@ def insertion_action(state: torch.Tensor, retract: float = 0.0) -> torch.Tensor:
     ``retract`` (metres, default 0: off): with the head less than this far into the hole and
     not lined up, back out to the stand-off and line up again instead of pushing (a jammed
     entry, which a push only presses harder); deeper in, the hole guides the peg and the push
-    goes on.
+    goes on. Measured in session 29, it does not work: taking over at 1 cm from
+    ``l1_hole_dagger`` seed 0 with ``retract=0.01`` solved 0 of 30 validation episodes (the
+    plain expert 15, the policy alone 12): in the mouth the peg is rarely within the 2 mm /
+    0.01 rad of "lined up", so the expert backs out again and again.
 
     Example:
         >>> s = torch.zeros(43); s[21] = s[28] = s[38] = 1.0    # identity orientations
