@@ -15,12 +15,14 @@ import gc
 import logging
 import math
 import os
+import weakref
 from collections.abc import Callable, Sequence
 from typing import Any, Literal
 
 import numpy as np
 import torch
-from tensordict import NonTensorData, TensorDict, TensorDictBase
+from tensordict import NonTensorData, TensorDict, TensorDictBase, is_tensor_collection
+from tensordict.utils import is_non_tensor
 from torchrl.data import Bounded, Categorical, Composite, NonTensor, Unbounded
 from torchrl.envs import EnvBase
 from torchrl.modules import MultiStepActorWrapper
@@ -1061,8 +1063,6 @@ class _StepMDPFastPath:
     """
 
     def __init__(self, env: ManiSkillEnv, generic: Callable[[TensorDictBase], TensorDictBase]):
-        import weakref
-
         self.generic = generic
         self._env = weakref.ref(env)  # the env holds this object: no reference cycle
         spec = env.observation_spec
@@ -1071,9 +1071,6 @@ class _StepMDPFastPath:
         self._drop = frozenset(("next", "reward", "_reset", *self._from_next))
 
     def __call__(self, tensordict: TensorDictBase) -> TensorDictBase:
-        from tensordict import is_tensor_collection
-        from tensordict.utils import is_non_tensor
-
         nxt = tensordict._get_str("next", None)
         if type(tensordict) is not TensorDict or type(nxt) is not TensorDict:
             return self.generic(tensordict)
