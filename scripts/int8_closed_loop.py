@@ -4,8 +4,8 @@
 option that meets the (5, 4) latency-overhead goal, and that it moves the aggregate chunk by up
 to 0.06 on random weights. This script asks what that costs a trained policy in the simulator:
 each checkpoint of :data:`RUNS` is evaluated on the same 100 evaluation seeds (10000-10099) at
-its reported budget, once as loaded (fp32) and once with ``--precision int8``
-(:func:`mpcot_rl.evaluation.evaluate_checkpoint`), and the two are paired per seed (exact
+its reported budget with ``mpcot eval``, once as loaded (fp32) and once with ``--precision
+int8``, and the two are paired per seed (exact
 McNemar). The checkpoints are PickCubeObstacle-60's multiple-choice (MCL) policies, the setting
 where latent paths beat the direct policy (issue 9): ``(5, 4)``, hard choice. Cells are cached
 (``outputs/int8_check/<run>_K5_M4_hard_<precision>``), so a stop loses only the running cell.
@@ -26,7 +26,7 @@ from pathlib import Path
 
 from mpcot_rl.metrics import (
     atomic_write_text,
-    cell_success_once,
+    cell_dir,
     mcnemar_text,
     read_records_csv,
     wilson_interval,
@@ -60,7 +60,7 @@ COLUMNS = (
 def cell(run: str, precision: str) -> Path:
     """The cached cell of one run at one precision (``default`` is written ``fp32``)."""
     name = "fp32" if precision == "default" else precision
-    return CELLS / f"{run}_K{BUDGET[0]}_M{BUDGET[1]}_{AGGREGATION}_{name}"
+    return cell_dir(CELLS, run, BUDGET, f"_{AGGREGATION}_{name}")
 
 
 def evaluate(run: str, checkpoint: Path, precision: str) -> None:
@@ -87,11 +87,14 @@ def report() -> str:
     rows, lines = [], []
     pooled: dict[str, list[int]] = {p: [] for p in PRECISIONS}
     for run in RUNS:
-        outcomes = {p: cell_success_once(cell(run, p)) for p in PRECISIONS}
-        if any(o is None for o in outcomes.values()):
+        paths = {p: cell(run, p) / "episodes.csv" for p in PRECISIONS}
+        if not all(path.exists() for path in paths.values()):
             continue
-        for p in PRECISIONS:
-            records = read_records_csv(cell(run, p) / "episodes.csv")
+        records_of = {p: read_records_csv(path) for p, path in paths.items()}
+        outcomes = {
+            p: {r.seed: int(r.success_once) for r in recs} for p, recs in records_of.items()
+        }
+        for p, records in records_of.items():
             rows.append(
                 {
                     "task": "PickCubeObstacle",

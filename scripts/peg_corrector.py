@@ -112,9 +112,10 @@ def insertion_action(state: torch.Tensor, retract: float = 0.0) -> torch.Tensor:
     lateral = head[..., 1:].abs().amax(-1, keepdim=True)
     angle = torch.arccos(axis[..., :1].clamp(-1.0, 1.0))
     inside = (head[..., :1] >= -half) & (lateral <= s[..., 42:43])
-    lined_up = (lateral <= LATERAL_TOL) & (angle <= ANGLE_TOL) & (head[..., :1] >= -half - 0.02)
+    aligned = (lateral <= LATERAL_TOL) & (angle <= ANGLE_TOL)
+    lined_up = aligned & (head[..., :1] >= -half - 0.02)
     depth = head[..., :1] + half  # past the mouth (> 0: the head is in the hole)
-    jammed = inside & (depth < retract) & ~((lateral <= LATERAL_TOL) & (angle <= ANGLE_TOL))
+    jammed = inside & (depth < retract) & ~aligned
     push = (inside & ~jammed) | lined_up
     # the head's target in the hole's frame: in front of the mouth, or at the hole's centre
     x = torch.where(push, torch.zeros_like(half), -half - STANDOFF)
@@ -196,6 +197,7 @@ def ceiling(
     from mpcot_rl.seeds import VALIDATION_SEED_START
 
     distance = _check_distance(distance)
+    retract = _check_distance(retract, "retract depth")
     seeds = list(range(VALIDATION_SEED_START, VALIDATION_SEED_START + episodes))
     got = {}
     for arm, factory in (
@@ -259,6 +261,7 @@ def collect(
     from mpcot_rl.seeds import VALIDATION_SEED_START
 
     distance = _check_distance(distance)
+    retract = _check_distance(retract, "retract depth")
     if seed_start < 0 or seed_start + episodes > VALIDATION_SEED_START:
         raise ValueError(
             f"rollout seeds {seed_start}..{seed_start + episodes - 1} must stay in the training "
@@ -556,7 +559,7 @@ def main(argv: list[str] | None = None) -> int:
                 args.out,
                 args.seed_start,
                 args.takeover,
-                _check_distance(args.retract, "retract depth"),
+                args.retract,
             )
         except ValueError as err:
             parser.error(str(err))
