@@ -119,7 +119,8 @@ class DemoConfig:
         obs_mode: ``"state"`` or ``"rgb"``.
         control_mode: control mode of the stored actions.
         image_size: camera width = height (rgb mode; recorded for state mode too, unused).
-        robot_uids: ManiSkill robot used for planning, conversion and recording.
+        robot_uids: ManiSkill robot used for planning, conversion and recording (one per arm
+            for a two-arm task; a list in ``config.json``).
         reward_mode: ManiSkill reward mode of the recorded rewards.
         seed_start: first demo seed.
         grasp_modes: 1 for ManiSkill's planner; 2 for multimodal grasps
@@ -134,7 +135,7 @@ class DemoConfig:
     obs_mode: str
     control_mode: str
     image_size: int
-    robot_uids: str
+    robot_uids: str | tuple[str, ...]
     reward_mode: str
     seed_start: int = DEMO_SEED_START
     grasp_modes: int = 1
@@ -143,6 +144,8 @@ class DemoConfig:
     def to_json(self) -> dict[str, Any]:
         """JSON-ready dict, with the format version."""
         record = dataclasses.asdict(self)
+        if isinstance(self.robot_uids, tuple):
+            record["robot_uids"] = list(self.robot_uids)
         if self.grasp_modes == 1:
             del record["grasp_modes"]
         if self.mode_assignment == "coin":
@@ -221,7 +224,19 @@ def _make_config(
         raise ValueError(f"robot_uids must be a ManiSkill robot name, got {robot_uids!r}")
     robot = robot_uids or (spec.rgb_robot_uids if obs_mode == "rgb" else spec.robot_uids)
     if not isinstance(robot, str):
-        raise NoMotionPlannerError(f"{spec.name} is multi-robot; the Panda planners do not apply")
+        from mpcot_rl.collectors.expert import PROJECT_SOLUTIONS
+
+        if spec.env_id not in PROJECT_SOLUTIONS:
+            raise NoMotionPlannerError(
+                f"{spec.name} is multi-robot; the Panda planners do not apply"
+            )
+        if robot_uids is not None:
+            raise ValueError(f"{spec.name} has two arms: --robot cannot change them")
+        if mode != "pd_joint_pos":
+            raise ValueError(
+                f"{spec.name} has two arms: its demos are recorded in pd_joint_pos only "
+                f"(ManiSkill's control-mode conversion drives one arm), got {mode!r}"
+            )
     return DemoConfig(
         task=spec.name,
         env_id=spec.env_id,
@@ -260,7 +275,11 @@ def _worker_init(config: dict[str, Any], episodes_dir: str, spawned: bool) -> No
         control_mode=config["control_mode"],
         obs_mode=config["obs_mode"],
         image_size=config["image_size"],
-        robot_uids=config["robot_uids"],
+        robot_uids=(
+            tuple(config["robot_uids"])
+            if isinstance(config["robot_uids"], list)
+            else config["robot_uids"]
+        ),
         reward_mode=config["reward_mode"],
         grasp_modes=config.get("grasp_modes", 1),
         mode_assignment=config.get("mode_assignment", "coin"),

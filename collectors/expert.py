@@ -40,6 +40,7 @@ from mani_skill.trajectory.utils.actions import conversion as action_conversion
 from mani_skill.utils import common
 from tensordict import NonTensorStack, TensorDict
 
+from mpcot_rl.collectors.bimanual_expert import solve_two_robot_pick_cube
 from mpcot_rl.envs import obstacle  # registers the project's task variants with ManiSkill
 from mpcot_rl.envs.tasks import SUPPORTED_CONTROL_MODES
 
@@ -291,8 +292,10 @@ def solve_stack_cube_obstacle(env: gym.Env, seed: int, *, mode: int = 0) -> Any:
 PROJECT_SOLUTIONS = {
     "PickCubeObstacle-v1": solve_pick_cube_obstacle,
     "StackCubeObstacle-v1": solve_stack_cube_obstacle,
+    "TwoRobotPickCube-v1": solve_two_robot_pick_cube,
 }
-"""Motion-planning solutions of the project's own task variants (ManiSkill ships the others'):
+"""Solutions of the tasks ManiSkill ships none for: the project's own task variants (motion
+planned) and TwoRobotPickCube (scripted, :mod:`mpcot_rl.collectors.bimanual_expert`):
 ``env_id -> solve(env, seed, *, mode)``."""
 
 
@@ -311,7 +314,13 @@ class _ActionLog(gym.Wrapper):
         return out
 
     def step(self, action: Any) -> Any:
-        self.actions.append(np.asarray(common.to_numpy(action), dtype=np.float32).reshape(-1))
+        # a two-arm env takes one action per arm (a dict, left arm first): logged flat
+        parts = action.values() if isinstance(action, dict) else (action,)
+        self.actions.append(
+            np.concatenate(
+                [np.asarray(common.to_numpy(a), dtype=np.float32).reshape(-1) for a in parts]
+            )
+        )
         return self.env.step(action)
 
 
@@ -468,6 +477,11 @@ class ExpertEpisodeMaker:
             raise ValueError(
                 f"control mode {control_mode!r} is not reachable by ManiSkill's conversion; "
                 f"choose from {SUPPORTED_CONTROL_MODES}"
+            )
+        if spec.num_arms > 1 and control_mode != "pd_joint_pos":
+            raise ValueError(
+                f"{spec.name} has {spec.num_arms} arms: its demos are recorded in 'pd_joint_pos' "
+                f"only (ManiSkill's control-mode conversion drives one arm), got {control_mode!r}"
             )
         if robot_uids is None:
             robot_uids = spec.rgb_robot_uids if obs_mode == "rgb" else spec.robot_uids

@@ -870,6 +870,31 @@ for _spec in (
         rgb_robot_uids=(_PANDA_WRIST, _PANDA_WRIST),
     ),
     TaskSpec(
+        name="TwoRobotPickCube",
+        env_id="TwoRobotPickCube-v1",
+        instruction=(
+            "with two arms: push the red cube over to the right arm, then pick it up with the "
+            "right arm and bring it to the goal"
+        ),
+        success_condition=(
+            "the red cube's centre is within 0.025 m of the goal and the right arm is static "
+            "(every right-arm joint speed at most 0.2 rad/s)"
+        ),
+        default_control_mode="pd_joint_pos",
+        eval_horizon=100,
+        horizon_source="registered default (no ManiSkill baseline override)",
+        obj_actor="cube",
+        goal="goal_site",
+        goal_kind="position",
+        obj_description="the red cube (pushed by the left arm, picked by the right)",
+        goal_description="the goal position (the green sphere) in the right arm's reach",
+        # no ManiSkill solution: the project's scripted pair (collectors.bimanual_expert)
+        has_motion_planner=True,
+        num_arms=2,
+        robot_uids=(_PANDA_WRIST, _PANDA_WRIST),
+        rgb_robot_uids=(_PANDA_WRIST, _PANDA_WRIST),
+    ),
+    TaskSpec(
         name="PokeCube",
         env_id="PokeCube-v1",
         instruction="grab the peg and use it to poke the red cube onto the red and white target",

@@ -6,8 +6,9 @@ Stages, each resumable (a finished stage is skipped):
    (``panda_wristcam``), so that they render without a robot mismatch;
 2. ``render``: the front and wrist cameras at 64 px by restoring each stored simulator state
    (no re-planning); the set's state becomes ManiSkill's rgb-mode state;
-3. ``train``: ``mpcot train experiment=rgb_cpu`` per variant and training seed (the last
-   checkpoint is evaluated: no checkpoint selection on this budget);
+3. ``train``: ``mpcot train experiment=rgb_cpu`` per variant and training seed; with
+   ``--val-every N`` the checkpoint is chosen every N steps on validation seeds (5000+) and the
+   best one (``policy_best``) is evaluated, otherwise the last one;
 4. ``eval``: 100 evaluation episodes (seeds 10000-10099) per checkpoint and budget.
 
 Writes ``docs/results/vision_language.{csv,md}`` (the issue's exact columns) and an example
@@ -18,6 +19,7 @@ Usage::
     nice .venv/bin/python scripts/vision_language.py                    # direct, seed 0
     nice .venv/bin/python scripts/vision_language.py --variants direct,mpcot
     nice .venv/bin/python scripts/vision_language.py --variants mpcot --head flow
+    nice .venv/bin/python scripts/vision_language.py --steps 20000 --val-every 2000
     .venv/bin/python scripts/vision_language.py --report-only
 """
 
@@ -63,14 +65,35 @@ def rgb_set() -> Path:
     return DATA / f"{TASK}-rgb{SIZE}"
 
 
+RECIPE: dict[str, float] = {"steps": 3000, "val_every": 0, "val_episodes": 30, "ema_decay": 0.0}
+"""This call's training length, checkpoint selection and weight average (``--steps``,
+``--val-every``, ``--val-episodes``, ``--ema``); the first recipe (3000 steps, the last
+checkpoint, no average) keeps its names."""
+
+
+def recipe_tag() -> str:
+    """The part of a checkpoint's name that says how it was trained ('' for the first recipe)."""
+    tag = "" if RECIPE["steps"] == 3000 else f"steps{RECIPE['steps']}-"
+    if RECIPE["val_every"]:
+        tag += f"val{RECIPE['val_every']}-"
+    if RECIPE["ema_decay"]:
+        tag += f"ema{RECIPE['ema_decay']:g}-"
+    return tag
+
+
 def policy_name(variant: str, seed: int, head: str = "l1") -> str:
     """The checkpoint's name (the CSV's ``policy``); the L1 head's keeps its original name."""
     tag = "" if head == "l1" else f"{head}-"
-    return f"{TASK}-rgb{SIZE}-{tag}{variant}-s{seed}"
+    return f"{TASK}-rgb{SIZE}-{recipe_tag()}{tag}{variant}-s{seed}"
 
 
 def run_dir(variant: str, seed: int, head: str = "l1") -> Path:
     return ROOT / "runs" / policy_name(variant, seed, head)
+
+
+def eval_checkpoint(variant: str, seed: int, head: str = "l1") -> Path:
+    """The checkpoint that is evaluated: the validation-best one if chosen, else the last."""
+    return run_dir(variant, seed, head) / ("policy_best" if RECIPE["val_every"] else "policy")
 
 
 def cell_dir(variant: str, seed: int, k: int, m: int, head: str = "l1") -> Path:
@@ -115,6 +138,23 @@ QUICK: list[str] = []
 """Extra training overrides (``--quick``: a few steps)."""
 
 
+def recipe_overrides() -> list[str]:
+    """Training overrides for ``RECIPE``: the length, and validation every ``val_every`` steps."""
+    steps = RECIPE["steps"]
+    out = [f"optim.steps={steps}", f"optim.decay_steps={steps}"]
+    if RECIPE["ema_decay"]:
+        out.append(f"optim.ema_decay={RECIPE['ema_decay']}")
+    if RECIPE["val_every"]:
+        out += [
+            f"eval.every={RECIPE['val_every']}",
+            f"eval.episodes={RECIPE['val_episodes']}",
+            "eval.workers=2",
+        ]
+    else:
+        out.append("eval.episodes=0")
+    return out
+
+
 def stage_train(variant: str, seed: int, head: str = "l1") -> Path:
     from mpcot_rl.training import load_config, train
 
@@ -128,9 +168,9 @@ def stage_train(variant: str, seed: int, head: str = "l1") -> Path:
             f"model={MODEL[variant]}",
             f"data.path={rgb_set()}",
             f"seed={seed}",
-            "eval.episodes=0",
             f"out_dir={out}",
             f"policy.head={head}",
+            *recipe_overrides(),
             *QUICK,
         ]
     )
@@ -140,7 +180,22 @@ def stage_train(variant: str, seed: int, head: str = "l1") -> Path:
         out / "DONE",
         json.dumps({"seconds": time.perf_counter() - t0, "sps": result.samples_per_second}) + "\n",
     )
-    return result.policy_path
+    recipe = {
+        "policy": policy_name(variant, seed, head),
+        "variant": variant,
+        "seed": seed,
+        "head": head,
+        **RECIPE,
+        "chosen": None,
+    }
+    best = out / "policy_best" / "eval.json"
+    if RECIPE["val_every"] and best.exists():
+        b = json.loads(best.read_text())
+        recipe["chosen"] = (
+            f"{b['step']} ({round(b['success_once'] * b['episodes'])}/{b['episodes']})"
+        )
+    atomic_write_text(out / "recipe.json", json.dumps(recipe, indent=2) + "\n")
+    return eval_checkpoint(variant, seed, head)
 
 
 def stage_eval(variant: str, seed: int, episodes: int, head: str = "l1") -> None:
@@ -151,7 +206,7 @@ def stage_eval(variant: str, seed: int, episodes: int, head: str = "l1") -> None
         if (out / "summary.json").exists():
             continue
         evaluate_checkpoint(
-            run_dir(variant, seed, head) / "policy",
+            eval_checkpoint(variant, seed, head),
             episodes=episodes,
             workers=2,
             budget=(k, m),
@@ -189,50 +244,65 @@ def frames_strip(path: Path) -> None:
     plt.close(fig)
 
 
-def report(variants: list[str], seeds: list[int]) -> str:
+def runs_on_disk() -> list[dict]:
+    """Every trained run's recipe (``recipe.json``, written by ``stage_train``), by name."""
+    found = []
+    for f in sorted((ROOT / "runs").glob("*/recipe.json")):
+        found.append(json.loads(f.read_text()))
+    return found
+
+
+def report() -> str:
     commit = subprocess.run(
         ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True
     ).stdout.strip()
+    out = ROOT / "report" if QUICK else Path("docs/results")
     rows, lines = [], []
-    for head, variant, seed, (k, m) in (
-        (h, v, s, b) for h in HEADS for v in variants for s in seeds for b in BUDGETS[v]
-    ):
-        f = cell_dir(variant, seed, k, m, head) / "summary.json"
-        if not f.exists():
-            continue
-        s = json.loads(f.read_text())
-        n, once = int(s["episodes"]), round(s["success_once"] * s["episodes"])
-        end = round(s["success_at_end"] * s["episodes"])
-        rows.append(
-            dict(
-                zip(
-                    COLUMNS,
-                    (
-                        TASK,
-                        "rgb",
-                        policy_name(variant, seed, head),
-                        variant,
-                        seed,
-                        k,
-                        m,
-                        n,
-                        once,
-                        end,
-                    ),
-                    strict=True,
-                )
+    for run in runs_on_disk():
+        variant, seed, head = run["variant"], int(run["seed"]), run["head"]
+        for k, m in BUDGETS[variant]:
+            from mpcot_rl.metrics import cell_dir as _cell_dir
+
+            f = _cell_dir(ROOT / "cells", run["policy"], (k, m)) / "summary.json"
+            if not f.exists():
+                continue
+            s = json.loads(f.read_text())
+            n, once = int(s["episodes"]), round(s["success_once"] * s["episodes"])
+            end = round(s["success_at_end"] * s["episodes"])
+            values = (TASK, "rgb", run["policy"], variant, seed, k, m, n, once, end)
+            rows.append(dict(zip(COLUMNS, values, strict=True)))
+            lo, hi = wilson_interval(once, n)
+            steps_s = (
+                f"{s['mean_steps'] * n / s['wall_seconds']:.0f}"
+                if s.get("wall_seconds") and s.get("mean_steps")
+                else "-"
             )
-        )
-        lo, hi = wilson_interval(once, n)
-        steps_s = (
-            f"{s['mean_steps'] * n / s['wall_seconds']:.0f}"
-            if s.get("wall_seconds") and s.get("mean_steps")
-            else "-"
-        )
-        lines.append(
-            f"| {variant} | {head} | {seed} | ({k}, {m}) | {once}/{n} "
-            f"({100 * lo:.0f}-{100 * hi:.0f} %) | {end}/{n} | {steps_s} |"
-        )
+            chosen = run.get("chosen") or "last"
+            steps = f"{run['steps']}" + (
+                f", EMA {run['ema_decay']:g}" if run.get("ema_decay") else ""
+            )
+            lines.append(
+                f"| {variant} | {head} | {steps} | {chosen} | {seed} | ({k}, {m}) | "
+                f"{once}/{n} ({100 * lo:.0f}-{100 * hi:.0f} %) | {end}/{n} | {steps_s} |"
+            )
+    # rows of earlier runs whose checkpoints are no longer on disk stay in the table
+    earlier = out / "vision_language.csv"
+    have = {(r["policy"], r["K"], r["M"]) for r in rows}
+    if earlier.exists():
+        with open(earlier, newline="") as f:
+            for r in csv.DictReader(f):
+                key = (r["policy"], int(r["K"]), int(r["M"]))
+                if key in have:
+                    continue
+                rows.insert(0, {c: r[c] for c in COLUMNS})
+                n, once = int(r["episodes"]), int(r["successes_once"])
+                lo, hi = wilson_interval(once, n)
+                lines.insert(
+                    0,
+                    f"| {r['variant']} | l1 | 3000 | last | {r['train_seed']} | "
+                    f"({r['K']}, {r['M']}) | {once}/{n} ({100 * lo:.0f}-{100 * hi:.0f} %) | "
+                    f"{r['successes_at_end']}/{n} | - (earlier run, not on disk) |",
+                )
     out = ROOT / "report" if QUICK else Path("docs/results")
     out.mkdir(parents=True, exist_ok=True)
     if rows:
@@ -251,12 +321,15 @@ def report(variants: list[str], seeds: list[int]) -> str:
         f"Front and wrist cameras at {SIZE} px rendered from motion-planned state demos "
         "(`mpcot demos --robot panda_wristcam`, then `--render-from`), ManiSkill's rgb-mode "
         "proprioceptive state (qpos, qvel, TCP pose, goal position; no object pose), the "
-        "instruction through FiLM, random shifts of up to 4 px (`experiment=rgb_cpu`). The last "
-        "checkpoint is evaluated on evaluation seeds 10000+ (no checkpoint selection).",
+        "instruction through FiLM, random shifts of up to 4 px (`experiment=rgb_cpu`). "
+        "`--steps N` trains longer, `--ema D` evaluates a weight average (`optim.ema_decay`); "
+        "with `--val-every N` the checkpoint is chosen every N steps on validation seeds 5000+ "
+        "(`chosen`: its step and validation successes), otherwise the last one is evaluated. "
+        "Every cell: evaluation seeds 10000+.",
         "",
-        "| variant | head | train seed | (K, M) | success_once (95 % CI) | success_at_end | "
-        "env steps/s |",
-        "|---|---|---|---|---|---|---|",
+        "| variant | head | steps | chosen (validation) | train seed | (K, M) | "
+        "success_once (95 % CI) | success_at_end | env steps/s |",
+        "|---|---|---|---|---|---|---|---|---|",
         *lines,
         "",
     ]
@@ -290,6 +363,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--head", default="l1", choices=HEADS, help="action head of the trained policies (l1)"
     )
+    ap.add_argument("--steps", type=int, default=3000, help="training steps (3000)")
+    ap.add_argument(
+        "--val-every",
+        type=int,
+        default=0,
+        help="choose the checkpoint every N steps on validation seeds (0: evaluate the last)",
+    )
+    ap.add_argument("--val-episodes", type=int, default=30, help="validation episodes (30)")
+    ap.add_argument(
+        "--ema", type=float, default=0.0, help="weight-average decay, optim.ema_decay (0: none)"
+    )
     ap.add_argument("--report-only", action="store_true")
     ap.add_argument("--quick", action="store_true", help="smoke run: 2 demos, 4 steps, 1 episode")
     args = ap.parse_args(argv)
@@ -298,6 +382,19 @@ def main(argv: list[str] | None = None) -> int:
         ROOT, DATA = ROOT / "quick", DATA / "quick"
         args.demos, args.episodes = 2, 1
         QUICK.extend(["optim.steps=4", "optim.batch_size=4", "data.val_fraction=0"])
+    for name, least in (("steps", 1), ("val_every", 0), ("val_episodes", 1)):
+        if getattr(args, name) < least:
+            raise SystemExit(
+                f"--{name.replace('_', '-')}: {getattr(args, name)} must be {least} or more"
+            )
+    if not 0.0 <= args.ema < 1.0:
+        raise SystemExit(f"--ema: {args.ema} must be in [0, 1) (0: no weight average)")
+    RECIPE.update(
+        steps=args.steps,
+        val_every=args.val_every,
+        val_episodes=args.val_episodes,
+        ema_decay=args.ema,
+    )
     variants = [v for v in args.variants.split(",") if v]
     seeds = [int(s) for s in args.seeds.split(",") if s]
     for v in variants:
@@ -310,7 +407,7 @@ def main(argv: list[str] | None = None) -> int:
                 stage_train(v, s, args.head)
                 stage_eval(v, s, args.episodes, args.head)
     # the report covers every cell on disk, not only this call's
-    print(report(list(BUDGETS), sorted({*seeds, 0, 1, 2})))
+    print(report())
     return 0
 
 

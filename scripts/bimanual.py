@@ -1,0 +1,276 @@
+"""Bimanual policies (issue 13): TwoRobotPickCube from scripted demos, 2 x (7 + 1)-D joints.
+
+Stages, each resumable (a finished stage is skipped):
+
+1. ``demos``: 100 demos of the scripted pair (:mod:`mpcot_rl.collectors.bimanual_expert`: the left
+   arm pushes the cube over the midline, the right arm picks it up and brings it to the goal),
+   recorded as ``pd_joint_pos`` absolute joint targets (``mpcot demos --task TwoRobotPickCube``);
+2. ``train``: a direct policy (``model=direct``, ``experiment=tiny_cpu``) per training seed with
+   each arm's chunk relative to its own joints at the chunk's start
+   (``policy.action_reference=[0..6, -1, 18..24, -1]``: qpos of the left arm lead the state, the
+   right arm's follow both arms' 9 + 9; the grippers absolute), the checkpoint chosen every
+   ``--val-every`` steps on validation seeds 5000+;
+3. ``eval``: the chosen checkpoint on evaluation seeds 10000+.
+
+Writes ``docs/results/bimanual.{csv,md}``.
+
+Usage::
+
+    nice .venv/bin/python scripts/bimanual.py                     # seeds 0 and 1
+    .venv/bin/python scripts/bimanual.py --report-only
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+from mpcot_rl.metrics import atomic_write_text, read_rows_csv, wilson_interval, write_rows_csv
+
+TASK, CONFIG = "TwoRobotPickCube", "tworobotpickcube"
+COLUMNS = (
+    "task",
+    "demos",
+    "control_mode",
+    "variant",
+    "train_seed",
+    "chosen_step",
+    "val_successes",
+    "val_episodes",
+    "K",
+    "M",
+    "episodes",
+    "successes_once",
+    "successes_at_end",
+)
+REFERENCE = "[0,1,2,3,4,5,6,-1,18,19,20,21,22,23,24,-1]"
+"""Each arm's joints at the chunk's start (state indices) for its 7 targets; grippers absolute."""
+ROOT = Path(os.environ.get("MPCOT_BIMANUAL_OUT", "outputs/bimanual"))
+DATA = Path(os.environ.get("MPCOT_BIMANUAL_DATA", "data/bimanual"))
+
+
+class Plan:
+    """Where everything goes and how it is trained (``quick``: a smoke run in its own folders)."""
+
+    def __init__(
+        self,
+        *,
+        demos: int,
+        steps: int,
+        val_every: int,
+        val_episodes: int,
+        episodes: int,
+        quick: bool = False,
+    ) -> None:
+        self.demos, self.steps, self.quick = demos, steps, quick
+        self.val_every, self.val_episodes, self.episodes = val_every, val_episodes, episodes
+        self.root = ROOT / "quick" if quick else ROOT
+        self.data = DATA / "quick" if quick else DATA
+        self.report_dir = self.root / "report" if quick else Path("docs/results")
+
+    @property
+    def demo_dir(self) -> Path:
+        return self.data / TASK
+
+    def run_dir(self, seed: int) -> Path:
+        return self.root / "runs" / f"{TASK}-{self.demos}-joint_res-steps{self.steps}-s{seed}"
+
+    def cell_dir(self, seed: int) -> Path:
+        from mpcot_rl.metrics import cell_dir
+
+        return cell_dir(self.root / "cells", self.run_dir(seed).name, (0, 1))
+
+    def overrides(self, seed: int) -> list[str]:
+        out = [
+            "experiment=tiny_cpu",
+            f"task={CONFIG}",
+            "model=direct",
+            f"data.path={self.demo_dir}",
+            f"data.max_episodes={self.demos}",
+            f"seed={seed}",
+            f"out_dir={self.run_dir(seed)}",
+            f"policy.action_reference={REFERENCE}",
+            "loss.evaluator=none",  # no progress family for two arms; a direct policy needs none
+            f"optim.steps={self.steps}",
+            f"optim.decay_steps={self.steps}",
+            f"eval.every={self.val_every}",
+            f"eval.episodes={self.val_episodes}",
+        ]
+        if self.quick:
+            out += ["optim.steps=8", "optim.batch_size=4", "data.val_fraction=0"]
+        return out
+
+
+def stage_demos(p: Plan) -> None:
+    from mpcot_rl.collectors import generate_demos
+
+    generate_demos(TASK, p.demos, p.demo_dir, workers=2, progress=not p.quick)
+
+
+def stage_train(p: Plan, seed: int) -> None:
+    from mpcot_rl.training import load_config, train
+
+    out = p.run_dir(seed)
+    if (out / "DONE").exists():
+        return
+    result = train(load_config(p.overrides(seed)), show_progress=not p.quick)
+    atomic_write_text(out / "DONE", json.dumps({"steps": result.steps}) + "\n")
+
+
+def stage_eval(p: Plan, seed: int) -> None:
+    from mpcot_rl.evaluation import evaluate_checkpoint
+
+    out = p.cell_dir(seed)
+    if (out / "summary.json").exists():
+        return
+    evaluate_checkpoint(
+        p.run_dir(seed) / "policy_best",
+        episodes=p.episodes,
+        workers=2,
+        out_dir=out,
+        latency=False,
+        show_progress=not p.quick,
+    )
+
+
+def report(p: Plan, seeds: list[int]) -> str:
+    """Rows of every evaluated seed on disk, plus committed rows of seeds not on disk."""
+    commit = subprocess.run(
+        ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True
+    ).stdout.strip()
+    csv_path = p.report_dir / "bimanual.csv"
+    rows: dict[int, dict] = {}
+    if csv_path.exists():
+        rows = {int(r["train_seed"]): r for r in read_rows_csv(csv_path)}
+    for seed in seeds:
+        cell = p.cell_dir(seed)
+        if not (cell / "summary.json").exists():
+            continue
+        s = json.loads((cell / "summary.json").read_text())
+        best = json.loads((p.run_dir(seed) / "policy_best" / "eval.json").read_text())
+        n = int(s["episodes"])
+        values = (
+            TASK,
+            p.demos,
+            s.get("control_mode", "pd_joint_pos"),
+            "direct",
+            seed,
+            best["step"],
+            round(best["success_once"] * best["episodes"]),
+            best["episodes"],
+            0,
+            1,
+            n,
+            round(s["success_once"] * n),
+            round(s["success_at_end"] * n),
+        )
+        rows[seed] = dict(zip(COLUMNS, values, strict=True))
+    ordered = [rows[s] for s in sorted(rows)]
+    lines = []
+    for r in ordered:
+        n, once = int(r["episodes"]), int(r["successes_once"])
+        lo, hi = wilson_interval(once, n)
+        lines.append(
+            f"| {r['train_seed']} | {r['chosen_step']} ({r['val_successes']}/{r['val_episodes']})"
+            f" | {once}/{n} ({100 * lo:.0f}-{100 * hi:.0f} %) | {r['successes_at_end']}/{n} |"
+        )
+    pooled = ""
+    if ordered:
+        n = sum(int(r["episodes"]) for r in ordered)
+        once = sum(int(r["successes_once"]) for r in ordered)
+        end = sum(int(r["successes_at_end"]) for r in ordered)
+        lo, hi = wilson_interval(once, n)
+        rates = [100 * int(r["successes_once"]) / int(r["episodes"]) for r in ordered]
+        pooled = (
+            f"Pooled over {len(ordered)} training seed(s): success_once {once}/{n} "
+            f"({100 * once / n:.1f} % [{100 * lo:.1f}, {100 * hi:.1f}]; per seed "
+            f"{min(rates):.0f}-{max(rates):.0f} %), success_at_end {end}/{n}."
+        )
+    meta_file = p.demo_dir / "metadata.json"
+    meta = json.loads(meta_file.read_text()) if meta_file.exists() else {}
+    counts = meta.get("counts", {})
+    md = [
+        f"# Bimanual: {TASK} from {p.demos} scripted demos, 2 x (7 + 1)-D absolute joints",
+        "",
+        f"Regenerate: `nice .venv/bin/python scripts/bimanual.py` (report at commit `{commit}`). "
+        "Demos: the scripted pair of `mpcot_rl.collectors.bimanual_expert` (the left arm pushes "
+        "the cube over the midline, the right arm picks it up and brings it to the goal; the two "
+        "arms' top-down reaches do not meet, so the cube cannot change hands), recorded as "
+        "`pd_joint_pos` targets. Policy: `model=direct`, `experiment=tiny_cpu`, the raw ManiSkill "
+        "state (both arms' qpos and qvel, both TCP poses, the cube's pose and its offsets to "
+        "both TCPs and the goal) with the task recipe's history and input noise, each arm's 7 "
+        "joint targets relative to its own joints at the chunk's start "
+        f"(`policy.action_reference={REFERENCE}`), chunks of 8. {p.steps} steps, the checkpoint "
+        f"chosen every {p.val_every} on {p.val_episodes} validation seeds (5000+); "
+        f"{p.episodes} evaluation seeds (10000+), the same for every training seed.",
+        "",
+    ]
+    if counts:
+        length = meta.get("episode_length", {})
+        md += [
+            f"Demos: {counts.get('stored')} stored of {counts.get('attempted')} seeds tried "
+            f"(dropped: {counts.get('dropped_by_reason')}), {length.get('mean', 0):.1f} steps on "
+            f"average ({length.get('min')}-{length.get('max')}; the task's episode: 100).",
+            "",
+        ]
+    md += [
+        "| train seed | chosen step (validation) | success_once (95 % CI) | success_at_end |",
+        "|---|---|---|---|",
+        *lines,
+        "",
+        pooled,
+        "",
+    ]
+    p.report_dir.mkdir(parents=True, exist_ok=True)
+    if ordered:
+        write_rows_csv(csv_path, ordered, COLUMNS)
+    text = "\n".join(md)
+    atomic_write_text(p.report_dir / "bimanual.md", text)
+    return text
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", default="0,1")
+    ap.add_argument("--demos", type=int, default=100)
+    ap.add_argument("--steps", type=int, default=8000)
+    ap.add_argument("--val-every", type=int, default=1000)
+    ap.add_argument("--val-episodes", type=int, default=30)
+    ap.add_argument("--episodes", type=int, default=100)
+    ap.add_argument("--report-only", action="store_true")
+    ap.add_argument("--quick", action="store_true", help="smoke run: 3 demos, 8 steps, 2 episodes")
+    args = ap.parse_args(argv)
+    for name in ("demos", "steps", "val_every", "val_episodes", "episodes"):
+        if getattr(args, name) < 1:
+            raise SystemExit(f"--{name.replace('_', '-')}: {getattr(args, name)} must be 1 or more")
+    try:
+        seeds = [int(s) for s in args.seeds.split(",") if s]
+    except ValueError:
+        raise SystemExit(
+            f"--seeds: {args.seeds!r} is not a comma-separated list of integers"
+        ) from None
+    if args.quick:
+        args.demos, args.steps, args.val_every, args.val_episodes, args.episodes = 3, 8, 4, 1, 2
+    p = Plan(
+        demos=args.demos,
+        steps=args.steps,
+        val_every=args.val_every,
+        val_episodes=args.val_episodes,
+        episodes=args.episodes,
+        quick=args.quick,
+    )
+    if not args.report_only:
+        stage_demos(p)
+        for seed in seeds:
+            stage_train(p, seed)
+            stage_eval(p, seed)
+    print(report(p, seeds))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,101 @@
+"""Bimanual demos: TwoRobotPickCube's scripted pair, recorded as 2 x (7 + 1)-D absolute joints.
+
+The expert acts in a ``pd_ee_delta_pos`` twin of the env and its logged joint targets must solve
+the episode when replayed as ``pd_joint_pos`` actions; ``mpcot demos`` stores them like any
+planned task, in ``pd_joint_pos`` only. ``scripts/bimanual.py`` keeps committed rows of seeds
+that are not on disk and names bad options.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+SCRIPTS = Path(__file__).resolve().parents[1] / "scripts"
+
+
+@pytest.mark.sim
+def test_the_scripted_pair_solves_an_episode_as_absolute_joint_targets(tmp_path) -> None:
+    import torch
+
+    from mpcot_rl.collectors import generate_demos, load_demos
+    from mpcot_rl.collectors.bimanual_expert import HOLD_STEPS
+
+    meta = generate_demos("TwoRobotPickCube", 2, tmp_path / "demos", progress=False)
+    assert meta["control_mode"] == "pd_joint_pos" and meta["action_dim"] == 16
+    assert meta["counts"]["stored"] == 2
+    storage, _ = load_demos(tmp_path / "demos")
+    td = storage[:]
+    for ep in (0, 1):
+        rows = td[td["episode"] == ep]
+        success = rows["next", "success"].reshape(-1)
+        # solved, then held solved for HOLD_STEPS more steps, within the task's 100 steps
+        assert success[-(HOLD_STEPS + 1) :].all() and len(rows) <= 100
+        assert not success[:5].any()
+        # the arm targets start near the arm's joints (absolute targets, not deltas) ...
+        state, action = rows["observation", "state"], rows["action"]
+        assert torch.allclose(action[0, :7], state[0, :7], atol=0.6)
+        assert torch.allclose(action[0, 8:15], state[0, 18:25], atol=0.6)
+        # ... and the grippers: the left stays closed (it pushes), the right closes to grasp
+        assert (action[:, 7] == -1).all()
+        assert action[0, 15] == 1 and action[-1, 15] == -1
+
+
+def test_two_arm_demos_are_recorded_in_joint_targets_only(tmp_path) -> None:
+    from mpcot_rl.collectors import generate_demos
+
+    with pytest.raises(ValueError, match=r"pd_joint_pos only.*got 'pd_ee_delta_pos'"):
+        generate_demos("TwoRobotPickCube", 1, tmp_path, control_mode="pd_ee_delta_pos")
+
+
+def test_the_expert_has_one_mode() -> None:
+    from mpcot_rl.collectors.bimanual_expert import solve_two_robot_pick_cube
+
+    with pytest.raises(ValueError, match="mode must be 0, got 1"):
+        solve_two_robot_pick_cube(None, 0, mode=1)
+
+
+@pytest.fixture
+def bimanual(tmp_path, monkeypatch):
+    spec = importlib.util.spec_from_file_location("bimanual", SCRIPTS / "bimanual.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    monkeypatch.setattr(module, "ROOT", tmp_path / "out")
+    monkeypatch.setattr(module, "DATA", tmp_path / "data")
+    monkeypatch.chdir(tmp_path)
+    return module
+
+
+def test_the_study_names_bad_options(bimanual) -> None:
+    with pytest.raises(SystemExit, match="--val-every: 0 must be 1 or more"):
+        bimanual.main(["--val-every", "0", "--report-only"])
+    with pytest.raises(SystemExit, match="--seeds: 'a,b' is not a comma-separated list"):
+        bimanual.main(["--seeds", "a,b", "--report-only"])
+
+
+def test_the_report_keeps_committed_seeds_and_adds_seeds_on_disk(bimanual, tmp_path) -> None:
+    from mpcot_rl.metrics import read_rows_csv, write_rows_csv
+
+    p = bimanual.Plan(demos=100, steps=8000, val_every=1000, val_episodes=30, episodes=100)
+    committed = dict.fromkeys(bimanual.COLUMNS, 0)
+    committed.update(task="TwoRobotPickCube", train_seed=1, episodes=100, successes_once=40)
+    p.report_dir.mkdir(parents=True)
+    write_rows_csv(p.report_dir / "bimanual.csv", [committed], bimanual.COLUMNS)
+    best = p.run_dir(0) / "policy_best"
+    best.mkdir(parents=True)
+    (best / "eval.json").write_text(json.dumps({"step": 6000, "success_once": 0.5, "episodes": 30}))
+    cell = p.cell_dir(0)
+    cell.mkdir(parents=True)
+    summary = {"episodes": 100, "success_once": 0.62, "success_at_end": 0.55}
+    (cell / "summary.json").write_text(json.dumps(summary))
+    text = bimanual.report(p, [0, 1])
+    rows = read_rows_csv(p.report_dir / "bimanual.csv")
+    assert [(r["train_seed"], r["successes_once"]) for r in rows] == [("0", "62"), ("1", "40")]
+    assert rows[0]["chosen_step"] == "6000" and rows[0]["val_successes"] == "15"
+    assert "| 0 | 6000 (15/30) | 62/100" in text
+    assert "success_once 102/200 (51.0 %" in text and "per seed 40-62 %" in text
+    assert np.isclose(float(rows[0]["successes_at_end"]), 55)

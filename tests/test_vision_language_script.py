@@ -1,0 +1,100 @@
+"""``scripts/vision_language.py``: recipe names, overrides and a report that loses no row.
+
+A longer recipe (``--steps``) or checkpoint selection (``--val-every``) must train into runs of
+its own name, so the first recipe's row is never overwritten by another recipe's, and the report
+keeps rows of runs whose checkpoints are no longer on disk.
+"""
+
+from __future__ import annotations
+
+import csv
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+
+SCRIPTS = Path(__file__).resolve().parents[1] / "scripts"
+
+
+@pytest.fixture
+def vl(tmp_path, monkeypatch):
+    spec = importlib.util.spec_from_file_location("vision_language", SCRIPTS / "vision_language.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    monkeypatch.setattr(module, "ROOT", tmp_path / "out")
+    monkeypatch.setattr(module, "DATA", tmp_path / "data")
+    monkeypatch.chdir(tmp_path)
+    return module
+
+
+def test_each_recipe_trains_into_its_own_run_and_says_what_it_evaluates(vl) -> None:
+    assert vl.policy_name("direct", 0) == "PickCube-rgb64-direct-s0"  # the first recipe's name
+    assert "eval.episodes=0" in vl.recipe_overrides()
+    assert vl.eval_checkpoint("direct", 0).name == "policy"
+    vl.RECIPE.update(steps=20000, val_every=2000, val_episodes=30)
+    assert vl.policy_name("direct", 1) == "PickCube-rgb64-steps20000-val2000-direct-s1"
+    assert vl.policy_name("mpcot", 0, "flow") == "PickCube-rgb64-steps20000-val2000-flow-mpcot-s0"
+    over = vl.recipe_overrides()
+    assert "optim.steps=20000" in over and "optim.decay_steps=20000" in over
+    assert "eval.every=2000" in over and "eval.episodes=30" in over
+    assert vl.eval_checkpoint("direct", 1).name == "policy_best"
+    assert not any(o.startswith("optim.ema_decay") for o in over)
+    vl.RECIPE.update(ema_decay=0.999)
+    assert vl.policy_name("direct", 1) == "PickCube-rgb64-steps20000-val2000-ema0.999-direct-s1"
+    assert "optim.ema_decay=0.999" in vl.recipe_overrides()
+
+
+def test_bad_recipe_options_name_the_value(vl) -> None:
+    with pytest.raises(SystemExit, match="--steps: 0 must be 1 or more"):
+        vl.main(["--steps", "0", "--report-only"])
+    with pytest.raises(SystemExit, match="--val-every: -1 must be 0 or more"):
+        vl.main(["--val-every", "-1", "--report-only"])
+    with pytest.raises(SystemExit, match=r"--ema: 1.0 must be in \[0, 1\)"):
+        vl.main(["--ema", "1", "--report-only"])
+
+
+def test_the_report_keeps_earlier_rows_and_adds_runs_on_disk(vl, tmp_path) -> None:
+    results = tmp_path / "docs" / "results"
+    results.mkdir(parents=True)
+    with open(results / "vision_language.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(vl.COLUMNS))
+        w.writeheader()
+        w.writerow(
+            dict(
+                zip(
+                    vl.COLUMNS,
+                    ("PickCube", "rgb", "PickCube-rgb64-direct-s0", "direct", 0, 0, 1, 100, 48, 39),
+                    strict=True,
+                )
+            )
+        )
+    vl.RECIPE.update(steps=20000, val_every=2000, val_episodes=30)
+    name = vl.policy_name("direct", 0)
+    run = vl.ROOT / "runs" / name
+    run.mkdir(parents=True)
+    (run / "recipe.json").write_text(
+        json.dumps(
+            {
+                "policy": name,
+                "variant": "direct",
+                "seed": 0,
+                "head": "l1",
+                **vl.RECIPE,
+                "chosen": "14000 (27/30)",
+            }
+        )
+    )
+    cell = vl.cell_dir("direct", 0, 0, 1)
+    cell.mkdir(parents=True)
+    (cell / "summary.json").write_text(
+        json.dumps({"episodes": 100, "success_once": 0.81, "success_at_end": 0.7})
+    )
+    text = vl.main(["--report-only"]) or (results / "vision_language.md").read_text()
+    with open(results / "vision_language.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert [(r["policy"], r["successes_once"]) for r in rows] == [
+        ("PickCube-rgb64-direct-s0", "48"),
+        (name, "81"),
+    ]
+    assert "14000 (27/30)" in text and "earlier run, not on disk" in text
