@@ -1,25 +1,30 @@
-"""A scripted two-arm expert for ManiSkill's TwoRobotPickCube: the left arm pushes, the right picks.
+"""Scripted two-arm experts for ManiSkill's TwoRobotPickCube and TwoRobotStackCube.
 
-TwoRobotPickCube puts the red cube in the left arm's reach only and the goal in the right arm's
-reach only; the two reaches do not meet on the table (each Panda's top-down TCP gets to within
-about 3 cm of the midline, see ``scripts/two_robot_reach.py``), so the cube cannot be handed from
-gripper to gripper. It can be pushed: the left arm closes its fingers, lowers them behind the
-cube and sweeps it towards the right arm at full speed, and the cube slides on past the midline
-(ManiSkill's task gives the same first stage in its dense reward: "push the cube past
-y = 0.05"). The right arm waits above the table, then picks the cube where it stopped and
-carries it to the goal while the left arm goes home.
+In both tasks each object starts in one arm's reach only and must end in the other's, and the two
+reaches do not meet on the table (each Panda's top-down TCP gets to within about 3 cm of the
+midline, see ``scripts/two_robot_reach.py``), so an object cannot change hands gripper to
+gripper. It can be pushed: an arm closes its fingers, lowers them behind the cube and sweeps it
+towards the other arm, and the cube slides on past the midline.
 
-ManiSkill ships no motion-planning solution for the task. The expert acts in a private
+- **TwoRobotPickCube**: the left arm sweeps the red cube over at full speed (ManiSkill's dense
+  reward has the same first stage: "push the cube past y = 0.05"); the right arm waits above the
+  table, picks the cube where it stopped and brings it to the goal while the left arm goes home.
+- **TwoRobotStackCube**: the left arm first picks the blue cube up and holds it clear of the
+  table; the right arm then sweeps the green cube, at a speed that makes it stop on the red and
+  white target (``STACK_PUSH_GAIN``; 15 of 16 seeds land within the target's 6 cm in a probe),
+  and goes home; the left arm sets the blue cube on the green one and lets go.
+
+ManiSkill ships no motion-planning solution for either task. The experts act in a private
 ``pd_ee_delta_pos`` copy of the env (each arm's TCP driven towards a waypoint, the hand kept
-pointing down by ManiSkill's IK) and logs, at every step, the joint targets that IK sent to each
+pointing down by ManiSkill's IK) and log, at every step, the joint targets that IK sent to each
 arm's drives; replayed as ``pd_joint_pos`` actions (2 x (7 + 1)-D absolute joint targets, the
-task's registered control mode) in the caller's env they give the same episode.
-:data:`mpcot_rl.collectors.expert.PROJECT_SOLUTIONS` registers it, so ``mpcot demos --task
-TwoRobotPickCube`` records it like any planned task.
+tasks' registered control mode) in the caller's env they give the same episode.
+:data:`mpcot_rl.collectors.expert.PROJECT_SOLUTIONS` registers them, so ``mpcot demos --task
+TwoRobotPickCube`` (or ``TwoRobotStackCube``) records them like any planned task.
 
 Example:
-    >>> from mpcot_rl.collectors.bimanual_expert import PUSH_UNTIL_Y, PUSH_GAIN
-    >>> PUSH_UNTIL_Y < 0 < PUSH_GAIN
+    >>> from mpcot_rl.collectors.bimanual_expert import PUSH_UNTIL_Y, PUSH_GAIN, STACK_PUSH_GAIN
+    >>> PUSH_UNTIL_Y < 0 < STACK_PUSH_GAIN < PUSH_GAIN
     True
 """
 
@@ -35,36 +40,95 @@ from transforms3d.quaternions import quat2mat
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["HOLD_STEPS", "PUSH_GAIN", "PUSH_UNTIL_Y", "solve_two_robot_pick_cube"]
+__all__ = [
+    "HOLD_STEPS",
+    "PUSH_GAIN",
+    "PUSH_UNTIL_Y",
+    "STACK_PUSH_GAIN",
+    "STACK_PUSH_UNTIL_Y",
+    "solve_two_robot_pick_cube",
+    "solve_two_robot_stack_cube",
+]
 
 PUSH_UNTIL_Y = -0.06
-"""The left TCP's y (m, world frame) where the push stops; the cube slides on from there."""
+"""TwoRobotPickCube: the left TCP's y (m, world frame) where the push stops; the cube slides on."""
 PUSH_GAIN = 3.0
-"""Gain of the push on the TCP's y error (x 0.1 m per normalised action): full speed."""
+"""Gain of the push on the TCP's error (x 0.1 m per normalised action): full speed."""
+STACK_PUSH_UNTIL_Y = 0.08
+"""TwoRobotStackCube: the right TCP's y where its push stops (the cube slides to the target)."""
+STACK_PUSH_GAIN = 1.5
+"""TwoRobotStackCube's push gain: half of full speed, so that the green cube stops on the
+target (y = -0.1) rather than past it."""
 HOLD_STEPS = 10
-"""Steps the expert keeps holding the cube at the goal after the first success, so that the
-demos show staying there (ManiSkill's success also asks for a static right arm)."""
+"""Steps the expert keeps the episode solved after the first success, so that the demos show
+staying there (ManiSkill's success also asks for a static right arm, or for released cubes)."""
 _LOW_Z = 0.025  # the pushing fingers' height: below the cube's centre (0.02 m half size + 5 mm)
-_MAX_STEPS = 100  # TwoRobotPickCube's registered episode length
+_MAX_STEPS = 100  # both tasks' registered episode length
 
 
-def _ee_env(env: gym.Env) -> gym.Env:
-    """A ``pd_ee_delta_pos`` twin of ``env`` (same task kwargs), built once per env."""
-    twin = getattr(env, "_mpcot_ee_twin", None)
-    if twin is None:
-        spec = env.spec
-        kwargs = {**spec.kwargs, "control_mode": "pd_ee_delta_pos"}
-        twin = gym.make(spec.id, max_episode_steps=10 * _MAX_STEPS, **kwargs)
-        env._mpcot_ee_twin = twin
-    return twin
+def _up(height: float) -> np.ndarray:
+    """A world-frame offset of ``height`` m straight up."""
+    return np.array([0.0, 0.0, height])
 
 
-def solve_two_robot_pick_cube(env: gym.Env, seed: int, *, mode: int = 0) -> Any:
-    """Runs the scripted expert for ``seed`` and replays its joint targets in ``env``.
+class _Arms:
+    """Both arms of a ``pd_ee_delta_pos`` twin of the caller's env, and the joint-target log."""
 
+    def __init__(self, env: gym.Env, seed: int) -> None:
+        twin = getattr(env, "_mpcot_ee_twin", None)
+        if twin is None:  # built once per env: same task kwargs, another control mode
+            spec = env.spec
+            kwargs = {**spec.kwargs, "control_mode": "pd_ee_delta_pos"}
+            twin = gym.make(spec.id, max_episode_steps=10 * _MAX_STEPS, **kwargs)
+            env._mpcot_ee_twin = twin
+        self.twin, self.u = twin, twin.unwrapped
+        twin.reset(seed=seed)
+        self.uids = list(self.u.agent.agents_dict)
+        self.agents = (self.u.left_agent, self.u.right_agent)
+        self.frames = [quat2mat(a.robot.pose.q[0].numpy().astype(np.float64)) for a in self.agents]
+        self.joint_actions: list[np.ndarray] = []
+        self.held = -1  # steps held solved since the first success (-1: not yet)
+
+    def tcp(self, i: int) -> np.ndarray:
+        return self.agents[i].tcp.pose.p[0].numpy().astype(np.float64)
+
+    def command(self, i: int, target: np.ndarray, gain: float = 1.0) -> np.ndarray:
+        # the normalised delta action moves the TCP by up to 0.1 m, in the arm's base frame
+        return np.clip(self.frames[i].T @ (target - self.tcp(i)) / 0.1 * gain, -1.0, 1.0)
+
+    def step(self, moves: tuple[np.ndarray, np.ndarray], grips: tuple[float, float]) -> bool:
+        """One control step of both arms; True once the episode has been held solved."""
+        action = {
+            uid: np.r_[m, g].astype(np.float32)
+            for uid, m, g in zip(self.uids, moves, grips, strict=True)
+        }
+        *_, info = self.twin.step(action)
+        parts = []
+        for agent, g in zip(self.agents, grips, strict=True):
+            q = agent.controller.controllers["arm"]._target_qpos
+            parts.append(np.r_[torch.as_tensor(q).reshape(-1).numpy(), g])
+        self.joint_actions.append(np.concatenate(parts).astype(np.float32))
+        self.success = bool(info["success"][0])
+        if self.held >= 0 or self.success:
+            self.held += 1
+        return self.held > HOLD_STEPS
+
+    def replay(self, env: gym.Env, seed: int) -> Any:
+        """The logged joint targets replayed in ``env`` from ``seed``'s reset (or ``-1``)."""
+        if self.held <= HOLD_STEPS or not self.success:
+            return -1  # never solved within the episode, or not solved at the end of the hold
+        env.reset(seed=seed)
+        out = None
+        for flat in self.joint_actions:
+            parts = np.split(flat, 2)
+            out = env.step({uid: part for uid, part in zip(self.uids, parts, strict=True)})
+        return out
+
+
+_SOLVES = """
     Args:
-        env: a TwoRobotPickCube env in ``pd_joint_pos`` (gymnasium API; its actions may be logged
-            by a wrapper, as :class:`mpcot_rl.collectors.expert.ExpertEpisodeMaker` does).
+        env: a {task} env in ``pd_joint_pos`` (gymnasium API; its actions may be logged by a
+            wrapper, as :class:`mpcot_rl.collectors.expert.ExpertEpisodeMaker` does).
         seed: the episode's seed.
         mode: must be 0 (the task has one way to be solved here).
 
@@ -72,69 +136,62 @@ def solve_two_robot_pick_cube(env: gym.Env, seed: int, *, mode: int = 0) -> Any:
         The last ``env.step`` result of the replay (its ``info["success"]`` says whether the
         episode is solved), or ``-1`` if the scripted arms did not solve it and then hold it
         solved for ``HOLD_STEPS`` more steps within the task's 100 control steps.
-    """
+"""
+
+
+def _check_mode(task: str, mode: int) -> None:
     if mode != 0:
-        raise ValueError(f"TwoRobotPickCube has one mode; mode must be 0, got {mode}")
-    twin = _ee_env(env)
-    u = twin.unwrapped
-    twin.reset(seed=seed)
-    uids = list(u.agent.agents_dict)
-    arms = (u.left_agent, u.right_agent)
-    frames = [quat2mat(a.robot.pose.q[0].numpy().astype(np.float64)) for a in arms]
-    home_left = arms[0].tcp.pose.p[0].numpy().copy()
+        raise ValueError(f"{task} has one mode; mode must be 0, got {mode}")
+
+
+def solve_two_robot_pick_cube(env: gym.Env, seed: int, *, mode: int = 0) -> Any:
+    _check_mode("TwoRobotPickCube", mode)
+    arms = _Arms(env, seed)
+    u = arms.u
+    home_left = arms.tcp(0)
     goal = u.goal_site.pose.p[0].numpy().astype(np.float64)
     hover_right = np.array([0.0, 0.2, 0.15])
-
-    def tcp(i: int) -> np.ndarray:
-        return arms[i].tcp.pose.p[0].numpy().astype(np.float64)
 
     def cube() -> np.ndarray:
         return u.cube.pose.p[0].numpy().astype(np.float64)
 
-    def command(i: int, target: np.ndarray, gain: float = 1.0) -> np.ndarray:
-        # the normalised delta action moves the TCP by up to 0.1 m, in the arm's base frame
-        return np.clip(frames[i].T @ (target - tcp(i)) / 0.1 * gain, -1.0, 1.0)
-
     left, right, closed_for = "approach", "wait", 0
-    behind = cube() + np.array([0.0, -0.06, 0.0])
-    behind[2] = _LOW_Z
-    joint_actions: list[np.ndarray] = []
+    behind = np.r_[cube()[:2] + np.array([0.0, -0.06]), _LOW_Z]
     last_cube = cube()
-    held = -1  # steps held since the first success (-1: not yet)
     for _ in range(_MAX_STEPS):
         c = cube()
         moving = np.linalg.norm(c - last_cube) > 1e-3
         last_cube = c
         # the left arm: behind the cube, down, the push, home
         if left == "approach":
-            above = behind + np.array([0.0, 0.0, 0.05])
-            a_left = command(0, above)
-            if np.linalg.norm(tcp(0)[:2] - above[:2]) < 0.01:
+            above = behind + _up(0.05)
+            a_left = arms.command(0, above)
+            if np.linalg.norm(arms.tcp(0)[:2] - above[:2]) < 0.01:
                 left = "lower"
         if left == "lower":
-            a_left = command(0, behind)
-            if abs(tcp(0)[2] - _LOW_Z) < 0.008:
+            a_left = arms.command(0, behind)
+            if abs(arms.tcp(0)[2] - _LOW_Z) < 0.008:
                 left = "push"
         if left == "push":
-            t = tcp(0)
-            a_left = command(0, np.array([c[0], t[1] + 0.1, _LOW_Z]), PUSH_GAIN)
+            t = arms.tcp(0)
+            a_left = arms.command(0, np.array([c[0], t[1] + 0.1, _LOW_Z]), PUSH_GAIN)
             if t[1] >= PUSH_UNTIL_Y:
                 left = "home"
         if left == "home":
-            a_left = command(0, home_left)
+            a_left = arms.command(0, home_left)
         # the right arm: wait above the table, pick the cube where it stopped, carry it
         grip_right = 1.0
         if right == "wait":
-            a_right = command(1, hover_right)
+            a_right = arms.command(1, hover_right)
             if left == "home" and not moving:
                 right = "above"
         if right == "above":
-            a_right = command(1, c + np.array([0.0, 0.0, 0.06]))
-            if np.linalg.norm(tcp(1)[:2] - c[:2]) < 0.01:
+            a_right = arms.command(1, c + _up(0.06))
+            if np.linalg.norm(arms.tcp(1)[:2] - c[:2]) < 0.01:
                 right = "descend"
         if right == "descend":
-            a_right = command(1, c)
-            if np.linalg.norm(tcp(1) - c) < 0.01:
+            a_right = arms.command(1, c)
+            if np.linalg.norm(arms.tcp(1) - c) < 0.01:
                 right = "close"
         if right == "close":
             a_right, grip_right = np.zeros(3), -1.0
@@ -142,34 +199,98 @@ def solve_two_robot_pick_cube(env: gym.Env, seed: int, *, mode: int = 0) -> Any:
             if closed_for >= 5:
                 right = "carry"
         if right == "carry":
-            a_right, grip_right = command(1, goal), -1.0
+            a_right, grip_right = arms.command(1, goal), -1.0
             if np.linalg.norm(cube() - goal) < 0.01:
                 right = "hold"
         if right == "hold":
-            a_right, grip_right = command(1, goal, 0.5), -1.0
-        action = {
-            uids[0]: np.r_[a_left, -1.0].astype(np.float32),  # the left fingers stay closed
-            uids[1]: np.r_[a_right, grip_right].astype(np.float32),
-        }
-        *_, info = twin.step(action)
-        joint_actions.append(_joint_targets(u, grip=(-1.0, grip_right)))
-        if held >= 0 or bool(info["success"][0]):
-            held += 1
-            if held > HOLD_STEPS:
-                break
-    if held <= HOLD_STEPS or not bool(info["success"][0]):
-        return -1  # never solved within the episode, or not solved at the end of the hold
-    env.reset(seed=seed)
-    out = None
-    for flat in joint_actions:
-        out = env.step({uid: part for uid, part in zip(uids, np.split(flat, 2), strict=True)})
-    return out
+            a_right, grip_right = arms.command(1, goal, 0.5), -1.0
+        if arms.step((a_left, a_right), (-1.0, grip_right)):  # the left fingers stay closed
+            break
+    return arms.replay(env, seed)
 
 
-def _joint_targets(u: Any, grip: tuple[float, float]) -> np.ndarray:
-    """Both arms' current drive targets as one flat ``pd_joint_pos`` action (2 x (7 + 1))."""
-    parts = []
-    for agent, g in zip((u.left_agent, u.right_agent), grip, strict=True):
-        q = agent.controller.controllers["arm"]._target_qpos
-        parts.append(np.r_[torch.as_tensor(q).reshape(-1).numpy(), g])
-    return np.concatenate(parts).astype(np.float32)
+def solve_two_robot_stack_cube(env: gym.Env, seed: int, *, mode: int = 0) -> Any:
+    _check_mode("TwoRobotStackCube", mode)
+    arms = _Arms(env, seed)
+    u = arms.u
+    home_right = np.array([0.0, 0.4, 0.15])
+
+    def pos(actor: Any) -> np.ndarray:
+        return actor.pose.p[0].numpy().astype(np.float64)
+
+    target = pos(u.goal_region)
+    b0 = pos(u.cubeB)
+    towards = (target[:2] - b0[:2]) / np.linalg.norm(target[:2] - b0[:2])
+    behind = np.r_[b0[:2] - 0.06 * towards, _LOW_Z]
+    left, right, closed_for, opened_for = "above", "approach", 0, 0
+    last_b = b0
+    for _ in range(_MAX_STEPS):
+        a, b = pos(u.cubeA), pos(u.cubeB)
+        moving = np.linalg.norm(b - last_b) > 1e-3
+        last_b = b
+        # the left arm: pick the blue cube, hold it up, set it on the green one, let go
+        grip_left = 1.0
+        if left == "above":
+            a_left = arms.command(0, a + _up(0.06))
+            if np.linalg.norm(arms.tcp(0)[:2] - a[:2]) < 0.01:
+                left = "descend"
+        if left == "descend":
+            a_left = arms.command(0, a)
+            if np.linalg.norm(arms.tcp(0) - a) < 0.01:
+                left = "close"
+        if left == "close":
+            a_left, grip_left = np.zeros(3), -1.0
+            closed_for += 1
+            if closed_for >= 5:
+                left = "lift"
+        if left == "lift":
+            a_left, grip_left = arms.command(0, np.r_[a[:2], 0.15]), -1.0
+            if right == "home" and not moving:
+                left = "over"
+        # the held cube sits off the TCP by the grasp: move the cube, not the TCP, over the other
+        offset = arms.tcp(0) - a
+        if left == "over":
+            a_left, grip_left = arms.command(0, np.r_[b[:2], 0.15] + offset), -1.0
+            if np.linalg.norm(a[:2] - b[:2]) < 0.006:
+                left = "lower"
+        if left == "lower":
+            a_left, grip_left = arms.command(0, b + _up(0.045) + offset), -1.0
+            if abs(a[2] - b[2] - 0.045) < 0.004:
+                left = "release"
+        if left == "release":
+            a_left = np.zeros(3)
+            opened_for += 1
+            if opened_for >= 4:
+                left = "away"
+        if left == "away":
+            a_left = arms.command(0, np.r_[arms.tcp(0)[:2], 0.2])
+        # the right arm: behind the green cube, down, a half-speed push, home
+        if right == "approach":
+            above = behind + _up(0.05)
+            a_right = arms.command(1, above)
+            if np.linalg.norm(arms.tcp(1)[:2] - above[:2]) < 0.01 and left == "lift":
+                right = "lower"
+        if right == "lower":
+            a_right = arms.command(1, behind)
+            if abs(arms.tcp(1)[2] - _LOW_Z) < 0.008:
+                right = "push"
+        if right == "push":
+            t = arms.tcp(1)
+            a_right = arms.command(1, np.r_[t[:2] + 0.1 * towards, _LOW_Z], STACK_PUSH_GAIN)
+            if t[1] <= STACK_PUSH_UNTIL_Y:
+                right = "home"
+        if right == "home":
+            a_right = arms.command(1, home_right)
+        if arms.step((a_left, a_right), (grip_left, -1.0)):  # the right fingers stay closed
+            break
+    return arms.replay(env, seed)
+
+
+solve_two_robot_pick_cube.__doc__ = (
+    "Runs the scripted TwoRobotPickCube pair for ``seed`` and replays its joint targets in env.\n"
+    + _SOLVES.format(task="TwoRobotPickCube")
+)
+solve_two_robot_stack_cube.__doc__ = (
+    "Runs the scripted TwoRobotStackCube pair for ``seed`` and replays its joint targets in env.\n"
+    + _SOLVES.format(task="TwoRobotStackCube")
+)

@@ -40,7 +40,10 @@ from mani_skill.trajectory.utils.actions import conversion as action_conversion
 from mani_skill.utils import common
 from tensordict import NonTensorStack, TensorDict
 
-from mpcot_rl.collectors.bimanual_expert import solve_two_robot_pick_cube
+from mpcot_rl.collectors.bimanual_expert import (
+    solve_two_robot_pick_cube,
+    solve_two_robot_stack_cube,
+)
 from mpcot_rl.envs import obstacle  # registers the project's task variants with ManiSkill
 from mpcot_rl.envs.tasks import SUPPORTED_CONTROL_MODES
 
@@ -293,9 +296,10 @@ PROJECT_SOLUTIONS = {
     "PickCubeObstacle-v1": solve_pick_cube_obstacle,
     "StackCubeObstacle-v1": solve_stack_cube_obstacle,
     "TwoRobotPickCube-v1": solve_two_robot_pick_cube,
+    "TwoRobotStackCube-v1": solve_two_robot_stack_cube,
 }
 """Solutions of the tasks ManiSkill ships none for: the project's own task variants (motion
-planned) and TwoRobotPickCube (scripted, :mod:`mpcot_rl.collectors.bimanual_expert`):
+planned) and the two-arm tasks (scripted, :mod:`mpcot_rl.collectors.bimanual_expert`):
 ``env_id -> solve(env, seed, *, mode)``."""
 
 

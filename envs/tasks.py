@@ -863,7 +863,8 @@ for _spec in (
         goal_kind="pose",
         obj_description="the blue cube (cubeA, handled by the left arm)",
         goal_description="the green cube (cubeB, handled by the right arm) to stack onto",
-        has_motion_planner=False,
+        # no ManiSkill solution: the project's scripted pair (collectors.bimanual_expert)
+        has_motion_planner=True,
         grasp_info_key="is_cubeA_grasped",
         num_arms=2,
         robot_uids=(_PANDA_WRIST, _PANDA_WRIST),

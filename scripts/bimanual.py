@@ -1,10 +1,12 @@
-"""Bimanual policies (issue 13): TwoRobotPickCube from scripted demos, 2 x (7 + 1)-D joints.
+"""Bimanual policies (issue 13): two-arm tasks from scripted demos, 2 x (7 + 1)-D absolute joints.
 
-Stages, each resumable (a finished stage is skipped):
+Stages, each resumable (a finished stage is skipped), per task (``--task``):
 
-1. ``demos``: 100 demos of the scripted pair (:mod:`mpcot_rl.collectors.bimanual_expert`: the left
-   arm pushes the cube over the midline, the right arm picks it up and brings it to the goal),
-   recorded as ``pd_joint_pos`` absolute joint targets (``mpcot demos --task TwoRobotPickCube``);
+1. ``demos``: 100 demos of the scripted pair (:mod:`mpcot_rl.collectors.bimanual_expert`;
+   TwoRobotPickCube: the left arm pushes the cube over the midline, the right arm picks it up and
+   brings it to the goal; TwoRobotStackCube: the left arm lifts the blue cube, the right arm
+   pushes the green one onto the target, the left arm stacks the blue cube on it), recorded as
+   ``pd_joint_pos`` absolute joint targets (``mpcot demos --task TASK``);
 2. ``train``: a direct policy (``model=direct``, ``experiment=tiny_cpu``) per training seed with
    each arm's chunk relative to its own joints at the chunk's start
    (``policy.action_reference=[0..6, -1, 18..24, -1]``: qpos of the left arm lead the state, the
@@ -12,11 +14,12 @@ Stages, each resumable (a finished stage is skipped):
    ``--val-every`` steps on validation seeds 5000+;
 3. ``eval``: the chosen checkpoint on evaluation seeds 10000+.
 
-Writes ``docs/results/bimanual.{csv,md}``.
+Writes ``docs/results/bimanual.{csv,md}`` (every task's rows).
 
 Usage::
 
-    nice .venv/bin/python scripts/bimanual.py                     # seeds 0 and 1
+    nice .venv/bin/python scripts/bimanual.py                     # TwoRobotPickCube, seeds 0, 1
+    nice .venv/bin/python scripts/bimanual.py --task TwoRobotStackCube
     .venv/bin/python scripts/bimanual.py --report-only
 """
 
@@ -31,7 +34,7 @@ from pathlib import Path
 
 from mpcot_rl.metrics import atomic_write_text, read_rows_csv, wilson_interval, write_rows_csv
 
-TASK, CONFIG = "TwoRobotPickCube", "tworobotpickcube"
+TASKS = ("TwoRobotPickCube", "TwoRobotStackCube")
 COLUMNS = (
     "task",
     "demos",
@@ -59,6 +62,7 @@ class Plan:
     def __init__(
         self,
         *,
+        task: str = "TwoRobotPickCube",
         demos: int,
         steps: int,
         val_every: int,
@@ -66,6 +70,7 @@ class Plan:
         episodes: int,
         quick: bool = False,
     ) -> None:
+        self.task, self.config = task, task.lower()
         self.demos, self.steps, self.quick = demos, steps, quick
         self.val_every, self.val_episodes, self.episodes = val_every, val_episodes, episodes
         self.root = ROOT / "quick" if quick else ROOT
@@ -74,10 +79,10 @@ class Plan:
 
     @property
     def demo_dir(self) -> Path:
-        return self.data / TASK
+        return self.data / self.task
 
     def run_dir(self, seed: int) -> Path:
-        return self.root / "runs" / f"{TASK}-{self.demos}-joint_res-steps{self.steps}-s{seed}"
+        return self.root / "runs" / f"{self.task}-{self.demos}-joint_res-steps{self.steps}-s{seed}"
 
     def cell_dir(self, seed: int) -> Path:
         from mpcot_rl.metrics import cell_dir
@@ -87,7 +92,7 @@ class Plan:
     def overrides(self, seed: int) -> list[str]:
         out = [
             "experiment=tiny_cpu",
-            f"task={CONFIG}",
+            f"task={self.config}",
             "model=direct",
             f"data.path={self.demo_dir}",
             f"data.max_episodes={self.demos}",
@@ -108,7 +113,7 @@ class Plan:
 def stage_demos(p: Plan) -> None:
     from mpcot_rl.collectors import generate_demos
 
-    generate_demos(TASK, p.demos, p.demo_dir, workers=2, progress=not p.quick)
+    generate_demos(p.task, p.demos, p.demo_dir, workers=2, progress=not p.quick)
 
 
 def stage_train(p: Plan, seed: int) -> None:
@@ -137,107 +142,128 @@ def stage_eval(p: Plan, seed: int) -> None:
     )
 
 
-def report(p: Plan, seeds: list[int]) -> str:
-    """Rows of every evaluated seed on disk, plus committed rows of seeds not on disk."""
-    commit = subprocess.run(
-        ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True
-    ).stdout.strip()
-    csv_path = p.report_dir / "bimanual.csv"
-    rows: dict[int, dict] = {}
-    if csv_path.exists():
-        rows = {int(r["train_seed"]): r for r in read_rows_csv(csv_path)}
-    for seed in seeds:
-        cell = p.cell_dir(seed)
-        if not (cell / "summary.json").exists():
-            continue
-        s = json.loads((cell / "summary.json").read_text())
-        best = json.loads((p.run_dir(seed) / "policy_best" / "eval.json").read_text())
-        n = int(s["episodes"])
-        values = (
-            TASK,
-            p.demos,
-            s.get("control_mode", "pd_joint_pos"),
-            "direct",
-            seed,
-            best["step"],
-            round(best["success_once"] * best["episodes"]),
-            best["episodes"],
-            0,
-            1,
-            n,
-            round(s["success_once"] * n),
-            round(s["success_at_end"] * n),
-        )
-        rows[seed] = dict(zip(COLUMNS, values, strict=True))
-    ordered = [rows[s] for s in sorted(rows)]
+DESCRIPTION = {
+    "TwoRobotPickCube": "the left arm pushes the cube over the midline, the right arm picks it up "
+    "and brings it to the goal",
+    "TwoRobotStackCube": "the left arm lifts the blue cube, the right arm pushes the green cube "
+    "onto the target at half speed, the left arm sets the blue cube on it and lets go",
+}
+
+
+def _row(p: Plan, seed: int) -> dict | None:
+    """The CSV row of ``p``'s task and ``seed`` if its evaluation is on disk."""
+    cell = p.cell_dir(seed)
+    if not (cell / "summary.json").exists():
+        return None
+    s = json.loads((cell / "summary.json").read_text())
+    best = json.loads((p.run_dir(seed) / "policy_best" / "eval.json").read_text())
+    n = int(s["episodes"])
+    values = (
+        p.task,
+        p.demos,
+        s.get("control_mode", "pd_joint_pos"),
+        "direct",
+        seed,
+        best["step"],
+        round(best["success_once"] * best["episodes"]),
+        best["episodes"],
+        0,
+        1,
+        n,
+        round(s["success_once"] * n),
+        round(s["success_at_end"] * n),
+    )
+    return dict(zip(COLUMNS, values, strict=True))
+
+
+def _task_section(p: Plan, rows: list[dict]) -> list[str]:
     lines = []
-    for r in ordered:
+    for r in rows:
         n, once = int(r["episodes"]), int(r["successes_once"])
         lo, hi = wilson_interval(once, n)
         lines.append(
             f"| {r['train_seed']} | {r['chosen_step']} ({r['val_successes']}/{r['val_episodes']})"
             f" | {once}/{n} ({100 * lo:.0f}-{100 * hi:.0f} %) | {r['successes_at_end']}/{n} |"
         )
-    pooled = ""
-    if ordered:
-        n = sum(int(r["episodes"]) for r in ordered)
-        once = sum(int(r["successes_once"]) for r in ordered)
-        end = sum(int(r["successes_at_end"]) for r in ordered)
-        lo, hi = wilson_interval(once, n)
-        rates = [100 * int(r["successes_once"]) / int(r["episodes"]) for r in ordered]
-        pooled = (
-            f"Pooled over {len(ordered)} training seed(s): success_once {once}/{n} "
-            f"({100 * once / n:.1f} % [{100 * lo:.1f}, {100 * hi:.1f}]; per seed "
-            f"{min(rates):.0f}-{max(rates):.0f} %), success_at_end {end}/{n}."
-        )
+    n = sum(int(r["episodes"]) for r in rows)
+    once = sum(int(r["successes_once"]) for r in rows)
+    end = sum(int(r["successes_at_end"]) for r in rows)
+    lo, hi = wilson_interval(once, n)
+    rates = [100 * int(r["successes_once"]) / int(r["episodes"]) for r in rows]
     meta_file = p.demo_dir / "metadata.json"
     meta = json.loads(meta_file.read_text()) if meta_file.exists() else {}
-    counts = meta.get("counts", {})
-    md = [
-        f"# Bimanual: {TASK} from {p.demos} scripted demos, 2 x (7 + 1)-D absolute joints",
-        "",
-        f"Regenerate: `nice .venv/bin/python scripts/bimanual.py` (report at commit `{commit}`). "
-        "Demos: the scripted pair of `mpcot_rl.collectors.bimanual_expert` (the left arm pushes "
-        "the cube over the midline, the right arm picks it up and brings it to the goal; the two "
-        "arms' top-down reaches do not meet, so the cube cannot change hands), recorded as "
-        "`pd_joint_pos` targets. Policy: `model=direct`, `experiment=tiny_cpu`, the raw ManiSkill "
-        "state (both arms' qpos and qvel, both TCP poses, the cube's pose and its offsets to "
-        "both TCPs and the goal) with the task recipe's history and input noise, each arm's 7 "
-        "joint targets relative to its own joints at the chunk's start "
-        f"(`policy.action_reference={REFERENCE}`), chunks of 8. {p.steps} steps, the checkpoint "
-        f"chosen every {p.val_every} on {p.val_episodes} validation seeds (5000+); "
-        f"{p.episodes} evaluation seeds (10000+), the same for every training seed.",
-        "",
-    ]
+    counts, length = meta.get("counts", {}), meta.get("episode_length", {})
+    out = [f"## {p.task}", "", f"Scripted pair: {DESCRIPTION[p.task]}.", ""]
     if counts:
-        length = meta.get("episode_length", {})
-        md += [
+        out += [
             f"Demos: {counts.get('stored')} stored of {counts.get('attempted')} seeds tried "
             f"(dropped: {counts.get('dropped_by_reason')}), {length.get('mean', 0):.1f} steps on "
             f"average ({length.get('min')}-{length.get('max')}; the task's episode: 100).",
             "",
         ]
-    md += [
+    return [
+        *out,
         "| train seed | chosen step (validation) | success_once (95 % CI) | success_at_end |",
         "|---|---|---|---|",
         *lines,
         "",
-        pooled,
+        f"Pooled over {len(rows)} training seed(s): success_once {once}/{n} "
+        f"({100 * once / n:.1f} % [{100 * lo:.1f}, {100 * hi:.1f}]; per seed "
+        f"{min(rates):.0f}-{max(rates):.0f} %), success_at_end {end}/{n}.",
         "",
     ]
-    p.report_dir.mkdir(parents=True, exist_ok=True)
+
+
+def report(plans: list[Plan], seeds: list[int]) -> str:
+    """Rows of every evaluated (task, seed) on disk, plus committed rows of those not on disk."""
+    commit = subprocess.run(
+        ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True
+    ).stdout.strip()
+    p0 = plans[0]
+    csv_path = p0.report_dir / "bimanual.csv"
+    rows: dict[tuple[str, int], dict] = {}
+    if csv_path.exists():
+        rows = {(r["task"], int(r["train_seed"])): r for r in read_rows_csv(csv_path)}
+    for p in plans:
+        for seed in seeds:
+            row = _row(p, seed)
+            if row is not None:
+                rows[p.task, seed] = row
+    md = [
+        f"# Bimanual: two-arm tasks from {p0.demos} scripted demos, 2 x (7 + 1)-D absolute joints",
+        "",
+        f"Regenerate: `nice .venv/bin/python scripts/bimanual.py --task TASK` (report at commit "
+        f"`{commit}`). Demos: the scripted pairs of `mpcot_rl.collectors.bimanual_expert` (the "
+        "two arms' top-down reaches do not meet on the table, so a cube cannot change hands: it "
+        "is pushed across), recorded as `pd_joint_pos` targets. Policy: `model=direct`, "
+        "`experiment=tiny_cpu`, the raw ManiSkill state (both arms' qpos and qvel, both TCP "
+        "poses, the cubes' poses and the task's offsets) with the task recipe's history and "
+        "input noise, each arm's 7 joint targets relative to its own joints at the chunk's start "
+        f"(`policy.action_reference={REFERENCE}`), chunks of 8. {p0.steps} steps, the checkpoint "
+        f"chosen every {p0.val_every} on {p0.val_episodes} validation seeds (5000+); "
+        f"{p0.episodes} evaluation seeds (10000+), the same for every training seed.",
+        "",
+    ]
+    ordered = []
+    for p in plans:
+        task_rows = [rows[k] for k in sorted(rows) if k[0] == p.task]
+        if task_rows:
+            md += _task_section(p, task_rows)
+            ordered += task_rows
+    p0.report_dir.mkdir(parents=True, exist_ok=True)
     if ordered:
         write_rows_csv(csv_path, ordered, COLUMNS)
     text = "\n".join(md)
-    atomic_write_text(p.report_dir / "bimanual.md", text)
+    atomic_write_text(p0.report_dir / "bimanual.md", text)
     return text
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--task", default="TwoRobotPickCube", choices=TASKS)
     ap.add_argument("--seeds", default="0,1")
     ap.add_argument("--demos", type=int, default=100)
-    ap.add_argument("--steps", type=int, default=8000)
+    ap.add_argument("--steps", type=int, default=5000)
     ap.add_argument("--val-every", type=int, default=1000)
     ap.add_argument("--val-episodes", type=int, default=30)
     ap.add_argument("--episodes", type=int, default=100)
@@ -255,7 +281,7 @@ def main(argv: list[str] | None = None) -> int:
         ) from None
     if args.quick:
         args.demos, args.steps, args.val_every, args.val_episodes, args.episodes = 3, 8, 4, 1, 2
-    p = Plan(
+    settings = dict(
         demos=args.demos,
         steps=args.steps,
         val_every=args.val_every,
@@ -263,12 +289,14 @@ def main(argv: list[str] | None = None) -> int:
         episodes=args.episodes,
         quick=args.quick,
     )
+    p = Plan(task=args.task, **settings)
     if not args.report_only:
         stage_demos(p)
         for seed in seeds:
             stage_train(p, seed)
             stage_eval(p, seed)
-    print(report(p, seeds))
+    # the report covers every task's cells on disk with these settings, and committed rows
+    print(report([Plan(task=t, **settings) for t in TASKS], seeds))
     return 0
 
 

@@ -19,13 +19,14 @@ SCRIPTS = Path(__file__).resolve().parents[1] / "scripts"
 
 
 @pytest.mark.sim
-def test_the_scripted_pair_solves_an_episode_as_absolute_joint_targets(tmp_path) -> None:
+@pytest.mark.parametrize("task", ["TwoRobotPickCube", "TwoRobotStackCube"])
+def test_the_scripted_pair_solves_episodes_as_absolute_joint_targets(task, tmp_path) -> None:
     import torch
 
     from mpcot_rl.collectors import generate_demos, load_demos
     from mpcot_rl.collectors.bimanual_expert import HOLD_STEPS
 
-    meta = generate_demos("TwoRobotPickCube", 2, tmp_path / "demos", progress=False)
+    meta = generate_demos(task, 2, tmp_path / "demos", progress=False)
     assert meta["control_mode"] == "pd_joint_pos" and meta["action_dim"] == 16
     assert meta["counts"]["stored"] == 2
     storage, _ = load_demos(tmp_path / "demos")
@@ -40,9 +41,12 @@ def test_the_scripted_pair_solves_an_episode_as_absolute_joint_targets(tmp_path)
         state, action = rows["observation", "state"], rows["action"]
         assert torch.allclose(action[0, :7], state[0, :7], atol=0.6)
         assert torch.allclose(action[0, 8:15], state[0, 18:25], atol=0.6)
-        # ... and the grippers: the left stays closed (it pushes), the right closes to grasp
-        assert (action[:, 7] == -1).all()
-        assert action[0, 15] == 1 and action[-1, 15] == -1
+        # ... and the grippers: the pushing arm's fingers stay closed, the other arm's close
+        # on its cube (and, stacking, open again to let go)
+        pusher, picker = (7, 15) if task == "TwoRobotPickCube" else (15, 7)
+        assert (action[:, pusher] == -1).all()
+        assert action[0, picker] == 1 and (action[:, picker] == -1).any()
+        assert action[-1, picker] == (-1 if task == "TwoRobotPickCube" else 1)
 
 
 def test_two_arm_demos_are_recorded_in_joint_targets_only(tmp_path) -> None:
@@ -80,7 +84,8 @@ def test_the_study_names_bad_options(bimanual) -> None:
 def test_the_report_keeps_committed_seeds_and_adds_seeds_on_disk(bimanual, tmp_path) -> None:
     from mpcot_rl.metrics import read_rows_csv, write_rows_csv
 
-    p = bimanual.Plan(demos=100, steps=8000, val_every=1000, val_episodes=30, episodes=100)
+    settings = dict(demos=100, steps=5000, val_every=1000, val_episodes=30, episodes=100)
+    p = bimanual.Plan(**settings)
     committed = dict.fromkeys(bimanual.COLUMNS, 0)
     committed.update(task="TwoRobotPickCube", train_seed=1, episodes=100, successes_once=40)
     p.report_dir.mkdir(parents=True)
@@ -92,7 +97,7 @@ def test_the_report_keeps_committed_seeds_and_adds_seeds_on_disk(bimanual, tmp_p
     cell.mkdir(parents=True)
     summary = {"episodes": 100, "success_once": 0.62, "success_at_end": 0.55}
     (cell / "summary.json").write_text(json.dumps(summary))
-    text = bimanual.report(p, [0, 1])
+    text = bimanual.report([bimanual.Plan(task=t, **settings) for t in bimanual.TASKS], [0, 1])
     rows = read_rows_csv(p.report_dir / "bimanual.csv")
     assert [(r["train_seed"], r["successes_once"]) for r in rows] == [("0", "62"), ("1", "40")]
     assert rows[0]["chosen_step"] == "6000" and rows[0]["val_successes"] == "15"
