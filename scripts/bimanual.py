@@ -32,7 +32,13 @@ import subprocess
 import sys
 from pathlib import Path
 
-from mpcot_rl.metrics import atomic_write_text, read_rows_csv, wilson_interval, write_rows_csv
+from mpcot_rl.metrics import (
+    atomic_write_text,
+    plot_success_bars,
+    read_rows_csv,
+    wilson_interval,
+    write_rows_csv,
+)
 
 TASKS = ("TwoRobotPickCube", "TwoRobotStackCube")
 COLUMNS = (
@@ -253,6 +259,17 @@ def report(plans: list[Plan], seeds: list[int]) -> str:
     p0.report_dir.mkdir(parents=True, exist_ok=True)
     if ordered:
         write_rows_csv(csv_path, ordered, COLUMNS)
+        trials = {int(r["episodes"]) for r in ordered}
+        if len(trials) == 1:  # one bar per (task, training seed), 95 % Wilson intervals
+            plot_success_bars(
+                p0.report_dir / "bimanual.png",
+                [f"{r['task']} seed {r['train_seed']}" for r in ordered],
+                [int(r["successes_once"]) for r in ordered],
+                trials.pop(),
+                title="Two-arm tasks, absolute joint targets, 100 scripted demos",
+                xlabel="success_once on evaluation seeds 10000+ (95 % Wilson interval)",
+            )
+            md += ["![bimanual success](bimanual.png)", ""]
     text = "\n".join(md)
     atomic_write_text(p0.report_dir / "bimanual.md", text)
     return text

@@ -104,3 +104,4 @@ def test_the_report_keeps_committed_seeds_and_adds_seeds_on_disk(bimanual, tmp_p
     assert "| 0 | 6000 (15/30) | 62/100" in text
     assert "success_once 102/200 (51.0 %" in text and "per seed 40-62 %" in text
     assert np.isclose(float(rows[0]["successes_at_end"]), 55)
+    assert (p.report_dir / "bimanual.png").stat().st_size > 0 and "bimanual.png" in text
