@@ -125,10 +125,18 @@ class _Arms:
         return out
 
 
-_SOLVES = """
+def _check_mode(task: str, mode: int) -> None:
+    if mode != 0:
+        raise ValueError(f"{task} has one mode; mode must be 0, got {mode}")
+
+
+def solve_two_robot_pick_cube(env: gym.Env, seed: int, *, mode: int = 0) -> Any:
+    """Runs the scripted TwoRobotPickCube pair for ``seed``, replays its joint targets in ``env``.
+
     Args:
-        env: a {task} env in ``pd_joint_pos`` (gymnasium API; its actions may be logged by a
-            wrapper, as :class:`mpcot_rl.collectors.expert.ExpertEpisodeMaker` does).
+        env: a TwoRobotPickCube env in ``pd_joint_pos`` (gymnasium API; its actions may be
+            logged by a wrapper, as :class:`mpcot_rl.collectors.expert.ExpertEpisodeMaker`
+            does).
         seed: the episode's seed.
         mode: must be 0 (the task has one way to be solved here).
 
@@ -136,15 +144,7 @@ _SOLVES = """
         The last ``env.step`` result of the replay (its ``info["success"]`` says whether the
         episode is solved), or ``-1`` if the scripted arms did not solve it and then hold it
         solved for ``HOLD_STEPS`` more steps within the task's 100 control steps.
-"""
-
-
-def _check_mode(task: str, mode: int) -> None:
-    if mode != 0:
-        raise ValueError(f"{task} has one mode; mode must be 0, got {mode}")
-
-
-def solve_two_robot_pick_cube(env: gym.Env, seed: int, *, mode: int = 0) -> Any:
+    """
     _check_mode("TwoRobotPickCube", mode)
     arms = _Arms(env, seed)
     u = arms.u
@@ -210,6 +210,20 @@ def solve_two_robot_pick_cube(env: gym.Env, seed: int, *, mode: int = 0) -> Any:
 
 
 def solve_two_robot_stack_cube(env: gym.Env, seed: int, *, mode: int = 0) -> Any:
+    """Runs the scripted TwoRobotStackCube pair for ``seed``, replays its joint targets in ``env``.
+
+    Args:
+        env: a TwoRobotStackCube env in ``pd_joint_pos`` (gymnasium API; its actions may be
+            logged by a wrapper, as :class:`mpcot_rl.collectors.expert.ExpertEpisodeMaker`
+            does).
+        seed: the episode's seed.
+        mode: must be 0 (the task has one way to be solved here).
+
+    Returns:
+        The last ``env.step`` result of the replay (its ``info["success"]`` says whether the
+        episode is solved), or ``-1`` if the scripted arms did not solve it and then hold it
+        solved for ``HOLD_STEPS`` more steps within the task's 100 control steps.
+    """
     _check_mode("TwoRobotStackCube", mode)
     arms = _Arms(env, seed)
     u = arms.u
@@ -284,13 +298,3 @@ def solve_two_robot_stack_cube(env: gym.Env, seed: int, *, mode: int = 0) -> Any
         if arms.step((a_left, a_right), (grip_left, -1.0)):  # the right fingers stay closed
             break
     return arms.replay(env, seed)
-
-
-solve_two_robot_pick_cube.__doc__ = (
-    "Runs the scripted TwoRobotPickCube pair for ``seed`` and replays its joint targets in env.\n"
-    + _SOLVES.format(task="TwoRobotPickCube")
-)
-solve_two_robot_stack_cube.__doc__ = (
-    "Runs the scripted TwoRobotStackCube pair for ``seed`` and replays its joint targets in env.\n"
-    + _SOLVES.format(task="TwoRobotStackCube")
-)
