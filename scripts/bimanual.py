@@ -32,6 +32,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
+
 from mpcot_rl.metrics import (
     atomic_write_text,
     plot_success_bars,
@@ -148,6 +150,81 @@ def stage_eval(p: Plan, seed: int) -> None:
     )
 
 
+PHASES = {
+    "TwoRobotPickCube": (
+        "never pushed over",
+        "pushed over, never lifted",
+        "lifted, not at the goal",
+        "at the goal, not solved",
+        "solved",
+    ),
+    "TwoRobotStackCube": (
+        "blue cube never lifted",
+        "green cube not pushed to the left arm's side",
+        "not stacked",
+        "stacked, not solved",
+        "solved",
+    ),
+}
+"""Where an episode stopped, in the order the scripted pair goes (read from privileged poses)."""
+
+
+def phase_of(task: str, obj: np.ndarray, goal: np.ndarray, success_once: bool) -> str:
+    """The furthest phase an episode reached (``obj`` and ``goal``: privileged poses, [T, 7]).
+
+    TwoRobotPickCube: ``obj`` is the cube, ``goal`` the goal site; TwoRobotStackCube: ``obj`` the
+    blue cube (cubeA), ``goal`` the green one (cubeB), which must end past y = -0.04 (the target
+    lies at y = -0.1 with a 6 cm radius).
+
+    Example:
+        >>> import numpy as np
+        >>> cube = np.zeros((3, 7)); cube[:, 2] = 0.02; goal = np.zeros((3, 7)); goal[:, 1] = 0.15
+        >>> phase_of("TwoRobotPickCube", cube, goal, False)
+        'pushed over, never lifted'
+    """
+    names = PHASES[task]
+    if success_once:
+        return names[4]
+    if task == "TwoRobotPickCube":
+        if not (obj[:, 1] >= 0.0).any():
+            return names[0]
+        if not (obj[:, 2] > 0.04).any():
+            return names[1]
+        near = np.linalg.norm(obj[:, :3] - goal[:, :3], axis=1) <= 0.025
+        return names[3] if near.any() else names[2]
+    if not (obj[:, 2] > 0.04).any():
+        return names[0]
+    if not (goal[:, 1] <= -0.04).any():
+        return names[1]
+    offset = obj[:, :3] - goal[:, :3]
+    stacked = (np.linalg.norm(offset[:, :2], axis=1) <= 0.033) & (
+        np.abs(offset[:, 2] - 0.04) <= 0.005
+    )
+    return names[3] if stacked.any() else names[2]
+
+
+def stage_phases(p: Plan, seed: int, episodes: int) -> dict:
+    """Phase counts of the chosen checkpoint on ``episodes`` validation seeds (cached)."""
+    from mpcot_rl.evaluation import checkpoint_trajectories
+    from mpcot_rl.seeds import VALIDATION_SEED_START
+
+    out = p.root / "phases" / f"{p.run_dir(seed).name}.json"
+    if out.exists():
+        return json.loads(out.read_text())
+    seeds = [VALIDATION_SEED_START + i for i in range(episodes)]
+    records, trajs = checkpoint_trajectories(p.run_dir(seed) / "policy_best", (0, 1), seeds)
+    counts = dict.fromkeys(PHASES[p.task], 0)
+    for r in records:
+        t = trajs[r.seed]
+        obj = t["privileged", "obj_pose"].numpy()
+        goal = t["privileged", "goal_pose"].numpy()
+        counts[phase_of(p.task, obj, goal, bool(r.success_once))] += 1
+    result = {"episodes": len(records), "counts": counts}
+    out.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out, json.dumps(result, indent=2) + "\n")
+    return result
+
+
 DESCRIPTION = {
     "TwoRobotPickCube": "the left arm pushes the cube over the midline, the right arm picks it up "
     "and brings it to the goal",
@@ -207,6 +284,18 @@ def _task_section(p: Plan, rows: list[dict]) -> list[str]:
             f"average ({length.get('min')}-{length.get('max')}; the task's episode: 100).",
             "",
         ]
+    phase_lines = []
+    for r in rows:
+        f = p.root / "phases" / f"{p.run_dir(int(r['train_seed'])).name}.json"
+        if f.exists():
+            ph = json.loads(f.read_text())
+            shown = ", ".join(f"{k} {v}" for k, v in ph["counts"].items())
+            phase_lines.append(
+                f"- seed {r['train_seed']}, the chosen checkpoint on {ph['episodes']} validation "
+                f"seeds: {shown}."
+            )
+    if phase_lines:
+        phase_lines = ["Where the policy's episodes stop (`--phases`):", "", *phase_lines, ""]
     return [
         *out,
         "| train seed | chosen step (validation) | success_once (95 % CI) | success_at_end |",
@@ -217,6 +306,7 @@ def _task_section(p: Plan, rows: list[dict]) -> list[str]:
         f"({100 * once / n:.1f} % [{100 * lo:.1f}, {100 * hi:.1f}]; per seed "
         f"{min(rates):.0f}-{max(rates):.0f} %), success_at_end {end}/{n}.",
         "",
+        *phase_lines,
     ]
 
 
@@ -284,6 +374,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--val-every", type=int, default=1000)
     ap.add_argument("--val-episodes", type=int, default=30)
     ap.add_argument("--episodes", type=int, default=100)
+    ap.add_argument(
+        "--phases",
+        type=int,
+        default=0,
+        help="also read where the chosen checkpoints' episodes stop on N validation seeds",
+    )
     ap.add_argument("--report-only", action="store_true")
     ap.add_argument("--quick", action="store_true", help="smoke run: 3 demos, 8 steps, 2 episodes")
     args = ap.parse_args(argv)
@@ -312,6 +408,8 @@ def main(argv: list[str] | None = None) -> int:
         for seed in seeds:
             stage_train(p, seed)
             stage_eval(p, seed)
+            if args.phases:
+                stage_phases(p, seed, args.phases)
     # the report covers every task's cells on disk with these settings, and committed rows
     print(report([Plan(task=t, **settings) for t in TASKS], seeds))
     return 0

@@ -105,3 +105,28 @@ def test_the_report_keeps_committed_seeds_and_adds_seeds_on_disk(bimanual, tmp_p
     assert "success_once 102/200 (51.0 %" in text and "per seed 40-62 %" in text
     assert np.isclose(float(rows[0]["successes_at_end"]), 55)
     assert (p.report_dir / "bimanual.png").stat().st_size > 0 and "bimanual.png" in text
+
+
+def test_the_phase_reader_follows_each_pairs_order(bimanual) -> None:
+    t = 4
+    cube, goal = np.zeros((t, 7)), np.zeros((t, 7))
+    cube[:, 1], cube[:, 2], goal[:, 1], goal[:, 2] = -0.15, 0.02, 0.15, 0.3
+    pick = "TwoRobotPickCube"
+    assert bimanual.phase_of(pick, cube, goal, False) == "never pushed over"
+    cube[2:, 1] = 0.15  # slid over
+    assert bimanual.phase_of(pick, cube, goal, False) == "pushed over, never lifted"
+    cube[3, 2] = 0.1  # lifted 8 cm, 8 cm from the goal
+    assert bimanual.phase_of(pick, cube, goal, False) == "lifted, not at the goal"
+    goal[3, 2] = 0.11  # within 2.5 cm
+    assert bimanual.phase_of(pick, cube, goal, False) == "at the goal, not solved"
+    assert bimanual.phase_of(pick, cube, goal, True) == "solved"
+    stack = "TwoRobotStackCube"
+    blue, green = np.zeros((t, 7)), np.zeros((t, 7))
+    blue[:, 1], blue[:, 2], green[:, 1], green[:, 2] = -0.15, 0.02, 0.15, 0.02
+    assert bimanual.phase_of(stack, blue, green, False) == "blue cube never lifted"
+    blue[1:, 2] = 0.15
+    assert bimanual.phase_of(stack, blue, green, False).startswith("green cube not pushed")
+    green[2:, 1] = -0.1  # on the target's side
+    assert bimanual.phase_of(stack, blue, green, False) == "not stacked"
+    blue[3, :3] = [0.01, -0.1, 0.062]  # 1 cm off in x, 4.2 cm above: stacked
+    assert bimanual.phase_of(stack, blue, green, False) == "stacked, not solved"
