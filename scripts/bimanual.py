@@ -160,7 +160,7 @@ PHASES = {
     ),
     "TwoRobotStackCube": (
         "blue cube never lifted",
-        "green cube not pushed to the left arm's side",
+        "green cube never on the target",
         "not stacked",
         "stacked, not solved",
         "solved",
@@ -169,34 +169,44 @@ PHASES = {
 """Where an episode stopped, in the order the scripted pair goes (read from privileged poses)."""
 
 
-def phase_of(task: str, obj: np.ndarray, goal: np.ndarray, success_once: bool) -> str:
-    """The furthest phase an episode reached (``obj`` and ``goal``: privileged poses, [T, 7]).
+STATE_SLICES = {
+    "TwoRobotPickCube": {"cube": slice(50, 53), "cube_to_goal": slice(63, 66)},
+    "TwoRobotStackCube": {"target": slice(50, 53), "blue": slice(53, 56), "green": slice(60, 63)},
+}
+"""Where the phase reader finds positions in ManiSkill's flat state (both arms' qpos and qvel,
+9 + 9 each, lead; then the task's extras in ManiSkill's order)."""
 
-    TwoRobotPickCube: ``obj`` is the cube, ``goal`` the goal site; TwoRobotStackCube: ``obj`` the
-    blue cube (cubeA), ``goal`` the green one (cubeB), which must end past y = -0.04 (the target
-    lies at y = -0.1 with a 6 cm radius).
+
+def phase_of(task: str, state: np.ndarray, success_once: bool) -> str:
+    """The furthest phase an episode reached, from its raw ManiSkill states ``[T, D]``.
+
+    TwoRobotPickCube: the cube over the midline (y >= 0), lifted (centre above 4 cm), within
+    2.5 cm of the goal. TwoRobotStackCube: the blue cube lifted, the green cube within 6 cm of
+    the target's centre in xy, the blue cube on the green one (ManiSkill's test: 3.3 cm in xy,
+    4 cm +- 5 mm above).
 
     Example:
         >>> import numpy as np
-        >>> cube = np.zeros((3, 7)); cube[:, 2] = 0.02; goal = np.zeros((3, 7)); goal[:, 1] = 0.15
-        >>> phase_of("TwoRobotPickCube", cube, goal, False)
+        >>> s = np.zeros((3, 66)); s[:, 52] = 0.02; s[:, 51] = 0.15; s[:, 65] = 0.2
+        >>> phase_of("TwoRobotPickCube", s, False)
         'pushed over, never lifted'
     """
-    names = PHASES[task]
+    names, at = PHASES[task], STATE_SLICES[task]
     if success_once:
         return names[4]
     if task == "TwoRobotPickCube":
-        if not (obj[:, 1] >= 0.0).any():
+        cube, to_goal = state[:, at["cube"]], state[:, at["cube_to_goal"]]
+        if not (cube[:, 1] >= 0.0).any():
             return names[0]
-        if not (obj[:, 2] > 0.04).any():
+        if not (cube[:, 2] > 0.04).any():
             return names[1]
-        near = np.linalg.norm(obj[:, :3] - goal[:, :3], axis=1) <= 0.025
-        return names[3] if near.any() else names[2]
-    if not (obj[:, 2] > 0.04).any():
+        return names[3] if (np.linalg.norm(to_goal, axis=1) <= 0.025).any() else names[2]
+    blue, green, target = state[:, at["blue"]], state[:, at["green"]], state[:, at["target"]]
+    if not (blue[:, 2] > 0.04).any():
         return names[0]
-    if not (goal[:, 1] <= -0.04).any():
+    if not (np.linalg.norm(green[:, :2] - target[:, :2], axis=1) < 0.06).any():
         return names[1]
-    offset = obj[:, :3] - goal[:, :3]
+    offset = blue - green
     stacked = (np.linalg.norm(offset[:, :2], axis=1) <= 0.033) & (
         np.abs(offset[:, 2] - 0.04) <= 0.005
     )
@@ -215,10 +225,8 @@ def stage_phases(p: Plan, seed: int, episodes: int) -> dict:
     records, trajs = checkpoint_trajectories(p.run_dir(seed) / "policy_best", (0, 1), seeds)
     counts = dict.fromkeys(PHASES[p.task], 0)
     for r in records:
-        t = trajs[r.seed]
-        obj = t["privileged", "obj_pose"].numpy()
-        goal = t["privileged", "goal_pose"].numpy()
-        counts[phase_of(p.task, obj, goal, bool(r.success_once))] += 1
+        state = trajs[r.seed]["observation", "state"].numpy()
+        counts[phase_of(p.task, state, bool(r.success_once))] += 1
     result = {"episodes": len(records), "counts": counts}
     out.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out, json.dumps(result, indent=2) + "\n")

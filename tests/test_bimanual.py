@@ -109,24 +109,25 @@ def test_the_report_keeps_committed_seeds_and_adds_seeds_on_disk(bimanual, tmp_p
 
 def test_the_phase_reader_follows_each_pairs_order(bimanual) -> None:
     t = 4
-    cube, goal = np.zeros((t, 7)), np.zeros((t, 7))
-    cube[:, 1], cube[:, 2], goal[:, 1], goal[:, 2] = -0.15, 0.02, 0.15, 0.3
+    s = np.zeros((t, 66))  # the cube at 50:53, its offset to the goal at 63:66
+    s[:, 51], s[:, 52], s[:, 65] = -0.15, 0.02, 0.3
     pick = "TwoRobotPickCube"
-    assert bimanual.phase_of(pick, cube, goal, False) == "never pushed over"
-    cube[2:, 1] = 0.15  # slid over
-    assert bimanual.phase_of(pick, cube, goal, False) == "pushed over, never lifted"
-    cube[3, 2] = 0.1  # lifted 8 cm, 8 cm from the goal
-    assert bimanual.phase_of(pick, cube, goal, False) == "lifted, not at the goal"
-    goal[3, 2] = 0.11  # within 2.5 cm
-    assert bimanual.phase_of(pick, cube, goal, False) == "at the goal, not solved"
-    assert bimanual.phase_of(pick, cube, goal, True) == "solved"
+    assert bimanual.phase_of(pick, s, False) == "never pushed over"
+    s[2:, 51] = 0.15  # slid over
+    assert bimanual.phase_of(pick, s, False) == "pushed over, never lifted"
+    s[3, 52] = 0.1  # lifted 8 cm, 8 cm from the goal
+    s[3, 65] = 0.08
+    assert bimanual.phase_of(pick, s, False) == "lifted, not at the goal"
+    s[3, 65] = 0.02  # within 2.5 cm
+    assert bimanual.phase_of(pick, s, False) == "at the goal, not solved"
+    assert bimanual.phase_of(pick, s, True) == "solved"
     stack = "TwoRobotStackCube"
-    blue, green = np.zeros((t, 7)), np.zeros((t, 7))
-    blue[:, 1], blue[:, 2], green[:, 1], green[:, 2] = -0.15, 0.02, 0.15, 0.02
-    assert bimanual.phase_of(stack, blue, green, False) == "blue cube never lifted"
-    blue[1:, 2] = 0.15
-    assert bimanual.phase_of(stack, blue, green, False).startswith("green cube not pushed")
-    green[2:, 1] = -0.1  # on the target's side
-    assert bimanual.phase_of(stack, blue, green, False) == "not stacked"
-    blue[3, :3] = [0.01, -0.1, 0.062]  # 1 cm off in x, 4.2 cm above: stacked
-    assert bimanual.phase_of(stack, blue, green, False) == "stacked, not solved"
+    s = np.zeros((t, 76))  # target 50:53, blue cube 53:56, green cube 60:63
+    s[:, 51], s[:, 54], s[:, 55], s[:, 61], s[:, 62] = -0.1, -0.15, 0.02, 0.15, 0.02
+    assert bimanual.phase_of(stack, s, False) == "blue cube never lifted"
+    s[1:, 55] = 0.15
+    assert bimanual.phase_of(stack, s, False) == "green cube never on the target"
+    s[2:, 61] = -0.06  # 4 cm from the target's centre
+    assert bimanual.phase_of(stack, s, False) == "not stacked"
+    s[3, 53:56] = [0.01, -0.06, 0.062]  # 1 cm off in x, 4.2 cm above the green cube
+    assert bimanual.phase_of(stack, s, False) == "stacked, not solved"
