@@ -297,7 +297,7 @@ def _task_section(p: Plan, rows: list[dict]) -> list[str]:
         f = p.root / "phases" / f"{p.run_dir(int(r['train_seed'])).name}.json"
         if f.exists():
             ph = json.loads(f.read_text())
-            shown = ", ".join(f"{k} {v}" for k, v in ph["counts"].items())
+            shown = "; ".join(f"{k}: {v}" for k, v in ph["counts"].items())
             phase_lines.append(
                 f"- seed {r['train_seed']}, the chosen checkpoint on {ph['episodes']} validation "
                 f"seeds: {shown}."
