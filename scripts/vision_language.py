@@ -346,6 +346,16 @@ def report() -> str:
             f"- Render: {cost.get('render_last_run')}.",
             "",
         ]
+    curves = []
+    for run in runs_on_disk():
+        f = ROOT / "runs" / run["policy"] / "logs" / "scalars" / "eval" / "success_once.csv"
+        if run.get("val_every") and f.exists():
+            n = int(run["val_episodes"])
+            points = [line.split(",") for line in f.read_text().split() if line]
+            shown = ", ".join(f"{step}: {round(float(v) * n)}" for step, v in points)
+            curves.append(f"- {run['policy']} (successes of {n}): {shown}.")
+    if curves:
+        md += ["## Validation curves (success_once on validation seeds 5000+)", "", *curves, ""]
     md += ["![frames](vision_language_frames.png)", ""]
     text = "\n".join(md)
     atomic_write_text(out / "vision_language.md", text)
