@@ -160,7 +160,8 @@ def stage_train(variant: str, seed: int, head: str = "l1") -> Path:
 
     out = run_dir(variant, seed, head)
     if (out / "DONE").exists():
-        return out / "policy"
+        write_recipe(variant, seed, head)  # a run finished before its recipe was written
+        return eval_checkpoint(variant, seed, head)
     cfg = load_config(
         [
             "experiment=rgb_cpu",
@@ -180,6 +181,13 @@ def stage_train(variant: str, seed: int, head: str = "l1") -> Path:
         out / "DONE",
         json.dumps({"seconds": time.perf_counter() - t0, "sps": result.samples_per_second}) + "\n",
     )
+    write_recipe(variant, seed, head)
+    return eval_checkpoint(variant, seed, head)
+
+
+def write_recipe(variant: str, seed: int, head: str = "l1") -> None:
+    """``recipe.json`` of a finished run: how it was trained and which checkpoint was chosen."""
+    out = run_dir(variant, seed, head)
     recipe = {
         "policy": policy_name(variant, seed, head),
         "variant": variant,
@@ -195,7 +203,6 @@ def stage_train(variant: str, seed: int, head: str = "l1") -> Path:
             f"{b['step']} ({round(b['success_once'] * b['episodes'])}/{b['episodes']})"
         )
     atomic_write_text(out / "recipe.json", json.dumps(recipe, indent=2) + "\n")
-    return eval_checkpoint(variant, seed, head)
 
 
 def stage_eval(variant: str, seed: int, episodes: int, head: str = "l1") -> None:

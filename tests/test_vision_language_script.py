@@ -98,3 +98,19 @@ def test_the_report_keeps_earlier_rows_and_adds_runs_on_disk(vl, tmp_path) -> No
         (name, "81"),
     ]
     assert "14000 (27/30)" in text and "earlier run, not on disk" in text
+
+
+def test_a_finished_run_gets_its_recipe_written_on_the_next_call(vl) -> None:
+    import json
+
+    vl.RECIPE.update(steps=20000, val_every=2000, val_episodes=30)
+    run = vl.run_dir("direct", 0)
+    (run / "policy_best").mkdir(parents=True)
+    (run / "DONE").write_text("{}")
+    (run / "policy_best" / "eval.json").write_text(
+        json.dumps({"step": 4000, "success_once": 0.5, "episodes": 30})
+    )
+    assert vl.stage_train("direct", 0).name == "policy_best"  # no training: DONE is there
+    recipe = json.loads((run / "recipe.json").read_text())
+    assert recipe["policy"] == run.name and recipe["chosen"] == "4000 (15/30)"
+    assert [r["policy"] for r in vl.runs_on_disk()] == [run.name]
