@@ -201,7 +201,11 @@ def _make_config(
     mode_assignment: str = "coin",
 ) -> DemoConfig:
     spec = resolve_demo_task(task)
-    from mpcot_rl.collectors.expert import check_grasp_modes, grasp_mode_of_seed
+    from mpcot_rl.collectors.expert import (
+        check_arms_control_mode,
+        check_grasp_modes,
+        grasp_mode_of_seed,
+    )
 
     check_grasp_modes(spec.name, grasp_modes)
     grasp_mode_of_seed(0, grasp_modes, mode_assignment)  # checks the assignment
@@ -232,11 +236,7 @@ def _make_config(
             )
         if robot_uids is not None:
             raise ValueError(f"{spec.name} has two arms: --robot cannot change them")
-        if mode != "pd_joint_pos":
-            raise ValueError(
-                f"{spec.name} has two arms: its demos are recorded in pd_joint_pos only "
-                f"(ManiSkill's control-mode conversion drives one arm), got {mode!r}"
-            )
+        check_arms_control_mode(spec.name, spec.num_arms, mode)
     return DemoConfig(
         task=spec.name,
         env_id=spec.env_id,

@@ -101,6 +101,19 @@ def check_grasp_modes(task: str, modes: int) -> None:
         )
 
 
+def check_arms_control_mode(task: str, num_arms: int, control_mode: str) -> None:
+    """Raises ``ValueError`` unless a two-arm task's demos are asked in ``pd_joint_pos``.
+
+    ManiSkill's control-mode conversion drives one arm, so two-arm demos are recorded in the
+    joint targets the scripted pairs log (:mod:`mpcot_rl.collectors.bimanual_expert`).
+    """
+    if num_arms > 1 and control_mode != "pd_joint_pos":
+        raise ValueError(
+            f"{task} has two arms: its demos are recorded in pd_joint_pos only "
+            f"(ManiSkill's control-mode conversion drives one arm), got {control_mode!r}"
+        )
+
+
 MODE_ASSIGNMENTS = ("coin", "alternate")
 """How a demo seed's mode is drawn (:func:`grasp_mode_of_seed`)."""
 
@@ -482,11 +495,7 @@ class ExpertEpisodeMaker:
                 f"control mode {control_mode!r} is not reachable by ManiSkill's conversion; "
                 f"choose from {SUPPORTED_CONTROL_MODES}"
             )
-        if spec.num_arms > 1 and control_mode != "pd_joint_pos":
-            raise ValueError(
-                f"{spec.name} has {spec.num_arms} arms: its demos are recorded in 'pd_joint_pos' "
-                f"only (ManiSkill's control-mode conversion drives one arm), got {control_mode!r}"
-            )
+        check_arms_control_mode(spec.name, spec.num_arms, control_mode)
         if robot_uids is None:
             robot_uids = spec.rgb_robot_uids if obs_mode == "rgb" else spec.robot_uids
         reward_mode = reward_mode or spec.default_reward_mode
