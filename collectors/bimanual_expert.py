@@ -125,6 +125,38 @@ class _Arms:
         return out
 
 
+class _Pick:
+    """One arm's top-down pick of a cube: above it, down to it, fingers closed for 5 steps.
+
+    :meth:`step` gives the arm's move and gripper command; once :attr:`done`, the caller's next
+    phase takes over in the same control step (as each scripted phase does).
+    """
+
+    def __init__(self, arms: _Arms, arm: int) -> None:
+        self.arms, self.arm, self.phase, self.closed_for = arms, arm, "above", 0
+
+    @property
+    def done(self) -> bool:
+        return self.phase == "done"
+
+    def step(self, cube: np.ndarray) -> tuple[np.ndarray, float]:
+        arms, i = self.arms, self.arm
+        if self.phase == "above":
+            move = arms.command(i, cube + _up(0.06))
+            if np.linalg.norm(arms.tcp(i)[:2] - cube[:2]) < 0.01:
+                self.phase = "descend"
+        if self.phase == "descend":
+            move = arms.command(i, cube)
+            if np.linalg.norm(arms.tcp(i) - cube) < 0.01:
+                self.phase = "close"
+        if self.phase == "close":
+            self.closed_for += 1
+            if self.closed_for >= 5:
+                self.phase = "done"
+            return np.zeros(3), -1.0
+        return move, 1.0
+
+
 def _check_mode(task: str, mode: int) -> None:
     if mode != 0:
         raise ValueError(f"{task} has one mode; mode must be 0, got {mode}")
@@ -155,7 +187,7 @@ def solve_two_robot_pick_cube(env: gym.Env, seed: int, *, mode: int = 0) -> Any:
     def cube() -> np.ndarray:
         return u.cube.pose.p[0].numpy().astype(np.float64)
 
-    left, right, closed_for = "approach", "wait", 0
+    left, right, pick = "approach", "wait", _Pick(arms, 1)
     behind = np.r_[cube()[:2] + np.array([0.0, -0.06]), _LOW_Z]
     last_cube = cube()
     for _ in range(_MAX_STEPS):
@@ -184,19 +216,10 @@ def solve_two_robot_pick_cube(env: gym.Env, seed: int, *, mode: int = 0) -> Any:
         if right == "wait":
             a_right = arms.command(1, hover_right)
             if left == "home" and not moving:
-                right = "above"
-        if right == "above":
-            a_right = arms.command(1, c + _up(0.06))
-            if np.linalg.norm(arms.tcp(1)[:2] - c[:2]) < 0.01:
-                right = "descend"
-        if right == "descend":
-            a_right = arms.command(1, c)
-            if np.linalg.norm(arms.tcp(1) - c) < 0.01:
-                right = "close"
-        if right == "close":
-            a_right, grip_right = np.zeros(3), -1.0
-            closed_for += 1
-            if closed_for >= 5:
+                right = "pick"
+        if right == "pick":
+            a_right, grip_right = pick.step(c)
+            if pick.done:
                 right = "carry"
         if right == "carry":
             a_right, grip_right = arms.command(1, goal), -1.0
@@ -236,7 +259,7 @@ def solve_two_robot_stack_cube(env: gym.Env, seed: int, *, mode: int = 0) -> Any
     b0 = pos(u.cubeB)
     towards = (target[:2] - b0[:2]) / np.linalg.norm(target[:2] - b0[:2])
     behind = np.r_[b0[:2] - 0.06 * towards, _LOW_Z]
-    left, right, closed_for, opened_for = "above", "approach", 0, 0
+    left, right, pick, opened_for = "pick", "approach", _Pick(arms, 0), 0
     last_b = b0
     for _ in range(_MAX_STEPS):
         a, b = pos(u.cubeA), pos(u.cubeB)
@@ -244,18 +267,9 @@ def solve_two_robot_stack_cube(env: gym.Env, seed: int, *, mode: int = 0) -> Any
         last_b = b
         # the left arm: pick the blue cube, hold it up, set it on the green one, let go
         grip_left = 1.0
-        if left == "above":
-            a_left = arms.command(0, a + _up(0.06))
-            if np.linalg.norm(arms.tcp(0)[:2] - a[:2]) < 0.01:
-                left = "descend"
-        if left == "descend":
-            a_left = arms.command(0, a)
-            if np.linalg.norm(arms.tcp(0) - a) < 0.01:
-                left = "close"
-        if left == "close":
-            a_left, grip_left = np.zeros(3), -1.0
-            closed_for += 1
-            if closed_for >= 5:
+        if left == "pick":
+            a_left, grip_left = pick.step(a)
+            if pick.done:
                 left = "lift"
         if left == "lift":
             a_left, grip_left = arms.command(0, np.r_[a[:2], 0.15]), -1.0
