@@ -97,9 +97,14 @@ def eval_checkpoint(variant: str, seed: int, head: str = "l1") -> Path:
 
 
 def cell_dir(variant: str, seed: int, k: int, m: int, head: str = "l1") -> Path:
+    return policy_cell(policy_name(variant, seed, head), (k, m))
+
+
+def policy_cell(policy: str, budget: tuple[int, int]) -> Path:
+    """The evaluation cell of the checkpoint named ``policy`` at ``budget``."""
     from mpcot_rl.metrics import cell_dir as _cell_dir
 
-    return _cell_dir(ROOT / "cells", policy_name(variant, seed, head), (k, m))
+    return _cell_dir(ROOT / "cells", policy, budget)
 
 
 def stage_data(demos: int) -> dict:
@@ -265,12 +270,11 @@ def report() -> str:
     ).stdout.strip()
     out = ROOT / "report" if QUICK else Path("docs/results")
     rows, lines = [], []
-    for run in runs_on_disk():
+    runs = runs_on_disk()
+    for run in runs:
         variant, seed, head = run["variant"], int(run["seed"]), run["head"]
         for k, m in BUDGETS[variant]:
-            from mpcot_rl.metrics import cell_dir as _cell_dir
-
-            f = _cell_dir(ROOT / "cells", run["policy"], (k, m)) / "summary.json"
+            f = policy_cell(run["policy"], (k, m)) / "summary.json"
             if not f.exists():
                 continue
             s = json.loads(f.read_text())
@@ -354,7 +358,7 @@ def report() -> str:
             "",
         ]
     curves = []
-    for run in runs_on_disk():
+    for run in runs:
         f = ROOT / "runs" / run["policy"] / "logs" / "scalars" / "eval" / "success_once.csv"
         if run.get("val_every") and f.exists():
             n = int(run["val_episodes"])
