@@ -17,6 +17,7 @@ from tensordict import TensorDict
 from mpcot_rl.evaluation import _checkpoint_control_mode
 from mpcot_rl.features import feature_matrix, feature_names
 from mpcot_rl.policy import ActionNormalizer, MPCoTPolicy, PolicyConfig
+from tests._scripts import load_script
 
 ARM = (0, 1, 2, 3, 4, 5, 6)  # qpos 0:7 lead ManiSkill's Panda state vector
 
@@ -248,12 +249,7 @@ def test_a_bimanual_joint_policy_holds_both_arms_with_a_zero_residual() -> None:
 
 def test_the_study_script_gives_each_task_and_length_its_own_report(tmp_path: Path) -> None:
     # scripts/absolute_joint.py --task StackCube must not overwrite PickCube's report
-    import importlib.util
-
-    path = Path(__file__).resolve().parents[1] / "scripts" / "absolute_joint.py"
-    spec = importlib.util.spec_from_file_location("absolute_joint_script", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    module = load_script("absolute_joint")
     names = {
         (task, steps): module.Plan(task, 100, quick=False, steps=steps).report_name
         for task in ("PickCube", "StackCube")

@@ -8,14 +8,12 @@ that are not on disk and names bad options.
 
 from __future__ import annotations
 
-import importlib.util
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-SCRIPTS = Path(__file__).resolve().parents[1] / "scripts"
+from tests._scripts import load_script
 
 
 @pytest.mark.sim
@@ -65,9 +63,7 @@ def test_the_expert_has_one_mode() -> None:
 
 @pytest.fixture
 def bimanual(tmp_path, monkeypatch):
-    spec = importlib.util.spec_from_file_location("bimanual", SCRIPTS / "bimanual.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    module = load_script("bimanual", "bimanual")
     monkeypatch.setattr(module, "ROOT", tmp_path / "out")
     monkeypatch.setattr(module, "DATA", tmp_path / "data")
     monkeypatch.chdir(tmp_path)

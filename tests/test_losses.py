@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import math
 from typing import ClassVar
 
@@ -653,10 +652,8 @@ def test_make_value_estimator_follows_torchrl_conventions() -> None:
     assert dict(loss.named_modules())["_value_estimator"] is est
 
 
-# ------------------------------------------------------- with the real MPCoTPolicy (if present)
+# ---------------------------------------------------------------------- with the real MPCoTPolicy
 def _real_policy(**overrides):
-    if importlib.util.find_spec("mpcot_rl.policy") is None:
-        pytest.skip("mpcot_rl.policy is not in this checkout yet")
     from mpcot_rl.policy import ActionNormalizer, MPCoTPolicy, PolicyConfig
 
     config = PolicyConfig(
@@ -723,8 +720,6 @@ def test_real_policy_aggregation_is_the_policys() -> None:
 
 def test_real_policy_with_privileged_progress_evaluator() -> None:
     """The training path: MPCoTLoss -> estimator -> privileged evaluator on a [B, T] batch."""
-    if importlib.util.find_spec("mpcot_rl.policy") is None:
-        pytest.skip("mpcot_rl.policy is not in this checkout yet")
     from mpcot_rl.policy import MPCoTPolicy, PolicyConfig
     from mpcot_rl.progress import PrivilegedProgressEvaluator
 

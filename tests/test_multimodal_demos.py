@@ -22,6 +22,7 @@ from tensordict import TensorDict
 from mpcot_rl.collectors import generate_demos
 from mpcot_rl.collectors.demos import DemoConfig
 from mpcot_rl.collectors.expert import grasp_mode_of_seed
+from tests._scripts import load_script
 
 
 def test_grasp_modes_are_checked(tmp_path: Path) -> None:
@@ -131,12 +132,7 @@ def test_a_recorded_episode_length_is_the_evaluation_default(
 @pytest.mark.sim
 def test_the_grasp_diagnostic_recovers_each_demo_mode(two_grasp_demos: Path) -> None:
     """``scripts/multimodal_grasp.py``'s reading of a grasp from raw states, on the demos."""
-    import importlib.util
-
-    path = Path(__file__).resolve().parents[1] / "scripts" / "multimodal_grasp.py"
-    spec = importlib.util.spec_from_file_location("multimodal_grasp", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    module = load_script("multimodal_grasp", "multimodal_grasp")
     for seed in range(4):
         ep = two_grasp_demos / "episodes" / f"ep_{seed}"
         state = TensorDict.load_memmap(ep / "steps")["observation", "state"].numpy()
@@ -150,13 +146,7 @@ def test_the_grasp_diagnostic_recovers_each_demo_mode(two_grasp_demos: Path) -> 
 
 
 def _study_script():
-    import importlib.util
-
-    path = Path(__file__).resolve().parents[1] / "scripts" / "multimodal_grasp.py"
-    spec = importlib.util.spec_from_file_location("multimodal_grasp_jumps", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("multimodal_grasp", "multimodal_grasp_jumps")
 
 
 def test_action_jumps_separate_chunk_starts_from_the_steps_within() -> None:

@@ -10,7 +10,6 @@ the side it is told, that both routes succeed and that the mean of the two plans
 
 from __future__ import annotations
 
-import importlib.util
 from pathlib import Path
 
 import numpy as np
@@ -23,15 +22,11 @@ from mpcot_rl.envs.obstacle import (
     STACK_B_OFFSET_Y,
 )
 from mpcot_rl.envs.tasks import get_task, task_config_names
-
-SCRIPTS = Path(__file__).resolve().parents[1] / "scripts"
+from tests._scripts import SCRIPTS, load_script
 
 
 def _script(name: str = "obstacle_routes"):
-    spec = importlib.util.spec_from_file_location(name, SCRIPTS / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script(name, name)
 
 
 def test_the_task_is_one_registry_entry_and_one_yaml() -> None:

@@ -3,21 +3,17 @@ real controller, its two targets, and the latch of the actor that hands over to 
 
 from __future__ import annotations
 
-import importlib.util
 from pathlib import Path
 
 import numpy as np
 import torch
 from tensordict import TensorDict
 
-SCRIPTS = Path(__file__).resolve().parents[1] / "scripts"
+from tests._scripts import load_script
 
 
 def _corrector():
-    spec = importlib.util.spec_from_file_location("peg_corrector", SCRIPTS / "peg_corrector.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("peg_corrector")
 
 
 def _lined_up_state() -> torch.Tensor:

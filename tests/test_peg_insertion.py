@@ -7,20 +7,16 @@ input noise of the candidate's own) and keeps the report's rows of runs that are
 
 from __future__ import annotations
 
-import importlib.util
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-SCRIPTS = Path(__file__).resolve().parents[1] / "scripts"
+from tests._scripts import SCRIPTS, load_script
 
 
 def _script(name: str):
-    spec = importlib.util.spec_from_file_location(name, SCRIPTS / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script(name, name)
 
 
 def _peg_state(t: int) -> np.ndarray:

@@ -8,12 +8,13 @@ checks below.
 from __future__ import annotations
 
 import csv
-import importlib.util
 import math
 from pathlib import Path
 
 import pytest
 import torch
+
+from tests._scripts import load_script
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "ppo_stock_torchrl.py"
 TASK = "PickCube"
@@ -22,11 +23,7 @@ FRAMES_PER_BATCH = 1000
 
 
 def _load_example():
-    spec = importlib.util.spec_from_file_location("ppo_stock_torchrl", EXAMPLE)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script(EXAMPLE, "ppo_stock_torchrl")
 
 
 @pytest.fixture(scope="module")

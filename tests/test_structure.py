@@ -176,6 +176,17 @@ def test_one_home_for_each_thing(name: str, home: str) -> None:
     assert _definitions(name) == [home]
 
 
+def test_the_tests_load_study_scripts_one_way() -> None:
+    # tests/_scripts.load_script is the one loader of scripts/*.py; nine copies once drifted
+    needle = "spec_from_" + "file_location"  # split, so this file does not match itself
+    copies = sorted(
+        path.name
+        for path in (ROOT / "tests").glob("*.py")
+        if path.name != "_scripts.py" and needle in path.read_text()
+    )
+    assert copies == [], f"load scripts with tests._scripts.load_script, not by hand: {copies}"
+
+
 def test_moved_names_stay_importable_from_their_old_modules() -> None:
     from mpcot_rl import client, data, evaluation, latency, reasoning, seeds, serving, sweep
     from mpcot_rl import training as tr

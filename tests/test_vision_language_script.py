@@ -8,20 +8,16 @@ keeps rows of runs whose checkpoints are no longer on disk.
 from __future__ import annotations
 
 import csv
-import importlib.util
 import json
-from pathlib import Path
 
 import pytest
 
-SCRIPTS = Path(__file__).resolve().parents[1] / "scripts"
+from tests._scripts import load_script
 
 
 @pytest.fixture
 def vl(tmp_path, monkeypatch):
-    spec = importlib.util.spec_from_file_location("vision_language", SCRIPTS / "vision_language.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    module = load_script("vision_language", "vision_language")
     monkeypatch.setattr(module, "ROOT", tmp_path / "out")
     monkeypatch.setattr(module, "DATA", tmp_path / "data")
     monkeypatch.chdir(tmp_path)
