@@ -48,6 +48,7 @@ COLUMNS = (
     "demos",
     "control_mode",
     "variant",
+    "steps",
     "train_seed",
     "chosen_step",
     "val_successes",
@@ -60,6 +61,8 @@ COLUMNS = (
 )
 REFERENCE = "[0,1,2,3,4,5,6,-1,18,19,20,21,22,23,24,-1]"
 """Each arm's joints at the chunk's start (state indices) for its 7 targets; grippers absolute."""
+LEGACY_STEPS = 5000
+"""The training length of rows written before the CSV had a ``steps`` column (session 30)."""
 ROOT = Path(os.environ.get("MPCOT_BIMANUAL_OUT", "outputs/bimanual"))
 DATA = Path(os.environ.get("MPCOT_BIMANUAL_DATA", "data/bimanual"))
 
@@ -89,8 +92,15 @@ class Plan:
     def demo_dir(self) -> Path:
         return self.data / self.task
 
+    def run_name(self, seed: int, steps: int | None = None) -> str:
+        return f"{self.task}-{self.demos}-joint_res-steps{steps or self.steps}-s{seed}"
+
     def run_dir(self, seed: int) -> Path:
-        return self.root / "runs" / f"{self.task}-{self.demos}-joint_res-steps{self.steps}-s{seed}"
+        return self.root / "runs" / self.run_name(seed)
+
+    def phases_file(self, seed: int, steps: int | None = None) -> Path:
+        """Phase counts live beside the report (committed), not with the runs."""
+        return self.report_dir / "bimanual_phases" / f"{self.run_name(seed, steps)}.json"
 
     def cell_dir(self, seed: int) -> Path:
         from mpcot_rl.metrics import cell_dir
@@ -218,7 +228,7 @@ def stage_phases(p: Plan, seed: int, episodes: int) -> dict:
     from mpcot_rl.evaluation import checkpoint_trajectories
     from mpcot_rl.seeds import VALIDATION_SEED_START
 
-    out = p.root / "phases" / f"{p.run_dir(seed).name}.json"
+    out = p.phases_file(seed)
     if out.exists():
         return json.loads(out.read_text())
     seeds = [VALIDATION_SEED_START + i for i in range(episodes)]
@@ -254,6 +264,7 @@ def _row(p: Plan, seed: int) -> dict | None:
         p.demos,
         s.get("control_mode", "pd_joint_pos"),
         "direct",
+        p.steps,
         seed,
         best["step"],
         round(best["success_once"] * best["episodes"]),
@@ -273,14 +284,23 @@ def _task_section(p: Plan, rows: list[dict]) -> list[str]:
         n, once = int(r["episodes"]), int(r["successes_once"])
         lo, hi = wilson_interval(once, n)
         lines.append(
-            f"| {r['train_seed']} | {r['chosen_step']} ({r['val_successes']}/{r['val_episodes']})"
-            f" | {once}/{n} ({100 * lo:.0f}-{100 * hi:.0f} %) | {r['successes_at_end']}/{n} |"
+            f"| {r['steps']} | {r['train_seed']} | {r['chosen_step']} "
+            f"({r['val_successes']}/{r['val_episodes']}) | {once}/{n} "
+            f"({100 * lo:.0f}-{100 * hi:.0f} %) | {r['successes_at_end']}/{n} |"
         )
-    n = sum(int(r["episodes"]) for r in rows)
-    once = sum(int(r["successes_once"]) for r in rows)
-    end = sum(int(r["successes_at_end"]) for r in rows)
-    lo, hi = wilson_interval(once, n)
-    rates = [100 * int(r["successes_once"]) / int(r["episodes"]) for r in rows]
+    pooled = []
+    for steps in sorted({int(r["steps"]) for r in rows}):
+        group = [r for r in rows if int(r["steps"]) == steps]
+        n = sum(int(r["episodes"]) for r in group)
+        once = sum(int(r["successes_once"]) for r in group)
+        end = sum(int(r["successes_at_end"]) for r in group)
+        lo, hi = wilson_interval(once, n)
+        rates = [100 * int(r["successes_once"]) / int(r["episodes"]) for r in group]
+        pooled.append(
+            f"- {steps} steps, pooled over {len(group)} training seed(s): success_once "
+            f"{once}/{n} ({100 * once / n:.1f} % [{100 * lo:.1f}, {100 * hi:.1f}]; per seed "
+            f"{min(rates):.0f}-{max(rates):.0f} %), success_at_end {end}/{n}."
+        )
     meta_file = p.demo_dir / "metadata.json"
     meta = json.loads(meta_file.read_text()) if meta_file.exists() else {}
     counts, length = meta.get("counts", {}), meta.get("episode_length", {})
@@ -294,25 +314,24 @@ def _task_section(p: Plan, rows: list[dict]) -> list[str]:
         ]
     phase_lines = []
     for r in rows:
-        f = p.root / "phases" / f"{p.run_dir(int(r['train_seed'])).name}.json"
+        f = p.phases_file(int(r["train_seed"]), int(r["steps"]))
         if f.exists():
             ph = json.loads(f.read_text())
             shown = "; ".join(f"{k}: {v}" for k, v in ph["counts"].items())
             phase_lines.append(
-                f"- seed {r['train_seed']}, the chosen checkpoint on {ph['episodes']} validation "
-                f"seeds: {shown}."
+                f"- {r['steps']} steps, seed {r['train_seed']}, the chosen checkpoint on "
+                f"{ph['episodes']} validation seeds: {shown}."
             )
     if phase_lines:
         phase_lines = ["Where the policy's episodes stop (`--phases`):", "", *phase_lines, ""]
     return [
         *out,
-        "| train seed | chosen step (validation) | success_once (95 % CI) | success_at_end |",
-        "|---|---|---|---|",
+        "| training steps | train seed | chosen step (validation) | success_once (95 % CI) "
+        "| success_at_end |",
+        "|---|---|---|---|---|",
         *lines,
         "",
-        f"Pooled over {len(rows)} training seed(s): success_once {once}/{n} "
-        f"({100 * once / n:.1f} % [{100 * lo:.1f}, {100 * hi:.1f}]; per seed "
-        f"{min(rates):.0f}-{max(rates):.0f} %), success_at_end {end}/{n}.",
+        *pooled,
         "",
         *phase_lines,
     ]
@@ -325,26 +344,30 @@ def report(plans: list[Plan], seeds: list[int]) -> str:
     ).stdout.strip()
     p0 = plans[0]
     csv_path = p0.report_dir / "bimanual.csv"
-    rows: dict[tuple[str, int], dict] = {}
+    rows: dict[tuple[str, int, int], dict] = {}
     if csv_path.exists():
-        rows = {(r["task"], int(r["train_seed"])): r for r in read_rows_csv(csv_path)}
+        for r in read_rows_csv(csv_path):
+            r["steps"] = r.get("steps") or LEGACY_STEPS
+            rows[r["task"], int(r["steps"]), int(r["train_seed"])] = r
     for p in plans:
         for seed in seeds:
             row = _row(p, seed)
             if row is not None:
-                rows[p.task, seed] = row
+                rows[p.task, p.steps, seed] = row
     md = [
         f"# Bimanual: two-arm tasks from {p0.demos} scripted demos, 2 x (7 + 1)-D absolute joints",
         "",
-        f"Regenerate: `nice .venv/bin/python scripts/bimanual.py --task TASK` (report at commit "
-        f"`{commit}`). Demos: the scripted pairs of `mpcot_rl.collectors.bimanual_expert` (the "
-        "two arms' top-down reaches do not meet on the table, so a cube cannot change hands: it "
-        "is pushed across), recorded as `pd_joint_pos` targets. Policy: `model=direct`, "
-        "`experiment=tiny_cpu`, the raw ManiSkill state (both arms' qpos and qvel, both TCP "
-        "poses, the cubes' poses and the task's offsets) with the task recipe's history and "
-        "input noise, each arm's 7 joint targets relative to its own joints at the chunk's start "
-        f"(`policy.action_reference={REFERENCE}`), chunks of 8. {p0.steps} steps, the checkpoint "
-        f"chosen every {p0.val_every} on {p0.val_episodes} validation seeds (5000+); "
+        "Regenerate: `nice .venv/bin/python scripts/bimanual.py --task TASK --steps N` "
+        f"(report at commit `{commit}`). Demos: the scripted pairs of "
+        "`mpcot_rl.collectors.bimanual_expert` (the two arms' top-down reaches do not meet on "
+        "the table, so a cube cannot change hands: it is pushed across), recorded as "
+        "`pd_joint_pos` targets. Policy: `model=direct`, `experiment=tiny_cpu`, the raw "
+        "ManiSkill state (both arms' qpos and qvel, both TCP poses, the cubes' poses and the "
+        "task's offsets) with the task recipe's history and input noise, each arm's 7 joint "
+        "targets relative to its own joints at the chunk's start "
+        f"(`policy.action_reference={REFERENCE}`), chunks of 8. Trained for the steps in the "
+        f"table (`--steps`), the checkpoint chosen every {p0.val_every} on "
+        f"{p0.val_episodes} validation seeds (5000+); "
         f"{p0.episodes} evaluation seeds (10000+), the same for every training seed.",
         "",
     ]
@@ -361,7 +384,7 @@ def report(plans: list[Plan], seeds: list[int]) -> str:
         if len(trials) == 1:  # one bar per (task, training seed), 95 % Wilson intervals
             plot_success_bars(
                 p0.report_dir / "bimanual.png",
-                [f"{r['task']} seed {r['train_seed']}" for r in ordered],
+                [f"{r['task']} {r['steps']} steps seed {r['train_seed']}" for r in ordered],
                 [int(r["successes_once"]) for r in ordered],
                 trials.pop(),
                 title="Two-arm tasks, absolute joint targets, 100 scripted demos",

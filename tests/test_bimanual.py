@@ -80,12 +80,14 @@ def test_the_study_names_bad_options(bimanual) -> None:
 def test_the_report_keeps_committed_seeds_and_adds_seeds_on_disk(bimanual, tmp_path) -> None:
     from mpcot_rl.metrics import read_rows_csv, write_rows_csv
 
-    settings = dict(demos=100, steps=5000, val_every=1000, val_episodes=30, episodes=100)
+    settings = dict(demos=100, steps=8000, val_every=1000, val_episodes=30, episodes=100)
     p = bimanual.Plan(**settings)
-    committed = dict.fromkeys(bimanual.COLUMNS, 0)
+    # a row from before the steps column (session 30's CSV): it was trained for 5000 steps
+    legacy_columns = [c for c in bimanual.COLUMNS if c != "steps"]
+    committed = dict.fromkeys(legacy_columns, 0)
     committed.update(task="TwoRobotPickCube", train_seed=1, episodes=100, successes_once=40)
     p.report_dir.mkdir(parents=True)
-    write_rows_csv(p.report_dir / "bimanual.csv", [committed], bimanual.COLUMNS)
+    write_rows_csv(p.report_dir / "bimanual.csv", [committed], legacy_columns)
     best = p.run_dir(0) / "policy_best"
     best.mkdir(parents=True)
     (best / "eval.json").write_text(json.dumps({"step": 6000, "success_once": 0.5, "episodes": 30}))
@@ -93,13 +95,20 @@ def test_the_report_keeps_committed_seeds_and_adds_seeds_on_disk(bimanual, tmp_p
     cell.mkdir(parents=True)
     summary = {"episodes": 100, "success_once": 0.62, "success_at_end": 0.55}
     (cell / "summary.json").write_text(json.dumps(summary))
+    # phase counts are committed beside the report; the legacy run's are read at its own length
+    phases = p.phases_file(1, steps=5000)
+    phases.parent.mkdir(parents=True)
+    phases.write_text(json.dumps({"episodes": 30, "counts": {"never pushed over": 2}}))
     text = bimanual.report([bimanual.Plan(task=t, **settings) for t in bimanual.TASKS], [0, 1])
+    assert "- 5000 steps, seed 1, the chosen checkpoint on 30 validation seeds: never" in text
     rows = read_rows_csv(p.report_dir / "bimanual.csv")
-    assert [(r["train_seed"], r["successes_once"]) for r in rows] == [("0", "62"), ("1", "40")]
-    assert rows[0]["chosen_step"] == "6000" and rows[0]["val_successes"] == "15"
-    assert "| 0 | 6000 (15/30) | 62/100" in text
-    assert "success_once 102/200 (51.0 %" in text and "per seed 40-62 %" in text
-    assert np.isclose(float(rows[0]["successes_at_end"]), 55)
+    got = [(r["steps"], r["train_seed"], r["successes_once"]) for r in rows]
+    assert got == [("5000", "1", "40"), ("8000", "0", "62")]  # a longer run never replaces one
+    assert rows[1]["chosen_step"] == "6000" and rows[1]["val_successes"] == "15"
+    assert "| 8000 | 0 | 6000 (15/30) | 62/100" in text
+    assert "- 8000 steps, pooled over 1 training seed(s): success_once 62/100 (62.0 %" in text
+    assert "- 5000 steps, pooled over 1 training seed(s): success_once 40/100" in text
+    assert np.isclose(float(rows[1]["successes_at_end"]), 55)
     assert (p.report_dir / "bimanual.png").stat().st_size > 0 and "bimanual.png" in text
 
 
