@@ -20,6 +20,13 @@ delta-EE recipe: task-relative features, their change, input noise, z-scored act
   (:func:`mpcot_rl.envs.tasks.pickcube_joint_offsets`; PickCube only). Session 14 found the
   residual policy's failures in the last centimetres at the goal, where a Cartesian offset
   must become seven joint offsets through a pose-dependent map.
+- ``joint_res_ik_h4``: the same with H = 4 (twice the queries). From H = 25 to H = 8 the
+  residual policy gained 22 points (56 % -> 78 %, 3000 steps): does a shorter chunk still help?
+- ``joint_res_ik_n03_h8``: ``joint_res_ik_h8`` with a third of the recipe's training-time input
+  noise (``policy.input_noise=0.03`` on the standardised input, not 0.1). On the joint angles
+  0.1 standard deviations is about 2-3 cm at the hand, the scale of the misses at the goal.
+- ``joint_res_ik_ema_h8``: ``joint_res_ik_h8`` evaluated with a weight average
+  (``optim.ema_decay=0.999``), as ManiSkill's diffusion-policy baseline evaluates its policies.
 
 Stages, each resumable: demos (motion planning, 100 successful episodes per control mode, the
 same seeds), training (checkpoints chosen on validation seeds 5000+: ``eval.every``), evaluation
@@ -62,8 +69,16 @@ INTERFACES = (
     "joint_res_h8",
     "joint_res_rel_h8",
     "joint_res_ik_h8",
+    "joint_res_ik_h4",
+    "joint_res_ik_n03_h8",
+    "joint_res_ik_ema_h8",
 )
-PAIRS = (("joint_res_ik_h8", "joint_res_h8"),)
+PAIRS = (
+    ("joint_res_ik_h8", "joint_res_h8"),
+    ("joint_res_ik_h4", "joint_res_ik_h8"),
+    ("joint_res_ik_n03_h8", "joint_res_ik_h8"),
+    ("joint_res_ik_ema_h8", "joint_res_ik_h8"),
+)
 """Joint interfaces compared with each other on the same seeds (beside each against delta-EE):
 the joint-space offsets against the same residual policy without them."""
 DEFAULT_STEPS = 3000  # experiment=tiny_cpu's optim.steps
@@ -104,7 +119,7 @@ class Plan:
         return self.spec.default_control_mode if interface == "delta_ee" else "pd_joint_pos"
 
     def horizon(self, interface: str) -> int:
-        return 25 if interface.endswith("_h25") else 8
+        return int(interface.rsplit("_h", 1)[1]) if "_h" in interface else 8
 
     def demo_dir(self, interface: str) -> Path:
         return self.data / f"{self.task}-{self.control_mode(interface)}"
@@ -145,6 +160,10 @@ class Plan:
             ]
         if interface.startswith("joint_res"):
             out.append("policy.action_reference=[0,1,2,3,4,5,6]")  # qpos 0:7 lead the state
+        if "_n03_" in interface:
+            out.append("policy.input_noise=0.03")
+        if "_ema_" in interface:
+            out.append("optim.ema_decay=0.999")
         if self.steps != DEFAULT_STEPS:
             # The learning-rate decay follows the training length.
             out += [f"optim.steps={self.steps}", f"optim.decay_steps={self.steps}"]
@@ -218,12 +237,33 @@ def _committed(
     return rows, lines
 
 
+EPISODE_COLUMNS = ("interface", "train_seed", "episode_seed", "success_once", "success_at_end")
+
+
+def _committed_episodes(path: Path) -> dict[tuple[str, int], dict]:
+    """Per-episode outcomes written by an earlier report (``<report>_episodes.csv``), so that
+    paired tests reach runs that are no longer on this disk."""
+    out: dict[tuple[str, int], dict] = {}
+    if not path.exists():
+        return out
+    for r in sorted(read_rows_csv(path), key=lambda r: int(r["episode_seed"])):
+        key = (r["interface"], int(r["train_seed"]))
+        if key[0] not in INTERFACES:
+            continue
+        cell = out.setdefault(key, {c: [] for c in EPISODE_COLUMNS[2:]})
+        for c in EPISODE_COLUMNS[2:]:
+            cell[c].append(int(r[c]))
+    return out
+
+
 def report(p: Plan, seeds: list[int]) -> str:
     commit = subprocess.run(
         ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True
     ).stdout.strip()
     rows, lines = [], []
-    outcomes: dict[tuple[str, int], list[int]] = {}
+    outcomes: dict[tuple[str, int], list[int]] = {}  # evaluations on this disk
+    episodes_file = p.report_dir / f"{p.report_name}_episodes.csv"
+    episodes = _committed_episodes(episodes_file)  # this disk's evaluations replace these
     for interface in INTERFACES:
         for seed in seeds:
             cell = p.cell_dir(interface, seed)
@@ -234,6 +274,11 @@ def report(p: Plan, seeds: list[int]) -> str:
             best = json.loads(best_file.read_text())
             recs = episode_outcomes(read_records_csv(cell / "episodes.csv"))
             outcomes[interface, seed] = recs["episode_success_once"]
+            episodes[interface, seed] = {
+                "episode_seed": recs["episode_seeds"],
+                "success_once": recs["episode_success_once"],
+                "success_at_end": recs["episode_success_at_end"],
+            }
             n = int(s["episodes"])
             once, end = round(s["success_once"] * n), round(s["success_at_end"] * n)
             row = dict(
@@ -258,9 +303,9 @@ def report(p: Plan, seeds: list[int]) -> str:
             rows.append(row)
             lo, hi = wilson_interval(once, n)
             test = "-"
-            ref = outcomes.get(("delta_ee", seed))
+            ref = episodes.get(("delta_ee", seed))
             if interface != "delta_ee" and ref is not None:
-                test = mcnemar_text(ref, outcomes[interface, seed])
+                test = mcnemar_text(ref["success_once"], outcomes[interface, seed])
             lines.append(
                 f"| {interface} | {row['control_mode']} | {row['horizon']} | {seed} | "
                 f"{row['chosen_step']} ({row['validation_successes']}/{p.val_episodes}) | "
@@ -308,15 +353,26 @@ def report(p: Plan, seeds: list[int]) -> str:
         regen += f" --interfaces {','.join(present)}"
     if p.steps != DEFAULT_STEPS:
         regen += f" --steps {p.steps}"
+    if episodes:
+        ep_rows = [
+            dict(zip(EPISODE_COLUMNS, (i, s, *values), strict=True))
+            for (i, s) in sorted(episodes, key=lambda key: (INTERFACES.index(key[0]), key[1]))
+            for values in zip(*(episodes[i, s][c] for c in EPISODE_COLUMNS[2:]), strict=True)
+        ]
+        with open(episodes_file, "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=list(EPISODE_COLUMNS))
+            w.writeheader()
+            w.writerows(ep_rows)
+    once_of = {key: cell["success_once"] for key, cell in episodes.items()}
     paired = []
     for a, b in PAIRS:
-        both = [s for s in seeds if (a, s) in outcomes and (b, s) in outcomes]
+        both = [s for s in seeds if (a, s) in once_of and (b, s) in once_of]
         if both:
             per_seed = "; ".join(
-                f"seed {s}: {mcnemar_text(outcomes[a, s], outcomes[b, s])}" for s in both
+                f"seed {s}: {mcnemar_text(once_of[a, s], once_of[b, s])}" for s in both
             )
             pooled_ab = mcnemar_text(
-                [x for s in both for x in outcomes[a, s]], [x for s in both for x in outcomes[b, s]]
+                [x for s in both for x in once_of[a, s]], [x for s in both for x in once_of[b, s]]
             )
             paired.append(
                 f"- {a} / {b} (only {a} / only {b} solved): {per_seed}; pooled {pooled_ab}"

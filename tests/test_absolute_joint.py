@@ -286,3 +286,45 @@ def test_the_study_script_gives_each_task_and_length_its_own_report(tmp_path: Pa
     rows, lines = module._committed(pick, [0, 1], {("delta_ee", 0)})
     assert [(r["interface"], r["train_seed"]) for r in rows] == [("joint_res_h8", "0")]
     assert [module._line_key(line) for line in lines] == [("joint_res_h8", 0)]
+
+
+def test_paired_tests_reach_runs_that_are_no_longer_on_disk(tmp_path: Path, monkeypatch) -> None:
+    # the report commits per-episode outcomes, so a later session's run is paired with them
+    from mpcot_rl.metrics import EpisodeRecord, write_records_csv
+
+    monkeypatch.setenv("MPCOT_JOINT_OUT", str(tmp_path / "out"))
+    module = load_script("absolute_joint")
+    pick = module.Plan("PickCube", 100, quick=False, steps=8000)
+    pick.report_dir = tmp_path / "report"
+
+    def evaluated(interface: str, solved: list[int]) -> None:
+        best = pick.run_dir(interface, 0) / "policy_best"
+        best.mkdir(parents=True)
+        (best / "eval.json").write_text(json.dumps({"step": 500, "success_once": 0.5}))
+        cell = pick.cell_dir(interface, 0)
+        cell.mkdir(parents=True)
+        records = [
+            EpisodeRecord("PickCube", i, 10000 + i, bool(x), bool(x), 50, 0.0)
+            for i, x in enumerate(solved)
+        ]
+        write_records_csv(cell / "episodes.csv", records)
+        summary = {"episodes": len(solved), "success_once": sum(solved) / len(solved)}
+        (cell / "summary.json").write_text(json.dumps(summary | {"success_at_end": 0.0}))
+
+    evaluated("delta_ee", [1, 1, 1, 1])
+    evaluated("joint_res_ik_h8", [1, 1, 0, 0])
+    module.report(pick, [0])
+    committed = (pick.report_dir / "absolute_joint_steps8000_episodes.csv").read_text()
+    header = "interface,train_seed,episode_seed,success_once,success_at_end"
+    assert committed.splitlines()[0] == header
+    assert "joint_res_ik_h8,0,10002,0,0" in committed and len(committed.splitlines()) == 9
+    # a new machine: only the new interface's evaluation is on disk
+    import shutil
+
+    shutil.rmtree(tmp_path / "out")
+    evaluated("joint_res_ik_h4", [0, 1, 1, 1])
+    text = module.report(pick, [0])
+    assert "| joint_res_ik_h4 | pd_joint_pos | 4 | 0 | 500 (25/50) | 3/4" in text
+    assert "| 1 / 0, p = 1 |" in text  # against the committed delta-EE episodes, same seeds
+    assert "- joint_res_ik_h4 / joint_res_ik_h8 (only joint_res_ik_h4 / only" in text
+    assert "solved): seed 0: 2 / 1, p = 1" in text
