@@ -389,7 +389,8 @@ def report(p: Plan, seeds: list[int]) -> str:
         "chosen on "
         f"{p.val_episodes} validation seeds every {p.val_every} steps; {p.episodes} evaluation "
         "seeds (10000+). Test: episodes only delta-EE / only this interface solved, exact "
-        "McNemar p, same seeds.",
+        "McNemar p, same seeds. Each interface is described in the script's docstring; "
+        f"per-episode outcomes of every evaluated cell are in `{p.report_name}_episodes.csv`.",
         "",
         "| interface | control mode | H | train seed | chosen step (validation) | "
         "success_once (95 % CI) | success_at_end | vs delta_ee |",
