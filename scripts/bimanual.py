@@ -98,6 +98,11 @@ class Plan:
     def run_dir(self, seed: int) -> Path:
         return self.root / "runs" / self.run_name(seed)
 
+    def demos_file(self, seed: int, steps: int | None = None) -> Path:
+        """What the run trained on (the recording's counts), committed beside the report: two
+        recordings of the same seeds differ (two-worker recording is not bit-reproducible)."""
+        return self.report_dir / "bimanual_demos" / f"{self.run_name(seed, steps)}.json"
+
     def phases_file(self, seed: int, steps: int | None = None) -> Path:
         """Phase counts live beside the report (committed), not with the runs."""
         return self.report_dir / "bimanual_phases" / f"{self.run_name(seed, steps)}.json"
@@ -141,6 +146,10 @@ def stage_train(p: Plan, seed: int) -> None:
     if (out / "DONE").exists():
         return
     result = train(load_config(p.overrides(seed)), show_progress=not p.quick)
+    meta = json.loads((p.demo_dir / "metadata.json").read_text())
+    recording = {k: meta.get(k) for k in ("counts", "episode_length")}
+    p.demos_file(seed).parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(p.demos_file(seed), json.dumps(recording, indent=2) + "\n")
     atomic_write_text(out / "DONE", json.dumps({"steps": result.steps}) + "\n")
 
 
@@ -301,17 +310,25 @@ def _task_section(p: Plan, rows: list[dict]) -> list[str]:
             f"{once}/{n} ({100 * once / n:.1f} % [{100 * lo:.1f}, {100 * hi:.1f}]; per seed "
             f"{min(rates):.0f}-{max(rates):.0f} %), success_at_end {end}/{n}."
         )
-    meta_file = p.demo_dir / "metadata.json"
-    meta = json.loads(meta_file.read_text()) if meta_file.exists() else {}
-    counts, length = meta.get("counts", {}), meta.get("episode_length", {})
     out = [f"## {p.task}", "", f"Scripted pair: {DESCRIPTION[p.task]}.", ""]
-    if counts:
-        out += [
-            f"Demos: {counts.get('stored')} stored of {counts.get('attempted')} seeds tried "
-            f"(dropped: {counts.get('dropped_by_reason')}), {length.get('mean', 0):.1f} steps on "
-            f"average ({length.get('min')}-{length.get('max')}; the task's episode: 100).",
-            "",
-        ]
+    # the recording each run trained on, grouped (rows without a record: the one on this disk)
+    meta_file = p.demo_dir / "metadata.json"
+    on_disk = json.loads(meta_file.read_text()) if meta_file.exists() else {}
+    recordings: dict[str, list[str]] = {}
+    for r in rows:
+        f = p.demos_file(int(r["train_seed"]), int(r["steps"]))
+        meta = json.loads(f.read_text()) if f.exists() else on_disk
+        counts, length = meta.get("counts") or {}, meta.get("episode_length") or {}
+        if counts:
+            line = (
+                f"{counts.get('stored')} stored of {counts.get('attempted')} seeds tried "
+                f"(dropped: {counts.get('dropped_by_reason')}), {length.get('mean', 0):.1f} steps "
+                f"on average ({length.get('min')}-{length.get('max')}; the task's episode: 100)"
+            )
+            recordings.setdefault(line, []).append(f"{r['steps']} steps seed {r['train_seed']}")
+    for line, runs in recordings.items():
+        which = f" (the runs {', '.join(runs)})" if len(recordings) > 1 else ""
+        out += [f"Demos{which}: {line}.", ""]
     phase_lines = []
     for r in rows:
         f = p.phases_file(int(r["train_seed"]), int(r["steps"]))

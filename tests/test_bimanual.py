@@ -99,7 +99,14 @@ def test_the_report_keeps_committed_seeds_and_adds_seeds_on_disk(bimanual, tmp_p
     phases = p.phases_file(1, steps=5000)
     phases.parent.mkdir(parents=True)
     phases.write_text(json.dumps({"episodes": 30, "counts": {"never pushed over": 2}}))
+    # each run names the recording it trained on; two recordings of the same seeds differ
+    for seed, steps, tried in ((1, 5000, 104), (0, 8000, 105)):
+        record = {"counts": {"stored": 100, "attempted": tried}, "episode_length": {"mean": 50}}
+        p.demos_file(seed, steps).parent.mkdir(parents=True, exist_ok=True)
+        p.demos_file(seed, steps).write_text(json.dumps(record))
     text = bimanual.report([bimanual.Plan(task=t, **settings) for t in bimanual.TASKS], [0, 1])
+    assert "Demos (the runs 5000 steps seed 1): 100 stored of 104 seeds tried" in text
+    assert "Demos (the runs 8000 steps seed 0): 100 stored of 105 seeds tried" in text
     assert "- 5000 steps, seed 1, the chosen checkpoint on 30 validation seeds: never" in text
     rows = read_rows_csv(p.report_dir / "bimanual.csv")
     got = [(r["steps"], r["train_seed"], r["successes_once"]) for r in rows]
