@@ -260,6 +260,9 @@ def report(p: Plan, seeds: list[int]) -> str:
     commit = subprocess.run(
         ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True
     ).stdout.strip()
+    committed_csv = p.report_dir / f"{p.report_name}.csv"
+    if committed_csv.exists():  # a run of some seeds keeps the committed rows of the others
+        seeds = sorted(set(seeds) | {int(r["train_seed"]) for r in read_rows_csv(committed_csv)})
     rows, lines = [], []
     outcomes: dict[tuple[str, int], list[int]] = {}  # evaluations on this disk
     episodes_file = p.report_dir / f"{p.report_name}_episodes.csv"

@@ -328,3 +328,11 @@ def test_paired_tests_reach_runs_that_are_no_longer_on_disk(tmp_path: Path, monk
     assert "| 1 / 0, p = 1 |" in text  # against the committed delta-EE episodes, same seeds
     assert "- joint_res_ik_h4 / joint_res_ik_h8 (only joint_res_ik_h4 / only" in text
     assert "solved): seed 0: 2 / 1, p = 1" in text
+    # a run of another seed alone keeps every committed row
+    module.report(pick, [3])
+    kept = (pick.report_dir / "absolute_joint_steps8000.csv").read_text().splitlines()[1:]
+    assert sorted(line.split(",")[2] for line in kept) == [
+        "delta_ee",
+        "joint_res_ik_h4",
+        "joint_res_ik_h8",
+    ]
