@@ -80,7 +80,8 @@ PAIRS = (
     ("joint_res_ik_ema_h8", "joint_res_ik_h8"),
 )
 """Joint interfaces compared with each other on the same seeds (beside each against delta-EE):
-the joint-space offsets against the same residual policy without them."""
+the joint-space offsets against the same residual policy without them, and each one-change
+variant of the offsets policy against it."""
 DEFAULT_STEPS = 3000  # experiment=tiny_cpu's optim.steps
 COLUMNS = (
     "task",
@@ -307,7 +308,11 @@ def report(p: Plan, seeds: list[int]) -> str:
             lo, hi = wilson_interval(once, n)
             test = "-"
             ref = episodes.get(("delta_ee", seed))
-            if interface != "delta_ee" and ref is not None:
+            if (
+                interface != "delta_ee"
+                and ref is not None
+                and ref["episode_seed"] == recs["episode_seeds"]
+            ):
                 test = mcnemar_text(ref["success_once"], outcomes[interface, seed])
             lines.append(
                 f"| {interface} | {row['control_mode']} | {row['horizon']} | {seed} | "
@@ -369,7 +374,13 @@ def report(p: Plan, seeds: list[int]) -> str:
     once_of = {key: cell["success_once"] for key, cell in episodes.items()}
     paired = []
     for a, b in PAIRS:
-        both = [s for s in seeds if (a, s) in once_of and (b, s) in once_of]
+        both = [
+            s
+            for s in seeds
+            if (a, s) in once_of
+            and (b, s) in once_of
+            and episodes[a, s]["episode_seed"] == episodes[b, s]["episode_seed"]  # same episodes
+        ]
         if both:
             per_seed = "; ".join(
                 f"seed {s}: {mcnemar_text(once_of[a, s], once_of[b, s])}" for s in both
