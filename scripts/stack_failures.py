@@ -32,7 +32,7 @@ def classify(policy_dir: str, budget: tuple[int, int] | None, seeds: list[int]) 
     from torchrl.envs.utils import step_mdp
 
     from mpcot_rl.envs import ManiSkillEnv, get_task
-    from mpcot_rl.evaluation import EpisodeSeeds, history_transform
+    from mpcot_rl.evaluation import EpisodeSeeds, _checkpoint_control_mode, history_transform
     from mpcot_rl.policy import load_policy
 
     policy = load_policy(policy_dir, budget=budget)
@@ -40,10 +40,15 @@ def classify(policy_dir: str, budget: tuple[int, int] | None, seeds: list[int]) 
     needs = policy.config.observation_needs()
     actor = policy.as_chunked_actor()
     horizon = get_task("StackCube").eval_horizon
+    control_mode = _checkpoint_control_mode(Path(policy_dir))  # e.g. pd_joint_pos; None: default
     rows = []
     for seed in seeds:
         base = ManiSkillEnv(
-            "StackCube", terminate_on_success=False, reconfiguration_freq=1, privileged=True
+            "StackCube",
+            control_mode=control_mode,
+            terminate_on_success=False,
+            reconfiguration_freq=1,
+            privileged=True,
         )
         transforms = [EpisodeSeeds([seed]), InitTracker()]
         if needs.state_history:
