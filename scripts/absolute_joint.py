@@ -265,7 +265,7 @@ def report(p: Plan, seeds: list[int]) -> str:
     if committed_csv.exists():  # a run of some seeds keeps the committed rows of the others
         seeds = sorted(set(seeds) | {int(r["train_seed"]) for r in read_rows_csv(committed_csv)})
     rows, lines = [], []
-    outcomes: dict[tuple[str, int], list[int]] = {}  # evaluations on this disk
+    on_disk: set[tuple[str, int]] = set()  # (interface, seed) evaluated on this disk
     episodes_file = p.report_dir / f"{p.report_name}_episodes.csv"
     episodes = _committed_episodes(episodes_file)  # this disk's evaluations replace these
     for interface in INTERFACES:
@@ -277,7 +277,7 @@ def report(p: Plan, seeds: list[int]) -> str:
             best_file = p.run_dir(interface, seed) / "policy_best" / "eval.json"
             best = json.loads(best_file.read_text())
             recs = episode_outcomes(read_records_csv(cell / "episodes.csv"))
-            outcomes[interface, seed] = recs["episode_success_once"]
+            on_disk.add((interface, seed))
             episodes[interface, seed] = {
                 "episode_seed": recs["episode_seeds"],
                 "success_once": recs["episode_success_once"],
@@ -313,7 +313,7 @@ def report(p: Plan, seeds: list[int]) -> str:
                 and ref is not None
                 and ref["episode_seed"] == recs["episode_seeds"]
             ):
-                test = mcnemar_text(ref["success_once"], outcomes[interface, seed])
+                test = mcnemar_text(ref["success_once"], recs["episode_success_once"])
             lines.append(
                 f"| {interface} | {row['control_mode']} | {row['horizon']} | {seed} | "
                 f"{row['chosen_step']} ({row['validation_successes']}/{p.val_episodes}) | "
@@ -321,10 +321,13 @@ def report(p: Plan, seeds: list[int]) -> str:
             )
     # the report's rows of runs that are not on this disk (an earlier session's machine) are
     # carried over as they stand, so that adding an interface does not drop the others
-    old_rows, old_lines = _committed(p, seeds, set(outcomes))
+    old_rows, old_lines = _committed(p, seeds, on_disk)
     rows += old_rows
     lines += old_lines
-    counts = {key: (sum(o), len(o)) for key, o in outcomes.items()}
+    counts = {
+        key: (sum(episodes[key]["success_once"]), len(episodes[key]["success_once"]))
+        for key in on_disk
+    }
     counts |= {
         (r["interface"], int(r["train_seed"])): (int(r["successes_once"]), int(r["episodes"]))
         for r in old_rows

@@ -97,8 +97,6 @@ def test_the_report_keeps_earlier_rows_and_adds_runs_on_disk(vl, tmp_path) -> No
 
 
 def test_a_finished_run_gets_its_recipe_written_on_the_next_call(vl) -> None:
-    import json
-
     vl.RECIPE.update(steps=20000, val_every=2000, val_episodes=30)
     run = vl.run_dir("direct", 0)
     (run / "policy_best").mkdir(parents=True)
