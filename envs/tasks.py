@@ -565,6 +565,52 @@ _STACKCUBE_RELATIVE = FeatureSet(
 )
 _STACKCUBE_JOINT = FeatureSet("stackcube_joint", 48, (*_STACKCUBE_RELATIVE.rows, *_ARM_JOINTS))
 
+_STACK_HEIGHT = 0.04  # cube A's centre above cube B's when stacked (two 0.02 m half sizes)
+
+
+def stackcube_joint_offsets(state: Any) -> Any:
+    """StackCube's derived features for absolute joint targets: its offsets in joint space.
+
+    :func:`pickcube_joint_offsets` for StackCube: the joint motion that moves the TCP onto the
+    red cube (A), and the one that moves it to where A's centre must be when stacked (0.04 m
+    above the green cube B's centre). Without them the residual joint policy places A 1-3 cm
+    off B's centre and then holds it there without releasing (session 32's probe of the
+    ``stuck_holding`` episodes: the demos release within 3 mm). The robot's base is not
+    rotated in StackCube, so world-frame offsets are base-frame offsets.
+
+    Args:
+        state: the raw 48-D state ``[*B, 48]`` (a torch tensor).
+
+    Returns:
+        ``[*B, 14]``: ``dq_to_cubeA_{1..7}``, ``dq_to_stack_{1..7}`` (radians).
+
+    Example:
+        >>> import torch
+        >>> s = torch.zeros(1, 48); s[0, :7] = torch.tensor([0, 0.3, 0, -2.0, 0, 2.3, 0.8])
+        >>> s[0, 47] = -0.04                                # A already 0.04 m above B
+        >>> stackcube_joint_offsets(s).shape                # TCP on A, A at its place
+        torch.Size([1, 14])
+        >>> float(stackcube_joint_offsets(s).abs().max())
+        0.0
+    """
+    import torch
+
+    s = state.float()
+    tcp_to_a = s[..., 39:42]
+    to_stack = tcp_to_a + s[..., 45:48]  # TCP -> B
+    to_stack = torch.cat([to_stack[..., :2], to_stack[..., 2:] + _STACK_HEIGHT], dim=-1)
+    offsets = torch.stack([tcp_to_a, to_stack], dim=-2)
+    return _panda_arm().joint_displacement(s[..., 0:7], offsets).flatten(-2)
+
+
+_STACKCUBE_JOINT_IK = FeatureSet(
+    "stackcube_joint_ik",
+    48,
+    _STACKCUBE_JOINT.rows,
+    derived_names=tuple(f"dq_to_{what}_{i + 1}" for what in ("cubeA", "stack") for i in range(7)),
+    derived=stackcube_joint_offsets,
+)
+
 # PegInsertionSide-v1 state (43-D): qpos 0:9, qvel 9:18, tcp_pose 18:25 (pos 18:21, quat
 # 21:25), peg_pose 25:32 (pos 25:28, quat 28:32), peg_half_size 32:35 (half length, radius,
 # radius), box_hole_pose 35:42 (pos 35:38, quat 38:42), box_hole_radius 42. The same
@@ -740,7 +786,7 @@ for _spec in (
         goal_description="the green cube (cubeB) it must be stacked on",
         has_motion_planner=True,
         grasp_info_key="is_cubeA_grasped",
-        feature_sets=(_STACKCUBE_RELATIVE, _STACKCUBE_JOINT),
+        feature_sets=(_STACKCUBE_RELATIVE, _STACKCUBE_JOINT, _STACKCUBE_JOINT_IK),
         progress_family="stack",
     ),
     TaskSpec(
@@ -1005,7 +1051,7 @@ for _spec in (
         goal_description="the green cube (cubeB), 7-9 cm behind the red cube's start",
         has_motion_planner=True,
         grasp_info_key="is_cubeA_grasped",
-        feature_sets=(_STACKCUBE_RELATIVE, _STACKCUBE_JOINT),
+        feature_sets=(_STACKCUBE_RELATIVE, _STACKCUBE_JOINT, _STACKCUBE_JOINT_IK),
         progress_family="stack",
     ),
 ):

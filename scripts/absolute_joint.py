@@ -17,9 +17,10 @@ delta-EE recipe: task-relative features, their change, input noise, z-scored act
   (no joint angles in the input: the reference alone says where the arm is);
 - ``joint_res_ik_h8``: residual H = 8 with ``<task>_joint_ik``: the joint features plus the
   TCP -> cube and TCP -> goal offsets mapped into joint space through the arm's Jacobian
-  (:func:`mpcot_rl.envs.tasks.pickcube_joint_offsets`; PickCube only). Session 14 found the
-  residual policy's failures in the last centimetres at the goal, where a Cartesian offset
-  must become seven joint offsets through a pose-dependent map.
+  (:func:`mpcot_rl.envs.tasks.pickcube_joint_offsets`; on StackCube the TCP -> red cube and
+  TCP -> stacked-place offsets, :func:`mpcot_rl.envs.tasks.stackcube_joint_offsets`).
+  Session 14 found the residual policy's failures in the last centimetres at the goal, where
+  a Cartesian offset must become seven joint offsets through a pose-dependent map.
 - ``joint_res_ik_h4``: the same with H = 4 (twice the queries). From H = 25 to H = 8 the
   residual policy gained 22 points (56 % -> 78 %, 3000 steps): does a shorter chunk still help?
 - ``joint_res_ik_n03_h8``: ``joint_res_ik_h8`` with a third of the recipe's training-time input

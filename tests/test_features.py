@@ -230,3 +230,34 @@ def test_pickcube_joint_offsets_move_the_real_arm_towards_cube_and_goal() -> Non
             u.agent.robot.set_qpos(q0)
     finally:
         env.close()
+
+
+def test_stackcube_joint_offsets_move_the_real_arm_onto_cube_a_and_its_place() -> None:
+    """``stackcube_joint_ik``'s derived features, added to the real arm's joints, bring SAPIEN's
+    TCP most of the way to the red cube and to its stacked place 0.04 m above the green one."""
+    import gymnasium as gym
+    import mani_skill.envs  # noqa: F401  (registers the tasks)
+
+    env = gym.make("StackCube-v1", obs_mode="state", control_mode="pd_joint_pos")
+    try:
+        s, _ = env.reset(seed=4)
+        u = env.unwrapped
+        backbone = StateBackbone(48, 8, hidden=8, features="stackcube_joint_ik")
+        names = feature_names("stackcube_joint_ik")
+        assert names[:-14] == feature_names("stackcube_joint")
+        f = dict(zip(names, backbone.inputs(s)[0], strict=True))
+        q0 = u.agent.robot.get_qpos().clone()
+        tcp0 = u.agent.tcp.pose.p[0].clone()
+        place = u.cubeB.pose.p[0] + torch.tensor([0.0, 0.0, 0.04])
+        for what, target in (("cubeA", u.cubeA.pose.p[0]), ("stack", place)):
+            qpos = q0.clone()
+            qpos[0, :7] += torch.stack([f[f"dq_to_{what}_{i + 1}"] for i in range(7)])
+            u.agent.robot.set_qpos(qpos)
+            before, after = (target - tcp0).norm(), (target - u.agent.tcp.pose.p[0]).norm()
+            assert before > 0.1 and after < 0.25 * before, (what, float(before), float(after))
+            if what == "stack":  # the place above B, not B itself (2.7 cm nearer at seed 4)
+                to_b = (u.cubeB.pose.p[0] - u.agent.tcp.pose.p[0]).norm()
+                assert after < to_b - 0.02, (float(after), float(to_b))
+            u.agent.robot.set_qpos(q0)
+    finally:
+        env.close()
