@@ -573,9 +573,9 @@ def stackcube_joint_offsets(state: Any) -> Any:
 
     :func:`pickcube_joint_offsets` for StackCube: the joint motion that moves the TCP onto the
     red cube (A), and the one that moves it to where A's centre must be when stacked (0.04 m
-    above the green cube B's centre). Without them the residual joint policy places A 1-3 cm
+    above the green cube B's centre). Without them the residual joint policy places A 1.5-3.4 cm
     off B's centre and then holds it there without releasing (session 32's probe of the
-    ``stuck_holding`` episodes: the demos release within 3 mm). The robot's base is not
+    ``stuck_holding`` episodes; the demos release 3.8 mm off, median of 100). The base is not
     rotated in StackCube, so world-frame offsets are base-frame offsets.
 
     Args:

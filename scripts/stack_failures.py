@@ -10,7 +10,9 @@ evaluation env's settings) and classifies every episode by its last state:
 - ``never_grasped``.
 
 It also records the gripper command of the first and the last step of the chunk the policy
-would execute from the final state (for ``stuck_holding`` episodes: its plan for the release).
+would execute from the final state (for ``stuck_holding`` episodes: its plan for the release),
+and how far cube A's centre ends from cube B's in the table plane (``a_off_b_mm``; the
+motion planner's demos release at 3.8 mm, median of 100; at most 1 cm).
 
 Usage::
 
@@ -70,10 +72,8 @@ def classify(policy_dir: str, budget: tuple[int, int] | None, seeds: list[int]) 
             grip = policy(td.unsqueeze(0).clone())["vla_action", "chunk"][0, :, -1]
         env.close()
         obj, goal = td["privileged", "obj_pose"][:3], td["privileged", "goal_pose"][:3]
-        on_b = (
-            float(torch.norm(obj[:2] - goal[:2])) <= 0.033
-            and abs(float(obj[2] - goal[2]) - 0.04) <= 0.005
-        )
+        off_b = float(torch.norm(obj[:2] - goal[:2]))  # A's centre from B's, table plane
+        on_b = off_b <= 0.033 and abs(float(obj[2] - goal[2]) - 0.04) <= 0.005
         if success:
             phase = "success"
         elif on_b and grasped:
@@ -91,6 +91,7 @@ def classify(policy_dir: str, budget: tuple[int, int] | None, seeds: list[int]) 
                 "phase": phase,
                 "grip_first": round(float(grip[0]), 3),
                 "grip_last": round(float(grip[-1]), 3),
+                "a_off_b_mm": round(1000 * off_b, 1),
             }
         )
     return rows
