@@ -88,7 +88,7 @@ __all__ = [
 
 # one home each (re-exported): the convertible control modes with the tasks, seeds in mpcot_rl.seeds
 from mpcot_rl.envs.tasks import SUPPORTED_CONTROL_MODES
-from mpcot_rl.processes import Terminated, run_worker_pool
+from mpcot_rl.processes import Terminated, exit_status, run_worker_pool
 from mpcot_rl.processes import exit_with_parent as _exit_with_parent
 from mpcot_rl.seeds import DEMO_SEED_START, EVAL_SEED_START
 
@@ -773,7 +773,7 @@ def _interrupted(out: str | os.PathLike[str], err: KeyboardInterrupt) -> int:
         f"interrupted: {kept} finished episodes are kept in {out}; run the same "
         "command again to continue"
     )
-    return 143 if isinstance(err, _Terminated) else 130
+    return exit_status(err)
 
 
 def _run_libero(args: argparse.Namespace) -> int:

@@ -84,7 +84,7 @@ from mpcot_rl.collectors.storage import (
     refuse_other_settings,
     write_json_atomic,
 )
-from mpcot_rl.processes import Terminated, run_worker_pool
+from mpcot_rl.processes import exit_status, run_worker_pool
 from mpcot_rl.processes import exit_with_parent as _exit_with_parent
 
 __all__ = [
@@ -862,7 +862,7 @@ def run_render(args: argparse.Namespace) -> int:
         )
     except KeyboardInterrupt as err:
         print(f"interrupted: rendered episodes are kept in {args.out}; run again to continue")
-        return 143 if isinstance(err, Terminated) else 130
+        return exit_status(err)
     run = meta["render"]["last_run"]
     per_frame = run["seconds_per_frame"]
     print(

@@ -25,7 +25,7 @@ from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wai
 from concurrent.futures.process import BrokenProcessPool
 from typing import Any
 
-__all__ = ["Terminated", "exit_with_parent", "run_worker_pool"]
+__all__ = ["Terminated", "exit_status", "exit_with_parent", "run_worker_pool"]
 
 logger = logging.getLogger(__name__)
 
@@ -69,6 +69,16 @@ class Terminated(KeyboardInterrupt):
     A ``KeyboardInterrupt`` so that it unwinds like Ctrl-C, but the jobs in flight are not
     waited for (a service manager sends SIGKILL soon after SIGTERM).
     """
+
+
+def exit_status(err: KeyboardInterrupt) -> int:
+    """The shell's exit status for an interrupted command: 143 on SIGTERM, 130 on Ctrl-C.
+
+    Example:
+        >>> exit_status(Terminated("received signal 15")), exit_status(KeyboardInterrupt())
+        (143, 130)
+    """
+    return 143 if isinstance(err, Terminated) else 130
 
 
 def run_worker_pool(
