@@ -610,6 +610,16 @@ _STACKCUBE_JOINT_IK = FeatureSet(
     derived_names=tuple(f"dq_to_{what}_{i + 1}" for what in ("cubeA", "stack") for i in range(7)),
     derived=stackcube_joint_offsets,
 )
+# ... and the offsets without the joint angles themselves: with the angles in the input the
+# residual joint policy solves 0-2 of 50 validation episodes on StackCube, without them 11
+# (session 32); the offsets still depend on the angles, through the Jacobian.
+_STACKCUBE_RELATIVE_IK = FeatureSet(
+    "stackcube_relative_ik",
+    48,
+    _STACKCUBE_RELATIVE.rows,
+    derived_names=_STACKCUBE_JOINT_IK.derived_names,
+    derived=stackcube_joint_offsets,
+)
 
 # PegInsertionSide-v1 state (43-D): qpos 0:9, qvel 9:18, tcp_pose 18:25 (pos 18:21, quat
 # 21:25), peg_pose 25:32 (pos 25:28, quat 28:32), peg_half_size 32:35 (half length, radius,
@@ -786,7 +796,12 @@ for _spec in (
         goal_description="the green cube (cubeB) it must be stacked on",
         has_motion_planner=True,
         grasp_info_key="is_cubeA_grasped",
-        feature_sets=(_STACKCUBE_RELATIVE, _STACKCUBE_JOINT, _STACKCUBE_JOINT_IK),
+        feature_sets=(
+            _STACKCUBE_RELATIVE,
+            _STACKCUBE_JOINT,
+            _STACKCUBE_JOINT_IK,
+            _STACKCUBE_RELATIVE_IK,
+        ),
         progress_family="stack",
     ),
     TaskSpec(
@@ -1051,7 +1066,12 @@ for _spec in (
         goal_description="the green cube (cubeB), 7-9 cm behind the red cube's start",
         has_motion_planner=True,
         grasp_info_key="is_cubeA_grasped",
-        feature_sets=(_STACKCUBE_RELATIVE, _STACKCUBE_JOINT, _STACKCUBE_JOINT_IK),
+        feature_sets=(
+            _STACKCUBE_RELATIVE,
+            _STACKCUBE_JOINT,
+            _STACKCUBE_JOINT_IK,
+            _STACKCUBE_RELATIVE_IK,
+        ),
         progress_family="stack",
     ),
 ):

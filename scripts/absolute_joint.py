@@ -28,6 +28,10 @@ delta-EE recipe: task-relative features, their change, input noise, z-scored act
   0.1 standard deviations is about 2-3 cm at the hand, the scale of the misses at the goal.
 - ``joint_res_ik_ema_h8``: ``joint_res_ik_h8`` evaluated with a weight average
   (``optim.ema_decay=0.999``), as ManiSkill's diffusion-policy baseline evaluates its policies.
+- ``joint_res_relik_h8``: ``joint_res_ik_h8`` without the joint angles in the input
+  (``<task>_relative_ik``: the task-relative features and the joint-space offsets; StackCube
+  only). On StackCube the angles are what the residual policy fails with (0-2 of 50 validation
+  successes with them, 11 without, ``joint_res_rel_h8``).
 
 Stages, each resumable: demos (motion planning, 100 successful episodes per control mode, the
 same seeds), training (checkpoints chosen on validation seeds 5000+: ``eval.every``), evaluation
@@ -73,12 +77,14 @@ INTERFACES = (
     "joint_res_ik_h4",
     "joint_res_ik_n03_h8",
     "joint_res_ik_ema_h8",
+    "joint_res_relik_h8",
 )
 PAIRS = (
     ("joint_res_ik_h8", "joint_res_h8"),
     ("joint_res_ik_h4", "joint_res_ik_h8"),
     ("joint_res_ik_n03_h8", "joint_res_ik_h8"),
     ("joint_res_ik_ema_h8", "joint_res_ik_h8"),
+    ("joint_res_relik_h8", "joint_res_ik_h8"),
 )
 """Joint interfaces compared with each other on the same seeds (beside each against delta-EE):
 the joint-space offsets against the same residual policy without them, and each one-change
@@ -152,7 +158,7 @@ class Plan:
             f"eval.episodes={self.val_episodes}",
         ]
         if interface != "delta_ee":
-            kind = {"_rel_": "relative", "_ik_": "joint_ik"}
+            kind = {"_rel_": "relative", "_ik_": "joint_ik", "_relik_": "relative_ik"}
             suffix = next((v for k, v in kind.items() if k in interface), "joint")
             features = f"{self.config}_{suffix}"
             out += [

@@ -270,6 +270,14 @@ def test_the_study_script_gives_each_task_and_length_its_own_report(tmp_path: Pa
     assert "task.state_features=pickcube_joint_ik" in ik
     assert "policy.action_reference=[0,1,2,3,4,5,6]" in ik
     assert "task.state_features=pickcube_joint" in pick.overrides("joint_res_h8", 0)
+    # StackCube's offsets, with and without the joint angles beside them
+    assert "task.state_features=stackcube_joint_ik" in stack.overrides("joint_res_ik_h8", 0)
+    relik = stack.overrides("joint_res_relik_h8", 0)
+    assert "task.state_features=stackcube_relative_ik" in relik
+    assert "policy.action_reference=[0,1,2,3,4,5,6]" in relik
+    assert feature_names("stackcube_relative_ik") == (
+        feature_names("stackcube_relative") + feature_names("stackcube_joint_ik")[-14:]
+    )
     pick.report_dir = tmp_path
     (tmp_path / "absolute_joint_steps8000.csv").write_text(
         ",".join(module.COLUMNS) + "\n"
