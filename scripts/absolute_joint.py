@@ -84,11 +84,14 @@ PAIRS = (
     ("joint_res_ik_h4", "joint_res_ik_h8"),
     ("joint_res_ik_n03_h8", "joint_res_ik_h8"),
     ("joint_res_ik_ema_h8", "joint_res_ik_h8"),
+    ("joint_res_rel_h8", "joint_res_h8"),
+    ("joint_res_relik_h8", "joint_res_rel_h8"),
     ("joint_res_relik_h8", "joint_res_ik_h8"),
 )
 """Joint interfaces compared with each other on the same seeds (beside each against delta-EE):
-the joint-space offsets against the same residual policy without them, and each one-change
-variant of the offsets policy against it."""
+the joint-space offsets against the same residual policy without them, each one-change
+variant of the offsets policy against it, and the policies without the joint angles in the
+input against the same ones with them."""
 DEFAULT_STEPS = 3000  # experiment=tiny_cpu's optim.steps
 COLUMNS = (
     "task",
