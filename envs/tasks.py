@@ -611,8 +611,9 @@ _STACKCUBE_JOINT_IK = FeatureSet(
     derived=stackcube_joint_offsets,
 )
 # ... and the offsets without the joint angles themselves: with the angles in the input the
-# residual joint policy solves 0-2 of 50 validation episodes on StackCube, without them 11
-# (session 32); the offsets still depend on the angles, through the Jacobian.
+# residual joint policy solves 0-2 of 50 validation episodes on StackCube, without them 14-17
+# (session 32); the offsets still depend on the angles, through the Jacobian. (At 3000 steps
+# this set solved 22 of 200, the angle-free set without offsets 44: README, absolute joints.)
 _STACKCUBE_RELATIVE_IK = FeatureSet(
     "stackcube_relative_ik",
     48,

@@ -31,7 +31,8 @@ delta-EE recipe: task-relative features, their change, input noise, z-scored act
 - ``joint_res_relik_h8``: ``joint_res_ik_h8`` without the joint angles in the input
   (``<task>_relative_ik``: the task-relative features and the joint-space offsets; StackCube
   only). On StackCube the angles are what the residual policy fails with (0-2 of 50 validation
-  successes with them, 11 without, ``joint_res_rel_h8``).
+  successes with them, 14-17 without, ``joint_res_rel_h8``); at 3000 steps this set solved
+  22 of 200 against ``joint_res_rel_h8``'s 44 (session 32).
 
 Stages, each resumable: demos (motion planning, 100 successful episodes per control mode, the
 same seeds), training (checkpoints chosen on validation seeds 5000+: ``eval.every``), evaluation
