@@ -575,8 +575,10 @@ def stackcube_joint_offsets(state: Any) -> Any:
     red cube (A), and the one that moves it to where A's centre must be when stacked (0.04 m
     above the green cube B's centre). Without them the residual joint policy places A 1.5-3.4 cm
     off B's centre and then holds it there without releasing (session 32's probe of the
-    ``stuck_holding`` episodes; the demos release 3.8 mm off, median of 100). The base is not
-    rotated in StackCube, so world-frame offsets are base-frame offsets.
+    ``stuck_holding`` episodes; the demos release 3.8 mm off, median of 100). They did not
+    mend it (0 of 100 with the angles beside them, 22 of 200 without: the angles were the
+    cause, README "absolute joints"). The base is not rotated in StackCube, so world-frame
+    offsets are base-frame offsets.
 
     Args:
         state: the raw 48-D state ``[*B, 48]`` (a torch tensor).
