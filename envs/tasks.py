@@ -515,12 +515,20 @@ def pickcube_joint_offsets(state: Any) -> Any:
         >>> float(pickcube_joint_offsets(s).abs().max())
         0.0
     """
-    import torch
-
     s = state.float()
     tcp_to_obj = s[..., 36:39]
-    offsets = torch.stack([tcp_to_obj, tcp_to_obj + s[..., 39:42]], dim=-2)  # obj, goal
-    return _panda_arm().joint_displacement(s[..., 0:7], offsets).flatten(-2)
+    return _in_joint_space(s, tcp_to_obj, tcp_to_obj + s[..., 39:42])  # obj, goal
+
+
+def _in_joint_space(state: Any, *offsets: Any) -> Any:
+    """TCP offsets ``[*B, 3]`` each -> the Panda's joint motions, ``[*B, 7 * len(offsets)]``.
+
+    One Jacobian at the state's arm joints (qpos 0:7) for all of them.
+    """
+    import torch
+
+    moves = _panda_arm().joint_displacement(state[..., 0:7], torch.stack(offsets, dim=-2))
+    return moves.flatten(-2)
 
 
 # ... and the same with those offsets mapped into joint space (the residual joint policy's
@@ -601,8 +609,7 @@ def stackcube_joint_offsets(state: Any) -> Any:
     tcp_to_a = s[..., 39:42]
     to_stack = tcp_to_a + s[..., 45:48]  # TCP -> B
     to_stack = torch.cat([to_stack[..., :2], to_stack[..., 2:] + _STACK_HEIGHT], dim=-1)
-    offsets = torch.stack([tcp_to_a, to_stack], dim=-2)
-    return _panda_arm().joint_displacement(s[..., 0:7], offsets).flatten(-2)
+    return _in_joint_space(s, tcp_to_a, to_stack)
 
 
 _STACKCUBE_JOINT_IK = FeatureSet(

@@ -205,51 +205,39 @@ def test_peginsertion_relative_features_read_the_real_state_layout() -> None:
     torch.testing.assert_close(backbone.inputs(shifted), backbone.inputs(s))
 
 
-def test_pickcube_joint_offsets_move_the_real_arm_towards_cube_and_goal() -> None:
-    """``pickcube_joint_ik``'s derived features, added to the real arm's joints, bring SAPIEN's
-    TCP most of the way to the cube and to the goal (first order, from 15-19 cm away)."""
+@pytest.mark.parametrize(
+    ("env_id", "features", "joint_set", "state_dim"),
+    [
+        ("PickCube-v1", "pickcube_joint_ik", "pickcube_joint", 42),
+        ("StackCube-v1", "stackcube_joint_ik", "stackcube_joint", 48),
+    ],
+)
+def test_joint_offsets_move_the_real_arm_onto_their_targets(
+    env_id: str, features: str, joint_set: str, state_dim: int
+) -> None:
+    """The ``*_joint_ik`` sets' derived features, added to the real arm's joints, bring SAPIEN's
+    TCP most of the way to each target (first order, from 15-21 cm away): PickCube's cube and
+    goal; StackCube's red cube and its stacked place, 0.04 m above the green cube (not the
+    green cube itself)."""
     import gymnasium as gym
     import mani_skill.envs  # noqa: F401  (registers the tasks)
 
-    env = gym.make("PickCube-v1", obs_mode="state", control_mode="pd_joint_pos")
+    env = gym.make(env_id, obs_mode="state", control_mode="pd_joint_pos")
     try:
         s, _ = env.reset(seed=4)
         u = env.unwrapped
-        backbone = StateBackbone(42, 8, hidden=8, features="pickcube_joint_ik")
-        names = feature_names("pickcube_joint_ik")
-        assert names[:-14] == feature_names("pickcube_joint")
+        backbone = StateBackbone(state_dim, 8, hidden=8, features=features)
+        names = feature_names(features)
+        assert names[:-14] == feature_names(joint_set)
         f = dict(zip(names, backbone.inputs(s)[0], strict=True))
+        if env_id == "PickCube-v1":
+            targets = {"obj": u.cube.pose.p[0], "goal": u.goal_site.pose.p[0]}
+        else:
+            place = u.cubeB.pose.p[0] + torch.tensor([0.0, 0.0, 0.04])
+            targets = {"cubeA": u.cubeA.pose.p[0], "stack": place}
         q0 = u.agent.robot.get_qpos().clone()
         tcp0 = u.agent.tcp.pose.p[0].clone()
-        for what, target in (("obj", u.cube.pose.p[0]), ("goal", u.goal_site.pose.p[0])):
-            qpos = q0.clone()
-            qpos[0, :7] += torch.stack([f[f"dq_to_{what}_{i + 1}"] for i in range(7)])
-            u.agent.robot.set_qpos(qpos)
-            before, after = (target - tcp0).norm(), (target - u.agent.tcp.pose.p[0]).norm()
-            assert before > 0.1 and after < 0.25 * before, (what, float(before), float(after))
-            u.agent.robot.set_qpos(q0)
-    finally:
-        env.close()
-
-
-def test_stackcube_joint_offsets_move_the_real_arm_onto_cube_a_and_its_place() -> None:
-    """``stackcube_joint_ik``'s derived features, added to the real arm's joints, bring SAPIEN's
-    TCP most of the way to the red cube and to its stacked place 0.04 m above the green one."""
-    import gymnasium as gym
-    import mani_skill.envs  # noqa: F401  (registers the tasks)
-
-    env = gym.make("StackCube-v1", obs_mode="state", control_mode="pd_joint_pos")
-    try:
-        s, _ = env.reset(seed=4)
-        u = env.unwrapped
-        backbone = StateBackbone(48, 8, hidden=8, features="stackcube_joint_ik")
-        names = feature_names("stackcube_joint_ik")
-        assert names[:-14] == feature_names("stackcube_joint")
-        f = dict(zip(names, backbone.inputs(s)[0], strict=True))
-        q0 = u.agent.robot.get_qpos().clone()
-        tcp0 = u.agent.tcp.pose.p[0].clone()
-        place = u.cubeB.pose.p[0] + torch.tensor([0.0, 0.0, 0.04])
-        for what, target in (("cubeA", u.cubeA.pose.p[0]), ("stack", place)):
+        for what, target in targets.items():
             qpos = q0.clone()
             qpos[0, :7] += torch.stack([f[f"dq_to_{what}_{i + 1}"] for i in range(7)])
             u.agent.robot.set_qpos(qpos)
