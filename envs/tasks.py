@@ -631,6 +631,68 @@ _STACKCUBE_RELATIVE_IK = FeatureSet(
     derived=stackcube_joint_offsets,
 )
 
+
+def grasp_yaw(tcp_quat: Any, cube_quat: Any) -> Any:
+    """How far the gripper must still turn about the vertical to grasp a cube square-on.
+
+    The yaw of the cube's x axis minus the yaw of the TCP's, wrapped to ``[-pi/4, pi/4)`` (a
+    cube looks the same every quarter turn): ManiSkill's motion planner grasps along the cube
+    face nearest the fingers' current closing direction, so this is the turn its joint targets
+    make before the grasp (it is within 0.005 rad of 0 at every grasp of the 100 StackCube
+    demos), and 0 once the cube is held square.
+
+    Args:
+        tcp_quat: ``[*B, 4]`` the TCP's orientation (wxyz).
+        cube_quat: ``[*B, 4]`` the cube's (wxyz).
+
+    Returns:
+        ``[*B, 1]`` radians.
+
+    Example:
+        >>> import math, torch
+        >>> down = torch.tensor([[0.0, 1.0, 0.0, 0.0]])          # TCP pointing down
+        >>> turned = torch.tensor([[math.cos(0.15), 0.0, 0.0, math.sin(0.15)]])  # 0.3 rad
+        >>> round(float(grasp_yaw(down, turned)), 3), round(float(grasp_yaw(turned, turned)), 3)
+        (0.3, 0.0)
+    """
+    import math
+
+    import torch
+    from mani_skill.utils.geometry.rotation_conversions import quaternion_apply
+
+    x = tcp_quat.new_tensor([1.0, 0.0, 0.0]).expand(*tcp_quat.shape[:-1], 3)
+    cube, tcp = quaternion_apply(cube_quat, x), quaternion_apply(tcp_quat, x)
+    turn = torch.atan2(cube[..., 1], cube[..., 0]) - torch.atan2(tcp[..., 1], tcp[..., 0])
+    return (torch.remainder(turn + math.pi / 4, math.pi / 2) - math.pi / 4).unsqueeze(-1)
+
+
+def stackcube_grasp_yaw(state: Any) -> Any:
+    """StackCube's :func:`grasp_yaw` for the red cube, from the raw 48-D state ``[*B, 48]``.
+
+    The planner's ``pd_joint_pos`` demos turn the wrist to the red cube's yaw before the grasp
+    (its joint 7 turns by -0.92 times this angle, correlation -0.89 over 100 demos); the
+    task-relative features hold positions only, so without it an absolute-joint policy cannot
+    know that turn. (The delta-EE demos hardly turn: ``pd_ee_delta_pos`` holds the orientation.)
+
+    Example:
+        >>> import torch
+        >>> s = torch.zeros(1, 48); s[0, 22] = s[0, 28] = 1.0    # TCP down, cube A unturned
+        >>> round(float(stackcube_grasp_yaw(s)), 3)
+        0.0
+    """
+    s = state.float()
+    return grasp_yaw(s[..., 21:25], s[..., 28:32])
+
+
+# ... and the relative features with that turn (session 32).
+_STACKCUBE_RELATIVE_YAW = FeatureSet(
+    "stackcube_relative_yaw",
+    48,
+    _STACKCUBE_RELATIVE.rows,
+    derived_names=("grasp_yaw",),
+    derived=stackcube_grasp_yaw,
+)
+
 # PegInsertionSide-v1 state (43-D): qpos 0:9, qvel 9:18, tcp_pose 18:25 (pos 18:21, quat
 # 21:25), peg_pose 25:32 (pos 25:28, quat 28:32), peg_half_size 32:35 (half length, radius,
 # radius), box_hole_pose 35:42 (pos 35:38, quat 38:42), box_hole_radius 42. The same
@@ -811,6 +873,7 @@ for _spec in (
             _STACKCUBE_JOINT,
             _STACKCUBE_JOINT_IK,
             _STACKCUBE_RELATIVE_IK,
+            _STACKCUBE_RELATIVE_YAW,
         ),
         progress_family="stack",
     ),
@@ -1081,6 +1144,7 @@ for _spec in (
             _STACKCUBE_JOINT,
             _STACKCUBE_JOINT_IK,
             _STACKCUBE_RELATIVE_IK,
+            _STACKCUBE_RELATIVE_YAW,
         ),
         progress_family="stack",
     ),

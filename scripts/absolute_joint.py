@@ -33,6 +33,11 @@ delta-EE recipe: task-relative features, their change, input noise, z-scored act
   only). On StackCube the angles are what the residual policy fails with (0-2 of 50 validation
   successes with them, 14-17 without, ``joint_res_rel_h8``); at 3000 steps this set solved
   22 of 200 against ``joint_res_rel_h8``'s 44 (session 32).
+- ``joint_res_relyaw_h8``: ``joint_res_rel_h8`` plus the turn the gripper must still make to
+  grasp the cube square-on (``<task>_relative_yaw``,
+  :func:`mpcot_rl.envs.tasks.grasp_yaw`; StackCube only). The planner's joint demos turn the
+  wrist by the cube's yaw before the grasp; the relative features hold positions only, and
+  delta-EE's demos do not turn (``pd_ee_delta_pos`` holds the orientation).
 
 Stages, each resumable: demos (motion planning, 100 successful episodes per control mode, the
 same seeds), training (checkpoints chosen on validation seeds 5000+: ``eval.every``), evaluation
@@ -79,6 +84,7 @@ INTERFACES = (
     "joint_res_ik_n03_h8",
     "joint_res_ik_ema_h8",
     "joint_res_relik_h8",
+    "joint_res_relyaw_h8",
 )
 PAIRS = (
     ("joint_res_ik_h8", "joint_res_h8"),
@@ -88,6 +94,7 @@ PAIRS = (
     ("joint_res_rel_h8", "joint_res_h8"),
     ("joint_res_relik_h8", "joint_res_rel_h8"),
     ("joint_res_relik_h8", "joint_res_ik_h8"),
+    ("joint_res_relyaw_h8", "joint_res_rel_h8"),
 )
 """Joint interfaces compared with each other on the same seeds (beside each against delta-EE):
 the joint-space offsets against the same residual policy without them, each one-change
@@ -162,7 +169,12 @@ class Plan:
             f"eval.episodes={self.val_episodes}",
         ]
         if interface != "delta_ee":
-            kind = {"_rel_": "relative", "_ik_": "joint_ik", "_relik_": "relative_ik"}
+            kind = {
+                "_rel_": "relative",
+                "_ik_": "joint_ik",
+                "_relik_": "relative_ik",
+                "_relyaw_": "relative_yaw",
+            }
             suffix = next((v for k, v in kind.items() if k in interface), "joint")
             features = f"{self.config}_{suffix}"
             out += [

@@ -249,3 +249,41 @@ def test_joint_offsets_move_the_real_arm_onto_their_targets(
             u.agent.robot.set_qpos(q0)
     finally:
         env.close()
+
+
+def test_grasp_yaw_is_the_turn_to_the_motion_planners_grasp() -> None:
+    """``stackcube_relative_yaw``'s derived feature is the yaw from the TCP to the grasp pose
+    ManiSkill's StackCube planner computes (the cube's face nearest the fingers' closing
+    direction), to float precision, at seeds whose turns reach both signs and the wrap."""
+    import gymnasium as gym
+    import mani_skill.envs  # noqa: F401  (registers the tasks)
+    import numpy as np
+    from mani_skill.examples.motionplanning.base_motionplanner.utils import (
+        compute_grasp_info_by_obb,
+        get_actor_obb,
+    )
+
+    from mpcot_rl.envs.tasks import grasp_yaw
+
+    env = gym.make("StackCube-v1", obs_mode="state", control_mode="pd_joint_pos")
+    down = np.array([0.0, 0.0, -1.0])
+    try:
+        turns = []
+        for seed in range(6):
+            s, _ = env.reset(seed=seed)
+            u = env.unwrapped
+            closing = u.agent.tcp.pose.to_transformation_matrix()[0, :3, 1].cpu().numpy()
+            info = compute_grasp_info_by_obb(
+                get_actor_obb(u.cubeA), approaching=down, target_closing=closing, depth=0.025
+            )
+            grasp = u.agent.build_grasp_pose(down, info["closing"], u.cubeA.pose.sp.p)
+            planner = grasp_yaw(
+                u.agent.tcp.pose.q, torch.tensor(grasp.q, dtype=torch.float32)[None]
+            )
+            backbone = StateBackbone(48, 8, hidden=8, features="stackcube_relative_yaw")
+            assert feature_names("stackcube_relative_yaw")[-1] == "grasp_yaw"
+            turns.append(float(backbone.inputs(s)[0, -1]))
+            assert abs(turns[-1] - float(planner)) < 1e-4, (seed, turns[-1], float(planner))
+        assert min(turns) < -0.2 and max(turns) > 0.7  # both ways, up to the wrap at pi / 4
+    finally:
+        env.close()
