@@ -693,6 +693,35 @@ _STACKCUBE_RELATIVE_YAW = FeatureSet(
     derived=stackcube_grasp_yaw,
 )
 
+
+def pickcube_joint_offsets_yaw(state: Any) -> Any:
+    """PickCube's :func:`pickcube_joint_offsets` and the cube's :func:`grasp_yaw`, ``[*B, 15]``.
+
+    PickCube's ``pd_joint_pos`` demos turn the wrist as StackCube's do (joint 7 against this
+    angle: correlation -0.96 over 100 demos; within 0.008 rad of 0 at every grasp), and
+    ``pickcube_joint_ik`` holds no orientation either.
+
+    Example:
+        >>> import torch
+        >>> s = torch.zeros(1, 42); s[0, :7] = torch.tensor([0, 0.3, 0, -2.0, 0, 2.3, 0.8])
+        >>> s[0, 23] = s[0, 32] = 1.0                       # TCP down, the cube unturned
+        >>> pickcube_joint_offsets_yaw(s).shape, float(pickcube_joint_offsets_yaw(s).abs().max())
+        (torch.Size([1, 15]), 0.0)
+    """
+    import torch
+
+    s = state.float()
+    return torch.cat([pickcube_joint_offsets(s), grasp_yaw(s[..., 22:26], s[..., 32:36])], -1)
+
+
+_PICKCUBE_JOINT_IK_YAW = FeatureSet(
+    "pickcube_joint_ik_yaw",
+    42,
+    _PICKCUBE_JOINT.rows,
+    derived_names=(*_PICKCUBE_JOINT_IK.derived_names, "grasp_yaw"),
+    derived=pickcube_joint_offsets_yaw,
+)
+
 # PegInsertionSide-v1 state (43-D): qpos 0:9, qvel 9:18, tcp_pose 18:25 (pos 18:21, quat
 # 21:25), peg_pose 25:32 (pos 25:28, quat 28:32), peg_half_size 32:35 (half length, radius,
 # radius), box_hole_pose 35:42 (pos 35:38, quat 38:42), box_hole_radius 42. The same
@@ -804,7 +833,13 @@ for _spec in (
         ),
         has_motion_planner=True,
         grasp_info_key="is_grasped",
-        feature_sets=(_PICKCUBE_RELATIVE, _PICKCUBE_JOINT, _PICKCUBE_JOINT_IK, _PICKCUBE_POSE),
+        feature_sets=(
+            _PICKCUBE_RELATIVE,
+            _PICKCUBE_JOINT,
+            _PICKCUBE_JOINT_IK,
+            _PICKCUBE_JOINT_IK_YAW,
+            _PICKCUBE_POSE,
+        ),
         progress_family="pick_place",
     ),
     TaskSpec(

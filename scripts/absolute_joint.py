@@ -38,6 +38,8 @@ delta-EE recipe: task-relative features, their change, input noise, z-scored act
   :func:`mpcot_rl.envs.tasks.grasp_yaw`; StackCube only). The planner's joint demos turn the
   wrist by the cube's yaw before the grasp; the relative features hold positions only, and
   delta-EE's demos do not turn (``pd_ee_delta_pos`` holds the orientation).
+- ``joint_res_ikyaw_ema_h8``: ``joint_res_ik_ema_h8`` plus the same turn
+  (``pickcube_joint_ik_yaw``; PickCube only): PickCube's joint demos turn the wrist the same way.
 
 Stages, each resumable: demos (motion planning, 100 successful episodes per control mode, the
 same seeds), training (checkpoints chosen on validation seeds 5000+: ``eval.every``), evaluation
@@ -85,6 +87,7 @@ INTERFACES = (
     "joint_res_ik_ema_h8",
     "joint_res_relik_h8",
     "joint_res_relyaw_h8",
+    "joint_res_ikyaw_ema_h8",
 )
 PAIRS = (
     ("joint_res_ik_h8", "joint_res_h8"),
@@ -95,6 +98,7 @@ PAIRS = (
     ("joint_res_relik_h8", "joint_res_rel_h8"),
     ("joint_res_relik_h8", "joint_res_ik_h8"),
     ("joint_res_relyaw_h8", "joint_res_rel_h8"),
+    ("joint_res_ikyaw_ema_h8", "joint_res_ik_ema_h8"),
 )
 """Joint interfaces compared with each other on the same seeds (beside each against delta-EE):
 the joint-space offsets against the same residual policy without them, each one-change
@@ -174,6 +178,7 @@ class Plan:
                 "_ik_": "joint_ik",
                 "_relik_": "relative_ik",
                 "_relyaw_": "relative_yaw",
+                "_ikyaw_": "joint_ik_yaw",
             }
             suffix = next((v for k, v in kind.items() if k in interface), "joint")
             features = f"{self.config}_{suffix}"

@@ -287,3 +287,26 @@ def test_grasp_yaw_is_the_turn_to_the_motion_planners_grasp() -> None:
         assert min(turns) < -0.2 and max(turns) > 0.7  # both ways, up to the wrap at pi / 4
     finally:
         env.close()
+
+
+def test_pickcube_grasp_yaw_reads_the_tcp_and_cube_orientations() -> None:
+    """``pickcube_joint_ik_yaw``: ``pickcube_joint_ik`` and the turn from the TCP to the cube."""
+    import gymnasium as gym
+    import mani_skill.envs  # noqa: F401  (registers the tasks)
+
+    from mpcot_rl.envs.tasks import grasp_yaw
+
+    env = gym.make("PickCube-v1", obs_mode="state", control_mode="pd_joint_pos")
+    try:
+        turns = []
+        for seed in range(4):
+            s, _ = env.reset(seed=seed)
+            u = env.unwrapped
+            f = StateBackbone(42, 8, hidden=8, features="pickcube_joint_ik_yaw").inputs(s)[0]
+            ik = StateBackbone(42, 8, hidden=8, features="pickcube_joint_ik").inputs(s)[0]
+            torch.testing.assert_close(f[:-1], ik)
+            turns.append(float(f[-1]))
+            assert abs(turns[-1] - float(grasp_yaw(u.agent.tcp.pose.q, u.cube.pose.q))) < 1e-5
+        assert max(abs(t) for t in turns) > 0.1  # the cubes are turned
+    finally:
+        env.close()
