@@ -694,6 +694,32 @@ _STACKCUBE_RELATIVE_YAW = FeatureSet(
 )
 
 
+def stackcube_joint_offsets_yaw(state: Any) -> Any:
+    """StackCube's :func:`stackcube_joint_offsets` and :func:`stackcube_grasp_yaw`, ``[*B, 15]``.
+
+    Example:
+        >>> import torch
+        >>> s = torch.zeros(1, 48); s[0, :7] = torch.tensor([0, 0.3, 0, -2.0, 0, 2.3, 0.8])
+        >>> s[0, 47], s[0, 22], s[0, 28] = -0.04, 1.0, 1.0  # A stacked, TCP down, A unturned
+        >>> float(stackcube_joint_offsets_yaw(s).abs().max())
+        0.0
+    """
+    import torch
+
+    return torch.cat([stackcube_joint_offsets(state), stackcube_grasp_yaw(state)], -1)
+
+
+# ... and both: the angle-free policy with the turn still releases cube A 3-12 cm off B in 13
+# of 20 validation episodes (session 32), the placement the joint-space offsets address.
+_STACKCUBE_RELATIVE_IK_YAW = FeatureSet(
+    "stackcube_relative_ik_yaw",
+    48,
+    _STACKCUBE_RELATIVE.rows,
+    derived_names=(*_STACKCUBE_JOINT_IK.derived_names, "grasp_yaw"),
+    derived=stackcube_joint_offsets_yaw,
+)
+
+
 def pickcube_joint_offsets_yaw(state: Any) -> Any:
     """PickCube's :func:`pickcube_joint_offsets` and the cube's :func:`grasp_yaw`, ``[*B, 15]``.
 
@@ -909,6 +935,7 @@ for _spec in (
             _STACKCUBE_JOINT_IK,
             _STACKCUBE_RELATIVE_IK,
             _STACKCUBE_RELATIVE_YAW,
+            _STACKCUBE_RELATIVE_IK_YAW,
         ),
         progress_family="stack",
     ),
@@ -1180,6 +1207,7 @@ for _spec in (
             _STACKCUBE_JOINT_IK,
             _STACKCUBE_RELATIVE_IK,
             _STACKCUBE_RELATIVE_YAW,
+            _STACKCUBE_RELATIVE_IK_YAW,
         ),
         progress_family="stack",
     ),

@@ -40,6 +40,9 @@ delta-EE recipe: task-relative features, their change, input noise, z-scored act
   delta-EE's demos do not turn (``pd_ee_delta_pos`` holds the orientation).
 - ``joint_res_ikyaw_ema_h8``: ``joint_res_ik_ema_h8`` plus the same turn
   (``pickcube_joint_ik_yaw``; PickCube only): PickCube's joint demos turn the wrist the same way.
+- ``joint_res_relikyaw_h8``: ``joint_res_relyaw_h8`` plus the joint-space offsets
+  (``stackcube_relative_ik_yaw``; StackCube only): with the turn, the angle-free policy grasps
+  and then releases the cube centimetres off the green one.
 
 Stages, each resumable: demos (motion planning, 100 successful episodes per control mode, the
 same seeds), training (checkpoints chosen on validation seeds 5000+: ``eval.every``), evaluation
@@ -88,6 +91,7 @@ INTERFACES = (
     "joint_res_relik_h8",
     "joint_res_relyaw_h8",
     "joint_res_ikyaw_ema_h8",
+    "joint_res_relikyaw_h8",
 )
 PAIRS = (
     ("joint_res_ik_h8", "joint_res_h8"),
@@ -99,6 +103,7 @@ PAIRS = (
     ("joint_res_relik_h8", "joint_res_ik_h8"),
     ("joint_res_relyaw_h8", "joint_res_rel_h8"),
     ("joint_res_ikyaw_ema_h8", "joint_res_ik_ema_h8"),
+    ("joint_res_relikyaw_h8", "joint_res_relyaw_h8"),
 )
 """Joint interfaces compared with each other on the same seeds (beside each against delta-EE):
 the joint-space offsets against the same residual policy without them, each one-change
@@ -179,6 +184,7 @@ class Plan:
                 "_relik_": "relative_ik",
                 "_relyaw_": "relative_yaw",
                 "_ikyaw_": "joint_ik_yaw",
+                "_relikyaw_": "relative_ik_yaw",
             }
             suffix = next((v for k, v in kind.items() if k in interface), "joint")
             features = f"{self.config}_{suffix}"

@@ -11,8 +11,10 @@ evaluation env's settings) and classifies every episode by its last state:
 
 It also records the gripper command of the first and the last step of the chunk the policy
 would execute from the final state (for ``stuck_holding`` episodes: its plan for the release),
-and how far cube A's centre ends from cube B's in the table plane (``a_off_b_mm``; the
-motion planner's demos release at 3.8 mm, median of 100; at most 1 cm).
+how far cube A's centre ends from cube B's in the table plane (``a_off_b_mm``; the
+motion planner's demos release at 3.8 mm, median of 100; at most 1 cm), and where cube A was at
+its first release after a lift (``release_off_b_mm`` in the plane, ``release_height_mm`` above
+its stacked place; empty when it was never let go).
 
 Usage::
 
@@ -58,6 +60,8 @@ def classify(policy_dir: str, budget: tuple[int, int] | None, seeds: list[int]) 
         env = TransformedEnv(base, Compose(*transforms))
         td = env.reset()
         success = lifted = False
+        release = None  # (xy offset from B, height above its stacked place) at the first release
+        held = False
         with torch.no_grad():
             for _ in range(horizon):
                 td = actor(td)
@@ -66,6 +70,13 @@ def classify(policy_dir: str, budget: tuple[int, int] | None, seeds: list[int]) 
                 obj = nxt["privileged", "obj_pose"][:3]
                 grasped = bool(nxt["privileged", "is_grasped"].any())
                 lifted |= grasped and float(obj[2]) > 0.05
+                if held and not grasped and lifted and release is None:
+                    goal = nxt["privileged", "goal_pose"][:3]
+                    release = (
+                        float(torch.norm(obj[:2] - goal[:2])),
+                        float(obj[2] - goal[2]) - 0.04,
+                    )
+                held = grasped
                 success |= bool(nxt["success"].any())
                 td = step_mdp(td)
             # the plan at the last state: the chunk the policy would execute next
@@ -92,6 +103,8 @@ def classify(policy_dir: str, budget: tuple[int, int] | None, seeds: list[int]) 
                 "grip_first": round(float(grip[0]), 3),
                 "grip_last": round(float(grip[-1]), 3),
                 "a_off_b_mm": round(1000 * off_b, 1),
+                "release_off_b_mm": None if release is None else round(1000 * release[0], 1),
+                "release_height_mm": None if release is None else round(1000 * release[1], 1),
             }
         )
     return rows

@@ -275,6 +275,12 @@ def test_the_study_script_gives_each_task_and_length_its_own_report(tmp_path: Pa
     relik = stack.overrides("joint_res_relik_h8", 0)
     assert "task.state_features=stackcube_relative_ik" in relik
     assert "policy.action_reference=[0,1,2,3,4,5,6]" in relik
+    both = stack.overrides("joint_res_relikyaw_h8", 0)
+    assert "task.state_features=stackcube_relative_ik_yaw" in both
+    assert feature_names("stackcube_relative_ik_yaw") == [
+        *feature_names("stackcube_relative_ik"),
+        "grasp_yaw",
+    ]
     yaw = stack.overrides("joint_res_relyaw_h8", 0)
     assert "task.state_features=stackcube_relative_yaw" in yaw
     assert feature_names("stackcube_relative_yaw") == [

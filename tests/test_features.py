@@ -284,6 +284,10 @@ def test_grasp_yaw_is_the_turn_to_the_motion_planners_grasp() -> None:
             assert feature_names("stackcube_relative_yaw")[-1] == "grasp_yaw"
             turns.append(float(backbone.inputs(s)[0, -1]))
             assert abs(turns[-1] - float(planner)) < 1e-4, (seed, turns[-1], float(planner))
+            both = StateBackbone(48, 8, hidden=8, features="stackcube_relative_ik_yaw").inputs(s)
+            ik = StateBackbone(48, 8, hidden=8, features="stackcube_relative_ik").inputs(s)
+            torch.testing.assert_close(both[0, :-1], ik[0])
+            assert float(both[0, -1]) == turns[-1]
         assert min(turns) < -0.2 and max(turns) > 0.7  # both ways, up to the wrap at pi / 4
     finally:
         env.close()
