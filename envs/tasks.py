@@ -709,8 +709,8 @@ def stackcube_joint_offsets_yaw(state: Any) -> Any:
     return torch.cat([stackcube_joint_offsets(state), stackcube_grasp_yaw(state)], -1)
 
 
-# ... and both: the angle-free policy with the turn still releases cube A 3-12 cm off B in 13
-# of 20 validation episodes (session 32), the placement the joint-space offsets address.
+# ... and both: the angle-free policy with the turn fails 13 of 20 validation episodes, 10 of
+# them releasing cube A 2.6-12 cm off B (session 32): the placement the offsets address.
 _STACKCUBE_RELATIVE_IK_YAW = FeatureSet(
     "stackcube_relative_ik_yaw",
     48,
