@@ -638,7 +638,7 @@ def grasp_yaw(tcp_quat: Any, cube_quat: Any) -> Any:
     The yaw of the cube's x axis minus the yaw of the TCP's, wrapped to ``[-pi/4, pi/4)`` (a
     cube looks the same every quarter turn): ManiSkill's motion planner grasps along the cube
     face nearest the fingers' current closing direction, so this is the turn its joint targets
-    make before the grasp (it is within 0.005 rad of 0 at every grasp of the 100 StackCube
+    make before the grasp (it is within 0.006 rad of 0 at every grasp of the 100 StackCube
     demos), and 0 once the cube is held square.
 
     Args:
