@@ -836,9 +836,12 @@ class MPCoTPolicy(TensorDictModuleBase):
         Raises:
             FileNotFoundError: no checkpoint files at ``path``.
             ValueError: the folder holds another kind of checkpoint, a ``config.json`` that is
-                not valid JSON, a truncated or corrupt ``model.safetensors``, or weights that do
-                not fit the saved configuration.
+                not valid JSON, a truncated or corrupt ``model.safetensors``, weights that do
+                not fit the saved configuration, or a ``device`` this machine does not have.
         """
+        from mpcot_rl.device import resolve_device
+
+        device = resolve_device(device)  # "cuda" without a GPU is this error, not a load error
         path = Path(path)
         config_file, weights_file = path / CONFIG_FILE, path / WEIGHTS_FILE
         if not config_file.is_file() or not weights_file.is_file():

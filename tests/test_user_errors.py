@@ -64,6 +64,18 @@ def test_truncated_weights_name_the_file(tmp_path: Path) -> None:
     assert "\n" not in message
 
 
+def test_loading_onto_a_missing_gpu_names_the_device_not_the_weights(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """``mpcot serve CKPT --device cuda`` on a CPU-only machine used to report weights that
+    "do not fit the architecture" (a pinned-memory error from the loader)."""
+    path = _save_tiny_policy(tmp_path / "ckpt")
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    with pytest.raises(ValueError, match="'cuda' asked for, but no CUDA device") as info:
+        MPCoTPolicy.from_pretrained(path, device="cuda")
+    assert "do not fit" not in str(info.value)
+
+
 def test_malformed_config_json_names_the_file_line_and_column(tmp_path: Path) -> None:
     path = _save_tiny_policy(tmp_path / "ckpt")
     config = path / "config.json"
