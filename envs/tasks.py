@@ -520,6 +520,11 @@ def pickcube_joint_offsets(state: Any) -> Any:
     return _in_joint_space(s, tcp_to_obj, tcp_to_obj + s[..., 39:42])  # obj, goal
 
 
+def _joint_offset_names(*targets: str) -> tuple[str, ...]:
+    """``dq_to_<target>_{1..7}`` for each target, in the order of :func:`_in_joint_space`."""
+    return tuple(f"dq_to_{what}_{i + 1}" for what in targets for i in range(7))
+
+
 def _in_joint_space(state: Any, *offsets: Any) -> Any:
     """TCP offsets ``[*B, 3]`` each -> the Panda's joint motions, ``[*B, 7 * len(offsets)]``.
 
@@ -537,7 +542,7 @@ _PICKCUBE_JOINT_IK = FeatureSet(
     "pickcube_joint_ik",
     42,
     _PICKCUBE_JOINT.rows,
-    derived_names=tuple(f"dq_to_{what}_{i + 1}" for what in ("obj", "goal") for i in range(7)),
+    derived_names=_joint_offset_names("obj", "goal"),
     derived=pickcube_joint_offsets,
 )
 # Delta-pose control (pd_ee_delta_pose) turns the wrist, so the policy also needs the gripper's
@@ -616,7 +621,7 @@ _STACKCUBE_JOINT_IK = FeatureSet(
     "stackcube_joint_ik",
     48,
     _STACKCUBE_JOINT.rows,
-    derived_names=tuple(f"dq_to_{what}_{i + 1}" for what in ("cubeA", "stack") for i in range(7)),
+    derived_names=_joint_offset_names("cubeA", "stack"),
     derived=stackcube_joint_offsets,
 )
 # ... and the offsets without the joint angles themselves: with the angles in the input the
