@@ -37,12 +37,15 @@ delta-EE recipe: task-relative features, their change, input noise, z-scored act
   grasp the cube square-on (``<task>_relative_yaw``,
   :func:`mpcot_rl.envs.tasks.grasp_yaw`; StackCube only). The planner's joint demos turn the
   wrist by the cube's yaw before the grasp; the relative features hold positions only, and
-  delta-EE's demos do not turn (``pd_ee_delta_pos`` holds the orientation).
+  delta-EE's demos do not turn (``pd_ee_delta_pos`` holds the orientation). At 3000 steps:
+  70 of 200 against ``joint_res_rel_h8``'s 44 (session 32).
 - ``joint_res_ikyaw_ema_h8``: ``joint_res_ik_ema_h8`` plus the same turn
   (``pickcube_joint_ik_yaw``; PickCube only): PickCube's joint demos turn the wrist the same way.
+  At 8000 steps: 269 of 300 against 267 (session 32; no difference).
 - ``joint_res_relikyaw_h8``: ``joint_res_relyaw_h8`` plus the joint-space offsets
   (``stackcube_relative_ik_yaw``; StackCube only): with the turn, the angle-free policy grasps
-  and then releases the cube centimetres off the green one.
+  and then releases the cube centimetres off the green one. At 3000 steps: 33 and 80 of 100
+  over two training seeds, against the turn alone's 35 and 35 (session 32).
 
 Stages, each resumable: demos (motion planning, 100 successful episodes per control mode, the
 same seeds), training (checkpoints chosen on validation seeds 5000+: ``eval.every``), evaluation
