@@ -112,6 +112,16 @@ PAIRS = (
 the joint-space offsets against the same residual policy without them, each one-change
 variant of the offsets policy against it, and the policies without the joint angles in the
 input against the same ones with them."""
+FEATURE_KINDS = {
+    "rel": "relative",
+    "ik": "joint_ik",
+    "relik": "relative_ik",
+    "relyaw": "relative_yaw",
+    "ikyaw": "joint_ik_yaw",
+    "relikyaw": "relative_ik_yaw",
+}
+"""An interface name's feature token -> the ``<task>_<suffix>`` feature set it trains on (no
+token: ``<task>_joint``, the relative features and the joint angles)."""
 DEFAULT_STEPS = 3000  # experiment=tiny_cpu's optim.steps
 COLUMNS = (
     "task",
@@ -181,15 +191,8 @@ class Plan:
             f"eval.episodes={self.val_episodes}",
         ]
         if interface != "delta_ee":
-            kind = {
-                "_rel_": "relative",
-                "_ik_": "joint_ik",
-                "_relik_": "relative_ik",
-                "_relyaw_": "relative_yaw",
-                "_ikyaw_": "joint_ik_yaw",
-                "_relikyaw_": "relative_ik_yaw",
-            }
-            suffix = next((v for k, v in kind.items() if k in interface), "joint")
+            parts = interface.split("_")
+            suffix = next((FEATURE_KINDS[t] for t in parts if t in FEATURE_KINDS), "joint")
             features = f"{self.config}_{suffix}"
             out += [
                 "task.control_mode=pd_joint_pos",

@@ -30,6 +30,8 @@ from pathlib import Path
 
 import torch
 
+STACKED = 0.04  # cube A's centre above cube B's when stacked (two 0.02 m half sizes)
+
 
 def classify(policy_dir: str, budget: tuple[int, int] | None, seeds: list[int]) -> list[dict]:
     from torchrl.envs import Compose, InitTracker, TransformedEnv
@@ -74,7 +76,7 @@ def classify(policy_dir: str, budget: tuple[int, int] | None, seeds: list[int]) 
                     goal = nxt["privileged", "goal_pose"][:3]
                     release = (
                         float(torch.norm(obj[:2] - goal[:2])),
-                        float(obj[2] - goal[2]) - 0.04,
+                        float(obj[2] - goal[2]) - STACKED,
                     )
                 held = grasped
                 success |= bool(nxt["success"].any())
@@ -84,7 +86,7 @@ def classify(policy_dir: str, budget: tuple[int, int] | None, seeds: list[int]) 
         env.close()
         obj, goal = td["privileged", "obj_pose"][:3], td["privileged", "goal_pose"][:3]
         off_b = float(torch.norm(obj[:2] - goal[:2]))  # A's centre from B's, table plane
-        on_b = off_b <= 0.033 and abs(float(obj[2] - goal[2]) - 0.04) <= 0.005
+        on_b = off_b <= 0.033 and abs(float(obj[2] - goal[2]) - STACKED) <= 0.005
         if success:
             phase = "success"
         elif on_b and grasped:
