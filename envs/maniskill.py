@@ -969,8 +969,8 @@ class ManiSkillEnv(EnvBase):
         # The flat state holds the object's and goal's poses: read them from it when it is
         # fetched anyway, query the two actors when it is not.
         state = self._sim_state() if "sim_state" in keys else None  # (N, D)
-        if state is None and self._single_cpu_env and self._pose_objs is not None:
-            return self._cpu_poses_td(info)
+        if self._single_cpu_env and self._pose_objs is not None:
+            return self._cpu_poses_td(info, state)
         fields: dict[str, torch.Tensor] = {}
         if "tcp_pose" in keys or "tcp_poses" in keys:
             if len(self._agents) == 1:
@@ -991,11 +991,12 @@ class ManiSkillEnv(EnvBase):
             fields["sim_state"] = self._out(state)
         return self._td({k: fields[k] for k in keys})
 
-    def _cpu_poses_td(self, info: dict) -> TensorDictBase:
-        """The pose entries of one CPU-simulated env, read from SAPIEN in one array.
+    def _cpu_poses_td(self, info: dict, state: torch.Tensor | None = None) -> TensorDictBase:
+        """The privileged entries of one CPU-simulated env, the poses read from SAPIEN at once.
 
         The same numbers as the general path (a test holds the two equal), at about half its
         cost: every pose is copied into one (arms + 2, 7) array, turned into a tensor once.
+        ``state`` is the [1, D] flat simulator state where ``sim_state`` is asked for.
         """
         keys = self.privileged_keys
         arms = len(self._agents)
@@ -1014,6 +1015,8 @@ class ManiSkillEnv(EnvBase):
         }
         if "is_grasped" in keys:
             fields["is_grasped"] = self._grasped(info).reshape(1)
+        if state is not None:
+            fields["sim_state"] = state[0]
         return self._td({k: fields[k] for k in keys})
 
     def _grasped(self, info: dict) -> torch.Tensor:
@@ -1068,6 +1071,12 @@ class _StepMDPFastPath:
         spec = env.observation_spec
         self._from_next = (*spec.keys(), *_DONE_KEYS)
         self._nested = {k: frozenset(v.keys()) for k, v in spec.items() if isinstance(v, Composite)}
+        self._flat = frozenset(
+            k
+            for k, v in spec.items()
+            if isinstance(v, Composite)
+            and not any(isinstance(leaf, (Composite, NonTensor)) for leaf in v.values())
+        )
         self._drop = frozenset(("next", "reward", "_reset", *self._from_next))
 
     def __call__(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -1094,7 +1103,14 @@ class _StepMDPFastPath:
                     )
                 ):
                     return self.generic(tensordict)
-                value = value.copy()
+                value = (
+                    # TorchRL's shallow copy, of a TensorDict whose entries are all tensors
+                    TensorDict._new_unsafe(
+                        dict(value._tensordict), batch_size=value.batch_size, device=value.device
+                    )
+                    if key in self._flat
+                    else value.copy()
+                )
             elif is_non_tensor(value) and value is not shared:
                 value = value.clone()
             out[key] = value

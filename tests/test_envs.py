@@ -317,20 +317,36 @@ def test_privileged_entries_can_be_chosen_and_match_the_full_set(state_env) -> N
 )
 def test_pose_only_privileged_equals_the_full_set_on_other_goal_kinds(task: str) -> None:
     # a computed goal (LiftPegUpright's upright peg), an object goal, two arms, goals given
-    # as poses or actors of the insertion tasks
+    # as poses or actors of the insertion tasks; the one-CPU-env read from SAPIEN (with and
+    # without sim_state) against the general path (actor queries, poses from get_state())
     from mpcot_rl.envs import POSE_KEYS
 
-    poses, full = ManiSkillEnv(task, privileged=POSE_KEYS), ManiSkillEnv(task)
+    poses, full, general = (
+        ManiSkillEnv(task, privileged=POSE_KEYS),
+        ManiSkillEnv(task),
+        ManiSkillEnv(task),
+    )
+    general._single_cpu_env = False  # what a batched or GPU-simulated env takes
     try:
-        poses.set_seed(1)
-        full.set_seed(1)
-        a, b = poses.reset(), full.reset()
-        for key in POSE_KEYS:
-            assert a["privileged", key].shape == b["privileged", key].shape
-            assert torch.allclose(a["privileged", key].float(), b["privileged", key].float())
+        for env in (poses, full, general):
+            env.set_seed(1)
+        a, b, c = poses.reset(), full.reset(), general.reset()
+        assert general._state_reader is None and full._state_reader is not None
+        for _ in range(2):
+            for key in POSE_KEYS:
+                assert a["privileged", key].shape == c["privileged", key].shape
+                assert torch.allclose(a["privileged", key].float(), c["privileged", key].float())
+                assert torch.allclose(b["privileged", key].float(), c["privileged", key].float())
+            assert torch.equal(b["privileged", "sim_state"], c["privileged", "sim_state"])
+            action = torch.full((poses.action_dim,), 0.3)
+            a, b, c = (
+                e.step(x.set("action", action))["next"]
+                for e, x in ((poses, a), (full, b), (general, c))
+            )
     finally:
         poses.close()
         full.close()
+        general.close()
 
 
 @pytest.mark.sim
