@@ -24,6 +24,8 @@ Usage::
 
     nice .venv/bin/python scripts/maniskill_suite.py                 # maniskill6, hours
     nice .venv/bin/python scripts/maniskill_suite.py --episodes 50 --seeds 0
+    nice .venv/bin/python scripts/maniskill_suite.py --stages data   # demos + rendering only
+    nice .venv/bin/python scripts/maniskill_suite.py --steps 12000 --ema 0.999 --variants direct
     .venv/bin/python scripts/maniskill_suite.py --report-only
     .venv/bin/python scripts/maniskill_suite.py --quick              # a smoke run
 """
@@ -85,12 +87,26 @@ COLUMNS = (
 )
 
 
+STAGES = ("data", "train", "eval")
+VARIANTS = ("direct", "mpcot")
+
+
 class Plan:
-    def __init__(self, suite: str, seeds: list[int], episodes: int, quick: bool) -> None:
+    def __init__(
+        self,
+        suite: str,
+        seeds: list[int],
+        episodes: int,
+        quick: bool,
+        steps: int | None = None,
+        ema: float = 0.0,
+    ) -> None:
         from mpcot_rl.envs import get_task
 
         cfg = OmegaConf.load(Path("configs/suite") / f"{suite}.yaml")
         self.suite, self.seeds, self.quick = str(cfg.name), seeds, quick
+        # training length (None: experiment=rgb_cpu's 3000 steps) and weight average
+        self.steps, self.ema = steps, ema
         self.tasks = [get_task(t).name for t in cfg.tasks][: 2 if quick else None]
         self.control_mode = str(cfg.control_mode)
         self.demos = 2 if quick else int(cfg.demos)
@@ -108,8 +124,22 @@ class Plan:
     def rgb_set(self, task: str) -> Path:
         return self.data_root / f"{task}-{self.control_mode}-rgb{self.size}"
 
+    @property
+    def recipe_tag(self) -> str:
+        """The run-name part for a recipe other than the first (3000 steps, no average)."""
+        tag = f"steps{self.steps}-" if self.steps is not None else ""
+        return tag + (f"ema{self.ema:g}-" if self.ema else "")
+
     def policy_name(self, variant: str, seed: int) -> str:
-        return f"{self.suite}-rgb{self.size}-{variant}-s{seed}"
+        return f"{self.suite}-rgb{self.size}-{self.recipe_tag}{variant}-s{seed}"
+
+    def recipe_overrides(self) -> list[str]:
+        out = []
+        if self.steps is not None:
+            out += [f"optim.steps={self.steps}", f"optim.decay_steps={self.steps}"]
+        if self.ema:
+            out.append(f"optim.ema_decay={self.ema}")
+        return out
 
     def run_dir(self, variant: str, seed: int) -> Path:
         return self.root / "runs" / self.policy_name(variant, seed)
@@ -164,6 +194,7 @@ def stage_train(p: Plan, variant: str, seed: int) -> None:
             "eval.episodes=0",
             f"out_dir={out}",
             *(DESIGN_CANDIDATES[DESIGN] if variant == "mpcot" else ()),
+            *p.recipe_overrides(),
             *(QUICK_TRAIN if p.quick else ()),
         ]
     )
@@ -265,7 +296,15 @@ def report(p: Plan) -> str:
                 f"succeeds on {r['n10']} episodes, only the second on {r['n01']}, exact McNemar "
                 f"p = {r['p_value']:.3g}."
             )
-    regen = "scripts/maniskill_suite.py" + (" --quick" if p.quick else "")
+    flags = [" --quick"] if p.quick else []
+    if p.steps is not None:
+        flags.append(f" --steps {p.steps}")
+    if p.ema:
+        flags.append(f" --ema {p.ema:g}")
+    regen = "scripts/maniskill_suite.py" + "".join(flags)
+    recipe = f"{p.steps or 3000} training steps" + (f", weight average {p.ema:g}" if p.ema else "")
+    if p.quick:
+        recipe = "a few training steps of a tiny network (--quick)"
     md = [
         f"# One pixel policy for the {p.suite} suite (issue 10)",
         "",
@@ -275,7 +314,7 @@ def report(p: Plan) -> str:
         f"Protocol: {p.demos} motion-planned demos per task in `{p.control_mode}`, rendered at "
         f"{p.size} px (front and wrist cameras, the task's rgb-mode state, zero-padded to the "
         "widest: `policy.state_pad`); one `mpcot train experiment=rgb_cpu` run over every task "
-        "(`data.extra_paths`), direct and MPCoT "
+        f"(`data.extra_paths`, {recipe}), direct and MPCoT "
         f"(`{' '.join(DESIGN_CANDIDATES[DESIGN])}`), the last checkpoint; per task "
         f"{p.episodes} evaluation episodes (seeds 10000+, the same for every cell). `next`: the "
         "policy is told the next task's instruction (the language ablation).",
@@ -299,17 +338,43 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--episodes", type=int, default=50, help="evaluation episodes per task")
     ap.add_argument("--report-only", action="store_true")
     ap.add_argument("--quick", action="store_true", help="a smoke run (2 tasks, 2 demos each)")
+    ap.add_argument("--stages", default=",".join(STAGES), help="some of data,train,eval")
+    ap.add_argument("--variants", default=",".join(VARIANTS), help="some of direct,mpcot")
+    ap.add_argument("--steps", type=int, default=None, help="training steps (rgb_cpu: 3000)")
+    ap.add_argument("--ema", type=float, default=0.0, help="optim.ema_decay (0: none)")
     args = ap.parse_args(argv)
-    p = Plan(args.suite, [int(s) for s in args.seeds.split(",") if s], args.episodes, args.quick)
+    stages, variants = (
+        _choice(ap, "--stages", args.stages, STAGES),
+        _choice(ap, "--variants", args.variants, VARIANTS),
+    )
+    if args.steps is not None and args.steps < 1:
+        ap.error(f"--steps must be a positive number of training steps, got {args.steps}")
+    if not 0.0 <= args.ema < 1.0:
+        ap.error(f"--ema must be in [0, 1) (0: no weight average), got {args.ema}")
+    seeds = [int(s) for s in args.seeds.split(",") if s]
+    p = Plan(args.suite, seeds, args.episodes, args.quick, args.steps, args.ema)
     if not args.report_only:
-        stage_data(p)
+        if "data" in stages:
+            stage_data(p)
         for seed in p.seeds:
-            for variant in ("direct", "mpcot"):
-                stage_train(p, variant, seed)
+            for variant in variants:
+                if "train" in stages:
+                    stage_train(p, variant, seed)
             for variant, k, m, text in CELLS:
-                stage_eval(p, variant, seed, k, m, text)
+                if "eval" in stages and variant in variants:
+                    stage_eval(p, variant, seed, k, m, text)
     print(report(p))
     return 0
+
+
+def _choice(
+    ap: argparse.ArgumentParser, flag: str, value: str, allowed: tuple[str, ...]
+) -> list[str]:
+    names = [v for v in value.split(",") if v]
+    bad = [v for v in names if v not in allowed]
+    if bad or not names:
+        ap.error(f"{flag} must name some of {','.join(allowed)}, got {value!r}")
+    return names
 
 
 if __name__ == "__main__":

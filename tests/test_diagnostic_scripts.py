@@ -325,6 +325,31 @@ def test_study_scripts_name_cells_through_the_one_layout(tmp_path):
     assert own.name == "maniskill6-rgb32-mpcot-s1_PickCube_K5_M8"
     wrong = suite.cell_dir("mpcot", 1, "PickCube", 5, 8, "wrong")
     assert wrong == own.with_name(own.name + "_wrong")
+    # a longer recipe trains and evaluates under its own names, with its overrides
+    longer = _script("maniskill_suite").Plan("maniskill6", [0], 5, True, steps=12000, ema=0.999)
+    assert longer.policy_name("direct", 0) == "maniskill6-rgb32-steps12000-ema0.999-direct-s0"
+    assert longer.recipe_overrides() == [
+        "optim.steps=12000",
+        "optim.decay_steps=12000",
+        "optim.ema_decay=0.999",
+    ]
+    assert suite.recipe_overrides() == []
+
+
+def test_maniskill_suite_refuses_unknown_stages_and_recipes(capsys):
+    import pytest
+
+    module = _script("maniskill_suite")
+    for argv, message in (
+        (["--stages", "data,plot"], "--stages must name some of data,train,eval, got 'data,plot'"),
+        (["--variants", ","], "--variants must name some of direct,mpcot"),
+        (["--steps", "0"], "--steps must be a positive number of training steps, got 0"),
+        (["--ema", "1.0"], "--ema must be in [0, 1)"),
+    ):
+        with pytest.raises(SystemExit) as err:
+            module.main(["--report-only", *argv])
+        assert err.value.code == 2
+        assert message in capsys.readouterr().err
 
 
 def test_validated_selection_names_its_arms_or_refuses(capsys):
