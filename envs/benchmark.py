@@ -180,14 +180,14 @@ def bench_one_process(
     Returns:
         The measured throughputs.
     """
-    from torchrl.envs import InitTracker, TransformedEnv
+    from torchrl.envs import InitTracker
 
-    from .maniskill import ManiSkillEnv
+    from .maniskill import ManiSkillEnv, TransformedManiSkillEnv
 
     base = ManiSkillEnv(
         task, obs_mode=obs_mode, image_size=image_size, privileged=privileged, cameras=cameras
     )
-    env = TransformedEnv(base, InitTracker()) if wrapped else base
+    env = TransformedManiSkillEnv(base, InitTracker()) if wrapped else base
     try:
         raw = base.maniskill_env
         blocks = max(1, steps // block)

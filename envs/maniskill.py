@@ -24,7 +24,7 @@ import torch
 from tensordict import NonTensorData, TensorDict, TensorDictBase, is_tensor_collection
 from tensordict.utils import is_non_tensor
 from torchrl.data import Bounded, Categorical, Composite, NonTensor, Unbounded
-from torchrl.envs import EnvBase
+from torchrl.envs import EnvBase, TransformedEnv
 from torchrl.modules import MultiStepActorWrapper
 
 from .tasks import TaskSpec, get_task
@@ -35,6 +35,7 @@ __all__ = [
     "AssetsNotInstalledError",
     "ChunkedActor",
     "ManiSkillEnv",
+    "TransformedManiSkillEnv",
     "check_assets",
     "chunked_actor",
     "freeze_long_lived_objects",
@@ -1065,10 +1066,16 @@ class _StepMDPFastPath:
     passed on instead of cloned.
     """
 
-    def __init__(self, env: ManiSkillEnv, generic: Callable[[TensorDictBase], TensorDictBase]):
+    def __init__(
+        self,
+        env: ManiSkillEnv,
+        generic: Callable[[TensorDictBase], TensorDictBase],
+        spec: Composite | None = None,
+    ):
         self.generic = generic
         self._env = weakref.ref(env)  # the env holds this object: no reference cycle
-        spec = env.observation_spec
+        # the observation spec of the env that steps: ``env``'s, or a TransformedEnv's over it
+        spec = env.observation_spec if spec is None else spec
         self._from_next = (*spec.keys(), *_DONE_KEYS)
         self._nested = {k: frozenset(v.keys()) for k, v in spec.items() if isinstance(v, Composite)}
         self._flat = frozenset(
@@ -1120,6 +1127,41 @@ class _StepMDPFastPath:
         return TensorDict._new_unsafe(
             out, batch_size=tensordict.batch_size, device=tensordict.device
         )
+
+
+class TransformedManiSkillEnv(TransformedEnv):
+    """TorchRL's ``TransformedEnv`` over one :class:`ManiSkillEnv`, with its fast ``step_mdp``.
+
+    A ``TransformedEnv`` builds the next root TensorDict with TorchRL's generic ``_StepMDP`` over
+    its transformed specs, not with the base env's: on PickCube that was a third of what
+    TorchRL adds per step inside :func:`make_env`'s env (with ``InitTracker``). This class is
+    ``TransformedEnv`` itself but for that one step, which goes through the same one-pass
+    ``step_mdp`` as :class:`ManiSkillEnv` (over this env's observation spec, so transform
+    outputs such as ``"is_init"`` are carried over), falling back to TorchRL's for any layout
+    it does not recognise; ``tests/test_envs.py`` holds the two equal on real steps.
+
+    Args:
+        env: the :class:`ManiSkillEnv`.
+        *args: the transform and the other arguments of ``TransformedEnv``.
+        **kwargs: keyword arguments of ``TransformedEnv``.
+
+    Examples:
+        >>> from torchrl.envs import InitTracker, TransformedEnv
+        >>> issubclass(TransformedManiSkillEnv, TransformedEnv)
+        True
+    """
+
+    @property
+    def _step_mdp(self) -> Callable[[TensorDictBase], TensorDictBase]:
+        generic = super()._step_mdp
+        fast = self.__dict__.get("_fast_step_mdp")
+        if fast is None or fast.generic is not generic:
+            base = self.base_env
+            if not isinstance(base, ManiSkillEnv):
+                return generic
+            fast = _StepMDPFastPath(base, generic, self.observation_spec)
+            self.__dict__["_fast_step_mdp"] = fast
+        return fast
 
 
 _UPRIGHT: dict[torch.device, torch.Tensor] = {}
@@ -1192,7 +1234,7 @@ def make_env(
     """
     from functools import partial
 
-    from torchrl.envs import InitTracker, ParallelEnv, TransformedEnv
+    from torchrl.envs import InitTracker, ParallelEnv
 
     if not isinstance(num_workers, int) or num_workers < 1:
         raise ValueError(f"num_workers must be a positive int, got {num_workers!r}")
@@ -1205,7 +1247,8 @@ def make_env(
             kwargs["mp_start_method"] = mp_start_method
         env = ParallelEnv(num_workers, partial(ManiSkillEnv, spec.name, **env_kwargs), **kwargs)
     if init_tracker:
-        env = TransformedEnv(env, InitTracker())
+        wrapper = TransformedManiSkillEnv if num_workers == 1 else TransformedEnv
+        env = wrapper(env, InitTracker())
     return env
 
 

@@ -139,9 +139,9 @@ def make_eval_env(
     since the previous step. In rgb mode only ``cameras`` are rendered (None: all; rendering
     costs per camera). Runs in the calling process (a collector worker), single-threaded.
     """
-    from torchrl.envs import Compose, InitTracker, TransformedEnv
+    from torchrl.envs import Compose, InitTracker
 
-    from mpcot_rl.envs import ManiSkillEnv
+    from mpcot_rl.envs import ManiSkillEnv, TransformedManiSkillEnv
 
     torch.set_num_threads(1)
     env = ManiSkillEnv(
@@ -158,7 +158,7 @@ def make_eval_env(
     transforms = [EpisodeSeeds(seeds), InitTracker()]
     if state_history:
         transforms.append(history_transform())
-    return TransformedEnv(env, Compose(*transforms))
+    return TransformedManiSkillEnv(env, Compose(*transforms))
 
 
 def step_with_action(

@@ -68,7 +68,7 @@ def rollout(
         max_steps: episode length (default: the task's evaluation horizon).
         render_size: side of the rendered frames.
     """
-    from mpcot_rl.envs import ManiSkillEnv, get_task
+    from mpcot_rl.envs import ManiSkillEnv, TransformedManiSkillEnv, get_task
 
     spec = get_task(task)
     actor = None
@@ -91,7 +91,7 @@ def rollout(
         terminate_on_success=False,
         privileged=False,
     )
-    from torchrl.envs import Compose, InitTracker, TransformedEnv
+    from torchrl.envs import Compose, InitTracker
     from torchrl.envs.utils import step_mdp
 
     from mpcot_rl.evaluation import history_transform
@@ -99,7 +99,7 @@ def rollout(
     transforms = [InitTracker()]
     if history:
         transforms.append(history_transform())
-    env = TransformedEnv(env, Compose(*transforms))
+    env = TransformedManiSkillEnv(env, Compose(*transforms))
     frames, successes = [], []
     try:
         env.set_seed(seed)

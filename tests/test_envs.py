@@ -474,6 +474,53 @@ def test_fast_step_mdp_equals_torchrl_step_mdp_on_real_steps(monkeypatch) -> Non
 
 
 @pytest.mark.sim
+@pytest.mark.parametrize("kind", ["make_env", "eval_history"])
+def test_transformed_env_fast_step_mdp_equals_torchrl_step_mdp(kind: str, monkeypatch) -> None:
+    # make_env's InitTracker, and the evaluation env (episode seeds, InitTracker, CatFrames
+    # history): the transformed env's one-pass step_mdp gives what TorchRL's own gives
+    from torchrl.envs.utils import _StepMDP
+
+    from mpcot_rl.envs import TransformedManiSkillEnv, make_env
+    from mpcot_rl.evaluation import make_eval_env
+
+    if kind == "make_env":
+        env = make_env(TASK, max_episode_steps=5, privileged=["obj_pose"])
+    else:
+        env = make_eval_env(TASK, [3, 4], max_episode_steps=5, state_history=True)
+    assert isinstance(env, TransformedManiSkillEnv)
+    try:
+        generic_calls = []
+        call = _StepMDP.__call__
+        monkeypatch.setattr(
+            _StepMDP, "__call__", lambda s, td: generic_calls.append(1) or call(s, td)
+        )
+        reference = _StepMDP(env, exclude_action=False)
+        env.set_seed(0)
+        td = env.reset()
+        for t in range(7):  # crosses the truncation at step 5 and the reset after it
+            td.set("action", torch.full((4,), 0.2 * (-1) ** t))
+            td = env.step(td)
+            fast = env._step_mdp(td)
+            assert not generic_calls  # the fast path ...
+            slow = reference(td)  # ... gives what TorchRL's own gives
+            a, b = _leaves(fast), _leaves(slow)
+            assert a.keys() == b.keys() and "is_init" in a
+            for key, value in a.items():
+                assert value == b[key] if isinstance(value, str) else torch.equal(value, b[key])
+            assert fast["observation"] is not td["next", "observation"]
+            generic_calls.clear()
+            td = env.maybe_reset(fast)
+            assert bool(td["is_init"]) == (t == 4)  # the new episode's first step is marked
+        if kind == "eval_history":
+            assert (
+                td["observation", "state_history"].shape[-1]
+                == 2 * td["observation", "state"].shape[-1]
+            )
+    finally:
+        env.close()
+
+
+@pytest.mark.sim
 @pytest.mark.parametrize("task", ["PickCube", "PegInsertionSide", "TwoRobotStackCube"])
 def test_direct_sim_state_read_equals_maniskill_get_state(task: str, monkeypatch) -> None:
     # one arm / two arms, delta-EE / absolute joints, across reconfiguring resets
