@@ -1,4 +1,4 @@
-"""Pixel policies on CPU (issue 10): rgb PickCube from 100 demos, direct and MPCoT.
+"""Pixel policies on CPU (issue 10): rgb PickCube (or ``--task``) from 100 demos, direct and MPCoT.
 
 Stages, each resumable (a finished stage is skipped):
 
@@ -20,6 +20,7 @@ Usage::
     nice .venv/bin/python scripts/vision_language.py --variants direct,mpcot
     nice .venv/bin/python scripts/vision_language.py --variants mpcot --head flow
     nice .venv/bin/python scripts/vision_language.py --steps 20000 --val-every 2000
+    nice .venv/bin/python scripts/vision_language.py --task StackCube --val-every 2000
     .venv/bin/python scripts/vision_language.py --report-only
 """
 
@@ -37,6 +38,7 @@ from pathlib import Path
 from mpcot_rl.metrics import atomic_write_text, wilson_interval
 
 TASK, DEMOS, SIZE = "PickCube", 100, 64
+"""The task of this call (``--task``); runs and cells of every task share one report."""
 COLUMNS = (
     "task",
     "obs_mode",
@@ -117,7 +119,7 @@ def stage_data(demos: int) -> dict:
     t0 = time.perf_counter()
     meta = render_demos(state_set(), rgb_set(), image_size=SIZE, workers=2)
     render_s = time.perf_counter() - t0
-    cost_file = ROOT / "data_cost.json"
+    cost_file = data_cost_file(TASK)
     if not cost_file.exists() or plan_s + render_s > 60:  # keep the figures of the real run
         ROOT.mkdir(parents=True, exist_ok=True)
         storage_bytes = sum(
@@ -137,6 +139,17 @@ def stage_data(demos: int) -> dict:
         }
         atomic_write_text(cost_file, json.dumps(cost, indent=2) + "\n")
     return json.loads(cost_file.read_text())
+
+
+def data_cost_file(task: str) -> Path:
+    """Where the data figures of ``task``'s sets are kept (PickCube's keeps its first name)."""
+    return ROOT / ("data_cost.json" if task == "PickCube" else f"data_cost_{task}.json")
+
+
+def frames_file(out: Path, task: str) -> Path:
+    return out / (
+        "vision_language_frames.png" if task == "PickCube" else f"vision_language_frames_{task}.png"
+    )
 
 
 QUICK: list[str] = []
@@ -161,6 +174,7 @@ def recipe_overrides() -> list[str]:
 
 
 def stage_train(variant: str, seed: int, head: str = "l1") -> Path:
+    from mpcot_rl.study import task_configs
     from mpcot_rl.training import load_config, train
 
     out = run_dir(variant, seed, head)
@@ -170,7 +184,7 @@ def stage_train(variant: str, seed: int, head: str = "l1") -> Path:
     cfg = load_config(
         [
             "experiment=rgb_cpu",
-            "task=pickcube",
+            f"task={task_configs()[TASK]}",
             f"model={MODEL[variant]}",
             f"data.path={rgb_set()}",
             f"seed={seed}",
@@ -195,6 +209,7 @@ def write_recipe(variant: str, seed: int, head: str = "l1") -> None:
     out = run_dir(variant, seed, head)
     recipe = {
         "policy": policy_name(variant, seed, head),
+        "task": TASK,
         "variant": variant,
         "seed": seed,
         "head": head,
@@ -264,15 +279,56 @@ def runs_on_disk() -> list[dict]:
     return found
 
 
+RECORD = "vision_language_runs.json"
+"""Beside the report: what each run's table line and curve say (its recipe, the chosen
+checkpoint, the validation curve, env steps/s per cell) and each task's data figures, so that a
+regenerated report keeps them for runs and sets that are no longer on disk."""
+
+
+def _cost_figures(cost: dict) -> dict:
+    """The data figures the report prints, from a set's ``data_cost*.json``."""
+    per100 = cost["rgb_set_bytes"] / cost["episodes"] * 100 / 2**20
+    state100 = cost["state_set_bytes"] / cost["episodes"] * 100 / 2**20
+    return {
+        "episodes": cost["episodes"],
+        "frames": cost["frames"],
+        "rgb_mib_per_100": round(per100),
+        "rgb128_mib_per_100_estimate": round((per100 - state100) * 4),
+        "render_last_run": cost.get("render_last_run"),
+    }
+
+
+def _line(task: str, run: dict, k: int, m: int, once: int, end: int, n: int, steps_s: str) -> str:
+    lo, hi = wilson_interval(once, n)
+    steps = f"{run.get('steps', 3000)}" + (
+        f", EMA {run['ema_decay']:g}" if run.get("ema_decay") else ""
+    )
+    return (
+        f"| {task} | {run['variant']} | {run.get('head', 'l1')} | {steps} | "
+        f"{run.get('chosen') or 'last'} | {run['seed']} | ({k}, {m}) | "
+        f"{once}/{n} ({100 * lo:.0f}-{100 * hi:.0f} %) | {end}/{n} | {steps_s} |"
+    )
+
+
 def report() -> str:
     commit = subprocess.run(
         ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True
     ).stdout.strip()
     out = ROOT / "report" if QUICK else Path("docs/results")
+    record_file = out / RECORD
+    record = json.loads(record_file.read_text()) if record_file.exists() else {}
+    kept_runs, kept_costs = record.get("runs", {}), record.get("data_cost", {})
     rows, lines = [], []
     runs = runs_on_disk()
     for run in runs:
-        variant, seed, head = run["variant"], int(run["seed"]), run["head"]
+        variant, seed = run["variant"], int(run["seed"])
+        task = run.setdefault("task", "PickCube")  # runs from before --task are PickCube's
+        f = ROOT / "runs" / run["policy"] / "logs" / "scalars" / "eval" / "success_once.csv"
+        if run.get("val_every") and f.exists():
+            n = int(run["val_episodes"])
+            points = [line.split(",") for line in f.read_text().split() if line]
+            run["curve"] = [[int(step), round(float(v) * n)] for step, v in points]
+        run["env_steps_per_s"] = {}
         for k, m in BUDGETS[variant]:
             f = policy_cell(run["policy"], (k, m)) / "summary.json"
             if not f.exists():
@@ -280,55 +336,68 @@ def report() -> str:
             s = json.loads(f.read_text())
             n, once = int(s["episodes"]), round(s["success_once"] * s["episodes"])
             end = round(s["success_at_end"] * s["episodes"])
-            values = (TASK, "rgb", run["policy"], variant, seed, k, m, n, once, end)
+            values = (task, "rgb", run["policy"], variant, seed, k, m, n, once, end)
             rows.append(dict(zip(COLUMNS, values, strict=True)))
-            lo, hi = wilson_interval(once, n)
             steps_s = (
                 f"{s['mean_steps'] * n / s['wall_seconds']:.0f}"
                 if s.get("wall_seconds") and s.get("mean_steps")
                 else "-"
             )
-            chosen = run.get("chosen") or "last"
-            steps = f"{run['steps']}" + (
-                f", EMA {run['ema_decay']:g}" if run.get("ema_decay") else ""
-            )
-            lines.append(
-                f"| {variant} | {head} | {steps} | {chosen} | {seed} | ({k}, {m}) | "
-                f"{once}/{n} ({100 * lo:.0f}-{100 * hi:.0f} %) | {end}/{n} | {steps_s} |"
-            )
-    # rows of earlier runs whose checkpoints are no longer on disk stay in the table
+            run["env_steps_per_s"][f"{k},{m}"] = steps_s
+            lines.append(_line(task, run, k, m, once, end, n, steps_s))
+        kept_runs[run["policy"]] = run
+    # rows of earlier runs whose checkpoints are no longer on disk stay in the table, with what
+    # the record says of their recipe (the first recipe where it says nothing)
     earlier = out / "vision_language.csv"
     have = {(r["policy"], r["K"], r["M"]) for r in rows}
     if earlier.exists():
         with open(earlier, newline="") as f:
-            for r in csv.DictReader(f):
-                key = (r["policy"], int(r["K"]), int(r["M"]))
-                if key in have:
-                    continue
-                rows.insert(0, {c: r[c] for c in COLUMNS})
-                n, once = int(r["episodes"]), int(r["successes_once"])
-                lo, hi = wilson_interval(once, n)
-                lines.insert(
-                    0,
-                    f"| {r['variant']} | l1 | 3000 | last | {r['train_seed']} | "
-                    f"({r['K']}, {r['M']}) | {once}/{n} ({100 * lo:.0f}-{100 * hi:.0f} %) | "
-                    f"{r['successes_at_end']}/{n} | - (earlier run, not on disk) |",
-                )
-    out = ROOT / "report" if QUICK else Path("docs/results")
+            old = [
+                r for r in csv.DictReader(f) if (r["policy"], int(r["K"]), int(r["M"])) not in have
+            ]
+        for r in reversed(old):
+            rows.insert(0, {c: r[c] for c in COLUMNS})
+            k, m, n = int(r["K"]), int(r["M"]), int(r["episodes"])
+            run = kept_runs.get(r["policy"]) or {"variant": r["variant"], "seed": r["train_seed"]}
+            steps_s = run.get("env_steps_per_s", {}).get(f"{k},{m}", "-")
+            steps_s = (
+                f"{steps_s} (earlier run, not on disk)"
+                if steps_s != "-"
+                else ("- (earlier run, not on disk)")
+            )
+            lines.insert(
+                0,
+                _line(
+                    r["task"],
+                    run,
+                    k,
+                    m,
+                    int(r["successes_once"]),
+                    int(r["successes_at_end"]),
+                    n,
+                    steps_s,
+                ),
+            )
     out.mkdir(parents=True, exist_ok=True)
     if rows:
         with open(out / "vision_language.csv", "w", newline="") as f:
             w = csv.DictWriter(f, fieldnames=list(COLUMNS))
             w.writeheader()
             w.writerows(rows)
-    cost_file = ROOT / "data_cost.json"
-    cost = json.loads(cost_file.read_text()) if cost_file.exists() else None
+    tasks = sorted({str(r["task"]) for r in rows} | {TASK}, key=lambda t: (t != "PickCube", t))
+    for t in tasks:
+        if data_cost_file(t).exists():
+            kept_costs[t] = _cost_figures(json.loads(data_cost_file(t).read_text()))
+    atomic_write_text(
+        record_file,
+        json.dumps({"runs": kept_runs, "data_cost": kept_costs}, indent=1, sort_keys=True) + "\n",
+    )
     md = [
-        f"# Pixel policies: rgb {TASK} from {DEMOS} demos ({SIZE} px, CPU)",
+        f"# Pixel policies: rgb {', '.join(tasks)} from {DEMOS} demos ({SIZE} px, CPU)",
         "",
         "Regenerate: `nice .venv/bin/python scripts/vision_language.py` (direct, L1 head), "
-        "`--variants mpcot` and `--head flow` for the other rows "
-        f"(report at commit `{commit}`). "
+        "`--variants mpcot` and `--head flow` for the other rows, `--task T` for another task "
+        f"(report at commit `{commit}`; what each run's line says is kept in `{RECORD}`). "
         f"Front and wrist cameras at {SIZE} px rendered from motion-planned state demos "
         "(`mpcot demos --robot panda_wristcam`, then `--render-from`), ManiSkill's rgb-mode "
         "proprioceptive state (qpos, qvel, TCP pose, goal position; no object pose), the "
@@ -338,45 +407,48 @@ def report() -> str:
         "(`chosen`: its step and validation successes), otherwise the last one is evaluated. "
         "Every cell: evaluation seeds 10000+.",
         "",
-        "| variant | head | steps | chosen (validation) | train seed | (K, M) | "
+        "| task | variant | head | steps | chosen (validation) | train seed | (K, M) | "
         "success_once (95 % CI) | success_at_end | env steps/s |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|",
         *lines,
         "",
     ]
-    if cost:
-        per100 = cost["rgb_set_bytes"] / cost["episodes"] * 100 / 2**20
+    costs = {t: kept_costs[t] for t in tasks if t in kept_costs}
+    if costs:
+        md += ["## Data cost", ""]
+    for task, c in costs.items():
         md += [
-            "## Data cost",
-            "",
-            f"- {cost['episodes']} episodes, {cost['frames']} frames; the rgb set takes "
-            f"{per100:.0f} MiB per 100 demos at {SIZE} px (measured, uint8, both cameras, "
-            f"uncompressed memmap); at 128 px the images take 4x as much "
-            f"(~{(per100 - cost['state_set_bytes'] / cost['episodes'] * 100 / 2**20) * 4:.0f} MiB "
-            "per 100 demos, computed from the pixel count, not measured).",
-            f"- Render: {cost.get('render_last_run')}.",
-            "",
+            f"- {task}: {c['episodes']} episodes, {c['frames']} frames; the rgb set takes "
+            f"{c['rgb_mib_per_100']} MiB per 100 demos at {SIZE} px (measured, uint8, both "
+            "cameras, uncompressed memmap); at 128 px the images take 4x as much "
+            f"(~{c['rgb128_mib_per_100_estimate']} MiB per 100 demos, computed from the pixel "
+            "count, not measured).",
+            f"- {task}'s render: {c.get('render_last_run')}.",
         ]
-    curves = []
-    for run in runs:
-        f = ROOT / "runs" / run["policy"] / "logs" / "scalars" / "eval" / "success_once.csv"
-        if run.get("val_every") and f.exists():
-            n = int(run["val_episodes"])
-            points = [line.split(",") for line in f.read_text().split() if line]
-            shown = ", ".join(f"{step}: {round(float(v) * n)}" for step, v in points)
-            curves.append(f"- {run['policy']} (successes of {n}): {shown}.")
+    if costs:
+        md.append("")
+    curves = [
+        f"- {name} (successes of {run['val_episodes']}): "
+        + ", ".join(f"{step}: {v}" for step, v in run["curve"])
+        + "."
+        for name, run in sorted(kept_runs.items())
+        if run.get("curve")
+    ]
     if curves:
         md += ["## Validation curves (success_once on validation seeds 5000+)", "", *curves, ""]
-    md += ["![frames](vision_language_frames.png)", ""]
+    shown = [t for t in tasks if frames_file(out, t).exists() or (t == TASK and rgb_set().exists())]
+    md += [f"![{t} frames]({frames_file(out, t).name})" for t in shown] + [""]
     text = "\n".join(md)
     atomic_write_text(out / "vision_language.md", text)
     if rgb_set().exists():
-        frames_strip(out / "vision_language_frames.png")
+        frames_strip(frames_file(out, TASK))
     return text
 
 
 def main(argv: list[str] | None = None) -> int:
+    global TASK
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--task", default=TASK, help="a registered ManiSkill task (PickCube)")
     ap.add_argument("--variants", default="direct")
     ap.add_argument("--seeds", default="0")
     ap.add_argument("--episodes", type=int, default=100)
@@ -416,6 +488,14 @@ def main(argv: list[str] | None = None) -> int:
         val_episodes=args.val_episodes,
         ema_decay=args.ema,
     )
+    from mpcot_rl.envs import get_task
+    from mpcot_rl.study import task_configs
+
+    TASK = get_task(args.task).name  # an unknown task is refused with the registered ones
+    if TASK not in task_configs():
+        raise SystemExit(
+            f"--task: {TASK} has no configs/task/ entry; use one of {sorted(task_configs())}"
+        )
     variants = [v for v in args.variants.split(",") if v]
     seeds = [int(s) for s in args.seeds.split(",") if s]
     for v in variants:

@@ -94,6 +94,14 @@ def test_the_report_keeps_earlier_rows_and_adds_runs_on_disk(vl, tmp_path) -> No
         (name, "81"),
     ]
     assert "14000 (27/30)" in text and "earlier run, not on disk" in text
+    # the run leaves the disk: its line keeps its recipe and chosen checkpoint (the record)
+    import shutil
+
+    shutil.rmtree(vl.ROOT)
+    vl.main(["--report-only"])
+    text = (results / "vision_language.md").read_text()
+    assert "| PickCube | direct | l1 | 20000 | 14000 (27/30) | 0 | (0, 1) | 81/100" in text
+    assert "| PickCube | direct | l1 | 3000 | last | 0 | (0, 1) | 48/100" in text
 
 
 def test_a_finished_run_gets_its_recipe_written_on_the_next_call(vl) -> None:
@@ -108,3 +116,35 @@ def test_a_finished_run_gets_its_recipe_written_on_the_next_call(vl) -> None:
     recipe = json.loads((run / "recipe.json").read_text())
     assert recipe["policy"] == run.name and recipe["chosen"] == "4000 (15/30)"
     assert [r["policy"] for r in vl.runs_on_disk()] == [run.name]
+
+
+def test_another_task_trains_under_its_own_names_and_joins_the_report(vl, tmp_path) -> None:
+    from mpcot_rl.envs import UnknownTaskError
+
+    with pytest.raises(UnknownTaskError, match="Bogus"):
+        vl.main(["--task", "Bogus", "--report-only"])
+    vl.TASK = "StackCube"
+    name = vl.policy_name("direct", 0)
+    assert name == "StackCube-rgb64-direct-s0" and vl.rgb_set().name == "StackCube-rgb64"
+    assert vl.data_cost_file("StackCube").name == "data_cost_StackCube.json"
+    assert vl.data_cost_file("PickCube").name == "data_cost.json"  # the first set's own name
+    run = vl.ROOT / "runs" / name
+    run.mkdir(parents=True)
+    (run / "DONE").write_text("{}")
+    vl.write_recipe("direct", 0)
+    assert json.loads((run / "recipe.json").read_text())["task"] == "StackCube"
+    cell = vl.cell_dir("direct", 0, 0, 1)
+    cell.mkdir(parents=True)
+    (cell / "summary.json").write_text(
+        json.dumps({"episodes": 100, "success_once": 0.3, "success_at_end": 0.2})
+    )
+    text = vl.main(["--task", "StackCube", "--report-only"])
+    results = tmp_path / "docs" / "results"
+    with open(results / "vision_language.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert [(r["task"], r["policy"], r["successes_once"]) for r in rows] == [
+        ("StackCube", name, "30")
+    ]
+    assert "| StackCube | direct | l1 | 3000 | last | 0 | (0, 1) | 30/100" in (
+        text or (results / "vision_language.md").read_text()
+    )
