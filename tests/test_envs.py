@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import math
+from typing import Any
 
 import pytest
 import torch
@@ -428,18 +429,21 @@ def _leaves(td: TensorDict) -> dict:
     }
 
 
-@pytest.mark.sim
-def test_fast_step_mdp_equals_torchrl_step_mdp_on_real_steps(monkeypatch) -> None:
+def _count_generic_step_mdp(env, monkeypatch) -> tuple[list, Any]:
+    """A list that grows by one at each call of TorchRL's ``_StepMDP``, and one for ``env``."""
     from torchrl.envs.utils import _StepMDP
 
+    calls: list = []
+    call = _StepMDP.__call__
+    monkeypatch.setattr(_StepMDP, "__call__", lambda s, td: calls.append(1) or call(s, td))
+    return calls, _StepMDP(env, exclude_action=False)
+
+
+@pytest.mark.sim
+def test_fast_step_mdp_equals_torchrl_step_mdp_on_real_steps(monkeypatch) -> None:
     env = ManiSkillEnv(TASK, max_episode_steps=6, privileged=["tcp_pose", "is_grasped"])
     try:
-        generic_calls = []
-        call = _StepMDP.__call__
-        monkeypatch.setattr(
-            _StepMDP, "__call__", lambda s, td: generic_calls.append(1) or call(s, td)
-        )
-        reference = _StepMDP(env, exclude_action=False)
+        generic_calls, reference = _count_generic_step_mdp(env, monkeypatch)
         env.set_seed(0)
         td = env.reset()
         for t in range(8):  # crosses the truncation at step 6 and the reset after it
@@ -478,7 +482,6 @@ def test_fast_step_mdp_equals_torchrl_step_mdp_on_real_steps(monkeypatch) -> Non
 def test_transformed_env_fast_step_mdp_equals_torchrl_step_mdp(kind: str, monkeypatch) -> None:
     # make_env's InitTracker, and the evaluation env (episode seeds, InitTracker, CatFrames
     # history): the transformed env's one-pass step_mdp gives what TorchRL's own gives
-    from torchrl.envs.utils import _StepMDP
 
     from mpcot_rl.envs import TransformedManiSkillEnv, make_env
     from mpcot_rl.evaluation import make_eval_env
@@ -489,12 +492,7 @@ def test_transformed_env_fast_step_mdp_equals_torchrl_step_mdp(kind: str, monkey
         env = make_eval_env(TASK, [3, 4], max_episode_steps=5, state_history=True)
     assert isinstance(env, TransformedManiSkillEnv)
     try:
-        generic_calls = []
-        call = _StepMDP.__call__
-        monkeypatch.setattr(
-            _StepMDP, "__call__", lambda s, td: generic_calls.append(1) or call(s, td)
-        )
-        reference = _StepMDP(env, exclude_action=False)
+        generic_calls, reference = _count_generic_step_mdp(env, monkeypatch)
         env.set_seed(0)
         td = env.reset()
         for t in range(7):  # crosses the truncation at step 5 and the reset after it
