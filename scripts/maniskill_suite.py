@@ -42,6 +42,7 @@ from pathlib import Path
 
 from omegaconf import OmegaConf
 
+from mpcot_rl.arm_study import parse_arms
 from mpcot_rl.metrics import (
     atomic_write_text,
     episode_outcomes,
@@ -370,9 +371,11 @@ def main(argv: list[str] | None = None) -> int:
 def _choice(
     ap: argparse.ArgumentParser, flag: str, value: str, allowed: tuple[str, ...]
 ) -> list[str]:
-    names = [v for v in value.split(",") if v]
-    bad = [v for v in names if v not in allowed]
-    if bad or not names:
+    try:
+        names = parse_arms(value, allowed)
+    except ValueError:
+        names = []
+    if not names:
         ap.error(f"{flag} must name some of {','.join(allowed)}, got {value!r}")
     return names
 

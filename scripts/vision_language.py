@@ -35,7 +35,7 @@ import sys
 import time
 from pathlib import Path
 
-from mpcot_rl.metrics import atomic_write_text, wilson_interval
+from mpcot_rl.metrics import atomic_write_text, wilson_interval, write_rows_csv
 
 TASK, DEMOS, SIZE = "PickCube", 100, 64
 """The task of this call (``--task``); runs and cells of every task share one report."""
@@ -359,11 +359,8 @@ def report() -> str:
             rows.insert(0, {c: r[c] for c in COLUMNS})
             k, m, n = int(r["K"]), int(r["M"]), int(r["episodes"])
             run = kept_runs.get(r["policy"]) or {"variant": r["variant"], "seed": r["train_seed"]}
-            steps_s = run.get("env_steps_per_s", {}).get(f"{k},{m}", "-")
             steps_s = (
-                f"{steps_s} (earlier run, not on disk)"
-                if steps_s != "-"
-                else ("- (earlier run, not on disk)")
+                f"{run.get('env_steps_per_s', {}).get(f'{k},{m}', '-')} (earlier run, not on disk)"
             )
             lines.insert(
                 0,
@@ -380,10 +377,7 @@ def report() -> str:
             )
     out.mkdir(parents=True, exist_ok=True)
     if rows:
-        with open(out / "vision_language.csv", "w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=list(COLUMNS))
-            w.writeheader()
-            w.writerows(rows)
+        write_rows_csv(out / "vision_language.csv", rows, COLUMNS, extrasaction="raise")
     tasks = sorted({str(r["task"]) for r in rows} | {TASK}, key=lambda t: (t != "PickCube", t))
     for t in tasks:
         if data_cost_file(t).exists():
