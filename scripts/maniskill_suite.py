@@ -16,7 +16,8 @@ is cached):
    (0, 1) with the task's own instruction, and the language ablation (``--instruction``):
    direct and MPCoT (5, 4) told the next task's instruction.
 
-Writes ``docs/results/vision_language_suite.{csv,md}``: the columns of
+Writes ``docs/results/vision_language_suite.{csv,md}`` (another suite than ``maniskill6``:
+``vision_language_suite_<name>.{csv,md}``): the columns of
 ``docs/results/vision_language.csv`` plus ``instruction`` (``own`` or ``next``), per task and
 cell, with intervals, pooled over tasks, and paired tests on the same episodes.
 
@@ -88,6 +89,7 @@ COLUMNS = (
 )
 
 
+DEFAULT_SUITE = "maniskill6"
 STAGES = ("data", "train", "eval")
 VARIANTS = ("direct", "mpcot")
 
@@ -118,6 +120,10 @@ class Plan:
         self.data_root = self.root / "data" if quick else DATA
         self.report_dir = self.root / "report" if quick else Path("docs/results")
         self.instructions = {t: get_task(t).instruction for t in self.tasks}
+        # the first suite keeps its report's name; another suite's report carries its name
+        self.report_stem = "vision_language_suite" + (
+            "" if self.suite == DEFAULT_SUITE else f"_{self.suite}"
+        )
 
     def state_set(self, task: str) -> Path:
         return self.data_root / f"{task}-{self.control_mode}-state-wristcam"
@@ -277,7 +283,7 @@ def report(p: Plan) -> str:
             lines.append(
                 f"| {variant} | ({k}, {m}) | {text} | {seed} | {' | '.join(per_task)} | {summary} |"
             )
-    write_rows_csv(p.report_dir / "vision_language_suite.csv", rows, COLUMNS, extrasaction="raise")
+    write_rows_csv(p.report_dir / f"{p.report_stem}.csv", rows, COLUMNS, extrasaction="raise")
     tests = []
     for a, b in (
         (("direct", 0, 1, "own"), ("mpcot", 5, 4, "own")),
@@ -298,6 +304,8 @@ def report(p: Plan) -> str:
                 f"p = {r['p_value']:.3g}."
             )
     flags = [" --quick"] if p.quick else []
+    if p.report_stem != "vision_language_suite":
+        flags.append(f" --suite {p.suite}")
     if p.steps is not None:
         flags.append(f" --steps {p.steps}")
     if p.ema:
@@ -328,13 +336,13 @@ def report(p: Plan) -> str:
         "",
         *(["Paired tests on the same episodes:", "", *tests, ""] if tests else []),
     ]
-    atomic_write_text(p.report_dir / "vision_language_suite.md", "\n".join(md) + "\n")
+    atomic_write_text(p.report_dir / f"{p.report_stem}.md", "\n".join(md) + "\n")
     return "\n".join(md)
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--suite", default="maniskill6", help="configs/suite/<name>.yaml")
+    ap.add_argument("--suite", default=DEFAULT_SUITE, help="configs/suite/<name>.yaml")
     ap.add_argument("--seeds", default="0", help="training seeds, e.g. 0,1,2")
     ap.add_argument("--episodes", type=int, default=50, help="evaluation episodes per task")
     ap.add_argument("--report-only", action="store_true")
@@ -352,6 +360,11 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"--steps must be a positive number of training steps, got {args.steps}")
     if not 0.0 <= args.ema < 1.0:
         ap.error(f"--ema must be in [0, 1) (0: no weight average), got {args.ema}")
+    suites = sorted(f.stem for f in Path("configs/suite").glob("*.yaml"))
+    if args.suite not in suites:
+        ap.error(
+            f"--suite must name one of {','.join(suites)} (configs/suite/), got {args.suite!r}"
+        )
     seeds = [int(s) for s in args.seeds.split(",") if s]
     p = Plan(args.suite, seeds, args.episodes, args.quick, args.steps, args.ema)
     if not args.report_only:

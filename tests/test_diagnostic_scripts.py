@@ -334,6 +334,17 @@ def test_study_scripts_name_cells_through_the_one_layout(tmp_path):
         "optim.ema_decay=0.999",
     ]
     assert suite.recipe_overrides() == []
+    # another suite: its own control mode, run names and report, beside the first suite's
+    pos = _script("maniskill_suite").Plan("maniskill4_pos", [0], 5, False, steps=12000, ema=0.999)
+    assert pos.control_mode == "pd_ee_delta_pos"
+    assert pos.tasks == ["PickCube", "PushCube", "PullCube", "StackCube"]
+    assert pos.policy_name("direct", 0) == "maniskill4_pos-rgb64-steps12000-ema0.999-direct-s0"
+    assert pos.rgb_set("PushCube").name == "PushCube-pd_ee_delta_pos-rgb64"
+    assert (pos.report_stem, suite.report_stem) == (
+        "vision_language_suite_maniskill4_pos",
+        "vision_language_suite",
+    )
+    assert pos.next_task("PushCube") == "PullCube"  # the pair that shares a scene
 
 
 def test_maniskill_suite_refuses_unknown_stages_and_recipes(capsys):
@@ -345,6 +356,7 @@ def test_maniskill_suite_refuses_unknown_stages_and_recipes(capsys):
         (["--variants", ","], "--variants must name some of direct,mpcot"),
         (["--steps", "0"], "--steps must be a positive number of training steps, got 0"),
         (["--ema", "1.0"], "--ema must be in [0, 1)"),
+        (["--suite", "libero9"], "--suite must name one of maniskill4_pos,maniskill6"),
     ):
         with pytest.raises(SystemExit) as err:
             module.main(["--report-only", *argv])
