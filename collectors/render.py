@@ -308,16 +308,23 @@ class _EpisodeRenderer:
         append the state-only entries (object poses, relative vectors) after it, so the state
         an rgb env gives is the first ``R`` entries of the state-mode vector. The layout of the
         rgb-mode observation is read from the task itself (``_get_obs_extra`` with the
-        observation mode switched to ``rgb`` for the call) and compared name by name.
+        observation mode switched to ``rgb`` for the call) and compared name by name. Both of
+        ManiSkill's records of the mode are switched: PickCube and StackCube test the string
+        (``"state" in self.obs_mode``), PushCube, PullCube, LiftPegUpright, PegInsertionSide and
+        others the parsed struct (``self.obs_mode_struct.use_state``); switching the string alone
+        kept those tasks' object and goal poses in the "rgb-mode" state (PushCube: 35 entries
+        instead of the 25 an rgb env gives).
         """
+        from mani_skill.envs.utils.observations import parse_obs_mode_to_struct
+
         ms = self._ms
         info = ms.get_info()
-        saved = ms._obs_mode
-        ms._obs_mode = "rgb"
+        saved = ms._obs_mode, ms.obs_mode_struct
+        ms._obs_mode, ms.obs_mode_struct = "rgb", parse_obs_mode_to_struct("rgb")
         try:
             visual = {"agent": ms._get_obs_agent(), "extra": ms._get_obs_extra(info)}
         finally:
-            ms._obs_mode = saved
+            ms._obs_mode, ms.obs_mode_struct = saved
         names = [name for name, _, _ in state_layout(visual)]
         if not names or [name for name, _, _ in layout[: len(names)]] != names:
             raise RenderMismatchError(

@@ -361,6 +361,41 @@ def test_state_set_recorded_with_the_rgb_robot_renders_without_mismatch(tmp_path
 
 @pytest.mark.sim
 @pytest.mark.slow
+def test_rendered_state_is_what_an_rgb_env_gives_on_tasks_that_read_the_parsed_mode(
+    tmp_path: Path,
+) -> None:
+    """PushCube (like PullCube, LiftPegUpright) asks ``obs_mode_struct.use_state``, not the
+    mode string, whether to add the cube and goal poses: the rendered state must still be the
+    25 entries an rgb env gives (it was the 35 state-mode ones, which ``policy.state_pad``
+    then zero-padded at evaluation without a word)."""
+    from mpcot_rl.envs import ManiSkillEnv
+
+    src = tmp_path / "push_state"
+    generate_demos("PushCube", 1, src, workers=0, robot_uids="panda_wristcam", progress=False)
+    out = tmp_path / "push_rgb"
+    render_demos(src, out, image_size=SIZE, workers=0, progress=False, cameras=["image"])
+    storage, meta = load_demos(out)
+    data = storage[:]
+    rgb_env = ManiSkillEnv("PushCube", obs_mode="rgb", image_size=SIZE, cameras=["image"])
+    try:
+        rgb_env.set_seed(int(data["seed"][0]))
+        rgb_env.reset()
+        for t in (0, len(data) // 2, len(data) - 1):
+            rgb_state = rgb_env.set_sim_state(data["privileged", "sim_state"][t])[
+                "observation", "state"
+            ]
+            assert rgb_state.shape == data["observation", "state"][t].shape == (25,)
+            torch.testing.assert_close(
+                rgb_state, data["observation", "state"][t], atol=1e-4, rtol=0
+            )
+    finally:
+        rgb_env.close()
+    assert meta["state_dim"] == meta["render"]["visual_state_dim"] == 25
+    assert data["privileged", "state"].shape[-1] == 35  # the state-mode vector stays privileged
+
+
+@pytest.mark.sim
+@pytest.mark.slow
 def test_a_pixel_policy_trains_on_the_rendered_set_and_runs_in_an_rgb_env(
     rendered: Path, tmp_path: Path
 ) -> None:
