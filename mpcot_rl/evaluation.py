@@ -1049,7 +1049,9 @@ def _check_trained_task(
 
     Only runs when ``task.json`` records a training task other than ``task`` (a multi-task
     checkpoint's ``tasks`` count as its own); a task with the same state width (e.g. the same
-    features), or a narrower one for a ``state_pad`` policy, is evaluated, with a warning.
+    features), or a narrower one for a ``state_pad`` policy, is evaluated, with a warning. A
+    ``state_pad`` checkpoint's own task must give the state width its demo set had (``tasks``
+    entries record it): padding would otherwise hide a set whose state the env does not give.
 
     Raises:
         ValueError: the widths differ (the message names both tasks and both widths).
@@ -1062,17 +1064,27 @@ def _check_trained_task(
     trained = record.get("task")
     if trained is None:
         return
-    own = [trained, *(t.get("task") for t in record.get("tasks", []) if t.get("task"))]
-    for name in own:
+    entries = [t for t in record.get("tasks", []) if t.get("task")]
+    own = [(trained, None), *((t["task"], t) for t in entries)]
+    for name, entry in own:
         try:
-            if get_task(name).name == get_task(task).name:  # "PickCube" is "PickCube-v1"
-                return
+            same = get_task(name).name == get_task(task).name  # "PickCube" is "PickCube-v1"
         except UnknownTaskError:
-            if name == task:
-                return
-    example = _example_observation(task, obs_mode, image_size)
-    key = ("observation", "state")
-    got = example.get(key).shape[-1] if key in example.keys(include_nested=True) else 0
+            same = name == task
+        if not same:
+            continue
+        want = (entry or {}).get("state_dim")
+        if state_pad and want:  # a padded state hides a set whose state the env does not give
+            got = _env_state_width(task, obs_mode, image_size)
+            if got != want:
+                raise ValueError(
+                    f"checkpoint {path} was trained on {name}'s demo set {entry.get('path')} "
+                    f"with a {want}-entry state, but a {task} {obs_mode} env gives {got} "
+                    "entries: the set's state is not what the env observes (re-render or "
+                    "re-record the set)"
+                )
+        return
+    got = _env_state_width(task, obs_mode, image_size)
     if state_dim and (got > state_dim if state_pad else got != state_dim):
         raise ValueError(
             f"checkpoint {path} was trained on {trained} (state dim {state_dim}); {task} gives "
@@ -1085,6 +1097,13 @@ def _check_trained_task(
         task,
         got,
     )
+
+
+def _env_state_width(task: str, obs_mode: str, image_size: int) -> int:
+    """Width of the ``("observation", "state")`` a ``task`` env gives (0: none)."""
+    example = _example_observation(task, obs_mode, image_size)
+    key = ("observation", "state")
+    return example.get(key).shape[-1] if key in example.keys(include_nested=True) else 0
 
 
 def write_outputs(out_dir: str | Path, records: Sequence[EpisodeRecord], summary: dict) -> None:

@@ -620,7 +620,12 @@ def _multi_task_metadata(
         "statistics": statistics,
         "instruction": None,
         "tasks": [
-            {"path": p, "task": m.get("task"), "instruction": m.get("instruction")}
+            {
+                "path": p,
+                "task": m.get("task"),
+                "instruction": m.get("instruction"),
+                "state_dim": width(m, "state"),  # the set's own width (before state_pad)
+            }
             for p, m in zip(paths, metas, strict=True)
         ],
     }

@@ -187,6 +187,16 @@ def test_a_multi_task_or_padded_checkpoint_is_evaluated_on_its_other_tasks(tmp_p
     record = {"task": "StackCube", "tasks": [{"task": "StackCube"}, {"task": "PickCube"}]}
     (path / "task.json").write_text(json.dumps(record))
     _check_trained_task(path, 48, "PickCube", "state", 128)
+    # ... but a padded checkpoint's own task must give the width its demo set had: a PushCube
+    # set rendered with the state-mode poses (35 entries) against the 25 an rgb env gives
+    record["tasks"] = [
+        {"task": "PickCube", "path": "c", "state_dim": 29},
+        {"task": "PushCube", "path": "d", "state_dim": 35},
+    ]
+    (path / "task.json").write_text(json.dumps(record))
+    _check_trained_task(path, 35, "PickCube", "rgb", 32, state_pad=True)
+    with pytest.raises(ValueError, match=r"PushCube's demo set d with a 35-entry state, but a "):
+        _check_trained_task(path, 35, "PushCube", "rgb", 32, state_pad=True)
 
 
 def test_evaluation_on_a_missing_gpu_is_a_clear_error(checkpoint: Path) -> None:

@@ -891,6 +891,8 @@ def test_a_multi_task_run_trains_and_records_its_tasks(demos: Path, tmp_path: Pa
     result = training.train(cfg, show_progress=False)
     record = json.loads((result.policy_path / "task.json").read_text())
     assert [t["path"] for t in record["tasks"]] == [str(demos), str(other)]
+    # each set's own state width, which evaluation holds a padded policy's env to
+    assert [t["state_dim"] for t in record["tasks"]] == [42, 42]
     assert math.isfinite(result.final_loss)
 
 
