@@ -1065,7 +1065,8 @@ def _check_trained_task(
     if trained is None:
         return
     entries = [t for t in record.get("tasks", []) if t.get("task")]
-    own = [(trained, None), *((t["task"], t) for t in entries)]
+    # the recorded sets first: the trained task is one of them, with its width
+    own = [*((t["task"], t) for t in entries), (trained, None)]
     for name, entry in own:
         try:
             same = get_task(name).name == get_task(task).name  # "PickCube" is "PickCube-v1"

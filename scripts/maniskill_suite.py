@@ -304,7 +304,7 @@ def report(p: Plan) -> str:
                 f"p = {r['p_value']:.3g}."
             )
     flags = [" --quick"] if p.quick else []
-    if p.report_stem != "vision_language_suite":
+    if p.suite != DEFAULT_SUITE:
         flags.append(f" --suite {p.suite}")
     if p.steps is not None:
         flags.append(f" --steps {p.steps}")

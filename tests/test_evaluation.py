@@ -197,6 +197,10 @@ def test_a_multi_task_or_padded_checkpoint_is_evaluated_on_its_other_tasks(tmp_p
     _check_trained_task(path, 35, "PickCube", "rgb", 32, state_pad=True)
     with pytest.raises(ValueError, match=r"PushCube's demo set d with a 35-entry state, but a "):
         _check_trained_task(path, 35, "PushCube", "rgb", 32, state_pad=True)
+    record["task"] = "PushCube"  # the trained task itself is held to its set's width too
+    (path / "task.json").write_text(json.dumps(record))
+    with pytest.raises(ValueError, match=r"PushCube's demo set d with a 35-entry state, but a "):
+        _check_trained_task(path, 35, "PushCube", "rgb", 32, state_pad=True)
 
 
 def test_evaluation_on_a_missing_gpu_is_a_clear_error(checkpoint: Path) -> None:
